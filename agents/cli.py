@@ -109,7 +109,13 @@ def _add_plot(sub) -> None:
     p.set_defaults(func=cmd_plot)
 
 
-_REGISTRARS: list[Callable] = [_add_solve, _add_plot]
+def _add_certs(sub) -> None:
+    from deepteams.common.certs import add_subcommand
+
+    add_subcommand(sub)
+
+
+_REGISTRARS: list[Callable] = [_add_solve, _add_plot, _add_certs]
 
 
 def register(fn: Callable) -> Callable:
