@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.broker.mcaplog import read_metadata
 from deepteams.broker.recorder import META_REPORT, META_RUN, key_kind, scenario_from_metadata
+from deepteams.broker.recording.reader import read_metadata
 from deepteams.broker.replay import iter_raw
 from deepteams.common.cost import max_violation, team_cost
 from deepteams.common.errors import LogError, ProtocolError

@@ -53,8 +53,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     code = record(opts, on_ready=ready)
     if code == 0:
-        from deepteams.broker.mcaplog import read_metadata
         from deepteams.broker.recorder import META_REPORT
+        from deepteams.broker.recording.reader import read_metadata
 
         report = json.loads(read_metadata(args.out)[META_REPORT]["report"])
         t = report["totals"]
@@ -122,7 +122,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def cmd_log_recover(args: argparse.Namespace) -> int:
-    from deepteams.broker.mcaplog import recover
+    from deepteams.broker.recording.recover import recover
 
     report = recover(_existing(args.file), args.out)
     print(report)

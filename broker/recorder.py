@@ -7,7 +7,7 @@ Channels written
         external). Log time = receive time, publish time = the sender's ``stamp_ns``, sequence =
         the message's ``seq``.
     ``<key>/raw``
-        The exact msgpack payload beside it (``mcaplog.RAW_SUFFIX``), same times and sequence.
+        The exact msgpack payload beside it (``writer.RAW_SUFFIX``), same times and sequence.
         A sample that does not decode (or comes from the wrong sender) goes here only and is
         counted as malformed; it never stops the recorder.
     ``deepteams/<run>/alive/<i>``
@@ -73,7 +73,7 @@ import numpy as np
 import zenoh
 
 from deepteams.broker import foxglove
-from deepteams.broker.mcaplog import RAW_SCHEMA, RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter
+from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter
 from deepteams.common.bus import make_config
 from deepteams.common.cost import step_costs
 from deepteams.common.errors import ConfigError, LogError, ProtocolError

@@ -22,14 +22,9 @@ from pathlib import Path
 import zenoh
 from mcap.reader import make_reader
 
-from deepteams.broker.mcaplog import (
-    RAW_SCHEMA_NAME,
-    RAW_SUFFIX,
-    decode_raw,
-    is_finished,
-    read_messages,
-)
 from deepteams.broker.recorder import LIVELINESS_SCHEMA_NAME
+from deepteams.broker.recording.reader import is_finished, read_messages
+from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, decode_raw
 from deepteams.common.bus import DEFAULT_ENDPOINT, make_config
 from deepteams.common.errors import ConfigError, LogError
 

@@ -17,7 +17,9 @@ import numpy as np
 import pytest
 
 from deepteams.broker import foxglove
-from deepteams.broker.mcaplog import LogWriter, read_messages, recover
+from deepteams.broker.recording.reader import read_messages
+from deepteams.broker.recording.recover import recover
+from deepteams.broker.recording.writer import LogWriter
 from deepteams.common.errors import DimensionError, LogError
 
 NODE_DIR = Path(__file__).resolve().parents[1] / "node"

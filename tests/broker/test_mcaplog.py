@@ -1,4 +1,5 @@
-"""Tests of deepteams.broker.mcaplog: what is read back is exactly what was written."""
+"""Tests of deepteams.broker.recording (writer, reader, recover): what is read back is exactly what
+was written."""
 
 from __future__ import annotations
 
@@ -18,18 +19,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
-from deepteams.broker.mcaplog import (
-    RAW_SCHEMA_NAME,
-    RAW_SUFFIX,
-    LogWriter,
-    decode_raw,
-    is_finished,
-    main,
-    read_attachments,
-    read_messages,
-    read_metadata,
-    recover,
-)
+from deepteams.broker.logcli import main
+from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
+from deepteams.broker.recording.recover import recover
+from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter, decode_raw
 from deepteams.common.errors import LogError
 
 STATE_SCHEMA: dict[str, Any] = {
@@ -277,7 +270,7 @@ CHILD = """
 import sys, time
 sys.path[:0] = [{tests!r}]
 from test_mcaplog import STATE_SCHEMA, state
-from deepteams.broker.mcaplog import LogWriter
+from deepteams.broker.recording.writer import LogWriter
 
 log = LogWriter(sys.argv[1], chunk_size=4096)
 log.channel("/state", "deepteams.test.State", STATE_SCHEMA)
@@ -421,8 +414,8 @@ def test_command_line_recover(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     write_states(path, 50, chunk_size=512)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    assert main(["recover", str(path), "-o", str(tmp_path / "fixed.mcap")]) == 0
+    assert main(["log", "recover", str(path), "--out", str(tmp_path / "fixed.mcap")]) == 0
     assert "(truncated)" in capsys.readouterr().out
     kept = [m.sequence for m in read_messages(tmp_path / "fixed.mcap")]
     assert 0 < len(kept) < 50 and kept == list(range(len(kept)))
-    assert main(["recover", str(tmp_path / "missing.mcap")]) == 2
+    assert main(["log", "recover", str(tmp_path / "missing.mcap")]) == 2

@@ -16,16 +16,6 @@ import zenoh
 from broker_procs import CLI, LOGCLI, NODE_DIR, Procs, RecordedRun, new_run_id, simulated_samples, validate
 
 from deepteams.broker import foxglove
-from deepteams.broker.mcaplog import (
-    RAW_SCHEMA_NAME,
-    RAW_SUFFIX,
-    LogWriter,
-    decode_raw,
-    is_finished,
-    read_attachments,
-    read_messages,
-    read_metadata,
-)
 from deepteams.broker.recorder import (
     LOG_TOPIC,
     META_REPORT,
@@ -41,6 +31,8 @@ from deepteams.broker.recorder import (
     wire_json,
     wire_schema,
 )
+from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
+from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter, decode_raw
 from deepteams.broker.replay import iter_raw
 from deepteams.common.bus import free_endpoint, make_config
 from deepteams.common.cost import team_cost

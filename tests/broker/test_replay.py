@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 from broker_procs import LOGCLI, Procs, RecordedRun
 
-from deepteams.broker.mcaplog import LogWriter, read_messages
 from deepteams.broker.recorder import wire_json
+from deepteams.broker.recording.reader import read_messages
+from deepteams.broker.recording.writer import LogWriter
 from deepteams.broker.replay import iter_raw, replay
 from deepteams.common.bus import free_endpoint
 from deepteams.common.errors import ConfigError, LogError

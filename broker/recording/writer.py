@@ -1,4 +1,4 @@
-"""MCAP logs of JSON messages: write, read (also after a crash), recover.
+"""Writing MCAP logs of JSON messages (read them with :mod:`.reader`).
 
 Every channel carries JSON (message encoding ``json``) described by a JSON Schema (schema
 encoding ``jsonschema``) whose root is an object, the form Foxglove reads natively.
@@ -26,48 +26,28 @@ Raw payloads
     before compression. ``decode_raw`` turns such a message back into the exact bytes.
 
 Crashed writers
-    A file whose writer died has no summary and no footer. ``read_messages``,
-    ``read_metadata`` and ``read_attachments`` then scan it record by record, keeping every
-    complete record and every chunk whose CRC checks; ``recover`` rewrites such a file into a
-    finished, indexed one.
+    A writer that dies leaves a file without summary and footer: :mod:`.reader` still reads
+    every complete chunk of it and :func:`.recover.recover` rewrites it as a finished one.
 """
 
 from __future__ import annotations
 
-import argparse
 import base64
 import binascii
 import importlib.util
-import io
 import json
 import math
 import os
-import struct
 import threading
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, NamedTuple
+from typing import Any, BinaryIO
 
 import numpy as np
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.reader import make_reader
-from mcap.records import (
-    Attachment,
-    Channel,
-    Chunk,
-    Header,
-    McapRecord,
-    Message,
-    Metadata,
-    Schema,
-)
-from mcap.stream_reader import breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC, CompressionType, Writer
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from deepteams.common.errors import LogError
 
@@ -78,16 +58,8 @@ __all__ = [
     "RAW_SCHEMA_NAME",
     "RAW_SCHEMA",
     "LogWriter",
-    "LoggedMessage",
-    "LoggedAttachment",
-    "RecoverReport",
-    "is_finished",
-    "read_messages",
-    "read_metadata",
-    "read_attachments",
     "decode_raw",
-    "recover",
-    "main",
+    "compression",
 ]
 
 CHUNK_SIZE = 64 * 1024
@@ -110,28 +82,14 @@ RAW_SCHEMA: dict[str, Any] = {
     "required": ["encoding", "data"],
 }
 
+# The header's library field names the writer as files have always named it (readers may match it).
 _LIBRARY = f"deepteams.broker.mcaplog; {LIBRARY_IDENTIFIER}"
-_RECOVER_CHUNK_SIZE = 1024 * 1024
 _UINT32 = 2**32
 _UINT64 = 2**64
-_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
-_FOOTER_RECORD_SIZE = _RECORD_HEAD.size + 8 + 8 + 4
 
 
-def _zstd_error() -> tuple[type[BaseException], ...]:
-    try:
-        import zstandard
-    except ImportError:
-        return ()
-    return (zstandard.ZstdError,)
-
-
-# Anything that can go wrong while decoding one complete record means it is corrupt.
-# (lz4 reports bad frames as RuntimeError; CRC and UTF-8 failures are ValueErrors.)
-_CORRUPT_RECORD = (McapError, struct.error, ValueError, RuntimeError, *_zstd_error())
-
-
-def _compression() -> CompressionType:
+def compression() -> CompressionType:
+    """zstd when the ``zstandard`` module is importable (a dependency of ``mcap``), else none."""
     if importlib.util.find_spec("zstandard") is not None:
         return CompressionType.ZSTD
     return CompressionType.NONE
@@ -185,19 +143,6 @@ def _encode(topic: str, message: Mapping[str, Any]) -> bytes:
         ) from e
     return text.encode()
 
-
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not valid JSON")
-
-
-def _decode(topic: str, data: bytes) -> dict[str, Any]:
-    try:
-        value = json.loads(data, parse_constant=_reject_constant)
-    except ValueError as e:
-        raise LogError(f"{topic}: message is not valid JSON ({e})") from e
-    if not isinstance(value, dict):
-        raise LogError(f"{topic}: message is JSON {type(value).__name__}, expected an object")
-    return value
 
 
 def _check_schema(schema_name: str, json_schema: Mapping[str, Any]) -> None:
@@ -273,7 +218,7 @@ class LogWriter:
         except FileExistsError as e:
             raise LogError(f"{self.path} exists; choose a new path or pass overwrite=True") from e
         try:
-            self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression())
             self._writer.start(profile=profile, library=_LIBRARY)
         except BaseException:
             self._file.close()
@@ -446,328 +391,3 @@ def decode_raw(message: Mapping[str, Any]) -> bytes:
         return base64.b64decode(message["data"], validate=True)
     except (KeyError, TypeError, binascii.Error) as e:
         raise LogError(f"not a {RAW_SCHEMA_NAME} message: {e!r}") from e
-
-
-# --------------------------------------------------------------------------------------------
-# Reading
-
-
-class LoggedMessage(NamedTuple):
-    """One message as read back; ``schema_name`` is "" on a channel without schema."""
-
-    topic: str
-    schema_name: str
-    message: dict[str, Any]
-    log_time_ns: int
-    publish_time_ns: int
-    sequence: int
-
-
-@dataclass(frozen=True)
-class LoggedAttachment:
-    name: str
-    media_type: str
-    data: bytes
-    log_time_ns: int
-    create_time_ns: int
-
-
-def is_finished(path: str | os.PathLike[str]) -> bool:
-    """True if the file ends with a footer and the closing magic (its writer finished)."""
-    with open(path, "rb") as f:
-        return _has_footer(f)
-
-
-def _has_footer(f: BinaryIO) -> bool:
-    size = f.seek(0, io.SEEK_END)
-    if size < 2 * len(MCAP0_MAGIC) + _FOOTER_RECORD_SIZE:
-        return False
-    f.seek(size - len(MCAP0_MAGIC) - _FOOTER_RECORD_SIZE)
-    tail = f.read()
-    opcode, length = _RECORD_HEAD.unpack_from(tail)
-    return (
-        opcode == Opcode.FOOTER
-        and length == _FOOTER_RECORD_SIZE - _RECORD_HEAD.size
-        and tail.endswith(MCAP0_MAGIC)
-    )
-
-
-def _logged(topic: str, schema: Schema | None, channel: Channel, msg: Message) -> LoggedMessage:
-    if channel.message_encoding != MessageEncoding.JSON:
-        raise LogError(
-            f"{topic}: message encoding {channel.message_encoding!r}; deepteams logs hold json"
-        )
-    return LoggedMessage(
-        topic=topic,
-        schema_name="" if schema is None else schema.name,
-        message=_decode(topic, msg.data),
-        log_time_ns=msg.log_time,
-        publish_time_ns=msg.publish_time,
-        sequence=msg.sequence,
-    )
-
-
-def read_messages(
-    path: str | os.PathLike[str], *, topics: Iterable[str] | None = None
-) -> Iterator[LoggedMessage]:
-    """Every message (of ``topics``, if given) in log-time order, decoded.
-
-    A finished file is read through its index, one chunk at a time. A file whose writer died
-    is scanned and its complete chunks are sorted in memory; for large ones ``recover`` first.
-    """
-    wanted = None if topics is None else set(topics)
-    with open(path, "rb") as f:
-        if not _has_footer(f):
-            yield from _read_unfinished(f, wanted)
-            return
-        f.seek(0)
-        try:
-            for schema, channel, msg in make_reader(f).iter_messages(topics=wanted):
-                yield _logged(channel.topic, schema, channel, msg)
-        except LogError:
-            raise
-        except _CORRUPT_RECORD as e:
-            raise LogError(f"{path}: {e}; try recover({str(path)!r})") from e
-
-
-def _read_unfinished(f: BinaryIO, wanted: set[str] | None) -> Iterator[LoggedMessage]:
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    out: list[LoggedMessage] = []
-    for record in _scan_records(f, _ScanStats()):
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            channel = channels.get(record.channel_id)
-            if channel is None:
-                raise LogError(f"message on unknown channel {record.channel_id}; run recover()")
-            if wanted is None or channel.topic in wanted:
-                schema = schemas.get(channel.schema_id)
-                out.append(_logged(channel.topic, schema, channel, record))
-    out.sort(key=lambda m: m.log_time_ns)
-    yield from out
-
-
-def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
-    """Metadata records by name; of records sharing a name the last one wins."""
-    with open(path, "rb") as f:
-        if _has_footer(f):
-            f.seek(0)
-            records: Iterable[Any] = make_reader(f).iter_metadata()
-        else:
-            records = _scan_records(f, _ScanStats())
-        return {r.name: dict(r.metadata) for r in records if isinstance(r, Metadata)}
-
-
-def read_attachments(path: str | os.PathLike[str]) -> list[LoggedAttachment]:
-    """Every attachment, in file order."""
-    with open(path, "rb") as f:
-        if _has_footer(f):
-            f.seek(0)
-            records: Iterable[Any] = make_reader(f).iter_attachments()
-        else:
-            records = _scan_records(f, _ScanStats())
-        return [
-            LoggedAttachment(r.name, r.media_type, r.data, r.log_time, r.create_time)
-            for r in records
-            if isinstance(r, Attachment)
-        ]
-
-
-# --------------------------------------------------------------------------------------------
-# Scanning a file record by record (works without summary or footer)
-
-
-@dataclass
-class _ScanStats:
-    data_end: bool = False  # reached DataEnd (or Footer): the data section is complete
-    chunks: int = 0
-    chunks_discarded: int = 0
-    bytes_discarded: int = 0
-
-
-_PARSERS = {
-    Opcode.HEADER: Header.read,
-    Opcode.SCHEMA: Schema.read,
-    Opcode.CHANNEL: Channel.read,
-    Opcode.CHUNK: Chunk.read,
-    Opcode.METADATA: Metadata.read,
-    Opcode.ATTACHMENT: Attachment.read,
-}
-
-
-def _parse(opcode: int, body: bytes) -> list[McapRecord]:
-    stream = ReadDataStream(io.BytesIO(body))
-    if opcode == Opcode.MESSAGE:
-        return [Message.read(stream, len(body))]
-    record = _PARSERS[opcode](stream)
-    if isinstance(record, Chunk):
-        return breakup_chunk(record, validate_crc=True)
-    return [record]
-
-
-def _scan_records(f: BinaryIO, stats: _ScanStats) -> Iterator[McapRecord]:
-    """Header, Schema, Channel, Message, Metadata and Attachment records in file order.
-
-    Stops at the end of the data section or at the first incomplete record; a complete chunk
-    that fails to decompress or its CRC is skipped. ``stats`` counts what was left out.
-    """
-    size = f.seek(0, io.SEEK_END)
-    f.seek(0)
-    if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
-        raise LogError("not an MCAP file (bad magic); nothing to read or recover")
-    pos = len(MCAP0_MAGIC)
-    while pos + _RECORD_HEAD.size <= size:
-        opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
-        end = pos + _RECORD_HEAD.size + length
-        if end > size:
-            break
-        if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-            stats.data_end = True
-            return
-        if opcode == Opcode.MESSAGE or opcode in _PARSERS:
-            body = f.read(length)
-            try:
-                records = _parse(opcode, body)
-            except _CORRUPT_RECORD:
-                stats.bytes_discarded += end - pos
-                stats.chunks_discarded += opcode == Opcode.CHUNK
-            else:
-                stats.chunks += opcode == Opcode.CHUNK
-                yield from records
-        else:
-            f.seek(length, io.SEEK_CUR)
-        pos = end
-    stats.bytes_discarded += size - pos
-
-
-# --------------------------------------------------------------------------------------------
-# Recovery
-
-
-@dataclass(frozen=True)
-class RecoverReport:
-    """What ``recover`` kept and what it had to leave out."""
-
-    src: Path
-    dst: Path
-    data_complete: bool  # the source's data section ended with its DataEnd record
-    messages: int
-    chunks: int
-    chunks_discarded: int
-    schemas: int
-    channels: int
-    metadata: int
-    attachments: int
-    bytes_discarded: int
-    messages_orphaned: int
-
-    def __str__(self) -> str:
-        state = "complete" if self.data_complete else "truncated"
-        return (
-            f"{self.src} ({state}) -> {self.dst}: {self.messages} messages from {self.chunks} "
-            f"chunks, {self.channels} channels, {self.metadata} metadata, {self.attachments} "
-            f"attachments; discarded {self.bytes_discarded} bytes "
-            f"({self.chunks_discarded} corrupt chunks, {self.messages_orphaned} orphan messages)"
-        )
-
-
-def recover(
-    src: str | os.PathLike[str], dst: str | os.PathLike[str] | None = None
-) -> RecoverReport:
-    """Rewrites ``src`` (typically left by a killed writer) as a finished, indexed MCAP file.
-
-    Keeps header, schemas, channels, metadata, attachments and every message of every complete
-    chunk, bytes unchanged. ``dst`` defaults to ``<stem>.recovered.mcap`` next to ``src``; it is
-    written under a temporary name and renamed at the end.
-    """
-    src = Path(src)
-    dst = src.with_name(f"{src.stem}.recovered.mcap") if dst is None else Path(dst)
-    if dst.resolve() == src.resolve():
-        raise LogError(f"recover: dst {dst} is the source; pick another destination")
-    tmp = dst.with_name(dst.name + ".partial")
-    stats = _ScanStats()
-    try:
-        with open(src, "rb") as fin, open(tmp, "wb") as fout:
-            counts = _copy_records(_scan_records(fin, stats), fout)
-            fout.flush()
-            os.fsync(fout.fileno())
-        os.replace(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return RecoverReport(
-        src=src,
-        dst=dst,
-        data_complete=stats.data_end,
-        chunks=stats.chunks,
-        chunks_discarded=stats.chunks_discarded,
-        bytes_discarded=stats.bytes_discarded,
-        **counts,
-    )
-
-
-def _copy_records(records: Iterator[McapRecord], out: BinaryIO) -> dict[str, int]:
-    first = next(records, None)
-    if not isinstance(first, Header):
-        raise LogError("recover: the file does not start with an MCAP header; cannot recover")
-    writer = Writer(out, chunk_size=_RECOVER_CHUNK_SIZE, compression=_compression())
-    writer.start(profile=first.profile, library=first.library)
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
-    counts = dict.fromkeys(
-        ("messages", "schemas", "channels", "metadata", "attachments", "messages_orphaned"), 0
-    )
-    for r in records:
-        if isinstance(r, Schema) and r.id not in schema_ids:
-            schema_ids[r.id] = writer.register_schema(r.name, r.encoding, r.data)
-            counts["schemas"] += 1
-        elif isinstance(r, Channel) and r.id not in channel_ids:
-            if r.schema_id != 0 and r.schema_id not in schema_ids:
-                continue  # its schema was in a corrupt chunk: messages become orphans
-            schema_id = schema_ids.get(r.schema_id, 0)
-            channel_ids[r.id] = writer.register_channel(
-                r.topic, r.message_encoding, schema_id, dict(r.metadata)
-            )
-            counts["channels"] += 1
-        elif isinstance(r, Message):
-            channel_id = channel_ids.get(r.channel_id)
-            if channel_id is None:
-                counts["messages_orphaned"] += 1
-                continue
-            writer.add_message(channel_id, r.log_time, r.data, r.publish_time, r.sequence)
-            counts["messages"] += 1
-        elif isinstance(r, Metadata):
-            writer.add_metadata(r.name, dict(r.metadata))
-            counts["metadata"] += 1
-        elif isinstance(r, Attachment):
-            writer.add_attachment(r.create_time, r.log_time, r.name, r.media_type, r.data)
-            counts["attachments"] += 1
-    writer.finish()
-    return counts
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m deepteams.broker.mcaplog recover FILE [-o OUT]``.
-
-    Exit status 0 when recovered, 1 when corrupt chunks or orphan messages had to be dropped
-    (more than the usual truncated tail), 2 when nothing could be recovered.
-    """
-    parser = argparse.ArgumentParser(prog="python -m deepteams.broker.mcaplog")
-    sub = parser.add_subparsers(dest="command", required=True)
-    rec = sub.add_parser("recover", help="rewrite a crashed log as a finished, indexed file")
-    rec.add_argument("src", type=Path)
-    rec.add_argument("-o", "--output", type=Path, default=None)
-    args = parser.parse_args(argv)
-    try:
-        report = recover(args.src, args.output)
-    except (LogError, OSError) as e:
-        print(f"error: {e}")
-        return 2
-    print(report)
-    return 1 if report.chunks_discarded or report.messages_orphaned else 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
