@@ -7,14 +7,22 @@ The parent imports zenoh and forks one router process, then n client processes (
 before a fork). Every client opens one session in client mode (``make_config("client")``), says
 over a pipe whether ``zenoh.open`` succeeded (and the error if not), then holds the session until
 the parent has heard from all of them, so that all n sessions are open at the same time. The
-router counts the clients it sees through a liveliness subscriber. Printed: connected / failed,
-the time from the first fork until every client has answered, the router's view, the errors, and
-the memory of the processes (PSS from /proc/<pid>/smaps_rollup, where readable) while all
-sessions are open.
+router counts the clients it sees through a liveliness subscriber. Printed as one JSON line:
+connected / failed, the time from the first fork until every client has answered, the errors,
+the connected clients' memory (PSS from /proc/<pid>/smaps_rollup) and threads while every
+session is open, and the router's PSS, threads, file descriptors and mappings.
 
 ``--raw`` builds the configs from the zenoh defaults (mode, endpoints, no scouting) instead of
-``make_config``: what the project used before the fix. ``--set`` / ``--client-set`` override one
-config key (json5 value) on the router / on every client, to test one hypothesis at a time.
+``make_config``: what the project used before. ``--set`` / ``--client-set`` override one config
+key (json5 value) on the router / on every client, to test one hypothesis at a time;
+``--router-log`` / ``--client-log`` turn on zenoh's Rust log (the router's "No available SHM
+counters" shows at debug level).
+
+With ``--raw`` no more than about 352 clients connect, whatever n, however slowly they come
+(``--stagger-ms``): zenoh's shared-memory extension leases 8 counters (one per priority) per
+transport from a fixed table of 2810 in the router's SHM segment and refuses the handshake when
+it is empty. ``make_config`` turns shared memory off, raises ``max_sessions`` (default 1000) and
+``accept_pending``, and lets clients retry.
 """
 
 from __future__ import annotations
@@ -125,7 +133,7 @@ def _client(i: int, endpoint: str, args, report_w: int, release_r: int) -> int:
         conf = _config("client", args.raw, [], [endpoint], args.client_set)
         with zenoh.open(conf) as s:
             token = s.liveliness().declare_token(f"bench/alive/{i}")
-            msg = f"C {time.monotonic() - t0:.3f}\n"
+            msg = f"C {time.monotonic() - t0:.3f} {os.getpid()}\n"
             os.write(report_w, msg.encode())
             select.select([release_r], [], [])  # EOF once the parent has every answer
             del token
@@ -193,8 +201,8 @@ def run(args) -> dict:
         t_all = time.monotonic() - t0
         ok = [ln for ln in lines if ln.startswith("C")]
         bad = [ln for ln in lines if ln.startswith("F")]
-        # Memory while every surviving session is open (children hold until released).
-        alive = [p for p in kids]
+        # Memory while every connected client holds its session open (until released).
+        alive = [int(ln.split()[2]) for ln in ok]
         pss = [v for v in (pss_kib(p) for p in alive) if v is not None]
         rss = [v for v in (rss_kib(p) for p in alive) if v is not None]
         thr = [v for v in (threads(p) for p in alive) if v is not None]

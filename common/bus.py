@@ -18,22 +18,55 @@ import zenoh
 
 from deepteams.common.wire import Message, Report, encode
 
-__all__ = ["DEFAULT_ENDPOINT", "make_config", "free_endpoint", "free_endpoints", "Outbox", "Inbox",
-           "send_report"]
+__all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
+           "Outbox", "Inbox", "send_report"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+CONNECT_TIMEOUT_MS = 60_000
+"""How long a client keeps retrying its router before ``zenoh.open`` fails (``connect/timeout_ms``)."""
+
+MAX_SESSIONS = 10_000
+"""Sessions a router or peer accepts (zenoh's default is 1000: n = 1000 agents plus a recorder)."""
+
+ACCEPT_PENDING = 1_000
+"""Handshakes a router or peer runs at once (zenoh's default is 100)."""
+
+
 def make_config(mode: str, *, listen: list[str] | None = None,
-                connect: list[str] | None = None) -> zenoh.Config:
-    """A Zenoh config: ``mode`` is router, peer or client; no multicast scouting."""
+                connect: list[str] | None = None,
+                connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Config:
+    """A Zenoh config: ``mode`` is router, peer or client; no multicast scouting.
+
+    Shared memory is off in every mode. Zenoh (1.10) gives each SHM-capable transport one
+    counter per priority (8) from a fixed table of 2810 in the accepting process's SHM
+    segment, and a router whose table is full answers the 352nd client's OpenSyn with a close
+    (``No available SHM counters`` in its debug log) instead of falling back to TCP: that was
+    the ceiling of about 354 agents per router. Our messages are far below zenoh's SHM
+    threshold (3 KiB), so nothing used SHM anyway; without it each session also costs one
+    file descriptor, mapping and /dev/shm entry less in the router.
+
+    A client retries its connect endpoints (50 ms, doubling, at most 1 s apart) for
+    ``connect_timeout_ms`` (``-1``: forever; ``0``: one try, zenoh's client default) before
+    ``zenoh.open`` raises, so agents may start before the router listens or while it is busy
+    accepting hundreds of others.
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(listen or []))
     conf.insert_json5("connect/endpoints", json.dumps(connect or []))
-    if mode != "client":
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    if mode == "client":
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
+        conf.insert_json5("connect/exit_on_failure", "true")
+        conf.insert_json5("connect/retry", json.dumps(
+            {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}))
+    else:
+        conf.insert_json5("transport/unicast/max_sessions", json.dumps(MAX_SESSIONS))
+        conf.insert_json5("transport/unicast/accept_pending", json.dumps(ACCEPT_PENDING))
         # Do not wait for the router at startup; connect attempts keep going in the background.
         conf.insert_json5("connect/timeout_ms", "-1" if connect else "0")
     return conf
