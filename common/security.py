@@ -1,0 +1,238 @@
+"""Zenoh configuration for secure runs: mutual TLS links and access control by certificate name.
+
+Two pieces, both plain dicts (JSON-able) so they can be inspected, logged and tested:
+
+- :func:`tls_config` is ``transport/link/tls`` for one role (``server``, ``recorder``,
+  ``agent-<i>``): the run's CA as the only trust root, the role's certificate and key on both the
+  listening and the connecting side, client certificates required (``enable_mtls``) and the server
+  name checked against the certificate on connect.
+- :func:`router_access_control` is ``access_control`` for the cloud server's router, and
+  :func:`peer_access_control` the one of a consensus peer. Default deny; one subject per
+  certificate common name; each subject gets exactly the messages its role sends (``ingress``)
+  and receives (``egress``).
+
+:func:`apply_tls` and :func:`apply_access_control` insert them into a ``zenoh.Config`` (or a dict
+of the same shape) built by :func:`deepteams.common.bus.make_config`; :func:`secure_config` does
+both. Endpoints must be ``tls/HOST:PORT``; :func:`tls_endpoint` converts a ``tcp/`` one.
+
+Facts of the Zenoh ACL that shape the rules (measured with the eclipse-zenoh wheel):
+
+- a subscription wider than what the rules allow is denied outright, not narrowed, so each
+  role's ``declare_subscriber`` rule names exactly what it subscribes to;
+- under ``default_permission: "deny"`` egress is filtered too: every message the router forwards
+  to a receiver (samples, subscriber declarations, liveliness tokens) needs an ``egress`` allow
+  for that receiver's subject;
+- only TLS (or QUIC) links carry a certificate common name; a subject with
+  ``cert_common_names`` never matches a TCP link, so a plain TCP client gets nothing through.
+
+Key layout (``deepteams.common.wire.Keys``): ``deepteams/<run>/agent/<i>/{register,state,round,
+report}``, ``alive/<i>`` (liveliness), ``cloud/{params,deep,report}``, ``ctl/<command>``,
+``event/<who>``. The recorder's own keys are ``event/recorder`` and ``recorder/**``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from deepteams.common.certs import RECORDER, SERVER, agent_role, cert_path, key_path
+from deepteams.common.errors import ConfigError
+
+__all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
+           "apply_access_control", "secure_config", "tls_endpoint", "check_certs", "role_of_agent",
+           "ALL_MESSAGES"]
+
+ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+
+
+def role_of_agent(i: int) -> str:
+    return agent_role(i)
+
+
+def check_certs(certs_dir: str | Path, role: str) -> None:
+    """ConfigError naming ``--certs`` unless the CA and the role's certificate and key are there."""
+    d = Path(certs_dir)
+    for p in (cert_path(d, "ca"), cert_path(d, role), key_path(d, role)):
+        if not p.is_file():
+            raise ConfigError("--certs", f"{p} is missing (make the certificates with "
+                                         f"'deepteams certs {d} --n N')")
+
+
+def tls_config(certs_dir: str | Path, role: str, *, mtls: bool = True,
+               verify_name: bool = True) -> dict[str, Any]:
+    """``transport/link/tls`` for ``role``: CA, own certificate/key on both sides, mutual TLS.
+
+    The same certificate serves to listen and to connect (it has serverAuth and clientAuth),
+    so one block fits a router, a client and a peer. Paths are made absolute: Zenoh resolves
+    them when the session opens, possibly after the process changed directory.
+    """
+    check_certs(certs_dir, role)
+    d = Path(certs_dir).resolve()
+    cert, key = str(cert_path(d, role)), str(key_path(d, role))
+    return {
+        "root_ca_certificate": str(cert_path(d, "ca")),
+        "listen_certificate": cert,
+        "listen_private_key": key,
+        "connect_certificate": cert,
+        "connect_private_key": key,
+        "enable_mtls": bool(mtls),
+        "verify_name_on_connect": bool(verify_name),
+        "close_link_on_expiration": True,
+    }
+
+
+def _insert(conf: Any, path: str, value: Any) -> Any:
+    if isinstance(conf, dict):
+        node = conf
+        *parents, last = path.split("/")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = value
+    else:
+        conf.insert_json5(path, json.dumps(value))
+    return conf
+
+
+def apply_tls(conf: Any, certs_dir: str | Path, role: str, **kwargs: Any) -> Any:
+    """Insert :func:`tls_config` into ``conf`` (a ``zenoh.Config`` or a nested dict); returns it."""
+    return _insert(conf, "transport/link/tls", tls_config(certs_dir, role, **kwargs))
+
+
+def apply_access_control(conf: Any, acl: Mapping[str, Any]) -> Any:
+    """Insert an ``access_control`` block into ``conf``; returns it."""
+    return _insert(conf, "access_control", dict(acl))
+
+
+def tls_endpoint(endpoint: str) -> str:
+    """``tcp/HOST:PORT`` -> ``tls/HOST:PORT``; a ``tls/`` endpoint unchanged; anything else refused."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or not rest:
+        raise ConfigError("--listen", f"expected tls/HOST:PORT, found {endpoint!r}")
+    if proto == "tls":
+        return endpoint
+    if proto == "tcp":
+        return f"tls/{rest}"
+    raise ConfigError("--listen", f"a secure run needs tls/HOST:PORT endpoints, found {endpoint!r}")
+
+
+class _Acl:
+    """Builds rules/subjects/policies with unique ids."""
+
+    def __init__(self) -> None:
+        self.rules: list[dict] = []
+        self.subjects: list[dict] = []
+        self.policies: list[dict] = []
+
+    def subject(self, cn: str) -> str:
+        sid = f"cn:{cn}"
+        if not any(s["id"] == sid for s in self.subjects):
+            self.subjects.append({"id": sid, "cert_common_names": [cn]})
+        return sid
+
+    def allow(self, cn: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> None:
+        keys = sorted(set(key_exprs))
+        msgs = list(messages)
+        if not keys or not msgs:
+            return
+        rid = f"{cn}:{flow}:{len(self.rules)}"
+        self.rules.append({"id": rid, "messages": msgs, "flows": [flow], "permission": "allow",
+                           "key_exprs": keys})
+        self.policies.append({"id": f"p:{rid}", "rules": [rid], "subjects": [self.subject(cn)]})
+
+    def block(self) -> dict[str, Any]:
+        return {"enabled": True, "default_permission": "deny", "rules": self.rules,
+                "subjects": self.subjects, "policies": self.policies}
+
+
+def _root(run: str) -> str:
+    from deepteams.common.wire import Keys
+
+    return Keys(run).root  # validates the run id (no wildcards or slashes)
+
+
+def router_access_control(run: str, n: int, *, recorder: bool = True,
+                          server_remote: bool = True) -> dict[str, Any]:
+    """``access_control`` for the router that the cloud server opens (default deny).
+
+    - ``agent-<i>`` may put only on ``agent/<i>/**``, declare only the liveliness token
+      ``alive/<i>``, subscribe only to ``cloud/**`` and ``ctl/**``, and receives only those;
+    - ``server`` (when it is a client of another router, ``server_remote``) may put on
+      ``cloud/**``, ``ctl/**``, ``event/**``, subscribe to ``agent/**`` and ``alive/**``;
+    - ``recorder`` may subscribe to everything of the run (samples and liveliness) and put only
+      on ``event/recorder`` and ``recorder/**``.
+
+    The server's own session inside the router is local: the ACL filters links only, so its
+    puts reach the agents through the agents' egress rules.
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError("--n", f"expected a number of agents >= 1, found {n!r}")
+    root = _root(run)
+    acl = _Acl()
+    cloud_in = [f"{root}/cloud/**", f"{root}/ctl/**"]
+    for i in range(n):
+        cn = agent_role(i)
+        own = [f"{root}/agent/{i}/**"]
+        acl.allow(cn, "ingress", ["put"], own)
+        acl.allow(cn, "ingress", ["liveliness_token"], [f"{root}/alive/{i}"])
+        acl.allow(cn, "ingress", ["declare_subscriber"], cloud_in)
+        acl.allow(cn, "egress", ["put"], cloud_in)
+    if server_remote:
+        acl.allow(SERVER, "ingress", ["put"], [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"])
+        acl.allow(SERVER, "ingress", ["declare_subscriber"], [f"{root}/agent/**"])
+        acl.allow(SERVER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [f"{root}/alive/**"])
+        acl.allow(SERVER, "egress", ["put"], [f"{root}/agent/**"])
+        acl.allow(SERVER, "egress", ["liveliness_token", "reply"], [f"{root}/alive/**"])
+        acl.allow(SERVER, "egress", ["declare_subscriber"],
+                  [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"])
+    if recorder:
+        everything = [f"{root}/**"]
+        acl.allow(RECORDER, "ingress", ["put"], [f"{root}/event/recorder", f"{root}/recorder/**"])
+        acl.allow(RECORDER, "ingress", ["declare_subscriber"], everything)
+        acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [f"{root}/alive/**"])
+        acl.allow(RECORDER, "egress", ["put"], everything)
+        acl.allow(RECORDER, "egress", ["liveliness_token", "reply"], [f"{root}/alive/**"])
+    return acl.block()
+
+
+def peer_access_control(run: str, i: int, neighbours: Iterable[int], *,
+                        recorder: bool = True) -> dict[str, Any]:
+    """``access_control`` of consensus peer ``i``: neighbour ``j`` only on ``agent/<j>/**``.
+
+    Each neighbour may put on its own ``agent/<j>/**``, declare its token ``alive/<j>``, subscribe
+    to ``agent/<i>/**`` (peer ``i``'s rounds) and liveliness; peer ``i`` forwards to it only its
+    own keys. The recorder may subscribe to everything and receives peer ``i``'s keys.
+    """
+    root = _root(run)
+    acl = _Acl()
+    mine = [f"{root}/agent/{i}/**"]
+    for j in sorted(set(int(j) for j in neighbours) - {int(i)}):
+        cn = agent_role(j)
+        acl.allow(cn, "ingress", ["put"], [f"{root}/agent/{j}/**"])
+        acl.allow(cn, "ingress", ["liveliness_token"], [f"{root}/alive/{j}"])
+        acl.allow(cn, "ingress", ["declare_subscriber"], mine)
+        acl.allow(cn, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [f"{root}/alive/**"])
+        acl.allow(cn, "egress", ["put"], mine)
+        acl.allow(cn, "egress", ["liveliness_token", "reply"], [f"{root}/alive/{i}"])
+        acl.allow(cn, "egress", ["declare_subscriber"], [f"{root}/agent/{j}/**"])
+    if recorder:
+        acl.allow(RECORDER, "ingress", ["declare_subscriber"], [f"{root}/**"])
+        acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [f"{root}/alive/**"])
+        acl.allow(RECORDER, "egress", ["put"], mine)
+        acl.allow(RECORDER, "egress", ["liveliness_token", "reply"], [f"{root}/alive/{i}"])
+    return acl.block()
+
+
+def secure_config(conf: Any, certs_dir: str | Path, role: str,
+                  acl: Mapping[str, Any] | None = None) -> Any:
+    """TLS for ``role`` and, when given, an access-control block, inserted into ``conf``."""
+    apply_tls(conf, certs_dir, role)
+    if acl is not None:
+        apply_access_control(conf, acl)
+    return conf
