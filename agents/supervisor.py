@@ -134,7 +134,8 @@ def _fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect:
                    listen: list[str], close: list[int], edges: list | None = None,
                    rounds: int | None = None) -> int:
     """Fork the recorder and wait until it is subscribed (it writes b"R" on its own pipe)."""
-    from deepteams.broker.recorder import RecorderOptions, record
+    from deepteams.broker.recording.loop import record
+    from deepteams.broker.recording.recorder import RecorderOptions
 
     ready_r, ready_w = os.pipe()
     if opts.foxglove is not None:

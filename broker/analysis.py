@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.broker.recorder import META_REPORT, META_RUN, key_kind, scenario_from_metadata
+from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
 from deepteams.broker.replay import iter_raw
 from deepteams.common.cost import max_violation, team_cost

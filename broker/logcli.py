@@ -25,7 +25,8 @@ def _existing(path: Path) -> Path:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from deepteams.broker.recorder import RecorderOptions, record
+    from deepteams.broker.recording.loop import record
+    from deepteams.broker.recording.recorder import RecorderOptions
 
     text, name, overrides = "", "scenario", {}
     if args.scenario:
@@ -53,7 +54,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     code = record(opts, on_ready=ready)
     if code == 0:
-        from deepteams.broker.recorder import META_REPORT
+        from deepteams.broker.recording.layout import META_REPORT
         from deepteams.broker.recording.reader import read_metadata
 
         report = json.loads(read_metadata(args.out)[META_REPORT]["report"])

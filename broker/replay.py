@@ -1,6 +1,6 @@
 """Replay a recording onto Zenoh: the recorded payloads, byte for byte, at their original keys.
 
-Only the ``<key>/raw`` channels are replayed (see broker/recorder.py), in log-time order, so a
+Only the ``<key>/raw`` channels are replayed (see broker/recording/layout.py), in log-time order, so a
 recording of a replay carries exactly the original payloads; the derived ``/deepteams/...``
 channels are not. Timing: a message recorded ``dt`` after the first one is published ``dt / speed``
 after the replay starts (``speed`` 0 or infinity: as fast as possible). Liveliness tokens that
@@ -22,7 +22,7 @@ from pathlib import Path
 import zenoh
 from mcap.reader import make_reader
 
-from deepteams.broker.recorder import LIVELINESS_SCHEMA_NAME
+from deepteams.broker.recording.layout import LIVELINESS_SCHEMA_NAME
 from deepteams.broker.recording.reader import is_finished, read_messages
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, decode_raw
 from deepteams.common.bus import DEFAULT_ENDPOINT, make_config

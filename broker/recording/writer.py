@@ -144,7 +144,6 @@ def _encode(topic: str, message: Mapping[str, Any]) -> bytes:
     return text.encode()
 
 
-
 def _check_schema(schema_name: str, json_schema: Mapping[str, Any]) -> None:
     if not schema_name:
         raise LogError("schema_name is empty; name the schema, e.g. 'deepteams.AgentState'")

@@ -10,7 +10,8 @@ import pytest
 from broker_procs import CLI, LOGCLI, SCENARIO, SIZE, Procs, RecordedRun, simulated_samples
 
 from deepteams.broker.analysis import ARRAYS, analyze, scalars, trajectory_from_log
-from deepteams.broker.recorder import META_RUN, RecorderOptions, open_recording
+from deepteams.broker.recording.layout import META_RUN
+from deepteams.broker.recording.recorder import RecorderOptions, open_recording
 from deepteams.broker.recording.writer import LogWriter
 from deepteams.common.cost import max_violation, team_cost
 from deepteams.common.errors import LogError

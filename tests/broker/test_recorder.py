@@ -16,22 +16,21 @@ import zenoh
 from broker_procs import CLI, LOGCLI, NODE_DIR, Procs, RecordedRun, new_run_id, simulated_samples, validate
 
 from deepteams.broker import foxglove
-from deepteams.broker.recorder import (
+from deepteams.broker.recording.layout import (
     LOG_TOPIC,
     META_REPORT,
     PLOT_COST_TOPIC,
     PLOT_DEEP_TOPIC,
     SCENE_TOPIC,
-    RecorderOptions,
     key_kind,
-    open_recording,
-    record,
     scenario_from_metadata,
     schema_name,
     wire_json,
     wire_schema,
 )
+from deepteams.broker.recording.loop import record
 from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
+from deepteams.broker.recording.recorder import RecorderOptions, open_recording
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter, decode_raw
 from deepteams.broker.replay import iter_raw
 from deepteams.common.bus import free_endpoint, make_config

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from broker_procs import LOGCLI, Procs, RecordedRun
 
-from deepteams.broker.recorder import wire_json
+from deepteams.broker.recording.layout import wire_json
 from deepteams.broker.recording.reader import read_messages
 from deepteams.broker.recording.writer import LogWriter
 from deepteams.broker.replay import iter_raw, replay

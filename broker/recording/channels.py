@@ -1,0 +1,182 @@
+"""The derived Foxglove channels: scene and plots from the latest states, log lines from events.
+
+Topics start with ``/`` (never a Zenoh key, never replayed); their names and schemas are in
+:mod:`.layout`. ``/deepteams/scene`` (``foxglove.SceneUpdate`` on every Deep message: a sphere
+per agent at its latest state, the deep state, the target s, the scenario's attacked agents in
+red), ``/deepteams/log`` (``foxglove.Log``), ``/deepteams/plot/deep_state``,
+``/deepteams/plot/team_cost`` (needs the scenario), ``/deepteams/plot/solve`` (slack and solve
+times) and ``/deepteams/plot/consensus`` (consensus mode: the error after each round).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from deepteams.broker import foxglove
+from deepteams.broker.recording.layout import (
+    LOG_TOPIC,
+    PLOT_CONSENSUS_TOPIC,
+    PLOT_COST_TOPIC,
+    PLOT_DEEP_TOPIC,
+    PLOT_SCHEMAS,
+    PLOT_SOLVE_TOPIC,
+    SCENE_TOPIC,
+)
+from deepteams.common.cost import step_costs
+from deepteams.common.scenario import Scenario
+from deepteams.common.wire import CLOUD, SUPERVISOR, Deep, Event, Round, State
+
+__all__ = ["Derived", "derived_schemas", "event_line"]
+
+_EVENT_LEVELS = {"straggled": foxglove.LogLevel.WARNING, "attack": foxglove.LogLevel.WARNING,
+                 "left": foxglove.LogLevel.WARNING, "infeasible": foxglove.LogLevel.ERROR,
+                 "failed": foxglove.LogLevel.ERROR}
+
+
+def derived_schemas() -> dict[str, tuple[str, Mapping[str, Any]]]:
+    """Schema name and JSON Schema of every derived topic."""
+    return {
+        SCENE_TOPIC: (foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE)),
+        LOG_TOPIC: (foxglove.LOG, foxglove.json_schema(foxglove.LOG)),
+        **PLOT_SCHEMAS,
+    }
+
+
+def event_line(msg: Event) -> tuple[foxglove.LogLevel, str, str]:
+    """An Event as a ``/deepteams/log`` line: its level, who sent it, the text."""
+    level = _EVENT_LEVELS.get(msg.kind, foxglove.LogLevel.INFO)
+    text = f"[{msg.kind}] step {msg.step}: {msg.text}" if msg.step >= 0 else f"[{msg.kind}] {msg.text}"
+    return level, _who(msg.sender), text
+
+
+def _position(v: np.ndarray) -> np.ndarray:
+    """Where to draw a state: itself in 2-D or 3-D, (x, 0) in 1-D, the first two entries else."""
+    if v.size == 1:
+        return np.array([v[0], 0.0])
+    return v if v.size in (2, 3) else v[:2]
+
+
+def _who(sender: int) -> str:
+    return {CLOUD: "cloud", SUPERVISOR: "supervisor"}.get(sender, f"agent/{sender}")
+
+
+class Derived:
+    """The latest state per agent and the trajectories so far; builds the derived messages."""
+
+    def __init__(self, sc: Scenario | None, edges: list | None = None,
+                 from_states: bool = False) -> None:
+        self.sc = sc
+        self.edges = [tuple(e) for e in edges] if edges else None  # the communication graph
+        # No cloud broadcast every step (consensus, predicted modes): draw scenes from states.
+        self.from_states = from_states
+        self.reported: dict[int, int] = defaultdict(int)
+        self.rounds: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+        self.round0_mean: dict[int, np.ndarray] = {}
+        self.latest: dict[int, np.ndarray] = {}
+        self.slack: dict[int, float] = {}
+        self.solve_ns: dict[int, int] = {}
+        self.stage = 0  # stages 0..stage-1 have been costed
+        self.cost = 0.0
+        if sc is not None:
+            self.x = np.full((sc.T, sc.n, sc.d_x), np.nan)
+            self.u = np.full((sc.T, sc.n, sc.d_u), np.nan)
+            self.u[-1] = 0.0  # u_T = 0 is never sent
+
+    def on_state(self, st: State) -> list[tuple[str, dict[str, Any]]]:
+        i, k = st.sender, st.step
+        self.latest[i] = np.asarray(st.x, dtype=float)
+        self.slack[i] = st.slack
+        self.solve_ns[i] = st.solve_ns
+        sc = self.sc
+        if sc is not None and 0 <= i < sc.n and 0 <= k < sc.T:
+            self.x[k, i] = st.x
+            if k >= 1:
+                self.u[k - 1, i] = st.u_prev
+        # A stage completes with the last state of the next step (or of the last step), which
+        # may come after that step's Deep message.
+        out = [(PLOT_COST_TOPIC, m) for m in self._costs()] if k >= self.stage else []
+        if self.from_states and sc is not None and 0 <= k < sc.T:
+            self.reported[k] += 1
+            if self.reported[k] == sc.n:  # every state of step k: draw it with the true xbar
+                alpha = sc.for_phase(sc.phase_index(k)).alpha
+                xbar = alpha @ np.nan_to_num(self.x[k]) / sc.n
+                d = Deep(CLOUD, k, 0, st.stamp_ns, xbar=tuple(xbar), s=tuple(sc.s[k]), live=sc.n)
+                out.append((SCENE_TOPIC, self._scene(d, xbar, sc.s[k])))
+                out.append((PLOT_DEEP_TOPIC, {"step": k, "xbar": xbar.tolist(),
+                                              "s": sc.s[k].tolist(), "live": sc.n,
+                                              "distance_to_target":
+                                                  float(np.linalg.norm(xbar - sc.s[k]))}))
+        return out
+
+    def on_round(self, r: Round) -> list[tuple[str, dict[str, Any]]]:
+        """Consensus error after each complete round of a control step."""
+        sc = self.sc
+        if sc is None or r.step < 0:
+            return []  # registration rounds average other quantities
+        got = self.rounds.setdefault((r.step, r.round), {})
+        got[r.sender] = np.asarray(r.z, dtype=float)
+        if len(got) < sc.n:
+            return []
+        del self.rounds[(r.step, r.round)]
+        z = np.array([got[i] for i in sorted(got)])
+        if r.round == 0:  # z_0 = alpha_i x_i: its average is the deep state
+            self.round0_mean[r.step] = z.mean(axis=0)
+        mean = self.round0_mean.get(r.step)
+        if mean is None or z.shape[1] != mean.size:
+            return []
+        err = float(np.max(np.linalg.norm(z - mean[None, :], axis=1)))
+        return [(PLOT_CONSENSUS_TOPIC, {"step": r.step, "round": r.round, "max_error": err,
+                                        "agents": len(got)})]
+
+    def on_deep(self, d: Deep) -> list[tuple[str, dict[str, Any]]]:
+        xbar, s = np.asarray(d.xbar, dtype=float), np.asarray(d.s, dtype=float)
+        out: list[tuple[str, dict[str, Any]]] = []
+        if xbar.size and s.size == xbar.size and not self.from_states:
+            out.append((SCENE_TOPIC, self._scene(d, xbar, s)))
+            out.append((PLOT_DEEP_TOPIC, {"step": d.step, "xbar": xbar.tolist(), "s": s.tolist(),
+                                          "distance_to_target": float(np.linalg.norm(xbar - s)),
+                                          "live": d.live}))
+        solve = [v / 1e6 for v in self.solve_ns.values()]
+        out.append((PLOT_SOLVE_TOPIC, {
+            "step": d.step, "agents": len(self.latest),
+            "max_slack": max(self.slack.values(), default=0.0),
+            "mean_solve_ms": float(np.mean(solve)) if solve else 0.0,
+            "max_solve_ms": max(solve, default=0.0),
+        }))
+        out.extend((PLOT_COST_TOPIC, m) for m in self._costs())
+        return out
+
+    def _scene(self, d: Deep, xbar: np.ndarray, s: np.ndarray) -> dict[str, Any]:
+        sc = self.sc
+        n = sc.n if sc is not None else max(self.latest, default=-1) + 1
+        rows = []
+        for i in range(n):
+            v = self.latest.get(i)
+            if v is None or v.size != xbar.size:
+                v = sc.x0[i] if sc is not None else xbar
+            rows.append(_position(v))
+        attacked = [i for i in (sc.attacked_agents if sc is not None else ()) if i < n]
+        agents = np.array(rows) if rows else np.zeros((0, _position(xbar).size))
+        edges = [(i, j) for i, j in self.edges if i < n and j < n] if self.edges else None
+        return foxglove.scene_update(max(d.stamp_ns, 0), "world", agents, _position(xbar),
+                                     _position(s), attacked, edges)
+
+    def _costs(self) -> list[dict[str, Any]]:
+        sc = self.sc
+        out: list[dict[str, Any]] = []
+        if sc is None:
+            return out
+        while self.stage < sc.T:
+            k = self.stage
+            if not (np.isfinite(self.x[k]).all() and np.isfinite(self.u[k]).all()):
+                break
+            one = sc.replace(s=sc.s[k:k + 1], qbar=sc.qbar[k:k + 1])
+            c = float(step_costs(one, self.x[k:k + 1], self.u[k:k + 1])[0])
+            self.cost += c
+            out.append({"step": k, "stage_cost": c, "team_cost_so_far": self.cost})
+            self.stage += 1
+        return out

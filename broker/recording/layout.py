@@ -1,0 +1,238 @@
+"""What a recording holds: its channels (topics, schemas, the JSON of wire messages) and metadata.
+
+The recorder (:mod:`.recorder`) writes these; replay and analysis read them.
+
+Channels written
+    ``<key>`` (one per Zenoh key expression, e.g. ``deepteams/<run>/agent/3/state``)
+        The decoded message as JSON, under one schema per message type (``deepteams.wire.State``,
+        ...; generated from the wire classes by :func:`wire_schema`; root object, nothing
+        external). Log time = receive time, publish time = the sender's ``stamp_ns``, sequence =
+        the message's ``seq``.
+    ``<key>/raw``
+        The exact msgpack payload beside it (:data:`.writer.RAW_SUFFIX`), same times and sequence.
+        A sample that does not decode (or comes from the wrong sender) goes here only and is
+        counted as malformed; it never stops the recorder.
+    ``deepteams/<run>/alive/<i>``
+        Liveliness changes, ``deepteams.Liveliness`` ``{"key", "alive"}``.
+    Derived channels, topics starting with ``/`` (never a Zenoh key, never replayed):
+        ``/deepteams/scene`` (``foxglove.SceneUpdate`` on every Deep message: a sphere per agent at
+        its latest state, the deep state, the target s, the scenario's attacked agents in red),
+        ``/deepteams/log`` (``foxglove.Log``: Event messages, malformed samples, the recorder's
+        closing line), ``/deepteams/plot/deep_state``, ``/deepteams/plot/team_cost`` (needs the
+        scenario), ``/deepteams/plot/solve`` (slack and solve times) and
+        ``/deepteams/plot/consensus`` (consensus mode); built by :mod:`.channels`.
+
+Exact replay and analysis
+    Both read the ``/raw`` channels, never the JSON: the payloads are the bytes the senders put.
+    (JSON of finite float64 round-trips too, but a raw copy also keeps malformed samples and
+    needs no second decoder.)
+
+What describes the run
+    Metadata ``deepteams.run`` (run id, key root, wire version, the run's parameters as JSON),
+    ``deepteams.scenario`` (name, overrides as JSON, the TOML text) plus the attachment
+    ``scenario.toml``; at the end ``deepteams.recorder`` holds the closing report.
+    :func:`scenario_from_metadata` rebuilds the Scenario from them.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any
+
+from deepteams.common.errors import LogError, ProtocolError
+from deepteams.common.scenario import Scenario, load_text
+from deepteams.common.wire import (
+    SUPERVISOR,
+    VERSION,
+    Control,
+    Deep,
+    Event,
+    Keys,
+    Message,
+    Params,
+    Register,
+    Report,
+    Round,
+    State,
+)
+
+__all__ = [
+    "wire_schema",
+    "wire_json",
+    "schema_name",
+    "key_kind",
+    "scenario_from_metadata",
+    "META_RUN",
+    "META_SCENARIO",
+    "META_REPORT",
+    "SCENE_TOPIC",
+    "LOG_TOPIC",
+    "PLOT_DEEP_TOPIC",
+    "PLOT_COST_TOPIC",
+    "PLOT_SOLVE_TOPIC",
+    "PLOT_CONSENSUS_TOPIC",
+    "PLOT_SCHEMAS",
+    "LIVELINESS_SCHEMA_NAME",
+    "LIVELINESS_SCHEMA",
+]
+
+META_RUN = "deepteams.run"
+META_SCENARIO = "deepteams.scenario"
+META_REPORT = "deepteams.recorder"
+SCENE_TOPIC = "/deepteams/scene"
+LOG_TOPIC = "/deepteams/log"
+PLOT_DEEP_TOPIC = "/deepteams/plot/deep_state"
+PLOT_COST_TOPIC = "/deepteams/plot/team_cost"
+PLOT_SOLVE_TOPIC = "/deepteams/plot/solve"
+PLOT_CONSENSUS_TOPIC = "/deepteams/plot/consensus"
+LIVELINESS_SCHEMA_NAME = "deepteams.Liveliness"
+
+
+# --------------------------------------------------------------------------------------------
+# Schemas and JSON of the wire messages
+
+_HEADER_SCHEMA: dict[str, dict[str, Any]] = {
+    "version": {"type": "integer", "description": "wire protocol version"},
+    "sender": {"type": "integer", "description": "agent id; -1 the cloud server, -2 the supervisor"},
+    "step": {"type": "integer", "description": "control step (0-based; -1 outside the steps)"},
+    "seq": {"type": "integer", "description": "per-sender, per-key sequence number from 1"},
+    "stamp_ns": {"type": "integer", "description": "sender's wall clock, ns since the epoch"},
+}
+_KIND_SCHEMA: dict[str, dict[str, Any]] = {
+    "int": {"type": "integer"},
+    "float": {"type": "number"},
+    "str": {"type": "string"},
+    "x": {"type": "array", "items": {"type": "number"}, "description": "d_x numbers"},
+    "u": {"type": "array", "items": {"type": "number"}, "description": "d_u numbers"},
+    "z": {"type": "array", "items": {"type": "number"}, "description": "consensus vector"},
+    "xs": {"type": "array", "items": {"type": "number"}, "description": "rows of d_x numbers"},
+    "floats": {"type": "array", "items": {"type": "number"}},
+    "ints": {"type": "array", "items": {"type": "integer"}},
+}
+
+
+def schema_name(cls: type[Message]) -> str:
+    """``deepteams.wire.<Type>``, the schema name of a message type's channels."""
+    return f"deepteams.wire.{cls.__name__}"
+
+
+def wire_schema(cls: type[Message]) -> dict[str, Any]:
+    """JSON Schema of :func:`wire_json` of ``cls``: a root object, every field required.
+
+    >>> s = wire_schema(State)
+    >>> s["type"], s["properties"]["x"]["type"], s["properties"]["type"]["const"]
+    ('object', 'array', 'State')
+    """
+    props: dict[str, Any] = {"type": {"type": "string", "const": cls.__name__,
+                                      "description": "message type"}}
+    props.update({name: dict(schema) for name, schema in _HEADER_SCHEMA.items()})
+    for name, kind in cls.KINDS.items():
+        # A kind this module does not know yet is documented, not constrained.
+        props[name] = dict(_KIND_SCHEMA.get(kind, {"description": f"wire kind {kind!r}"}))
+    doc = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
+    return {
+        "title": schema_name(cls),
+        "description": doc,
+        "type": "object",
+        "properties": props,
+        "required": list(props),
+        "additionalProperties": False,
+    }
+
+
+def wire_json(msg: Message) -> dict[str, Any]:
+    """The message as a JSON object: type, version, header, then the body fields."""
+    out: dict[str, Any] = {"type": type(msg).__name__, "version": VERSION, "sender": msg.sender,
+                           "step": msg.step, "seq": msg.seq, "stamp_ns": msg.stamp_ns}
+    for name in msg.KINDS:
+        value = getattr(msg, name)
+        out[name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def key_kind(keys: Keys, key: str) -> tuple[type[Message] | None, int | None]:
+    """The message type a key carries and the sender it must come from.
+
+    ``(None, None)`` for a key this version does not know (decoded without expectations);
+    the sender is None where several may publish (``ctl/*``).
+    """
+    try:
+        who = keys.sender_of(key)
+    except ProtocolError:
+        return None, None
+    if who is None:
+        return None, None
+    if who == SUPERVISOR and key == keys.ctl(key.rsplit("/", 1)[-1]):
+        return Control, None
+    table: dict[str, type[Message]] = {
+        keys.register(who): Register, keys.state(who): State, keys.round(who): Round,
+        keys.report(who): Report, keys.event(who): Event, keys.params: Params, keys.deep: Deep,
+    }
+    cls = table.get(key)
+    return (cls, who) if cls is not None else (None, None)
+
+
+# --------------------------------------------------------------------------------------------
+# Scenario metadata
+
+
+def scenario_from_metadata(meta: Mapping[str, Mapping[str, str]]) -> Scenario | None:
+    """The Scenario a log was recorded with, or None when the log carries no scenario."""
+    rec = meta.get(META_SCENARIO)
+    if not rec or not rec.get("toml"):
+        return None
+    try:
+        overrides = json.loads(rec.get("overrides", "{}"))
+    except ValueError as e:
+        raise LogError(f"metadata {META_SCENARIO}: overrides are not JSON ({e})") from e
+    return load_text(rec["toml"], name=rec.get("name", "scenario"), overrides=overrides)
+
+
+# --------------------------------------------------------------------------------------------
+# Derived channels (built by .channels) and liveliness
+
+_VEC = {"type": "array", "items": {"type": "number"}}
+PLOT_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    PLOT_DEEP_TOPIC: ("deepteams.plot.DeepState", {
+        "title": "deepteams.plot.DeepState",
+        "description": "The broadcast deep state of one step and its distance to the target",
+        "type": "object",
+        "properties": {"step": {"type": "integer"}, "xbar": _VEC, "s": _VEC,
+                       "distance_to_target": {"type": "number"}, "live": {"type": "integer"}},
+        "required": ["step", "xbar", "s", "distance_to_target", "live"],
+    }),
+    PLOT_COST_TOPIC: ("deepteams.plot.TeamCost", {
+        "title": "deepteams.plot.TeamCost",
+        "description": "Stage cost c_t of a completed step and the team cost J_n so far",
+        "type": "object",
+        "properties": {"step": {"type": "integer"}, "stage_cost": {"type": "number"},
+                       "team_cost_so_far": {"type": "number"}},
+        "required": ["step", "stage_cost", "team_cost_so_far"],
+    }),
+    PLOT_SOLVE_TOPIC: ("deepteams.plot.Solve", {
+        "title": "deepteams.plot.Solve",
+        "description": "Over the agents' latest states: largest QP slack and solve times, ms",
+        "type": "object",
+        "properties": {"step": {"type": "integer"}, "agents": {"type": "integer"},
+                       "max_slack": {"type": "number"}, "mean_solve_ms": {"type": "number"},
+                       "max_solve_ms": {"type": "number"}},
+        "required": ["step", "agents", "max_slack", "mean_solve_ms", "max_solve_ms"],
+    }),
+    PLOT_CONSENSUS_TOPIC: ("deepteams.plot.Consensus", {
+        "title": "deepteams.plot.Consensus",
+        "description": "Consensus mode: after each round of a step, the largest distance of an "
+                       "agent's iterate to the deep state (the average of the round-0 values)",
+        "type": "object",
+        "properties": {"step": {"type": "integer"}, "round": {"type": "integer"},
+                       "max_error": {"type": "number"}, "agents": {"type": "integer"}},
+        "required": ["step", "round", "max_error", "agents"],
+    }),
+}
+LIVELINESS_SCHEMA: dict[str, Any] = {
+    "title": LIVELINESS_SCHEMA_NAME,
+    "description": "A liveliness token appeared (alive) or disappeared",
+    "type": "object",
+    "properties": {"key": {"type": "string"}, "alive": {"type": "boolean"}},
+    "required": ["key", "alive"],
+}

@@ -1,0 +1,198 @@
+"""The recorder as a process: Zenoh subscriptions, the ready byte, the loop and the drain.
+
+:func:`record` opens the recording (:func:`.recorder.open_recording`), feeds the
+:class:`.recorder.Recorder` what Zenoh delivers and finishes the file.
+
+Ready / finish protocol (how a supervisor drives it)
+    1. Fork (no Zenoh session before the fork), call :func:`record` in the child.
+    2. The child writes ``b"R"`` to ``ready_fd`` (and closes it) once its subscriptions are
+       declared and the router answered a query sent after them (so it has processed them):
+       from then on no sample is missed. Start the agents only after that byte.
+    3. At the end of the run, first let the run's processes exit (each publishes its Report),
+       then send SIGINT or SIGTERM to the recorder. It keeps receiving until every sender whose
+       Report it has seen is complete (written >= the Report's ``per_key``) and nothing arrived
+       for ``quiet_s``, or ``finish_timeout`` passed since the signal; a second signal cuts the
+       wait short. It then finishes the MCAP file (summary, footer, fsync), writes
+       ``report_path`` and exits 0. Wait for it for ``finish_timeout`` plus a few seconds.
+    SIGKILL leaves every complete chunk readable: chunks close every 0.2 s under load and after
+    50 ms without traffic, so a crash loses at most the last 0.2 s received; ``deepteams log
+    recover`` rewrites such a file.
+    If Zenoh cannot be opened (router down and ``wait_s`` = 0) it exits 1 without writing
+    ``b"R"`` and removes the empty file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from deepteams.broker.recording.live import LiveView
+from deepteams.broker.recording.recorder import Recorder, RecorderOptions, check_options, open_recording
+from deepteams.common.bus import make_config
+from deepteams.common.errors import ConfigError
+
+__all__ = ["record", "UNREPORTED_WAIT_S"]
+
+
+def _config(opts: RecorderOptions) -> zenoh.Config:
+    conf = make_config(opts.mode, listen=opts.listen, connect=opts.connect)
+    if opts.mode == "client" and opts.wait_s > 0:
+        conf.insert_json5("connect/timeout_ms", str(int(opts.wait_s * 1000)))
+        conf.insert_json5("connect/retry", json.dumps(
+            {"period_init_ms": 10, "period_max_ms": 50, "period_increase_factor": 1.5}))
+    return conf
+
+
+def record(opts: RecorderOptions, *, stop: threading.Event | None = None,
+           on_ready: Callable[[Recorder], None] | None = None) -> int:
+    """Record the run ``opts.run`` until SIGINT/SIGTERM (or ``stop``); returns the exit code.
+
+    ``on_ready(recorder)`` is called once subscribed, right after ``b"R"`` went to ``ready_fd``.
+
+    0: the file was finished (losses, if any, are in the report); 1: Zenoh could not be opened.
+    ConfigError for invalid options or scenario, LogError if ``opts.out`` cannot be created.
+    Signal handlers are installed only when called from the main thread.
+    """
+    check_options(opts)
+    if opts.mode == "client" and not opts.connect:
+        raise ConfigError("connect", "client mode needs at least one router endpoint to connect to")
+    stop = stop if stop is not None else threading.Event()
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    signals = {"count": 0}
+
+    def on_signal(signum: int, _frame: object) -> None:
+        signals["count"] += 1
+        stop.set()
+        inbox.put(("wake", 0, "", b""))
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _record(opts, stop, inbox, signals, on_ready)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def _record(opts: RecorderOptions, stop: threading.Event, inbox: queue.SimpleQueue, signals: dict,
+            on_ready: Callable[[Recorder], None] | None) -> int:
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            inbox.put(("sample", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def on_token(sample: zenoh.Sample) -> None:
+        inbox.put(("alive", time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    rec = open_recording(opts)
+    try:
+        if opts.foxglove_port is not None:
+            rec.live = LiveView(opts.foxglove_port)
+        try:
+            session_cm = zenoh.open(_config(opts))
+        except zenoh.ZError as exc:
+            print(f"deepteams record: cannot open Zenoh ({exc}); is the router at "
+                  f"{', '.join(opts.connect) or '-'} up?", file=sys.stderr)
+            rec.log.finish()
+            rec.log.path.unlink(missing_ok=True)  # nothing recorded: leave no file in the way
+            return 1
+        with session_cm as session:
+            keys = rec.keys
+            subs = [session.declare_subscriber(keys.all, on_sample),
+                    session.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)]
+            # A query answered by the router after the declarations: they are in place.
+            for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
+                pass
+            _ready(opts)
+            if on_ready is not None:
+                on_ready(rec)
+            drain = _loop(rec, inbox, stop, signals, opts)
+            for sub in subs:
+                sub.undeclare()
+        while True:  # whatever the callbacks queued before the undeclarations
+            try:
+                _handle(rec, inbox.get_nowait())
+            except queue.Empty:
+                break
+        report = rec.finish(**drain)
+    finally:
+        rec.log.finish()  # a no-op when finished above; else the file still gets its footer
+        if rec.live is not None:
+            rec.live.stop()
+    if opts.report_path is not None:
+        path = Path(opts.report_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(report, indent=1))
+        tmp.replace(path)
+    return 0
+
+
+def _ready(opts: RecorderOptions) -> None:
+    if opts.ready_fd is None:
+        return
+    try:
+        os.write(opts.ready_fd, b"R")
+        os.close(opts.ready_fd)
+    except OSError:
+        # The parent that waits for b"R" is gone (it died): keep recording; its death signal
+        # (SIGTERM) or a stop finishes the file as usual.
+        pass
+
+
+def _handle(rec: Recorder, item: tuple) -> bool:
+    kind, t_ns, key, data = item
+    if kind == "sample":
+        rec.on_sample(t_ns, key, data)
+    elif kind == "alive":
+        rec.on_liveliness(t_ns, key, data)
+    else:
+        return False
+    return True
+
+
+UNREPORTED_WAIT_S = 2.0
+
+
+def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signals: dict,
+          opts: RecorderOptions) -> dict[str, Any]:
+    """Record until stopped, then drain: see the module docstring."""
+    last_rx = time.monotonic()
+    t_stop: float | None = None
+    flushed = rec.log.messages_written
+    while True:
+        try:
+            item = inbox.get(timeout=0.05)
+        except queue.Empty:
+            item = None
+        now = time.monotonic()
+        if item is not None and _handle(rec, item):
+            last_rx = now
+        elif rec.log.messages_written != flushed:
+            # Idle for 50 ms: put what is buffered on disk, so a SIGKILL during a lull loses
+            # nothing (under load the writer flushes every FLUSH_INTERVAL_S by itself).
+            rec.log.flush()
+            flushed = rec.log.messages_written
+        if t_stop is None:
+            if not stop.is_set():
+                continue
+            t_stop = now
+        # Complete, and every sender heard from has reported (a Report still in flight gets up
+        # to UNREPORTED_WAIT_S; a crashed sender never reports, so do not wait for it forever).
+        done = rec.complete() and (not (rec.senders - set(rec.reports))
+                                   or now - t_stop >= UNREPORTED_WAIT_S)
+        if done and now - last_rx >= opts.quiet_s:
+            return {"drain": "complete", "drain_s": now - t_stop}
+        if now - t_stop >= opts.finish_timeout or signals["count"] >= 2:
+            why = "timeout" if now - t_stop >= opts.finish_timeout else "second signal"
+            return {"drain": why if not done else "complete, not quiet", "drain_s": now - t_stop}

@@ -1,0 +1,340 @@
+"""The recorder proper: decodes, writes, counts and derives what it is fed (no Zenoh in here).
+
+:func:`open_recording` creates the MCAP file with the run's metadata and returns the
+:class:`Recorder` writing to it; :func:`.loop.record` feeds it from Zenoh. What the file holds is
+described in :mod:`.layout`, the derived channels in :mod:`.channels`, the live view in
+:mod:`.live`.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import time
+from collections import defaultdict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from deepteams.broker import foxglove
+from deepteams.broker.recording.channels import Derived, derived_schemas, event_line
+from deepteams.broker.recording.layout import (
+    LIVELINESS_SCHEMA,
+    LIVELINESS_SCHEMA_NAME,
+    LOG_TOPIC,
+    META_REPORT,
+    META_RUN,
+    META_SCENARIO,
+    key_kind,
+    schema_name,
+    wire_json,
+    wire_schema,
+)
+from deepteams.broker.recording.live import LiveView
+from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter
+from deepteams.common.errors import ConfigError, LogError, ProtocolError
+from deepteams.common.scenario import Scenario, load_text
+from deepteams.common.wire import VERSION, Deep, Event, Keys, Message, Report, Round, Shapes, State, decode
+
+__all__ = ["RecorderOptions", "Recorder", "open_recording", "check_options", "MODES"]
+
+MODES = ("client", "peer", "router")
+_MAX_MALFORMED_LOGS = 100  # foxglove.Log lines about malformed samples; the count goes on
+_UINT32 = 2**32
+_UINT64 = 2**64
+
+
+@dataclass
+class RecorderOptions:
+    """What :func:`.loop.record` records, where to, and how it stops.
+
+    ``scenario_text`` (the TOML), ``scenario_name`` and ``overrides`` (dotted keys as for
+    ``load_text``, e.g. ``{"team.n": 6, "team.T": 30}``) describe the scenario; with them the
+    log alone can be analyzed. ``params``: any JSON-able run parameters. ``wait_s``: in client
+    mode, keep trying to reach the router this long (0: fail at once if it is not up).
+    ``foxglove_port``: also serve the JSON and derived channels live on the Foxglove WebSocket
+    protocol on 127.0.0.1 (0 picks a free port, printed with the ready line of the CLI).
+    """
+
+    run: str
+    connect: list[str]
+    out: Path
+    scenario_text: str = ""
+    params: dict = field(default_factory=dict)
+    ready_fd: int | None = None
+    report_path: Path | None = None
+    quiet_s: float = 0.5
+    finish_timeout: float = 10.0
+    mode: str = "client"
+    scenario_name: str = "scenario"
+    overrides: dict = field(default_factory=dict)
+    listen: list[str] = field(default_factory=list)
+    wait_s: float = 0.0
+    overwrite: bool = False
+    foxglove_port: int | None = None
+
+
+def check_options(opts: RecorderOptions) -> Keys:
+    """The run's keys; ConfigError for an unknown mode, negative seconds or a bad run id."""
+    if opts.mode not in MODES:
+        raise ConfigError("mode", f"expected one of {', '.join(MODES)}, found {opts.mode!r}")
+    for name in ("quiet_s", "finish_timeout", "wait_s"):
+        value = getattr(opts, name)
+        if not value >= 0:
+            raise ConfigError(name, f"expected seconds >= 0, found {value!r}")
+    try:
+        return Keys(opts.run)
+    except ProtocolError as e:
+        raise ConfigError("run", str(e)) from e
+
+
+def _metadata(opts: RecorderOptions, keys: Keys, started_ns: int) -> dict[str, dict[str, str]]:
+    try:
+        params = json.dumps(opts.params, sort_keys=True, default=str)
+        overrides = json.dumps(opts.overrides, sort_keys=True)
+    except (TypeError, ValueError) as e:
+        raise ConfigError("params", f"must be JSON-serializable: {e}") from e
+    meta = {
+        META_RUN: {
+            "run": opts.run, "keys": keys.all, "wire_version": str(VERSION), "params": params,
+            # "recorder" names the producer as logs have always named it (kept for readers).
+            "started_ns": str(started_ns), "recorder": "deepteams.broker.recorder",
+        }
+    }
+    if opts.scenario_text:
+        meta[META_SCENARIO] = {"name": opts.scenario_name, "overrides": overrides,
+                               "toml": opts.scenario_text}
+    return meta
+
+
+def open_recording(opts: RecorderOptions) -> Recorder:
+    """A new MCAP file at ``opts.out`` with the run's metadata, and the Recorder writing to it.
+
+    No Zenoh here: feed it with :meth:`Recorder.on_sample`, end with :meth:`Recorder.finish`.
+    """
+    keys = check_options(opts)
+    sc = (load_text(opts.scenario_text, name=opts.scenario_name, overrides=dict(opts.overrides))
+          if opts.scenario_text else None)
+    started = time.time_ns()
+    meta = _metadata(opts, keys, started)
+    out = Path(opts.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log = LogWriter(out, overwrite=opts.overwrite)
+    try:
+        for name, data in meta.items():
+            log.add_metadata(name, data)
+        if opts.scenario_text:
+            log.add_attachment("scenario.toml", "application/toml", opts.scenario_text.encode(), started)
+    except BaseException:
+        log.finish()
+        raise
+    return Recorder(log, keys, sc, started_ns=started, edges=opts.params.get("edges"),
+                    from_states=opts.params.get("mode") in ("consensus", "predicted"))
+
+
+@dataclass
+class _Channel:
+    written: int = 0
+    malformed: int = 0
+    bytes: int = 0
+    seqs: set[int] = field(default_factory=set)
+
+
+class Recorder:
+    """Decodes, writes, counts and derives; :func:`record` feeds it what Zenoh delivers."""
+
+    def __init__(self, log: LogWriter, keys: Keys, sc: Scenario | None, *, started_ns: int = 0,
+                 live: LiveView | None = None, edges: list | None = None,
+                 from_states: bool = False) -> None:
+        self.log = log
+        self.live = live
+        self.started_ns = started_ns
+        self.keys = keys
+        self.sc = sc
+        self.shapes = Shapes(sc.d_x, sc.d_u, sc.n) if sc is not None else None
+        self.channels: dict[str, _Channel] = defaultdict(_Channel)
+        self.reports: dict[int, dict[str, int]] = {}
+        self.published: dict[str, int] = {}
+        self.senders: set[int] = set()
+        self.malformed = 0
+        self.bad_reports = 0
+        self.liveliness = 0
+        self.derived_written = 0
+        self.derived_errors = 0
+        self._topics: set[str] = set()
+        self._schemas: dict[str, tuple[str, Mapping[str, Any]]] = {}
+        self._live_seq: dict[str, int] = defaultdict(int)
+        self._derived = Derived(sc, edges, from_states)
+        self._derived_schemas = derived_schemas()
+        self._derived_seq: dict[str, int] = defaultdict(int)
+
+    # -- writing
+    def _ensure(self, topic: str, name: str, schema: Mapping[str, Any]) -> None:
+        if topic not in self._topics:
+            self.log.channel(topic, name, schema)
+            self._topics.add(topic)
+            self._schemas[topic] = (name, schema)
+
+    def _serve(self, topic: str, message: dict, log_time: int) -> None:
+        if self.live is not None:
+            name, schema = self._schemas[topic]
+            self.live.log(topic, name, schema, message, log_time)
+
+    def _write_derived(self, topic: str, name: str, schema: Mapping[str, Any], message: dict,
+                       log_time: int, publish_time: int) -> None:
+        self._ensure(topic, name, schema)
+        self._derived_seq[topic] += 1
+        self.log.write(topic, message, log_time_ns=log_time, publish_time_ns=publish_time,
+                       sequence=self._derived_seq[topic] % _UINT32)
+        self.derived_written += 1
+        self._serve(topic, message, log_time)
+
+    def _log_line(self, t_ns: int, stamp: int, level: foxglove.LogLevel, name: str, text: str) -> None:
+        name_, schema = self._derived_schemas[LOG_TOPIC]
+        self._write_derived(LOG_TOPIC, name_, schema, foxglove.log_message(stamp, level, name, text),
+                            t_ns, stamp)
+
+    # -- samples
+    def on_sample(self, t_ns: int, key: str, payload: bytes) -> None:
+        """One received sample; never raises for anything the sample contains."""
+        ch = self.channels[key]
+        ch.written += 1
+        ch.bytes += len(payload)
+        cls, sender = key_kind(self.keys, key)
+        try:
+            msg = decode(payload, self.shapes, expect=cls, sender=sender)
+        except ProtocolError as exc:
+            self._malformed(t_ns, key, payload, str(exc))
+            return
+        stamp = msg.stamp_ns if 0 <= msg.stamp_ns < _UINT64 else t_ns
+        seq = msg.seq if 0 <= msg.seq < _UINT32 else 0
+        js = wire_json(msg)
+        try:
+            if key not in self._topics:
+                self._ensure(key, schema_name(type(msg)), wire_schema(type(msg)))
+            self.log.write(key, js, log_time_ns=t_ns, publish_time_ns=stamp, sequence=seq, raw=payload)
+        except LogError as exc:  # e.g. another message type on a key already seen
+            self._malformed(t_ns, key, payload, str(exc))
+            return
+        self._serve(key, js, t_ns)
+        ch.seqs.add(msg.seq)
+        self.senders.add(msg.sender)
+        self._derive(t_ns, key, msg)
+
+    def _malformed(self, t_ns: int, key: str, payload: bytes, why: str) -> None:
+        ch = self.channels[key]
+        ch.malformed += 1
+        self.malformed += 1
+        raw_topic = key + RAW_SUFFIX
+        self._ensure(raw_topic, RAW_SCHEMA_NAME, RAW_SCHEMA)
+        data = {"encoding": "msgpack", "data": base64.b64encode(payload).decode("ascii")}
+        self.log.write(raw_topic, data, log_time_ns=t_ns)
+        if self.malformed <= _MAX_MALFORMED_LOGS:
+            self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
+                           f"malformed sample on {key} ({len(payload)} bytes): {why}")
+
+    def _derive(self, t_ns: int, key: str, msg: Message) -> None:
+        try:
+            if isinstance(msg, State | Deep | Round):
+                if isinstance(msg, State):
+                    made = self._derived.on_state(msg)
+                elif isinstance(msg, Deep):
+                    made = self._derived.on_deep(msg)
+                else:
+                    made = self._derived.on_round(msg)
+                for topic, message in made:
+                    name, schema = self._derived_schemas[topic]
+                    self._write_derived(topic, name, schema, message, t_ns, max(msg.stamp_ns, 0))
+            elif isinstance(msg, Event):
+                level, who, text = event_line(msg)
+                self._log_line(t_ns, max(msg.stamp_ns, 0), level, who, text)
+            elif isinstance(msg, Report):
+                self._on_report(msg)
+        except (LogError, ValueError) as exc:  # a derived message that cannot be drawn
+            self.derived_errors += 1
+            if self.derived_errors <= _MAX_MALFORMED_LOGS:
+                self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
+                               f"no derived output for {key}: {exc}")
+
+    def _on_report(self, msg: Report) -> None:
+        try:
+            per_key = json.loads(msg.per_key)
+            if not isinstance(per_key, dict) or not all(
+                isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                for k, v in per_key.items()
+            ):
+                raise ValueError("per_key must map keys to message counts")
+        except ValueError:
+            self.bad_reports += 1
+            return
+        self.reports[msg.sender] = per_key
+        published: dict[str, int] = defaultdict(int)
+        for counts in self.reports.values():
+            for k, v in counts.items():
+                published[k] += v
+        self.published = dict(published)
+
+    def on_liveliness(self, t_ns: int, key: str, alive: bool) -> None:
+        self.liveliness += 1
+        self._live_seq[key] += 1
+        try:
+            self._ensure(key, LIVELINESS_SCHEMA_NAME, LIVELINESS_SCHEMA)
+            message = {"key": key, "alive": alive}
+            self.log.write(key, message, log_time_ns=t_ns, sequence=self._live_seq[key] % _UINT32)
+            self._serve(key, message, t_ns)
+        except LogError:
+            self.derived_errors += 1
+
+    # -- the end
+    def complete(self) -> bool:
+        """Every sender whose Report arrived has all its messages in."""
+        channels = self.channels
+        return all(key in channels and channels[key].written >= p for key, p in self.published.items())
+
+    def finish(self, **extra: Any) -> dict[str, Any]:
+        """Close the recording: a last log line, the report as metadata, the MCAP footer."""
+        ended = time.time_ns()
+        report = self.report(file=str(self.log.path), started_ns=self.started_ns, ended_ns=ended, **extra)
+        t = report["totals"]
+        level = foxglove.LogLevel.INFO if report["complete"] else foxglove.LogLevel.WARNING
+        self._log_line(ended, ended, level, "recorder",
+                       f"recorded {t['written']} samples on {t['channels']} channels; {t['missing']} "
+                       f"missing against the senders' reports, {t['malformed']} malformed")
+        self.log.add_metadata(META_REPORT, {"report": json.dumps(report)})
+        self.log.finish()
+        return report
+
+    def report(self, **extra: Any) -> dict[str, Any]:
+        """Per channel: written, published (from the Reports; None without), missing, ..."""
+        per_channel: dict[str, dict[str, Any]] = {}
+        totals = {"written": 0, "published": 0, "missing": 0, "unreported": 0,
+                  "malformed": self.malformed, "bytes": 0}
+        for key in sorted(set(self.channels) | set(self.published)):
+            ch = self.channels.get(key, _Channel())
+            published = self.published.get(key)
+            seq_gaps = (max(ch.seqs) - len(ch.seqs)) if ch.seqs else 0
+            per_channel[key] = {
+                "written": ch.written, "published": published,
+                "missing": None if published is None else published - ch.written,
+                "malformed": ch.malformed, "bytes": ch.bytes, "seq_gaps": seq_gaps,
+            }
+            totals["written"] += ch.written
+            totals["bytes"] += ch.bytes
+            if published is not None:
+                totals["published"] += published
+                totals["missing"] += max(published - ch.written, 0)
+            else:
+                totals["unreported"] += ch.written  # on keys no Report has counted (yet)
+        unreported = sorted(self.senders - set(self.reports))
+        return {
+            "run": self.keys.run,
+            "complete": totals["missing"] == 0 and not unreported,
+            "totals": {**totals, "channels": len(per_channel), "liveliness": self.liveliness,
+                       "derived": self.derived_written, "derived_errors": self.derived_errors,
+                       "bad_reports": self.bad_reports, "mcap_messages": self.log.messages_written},
+            "senders_reported": sorted(self.reports),
+            "senders_unreported": unreported,
+            **extra,
+            "channels": per_channel,
+        }
