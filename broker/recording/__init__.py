@@ -1,5 +1,13 @@
 """Recordings of runs: MCAP files of JSON messages, the recorder that writes them, its live view.
 
-``writer``, ``reader`` and ``recover`` write, read and repair the MCAP logs of JSON messages;
-the recorder's modules build on them.
+The MCAP logs
+    ``writer`` (LogWriter: JSON channels, raw payloads, durability), ``reader`` (read back, also
+    a file whose writer crashed), ``recover`` (rewrite such a file as a finished one).
+The recorder
+    ``layout`` (what a recording holds: topics, schemas, the JSON of wire messages, metadata),
+    ``channels`` (the derived Foxglove scene, log and plot channels), ``live`` (the live view on
+    the Foxglove WebSocket protocol), ``recorder`` (the bookkeeping: decode, write, count,
+    derive; no Zenoh), ``loop`` (the process: subscriptions, ready byte, drain, finish).
+
+Nothing is imported here: reading a log needs neither Zenoh nor the recorder.
 """

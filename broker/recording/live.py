@@ -1,9 +1,9 @@
 """The live view: the recorder's JSON channels served to Foxglove while a run goes.
 
-Live view
-    With ``foxglove_port`` the same JSON and derived channels are also served on the Foxglove
-    WebSocket protocol (``foxglove-sdk``) on 127.0.0.1, for watching a run while it goes. It is
-    best effort: messages logged before a client subscribed are not sent to it.
+With ``foxglove_port`` (:class:`.recorder.RecorderOptions`) the same JSON and derived channels
+are also served on the Foxglove WebSocket protocol (``foxglove-sdk``) on 127.0.0.1, for watching
+a run while it goes. It is best effort: messages logged before a client subscribed are not sent
+to it.
 """
 
 from __future__ import annotations

@@ -142,7 +142,7 @@ class _Channel:
 
 
 class Recorder:
-    """Decodes, writes, counts and derives; :func:`record` feeds it what Zenoh delivers."""
+    """Decodes, writes, counts and derives; :func:`.loop.record` feeds it what Zenoh delivers."""
 
     def __init__(self, log: LogWriter, keys: Keys, sc: Scenario | None, *, started_ns: int = 0,
                  live: LiveView | None = None, edges: list | None = None,
