@@ -22,6 +22,10 @@ Facts of the Zenoh ACL that shape the rules (measured with the eclipse-zenoh whe
 - under ``default_permission: "deny"`` egress is filtered too: every message the router forwards
   to a receiver (samples, subscriber declarations, liveliness tokens) needs an ``egress`` allow
   for that receiver's subject;
+- the answers to a liveliness query (the recorder's, at start) travel as ``liveliness_token``
+  messages, so the egress ``liveliness_token`` allow covers them; no ``reply`` rule is needed;
+- the clients' puts reach the router without any subscriber declaration sent to them, so
+  nothing about the server's or recorder's subscriptions is disclosed to agents;
 - only TLS (or QUIC) links carry a certificate common name; a subject with
   ``cert_common_names`` never matches a TCP link, so a plain TCP client gets nothing through.
 
@@ -185,7 +189,7 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
         acl.allow(SERVER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                   [f"{root}/alive/**"])
         acl.allow(SERVER, "egress", ["put"], [f"{root}/agent/**"])
-        acl.allow(SERVER, "egress", ["liveliness_token", "reply"], [f"{root}/alive/**"])
+        acl.allow(SERVER, "egress", ["liveliness_token"], [f"{root}/alive/**"])
         acl.allow(SERVER, "egress", ["declare_subscriber"],
                   [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"])
     if recorder:
@@ -195,7 +199,7 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
         acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                   [f"{root}/alive/**"])
         acl.allow(RECORDER, "egress", ["put"], everything)
-        acl.allow(RECORDER, "egress", ["liveliness_token", "reply"], [f"{root}/alive/**"])
+        acl.allow(RECORDER, "egress", ["liveliness_token"], [f"{root}/alive/**"])
     return acl.block()
 
 
@@ -218,14 +222,14 @@ def peer_access_control(run: str, i: int, neighbours: Iterable[int], *,
         acl.allow(cn, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                   [f"{root}/alive/**"])
         acl.allow(cn, "egress", ["put"], mine)
-        acl.allow(cn, "egress", ["liveliness_token", "reply"], [f"{root}/alive/{i}"])
+        acl.allow(cn, "egress", ["liveliness_token"], [f"{root}/alive/{i}"])
         acl.allow(cn, "egress", ["declare_subscriber"], [f"{root}/agent/{j}/**"])
     if recorder:
         acl.allow(RECORDER, "ingress", ["declare_subscriber"], [f"{root}/**"])
         acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                   [f"{root}/alive/**"])
         acl.allow(RECORDER, "egress", ["put"], mine)
-        acl.allow(RECORDER, "egress", ["liveliness_token", "reply"], [f"{root}/alive/{i}"])
+        acl.allow(RECORDER, "egress", ["liveliness_token"], [f"{root}/alive/{i}"])
     return acl.block()
 
 

@@ -203,6 +203,9 @@ def test_agent_3_cannot_speak_for_agent_4(certs, acl: bool) -> None:
                 attacker.send(f"token {ROOT}/alive/3")  # ... then its own, on the same link
                 for node in (server, recorder):
                     assert node.expect(lambda s: s == f"ALIVE {ROOT}/alive/3", STEP_S), node.lines
+                recorder.send(f"lget {ROOT}/alive/*")  # the recorder's start-up query
+                listed = {s.split()[1] for s in recorder.lines if s.startswith("LREPLY ")}
+                assert f"{ROOT}/alive/3" in listed, recorder.lines
                 _sentinel(attacker, [server, recorder], attack, f"{ROOT}/agent/3/state")
                 # The agent-5 process must see the server's params but not the forgeries.
                 for k in range(40):
@@ -219,9 +222,11 @@ def test_agent_3_cannot_speak_for_agent_4(certs, acl: bool) -> None:
     if acl:
         assert not any(v for vs in forged.values() for v in vs), forged
         assert not any(forged_victim) and not any(fake_token)
+        assert f"{ROOT}/alive/4" not in listed
     else:  # the same attack, undefended, reaches everyone: the test above can fail
         assert all(v for vs in forged.values() for v in vs), forged
         assert all(forged_victim) and all(fake_token)
+        assert f"{ROOT}/alive/4" in listed
 
 
 def test_a_subscription_wider_than_allowed_gets_nothing(certs) -> None:

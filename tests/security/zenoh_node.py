@@ -7,9 +7,9 @@ SPEC: {"mode", "listen", "connect", "certs" (or null), "role", "tls" (a raw
 The session is opened here, in a fresh process, never before a fork.
 
 Commands on stdin, one per line: ``sub KEY``, ``put KEY TEXT`` (session put), ``pput KEY TEXT``
-(through a declared publisher), ``token KEY``, ``lsub KEY``, ``quit``. Events on stdout:
+(through a declared publisher), ``token KEY``, ``lsub KEY``, ``lget KEY``, ``quit``. Events on stdout:
 ``OPEN <zid>``, ``FAIL <error>``, ``OK <command>`` after each command, ``GOT KEY TEXT`` per
-sample, ``ALIVE KEY`` / ``GONE KEY`` per liveliness change.
+sample, ``ALIVE KEY`` / ``GONE KEY`` per liveliness change, ``LREPLY KEY`` per token found.
 """
 
 from __future__ import annotations
@@ -75,6 +75,10 @@ def main() -> int:
                 publishers[key].put(text)
             elif cmd == "token":
                 keep.append(session.liveliness().declare_token(rest))
+            elif cmd == "lget":  # a liveliness query, as the recorder makes at start
+                for reply in session.liveliness().get(rest, timeout=5.0):
+                    if reply.ok is not None:
+                        emit(f"LREPLY {reply.ok.key_expr}")
             elif cmd == "lsub":
                 keep.append(session.liveliness().declare_subscriber(rest, on_token, history=True))
             else:
