@@ -331,3 +331,29 @@ def test_consensus_peer_admits_neighbour_only_on_its_own_keys(certs, acl: bool) 
             forged = me.got(f"{ROOT}/agent/5/round", "final")
             fake_token = me.expect(lambda s: s == f"ALIVE {ROOT}/alive/5", 0) is not None
     assert forged == (not acl) and fake_token == (not acl), me.lines
+
+
+def test_server_as_a_client_of_a_separate_router(certs) -> None:
+    """``deepteams broker --connect``: the server's session is a remote client of the router,
+    so its own rules apply: it receives agent keys and liveliness, agents receive its params."""
+    (ep,) = _endpoints(1)
+    with _router(certs, ep, acl=True) as router:
+        assert router.opened().startswith("OPEN")
+        with (Node(mode="client", connect=[ep], certs=str(certs), role="server") as server,
+              Node(mode="client", connect=[ep], certs=str(certs), role="agent-3") as agent):
+            assert server.opened().startswith("OPEN") and agent.opened().startswith("OPEN")
+            server.send(f"sub {ROOT}/agent/*/state")
+            server.send(f"lsub {ROOT}/alive/*")
+            agent.send(f"sub {ROOT}/cloud/**")
+            agent.send(f"token {ROOT}/alive/3")
+            assert server.expect(lambda s: s == f"ALIVE {ROOT}/alive/3", STEP_S), server.lines
+            for k in range(40):
+                agent.send(f"pput {ROOT}/agent/3/state s{k}")
+                if server.wait_new(lambda s: s.startswith(f"GOT {ROOT}/agent/3/state "), 0.25):
+                    break
+            assert server.got(f"{ROOT}/agent/3/state")
+            for k in range(40):
+                server.send(f"pput {ROOT}/cloud/params p{k}")
+                if agent.wait_new(lambda s: s.startswith(f"GOT {ROOT}/cloud/params "), 0.25):
+                    break
+            assert agent.got(f"{ROOT}/cloud/params")
