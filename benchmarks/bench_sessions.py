@@ -167,6 +167,8 @@ def run(args) -> dict:
     report_r, report_w = os.pipe()
     release_r, release_w = os.pipe()
     kids: list[int] = []
+    cpu_s: list[float] = []
+    router_cpu: list[float] = []
     t0 = time.monotonic()
     try:
         for i in range(args.n):
@@ -219,8 +221,10 @@ def run(args) -> dict:
         if quit_w != -1:
             os.close(quit_w)
         for pid in kids:
-            os.waitpid(pid, 0)
-        os.waitpid(router, 0)
+            _, _, ru = os.wait4(pid, 0)
+            cpu_s.append(ru.ru_utime + ru.ru_stime)
+        _, _, ru = os.wait4(router, 0)
+        router_cpu.append(ru.ru_utime + ru.ru_stime)
     errors = collections.Counter(" ".join(ln.split()[2:]) for ln in bad)
     open_times = sorted(float(ln.split()[1]) for ln in ok)
     return {
@@ -233,7 +237,9 @@ def run(args) -> dict:
         "client_pss_kib_mean": round(sum(pss) / len(pss)) if pss else None,
         "client_rss_kib_mean": round(sum(rss) / len(rss)) if rss else None,
         "clients_pss_mib_total": round(sum(pss) / 1024) if pss else None,
+        "client_cpu_ms_mean": round(1000 * sum(cpu_s) / len(cpu_s), 1) if cpu_s else None,
         "client_threads_mean": round(sum(thr) / len(thr), 1) if thr else None,
+        "router_cpu_s": round(router_cpu[0], 2) if router_cpu else None,
         "router_pss_kib": router_pss, "router_threads": router_threads,
         "router_fds": router_fds, "dev_shm_entries": dev_shm,
         "router_maps": router_maps,
