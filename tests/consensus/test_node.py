@@ -7,12 +7,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from oracles import (
+    chebyshev_rounds,
+    grid_adjacency,
+    joint_lq_open_loop,
+    metropolis,
+    ring_adjacency,
+    slem,
+)
 from tests_agents_procs import Launched, run_json, wait_for
 
 from deepteams.common.gauge import deep
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate, simulate_informed
-from deepteams.consensus.iterate import chebyshev, plain
 from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
 
 pytestmark = pytest.mark.processes
@@ -35,15 +42,29 @@ def test_consensus_rounds_over_zenoh_equal_the_matrix_iteration(tmp_path: Path, 
     with np.load(tmp_path / "trajectory.npz") as f:
         x = f["x"]
     xhat = np.load(tmp_path / "xhat.npy")
+    # The references are built here, not by the consensus module: the graph (a ring, or the
+    # 2 x 4 lattice), its Metropolis weights, and the rounds as an explicit matrix power or as
+    # the Chebyshev polynomial of W on its eigen-decomposition.
+    W = metropolis(ring_adjacency(n) if topology == "ring" else grid_adjacency(2, 4))
+    np.testing.assert_allclose(topo.W, W, rtol=0, atol=1e-15)
+    WK = np.linalg.matrix_power(W, K)
     for k in range(T):
         z0 = sc.alpha[:, None] * x[k]
-        ref = chebyshev(topo.W, z0, K, topo.rho) if accel else plain(topo.W, z0, K)
+        ref = chebyshev_rounds(W, z0, K, slem(W)) if accel else WK @ z0
         np.testing.assert_allclose(xhat[k], ref, rtol=0, atol=1e-12)
     sim = simulate_informed(sc, ConsensusEstimator(topo, accel))
     np.testing.assert_allclose(x, sim.x, rtol=0, atol=1e-9)
     assert summary["cost"] == pytest.approx(sim.cost, rel=1e-9)
-    # K round messages per agent per step, plus its state, registration and report.
-    assert summary["messages"] >= n * T * (K + 1)
+    # Per agent and step K round messages and its state; one registration and one report each.
+    rep = json.loads((tmp_path / "recording.json").read_text())
+    assert rep["complete"] and rep["totals"]["missing"] == 0
+    written = {key: c["written"] for key, c in rep["channels"].items()}
+    run = summary["run"]
+    for i in range(n):
+        assert written[f"deepteams/{run}/agent/{i}/round"] == T * K + topo.registration_rounds, i
+        assert written[f"deepteams/{run}/agent/{i}/state"] == T, i
+        assert written[f"deepteams/{run}/agent/{i}/report"] == 1, i
+    assert summary["messages"] == sum(written.values())
 
 
 def test_consensus_run_has_no_broker_process(tmp_path: Path) -> None:
@@ -77,6 +98,8 @@ def test_predicted_mode_reproduces_broadcast_when_unconstrained_and_noiseless(tm
     sc = load("example1", overrides={"team.n": 8, "team.T": 30})
     ref = simulate(sc)
     assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
+    # Independently of the project's solvers: the optimum of the joint problem (oracles.py).
+    assert summary["cost"] == pytest.approx(joint_lq_open_loop(sc)[2], rel=1e-9)
     assert summary["deep_error"] < 1e-9
     pred = simulate_informed(sc, "predicted")
     with np.load(tmp_path / "trajectory.npz") as f:
