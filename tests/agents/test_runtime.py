@@ -1,26 +1,100 @@
-"""System tests: real agent processes and a real cloud server over Zenoh on loopback."""
+"""System tests: real agent processes and a real cloud server over Zenoh on loopback.
+
+Every wait is on something observable (a process, a line, a message seen on the bus) and has a
+bound; no figure of time is asserted (benchmarks/bench_runtime_stop.py prints those).
+"""
 
 from __future__ import annotations
 
 import json
+import os
+import select
 import signal
+import socket
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
+from oracles import joint_lq_open_loop, metropolis, ring_adjacency
 from tests_agents_procs import Launched, run_json, wait_for  # noqa: F401  (see conftest)
 
-from deepteams.common.bus import free_endpoint
+from deepteams.common.bus import free_endpoint, make_config
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
+from deepteams.common.wire import CLOUD, Keys, decode
 
 pytestmark = pytest.mark.processes
 
 CONTRACT = ("cost", "max_violation", "n", "T", "mode", "wall_s", "steps_per_s", "launch_s",
             "messages", "bytes")
+
+
+def _accepting(endpoint: str) -> bool:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+class DeepWatcher:
+    """A Zenoh client of a run's router that keeps the step of the last cloud broadcast seen."""
+
+    def __init__(self, endpoint: str, run: str, timeout: float = 30.0) -> None:
+        wait_for(lambda: _accepting(endpoint), timeout, f"the run's router on {endpoint}")
+        self.step = -1
+        self.seen = threading.Event()
+        self.session = zenoh.open(make_config("client", connect=[endpoint]))
+        self.sub = self.session.declare_subscriber(Keys(run).deep, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.step = max(self.step, decode(sample.payload.to_bytes()).step)
+        self.seen.set()
+
+    def wait_step(self, step: int, timeout: float) -> int:
+        wait_for(lambda: self.step >= step, timeout, f"a cloud broadcast of step {step}")
+        return self.step
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def launch_watched(*args: str, run: str) -> tuple[Launched, DeepWatcher]:
+    endpoint = free_endpoint()
+    launched = Launched(*args, "--listen", endpoint, "--run", run)
+    try:
+        return launched, DeepWatcher(endpoint, run)
+    except BaseException:
+        launched.close()
+        raise
+
+
+def channel_counts(run_dir: Path) -> dict[str, int]:
+    """Messages written per key by the run's recorder (it checks them against every Report)."""
+    rep = json.loads((run_dir / "recording.json").read_text())
+    assert rep["complete"] and rep["totals"]["missing"] == 0
+    return {k: c["written"] for k, c in rep["channels"].items()}
+
+
+def assert_broadcast_traffic(run_dir: Path, summary: dict, n: int, T: int) -> None:
+    """Exact counts where the protocol fixes them: per step one state per agent and one
+    broadcast; one parameter message, one stop and one Report per process. Registrations are
+    retried with back-off when unanswered, so only at least one each."""
+    counts = channel_counts(run_dir)
+    keys = Keys(summary["run"])
+    for i in range(n):
+        assert counts[keys.state(i)] == T, i
+        assert counts[keys.report(i)] == 1, i
+        assert counts[keys.register(i)] >= 1, i
+    assert counts[keys.deep] == T
+    assert counts[keys.params] == counts[keys.report(CLOUD)] == counts[keys.ctl("stop")] == 1
+    assert summary["messages"] == sum(counts.values())
 
 
 @pytest.mark.parametrize("name", ["example1", "example1-attacked", "example1-constrained"])
@@ -29,89 +103,128 @@ def test_broadcast_reproduces_the_in_process_simulator(name: str, tmp_path: Path
     for key in CONTRACT:
         assert key in summary, key
     assert summary["status"] == "finished" and summary["mode"] == "broadcast"
-    ref = simulate(load(name, overrides={"team.n": 10}), "decomposed")
+    sc = load(name, overrides={"team.n": 10})
+    ref = simulate(sc, "decomposed")
     with np.load(tmp_path / "trajectory.npz") as f:
-        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(f["u"], ref.u, rtol=0, atol=1e-9)
+        x, u = f["x"], f["u"]
+        np.testing.assert_allclose(x, ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(u, ref.u, rtol=0, atol=1e-9)
         np.testing.assert_allclose(f["xbar"], ref.xbar, rtol=0, atol=1e-9)
     assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
     assert summary["max_violation"] == ref.max_violation
-    # Each step: n states up and one broadcast down, plus registration and closing traffic.
-    assert summary["messages"] >= 10 * 100 + 100
+    assert_broadcast_traffic(tmp_path, summary, 10, 100)
+    if sc.constraints is None:
+        # An anchor outside the project's solvers (the simulator shares their code): without
+        # constraints or noise the run must follow the optimal trajectory of the joint problem,
+        # one sparse linear system over all agents and steps (oracles.py), and cost what the
+        # file's cost says. (Constrained optimality: tests/common/test_kkt.py.)
+        x_opt, u_opt, cost_opt = joint_lq_open_loop(sc)
+        np.testing.assert_allclose(x, x_opt, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(u, u_opt, rtol=0, atol=1e-8)
+        assert summary["cost"] == pytest.approx(cost_opt, rel=1e-9)
+    else:
+        # Problem 2's action box, read off the trajectory itself.
+        c = sc.constraints
+        assert np.all(u[:-1] <= c.u_max + 1e-12) and np.all(u[:-1] >= c.u_min - 1e-12)
 
 
 def test_sigint_stops_everything_and_says_interrupted(tmp_path: Path) -> None:
-    run = Launched("run", "example1", "--n", "4", "--period", "0.05", "--out", str(tmp_path),
-                   "--json")
+    run, watcher = launch_watched("run", "example1", "--n", "4", "--period", "0.05", "--out",
+                                  str(tmp_path), "--json", run="sigint")
     try:
-        wait_for(lambda: len(run.children()) >= 5, 20, "the broker and 4 agents")
-        time.sleep(1.0)
+        # Interrupt a run that is demonstrably stepping (broadcasts seen), not one still starting.
+        step = watcher.wait_step(3, 60)
+        assert step < 99, "the run finished before it could be interrupted"
         run.proc.send_signal(signal.SIGINT)
-        t0 = time.monotonic()
-        code, out, _ = run.wait(timeout=15)
-        assert time.monotonic() - t0 < 8
+        code, out, _ = run.wait(timeout=60)
         assert code == 130
         summary = json.loads(out)
         assert summary["status"] == "interrupted" and summary["interrupted"] is True
         assert json.loads((tmp_path / "summary.json").read_text())["status"] == "interrupted"
         assert run.leftovers() == []
     finally:
+        watcher.close()
         run.close()
 
 
 def test_a_crashed_agent_fails_the_run_and_leaves_nothing_behind(tmp_path: Path) -> None:
-    run = Launched("run", "example1", "--n", "4", "--period", "0.05", "--out", str(tmp_path),
-                   "--json")
+    run, watcher = launch_watched("run", "example1", "--n", "4", "--period", "0.05", "--out",
+                                  str(tmp_path), "--json", run="crash")
     try:
-        wait_for(lambda: len(run.children()) >= 5, 20, "the broker and 4 agents")
-        time.sleep(1.0)
+        step = watcher.wait_step(3, 60)
+        assert step < 99, "the run finished before an agent could be killed"
         victim = sorted(run.children())[-1]  # the last agent forked
-        import os
-
         os.kill(victim, signal.SIGKILL)
-        code, out, _ = run.wait(timeout=20)
+        code, out, _ = run.wait(timeout=60)
         assert code == 1
         summary = json.loads(out)
         assert summary["status"] == "failed" and "agent" in summary["error"]
         assert run.leftovers() == []
     finally:
+        watcher.close()
         run.close()
 
 
+# Floods until its standard input closes (the test closes it once the run has ended), with a
+# bound of its own; prints "attacking" after its first full round of puts.
 HOSTILE = r"""
-import sys, time, zenoh, msgpack
+import sys, time, select, zenoh, msgpack
 from deepteams.common.bus import make_config
 from deepteams.common.wire import State, encode
 endpoint, run = sys.argv[1], sys.argv[2]
 with zenoh.open(make_config("client", connect=[endpoint])) as s:
-    deadline = time.monotonic() + 3.0
+    deadline = time.monotonic() + 120.0
+    first = True
     while time.monotonic() < deadline:
         s.put(f"deepteams/{run}/agent/1/state", b"\xc1 not msgpack")
         s.put(f"deepteams/{run}/agent/1/state", msgpack.packb([3, 1, 2, 0, 1, 0, [1e308, 1.0]]))
         s.put(f"deepteams/{run}/agent/2/state",  # forged sender
               encode(State(3, 1, 1, 0, x=(9.0, 9.0), contrib=(9.0, 9.0), u_prev=(0.0, 0.0))))
         s.put(f"deepteams/{run}/agent/99/register", b"\x93\x01\x02\x03")
-        time.sleep(0.01)
+        if first:
+            print("attacking", flush=True)
+            first = False
+        if select.select([sys.stdin], [], [], 0.01)[0] and not sys.stdin.readline():
+            break
 """
 
 
+def _read_line(proc: subprocess.Popen, timeout: float) -> str:
+    ready, _, _ = select.select([proc.stdout], [], [], timeout)
+    assert ready, f"no line from pid {proc.pid} within {timeout} s"
+    return proc.stdout.readline().strip()
+
+
 def test_hostile_messages_are_counted_and_dropped(tmp_path: Path) -> None:
-    endpoint = free_endpoint()
-    run = Launched("run", "example1", "--n", "4", "--steps", "40", "--period", "0.08",
-                   "--listen", endpoint, "--run", "hostile", "--out", str(tmp_path), "--json")
+    T = 40
+    run, watcher = launch_watched("run", "example1", "--n", "4", "--steps", str(T), "--period",
+                                  "0.08", "--out", str(tmp_path), "--json", run="hostile")
     attacker = None
     try:
-        wait_for(lambda: len(run.children()) >= 5, 20, "the broker and 4 agents")
-        attacker = subprocess.Popen([sys.executable, "-c", HOSTILE, endpoint, "hostile"])
+        watcher.wait_step(1, 60)  # the run is stepping
+        endpoint = run.proc.args[run.proc.args.index("--listen") + 1]
+        attacker = subprocess.Popen([sys.executable, "-c", HOSTILE, endpoint, "hostile"],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert _read_line(attacker, 30) == "attacking"
+        # The flood goes on while the run still has steps to do, until the run has ended.
+        at = watcher.step
+        assert at < T - 5, f"the attack started only at step {at} of {T}"
         code, out, err = run.wait(timeout=60)
         assert code == 0, err[-2000:]
         summary = json.loads(out)
         assert summary["dropped"] > 0
-        ref = simulate(load("example1", overrides={"team.n": 4, "team.T": 40}))
+        ref = simulate(load("example1", overrides={"team.n": 4, "team.T": T}))
         assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
     finally:
+        watcher.close()
         if attacker is not None:
-            attacker.wait(timeout=20)
+            attacker.stdin.close()
+            try:
+                attacker.wait(timeout=20)
+            finally:
+                if attacker.poll() is None:
+                    attacker.kill()
+                    attacker.wait(timeout=10)
         run.close()
 
 
@@ -133,11 +246,22 @@ def test_time_varying_attack_in_consensus_mode(tmp_path: Path) -> None:
     from deepteams.common.simulate import simulate_informed
     from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
 
-    summary = run_json("run", "attack-timevarying", "--n", "6", "--steps", "70", "--mode",
-                       "consensus", "--topology", "ring", "--rounds", "4", "--out", str(tmp_path))
-    sc = load("attack-timevarying", overrides={"team.n": 6, "team.T": 70})
-    topo = build_topology(ConsensusConfig(topology="ring", rounds=4), 6, sc.x0, sc.seed)
+    n, T, K = 6, 70, 4
+    summary = run_json("run", "attack-timevarying", "--n", str(n), "--steps", str(T), "--mode",
+                       "consensus", "--topology", "ring", "--rounds", str(K), "--out", str(tmp_path))
+    sc = load("attack-timevarying", overrides={"team.n": n, "team.T": T})
+    topo = build_topology(ConsensusConfig(topology="ring", rounds=K), n, sc.x0, sc.seed)
     twin = simulate_informed(sc, ConsensusEstimator(topo, None))
     with np.load(tmp_path / "trajectory.npz") as f:
-        np.testing.assert_allclose(f["x"], twin.x, rtol=0, atol=1e-9)
+        x = f["x"]
+    np.testing.assert_allclose(x, twin.x, rtol=0, atol=1e-9)
     assert summary["cost"] == pytest.approx(twin.cost, rel=1e-9)
+    # Independently of the consensus module: every agent's estimate is W^K of the contributions,
+    # with W the Metropolis weights of a ring of 6, each phase with its own factors.
+    W = metropolis(ring_adjacency(n))
+    np.testing.assert_allclose(topo.W, W, rtol=0, atol=1e-15)
+    xhat = np.load(tmp_path / "xhat.npy")
+    WK = np.linalg.matrix_power(W, K)
+    for k in range(T):
+        alpha = sc.for_phase(sc.phase_index(k)).alpha
+        np.testing.assert_allclose(xhat[k], WK @ (alpha[:, None] * x[k]), rtol=0, atol=1e-12)
