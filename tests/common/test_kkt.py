@@ -1,0 +1,228 @@
+"""Constrained optimality, checked independently of piqp: the KKT conditions of every
+receding-horizon QP that a constrained simulation solves.
+
+Each local (Problem 3) and global (Problem 4) QP that ``simulate`` solves is recorded as it is
+solved (the real piqp runs; the spy only keeps its inputs and outputs). The test then writes the
+problem the QP stands for from the model alone, in its non-condensed form (docstring of
+common/rhc.py, with the code's 1/2 z'Pz + c'z scaling)::
+
+    min  1/2 sum_tau (|y_tau|_Q - 2 q_tau' y_tau + |v_{tau-1}|_R) + penalty * sum sigma
+    s.t. y_{tau+1} = A y_tau + B v_tau (y_0 given),  v_lo <= v <= v_hi,
+         y_lo - sigma <= y <= y_hi + sigma,  sigma >= 0,
+
+with variables (v, y, sigma) (sigma from the returned plan: the smallest slack it needs), and
+checks the returned solution against it: primal feasibility (the plan obeys the dynamics and
+the boxes, the reported slack is the plan's), and multipliers, free for the dynamics and
+nonnegative for the inequalities, that make the Lagrangian stationary while vanishing on
+constraints with room (stationarity, dual feasibility, complementarity). The multipliers are
+found by bounded least squares (scipy's lsq_linear) on both sets of equations at once; a point
+of a convex QP that satisfies them is its optimum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.optimize import lsq_linear
+
+from deepteams.common import rhc
+from deepteams.common.generate import random_scenario, random_tables
+from deepteams.common.scenario import from_dict, load
+from deepteams.common.simulate import simulate
+
+STATIONARY = 1e-8  # residual of the Lagrangian's gradient, relative to the largest gradient entry
+COMPLEMENTARY = 1e-7  # multiplier times relative gap, same units
+
+
+@dataclass
+class Solved:
+    """One solved horizon QP: the model, the data of this step, and what the solver returned."""
+
+    A: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    v_box: tuple[np.ndarray, np.ndarray]
+    y_box: tuple[np.ndarray, np.ndarray]
+    penalty: float
+    y0: np.ndarray
+    q: np.ndarray  # (h, d_x)
+    v: np.ndarray  # (h, d_u)
+    y: np.ndarray  # (h, d_x)
+    slack: float
+    what: str
+
+
+@pytest.fixture
+def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
+    """Every HorizonQP.solve during the test, with the RecedingHorizon that asked for it."""
+    record: list[Solved] = []
+    current: list[rhc.RecedingHorizon] = []
+    act, solve = rhc.RecedingHorizon.act, rhc.HorizonQP.solve
+
+    def spy_act(self, k, y, q):
+        current.append(self)
+        try:
+            return act(self, k, y, q)
+        finally:
+            current.pop()
+
+    def spy_solve(self, y0, q):
+        v, y, slack = solve(self, y0, q)
+        o = current[-1]
+        record.append(Solved(o.A, o.B, o.Q, o.R, o.v_box, o.y_box, o.penalty, y0.copy(), q.copy(),
+                             v.copy(), y.copy(), slack, o.what))
+        return v, y, slack
+
+    monkeypatch.setattr(rhc.RecedingHorizon, "act", spy_act)
+    monkeypatch.setattr(rhc.HorizonQP, "solve", spy_solve)
+    return record
+
+
+def kkt_residuals(s: Solved) -> dict[str, float]:
+    """Primal infeasibility, stationarity residual (relative) and complementarity of one QP."""
+    h, d_u = s.v.shape
+    d_x = s.y.shape[1]
+    nv, ny = h * d_u, h * d_x
+    v, y = s.v.reshape(-1), s.y.reshape(-1)
+    # The plan, re-simulated from the actions with the model.
+    y_sim, prev = np.empty((h, d_x)), s.y0
+    for tau in range(h):
+        prev = s.A @ prev + s.B @ s.v[tau]
+        y_sim[tau] = prev
+    lo_v, hi_v = np.tile(s.v_box[0], h), np.tile(s.v_box[1], h)
+    lo_y, hi_y = np.tile(s.y_box[0], h), np.tile(s.y_box[1], h)
+    rows = np.flatnonzero(np.isfinite(lo_y) | np.isfinite(hi_y))  # one slack per bounded row
+    sigma = np.maximum.reduce([np.zeros(rows.size), y[rows] - hi_y[rows], lo_y[rows] - y[rows]])
+    ns = rows.size
+    primal = max(
+        float(np.abs(y_sim - s.y).max()),
+        float(np.max(v - hi_v, initial=0.0)), float(np.max(lo_v - v, initial=0.0)),
+        abs(s.slack - float(sigma.max(initial=0.0))),
+    )
+    # Gradient of the objective over w = (v, y, sigma).
+    grad = np.concatenate([
+        (s.v @ s.R.T).reshape(-1),
+        (s.y @ s.Q.T).reshape(-1) - s.q.reshape(-1),
+        np.full(ns, s.penalty),
+    ])
+    nw = nv + ny + ns
+    # Equalities E w = const: y_{tau+1} - A y_tau - B v_tau = 0.
+    E = sp.hstack([-sp.kron(sp.eye(h), s.B), sp.eye(ny) - sp.kron(sp.eye(h, k=-1), s.A),
+                   sp.csr_matrix((ny, ns))]).toarray()
+    # Inequalities a'w <= b with their slack b - a'w at the solution.
+    ineq_rows, gaps = [], []
+
+    def ineq(index_coef: list[tuple[int, float]], gap: float) -> None:
+        a = np.zeros(nw)
+        for idx, c in index_coef:
+            a[idx] = c
+        ineq_rows.append(a)
+        gaps.append(gap)
+
+    for j in range(nv):
+        if np.isfinite(hi_v[j]):
+            ineq([(j, 1.0)], hi_v[j] - v[j])
+        if np.isfinite(lo_v[j]):
+            ineq([(j, -1.0)], v[j] - lo_v[j])
+    for k, r in enumerate(rows):
+        if np.isfinite(hi_y[r]):
+            ineq([(nv + r, 1.0), (nv + ny + k, -1.0)], hi_y[r] + sigma[k] - y[r])
+        if np.isfinite(lo_y[r]):
+            ineq([(nv + r, -1.0), (nv + ny + k, -1.0)], y[r] - lo_y[r] + sigma[k])
+        ineq([(nv + ny + k, -1.0)], sigma[k])
+    G = np.array(ineq_rows).reshape(-1, nw)
+    gaps_a = np.array(gaps)
+    primal = max(primal, float(np.max(-gaps_a, initial=0.0)))
+    # grad + E' nu + G' lam = 0 (stationarity) and lam_i gap_i = 0 (complementarity), nu free
+    # and lam >= 0 (dual feasibility, by the bounds), as one bounded least-squares problem: the
+    # complementarity rows keep multipliers off constraints with room. Both residuals are in
+    # units of the largest gradient entry; gaps relative to the constraint's size.
+    scale = max(1.0, float(np.abs(grad).max()))
+    size = 1.0 + np.abs(G @ np.concatenate([v, y, sigma]))
+    n_eq, n_in = E.shape[0], G.shape[0]
+    M = np.vstack([np.hstack([E.T, G.T]), np.hstack([np.zeros((n_in, n_eq)), np.diag(gaps_a / size)])])
+    rhs = np.concatenate([-grad, np.zeros(n_in)]) / scale
+    lb = np.concatenate([np.full(n_eq, -np.inf), np.zeros(n_in)])
+    fit = lsq_linear(M / scale, rhs, bounds=(lb, np.full(n_eq + n_in, np.inf)), method="bvls",
+                     tol=1e-15)
+    r = M @ fit.x / scale - rhs
+    lam = fit.x[n_eq:]
+    return {"primal": primal, "stationarity": float(np.abs(r[:nw]).max()),
+            "complementarity": float(np.abs(r[nw:]).max()),
+            "active": int((lam > 1e-9 * scale).sum())}
+
+
+def check_all(record: list[Solved]) -> dict[str, int]:
+    assert record, "no QP was solved"
+    worst: dict[str, float] = {}
+    active = {"local": 0, "global": 0}
+    for s in record:
+        res = kkt_residuals(s)
+        for key in ("primal", "stationarity", "complementarity"):
+            worst[key] = max(worst.get(key, 0.0), res[key])
+        active["global" if "global" in s.what else "local"] += res["active"] > 0
+    assert worst["primal"] <= 1e-8, worst
+    assert worst["stationarity"] <= STATIONARY, worst
+    assert worst["complementarity"] <= COMPLEMENTARY, worst
+    return active
+
+
+@pytest.mark.parametrize("name", ["example1-constrained", "example1-constrained-attacked"])
+def test_every_qp_of_example1_constrained_satisfies_kkt(name: str, solved_qps: list[Solved]) -> None:
+    sc = load(name, overrides={"team.n": 6, "team.T": 40})
+    res = simulate(sc, "decomposed")
+    assert res.max_violation == 0.0
+    n_qp = len(solved_qps)
+    # One local QP per agent and one global QP per step with a horizon left (h = min(H, T-1-k)).
+    assert n_qp == (sc.n + 1) * (sc.T - 1)
+    active = check_all(solved_qps)
+    # The bounds bind: the check is about constrained optima, not unconstrained ones.
+    assert active["local"] > 0 or active["global"] > 0, active
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("bounds", ["theorem2", "theorem3"])
+def test_every_qp_of_random_constrained_runs_satisfies_kkt(seed: int, bounds: str,
+                                                           solved_qps: list[Solved]) -> None:
+    """State and action boxes, heterogeneous factors, random dynamics."""
+    sc = random_scenario(seed, n=4, T=10, H=4, constrained=bounds, recursively_feasible=True)
+    simulate(sc, "decomposed")
+    assert len(solved_qps) == (sc.n + 1) * (sc.T - 1)
+    check_all(solved_qps)
+
+
+def test_kkt_holds_when_the_state_box_is_infeasible(solved_qps: list[Solved]) -> None:
+    """An unstable plant with tiny actions leaves its box: the slack is positive and the
+    soft-constrained QPs must still be solved to optimality (sigma > 0 rows carry multipliers
+    of the penalty)."""
+    sc = from_dict(random_tables(np.random.default_rng(3), n=5, T=15, constrained="theorem2"))
+    res = simulate(sc, "decomposed")
+    assert res.max_slack > 0
+    assert any(s.slack > 1e-6 for s in solved_qps)
+    check_all(solved_qps)
+
+
+def test_the_check_rejects_a_suboptimal_point(solved_qps: list[Solved]) -> None:
+    """The oracle itself: moving the actions of a solved QP off the optimum (staying feasible)
+    is detected as a stationarity violation."""
+    sc = load("example1-constrained", overrides={"team.n": 4, "team.T": 12})
+    simulate(sc, "decomposed")
+    s = next(q for q in solved_qps if "global" in q.what and q.v.shape[0] > 2)
+    res = kkt_residuals(s)
+    assert res["stationarity"] <= STATIONARY and res["complementarity"] <= COMPLEMENTARY
+    lo, hi = s.v_box
+    v = np.clip(0.9 * s.v, lo, hi)  # feasible: a box is convex and contains 0
+    y, prev = np.empty_like(s.y), s.y0
+    for tau in range(v.shape[0]):
+        prev = s.A @ prev + s.B @ v[tau]
+        y[tau] = prev
+    moved = Solved(**{**s.__dict__, "v": v, "y": y})
+    lo_y, hi_y = s.y_box
+    moved.slack = float(np.max(np.maximum(0, np.maximum(y - hi_y, lo_y - y)), initial=0.0))
+    res = kkt_residuals(moved)
+    assert res["primal"] <= 1e-12
+    assert max(res["stationarity"], res["complementarity"]) > 1e-4, res
