@@ -1,10 +1,11 @@
 """One agent as one OS process: its plant, its registration, its per-step loop.
 
-A step reads as a short story: receive the deep state (wire), compute the action (common),
-advance the plant, publish the new state (wire). With sub-populations (Section 4A) the agent
-acts on the S sub-population deep states of the broadcast, with its population's A_s, B_s.
-With multiple features or soft structural constraints (Section 4B) it registers its own factor
-loadings F_i, reports F_ij x_i, and acts on the f feature deep states of the broadcast.
+A step reads as a short story: receive the aggregate X_t (wire), compute the action with the
+agent's law (common/structures), advance the plant, publish the new state and contribution
+c_i x_i' (wire). The agent knows only its own row of the team's structure and the public
+parameters the cloud server computed from the registrations; it never asks which kind of team
+it is in. In ``--mode predicted`` only the first aggregate is received; the agent then predicts
+the next ones from its own law (Section 3C, fully decentralized).
 """
 
 from __future__ import annotations
@@ -20,16 +21,12 @@ import numpy as np
 import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
-from deepteams.common.controller import AgentController, Public
 from deepteams.common.errors import ProtocolError
-from deepteams.common.features import FeatureAgentController, FeaturePublic
-from deepteams.common.noise import agent_noise
-from deepteams.common.populations import PopulationAgentController, PopulationPublic, runtime_model
-from deepteams.common.rhc import HorizonTemplate
 from deepteams.common.scenario import Scenario
-from deepteams.common.wire import Control, Deep, Keys, Params, Register, Shapes, State, decode, rows
+from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
+from deepteams.common.wire import Control, Deep, Keys, Params, Register, State, decode, rows
 
-__all__ = ["AgentOptions", "Plant", "run_agent"]
+__all__ = ["AgentOptions", "Agent", "run_agent"]
 
 
 @dataclass
@@ -40,69 +37,154 @@ class AgentOptions:
     connect: list[str]
     method: str = "decomposed"
     out: Path | None = None
-    mode: str = "broadcast"  # or "predicted": only the first deep state is received
+    mode: str = "broadcast"  # or "predicted": only the first aggregate is received
     register_retry: float = 1.0
     idle_timeout: float = 120.0  # give up when nothing arrives for this long
-    templates: dict[int, HorizonTemplate] | None = None  # shared, built before fork
+    templates: dict | None = None  # shared QP templates, built before fork
     progress_fd: int | None = None  # predicted mode: agent 0 reports its steps
+    structure: TeamStructure | None = None  # built before fork; else from the scenario
 
 
 REPORT_LINGER_S = 0.3
 
 
-class Plant:
-    """x_{t+1} = A x_t + B u_t + w_t for one agent, with its own noise stream.
-
-    ``A``, ``B``: the agent's own model (its sub-population's), default the scenario's.
-    """
-
-    def __init__(self, sc: Scenario, i: int, A: np.ndarray | None = None,
-                 B: np.ndarray | None = None) -> None:
-        self.A = sc.A if A is None else A
-        self.B = sc.B if B is None else B
-        self.x = sc.x0[i].copy()
-        self.w = agent_noise(sc.seed, i, sc.T, sc.d_x, sc.noise_std)
-
-    def advance(self, k: int, u: np.ndarray) -> np.ndarray:
-        # Same arithmetic as the simulator's x @ A.T + u @ B.T + w, row by row.
-        self.x = self.x[None, :] @ self.A.T + u[None, :] @ self.B.T
-        self.x = self.x[0] + self.w[k]
-        return self.x
+class _Done(Exception):
+    """The run is over for this agent (finished, stopped or interrupted)."""
 
 
-@dataclass
-class _Record:
-    x: np.ndarray
-    u: np.ndarray
-    xhat: np.ndarray  # the deep state this agent acted on, per step
-    steps: int = 0
-    status: str = "starting"
-    max_slack: float = 0.0
-    dropped: int = 0
-    solve_ns: int = 0
-    msg_ns: int = 0
+class Agent:
+    """Agent i's state between messages: on params, on deep state, step."""
+
+    def __init__(self, opts: AgentOptions, session: zenoh.Session) -> None:
+        sc, i = opts.scenario, opts.agent
+        self.opts, self.sc, self.i = opts, sc, i
+        self.st = opts.structure if opts.structure is not None else structure_of(sc)
+        self.keys = Keys(opts.run)
+        self.shapes = self.st.shapes
+        self.phase = 0  # the factors in force (re-registered when an attack starts or ends)
+        self.member = self.st.member(i, 0)
+        self.plant = self.st.plant(self.member)
+        self.law: AgentLaw | None = None
+        self.law_phase = -1
+        self.pending: Deep | None = None
+        self.k = 0
+        self.u_prev = np.zeros(sc.d_u)
+        self.x = np.full((sc.T, sc.d_x), np.nan)
+        self.u = np.zeros((sc.T, sc.d_u))
+        self.xhat = np.full((sc.T, sc.d_x), np.nan)  # the deep state this agent acted on
+        self.x[0] = self.plant.x
+        self.steps = 0
+        self.status = "starting"
+        self.max_slack = 0.0
+        self.dropped = 0
+        self.solve_ns = self.msg_ns = self.last_solve_ns = 0
+        self.out = Outbox(session, i)
+
+    # -- publishing
+    def publish_state(self) -> None:
+        t = time.thread_time_ns()
+        key = self.keys.state(self.i)
+        self.out.put(key, State(
+            self.i, self.k, self.out.next_seq(key), time.time_ns(), x=tuple(self.plant.x),
+            contrib=tuple(self.st.contribution(self.member, self.plant.x).reshape(-1)),
+            u_prev=tuple(self.u_prev), slack=self.max_slack, solve_ns=self.last_solve_ns))
+        self.msg_ns += time.thread_time_ns() - t
+
+    def register(self) -> None:
+        key, mb = self.keys.register(self.i), self.member
+        self.out.put(key, Register(
+            self.i, self.k if self.phase else -1, self.out.next_seq(key), time.time_ns(),
+            alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r), pid=os.getpid(),
+            epoch=self.phase))
+
+    # -- messages
+    def on_params(self, p: Params) -> None:
+        if p.epoch != self.phase or self.law_phase >= self.phase:
+            return
+        public = np.array(p.public)
+        self.st.check_public(public)
+        self.law = self.st.law(public, self.member, method=self.opts.method,
+                               templates=self.opts.templates if self.phase == 0 else None)
+        self.law_phase = self.phase
+        if self.phase == 0:
+            self.status = "running"
+            self.publish_state()
+        if self.pending is not None and self.pending.step == self.k:
+            d, self.pending = self.pending, None
+            self.on_deep(d)
+
+    def on_deep(self, d: Deep) -> None:
+        if d.step != self.k:
+            return  # a deep state for another step (a repeat)
+        if self.law is None or self.law_phase < self.phase:
+            self.pending = d  # the new factors' parameters are on their way
+            return
+        X = rows(d.X, self.st.m, self.sc.d_x, "X")
+        while True:
+            self.step(X)
+            if self.opts.mode != "predicted":
+                return
+            # Fully decentralized (Section 3C): predict the next aggregate from the own law.
+            X = self.law.predict(self.k - 1, X)
+
+    def step(self, X: np.ndarray) -> None:
+        """Act on the aggregate X (m, d_x) at step k, advance, publish; _Done after the last step."""
+        sc, k = self.sc, self.k
+        self.xhat[k] = self.st.deep_state(X)
+        t = time.thread_time_ns()
+        u = self.law.act(k, self.plant.x, X)
+        self.last_solve_ns = time.thread_time_ns() - t
+        self.solve_ns += self.last_solve_ns
+        self.max_slack = max(self.max_slack, self.law.last_slack)
+        self.u[k] = u
+        self.steps = k + 1
+        if self.opts.progress_fd is not None:
+            os.write(self.opts.progress_fd, b"s")
+        if k == sc.T - 1:
+            self.status = "finished"
+            raise _Done
+        self.plant.advance(k, u)
+        self.u_prev = u
+        self.k = k = k + 1
+        self.x[k] = self.plant.x
+        if k in sc.phase_starts:  # new factors from this step: register them, then report
+            self.phase = sc.phase_index(k)
+            self.member = self.st.member(self.i, self.phase)
+            self.register()
+        self.publish_state()
+
+    def on_stop(self, c: Control, inbox: Inbox) -> None:
+        if c.reason == "finished" and self.status != "finished":
+            # The stop may overtake the last deep state (another subscription): handle what is
+            # already queued before leaving.
+            _drain_last(inbox, self, self.shapes)
+        if self.status != "finished":
+            self.status = "stopped: " + c.reason
+        raise _Done
+
+    def handle(self, tag: str, payload: bytes, inbox: Inbox) -> None:
+        """One message; ProtocolError when it is malformed or does not fit this run."""
+        t = time.thread_time_ns()
+        if tag == "params":
+            p = decode(payload, self.shapes, expect=Params, sender=-1)
+            self.msg_ns += time.thread_time_ns() - t
+            self.on_params(p)
+        elif tag == "stop":
+            self.on_stop(decode(payload, self.shapes, expect=Control, sender=-1), inbox)
+        else:
+            d = decode(payload, self.shapes, expect=Deep, sender=-1)
+            self.msg_ns += time.thread_time_ns() - t
+            self.on_deep(d)
+
+    def result(self, counters: dict, cpu_ns: int) -> dict:
+        return {"agent": self.i, "steps": self.steps, "status": self.status, "max_slack": self.max_slack,
+                "finished_at": time.time(), "dropped": self.dropped, "solve_ns": self.solve_ns,
+                "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
 
 
 def run_agent(opts: AgentOptions) -> int:
     """Run agent ``opts.agent`` until the run ends. Exit codes: 0 done, 3 interrupted, 1 failed."""
-    sc, i = opts.scenario, opts.agent
     keys = Keys(opts.run)
-    shapes = Shapes(sc.d_x, sc.d_u, sc.n)
-    # Sub-populations: the partition and matrices are in the scenario; the factors stay private.
-    model = runtime_model(sc) if "populations" in sc.extensions else None
-    pop = model.pops[model.of[i]] if model is not None else None
-    plant = Plant(sc, i) if pop is None else Plant(sc, i, pop.A, pop.B)
-    # Features: the weights are in the scenario; F_i, the agent's own row, is what it registers.
-    fprob, F_i = None, np.zeros(0)
-    if "features" in sc.extensions or "structural" in sc.extensions:
-        from deepteams.common.structural import runtime_problem
-
-        fprob = runtime_problem(sc)
-        F_i = fprob.features()[0][i].copy()
-    f = F_i.size
-    rec = _Record(x=np.full((sc.T, sc.d_x), np.nan), u=np.zeros((sc.T, sc.d_u)),
-                  xhat=np.full((sc.T, sc.d_x), np.nan))
-    rec.x[0] = plant.x
     stop = {"flag": False}
     inbox = Inbox()
 
@@ -115,184 +197,69 @@ def run_agent(opts: AgentOptions) -> int:
     cpu0 = time.process_time_ns()
     code = 0
     with zenoh.open(make_config("client", connect=opts.connect)) as session:
+        agent = Agent(opts, session)
         subs = [inbox.subscribe(session, keys.params, "params"),
                 inbox.subscribe(session, keys.deep, "deep"),
                 inbox.subscribe(session, keys.ctl("stop"), "stop")]
-        token = session.liveliness().declare_token(keys.alive(i))
-        out = Outbox(session, i)
-        r = sc.r[i]
-        starts = sc.phase_starts
-        phase = 0  # the factors in force (re-registered when an attack starts or ends)
-        scp = sc.for_phase(0)
-        alpha, gamma = float(scp.alpha[i]), float(scp.gamma[i])
-        if model is not None:  # the population tables may set the members' factors
-            alpha, gamma = float(model.alpha[i]), float(model.gamma[i])
-        ctrl: AgentController | PopulationAgentController | FeatureAgentController | None = None
-        ctrl_phase = -1
-        pending: Deep | None = None
-        k = 0
-        u_prev = np.zeros(sc.d_u)
-
-        def publish_state() -> None:
-            t = time.thread_time_ns()
-            out.put(keys.state(i), State(
-                i, k, out.next_seq(keys.state(i)), time.time_ns(), x=tuple(plant.x),
-                contrib=tuple(alpha * plant.x), u_prev=tuple(u_prev), slack=rec.max_slack,
-                fcontrib=tuple(np.outer(F_i, plant.x).reshape(-1))))
-            rec.msg_ns += time.thread_time_ns() - t
-
-        def register() -> None:
-            out.put(keys.register(i), Register(
-                i, k if phase else -1, out.next_seq(keys.register(i)), time.time_ns(), alpha=alpha,
-                gamma=gamma, r=tuple(r), pid=os.getpid(), epoch=phase,
-                population=-1 if model is None else int(model.of[i]), features=tuple(F_i)))
-
-        def act_on(d: Deep) -> bool:
-            """Steps from deep state d; True when the run is over for this agent."""
-            nonlocal k, u_prev, phase, scp, alpha, gamma
-            xhat = np.array(d.xbar)
-            while True:
-                rec.xhat[k] = xhat
-                t_solve = time.thread_time_ns()
-                if fprob is not None:  # the f feature deep states (checked in the receive loop)
-                    u = ctrl.act(k, plant.x, rows(d.features, f, sc.d_x, "features"))
-                elif model is None:
-                    u = ctrl.act(k, plant.x, xhat)
-                else:  # the S sub-population deep states (checked in the receive loop)
-                    u = ctrl.act(k, plant.x, rows(d.xbars, model.S, sc.d_x, "xbars"))
-                rec.solve_ns += time.thread_time_ns() - t_solve
-                rec.max_slack = max(rec.max_slack, ctrl.last_slack)
-                rec.u[k] = u
-                rec.steps = k + 1
-                if opts.progress_fd is not None:
-                    os.write(opts.progress_fd, b"s")
-                if k == sc.T - 1:
-                    rec.status = "finished"
-                    return True
-                plant.advance(k, u)
-                u_prev = u
-                k += 1
-                rec.x[k] = plant.x
-                if k in starts:  # new factors from this step: register them, then report
-                    phase = sc.phase_index(k)
-                    scp = sc.for_phase(phase)
-                    alpha, gamma = float(scp.alpha[i]), float(scp.gamma[i])
-                    register()
-                publish_state()
-                if opts.mode != "predicted" or stop["flag"]:
-                    return False
-                # Fully decentralized (Section 3C): predict xbar from the own global action.
-                xhat = sc.A @ xhat + sc.B @ ctrl.last_global
-
-        register()
+        token = session.liveliness().declare_token(keys.alive(opts.agent))
+        agent.register()
         retry = opts.register_retry  # doubles up to 8 s: a slow launch is not a registration storm
         next_retry = time.monotonic() + retry
         last_heard = time.monotonic()
-        while True:
-            if stop["flag"]:
-                rec.status, code = "interrupted", 3
-                break
-            item = inbox.get(timeout=0.25)
-            now = time.monotonic()
-            if item is None or item[0] == "wake":
-                if ctrl_phase < phase and now >= next_retry:
-                    register()
-                    retry = min(2.0 * retry, 8.0)
-                    next_retry = now + retry
-                if now - last_heard > opts.idle_timeout:
-                    rec.status, code = "timed out", 1
+        try:
+            while True:
+                if stop["flag"]:
+                    agent.status, code = "interrupted", 3
                     break
-                continue
-            last_heard = now
-            tag, key, payload = item
-            t_msg = time.thread_time_ns()
-            try:
-                if tag == "params":
-                    p = decode(payload, shapes, expect=Params, sender=-1)
-                    if p.epoch == phase and ctrl_phase < phase:
-                        if fprob is not None:
-                            ctrl = FeatureAgentController(
-                                fprob, FeaturePublic.from_vector(p.feat, p.n, f, sc.d_x), F_i, gamma, r)
-                        elif model is not None:  # own templates: opts.templates are the one-model ones
-                            ctrl = PopulationAgentController(
-                                sc, model, PopulationPublic.from_vector(p.pop, p.n, model.S, sc.d_x),
-                                i, alpha, gamma, r)
-                        else:
-                            public = Public(n=p.n, mu=p.mu, alpha_bar=p.alpha_bar,
-                                            r_bar=np.array(p.r_bar), kappa_max=p.kappa_max)
-                            ctrl = AgentController(scp, public, opts.method, alpha, gamma, r, agent=i,
-                                                   templates=opts.templates if phase == 0 else None)
-                        ctrl_phase = phase
-                        rec.msg_ns += time.thread_time_ns() - t_msg
-                        if phase == 0:
-                            rec.status = "running"
-                            publish_state()
-                        if pending is not None and pending.step == k:
-                            d, pending = pending, None
-                            if act_on(d):
-                                break
+                item = inbox.get(timeout=0.25)
+                now = time.monotonic()
+                if item is None or item[0] == "wake":
+                    if agent.law_phase < agent.phase and now >= next_retry:
+                        agent.register()
+                        retry = min(2.0 * retry, 8.0)
+                        next_retry = now + retry
+                    if now - last_heard > opts.idle_timeout:
+                        agent.status, code = "timed out", 1
+                        break
                     continue
-                if tag == "stop":
-                    c = decode(payload, shapes, expect=Control, sender=-1)
-                    if c.reason == "finished" and rec.status != "finished":
-                        # The stop may overtake the last deep state (another subscription):
-                        # handle what is already queued before leaving.
-                        _drain_last(inbox, lambda d: d.step == k and act_on(d), shapes)
-                    if rec.status != "finished":
-                        rec.status = "stopped: " + c.reason
-                    break
-                d = decode(payload, shapes, expect=Deep, sender=-1)
-                if model is not None:
-                    rows(d.xbars, model.S, sc.d_x, "xbars")  # S deep states, or dropped
-                if fprob is not None:
-                    rows(d.features, f, sc.d_x, "features")  # f feature deep states, or dropped
-            except ProtocolError:
-                rec.dropped += 1
-                continue
-            rec.msg_ns += time.thread_time_ns() - t_msg
-            if d.step != k:
-                continue  # a deep state for another step (a repeat)
-            if ctrl is None or ctrl_phase < phase:
-                pending = d  # the new factors' parameters are on their way
-                continue
-            if act_on(d):
-                break
-        send_report(out, keys.report(i), i, k)
+                last_heard = now
+                try:
+                    agent.handle(item[0], item[2], inbox)
+                except ProtocolError:
+                    agent.dropped += 1
+        except _Done:
+            pass
+        send_report(agent.out, keys.report(opts.agent), opts.agent, agent.k)
         # Let the Report leave before the session closes: a query to the router is not a flush
         # (a client may answer it locally), so give the transmission queue time to drain.
         time.sleep(REPORT_LINGER_S)
         token.undeclare()
         for s in subs:
             s.undeclare()
-        counters = out.counters()
-    cpu = time.process_time_ns() - cpu0
+        counters = agent.out.counters()
     if opts.out is not None:
-        _write_result(opts.out, i, rec, counters, cpu)
+        _write_result(opts.out, agent, agent.result(counters, time.process_time_ns() - cpu0))
     return code
 
 
-def _drain_last(inbox: Inbox, handle, shapes: Shapes, wait_s: float = 0.2) -> None:
-    """Feed the deep states still queued (for up to ``wait_s``) to ``handle``."""
+def _drain_last(inbox: Inbox, agent: Agent, shapes, wait_s: float = 0.2) -> None:
+    """Feed the deep states still queued (for up to ``wait_s``) to the agent until it finishes."""
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         item = inbox.get(timeout=0.02)
         if item is None or item[0] != "deep":
             continue
         try:
-            d = decode(item[2], shapes, expect=Deep, sender=-1)
+            agent.on_deep(decode(item[2], shapes, expect=Deep, sender=-1))
         except ProtocolError:
             continue
-        if handle(d):
+        except _Done:
             return
 
 
-def _write_result(out: Path, i: int, rec: _Record, counters: dict, cpu_ns: int) -> None:
+def _write_result(out: Path, agent: Agent, meta: dict) -> None:
     d = out / "agents"
     d.mkdir(parents=True, exist_ok=True)
-    meta = {"agent": i, "steps": rec.steps, "status": rec.status, "max_slack": rec.max_slack,
-            "finished_at": time.time(),
-            "dropped": rec.dropped, "solve_ns": rec.solve_ns, "msg_ns": rec.msg_ns,
-            "cpu_ns": cpu_ns, **counters}
-    tmp = d / f"{i}.tmp.npz"
-    np.savez(tmp, x=rec.x, u=rec.u, xhat=rec.xhat, meta=np.array(json.dumps(meta)))
-    tmp.replace(d / f"{i}.npz")
+    tmp = d / f"{agent.i}.tmp.npz"
+    np.savez(tmp, x=agent.x, u=agent.u, xhat=agent.xhat, meta=np.array(json.dumps(meta)))
+    tmp.replace(d / f"{agent.i}.npz")

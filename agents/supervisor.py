@@ -23,11 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from deepteams.common.bus import free_endpoint, free_endpoints
-from deepteams.common.cost import max_violation, team_cost
 from deepteams.common.errors import ConfigError, RunError
-from deepteams.common.gauge import deep
 from deepteams.common.results import save_trajectory
 from deepteams.common.scenario import Scenario
+from deepteams.common.structures import TeamStructure, structure_of
 
 __all__ = ["RunOptions", "supervise", "new_run_id"]
 
@@ -192,7 +191,7 @@ def _recording(out: Path) -> dict | None:
 
 
 def _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                    extra_connect: list[str]) -> None:
+                    extra_connect: list[str], structure) -> None:
     from deepteams.consensus.node import NodeOptions, run_node
 
     endpoints = free_endpoints(sc.n)
@@ -200,7 +199,7 @@ def _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_f
     for i in range(sc.n):
         n_opts = NodeOptions(scenario=sc, agent=i, run=run, endpoints=endpoints, topology=topology,
                              accel=cfg.accel, method=opts.method, out=out,
-                             round_timeout=cfg.round_timeout, templates=templates,
+                             round_timeout=cfg.round_timeout, templates=templates, structure=structure,
                              progress_fd=w_fd if i == 0 else None,
                              extra_connect=extra_connect)
         keep = [r_fd] if i == 0 else [r_fd, w_fd]
@@ -223,41 +222,11 @@ def supervise(opts: RunOptions) -> dict:
     """Run the scenario over real processes; return the summary (also written to RUN_DIR)."""
     from deepteams.agents.agent import AgentOptions, run_agent
     from deepteams.broker.server import BrokerOptions, serve
-    from deepteams.common.bounds import check_guarantee
-    from deepteams.common.controller import boxes_for, make_gauge_for
-    from deepteams.common.simulate import public_of
-
     if opts.mode not in MODES:
         raise ConfigError("--mode", f"expected one of {', '.join(MODES)}, found {opts.mode!r}")
     sc = opts.scenario
-    featured = [key for key in ("features", "structural") if key in sc.extensions]
-    if featured:
-        if opts.mode != "broadcast":
-            raise ConfigError(
-                "--mode",
-                f"[{featured[-1]}] runs in broadcast mode only: each agent needs the f feature deep "
-                f"states every step, which only the cloud server computes ({opts.mode} mode would "
-                "have to estimate or predict all f of them); use --mode broadcast")
-        if opts.method != "decomposed":
-            raise ConfigError("--method", f"[{featured[-1]}] has the decomposed controller only")
-        from deepteams.common.structural import runtime_problem
-
-        runtime_problem(sc)  # refuses constraints, [[populations]] and time-varying factors here
-    if "populations" in sc.extensions:
-        if opts.mode != "broadcast":
-            raise ConfigError(
-                "--mode",
-                "[[populations]] run in broadcast mode only: each agent needs the S sub-population "
-                f"deep states every step, which only the cloud server computes ({opts.mode} mode "
-                "would have to estimate or predict all S of them); use --mode broadcast")
-        if opts.method != "decomposed":
-            raise ConfigError("--method", "[[populations]] have the exact (decomposed) gauge only")
-        from deepteams.common.populations import with_population_factors
-
-        sc = with_population_factors(sc)  # their alpha, gamma in force: the summary's xbar
-    if opts.mode == "predicted" and len(sc.phase_starts) > 1:
-        raise ConfigError("--mode", "predicted mode cannot learn factors that change mid-run "
-                          "(time-varying attacks): use broadcast or consensus")
+    structure = structure_of(sc)  # once, before the forks: every process shares it
+    structure.check_runtime(opts.mode, opts.method)
     run = opts.run or new_run_id()
     out = Path(opts.out) if opts.out else Path("logs") / run
     out.mkdir(parents=True, exist_ok=True)
@@ -265,18 +234,7 @@ def supervise(opts: RunOptions) -> dict:
         old.unlink()
     (out / "broker.json").unlink(missing_ok=True)
     endpoint = opts.listen or free_endpoint()
-    templates: dict = {}
-    if sc.constraints is not None and "populations" not in sc.extensions:
-        # Build the QP matrices once, before forking (population agents build their own).
-        if opts.method != "decomposed":
-            check_guarantee(sc, method=opts.method)
-        public = public_of(sc)
-        boxes = boxes_for(sc, make_gauge_for(public, opts.method), public)
-        from deepteams.common.rhc import HorizonTemplate
-
-        for h in range(1, min(sc.rhc.H, sc.T - 1) + 1):
-            templates[h] = HorizonTemplate.build(sc.A, sc.B, sc.Q, sc.R, h, boxes.local_u,
-                                                 boxes.local_x, sc.rhc.penalty)
+    templates = structure.templates(opts.method)  # the QP matrices, built once before forking
     t0 = time.time()
     t0m = time.monotonic()
     children = _Children()
@@ -306,7 +264,7 @@ def supervise(opts: RunOptions) -> dict:
                 recorder.append(_fork_recorder(sc, run, opts, out, [], rec_endpoint, [r_fd, w_fd],
                                                edges=topology.edges(), rounds=topology.rounds))
             _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                            rec_endpoint)
+                            rec_endpoint, structure)
             endpoint = "peer-to-peer"
         else:
             predicted = opts.mode == "predicted"
@@ -314,7 +272,7 @@ def supervise(opts: RunOptions) -> dict:
                                         step_timeout=opts.step_timeout,
                                         register_timeout=opts.register_timeout, period=opts.period,
                                         out=out, progress_fd=w_fd,
-                                        predicted=predicted)
+                                        predicted=predicted, structure=structure)
             children.add(_fork(lambda: serve(broker_opts), [r_fd]), "broker")
             _wait_ready(r_fd, children, opts.register_timeout)
             if opts.record:  # subscribed before any agent speaks: nothing is missed
@@ -322,7 +280,7 @@ def supervise(opts: RunOptions) -> dict:
             for i in range(sc.n):
                 a_opts = AgentOptions(scenario=sc, agent=i, run=run, connect=[endpoint],
                                       method=opts.method, out=out, templates=templates,
-                                      mode=opts.mode,
+                                      mode=opts.mode, structure=structure,
                                       progress_fd=w_fd if predicted and i == 0 else None)
                 keep = [r_fd] if predicted and i == 0 else [r_fd, w_fd]
                 children.add(_fork(lambda a=a_opts: run_agent(a), keep), f"agent {i}")
@@ -364,15 +322,16 @@ def supervise(opts: RunOptions) -> dict:
         if w_fd >= 0:
             os.close(w_fd)
     status = "interrupted" if interrupted["flag"] else ("failed" if failure else "finished")
-    summary = _summarize(sc, out, run, opts, status, failure, t0, t_forked, endpoint)
+    summary = _summarize(structure, out, run, opts, status, failure, t0, t_forked, endpoint)
     summary["recording"] = _recording(out) if opts.record else None
     summary["wall_s"] = time.time() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 
-def _summarize(sc: Scenario, out: Path, run: str, opts: RunOptions, status: str,
+def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, status: str,
                failure: str | None, t0: float, t_forked: float, endpoint: str) -> dict:
+    sc = structure.sc
     x = np.full((sc.T, sc.n, sc.d_x), np.nan)
     u = np.zeros((sc.T, sc.n, sc.d_u))
     messages = bytes_ = 0
@@ -412,7 +371,7 @@ def _summarize(sc: Scenario, out: Path, run: str, opts: RunOptions, status: str,
         messages += broker.get("messages", 0)
         bytes_ += broker.get("bytes", 0)
     complete = not missing and np.isfinite(x).all()
-    xbar = np.stack([deep(x[k], scp.alpha) for a, b, scp in sc.segments() for k in range(a, b)])
+    xbar = structure.deep_series(x)
     stepping = broker.get("stepping_s")
     if opts.mode in ("consensus", "predicted") and finished:
         start = max(registered) if registered else broker.get("registered_at")
@@ -425,8 +384,8 @@ def _summarize(sc: Scenario, out: Path, run: str, opts: RunOptions, status: str,
     summary = {
         "scenario": sc.name, "run": run, "mode": opts.mode, "method": opts.method,
         "status": status, "interrupted": status == "interrupted", "n": sc.n, "T": sc.T,
-        "cost": team_cost(sc, x, u) if complete else None,
-        "max_violation": max_violation(sc, x, u) if complete else None,
+        "cost": structure.cost(x, u) if complete else None,
+        "max_violation": structure.violation(x, u) if complete else None,
         "max_slack": max_slack,
         "wall_s": None,
         "steps_per_s": (sc.T / stepping) if stepping else None,

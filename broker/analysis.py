@@ -98,7 +98,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
     meta = read_metadata(path)
     keys = Keys(_run_id(meta, path))
     sc = scenario_from_metadata(meta)
-    shapes = Shapes(sc.d_x, sc.d_u, sc.n) if sc is not None else None
+    shapes = Shapes(sc.d_x, sc.d_u) if sc is not None else None
     msgs, malformed = _decoded(path, keys, shapes)
     n, T, d_x, d_u, alpha = _sizes(sc, msgs)
 

@@ -1,19 +1,13 @@
 """The cloud server of Section 3C: registration, deep-state aggregation, and the run's clock.
 
-Registration: collect every agent's (alpha_i, gamma_i, r_i), compute mu, alphabar, rbar and
-kappa_max, publish them. Then per step t: collect the live agents' states, compute
-xbar_t = (1/n) sum_i alpha_i x_i from their contributions in agent order (bit-identical to the
-in-process simulator), broadcast it. Step t + 1 starts when every live agent has reported step t,
-or after ``step_timeout``: a straggler's last contribution is used and an event recorded.
-
-With sub-populations (Section 4A) the server also publishes each population's public
-parameters (common/populations.py, population_public) and, every step, the S deep states
-xbar_s = (1/n) sum_{i in N_s} alpha_i x_i (population_deep) beside their sum xbar.
-
-With multiple features or soft structural constraints (Section 4B) each agent registers its own
-factor loadings F_i; the server publishes the aggregates M = (1/n) sum_i F_i F_i' / gamma_i and
-(1/n) sum_i F_i r_i' (common/features.py, feature_public) and, every step, the f feature deep
-states X^j = (1/n) sum_i F_ij x_i (feature_deep) from the contributions F_ij x_i.
+Registration: collect every agent's loadings c_i, gamma_i and r_i, compute the team
+structure's public parameters from them (common/structures: mu, alphabar, rbar and kappa_max
+for the base model; per population or per feature aggregates for Section 4), publish them. Then
+per step t: collect the live agents' states, compute the aggregate X_t = (1/n) sum_i c_i x_i'
+(m rows) from their contributions in agent order (bit-identical to the in-process simulator),
+broadcast it. Step t + 1 starts when every live agent has reported step t, or after
+``step_timeout``: a straggler's last contribution is used and an event recorded. The work per
+step is O(n m d_x).
 """
 
 from __future__ import annotations
@@ -30,10 +24,8 @@ import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
 from deepteams.common.errors import ProtocolError, RunError
-from deepteams.common.features import feature_deep, feature_public
-from deepteams.common.gauge import public_quantities
-from deepteams.common.populations import population_deep, population_public, runtime_model
 from deepteams.common.scenario import Scenario
+from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import (
     CLOUD,
     Control,
@@ -42,7 +34,6 @@ from deepteams.common.wire import (
     Keys,
     Params,
     Register,
-    Shapes,
     State,
     decode,
     rows,
@@ -63,6 +54,7 @@ class BrokerOptions:
     out: Path | None = None
     progress_fd: int | None = None
     predicted: bool = False  # --mode predicted: registration and the first deep state only
+    structure: TeamStructure | None = None  # built before fork; else from the scenario
 
 
 class _Stop(Exception):
@@ -77,7 +69,8 @@ class Broker:
         sc = opts.scenario
         self.sc = sc
         self.keys = Keys(opts.run)
-        self.shapes = Shapes(sc.d_x, sc.d_u, sc.n)
+        self.st = opts.structure if opts.structure is not None else structure_of(sc)
+        self.shapes = self.st.shapes
         self.inbox = Inbox()
         self.out = Outbox(session, CLOUD)
         self.session = session
@@ -91,14 +84,6 @@ class Broker:
         self.late = 0
         self.stopping = False
         self.params: Params | None = None
-        # Sub-populations: the partition and matrices of the scenario (public), or None.
-        self.model = runtime_model(sc) if "populations" in sc.extensions else None
-        # Features: only their number f is needed here (the factors come with the registrations).
-        self.f = 0
-        if "features" in sc.extensions or "structural" in sc.extensions:
-            from deepteams.common.structural import runtime_problem
-
-            self.f = int(runtime_problem(sc).features()[0].shape[1])
         self.subs = [
             self.inbox.subscribe(session, self.keys.all_registers, "register"),
             self.inbox.subscribe(session, self.keys.all_states, "state"),
@@ -167,24 +152,19 @@ class Broker:
         return self.publish_params(0, 0)
 
     def publish_params(self, epoch: int, step: int) -> Params:
-        """mu, alphabar, rbar, kappa_max from the latest registrations, in agent order."""
-        sc = self.sc
-        alpha = np.array([self.regs[i].alpha for i in range(sc.n)])
-        gamma = np.array([self.regs[i].gamma for i in range(sc.n)])
-        r = np.array([self.regs[i].r for i in range(sc.n)])
-        mu, alpha_bar, r_bar, kappa_max = public_quantities(alpha, gamma, r)
-        pop = () if self.model is None else tuple(population_public(self.model, alpha, gamma, r).to_vector())
-        feat = ()
-        if self.f:
-            F = np.array([self.regs[i].features for i in range(sc.n)])
-            feat = tuple(feature_public(F, gamma, r).to_vector())
-        self.params = Params(CLOUD, step, self.out.next_seq(self.keys.params), self.stamp(), n=sc.n,
-                             mu=mu, alpha_bar=alpha_bar, r_bar=tuple(r_bar), kappa_max=kappa_max,
-                             epoch=epoch, pop=pop, feat=feat)
+        """The structure's public parameters from the latest registrations, in agent order."""
+        n = self.sc.n
+        C = np.array([self.regs[i].c for i in range(n)]).reshape(n, self.st.m)
+        gamma = np.array([self.regs[i].gamma for i in range(n)])
+        r = np.array([self.regs[i].r for i in range(n)])
+        public = self.st.public(C, gamma, r)
+        self.params = Params(CLOUD, step, self.out.next_seq(self.keys.params), self.stamp(), n=n,
+                             epoch=epoch, public=tuple(public))
         self.out.put(self.keys.params, self.params)
         if epoch:
-            self.event("reregistered", -1, f"factors changed at step {step}: mu = {mu:.6g}, "
-                       f"alphabar = {alpha_bar:.6g}", step)
+            described = ", ".join(f"{k} = {v:.6g}" for k, v in self.st.describe_public(public).items()
+                                  if isinstance(v, float))
+            self.event("reregistered", -1, f"factors changed at step {step}: {described}", step)
         return self.params
 
     def on_register(self, key: str, payload: bytes) -> None:
@@ -193,14 +173,7 @@ class Broker:
             reg = decode(payload, self.shapes, expect=Register, sender=i)
             if not 0 <= i < self.sc.n:
                 raise ProtocolError(f"agent id {i} outside 0..{self.sc.n - 1}")
-            if reg.gamma <= 0:
-                raise ProtocolError(f"agent {i}: gamma must be > 0")
-            if self.model is not None and reg.population != self.model.of[i]:
-                raise ProtocolError(f"agent {i}: registered for population {reg.population}, the "
-                                    f"scenario puts it in population {int(self.model.of[i])}")
-            if len(reg.features) != self.f:
-                raise ProtocolError(f"agent {i}: registered {len(reg.features)} factor loadings, "
-                                    f"the scenario has {self.f} features")
+            self.st.check_member(i, np.array(reg.c), reg.gamma)
         except ProtocolError as exc:
             self.drop(exc)
             return
@@ -218,8 +191,8 @@ class Broker:
     def run_steps(self) -> dict:
         sc = self.sc
         n, T = sc.n, sc.T
-        contrib = np.zeros((n, sc.d_x))
-        fcontrib = np.zeros((n, self.f, sc.d_x))
+        m, d = self.st.m, sc.d_x
+        contrib = np.zeros((n, m, d))
         have = np.zeros(n, dtype=bool)
         pending: dict[int, State] = {}
         step_wall = []
@@ -232,9 +205,7 @@ class Broker:
             have[:] = False
             for i, st in list(pending.items()):
                 if st.step == k:
-                    contrib[i] = st.contrib
-                    if self.f:
-                        fcontrib[i] = rows(st.fcontrib, self.f, sc.d_x, "fcontrib")
+                    contrib[i] = rows(st.contrib, m, d, "contrib")
                     have[i] = True
             pending.clear()
             while not all(have[i] and self.regs[i].epoch >= epoch for i in self.alive):
@@ -252,13 +223,12 @@ class Broker:
                         st = decode(payload, self.shapes, expect=State, sender=i)
                         if not 0 <= i < n:
                             raise ProtocolError(f"agent id {i} outside 0..{n - 1}")
-                        fc = rows(st.fcontrib, self.f, sc.d_x, "fcontrib")  # f feature contributions
+                        c_i = rows(st.contrib, m, d, "contrib")  # m rows c_i x_i'
                     except ProtocolError as exc:
                         self.drop(exc)
                         continue
                     if st.step == k:
-                        contrib[i] = st.contrib
-                        fcontrib[i] = fc
+                        contrib[i] = c_i
                         have[i] = True
                     elif st.step > k:
                         pending[i] = st
@@ -280,15 +250,11 @@ class Broker:
                 wait = t_first + k * self.opts.period - time.monotonic()
                 if wait > 0:
                     time.sleep(wait)
-            xbar = contrib.sum(axis=0) / n
-            xbars = () if self.model is None else \
-                tuple(population_deep(self.model.of, self.model.S, contrib).reshape(-1))
-            features = tuple(feature_deep(fcontrib).reshape(-1)) if self.f else ()
-            p = self.params
+            X = self.st.aggregate(contrib)
             self.out.put(self.keys.deep, Deep(
-                CLOUD, k, self.out.next_seq(self.keys.deep), self.stamp(), xbar=tuple(xbar), r_bar=p.r_bar,
-                s=tuple(sc.s[k]), mu=p.mu, alpha_bar=p.alpha_bar, live=len(self.alive), xbars=xbars,
-                features=features))
+                CLOUD, k, self.out.next_seq(self.keys.deep), self.stamp(),
+                xbar=tuple(self.st.deep_state(X)), X=tuple(X.reshape(-1)), s=tuple(sc.s[k]),
+                live=len(self.alive)))
             step_wall.append(time.monotonic() - t_step)
             if self.opts.predicted:
                 break  # the agents predict the deep state from here on
@@ -345,7 +311,7 @@ def serve(opts: BrokerOptions) -> int:
         stop_key = broker.keys.ctl("stop")
         if not (opts.predicted and stop_reason == "finished"):
             broker.out.put(stop_key, Control(CLOUD, -1, broker.out.next_seq(stop_key),
-                                             time.time_ns(), command="stop", reason=stop_reason))
+                                             time.time_ns(), reason=stop_reason))
         send_report(broker.out, broker.keys.report(CLOUD), CLOUD, -1)
         summary.update({
             "dropped": broker.dropped, "drop_reasons": broker.drop_reasons,
@@ -353,13 +319,7 @@ def serve(opts: BrokerOptions) -> int:
             "gone": sorted(broker.gone), **broker.out.counters(),
         })
         if broker.params is not None:
-            summary["params"] = {"mu": broker.params.mu, "alpha_bar": broker.params.alpha_bar,
-                                 "r_bar": list(broker.params.r_bar),
-                                 "kappa_max": broker.params.kappa_max}
-            if broker.params.pop:
-                summary["params"]["pop"] = list(broker.params.pop)
-            if broker.params.feat:
-                summary["params"]["feat"] = list(broker.params.feat)
+            summary["params"] = broker.st.describe_public(np.array(broker.params.public))
         time.sleep(0.2)  # let the stop message and the report leave before the session closes
     _write(opts.out, summary)
     return code

@@ -1,10 +1,8 @@
 """Team cost J_n (eq. total_cost) and constraint violations of Problem 2, from trajectories.
 
 Trajectories: x (T, n, d_x) with x[0] = x_1 = x0, u (T, n, d_u) with u[T-1] = u_T = 0.
-With ``[[populations]]`` (Section 4A), :func:`team_cost` and :func:`max_violation` use each
-agent's own Q_s, R_s and the population factors (common/populations.py). With ``[features]``
-or ``[structural]`` (Section 4B), :func:`team_cost` is the true (untruncated) cost of
-common/features.py, the one simulate_features / simulate_structural report.
+These are the base model's; every team structure has its own ``cost`` and ``violation``
+(deepteams.common.structures), which is what callers should use for any scenario.
 """
 
 from __future__ import annotations
@@ -50,16 +48,7 @@ def _step_costs(sc: Scenario, x: np.ndarray, u: np.ndarray, s: np.ndarray,
 
 
 def team_cost(sc: Scenario, x: np.ndarray, u: np.ndarray) -> float:
-    """J_n = (1/n) sum_{t=1}^T sum_i c^i_t (population_cost with ``[[populations]]``)."""
-    if "populations" in sc.extensions:
-        from deepteams.common.populations import parse_populations, population_cost
-
-        return population_cost(sc, parse_populations(sc), x, u)
-    if "features" in sc.extensions or "structural" in sc.extensions:
-        from deepteams.common.features import true_cost
-        from deepteams.common.structural import team_problem
-
-        return true_cost(team_problem(sc), x, u)
+    """J_n = (1/n) sum_{t=1}^T sum_i c^i_t of the base model."""
     return float(step_costs(sc, x, u).sum())
 
 
@@ -82,10 +71,6 @@ def max_violation(sc: Scenario, x: np.ndarray, u: np.ndarray) -> float:
     c = sc.constraints
     if c is None:
         return 0.0
-    if "populations" in sc.extensions:
-        from deepteams.common.populations import parse_populations, population_violation
-
-        return population_violation(sc, parse_populations(sc), x, u)
     alphas = [scp.alpha for a, b, scp in sc.segments() for _ in range(a, b)]
     xbar = np.stack([deep(x[k], alphas[k]) for k in range(x.shape[0])])
     ubar = np.stack([deep(u[k], alphas[k]) for k in range(u.shape[0] - 1)])  # u_T = 0: no decision

@@ -49,9 +49,9 @@ from scipy.sparse.csgraph import connected_components
 
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
 from deepteams.common.noise import team_noise
+from deepteams.common.results import Result
 from deepteams.common.riccati import Gains, corrections
 from deepteams.common.scenario import Scenario, parse_matrix
-from deepteams.common.simulate import Result
 
 __all__ = [
     "GRAPHS", "Term", "TeamProblem", "Decomposition", "JointTeamLQ", "FeaturePublic", "feature_public",
@@ -452,7 +452,7 @@ class FeatureGlobal:
             zr = Tm.T @ public.FR[J]  # (p, d_x) reference coordinates (1/n) E' diag(gamma) r
             qz = (np.kron(Ip, prob.Q_ref) @ zr.reshape(-1))[None, :] + qf[:, sx] @ Kx
             gains = riccati_cross(np.kron(Ip, A), np.kron(Ip, B), Qz, Rz, Nz)
-            self.groups.append({"Tm": Tm, "zr": zr, "gains": gains, "g": corrections(gains, qz),
+            self.groups.append({"Tm": Tm, "Ct": Ct, "zr": zr, "gains": gains, "g": corrections(gains, qz),
                                 "features": J})
         self.global_sizes = [grp["Tm"].shape[1] * d_x for grp in self.groups]
         self.local = riccati_cross(A, B, Qs, Rs, Ns)
@@ -532,7 +532,9 @@ class FeatureAgentController:
         self.E = core.rows(F_i, np.array([float(gamma)]))
         self.g_local = core.local_corrections(core.projected(np.asarray(r, dtype=float)[None, :], self.E))
         self.T, self.d_u = prob.T, core.d_u
+        self.A, self.B = prob.A, prob.B
         self.last_slack = 0.0
+        self._plan: list[tuple[np.ndarray, np.ndarray]] = []  # per group (Z, W) of the last act
 
     def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
         """u_i (d_u,) at step k from the own state x (d_x,) and the feature deep states X (f, d_x)."""
@@ -540,12 +542,23 @@ class FeatureAgentController:
             return np.zeros(self.d_u)
         u = np.zeros((1, self.d_u))
         dx = np.asarray(x, dtype=float)[None, :].copy()
+        self._plan = []
         for E, grp in zip(self.E, self.core.groups, strict=True):
             Z = grp["Tm"].T @ X[grp["features"]]  # (p, d_x)
+            W = self.core.global_action(k, grp, Z)
+            self._plan.append((Z, W))
             dx -= E @ Z
-            u += E @ self.core.global_action(k, grp, Z)
+            u += E @ W
         loc = self.core.local
         return (u + dx @ loc.theta[k].T + self.g_local[k + 1] @ loc.L[k].T)[0]
+
+    def predict(self, k: int, X: np.ndarray) -> np.ndarray:
+        """X_{k+1} from the last :meth:`act`: X_J = Ct Z and U_J = Ct W per group (the local parts
+        are gamma-orthogonal to the features, so they add nothing), X_J <- Ct (Z A' + W B')."""
+        out = np.zeros_like(X)
+        for (Z, W), grp in zip(self._plan, self.core.groups, strict=True):
+            out[grp["features"]] = grp["Ct"] @ (Z @ self.A.T + W @ self.B.T)
+        return out
 
 
 class JointTeamLQ:

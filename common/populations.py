@@ -54,10 +54,10 @@ import scipy.linalg
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
 from deepteams.common.noise import team_noise
 from deepteams.common.qp import QPSettings
+from deepteams.common.results import Result
 from deepteams.common.rhc import HorizonTemplate, RecedingHorizon
 from deepteams.common.riccati import correction_operator, corrections, riccati
 from deepteams.common.scenario import Scenario, parse_matrix
-from deepteams.common.simulate import Result
 
 __all__ = [
     "Population", "PopulationModel", "PopulationBoxes", "parse_populations", "global_weights",
@@ -646,6 +646,7 @@ class PopulationAgentController:
             self.q_local = np.broadcast_to(p.Q @ self.dr, (sc.T, sc.d_x))
         self.last_slack = 0.0
         self.last_global = np.zeros(sc.d_u)
+        self.last_vbar = np.zeros(self.active.size * sc.d_u)  # every population's global action
 
     def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
         """u_i at step k from the own state x (d_x,) and the deep states X (S, d_x)."""
@@ -653,6 +654,7 @@ class PopulationAgentController:
             self.last_slack = 0.0
             return np.zeros(self.d_u)
         vbar = self.glob.act(k, X[self.active].reshape(-1))
+        self.last_vbar = vbar
         dx = x - self.kappa * X[self.s]
         if self.rhc is None:
             dv = (dx[None, :] @ self.theta[k].T + self.dr[None, :] @ self.M[k].T)[0]

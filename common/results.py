@@ -7,14 +7,36 @@ Keys: ``x`` (T, n, d_x), ``u`` (T, n, d_u), ``xbar`` (T, d_x), ``s`` (T, d_x), `
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from deepteams.common.errors import ConfigError
 
-__all__ = ["Trajectory", "save_trajectory", "load_trajectory"]
+__all__ = ["Result", "Trajectory", "save_trajectory", "load_trajectory"]
+
+
+@dataclass
+class Result:
+    """A run's trajectories and figures. x (T, n, d_x), u (T, n, d_u), xbar (T, d_x)."""
+
+    method: str
+    x: np.ndarray
+    u: np.ndarray
+    xbar: np.ndarray
+    cost: float
+    max_violation: float
+    wall_s: float
+    max_slack: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    def summary(self, sc) -> dict:
+        return {
+            "scenario": sc.name, "cost": self.cost, "max_violation": self.max_violation,
+            "n": sc.n, "T": sc.T, "method": self.method, "wall_s": self.wall_s,
+            "constrained": sc.constrained, "max_slack": self.max_slack, **self.extra,
+        }
 
 
 @dataclass(frozen=True)

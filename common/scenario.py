@@ -164,6 +164,16 @@ class Scenario:
         return self.constraints is not None
 
     @property
+    def kind(self) -> str:
+        """The team structure the file declares: "base", "populations" or "features"
+        (deepteams.common.structures.KINDS)."""
+        if "populations" in self.extensions:
+            return "populations"
+        if "features" in self.extensions or "structural" in self.extensions:
+            return "features"
+        return "base"
+
+    @property
     def attacked_agents(self) -> tuple[int, ...]:
         return tuple(sorted({i for a in self.attacks for i in a.agents}))
 

@@ -43,8 +43,8 @@ from deepteams.common.features import (
     refuse_unsupported,
     simulate_team,
 )
+from deepteams.common.results import Result
 from deepteams.common.scenario import Scenario
-from deepteams.common.simulate import Result
 
 __all__ = ["OPERATORS", "graph_operator", "soft_term", "structural_terms", "simulate_structural",
            "team_problem", "runtime_problem"]

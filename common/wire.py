@@ -3,8 +3,8 @@
 This is the only module that imports msgpack or spells a key. Every message is a msgpack array
 ``[tag, version, sender, step, seq, stamp_ns, *fields]``: a type tag, the protocol version, the
 sender id (-1 for the cloud server, -2 for the supervisor), the control step, a per-sender
-sequence number and the sender's wall-clock timestamp in ns. New fields go at the end with
-defaults; unknown tags and newer major versions are rejected.
+sequence number and the sender's wall-clock timestamp in ns. New fields go at the end; a
+message that lacks any field of its type, an unknown tag or another version is rejected.
 
 Decoding validates everything before anything is used: a size cap before unpacking, the tag and
 version, every field's type, vector lengths for this scenario, finite numbers, and that the
@@ -28,7 +28,7 @@ __all__ = [
     "MESSAGE_TYPES", "rows",
 ]
 
-VERSION = 1
+VERSION = 2  # 2: one m-row aggregate for every team structure (deepteams.common.structures)
 MAX_PAYLOAD = 1 << 20  # bytes; the largest legitimate message is a few KiB
 CLOUD = -1
 SUPERVISOR = -2
@@ -37,17 +37,20 @@ _HEADER = ("sender", "step", "seq", "stamp_ns")
 
 @dataclass(frozen=True)
 class Shapes:
-    """Vector lengths of this run, for validation: d_x, d_u, and consensus vector length."""
+    """Vector lengths of this run, for validation: d_x, d_u, the aggregate rows m, consensus d_z.
+
+    0 leaves a length unchecked (a reader without the scenario).
+    """
 
     d_x: int
     d_u: int
-    n: int = 0
+    m: int = 0
     d_z: int = 0
 
 
 # Field kinds: "int", "float", "str", "x" (d_x floats), "u" (d_u floats), "z" (d_z floats),
-# "xs" (whole rows of d_x floats: a stack of states, possibly empty), "floats" (any number of
-# floats; the receiver checks the length, see :func:`rows`), "ints" (list of ints).
+# "rows" (an m-row aggregate or contribution: m d_x floats, row after row), "floats" (any
+# number of floats; the receiver checks the length against its structure).
 @dataclass(frozen=True)
 class Message:
     sender: int
@@ -63,88 +66,71 @@ class Message:
 
 @dataclass(frozen=True)
 class Register(Message):
-    """An agent joins: its private factors and reference (Section 3C, registration phase)."""
+    """An agent joins: its own loadings c_i (m,), factors and reference (Section 3C, registration).
+
+    ``alpha`` is its influence factor on the deep state xbar (for readers without the scenario).
+    """
 
     alpha: float = 1.0
+    c: tuple[float, ...] = ()
     gamma: float = 1.0
     r: tuple[float, ...] = ()
     pid: int = 0
     epoch: int = 0
-    population: int = -1  # the sub-population s(i) of Section 4A; -1 without [[populations]]
-    features: tuple[float, ...] = ()  # the own factor loadings F_i (f,) of Section 4B; () without
     TAG: ClassVar[int] = 1
-    KINDS: ClassVar[dict[str, str]] = {"alpha": "float", "gamma": "float", "r": "x", "pid": "int",
-                                       "epoch": "int", "population": "int", "features": "floats"}
+    KINDS: ClassVar[dict[str, str]] = {"alpha": "float", "c": "floats", "gamma": "float", "r": "x",
+                                       "pid": "int", "epoch": "int"}
 
 
 @dataclass(frozen=True)
 class Params(Message):
-    """The run's public parameters, computed by the cloud server from all registrations."""
+    """The run's public parameters, computed by the cloud server from all registrations.
+
+    ``public``: the structure's parameter vector (TeamStructure.public); ``epoch``: the phase.
+    """
 
     n: int = 0
-    mu: float = 1.0
-    alpha_bar: float = 1.0
-    r_bar: tuple[float, ...] = ()
-    kappa_max: float = 1.0
     epoch: int = 0
-    # Sub-populations: PopulationPublic.to_vector() (common/populations.py); () without them.
-    pop: tuple[float, ...] = ()
-    # Multiple features: FeaturePublic.to_vector() (common/features.py); () without them.
-    feat: tuple[float, ...] = ()
+    public: tuple[float, ...] = ()
     TAG: ClassVar[int] = 2
-    KINDS: ClassVar[dict[str, str]] = {"n": "int", "mu": "float", "alpha_bar": "float",
-                                       "r_bar": "x", "kappa_max": "float", "epoch": "int",
-                                       "pop": "floats", "feat": "floats"}
+    KINDS: ClassVar[dict[str, str]] = {"n": "int", "epoch": "int", "public": "floats"}
 
 
 @dataclass(frozen=True)
 class State(Message):
-    """Agent state x_t at step t, its contribution alpha_i x_t, and the action u_{t-1} applied.
-
-    With multiple features, ``fcontrib`` stacks the contributions F_ij x_t (f d_x floats).
-    """
+    """Agent state x_t at step t, its contribution c_i x_t' (m rows), the action u_{t-1} applied,
+    its largest slack so far and the CPU time of its last solve."""
 
     x: tuple[float, ...] = ()
     contrib: tuple[float, ...] = ()
     u_prev: tuple[float, ...] = ()
     slack: float = 0.0
     solve_ns: int = 0
-    fcontrib: tuple[float, ...] = ()
     TAG: ClassVar[int] = 3
-    KINDS: ClassVar[dict[str, str]] = {"x": "x", "contrib": "x", "u_prev": "u", "slack": "float",
-                                       "solve_ns": "int", "fcontrib": "xs"}
+    KINDS: ClassVar[dict[str, str]] = {"x": "x", "contrib": "rows", "u_prev": "u", "slack": "float",
+                                       "solve_ns": "int"}
 
 
 @dataclass(frozen=True)
 class Deep(Message):
-    """The cloud broadcast of step t: deep state, public references, factors.
-
-    With sub-populations, ``xbars`` stacks xbar_1..xbar_S (S d_x floats; xbar is their sum).
-    With multiple features, ``features`` stacks X^1..X^f, X^j = (1/n) sum_i F_ij x_i (f d_x floats).
-    """
+    """The cloud broadcast of step t: the aggregate X_t (m rows), its deep state xbar_t, s_t and
+    the number of live agents."""
 
     xbar: tuple[float, ...] = ()
-    r_bar: tuple[float, ...] = ()
+    X: tuple[float, ...] = ()
     s: tuple[float, ...] = ()
-    mu: float = 1.0
-    alpha_bar: float = 1.0
     live: int = 0
-    xbars: tuple[float, ...] = ()
-    features: tuple[float, ...] = ()
     TAG: ClassVar[int] = 4
-    KINDS: ClassVar[dict[str, str]] = {"xbar": "x", "r_bar": "x", "s": "x", "mu": "float",
-                                       "alpha_bar": "float", "live": "int", "xbars": "xs",
-                                       "features": "xs"}
+    KINDS: ClassVar[dict[str, str]] = {"xbar": "x", "X": "rows", "s": "x", "live": "int"}
 
 
 @dataclass(frozen=True)
 class Control(Message):
-    """Run control: ``start`` or ``stop`` with a reason."""
+    """Run control on ``ctl/stop``: the reason (finished, interrupted, failed: ...)."""
 
-    command: str = "stop"
     reason: str = ""
     TAG: ClassVar[int] = 5
-    KINDS: ClassVar[dict[str, str]] = {"command": "str", "reason": "str"}
+    KINDS: ClassVar[dict[str, str]] = {"reason": "str"}
 
 
 @dataclass(frozen=True)
@@ -195,7 +181,7 @@ def encode(msg: Message) -> bytes:
     body = []
     for name, kind in msg.KINDS.items():
         value = getattr(msg, name)
-        if kind in ("x", "u", "z", "xs", "floats"):
+        if kind in ("x", "u", "z", "rows", "floats"):
             value = _vec(value)
         elif kind == "float":
             value = float(value)
@@ -226,8 +212,12 @@ def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
     # vectors
     if not isinstance(value, list):
         raise ProtocolError(f"field {name}: expected a list of numbers")
-    if shapes is not None and kind == "xs":
-        if shapes.d_x and len(value) % shapes.d_x:
+    if shapes is not None and kind == "rows":
+        want = shapes.m * shapes.d_x
+        if want and len(value) != want:
+            raise ProtocolError(f"field {name}: expected {shapes.m} rows of {shapes.d_x} numbers, "
+                                f"found {len(value)} numbers")
+        if not want and shapes.d_x and len(value) % shapes.d_x:
             raise ProtocolError(f"field {name}: expected rows of {shapes.d_x} numbers, found {len(value)}")
     elif shapes is not None and kind != "floats":
         want = {"x": shapes.d_x, "u": shapes.d_u, "z": shapes.d_z}[kind]
@@ -258,15 +248,17 @@ def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message
     cls = MESSAGE_TYPES.get(tag) if isinstance(tag, int) and not isinstance(tag, bool) else None
     if cls is None:
         raise ProtocolError(f"unknown message tag {tag!r}")
-    if version != VERSION:
+    if isinstance(version, bool) or version != VERSION:
         raise ProtocolError(f"protocol version {version!r} not supported (this is {VERSION})")
     if expect is not None and cls is not expect:
         raise ProtocolError(f"expected a {expect.__name__} message here, got {cls.__name__}")
     header = [_check("int", v, n, None) for v, n in zip(raw[2:6], _HEADER, strict=True)]
     kinds = list(cls.KINDS.items())
     body = raw[6:]
-    if len(body) > len(kinds):
-        body = body[: len(kinds)]  # newer minor additions at the end are ignored
+    if len(body) < len(kinds):  # a message without its fields would take defaults: refuse it
+        missing = ", ".join(name for name, _ in kinds[len(body):])
+        raise ProtocolError(f"{cls.__name__}: missing field(s) {missing}")
+    body = body[: len(kinds)]  # newer minor additions at the end are ignored
     values = {name: _check(kind, v, name, shapes) for (name, kind), v in zip(kinds, body, strict=False)}
     if sender is not None and header[0] != sender:
         raise ProtocolError(f"sender {header[0]} does not match the key's sender {sender}")

@@ -5,8 +5,10 @@ and connects only to its neighbours with a smaller id, so the Zenoh links are th
 It publishes only its own keys and subscribes only to its neighbours' round keys: per step it
 sends K round messages and receives K times its degree. Rounds are tagged (step, round). A
 neighbour late by more than ``round_timeout`` is replaced by its last value, and the event is
-counted. Registration (mu, alphabar, rbar, and max |alpha_i|/gamma_i) is itself a consensus:
-Chebyshev rounds for the averages, max-consensus for the maximum.
+counted. The rounds run on the agent's contribution c_i x_i' (m d_x numbers), so after K rounds
+it holds an estimate of the team's aggregate X (common/structures), whatever the structure.
+Registration (the public parameters, as averages and maxima of the structure's summands) is
+itself a consensus: Chebyshev rounds for the averages, max-consensus for the maxima.
 """
 
 from __future__ import annotations
@@ -21,12 +23,11 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.agents.agent import Plant
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
-from deepteams.common.controller import AgentController, Public
 from deepteams.common.errors import ProtocolError
 from deepteams.common.rhc import HorizonTemplate
 from deepteams.common.scenario import Scenario
+from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode
 from deepteams.consensus.iterate import chebyshev_omegas, node_step
 from deepteams.consensus.protocol import Topology
@@ -51,6 +52,7 @@ class NodeOptions:
     start_timeout: float = 60.0
     templates: dict[int, HorizonTemplate] | None = None
     progress_fd: int | None = None
+    structure: TeamStructure | None = None  # built before fork; else from the scenario
 
 
 class _Stopped(Exception):
@@ -165,7 +167,10 @@ def run_node(opts: NodeOptions) -> int:
     sc, i = opts.scenario, opts.agent
     keys = Keys(opts.run)
     topo = opts.topology
-    plant = Plant(sc, i)
+    st = opts.structure if opts.structure is not None else structure_of(sc)
+    m, d = st.m, sc.d_x
+    member = st.member(i, 0)
+    plant = st.plant(member)
     X = np.full((sc.T, sc.d_x), np.nan)
     U = np.zeros((sc.T, sc.d_u))
     est = np.full((sc.T, sc.d_x), np.nan)
@@ -174,7 +179,7 @@ def run_node(opts: NodeOptions) -> int:
     conf = make_config("peer", listen=[opts.endpoints[i]], connect=connect)
     status, code = "starting", 0
     steps = 0
-    solve_ns = msg_ns = 0
+    solve_ns = msg_ns = last_solve = 0
     max_slack = 0.0
     registered_at = None
     cpu0 = time.process_time_ns()
@@ -189,25 +194,24 @@ def run_node(opts: NodeOptions) -> int:
         signal.signal(signal.SIGTERM, on_signal)
         token = session.liveliness().declare_token(keys.alive(i))
         out = node.out
-        r = sc.r[i]
 
-        def register(phase: int, step: int) -> AgentController:
-            """Registration by consensus: averages of alpha^2/gamma, alpha, alpha r, and
-            max-consensus on |alpha|/gamma; rerun whenever the factors change (attacks)."""
-            scp = sc.for_phase(phase)
-            alpha, gamma = float(scp.alpha[i]), float(scp.gamma[i])
+        def register(phase: int, step: int) -> tuple[AgentLaw, object]:
+            """Registration by consensus: averages and maxima of the structure's summands;
+            rerun whenever the factors change (attacks)."""
+            mb = st.member(i, phase)
             out.put(keys.register(i), Register(i, step, out.next_seq(keys.register(i)),
-                                               time.time_ns(), alpha=alpha, gamma=gamma,
-                                               r=tuple(r), pid=os.getpid(), epoch=phase))
-            z0 = np.concatenate([[alpha * alpha / gamma, alpha], alpha * r, [abs(alpha) / gamma]])
+                                               time.time_ns(), alpha=mb.alpha, c=tuple(mb.c),
+                                               gamma=mb.gamma, r=tuple(mb.r), pid=os.getpid(),
+                                               epoch=phase))
+            avg, mx = st.summands(mb)
             R = topo.registration_rounds
-            z = node.rounds(REGISTRATION - phase, z0, R, _omegas("chebyshev", topo.rho, R),
-                            max_from=z0.size - 1)
-            mu, alpha_bar, r_bar = float(z[0]), float(z[1]), z[2:2 + sc.d_x]
-            public = Public(n=sc.n, mu=mu, alpha_bar=alpha_bar, r_bar=r_bar,
-                            kappa_max=float(z[-1]) / mu)
-            return AgentController(scp, public, opts.method, alpha, gamma, r, agent=i,
-                                   templates=opts.templates if phase == 0 else None)
+            z = node.rounds(REGISTRATION - phase, np.concatenate([avg, mx]), R,
+                            _omegas("chebyshev", topo.rho, R), max_from=avg.size if mx.size else None)
+            public = st.public_from_summaries(z[:avg.size], z[avg.size:])
+            st.check_public(public)
+            law = st.law(public, mb, method=opts.method,
+                         templates=opts.templates if phase == 0 else None)
+            return law, mb
 
         try:
             node.wait_for_neighbours()
@@ -218,8 +222,7 @@ def run_node(opts: NodeOptions) -> int:
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"agent {i}: the recorder never subscribed")
                     node.pump(0.01)
-            ctrl = register(0, -1)
-            alpha = float(sc.alpha[i])
+            ctrl, member = register(0, -1)
             registered_at = time.time()
             status = "running"
             omegas = _omegas(opts.accel, topo.rho, topo.rounds)
@@ -227,18 +230,20 @@ def run_node(opts: NodeOptions) -> int:
             for k in range(sc.T):
                 if k > 0 and k in sc.phase_starts:
                     phase = sc.phase_index(k)
-                    ctrl = register(phase, k)
-                    alpha = float(sc.for_phase(phase).alpha[i])
+                    ctrl, member = register(phase, k)
                 t = time.thread_time_ns()
+                contrib = st.contribution(member, plant.x).reshape(-1)
                 out.put(keys.state(i), State(i, k, out.next_seq(keys.state(i)), time.time_ns(),
-                                             x=tuple(plant.x), contrib=tuple(alpha * plant.x),
-                                             u_prev=tuple(u_prev), slack=max_slack))
-                xhat = node.rounds(k, alpha * plant.x, topo.rounds, omegas)
+                                             x=tuple(plant.x), contrib=tuple(contrib),
+                                             u_prev=tuple(u_prev), slack=max_slack,
+                                             solve_ns=last_solve))
+                Xhat = node.rounds(k, contrib, topo.rounds, omegas).reshape(m, d)
                 msg_ns += time.thread_time_ns() - t
-                est[k] = xhat
+                est[k] = st.deep_state(Xhat)
                 t = time.thread_time_ns()
-                u = ctrl.act(k, plant.x, xhat)
-                solve_ns += time.thread_time_ns() - t
+                u = ctrl.act(k, plant.x, Xhat)
+                last_solve = time.thread_time_ns() - t
+                solve_ns += last_solve
                 max_slack = max(max_slack, ctrl.last_slack)
                 U[k] = u
                 steps = k + 1

@@ -152,7 +152,7 @@ class Recorder:
         self.started_ns = started_ns
         self.keys = keys
         self.sc = sc
-        self.shapes = Shapes(sc.d_x, sc.d_u, sc.n) if sc is not None else None
+        self.shapes = Shapes(sc.d_x, sc.d_u) if sc is not None else None
         self.channels: dict[str, _Channel] = defaultdict(_Channel)
         self.reports: dict[int, dict[str, int]] = {}
         self.published: dict[str, int] = {}

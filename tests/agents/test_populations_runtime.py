@@ -49,12 +49,9 @@ def test_broadcast_reproduces_simulate_populations(name: str, tmp_path: Path) ->
 
 
 @pytest.mark.parametrize(("args", "match"), [
-    (("leader-follower", "--mode", "consensus", "--rounds", "2"), "broadcast mode only"),
-    (("leader-follower", "--mode", "predicted"), "broadcast mode only"),
     (("leader-follower", "--method", "paper"), "decomposed"),
-    (("cohesive", "--mode", "consensus", "--rounds", "2"), "broadcast mode only"),
-    (("structural", "--mode", "predicted"), "broadcast mode only"),
     (("cohesive", "--method", "paper"), "decomposed controller only"),
+    (("leader-follower", "--mode", "consensus", "--method", "paper", "--rounds", "2"), "decomposed"),
 ])
 def test_what_the_runtime_cannot_run_is_refused_before_any_process(args: tuple, match: str) -> None:
     run = Launched("run", *args, "--n", str(N), "--json")

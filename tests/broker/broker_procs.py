@@ -149,15 +149,15 @@ def simulated_samples(sc: Scenario, keys: Keys):
         per_sender[sender][key] += 1
         return key, encode(cls(sender, step, seq[key], t, **body))
 
-    out = [put(keys.register(i), Register, i, -1, alpha=float(sc.alpha[i]), gamma=float(sc.gamma[i]),
-               r=tuple(sc.r[i])) for i in range(sc.n)]
+    out = [put(keys.register(i), Register, i, -1, alpha=float(sc.alpha[i]), c=(float(sc.alpha[i]),),
+               gamma=float(sc.gamma[i]), r=tuple(sc.r[i])) for i in range(sc.n)]
     for k in range(sc.T):
         for i in range(sc.n):
             u_prev = res.u[k - 1, i] if k else np.zeros(sc.d_u)
             out.append(put(keys.state(i), State, i, k, x=tuple(res.x[k, i]),
                            contrib=tuple(sc.alpha[i] * res.x[k, i]), u_prev=tuple(u_prev)))
-        out.append(put(keys.deep, Deep, CLOUD, k, xbar=tuple(deep(res.x[k], sc.alpha)), s=tuple(sc.s[k]),
-                       r_bar=tuple(sc.s[k]), live=sc.n))
+        xbar = tuple(deep(res.x[k], sc.alpha))
+        out.append(put(keys.deep, Deep, CLOUD, k, xbar=xbar, X=xbar, s=tuple(sc.s[k]), live=sc.n))
     out.append(put(keys.event(CLOUD), Event, CLOUD, 3, kind="attack", agent=1, text="agent 1 attacked"))
     for sender in [*range(sc.n), CLOUD]:
         key = keys.report(sender)

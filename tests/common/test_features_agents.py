@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deepteams.common.cost import team_cost
 from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.features import (
     Decomposition,
@@ -28,7 +27,7 @@ from deepteams.common.noise import team_noise
 from deepteams.common.scenario import Scenario, from_dict, load
 from deepteams.common.simulate import simulate
 from deepteams.common.structural import runtime_problem
-from deepteams.common.wire import Deep, Params, Register, Shapes, State, decode, encode
+from deepteams.common.structures import structure_of
 
 
 def _random_features(seed: int) -> Scenario:
@@ -139,25 +138,22 @@ def test_public_vector_is_validated(vector: tuple, match: str) -> None:
         FeaturePublic.from_vector(vector, 7, 2, 2)
 
 
-def test_wire_fields_round_trip_and_are_checked() -> None:
-    shapes = Shapes(2, 2, 7)
-    msgs = [Register(3, -1, 0, 1, r=(0.0, 1.0), features=(1.0, -0.5, 0.25)),
-            Params(-1, 0, 0, 1, r_bar=(0.0, 0.0), feat=G2),
-            State(3, 2, 0, 1, x=(1.0, 2.0), contrib=(1.0, 2.0), u_prev=(0.0, 0.0),
-                  fcontrib=(1.0, 2.0, 3.0, 4.0)),
-            Deep(-1, 2, 0, 1, xbar=(1.0, 2.0), r_bar=(0.0, 0.0), s=(0.0, 0.0), features=(1.0, 2.0, 3.0, 4.0))]
-    for m in msgs:
-        assert decode(encode(m), shapes) == m
-    bad = State(3, 2, 0, 1, x=(1.0, 2.0), contrib=(1.0, 2.0), u_prev=(0.0, 0.0), fcontrib=(1.0, 2.0, 3.0))
-    with pytest.raises(ProtocolError, match="rows of 2"):
-        decode(encode(bad), shapes)
+def test_the_structure_aggregates_each_agents_own_row_into_the_feature_deep_states() -> None:
+    """What the server computes from the agents' contributions c_i x_i' (c_i = F_i, own row)."""
+    sc = load("cohesive", overrides={"team.n": 7})
+    st = structure_of(sc)
+    F = st.prob.features()[0]
+    contrib = np.stack([st.contribution(st.member(i), sc.x0[i]) for i in range(sc.n)])
+    assert contrib.shape == (sc.n, F.shape[1], sc.d_x)
+    np.testing.assert_allclose(st.aggregate(contrib), F.T @ sc.x0 / sc.n, rtol=0, atol=1e-15)
+    assert np.array_equal(st.public_of_members(st.members()), feature_public(F, sc.gamma, sc.r).to_vector())
 
 
 @pytest.mark.parametrize("name", ["cohesive", "structural"])
-def test_team_cost_dispatches_to_the_true_feature_cost(name: str) -> None:
+def test_the_structures_cost_is_the_true_feature_cost(name: str) -> None:
     sc = load(name, overrides={"team.n": 6, "team.T": 10})
     res = simulate(sc, "decomposed")
-    assert team_cost(sc, res.x, res.u) == pytest.approx(res.cost, rel=1e-14)
+    assert structure_of(sc).cost(res.x, res.u) == pytest.approx(res.cost, rel=1e-14)
 
 
 def test_runtime_refuses_factors_that_change_mid_run_and_constraints() -> None:

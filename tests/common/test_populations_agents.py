@@ -13,7 +13,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deepteams.common.cost import max_violation, team_cost
 from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.generate import random_tables
 from deepteams.common.noise import team_noise
@@ -32,6 +31,7 @@ from deepteams.common.populations import (
     with_population_factors,
 )
 from deepteams.common.scenario import Scenario, from_dict, load
+from deepteams.common.structures import structure_of
 
 
 def _spd(rng: np.random.Generator, d: int, lo: float) -> list[list[float]]:
@@ -160,15 +160,27 @@ def test_public_vector_is_validated(vector: tuple, match: str) -> None:
         PopulationPublic.from_vector(vector, 7, 2, 2)
 
 
-def test_team_cost_and_violation_dispatch_to_the_population_versions() -> None:
+def test_the_structures_cost_and_violation_are_the_population_versions() -> None:
     sc = load("leader-follower-constrained", overrides={"team.n": 7, "team.T": 12})
     res = simulate_populations(sc)
     model = parse_populations(sc)
-    assert team_cost(sc, res.x, res.u) == population_cost(sc, model, res.x, res.u) == res.cost
+    st = structure_of(sc)
+    assert st.cost(res.x, res.u) == population_cost(sc, model, res.x, res.u) == res.cost
     u = res.u.copy()
     u[3, 2, 0] = 0.25  # 0.15 beyond u_max
-    assert max_violation(sc, res.x, u) == population_violation(sc, model, res.x, u)
-    assert max_violation(sc, res.x, u) == pytest.approx(0.15)
+    assert st.violation(res.x, u) == population_violation(sc, model, res.x, u)
+    assert st.violation(res.x, u) == pytest.approx(0.15)
+
+
+def test_public_parameters_by_consensus_summands_equal_the_servers() -> None:
+    """Averages and maxima of each member's summands give the server's public vector."""
+    sc = load("leader-follower-constrained", overrides={"team.n": 7})
+    st = structure_of(sc)
+    parts = [st.summands(mb) for mb in st.members()]
+    avg = np.mean([p[0] for p in parts], axis=0)
+    mx = np.max([p[1] for p in parts], axis=0)
+    np.testing.assert_allclose(st.public_from_summaries(avg, mx), st.public_of_members(st.members()),
+                               rtol=1e-14, atol=1e-15)
 
 
 def test_with_population_factors_keeps_the_model_and_sets_the_factors() -> None:

@@ -28,7 +28,8 @@ from deepteams.common.wire import (
     rows,
 )
 
-SH = Shapes(d_x=2, d_u=2, n=10, d_z=3)
+SH = Shapes(d_x=2, d_u=2, m=1, d_z=3)
+SH3 = Shapes(d_x=2, d_u=2, m=3)  # a structure with three aggregate rows
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 vec2 = st.tuples(finite, finite)
 header = dict(sender=st.integers(-2, 10**6), step=st.integers(-1, 10**6),
@@ -43,20 +44,13 @@ def test_state_round_trip_is_exact(msg: State) -> None:
 
 
 @pytest.mark.parametrize("msg", [
-    Register(3, -1, 1, 5, alpha=90.0, gamma=90.0, r=(0.5, -1.0), pid=42),
-    Params(-1, 0, 2, 6, n=10, mu=0.7, alpha_bar=1.0, r_bar=(0.0, 0.1), kappa_max=1.3),
-    Deep(-1, 4, 9, 7, xbar=(1.0, 2.0), r_bar=(0.0, 0.0), s=(2.0, 2.0), mu=1.0, alpha_bar=1.0,
-         live=10),
-    Control(-2, -1, 1, 8, command="stop", reason="interrupted"),
+    Register(3, -1, 1, 5, alpha=90.0, c=(90.0,), gamma=90.0, r=(0.5, -1.0), pid=42),
+    Params(-1, 0, 2, 6, n=10, public=(0.7, 1.0, 1.3, 0.0, 0.1)),
+    Deep(-1, 4, 9, 7, xbar=(1.0, 2.0), X=(1.0, 2.0), s=(2.0, 2.0), live=10),
+    Control(-2, -1, 1, 8, reason="interrupted"),
     Event(-1, 3, 4, 9, kind="straggled", agent=7, text="late"),
     Round(5, 3, 11, 10, round=7, z=(1.0, 2.0, 3.0)),
     Report(5, 99, 12, 11, published=100, bytes=9000, last_seq=12),
-    # Sub-populations (Section 4A): the population of an agent, the public vector, S deep states.
-    Register(3, -1, 1, 5, alpha=10.0, gamma=10.0, r=(0.5, -1.0), pid=42, population=1),
-    Params(-1, 0, 2, 6, n=10, mu=0.7, alpha_bar=1.0, r_bar=(0.0, 0.1), kappa_max=1.3,
-           pop=(2.0, 0.5, 1.0, 1.0, 0.1, 0.2, 0.5, 1.1, 1.2, -0.3, 0.4, 1.5, 1.5, 0.0)),
-    Deep(-1, 4, 9, 7, xbar=(1.0, 2.0), r_bar=(0.0, 0.0), s=(2.0, 2.0), mu=1.0, alpha_bar=1.0,
-         live=10, xbars=(0.25, 0.5, 0.75, 1.5)),
 ])
 def test_every_type_round_trips(msg) -> None:
     assert decode(encode(msg), SH, expect=type(msg), sender=msg.sender) == msg
@@ -76,11 +70,11 @@ GOOD = State(1, 2, 3, 4, x=(1.0, 2.0), contrib=(1.0, 2.0), u_prev=(0.0, 0.0))
     (_raw(99, VERSION, 1, 2, 3, 4), "unknown message tag"),
     (_raw(3, VERSION + 1, 1, 2, 3, 4), "version"),
     (_raw(3, VERSION, "1", 2, 3, 4), "sender"),
-    (_raw(3, VERSION, 1, 2, 3, 4, [1.0], [1.0, 2.0], [0.0, 0.0]), "expected 2 numbers"),
-    (_raw(3, VERSION, 1, 2, 3, 4, [math.nan, 1.0], [1.0, 2.0], [0.0, 0.0]), "finite"),
-    (_raw(3, VERSION, 1, 2, 3, 4, [math.inf, 1.0], [1.0, 2.0], [0.0, 0.0]), "finite"),
-    (_raw(3, VERSION, 1, 2, 3, 4, ["a", 1.0], [1.0, 2.0], [0.0, 0.0]), "finite"),
-    (_raw(3, VERSION, 1, 2, 3, 4, [1.0, 2.0], [1.0, 2.0], [0.0, 0.0], True), "number"),
+    (_raw(3, VERSION, 1, 2, 3, 4, [1.0], [1.0, 2.0], [0.0, 0.0], 0.0, 0), "expected 2 numbers"),
+    (_raw(3, VERSION, 1, 2, 3, 4, [math.nan, 1.0], [1.0, 2.0], [0.0, 0.0], 0.0, 0), "finite"),
+    (_raw(3, VERSION, 1, 2, 3, 4, [math.inf, 1.0], [1.0, 2.0], [0.0, 0.0], 0.0, 0), "finite"),
+    (_raw(3, VERSION, 1, 2, 3, 4, ["a", 1.0], [1.0, 2.0], [0.0, 0.0], 0.0, 0), "finite"),
+    (_raw(3, VERSION, 1, 2, 3, 4, [1.0, 2.0], [1.0, 2.0], [0.0, 0.0], True, 0), "number"),
     (b"\x00" * (MAX_PAYLOAD + 1), "exceeds the cap"),
     (msgpack.packb([3, VERSION, 1, 2, 3, 4, "x" * 20000]), "msgpack"),
 ])
@@ -89,33 +83,60 @@ def test_hostile_payloads_raise_protocol_error(payload: bytes, match: str) -> No
         decode(payload, SH)
 
 
-def test_new_fields_default_for_old_senders() -> None:
-    """Messages without the sub-population fields (older senders) decode with the defaults."""
-    legacy = _raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [0.0, 0.0], [2.0, 2.0], 1.0, 1.0, 4)
-    d = decode(legacy, SH, expect=Deep)
-    assert d.xbars == () and d.live == 4
-    reg = decode(_raw(1, VERSION, 2, -1, 1, 0, 1.0, 1.0, [0.0, 0.0], 7, 0), SH, expect=Register)
-    assert reg.population == -1
+def test_m_row_fields_round_trip_and_are_checked_against_the_structure() -> None:
+    """State.contrib and Deep.X carry m rows of d_x numbers: m from the run's structure."""
+    st3 = State(1, 2, 3, 4, x=(1.0, 2.0), contrib=(1.0, 2.0, 0.0, 0.0, 3.0, 4.0), u_prev=(0.0, 0.0))
+    assert decode(encode(st3), SH3) == st3
+    with pytest.raises(ProtocolError, match="expected 1 rows of 2 numbers, found 6"):
+        decode(encode(st3), SH)
+    d = Deep(-1, 0, 1, 0, xbar=(1.0, 2.0), X=(1.0, 2.0, 3.0, 4.0), s=(0.0, 0.0), live=2)
+    with pytest.raises(ProtocolError, match="expected 3 rows of 2 numbers, found 4"):
+        decode(encode(d), SH3)
+    # A reader without the scenario checks only whole rows.
+    assert decode(encode(d), Shapes(2, 2)) == d
+    with pytest.raises(ProtocolError, match="rows of 2"):
+        decode(encode(Deep(-1, 0, 1, 0, xbar=(1.0, 2.0), X=(1.0, 2.0, 3.0), s=(0.0, 0.0))), Shapes(2, 2))
+
+
+@pytest.mark.parametrize("msg", [
+    Register(3, -1, 1, 5, alpha=1.0, c=(1.0,), gamma=1.0, r=(0.5, -1.0), pid=42),
+    Params(-1, 0, 2, 6, n=10, public=(0.7, 1.0, 1.3, 0.0, 0.1)),
+    GOOD,
+    Deep(-1, 4, 9, 7, xbar=(1.0, 2.0), X=(1.0, 2.0), s=(2.0, 2.0), live=10),
+    Control(-2, -1, 1, 8, reason="finished"),
+])
+def test_a_message_without_its_fields_is_refused(msg) -> None:
+    """Only the header (7 bytes for a Deep) used to decode with defaults and crash the receiver."""
+    raw = msgpack.unpackb(encode(msg))
+    for keep in range(6, len(raw)):
+        with pytest.raises(ProtocolError, match="missing field"):
+            decode(msgpack.packb(raw[:keep]), SH)
+    assert decode(msgpack.packb(raw), SH) == msg
+
+
+def test_a_boolean_is_not_a_protocol_version() -> None:
+    raw = msgpack.unpackb(encode(GOOD))
+    raw[1] = True
+    with pytest.raises(ProtocolError, match="version"):
+        decode(msgpack.packb(raw), SH)
 
 
 @pytest.mark.parametrize(("payload", "match"), [
-    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [0.0, 0.0], [2.0, 2.0], 1.0, 1.0, 4, [1.0, 2.0, 3.0]),
-     "rows of 2"),
-    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [0.0, 0.0], [2.0, 2.0], 1.0, 1.0, 4, [1.0, math.inf]),
-     "finite"),
-    (_raw(2, VERSION, -1, 0, 1, 0, 10, 1.0, 1.0, [0.0, 0.0], 1.0, 0, [1.0, math.nan]), "finite"),
-    (_raw(2, VERSION, -1, 0, 1, 0, 10, 1.0, 1.0, [0.0, 0.0], 1.0, 0, "1.0"), "list of numbers"),
-    (_raw(1, VERSION, 2, -1, 1, 0, 1.0, 1.0, [0.0, 0.0], 7, 0, 1.5), "integer"),
+    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [1.0, 2.0, 3.0], [2.0, 2.0], 4), "rows of 2"),
+    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [1.0, math.inf], [2.0, 2.0], 4), "finite"),
+    (_raw(2, VERSION, -1, 0, 1, 0, 10, 0, [1.0, math.nan]), "finite"),
+    (_raw(2, VERSION, -1, 0, 1, 0, 10, 0, "1.0"), "list of numbers"),
+    (_raw(1, VERSION, 2, -1, 1, 0, 1.0, [1.0], 1.0, [0.0, 0.0], 7, 1.5), "integer"),
 ])
-def test_hostile_population_fields_raise_protocol_error(payload: bytes, match: str) -> None:
+def test_hostile_aggregate_fields_raise_protocol_error(payload: bytes, match: str) -> None:
     with pytest.raises(ProtocolError, match=match):
         decode(payload, SH)
 
 
 def test_rows_checks_the_stack_length() -> None:
-    assert rows((1.0, 2.0, 3.0, 4.0), 2, 2, "xbars").tolist() == [[1.0, 2.0], [3.0, 4.0]]
+    assert rows((1.0, 2.0, 3.0, 4.0), 2, 2, "X").tolist() == [[1.0, 2.0], [3.0, 4.0]]
     with pytest.raises(ProtocolError, match="expected 3 x 2 = 6 numbers, found 4"):
-        rows((1.0, 2.0, 3.0, 4.0), 3, 2, "xbars")
+        rows((1.0, 2.0, 3.0, 4.0), 3, 2, "X")
 
 
 def test_sender_must_match_key_and_type_must_match_channel() -> None:

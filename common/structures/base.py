@@ -1,0 +1,229 @@
+"""The base model of the paper: one deep state xbar = (1/n) sum_i alpha_i x_i (m = 1).
+
+Public parameters: [mu, alphabar, kappa_max, rbar (d_x)] (common/gauge.py, public_quantities).
+The in-process simulator is vectorized over the agents where the law is linear; the agents'
+laws (common/controller.py, AgentController) compute the same numbers row by row, so broadcast
+runs reproduce ``deepteams solve`` to the last bit.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from deepteams.common.bounds import check_guarantee
+from deepteams.common.centralized import CentralizedRHC, JointLQ
+from deepteams.common.controller import (
+    AgentController,
+    GlobalPolicy,
+    LocalLQ,
+    Public,
+    boxes_for,
+    local_rhc_factory,
+    make_gauge_for,
+)
+from deepteams.common.cost import max_violation, step_costs, team_cost
+from deepteams.common.errors import ConfigError, ProtocolError
+from deepteams.common.gauge import deep, public_quantities
+from deepteams.common.noise import team_noise
+from deepteams.common.qp import QPSettings
+from deepteams.common.results import Result
+from deepteams.common.rhc import HorizonTemplate
+from deepteams.common.scenario import Scenario
+from deepteams.common.structures.core import Member, TeamStructure
+
+__all__ = ["BaseStructure", "BaseLaw", "public_of", "simulate_base", "METHODS"]
+
+METHODS = ("decomposed", "paper", "centralized")
+
+
+def public_of(sc: Scenario) -> Public:
+    """The public parameters of the scenario's own factors (what the server would compute)."""
+    mu, alpha_bar, r_bar, kappa_max = public_quantities(sc.alpha, sc.gamma, sc.r)
+    return Public(n=sc.n, mu=mu, alpha_bar=alpha_bar, r_bar=r_bar, kappa_max=kappa_max)
+
+
+def _public_vector(p: Public) -> np.ndarray:
+    return np.concatenate([[p.mu, p.alpha_bar, p.kappa_max], p.r_bar])
+
+
+class BaseLaw:
+    """:class:`AgentController` on the aggregate X = [xbar] (1, d_x)."""
+
+    def __init__(self, ctrl: AgentController, A: np.ndarray, B: np.ndarray) -> None:
+        self.ctrl, self.A, self.B = ctrl, A, B
+
+    @property
+    def last_slack(self) -> float:
+        return self.ctrl.last_slack
+
+    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
+        return self.ctrl.act(k, x, X[0])
+
+    def predict(self, k: int, X: np.ndarray) -> np.ndarray:
+        # Section 3C, fully decentralized: the deep action is the own global action.
+        return (self.A @ X[0] + self.B @ self.ctrl.last_global)[None, :]
+
+
+class BaseStructure(TeamStructure):
+    """m = 1: c_i = alpha_i, X = xbar."""
+
+    kind = "base"
+    methods = ("decomposed", "paper")
+
+    @property
+    def m(self) -> int:
+        return 1
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return ("alpha",)
+
+    @property
+    def public_size(self) -> int:
+        return 3 + self.sc.d_x
+
+    def member(self, i: int, phase: int = 0) -> Member:
+        scp = self.sc.for_phase(phase)
+        alpha = float(scp.alpha[i])
+        return Member(agent=i, c=np.array([alpha]), alpha=alpha, gamma=float(scp.gamma[i]),
+                      r=self.sc.r[i], A=self.sc.A, B=self.sc.B, phase=phase)
+
+    def public(self, C: np.ndarray, gamma: np.ndarray, r: np.ndarray) -> np.ndarray:
+        mu, alpha_bar, r_bar, kappa_max = public_quantities(C[:, 0], gamma, r)
+        return np.concatenate([[mu, alpha_bar, kappa_max], r_bar])
+
+    def _public(self, v: np.ndarray) -> Public:
+        return Public(n=self.sc.n, mu=float(v[0]), alpha_bar=float(v[1]), r_bar=np.array(v[3:]),
+                      kappa_max=float(v[2]))
+
+    def check_public(self, public: np.ndarray) -> None:
+        super().check_public(public)
+        if not public[0] > 0:
+            raise ProtocolError(f"public parameters: mu must be > 0, found {public[0]:g}")
+
+    def describe_public(self, public: np.ndarray) -> dict[str, Any]:
+        p = self._public(public)
+        return {"mu": p.mu, "alpha_bar": p.alpha_bar, "r_bar": p.r_bar.tolist(), "kappa_max": p.kappa_max}
+
+    def law(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
+            templates: dict | None = None, settings: QPSettings = QPSettings()) -> BaseLaw:
+        scp = self.sc.for_phase(member.phase)
+        ctrl = AgentController(scp, self._public(public), method, member.alpha, member.gamma, member.r,
+                               agent=member.agent, templates=templates, settings=settings)
+        return BaseLaw(ctrl, member.A, member.B)
+
+    def summands(self, member: Member) -> tuple[np.ndarray, np.ndarray]:
+        a, g = member.alpha, member.gamma
+        return np.concatenate([[a * a / g, a], a * member.r]), np.array([abs(a) / g])
+
+    def public_from_summaries(self, avg: np.ndarray, mx: np.ndarray) -> np.ndarray:
+        mu = float(avg[0])
+        return np.concatenate([[mu, avg[1], mx[0] / mu], avg[2:]])
+
+    def check_runtime(self, mode: str, method: str) -> None:
+        super().check_runtime(mode, method)
+
+    def templates(self, method: str) -> dict:
+        """The local QP matrices of every horizon length, shared by all agents (built before fork)."""
+        sc = self.sc
+        if sc.constraints is None:
+            return {}
+        if method != "decomposed":
+            check_guarantee(sc, method=method)
+        public = public_of(sc)
+        boxes = boxes_for(sc, make_gauge_for(public, method), public)
+        return {h: HorizonTemplate.build(sc.A, sc.B, sc.Q, sc.R, h, boxes.local_u, boxes.local_x,
+                                         sc.rhc.penalty)
+                for h in range(1, min(sc.rhc.H, sc.T - 1) + 1)}
+
+    def simulate(self, method: str = "decomposed", settings: QPSettings = QPSettings()) -> Result:
+        return simulate_base(self.sc, method, settings)
+
+    def cost(self, x: np.ndarray, u: np.ndarray) -> float:
+        return team_cost(self.sc, x, u)
+
+    def violation(self, x: np.ndarray, u: np.ndarray) -> float:
+        return max_violation(self.sc, x, u)
+
+    def deep_series(self, x: np.ndarray) -> np.ndarray:
+        return np.stack([deep(x[k], scp.alpha) for a, b, scp in self.sc.segments() for k in range(a, b)])
+
+    def stage_costs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return step_costs(self.sc, x, u)
+
+
+def _step(sc: Scenario, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    return x @ sc.A.T + u @ sc.B.T + w
+
+
+def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings = QPSettings()) -> Result:
+    """Run the base model with all agents in this process.
+
+    When attacks change the factors mid-run, every phase starts from the state reached, with
+    the public parameters, bounds and controllers recomputed for the new factors (the
+    two-time-scale view of Section 5's Remark): what the runtime does on re-registration.
+    """
+    if method not in METHODS:
+        raise ConfigError("method", f"expected one of {', '.join(METHODS)}, found {method!r}")
+    t0 = time.perf_counter()
+    n, T = sc.n, sc.T
+    x = np.empty((T, n, sc.d_x))
+    u = np.zeros((T, n, sc.d_u))
+    xbar = np.empty((T, sc.d_x))
+    w = team_noise(sc.seed, n, T, sc.d_x, sc.noise_std)
+    x[0] = sc.x0
+    max_slack = 0.0
+    for a, b, scp in sc.segments():
+        max_slack = max(max_slack, _run_phase(scp, method, settings, a, b, x, u, xbar, w))
+    wall = time.perf_counter() - t0
+    return Result(
+        method=method, x=x, u=u, xbar=xbar, cost=team_cost(sc, x, u),
+        max_violation=max_violation(sc, x, u), wall_s=wall, max_slack=max_slack,
+    )
+
+
+def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end: int,
+               x: np.ndarray, u: np.ndarray, xbar: np.ndarray, w: np.ndarray) -> float:
+    """Steps first..end-1 with this phase's factors; fills x, u, xbar in place."""
+    n, T = sc.n, sc.T
+    max_slack = 0.0
+    if method == "centralized":
+        ctrl = JointLQ(sc) if sc.constraints is None else CentralizedRHC(sc)
+        for k in range(first, end):
+            xbar[k] = deep(x[k], sc.alpha)
+            u[k] = ctrl.act(k, x[k])
+            max_slack = max(max_slack, getattr(ctrl, "last_slack", 0.0))
+            if k < T - 1:
+                x[k + 1] = _step(sc, x[k], u[k], w[k])
+        return max_slack
+    public = public_of(sc)
+    gauge = make_gauge_for(public, method)
+    if sc.constraints is not None and method != "decomposed":
+        check_guarantee(sc, method=method)  # decomposed was checked at load
+    boxes = boxes_for(sc, gauge, public)
+    glob = GlobalPolicy(sc, gauge, boxes, settings)
+    kappa = gauge.kappa(sc.alpha, sc.gamma)
+    dr = sc.r - kappa[:, None] * public.r_bar[None, :]
+    if boxes is None:
+        local = LocalLQ(sc)
+        locals_ = None
+    else:
+        make = local_rhc_factory(sc, boxes, settings)
+        locals_ = [make(i) for i in range(n)]
+    for k in range(first, end):
+        xbar[k] = deep(x[k], sc.alpha)
+        vbar = glob.act(k, xbar[k])
+        dx = x[k] - kappa[:, None] * xbar[k][None, :]
+        if locals_ is None:
+            dv = local.act(k, dx, dr)
+        else:
+            dv = np.stack([loc.act(k, dx[i], dr[i]) for i, loc in enumerate(locals_)])
+            max_slack = max(max_slack, max(loc.last_slack for loc in locals_))
+        max_slack = max(max_slack, glob.last_slack)
+        u[k] = dv + kappa[:, None] * vbar[None, :]
+        if k < T - 1:
+            x[k + 1] = _step(sc, x[k], u[k], w[k])
+    return max_slack

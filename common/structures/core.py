@@ -1,0 +1,198 @@
+"""The interface of a team structure: a member, its law, its plant, the structure itself.
+
+See :mod:`deepteams.common.structures` for what each method is for.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+
+from deepteams.common.errors import ConfigError, ProtocolError
+from deepteams.common.noise import agent_noise
+from deepteams.common.qp import QPSettings
+from deepteams.common.scenario import Scenario
+from deepteams.common.wire import Shapes
+
+__all__ = ["Member", "AgentLaw", "TeamStructure", "Plant"]
+
+
+@dataclass(frozen=True)
+class Member:
+    """What agent i knows of itself: its loadings, factors, reference, plant and start."""
+
+    agent: int
+    c: np.ndarray  # (m,) loadings: the agent's row of the aggregate
+    alpha: float  # its influence factor on the deep state xbar
+    gamma: float
+    r: np.ndarray  # (d_x,)
+    A: np.ndarray  # (d_x, d_x) its own plant (its sub-population's)
+    B: np.ndarray  # (d_x, d_u)
+    phase: int = 0
+
+
+class Plant:
+    """x_{t+1} = A x_t + B u_t + w_t for one agent, with its own noise stream w (T - 1, d_x)."""
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, x0: np.ndarray, w: np.ndarray) -> None:
+        self.A, self.B, self.w = A, B, w
+        self.x = np.array(x0, dtype=float, copy=True)
+
+    def advance(self, k: int, u: np.ndarray) -> np.ndarray:
+        # The simulators' x @ A.T + u @ B.T + w, row by row: the same bits.
+        self.x = (self.x[None, :] @ self.A.T + u[None, :] @ self.B.T)[0] + self.w[k]
+        return self.x
+
+
+class AgentLaw(Protocol):
+    """Agent i's controller, from its own data and the public parameters only."""
+
+    last_slack: float
+
+    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """u_i (d_u,) at 0-based step k from the own state x (d_x,) and the aggregate X (m, d_x)."""
+        ...
+
+    def predict(self, k: int, X: np.ndarray) -> np.ndarray:
+        """X_{k+1} (m, d_x) predicted from X_k and the global action of the last :meth:`act`."""
+        ...
+
+
+class TeamStructure(ABC):
+    """The structure of one scenario (built from the file, which every process has)."""
+
+    kind: ClassVar[str] = ""
+    #: kinds that can run with --method other than decomposed
+    methods: ClassVar[tuple[str, ...]] = ("decomposed",)
+
+    def __init__(self, sc: Scenario) -> None:
+        self.sc = sc
+
+    # -- sizes
+    @property
+    @abstractmethod
+    def m(self) -> int:
+        """The number of aggregate rows."""
+
+    @property
+    def n(self) -> int:
+        return self.sc.n
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return tuple(f"row{j}" for j in range(self.m))
+
+    @property
+    def shapes(self) -> Shapes:
+        """What the wire checks of this run's messages."""
+        return Shapes(self.sc.d_x, self.sc.d_u, self.m)
+
+    # -- agent side
+    @abstractmethod
+    def member(self, i: int, phase: int = 0) -> Member:
+        """Agent i's own registration data for the factors of ``phase``."""
+
+    @abstractmethod
+    def law(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
+            templates: dict | None = None, settings: QPSettings = QPSettings()) -> AgentLaw:
+        """Agent i's law from the public parameters (a vector of :meth:`public`)."""
+
+    def contribution(self, member: Member, x: np.ndarray) -> np.ndarray:
+        """c_i x_i' (m, d_x): what agent i contributes to the aggregate."""
+        return np.outer(member.c, x)
+
+    # -- server side
+    @abstractmethod
+    def public(self, C: np.ndarray, gamma: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """The public parameters (a vector) from the registered C (n, m), gamma (n,), r (n, d_x)."""
+
+    def check_member(self, i: int, c: np.ndarray, gamma: float) -> None:
+        """ProtocolError unless agent i may register loadings c and factor gamma."""
+        if c.shape != (self.m,):
+            raise ProtocolError(f"agent {i}: registered {c.size} loadings, the scenario has {self.m}")
+        if not gamma > 0:
+            raise ProtocolError(f"agent {i}: gamma must be > 0")
+
+    def check_public(self, public: np.ndarray) -> None:
+        """ProtocolError unless ``public`` fits this structure (agents call it on every Params)."""
+        want = self.public_size
+        if public.shape != (want,):
+            raise ProtocolError(f"public parameters: expected {want} numbers, found {public.size}")
+        if not np.isfinite(public).all():
+            raise ProtocolError("public parameters: entries must be finite numbers")
+
+    @property
+    @abstractmethod
+    def public_size(self) -> int:
+        """Length of the public-parameter vector."""
+
+    def describe_public(self, public: np.ndarray) -> dict[str, Any]:
+        """The public parameters as named JSON values (for summaries and logs)."""
+        return {"public": [float(v) for v in public]}
+
+    def aggregate(self, contrib: np.ndarray) -> np.ndarray:
+        """X = (1/n) sum_i c_i x_i' from the contributions (n, m, d), summed in agent order."""
+        return contrib.sum(axis=0) / contrib.shape[0]
+
+    def deep_state(self, X: np.ndarray) -> np.ndarray:
+        """The deep state xbar (d_x,) of the aggregate X (m, d_x), for display and the recorder."""
+        return X[0]
+
+    # -- consensus
+    @abstractmethod
+    def summands(self, member: Member) -> tuple[np.ndarray, np.ndarray]:
+        """(terms averaged over the agents, terms maximized over the agents) for registration."""
+
+    @abstractmethod
+    def public_from_summaries(self, avg: np.ndarray, mx: np.ndarray) -> np.ndarray:
+        """:meth:`public` from the averages and maxima of :meth:`summands` (consensus)."""
+
+    # -- runtime options
+    def check_runtime(self, mode: str, method: str) -> None:
+        """ConfigError when this structure cannot run in ``mode`` with ``method``."""
+        if method not in self.methods:
+            raise ConfigError("--method", f"{self.kind} has the {' and '.join(self.methods)} "
+                                          f"controller only, found {method!r}")
+        if mode == "predicted" and len(self.sc.phase_starts) > 1:
+            raise ConfigError("--mode", "predicted mode cannot learn factors that change mid-run "
+                              "(time-varying attacks): use broadcast or consensus")
+
+    def templates(self, method: str) -> dict:
+        """QP templates to build once before forking the agents ({} when there are none)."""
+        return {}
+
+    # -- the whole team, in one process
+    @abstractmethod
+    def simulate(self, method: str = "decomposed", settings: QPSettings = QPSettings()):
+        """The in-process reference run (``deepteams solve``): a :class:`Result`."""
+
+    @abstractmethod
+    def cost(self, x: np.ndarray, u: np.ndarray) -> float:
+        """The team cost J_n of trajectories x (T, n, d_x), u (T, n, d_u)."""
+
+    @abstractmethod
+    def violation(self, x: np.ndarray, u: np.ndarray) -> float:
+        """The largest violation of any constraint (0.0 when all hold)."""
+
+    @abstractmethod
+    def deep_series(self, x: np.ndarray) -> np.ndarray:
+        """The deep state xbar_t (T, d_x) of trajectories x (T, n, d_x)."""
+
+    # -- helpers shared by the kinds
+    def members(self, phase: int = 0) -> list[Member]:
+        return [self.member(i, phase) for i in range(self.n)]
+
+    def public_of_members(self, members: list[Member]) -> np.ndarray:
+        """:meth:`public` of these members' registrations, in agent order."""
+        C = np.array([m.c for m in members]).reshape(len(members), self.m)
+        gamma = np.array([m.gamma for m in members])
+        r = np.array([m.r for m in members]).reshape(len(members), self.sc.d_x)
+        return self.public(C, gamma, r)
+
+    def plant(self, member: Member) -> Plant:
+        sc = self.sc
+        return Plant(member.A, member.B, sc.x0[member.agent],
+                     agent_noise(sc.seed, member.agent, sc.T, sc.d_x, sc.noise_std))
