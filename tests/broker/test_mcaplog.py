@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -277,17 +278,32 @@ log.channel("/state", "deepteams.test.State", STATE_SCHEMA)
 log.add_metadata("run", {{"scenario": "killed"}})
 log.add_attachment("note.txt", "text/plain", b"written before the crash", 1)
 print("ready", flush=True)
+deadline = time.monotonic() + 120.0  # killed long before; bounded all the same
 seq = 0
-while True:
+while time.monotonic() < deadline:
     log.write("/state", state(seq), log_time_ns=time.time_ns(), sequence=seq)
     seq += 1
     time.sleep(0.0005)
 """
 
+ON_DISK_BEFORE_KILL = 300  # messages seen in complete chunks before the writer is killed
+
+
+def wait_for_messages(path: Path, count: int, timeout: float) -> int:
+    """Poll the (unfinished) file until it holds at least ``count`` readable messages."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        seen = len(list(read_messages(path))) if path.exists() else 0
+        if seen >= count:
+            return seen
+        time.sleep(0.02)
+    raise AssertionError(f"{path}: fewer than {count} messages on disk within {timeout} s")
+
 
 @pytest.fixture(scope="module")
 def killed_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
-    """A log whose writer was SIGKILLed after about 1 s of writing, and the kill time (ns)."""
+    """A log whose writer was SIGKILLed once its file held ON_DISK_BEFORE_KILL messages, and the
+    number of messages that were readable in it just before the kill."""
     path = tmp_path_factory.mktemp("killed") / "killed.mcap"
     code = CHILD.format(tests=str(Path(__file__).parent))
     child = subprocess.Popen(
@@ -297,47 +313,56 @@ def killed_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
         start_new_session=True,
     )
     try:
-        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
-        time.sleep(1.0)
-        killed_at = time.time_ns()
+        assert child.stdout is not None
+        ready, _, _ = select.select([child.stdout], [], [], 60)
+        assert ready and child.stdout.readline().strip() == "ready", "the writer did not start"
+        seen = wait_for_messages(path, ON_DISK_BEFORE_KILL, 60)
         os.kill(child.pid, signal.SIGKILL)
         assert child.wait(timeout=10) == -signal.SIGKILL
     finally:
         if child.poll() is None:
             os.kill(child.pid, signal.SIGKILL)
             child.wait(timeout=10)
-    return path, killed_at
+    return path, seen
 
 
 def test_killed_writer_leaves_every_complete_chunk_readable(killed_log: tuple[Path, int]) -> None:
-    path, killed_at = killed_log
+    path, seen_before_kill = killed_log
     assert not is_finished(path)
     messages = list(read_messages(path))
-    assert len(messages) > 100
-    assert [m.sequence for m in messages] == list(range(len(messages)))  # a prefix, no gaps
+    # Nothing that was on disk before the kill is lost; what is readable is a gap-free prefix.
+    # (How much a crash loses in time: benchmarks/bench_crash_loss.py.)
+    assert len(messages) >= seen_before_kill >= ON_DISK_BEFORE_KILL
+    assert [m.sequence for m in messages] == list(range(len(messages)))
     assert all(same(m.message, state(m.sequence)) for m in messages)
-    lost_ns = killed_at - messages[-1].log_time_ns
-    assert lost_ns < 1_000_000_000, f"the crash lost {lost_ns / 1e9:.2f} s of messages"
     assert read_metadata(path) == {"run": {"scenario": "killed"}}
     assert [a.data for a in read_attachments(path)] == [b"written before the crash"]
 
 
-def test_messages_reach_the_disk_within_the_flush_interval(tmp_path: Path) -> None:
-    """With chunks too big to ever fill, the time-based flush alone bounds what a crash loses."""
+@pytest.mark.parametrize("interval", [None, 0.05])
+def test_a_write_after_the_flush_interval_puts_everything_on_disk(tmp_path: Path,
+                                                                  interval: float | None) -> None:
+    """With chunks too big to ever fill, the time-based flush alone bounds what a crash loses:
+    the first write once the interval has passed closes the chunk (checked on every write).
+    Without a flush interval the same writes stay in memory."""
     path = tmp_path / "live.mcap"
-    log = LogWriter(path, chunk_size=64 * 1024 * 1024, flush_interval_s=0.05)
+    log = LogWriter(path, chunk_size=64 * 1024 * 1024, flush_interval_s=interval)
     log.channel("/state", "deepteams.test.State", STATE_SCHEMA)
-    seq, start = 0, time.monotonic()
-    while time.monotonic() - start < 0.4:
-        log.write("/state", state(seq), log_time_ns=time.time_ns(), sequence=seq)
-        seq += 1
-        time.sleep(0.001)
-    now = time.time_ns()
-    on_disk = list(read_messages(path))  # the writer is still open: no footer yet
-    assert on_disk and [m.sequence for m in on_disk] == list(range(len(on_disk)))
-    assert now - on_disk[-1].log_time_ns < 200_000_000  # 0.05 s interval plus scheduling slack
+    for seq in range(10):
+        log.write("/state", state(seq), log_time_ns=1_000 + seq, sequence=seq)
+    # Any flush so far happened before this instant; once the clock has passed it by the
+    # interval (checked, not guessed), the next write must flush all 11 messages.
+    written_at = time.monotonic()
+    wait = written_at + 0.05 - time.monotonic()
+    if wait > 0:
+        time.sleep(wait)
+    assert time.monotonic() - written_at >= 0.05
+    log.write("/state", state(10), log_time_ns=1_010, sequence=10)
+    # The writer is still open: no footer yet (and without any flush, not even the header).
+    on_disk = [m.sequence for m in read_messages(path)] if path.stat().st_size else []
+    assert on_disk == (list(range(11)) if interval is not None else [])
     log.finish()
-    assert len(list(read_messages(path))) == seq
+    assert [m.sequence for m in read_messages(path)] == list(range(11))
 
 
 def test_recover_rewrites_a_killed_log_as_an_indexed_file(killed_log: tuple[Path, int]) -> None:
