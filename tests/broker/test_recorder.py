@@ -190,13 +190,28 @@ def _client(endpoint: str) -> zenoh.Session:
     return zenoh.open(make_config("client", connect=[endpoint]))
 
 
+def wait_on_disk(path: Path, ready, timeout: float, what: str) -> list:
+    """Poll the recorder's unfinished file until ``ready(messages)``; returns the messages.
+    The recorder closes a chunk after 50 ms without traffic, so what it received shows up."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        messages = list(read_messages(path)) if path.exists() and path.stat().st_size else []
+        if ready(messages):
+            return messages
+        time.sleep(0.02)
+    raise AssertionError(f"{path}: no {what} on disk within {timeout} s")
+
+
 @processes
 def test_malformed_samples_are_kept_raw_and_the_tail_is_not_dropped(procs: Procs, tmp_path: Path) -> None:
     endpoint, run = free_endpoint(), new_run_id("bad")
     keys = Keys(run)
     out, report_path = tmp_path / "bad.mcap", tmp_path / "bad.json"
+    raw_topic = keys.state(0) + RAW_SUFFIX
     procs.router(endpoint)
-    rec = procs.recorder(endpoint, run, out, "--report", str(report_path), "--finish-timeout", "1.5",
+    # The Report below claims a registration that never comes, so the drain cannot complete:
+    # it lasts until the second signal (the finish timeout is only a backstop).
+    rec = procs.recorder(endpoint, run, out, "--report", str(report_path), "--finish-timeout", "60",
                          "--quiet", "0.3")
     garbage = [b"\xc1not msgpack", msgpack.packb([99, 1, 0, 0, 1, 0]),
                encode(State(1, 0, 1, 5, x=(0.0, 0.0), contrib=(0.0, 0.0), u_prev=(0.0, 0.0)))]  # wrong sender
@@ -205,6 +220,9 @@ def test_malformed_samples_are_kept_raw_and_the_tail_is_not_dropped(procs: Procs
         return encode(State(0, step, step, time.time_ns(), x=(1.0, 2.0), contrib=(1.0, 2.0),
                             u_prev=(0.0, 0.0)))
 
+    def raws(messages: list) -> list[bytes]:
+        return [decode_raw(m.message) for m in messages if m.topic == raw_topic]
+
     report = encode(Report(0, -1, 1, time.time_ns(), per_key=json.dumps(
         {keys.state(0): 5, keys.register(0): 1, keys.report(0): 1})))
     sent = [*garbage, state(1)]
@@ -212,29 +230,29 @@ def test_malformed_samples_are_kept_raw_and_the_tail_is_not_dropped(procs: Procs
         for payload in sent:
             session.put(keys.state(0), payload)
         session.put(keys.report(0), report)
-        time.sleep(0.3)
+        wait_on_disk(out, lambda ms: len(raws(ms)) == 4 and any(m.topic == keys.report(0) for m in ms),
+                     30, "4 state samples and the Report")
         rec.proc.send_signal(signal.SIGINT)
-        time.sleep(0.4)
         sent.append(state(2))
         session.put(keys.state(0), sent[-1])  # after the stop signal: still recorded
-        time.sleep(0.2)
-    code, _, err = rec.wait(20)
+        wait_on_disk(out, lambda ms: len(raws(ms)) == 5, 30, "the state sample sent after the stop")
+    assert rec.proc.poll() is None  # still draining: the Report is not satisfied
+    code, _, err = rec.stop(signal.SIGINT, timeout=30)  # the second signal ends the drain
     assert code == 0, err
     rep = json.loads(report_path.read_text())
     state_ch = rep["channels"][keys.state(0)]
     assert (state_ch["written"], state_ch["malformed"], state_ch["missing"]) == (5, 3, 0)
     assert rep["channels"][keys.register(0)] == {
         "written": 0, "published": 1, "missing": 1, "malformed": 0, "bytes": 0, "seq_gaps": 0}
-    assert rep["drain"] == "timeout" and rep["drain_s"] >= 1.5 and not rep["complete"]
+    assert rep["drain"] == "second signal" and not rep["complete"]
     assert rep["totals"]["malformed"] == 3
-    raws = [decode_raw(m.message) for m in read_messages(out, topics=[keys.state(0) + RAW_SUFFIX])]
-    assert raws == sent
+    assert raws(list(read_messages(out))) == sent
     typed = [m.message for m in read_messages(out, topics=[keys.state(0)])]
     assert [m["step"] for m in typed] == [1, 2]
     warnings = [m.message["message"] for m in read_messages(out, topics=[LOG_TOPIC])]
     assert sum("malformed sample" in w for w in warnings) == 3
     with pytest.raises(ProtocolError):
-        decode(raws[0])
+        decode(sent[0])
 
 
 @processes
@@ -245,18 +263,25 @@ def test_sigkill_leaves_a_recoverable_file(recorded_run: RecordedRun, procs: Pro
     procs.router(endpoint)
     rec = procs.recorder(endpoint, recorded_run.run, out)
     states = f"deepteams/{recorded_run.run}/agent/*/state"  # the dense part, over and over
+    original: dict[str, list[bytes]] = defaultdict(list)
+    for s in iter_raw(recorded_run.mcap, pattern=states):
+        original[s.key].append(s.payload)
+    one_pass = sum(map(len, original.values()))
     replay = procs.start([*LOGCLI, "replay", str(recorded_run.mcap), "--connect", endpoint,
                           "--topics", states, "--loop"])
-    time.sleep(2.0)
-    killed_ns = time.time_ns()
+    # Kill once more than one pass of the replay is on disk (seen in the unfinished file).
+    before = wait_on_disk(out, lambda ms: sum(m.topic.endswith(RAW_SUFFIX) for m in ms) > one_pass,
+                          60, "more than one pass of the replay")
     rec.proc.send_signal(signal.SIGKILL)
     rec.wait(10)
     replay.stop(signal.SIGINT)
     assert not is_finished(out)
     kept = list(read_messages(out))
-    assert kept, "no complete chunk survived the SIGKILL"
-    # Chunks close every 0.2 s: what was lost is the last fraction of a second (with slack for load).
-    assert (killed_ns - max(m.log_time_ns for m in kept)) < 0.8e9
+    # Every complete chunk survives: nothing that was readable before the kill is lost.
+    # (How much a SIGKILL loses in time: benchmarks/bench_crash_loss.py.)
+    assert len(kept) >= len(before)
+    assert [(m.topic, m.sequence, m.log_time_ns) for m in kept[:len(before)]] == [
+        (m.topic, m.sequence, m.log_time_ns) for m in before]
     rc, report = validate(node, out)
     assert (rc, report["errors"], report["reader"]) == (0, [], "stream")
     recovered = tmp_path / "recovered.mcap"
@@ -267,16 +292,13 @@ def test_sigkill_leaves_a_recoverable_file(recorded_run: RecordedRun, procs: Pro
     rc, report = validate(node, recovered, "--require-indexed")
     assert (rc, report["errors"], report["reader"]) == (0, [], "indexed")
     # What survived is, per key, the original payloads over and over, in order.
-    original: dict[str, list[bytes]] = defaultdict(list)
-    for s in iter_raw(recorded_run.mcap, pattern=states):
-        original[s.key].append(s.payload)
     got: dict[str, list[bytes]] = defaultdict(list)
     for s in iter_raw(recovered):
         if s.payload is not None:
             got[s.key].append(s.payload)
     assert set(got) == set(original)
+    assert sum(map(len, got.values())) > one_pass  # more than one pass was recorded
     for key, payloads in got.items():
-        assert len(payloads) > len(original[key])  # more than one pass was recorded
         assert payloads == (original[key] * (len(payloads) // len(original[key]) + 1))[: len(payloads)]
 
 
