@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import signal
+import threading
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -29,11 +31,7 @@ def payloads(path: Path, pattern: str | None = None) -> dict[str, list[bytes]]:
     return dict(out)
 
 
-def span_s(path: Path) -> float:
-    times = [s.log_time_ns for s in iter_raw(path) if s.payload is not None]
-    return (max(times) - min(times)) / 1e9
-
-
+@processes
 def test_iter_raw_gives_the_payloads_behind_the_json(recorded_run: RecordedRun) -> None:
     typed = {(m.topic, m.sequence, m.log_time_ns): m.message for m in read_messages(recorded_run.mcap)
              if m.schema_name.startswith("deepteams.wire.")}
@@ -70,6 +68,7 @@ def test_a_recording_of_a_replay_has_the_original_payloads(recorded_run: Recorde
     procs.router(endpoint)  # a fresh router: nothing else on it
     rec = procs.recorder(endpoint, recorded_run.run, copy, "--report", str(report))
     speed = 4.0
+    launched_ns = time.time_ns()
     code, out, err = procs.start([*LOGCLI, "replay", str(recorded_run.mcap), "--connect", endpoint,
                                   "--speed", str(speed)]).wait(60)
     assert code == 0, err
@@ -81,25 +80,51 @@ def test_a_recording_of_a_replay_has_the_original_payloads(recorded_run: Recorde
     # The replayed Reports vouch for the copy as they did for the original.
     rep = json.loads(report.read_text())
     assert rep["complete"] and rep["totals"]["written"] == rep["totals"]["published"] == written
-    # Original gaps divided by the speed (the replay sleeps until each message's time).
-    expected = span_s(recorded_run.mcap) / speed
-    assert 0.9 * expected <= span_s(copy) <= expected + 3.0
+    # Pacing: a message logged dt after the first is published dt / speed after the replay
+    # starts, never earlier; the replay starts after it was launched, and the copy stamps
+    # arrival (later still). So each copy time is at least launch + dt / speed, whatever the
+    # load (which only delays). How close to that it comes: benchmarks/bench_replay_pacing.py.
+    first = min(s.log_time_ns for s in iter_raw(recorded_run.mcap) if s.payload is not None)
+    due = {(s.key, s.payload): launched_ns + (s.log_time_ns - first) / speed
+           for s in iter_raw(recorded_run.mcap) if s.payload is not None}
+    arrived = [(s.key, s.payload, s.log_time_ns) for s in iter_raw(copy) if s.payload is not None]
+    assert len(arrived) == len(due)
+    early = [(key, t - due[(key, payload)]) for key, payload, t in arrived if t < due[(key, payload)]]
+    assert early == []
 
 
 @processes
 def test_replay_of_some_topics_as_fast_as_possible(recorded_run: RecordedRun, procs: Procs,
                                                   tmp_path: Path) -> None:
     endpoint = free_endpoint()
-    copy = tmp_path / "cloud.mcap"
+    copy, report = tmp_path / "cloud.mcap", tmp_path / "cloud.json"
     procs.router(endpoint)
     # The cloud's Report also counts keys that are not replayed here: do not wait for them.
-    rec = procs.recorder(endpoint, recorded_run.run, copy, "--finish-timeout", "0.5")
+    rec = procs.recorder(endpoint, recorded_run.run, copy, "--finish-timeout", "0.5", "--report",
+                         str(report))
     pattern = f"deepteams/{recorded_run.run}/cloud/*"
-    counts = replay(recorded_run.mcap, speed=0, topics=pattern, connect=[endpoint])
+    result: dict = {}
+
+    def run_replay() -> None:
+        result["counts"] = replay(recorded_run.mcap, speed=0, topics=pattern, connect=[endpoint],
+                                  stop=stop)
+
+    stop = threading.Event()
+    worker = threading.Thread(target=run_replay, daemon=True)
+    worker.start()
+    worker.join(60)
+    if worker.is_alive():
+        stop.set()
+        worker.join(10)
+        raise AssertionError("replay(speed=0) did not return within 60 s")
     code, _, err = rec.stop(signal.SIGINT)
     assert code == 0, err
     cloud = payloads(recorded_run.mcap, pattern)
+    counts = result["counts"]
     assert counts == {k: len(v) for k, v in cloud.items()}
     assert set(counts) == {f"deepteams/{recorded_run.run}/cloud/{c}" for c in ("params", "deep", "report")}
     assert payloads(copy) == cloud
-    assert span_s(copy) < span_s(recorded_run.mcap) / 3
+    # Only the cloud's keys came, so its Report (which counts the stop too) is never satisfied:
+    # the drain ends at the finish timeout, having waited at least that long.
+    rep = json.loads(report.read_text())
+    assert rep["drain"] == "timeout" and rep["drain_s"] >= 0.5 and not rep["complete"]
