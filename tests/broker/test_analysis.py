@@ -8,7 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from broker_procs import CLI, LOGCLI, SCENARIO, SIZE, Procs, RecordedRun, simulated_samples
+from matplotlib import image
+from matplotlib.figure import Figure
 
+from deepteams.agents.plotting import plot_swarm
 from deepteams.broker.analysis import ARRAYS, analyze, scalars, trajectory_from_log
 from deepteams.broker.recording.layout import META_RUN
 from deepteams.broker.recording.recorder import RecorderOptions, open_recording
@@ -20,6 +23,43 @@ from deepteams.common.scenario import load
 from deepteams.common.wire import Keys
 
 processes = pytest.mark.processes
+PLOT_PIXELS = (624, 768)  # plot_swarm's figure: 6.4 x 5.2 in at 120 dpi (rows, columns)
+
+
+@processes
+def test_the_swarm_plot_draws_the_trajectory(recorded_run: RecordedRun, tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Not only a PNG of some size: the figure is kept as it is saved (matplotlib's savefig
+    still runs), and its axes must hold the paths, the center of mass and the target."""
+    saved: list[Figure] = []
+    real_savefig = Figure.savefig
+
+    def keep(fig: Figure, *args, **kwargs):
+        saved.append(fig)
+        return real_savefig(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    traj = trajectory_from_log(recorded_run.mcap)
+    n = recorded_run.scenario.n
+    out = plot_swarm(traj, tmp_path / "swarm.png", shown=n)
+    assert image.imread(out).shape[:2] == PLOT_PIXELS
+    (fig,) = saved
+    (ax,) = fig.axes
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    com = lines["center of mass"]
+    np.testing.assert_array_equal(np.column_stack(com.get_data()), traj.xbar)
+    np.testing.assert_array_equal(np.column_stack(lines["target s"].get_data()), traj.s[-1:])
+    # Every robot drawn (shown = n), each path exactly its trajectory, attacked ones dashed red.
+    paths = [np.column_stack(line.get_data()) for line in ax.get_lines() if len(line.get_xdata()) > 1]
+    for i in range(n):
+        assert any(p.shape == traj.x[:, i].shape and np.array_equal(p, traj.x[:, i]) for p in paths), i
+    for i in traj.attacked:
+        red = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
+        assert any(np.array_equal(np.column_stack(r.get_data()), traj.x[:, int(i)]) for r in red)
+    # The data lies inside the axes' limits.
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert x0 <= traj.x[..., 0].min() and traj.x[..., 0].max() <= x1
+    assert y0 <= traj.x[..., 1].min() and traj.x[..., 1].max() <= y1
 
 
 @processes
@@ -90,7 +130,7 @@ def test_analyze_and_plot_commands(recorded_run: RecordedRun, procs: Procs, tmp_
     fig = tmp_path / "fig.png"
     code, _, err = procs.start([*CLI, "plot", str(recorded_run.mcap), "--out", str(fig)]).wait(120)
     assert code == 0, err
-    assert fig.stat().st_size > 10_000
+    assert image.imread(fig).shape[:2] == PLOT_PIXELS
     code, _, err = procs.start([*LOGCLI, "analyze", str(tmp_path / "missing.mcap")]).wait(60)
     assert code == 2 and "no such file" in err
 
