@@ -226,3 +226,20 @@ def test_the_check_rejects_a_suboptimal_point(solved_qps: list[Solved]) -> None:
     res = kkt_residuals(moved)
     assert res["primal"] <= 1e-12
     assert max(res["stationarity"], res["complementarity"]) > 1e-4, res
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bounds", ["theorem2", "theorem3"])
+def test_kkt_on_many_random_scenarios(bounds: str, solved_qps: list[Solved]) -> None:
+    """The same check over 8 more random scenarios per bound rule (up to 10 agents, longer runs)."""
+    rng = np.random.default_rng(14)
+    qps = 0
+    for seed in rng.integers(0, 2**31 - 1, size=8):
+        solved_qps.clear()
+        n = int(rng.integers(2, 11))
+        sc = random_scenario(int(seed), n=n, T=14, H=6, constrained=bounds, recursively_feasible=True)
+        simulate(sc, "decomposed")
+        assert len(solved_qps) == (sc.n + 1) * (sc.T - 1)
+        check_all(solved_qps)
+        qps += len(solved_qps)
+    assert qps >= 8 * 3 * 13
