@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from deepteams.common.graphs import degrees
 from deepteams.common.scenario import Scenario
 from deepteams.common.simulate import simulate, simulate_informed
 from deepteams.common.wire import Round, encode
 from deepteams.consensus import analysis
-from deepteams.consensus.graphs import degrees
 from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
 
 __all__ = ["StudyOptions", "run_study", "COLUMNS"]

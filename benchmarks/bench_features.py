@@ -33,7 +33,7 @@ FLOOR = 1e-16  # gaps at round-off are drawn here on the log axis
 def sweeps(n: int) -> dict[str, tuple[float, list[tuple[int, float, float]]]]:
     out = {}
     base = load("cohesive")
-    weight = base.extensions["features"]["cohesive"]["weight"]
+    weight = base.tables.features.cohesive.weight
     for graph in ("ring", "path", "complete"):
         cohesive = {"graph": graph, "weight": weight}
         sc = load("cohesive", overrides={"team.n": n, "features.cohesive": cohesive})

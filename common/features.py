@@ -48,78 +48,23 @@ import scipy.linalg
 from scipy.sparse.csgraph import connected_components
 
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
+from deepteams.common.graphs import laplacian
+from deepteams.common.graphs import weighted as graph_adjacency
 from deepteams.common.noise import team_noise
+from deepteams.common.parse import require_psd
 from deepteams.common.results import Result
 from deepteams.common.riccati import Gains, corrections
-from deepteams.common.scenario import Scenario, parse_matrix
+from deepteams.common.scenario import Scenario
 
 __all__ = [
-    "GRAPHS", "Term", "TeamProblem", "Decomposition", "JointTeamLQ", "FeaturePublic", "feature_public",
+    "Term", "TeamProblem", "Decomposition", "JointTeamLQ", "FeaturePublic", "feature_public",
     "feature_deep", "FeatureGlobal", "FeatureAgentController", "graph_adjacency", "laplacian",
     "riccati_cross", "base_term", "feature_set_term", "cohesive_term", "problem_from_scenario",
     "true_cost", "rollout", "batch_optimum", "dominant", "simulate_team", "simulate_features", "cost_gap",
 ]
 
-GRAPHS = ("ring", "complete", "path", "star")
 METHODS = ("decomposed", "centralized")
 STAGES = ("all", "decisions")  # t = 1..T, or t = 1..T-1 (the stages with a decision u_t)
-
-
-# ----------------------------------------------------------------------------- graphs
-
-
-def graph_adjacency(spec: Any, n: int, where: str, *, directed: bool = False) -> np.ndarray:
-    """Weighted adjacency (n, n) of ``"ring" | "complete" | "path" | "star"`` or an edge list.
-
-    An edge list is ``[[i, j], ...]`` or ``[[i, j, w], ...]``; undirected unless ``directed``
-    (then ``[i, j]`` sets only A[i, j]: agent i looks at agent j).
-
-    >>> graph_adjacency("path", 3, "g")
-    array([[0., 1., 0.],
-           [1., 0., 1.],
-           [0., 1., 0.]])
-    """
-    A = np.zeros((n, n))
-    if isinstance(spec, str):
-        if spec not in GRAPHS:
-            raise ConfigError(where, f"expected one of {', '.join(GRAPHS)} or an edge list, found {spec!r}")
-        if spec == "complete":
-            return np.ones((n, n)) - np.eye(n)
-        edges = [(i, i + 1, 1.0) for i in range(n - 1)]
-        if spec == "ring" and n > 2:
-            edges.append((n - 1, 0, 1.0))
-        if spec == "star":
-            edges = [(0, i, 1.0) for i in range(1, n)]
-        directed = False
-    elif isinstance(spec, list):
-        edges = []
-        for e, item in enumerate(spec):
-            ok = isinstance(item, list) and len(item) in (2, 3) and all(
-                isinstance(v, int) and not isinstance(v, bool) and 0 <= v < n for v in item[:2])
-            if not ok or (len(item) == 3 and not isinstance(item[2], int | float)):
-                raise ConfigError(f"{where}[{e}]", f"expected [i, j] or [i, j, weight], ids in 0..{n - 1}")
-            if item[0] == item[1]:
-                raise ConfigError(f"{where}[{e}]", "self-loops are not edges")
-            edges.append((item[0], item[1], float(item[2]) if len(item) == 3 else 1.0))
-    else:
-        raise ConfigError(where, "expected a graph name or an edge list [[i, j], ...]")
-    for i, j, w in edges:
-        A[i, j] += w
-        if not directed:
-            A[j, i] += w
-    return A
-
-
-def laplacian(adjacency: np.ndarray) -> np.ndarray:
-    """L = D - A of the symmetrized graph (x' L x only sees the symmetric part).
-
-    >>> laplacian(graph_adjacency("path", 3, "g"))
-    array([[ 1., -1.,  0.],
-           [-1.,  2., -1.],
-           [ 0., -1.,  1.]])
-    """
-    S = 0.5 * (adjacency + adjacency.T)
-    return np.diag(S.sum(axis=1)) - S
 
 
 # ----------------------------------------------------------------------------- Riccati
@@ -320,11 +265,7 @@ class TeamProblem:
 
 
 def _psd_check(M: np.ndarray, where: str, what: str, definite: bool) -> None:
-    lo = float(np.linalg.eigvalsh(0.5 * (M + M.T)).min()) if M.size else 1.0
-    tol = 1e-10 * max(1.0, float(np.abs(M).max(initial=0.0)))
-    if (definite and lo <= tol) or (not definite and lo < -tol):
-        kind = "definite" if definite else "semi-definite"
-        raise ConfigError(where, f"{what} is not positive {kind} (Assumption 1), min eigenvalue {lo:.3g}")
+    require_psd(M, where, definite=definite, what=f" ({what})")
 
 
 def _convex(Q: np.ndarray, R: np.ndarray, N: np.ndarray, where: str, what: str) -> None:
@@ -653,42 +594,13 @@ def batch_optimum(prob: TeamProblem) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------- scenarios
 
 
-def matrix(value: Any, where: str, shape: tuple[int, int]) -> np.ndarray:
-    """A (shape) matrix from a scenario value: the scenario loader's own parser."""
-    return parse_matrix(value, where, shape)
-
-
-def number(value: Any, where: str, *, minimum: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
-        raise ConfigError(where, f"expected a finite number, found {value!r}")
-    if minimum is not None and value < minimum:
-        raise ConfigError(where, f"expected a number >= {minimum}, found {value}")
-    return float(value)
-
-
-def rank_k(value: Any, where: str) -> int | None:
-    """``k``: a count of dominant features, or ``"all"`` (None: all)."""
-    if value is None or value == "all":
-        return None
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ConfigError(where, f'expected an integer >= 0 or "all", found {value!r}')
-    return value
-
-
-def check_keys(table: Any, allowed: set[str], where: str) -> dict[str, Any]:
-    if not isinstance(table, dict):
-        raise ConfigError(where, "expected a table")
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}.{unknown[0]}", f"unknown key; allowed: {', '.join(sorted(allowed))}")
-    return table
-
-
 def refuse_unsupported(sc: Scenario, what: str) -> None:
     if sc.constraints is not None:
-        raise ConfigError("constraints", f"{what} is solved for the unconstrained problem only (Problem 1)")
-    if "populations" in sc.extensions:
-        raise ConfigError("populations", f"{what} cannot be combined with [[populations]] yet")
+        raise ConfigError(
+            "constraints",
+            f"{what} is solved for the unconstrained problem only (Problem 1): the bounds of Theorems 2 "
+            "and 3 split one box between one global action and the local ones, and no such split has "
+            "been derived for the f coupled feature actions (and soft structural terms) yet")
 
 
 def feature_terms(sc: Scenario, k: int | str | None = None) -> list[Term]:
@@ -697,38 +609,15 @@ def feature_terms(sc: Scenario, k: int | str | None = None) -> list[Term]:
     ``k`` (the number of dominant cohesive features kept): None reads ``features.k`` (default
     ``"all"``); an integer or ``"all"`` overrides it.
     """
-    raw = check_keys(sc.extensions.get("features", {}), {"sets", "cohesive", "k"}, "features")
-    terms = []
-    for j, item in enumerate(raw.get("sets", [])):
-        where = f"features.sets[{j}]"
-        item = check_keys(item, {"name", "alpha", "Qbar", "Rbar", "s"}, where)
-        if "alpha" not in item:
-            raise ConfigError(f"{where}.alpha", "required: one factor per agent")
-        try:
-            alpha = np.broadcast_to(np.array(item["alpha"], dtype=float), (sc.n,)).copy()
-        except ValueError as exc:
-            raise DimensionError(f"{where}.alpha", (sc.n,), np.shape(item["alpha"])) from exc
-        Qbar = matrix(item.get("Qbar", np.zeros((sc.d_x, sc.d_x))), f"{where}.Qbar", (sc.d_x, sc.d_x))
-        Rbar = matrix(item.get("Rbar", np.zeros((sc.d_u, sc.d_u))), f"{where}.Rbar", (sc.d_u, sc.d_u))
-        s = np.array(item.get("s", np.zeros(sc.d_x)), dtype=float)
-        if s.shape == (sc.d_x,):
-            s = np.tile(s, (sc.T, 1))
-        if s.shape != (sc.T, sc.d_x):
-            raise DimensionError(f"{where}.s", f"({sc.d_x},) or ({sc.T}, {sc.d_x})", s.shape)
-        name = item.get("name", f"set{j}")
-        terms.append(feature_set_term(sc, alpha, 0.5 * (Qbar + Qbar.T), 0.5 * (Rbar + Rbar.T), s, str(name)))
-    if "cohesive" in raw:
-        c = check_keys(raw["cohesive"], {"graph", "weight", "W"}, "features.cohesive")
-        if "graph" not in c:
-            raise ConfigError("features.cohesive.graph", "required: a graph name or an edge list")
-        adj = graph_adjacency(c["graph"], sc.n, "features.cohesive.graph")
-        weight = number(c.get("weight", 1.0), "features.cohesive.weight", minimum=0.0)
-        W = matrix(c.get("W", np.eye(sc.d_x)), "features.cohesive.W", (sc.d_x, sc.d_x))
-        W = 0.5 * (W + W.T)
-        if np.linalg.eigvalsh(W).min() < -1e-12:
-            raise ConfigError("features.cohesive.W", "must be positive semi-definite")
-        kk = rank_k(raw.get("k") if k is None else k, "features.k")
-        terms.append(cohesive_term(sc, adj, weight, W, kk))
+    table = sc.tables.features
+    if table is None:
+        return []
+    terms = [feature_set_term(sc, fs.alpha, fs.Qbar, fs.Rbar, fs.s, fs.name) for fs in table.sets]
+    if table.cohesive is not None:
+        c = table.cohesive
+        adj = graph_adjacency(c.graph, sc.n, "features.cohesive.graph")
+        kk = table.k if k is None or k == "all" else int(k)
+        terms.append(cohesive_term(sc, adj, c.weight, c.W, kk))
     return terms
 
 

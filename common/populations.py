@@ -53,11 +53,12 @@ import scipy.linalg
 
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
 from deepteams.common.noise import team_noise
+from deepteams.common.parse import require_psd
 from deepteams.common.qp import QPSettings
 from deepteams.common.results import Result
 from deepteams.common.rhc import HorizonTemplate, RecedingHorizon
 from deepteams.common.riccati import correction_operator, corrections, riccati
-from deepteams.common.scenario import Scenario, parse_matrix
+from deepteams.common.scenario import Scenario
 
 __all__ = [
     "Population", "PopulationModel", "PopulationBoxes", "parse_populations", "global_weights",
@@ -68,7 +69,6 @@ __all__ = [
 ]
 
 METHODS = ("decomposed", "centralized")
-_KEYS = {"name", "agents", "A", "B", "Q", "R", "alpha", "gamma"}
 
 
 @dataclass(frozen=True)
@@ -132,37 +132,16 @@ def _mu_kappa(of: np.ndarray, S: int, alpha: np.ndarray, gamma: np.ndarray) -> t
 # ----------------------------------------------------------------------------- parsing
 
 
-def _matrix(value: Any, where: str, shape: tuple[int, int]) -> np.ndarray:
-    return parse_matrix(value, where, shape)
-
-
-def _spd(m: np.ndarray, where: str, *, definite: bool) -> np.ndarray:
-    if not np.allclose(m, m.T, atol=1e-12 * max(1.0, float(np.abs(m).max()))):
-        raise ConfigError(where, "must be symmetric")
-    m = 0.5 * (m + m.T)
-    lo = float(np.linalg.eigvalsh(m).min())
-    tol = 1e-12 * max(1.0, float(np.abs(m).max()))
-    if (definite and lo <= tol) or (not definite and lo < -tol):
-        kind = "definite" if definite else "semi-definite"
-        raise ConfigError(where, f"must be positive {kind} (Assumption 1), smallest eigenvalue {lo:.3g}")
-    return m
-
-
-def _factors(value: Any, where: str, m: int, alpha: np.ndarray | None) -> np.ndarray:
+def _factors(value: float | tuple[float, ...] | str, where: str, m: int,
+             alpha: np.ndarray | None) -> np.ndarray:
+    """Per-member factors of a population table (one value, one per member, or "alpha")."""
     if isinstance(value, str):
-        if value == "alpha" and alpha is not None:
-            return alpha.copy()
-        raise ConfigError(where, 'expected a number, a list of one number per member, or "alpha"')
-    try:
-        v = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(where, "expected a number or a list of numbers") from exc
-    if v.ndim == 0:
-        v = np.full(m, float(v))
+        if alpha is None:
+            raise ConfigError(where, 'expected a number or a list of one number per member')
+        return alpha.copy()
+    v = np.full(m, float(value)) if isinstance(value, float | int) else np.array(value, dtype=float)
     if v.shape != (m,):
         raise DimensionError(where, (m,), v.shape)
-    if not np.isfinite(v).all():
-        raise ConfigError(where, "entries must be finite numbers")
     return v
 
 
@@ -174,8 +153,8 @@ def parse_populations(sc: Scenario) -> PopulationModel:
     (default: the scenario's), and optionally ``alpha`` and ``gamma`` (a number or one per member;
     ``gamma = "alpha"``), which replace the ``[agents]`` values of the members.
     """
-    items = sc.extensions.get("populations")
-    if not isinstance(items, list) or not items:
+    tables = sc.tables.populations
+    if not tables:
         raise ConfigError("populations", "expected a non-empty array of tables [[populations]]")
     if sc.local_reference == "deep_state":
         raise ConfigError(
@@ -183,41 +162,28 @@ def parse_populations(sc: Scenario) -> PopulationModel:
             '"deep_state" is not supported with [[populations]] (|x_i - xbar|_{Q_s} couples the '
             "sub-population deep states through each Q_s); write the cost in the standard form",
         )
-    n, d_x, d_u = sc.n, sc.d_x, sc.d_u
+    n = sc.n
     owner = np.full(n, -1)
-    tables = []
-    for k, raw in enumerate(items):
-        where = f"populations[{k}]"
-        if not isinstance(raw, dict):
-            raise ConfigError(where, "expected a table")
-        unknown = sorted(set(raw) - _KEYS)
-        if unknown:
-            raise ConfigError(f"{where}.{unknown[0]}", f"unknown key; allowed: {', '.join(sorted(_KEYS))}")
-        tables.append(raw)
     # Explicit id lists first, then counts, then the one table that takes the rest.
     members: list[np.ndarray | None] = [None] * len(tables)
-    for k, raw in enumerate(tables):
-        ids = raw.get("agents")
-        if isinstance(ids, list):
-            if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in ids) or not ids:
-                raise ConfigError(f"populations[{k}].agents", f"expected a non-empty list of ids 0..{n - 1}")
+    for k, tab in enumerate(tables):
+        ids = tab.agents
+        if isinstance(ids, tuple):
             taken = [i for i in ids if owner[i] >= 0 or ids.count(i) > 1]
             if taken:
                 raise ConfigError(f"populations[{k}].agents", f"agent {taken[0]} is in two populations")
-            owner[ids] = k
+            owner[list(ids)] = k
             members[k] = np.array(sorted(ids))
-    for k, raw in enumerate(tables):
-        count = raw.get("agents")
-        if count is None or isinstance(count, list):
+    for k, tab in enumerate(tables):
+        count = tab.agents
+        if not isinstance(count, int):
             continue
-        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-            raise ConfigError(f"populations[{k}].agents", "expected a list of agent ids or a count >= 1")
         free = np.flatnonzero(owner < 0)
         if free.size < count:
             raise ConfigError(f"populations[{k}].agents", f"asks for {count} agents, {free.size} are left")
         owner[free[:count]] = k
         members[k] = free[:count]
-    rest = [k for k, raw in enumerate(tables) if "agents" not in raw]
+    rest = [k for k, tab in enumerate(tables) if tab.agents is None]
     if len(rest) > 1:
         raise ConfigError(f"populations[{rest[1]}].agents", "only one population may omit agents")
     free = np.flatnonzero(owner < 0)
@@ -231,23 +197,21 @@ def parse_populations(sc: Scenario) -> PopulationModel:
 
     alpha, gamma = sc.alpha.copy(), sc.gamma.copy()
     pops = []
-    for k, raw in enumerate(tables):
+    for k, tab in enumerate(tables):
         where = f"populations[{k}]"
         idx = members[k]
         assert idx is not None
-        name = raw.get("name", f"population{k}")
-        if not isinstance(name, str):
-            raise ConfigError(f"{where}.name", "expected a string")
-        A = _matrix(raw.get("A", sc.A), f"{where}.A", (d_x, d_x))
-        B = _matrix(raw.get("B", sc.B), f"{where}.B", (d_x, d_u))
-        Q = _spd(_matrix(raw.get("Q", sc.Q), f"{where}.Q", (d_x, d_x)), f"{where}.Q", definite=False)
-        R = _spd(_matrix(raw.get("R", sc.R), f"{where}.R", (d_u, d_u)), f"{where}.R", definite=True)
-        if "alpha" in raw:
+        name = tab.name
+        A = sc.A if tab.A is None else tab.A
+        B = sc.B if tab.B is None else tab.B
+        Q = sc.Q if tab.Q is None else tab.Q
+        R = sc.R if tab.R is None else tab.R
+        if tab.alpha is not None:
             if sc.attacks:
                 raise ConfigError(f"{where}.alpha", "cannot be combined with [[attacks]] (they set alpha)")
-            alpha[idx] = _factors(raw["alpha"], f"{where}.alpha", idx.size, None)
-        if "gamma" in raw:
-            gamma[idx] = _factors(raw["gamma"], f"{where}.gamma", idx.size, alpha[idx])
+            alpha[idx] = _factors(tab.alpha, f"{where}.alpha", idx.size, None)
+        if tab.gamma is not None:
+            gamma[idx] = _factors(tab.gamma, f"{where}.gamma", idx.size, alpha[idx])
         if (gamma[idx] <= 0).any():
             raise ConfigError(f"{where}.gamma", "every gamma_i must be > 0")
         pops.append(Population(name=name, members=idx, A=A, B=B, Q=Q, R=R))
@@ -264,15 +228,9 @@ def parse_populations(sc: Scenario) -> PopulationModel:
 def _check_global(Qg: np.ndarray, Rg: np.ndarray, model: PopulationModel) -> None:
     mus = ", ".join(f"{m:.4g}" for m in model.mu[model.active])
     for M, field_name, definite in ((Qg, "cost.Qbar", False), (Rg, "cost.Rbar", True)):
-        lo = float(np.linalg.eigvalsh(M).min())
-        tol = 1e-12 * max(1.0, float(np.abs(M).max()))
-        if (definite and lo <= tol) or (not definite and lo < -tol):
-            raise ConfigError(
-                field_name,
-                f"the global weight diag(W_s / mu_s) + 11' (x) {field_name[5:]} of the sub-populations "
-                f"(mu_s = {mus}) is not positive {'definite' if definite else 'semi-definite'}: "
-                f"smallest eigenvalue {lo:.3g}",
-            )
+        require_psd(M, field_name, definite=definite,
+                    what=f" as the global weight diag(W_s / mu_s) + 11' (x) {field_name[5:]} of the "
+                         f"sub-populations (mu_s = {mus})")
 
 
 def runtime_model(sc: Scenario) -> PopulationModel:

@@ -18,7 +18,6 @@ which is converted exactly (see :func:`deep_state_reference_to_standard`).
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -28,6 +27,14 @@ from typing import Any
 import numpy as np
 
 from deepteams.common.errors import ConfigError, DimensionError
+from deepteams.common.parse import check_keys as _check_keys
+from deepteams.common.parse import matrix as _matrix
+from deepteams.common.parse import number as _float
+from deepteams.common.parse import require_psd as _require_psd
+from deepteams.common.parse import symmetric as _symmetric
+from deepteams.common.parse import vector as _vector
+from deepteams.common.parse import whole as _int
+from deepteams.common.tables import TABLE_KEYS, Tables, parse_tables
 
 __all__ = [
     "Attack",
@@ -40,7 +47,6 @@ __all__ = [
     "load",
     "load_text",
     "from_dict",
-    "parse_matrix",
     "deep_state_reference_to_standard",
 ]
 
@@ -49,10 +55,8 @@ ATTACK_KINDS = ("physical", "dos", "leader", "factor")
 DEFENCES = ("none", "isolated", "protected")
 
 _TOP_KEYS = {"name", "seed", "team", "dynamics", "cost", "agents", "constraints", "rhc", "attacks"}
-# Tables of the generalizations of Section 4, validated by their own modules
-# (common/populations.py, common/features.py, common/structural.py); kept here verbatim.
-EXTENSION_KEYS = ("populations", "features", "structural")
-_TOP_KEYS |= set(EXTENSION_KEYS)
+# Tables of the generalizations of Section 4: parsed into typed records (common/tables.py).
+_TOP_KEYS |= set(TABLE_KEYS)
 _SECTION_KEYS = {
     "team": {"n", "T"},
     "dynamics": {"A", "B", "noise_std"},
@@ -147,7 +151,7 @@ class Scenario:
     attacks: tuple[Attack, ...] = ()
     local_reference: str = "standard"
     Qbar_input: np.ndarray | None = None  # Qbar as written in the file
-    extensions: dict = field(default_factory=dict)  # raw tables of EXTENSION_KEYS
+    tables: Tables = field(default_factory=Tables)  # [[populations]], [features], [structural]
     phases: tuple[Phase, ...] = ()  # constant-factor phases; phases[0] is alpha, gamma, Qbar
     source: str = field(default="", repr=False)  # TOML text, for logs
 
@@ -167,11 +171,7 @@ class Scenario:
     def kind(self) -> str:
         """The team structure the file declares: "base", "populations" or "features"
         (deepteams.common.structures.KINDS)."""
-        if "populations" in self.extensions:
-            return "populations"
-        if "features" in self.extensions or "structural" in self.extensions:
-            return "features"
-        return "base"
+        return self.tables.kind
 
     @property
     def attacked_agents(self) -> tuple[int, ...]:
@@ -204,95 +204,6 @@ class Scenario:
 
 
 # ----------------------------------------------------------------------------- parsing helpers
-
-
-def _matrix(value: Any, field_name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
-    try:
-        m = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(field_name, "expected a matrix of numbers (list of rows)") from exc
-    if m.ndim == 0 and shape is not None and shape[0] == shape[1]:
-        m = m * np.eye(shape[0])
-    if m.ndim == 1 and shape is not None and shape[0] == shape[1] and m.size == shape[0]:
-        m = np.diag(m)  # a vector is read as a diagonal
-    if m.ndim != 2:
-        raise DimensionError(field_name, shape if shape else "(rows, cols)", m.shape)
-    if shape is not None and m.shape != shape:
-        raise DimensionError(field_name, shape, m.shape)
-    if not np.isfinite(m).all():
-        raise ConfigError(field_name, "entries must be finite numbers")
-    return m
-
-
-def parse_matrix(value: Any, field_name: str, shape: tuple[int, int]) -> np.ndarray:
-    """A matrix of a scenario table: a number or a vector stand for (scaled) diagonals."""
-    return _matrix(value, field_name, shape)
-
-
-def _vector(value: Any, field_name: str, size: int, *, allow_inf: bool = False) -> np.ndarray:
-    try:
-        v = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(field_name, f"expected a list of {size} numbers") from exc
-    if v.ndim == 0:
-        v = np.full(size, float(v))
-    if v.shape != (size,):
-        raise DimensionError(field_name, (size,), v.shape)
-    if np.isnan(v).any() or (not allow_inf and not np.isfinite(v).all()):
-        raise ConfigError(field_name, "entries must be finite numbers")
-    return v
-
-
-def _symmetric(m: np.ndarray, field_name: str) -> np.ndarray:
-    if not np.allclose(m, m.T, atol=1e-12 * max(1.0, float(np.abs(m).max()))):
-        raise ConfigError(field_name, "must be symmetric")
-    return 0.5 * (m + m.T)
-
-
-def _min_eig(m: np.ndarray) -> float:
-    return float(np.linalg.eigvalsh(m).min())
-
-
-def _require_psd(m: np.ndarray, field_name: str, *, definite: bool, what: str = "") -> None:
-    lo = _min_eig(m)
-    tol = 1e-12 * max(1.0, float(np.abs(m).max()))
-    if definite and lo <= tol:
-        raise ConfigError(
-            field_name, f"must be positive definite{what} (Assumption 1), smallest eigenvalue {lo:.3g}"
-        )
-    if not definite and lo < -tol:
-        raise ConfigError(
-            field_name,
-            f"must be positive semi-definite{what} (Assumption 1), smallest eigenvalue {lo:.3g}",
-        )
-
-
-def _int(value: Any, field_name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(field_name, f"expected an integer >= {minimum}, found {value!r}")
-    if value < minimum:
-        raise ConfigError(field_name, f"expected an integer >= {minimum}, found {value}")
-    return value
-
-
-def _float(value: Any, field_name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(field_name, f"expected a number, found {value!r}")
-    if not math.isfinite(float(value)):
-        raise ConfigError(field_name, "expected a finite number")
-    return float(value)
-
-
-def _check_keys(table: Any, allowed: set[str], where: str) -> dict[str, Any]:
-    if not isinstance(table, dict):
-        raise ConfigError(where, "expected a table")
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        prefix = f"{where}." if where else ""
-        raise ConfigError(
-            f"{prefix}{unknown[0]}", f"unknown key; allowed keys here: {', '.join(sorted(allowed))}"
-        )
-    return table
 
 
 def _per_agent(value: Any, field_name: str, n: int) -> np.ndarray:
@@ -587,7 +498,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
         Rbar=Rbar, s=s, qbar=qbar, alpha=alpha, gamma=gamma, x0=x0, r=r, constraints=constraints,
         rhc=RHCSettings(H=H, lam=lam, bounds=bounds, penalty=penalty), attacks=attacks,
         local_reference=local_reference, Qbar_input=Qbar_in, source=source,
-        extensions={k: data[k] for k in EXTENSION_KEYS if k in data}, phases=tuple(phases),
+        tables=parse_tables(data, n, T, d_x, d_u, A), phases=tuple(phases),
     )
     if constraints is not None:
         # Deferred import: bounds depends on this module's dataclasses.

@@ -32,25 +32,20 @@ from deepteams.common.errors import ConfigError
 from deepteams.common.features import (
     TeamProblem,
     Term,
-    check_keys,
     dominant,
     feature_terms,
-    graph_adjacency,
-    matrix,
-    number,
     problem_from_scenario,
-    rank_k,
     refuse_unsupported,
     simulate_team,
 )
+from deepteams.common.graphs import weighted
 from deepteams.common.results import Result
 from deepteams.common.scenario import Scenario
+from deepteams.common.tables import OPERATORS
 
 __all__ = ["OPERATORS", "graph_operator", "soft_term", "structural_terms", "simulate_structural",
            "team_problem", "runtime_problem"]
 
-OPERATORS = ("adjacency", "laplacian")
-_KEYS = {"graph", "operator", "gain", "weight", "K", "directed"}
 
 
 def graph_operator(adjacency: np.ndarray, operator: str) -> np.ndarray:
@@ -93,38 +88,21 @@ def soft_term(name: str, gamma: np.ndarray, T: int, G: np.ndarray, h: float, K: 
 
 def structural_terms(sc: Scenario, k: int | str | None = None) -> list[Term]:
     """Terms of ``[structural]`` (``actions``, ``dynamics``); k as in features.feature_terms."""
-    raw = check_keys(sc.extensions.get("structural", {}), {"actions", "dynamics", "k"}, "structural")
-    if "actions" not in raw and "dynamics" not in raw:
+    table = sc.tables.structural
+    if table is None:
         raise ConfigError("structural", "expected a [structural.actions] or [structural.dynamics] table")
-    kk = rank_k(raw.get("k") if k is None else k, "structural.k")
-    n, d_x, d_u = sc.n, sc.d_x, sc.d_u
+    kk = table.k if k is None or k == "all" else int(k)
     terms = []
-    for side in ("actions", "dynamics"):
-        if side not in raw:
+    for t in (table.actions, table.dynamics):
+        if t is None:
             continue
-        where = f"structural.{side}"
-        local_key = "H0" if side == "actions" else "S0"
-        t = check_keys(raw[side], _KEYS | {local_key}, where)
-        m = d_u if side == "actions" else d_x
-        directed = t.get("directed", False)
-        if not isinstance(directed, bool):
-            raise ConfigError(f"{where}.directed", "expected true or false")
-        adj = graph_adjacency(t.get("graph", "ring"), n, f"{where}.graph", directed=directed)
-        op = t.get("operator", "laplacian")
-        if op not in OPERATORS:
-            raise ConfigError(f"{where}.operator", f"expected one of {', '.join(OPERATORS)}")
-        if "K" not in t and m != d_x:
-            raise ConfigError(f"{where}.K", f"required when d_u != d_x: a ({m}, {d_x}) matrix")
-        K = matrix(t.get("K", np.eye(m)), f"{where}.K", (m, d_x))
-        gain = number(t.get("gain", 1.0), f"{where}.gain")
-        weight = number(t.get("weight", 1.0), f"{where}.weight", minimum=0.0)
-        if side == "actions":
-            H0 = matrix(t.get("H0", np.zeros((d_u, d_x))), f"{where}.H0", (d_u, d_x))
-            Mx, Mu = -H0, np.eye(d_u)
+        if t.side == "actions":
+            Mx, Mu = -t.M0, np.eye(sc.d_u)
         else:
-            S0 = matrix(t.get("S0", np.eye(d_x)), f"{where}.S0", (d_x, d_x))
-            Mx, Mu = sc.A - S0, sc.B
-        terms.append(soft_term(side, sc.gamma, sc.T, graph_operator(adj, op), gain, K, Mx, Mu, weight, kk))
+            Mx, Mu = sc.A - t.M0, sc.B
+        adj = weighted(t.graph, sc.n, f"structural.{t.side}.graph", directed=t.directed)
+        terms.append(soft_term(t.side, sc.gamma, sc.T, graph_operator(adj, t.operator), t.gain, t.K, Mx, Mu,
+                               t.weight, kk))
     return terms
 
 
@@ -149,8 +127,9 @@ def team_problem(sc: Scenario) -> TeamProblem:
 
     The k of each table is the file's, as in simulate_features / simulate_structural.
     """
-    refuse_unsupported(sc, "[structural]" if "structural" in sc.extensions else "[features]")
-    if "structural" in sc.extensions:
+    has_structural = sc.tables.structural is not None
+    refuse_unsupported(sc, "[structural]" if has_structural else "[features]")
+    if has_structural:
         return problem_from_scenario(sc, _all_terms(sc, None))
     return problem_from_scenario(sc, feature_terms(sc))
 

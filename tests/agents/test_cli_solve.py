@@ -73,3 +73,12 @@ def test_plot_writes_a_png(tmp_path: Path) -> None:
     p = run("plot", str(npz), "--out", str(png))
     assert p.returncode == 0, p.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_a_misspelt_section4_key_exits_2_naming_it(tmp_path: Path) -> None:
+    bad = tmp_path / "typo.toml"
+    bad.write_text(load("cohesive").source.replace("weight = 2.0", "wieght = 2.0"))
+    for command in (("solve", str(bad)), ("run", str(bad), "--n", "4", "--no-record")):
+        p = run(*command)
+        assert p.returncode == 2, p.stderr
+        assert "features.cohesive.wieght" in p.stderr and "unknown key" in p.stderr

@@ -179,7 +179,7 @@ def test_invalid_tables_name_the_field(table: dict, field: str) -> None:
 
 def test_a_nonconvex_feature_cost_is_refused() -> None:
     tables = _tables(sets=[{"alpha": 1.0, "Qbar": [[-50.0, 0.0], [0.0, -50.0]]}])
-    with pytest.raises(ConfigError, match="not positive semi-definite"):
+    with pytest.raises(ConfigError, match="must be positive semi-definite"):
         simulate_features(from_dict(tables))
 
 

@@ -146,3 +146,40 @@ def test_deep_state_reference_conversion_is_exact_for_any_alphabar(seed: int) ->
     x = rng.standard_normal((sc.T, n, 2))
     u = rng.standard_normal((sc.T, n, 2))
     assert team_cost(sc, x, u) == pytest.approx(team_cost_as_written(sc, x, u), rel=1e-12)
+
+
+MISSPELT = [
+    # (built-in, text of the file, misspelt version, the field the error names)
+    ("cohesive", 'cohesive = { graph = "ring", weight = 2.0 }', 'cohesive = { graph = "ring", wieght = 2.0 }',
+     "features.cohesive.wieght"),
+    ("cohesive", "k = 4", "kk = 4", "features.kk"),
+    ("leader-follower", 'name = "leader"', 'nmae = "leader"', "populations[0].nmae"),
+    ("leader-follower", "B = [[2.0, 0.0], [0.0, 2.0]]", "Bb = [[2.0, 0.0], [0.0, 2.0]]", "populations[0].Bb"),
+    ("structural", "gain = -0.2", "gian = -0.2", "structural.actions.gian"),
+    ("structural", 'operator = "laplacian"', 'operater = "laplacian"', "structural.actions.operater"),
+    ("example1-attacked", "\nrho = 0.9", "\nroh = 0.9", "attacks[0].roh"),
+]
+
+
+@pytest.mark.parametrize(("name", "old", "new", "field"), MISSPELT)
+def test_a_misspelt_key_in_any_table_is_refused_at_load(name: str, old: str, new: str, field: str) -> None:
+    """Every table, Section 4's included, is parsed at load: nothing runs on a typo."""
+    text = load(name).source
+    assert old in text, "the built-in changed: update this test"
+    load_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_text(text.replace(old, new, 1))
+    assert exc.value.field == field
+    assert "unknown key" in str(exc.value)
+
+
+def test_section4_tables_are_typed_frozen_records() -> None:
+    import dataclasses
+
+    sc = load("cohesive")
+    assert sc.tables.features.cohesive.weight == 2.0 and sc.tables.features.k == 4
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sc.tables.features.k = 3  # type: ignore[misc]
+    pops = load("leader-follower").tables.populations
+    assert [p.name for p in pops] == ["leader", "followers"] and pops[0].agents == (0,)
+    assert load("structural").tables.structural.actions.gain == -0.2

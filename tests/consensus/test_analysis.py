@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from deepteams.common import graphs
 from deepteams.common.errors import ConfigError, GraphError
-from deepteams.consensus import analysis, graphs, iterate, weights
+from deepteams.consensus import analysis, iterate, weights
 
 
 def _cases() -> dict[str, np.ndarray]:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from deepteams.common import graphs
 from deepteams.common.errors import GraphError
-from deepteams.consensus import graphs, weights
+from deepteams.consensus import weights
 from deepteams.consensus.analysis import slem
 
 

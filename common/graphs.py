@@ -1,9 +1,11 @@
-"""Communication graphs of the swarm as adjacency matrices.
+"""Graphs of the swarm: who talks to whom (consensus) and who is coupled to whom (the cohesive
+cost and the soft structural constraints of Section 4B). The one graph module of the project.
 
-A graph on ``n`` agents is a symmetric boolean ``np.ndarray`` of shape (n, n) with a
-``False`` diagonal: ``adj[i, j]`` is ``True`` when agents ``i`` and ``j`` exchange values.
-Every builder checks that the graph is connected, because average consensus cannot reach
-the average of a disconnected graph.
+A communication graph on ``n`` agents is a symmetric boolean ``np.ndarray`` of shape (n, n)
+with a ``False`` diagonal: ``adj[i, j]`` is ``True`` when agents ``i`` and ``j`` exchange
+values. Every builder checks that the graph is connected, because average consensus cannot
+reach the average of a disconnected graph. A coupling graph of a scenario table may be weighted
+and directed: :func:`weighted` builds it from a table's graph (a name or an edge list).
 
 >>> ring(4).astype(int)
 array([[0, 1, 0, 1],
@@ -26,7 +28,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import cdist
 
-from deepteams.common.errors import DimensionError, GraphError
+from deepteams.common.errors import ConfigError, DimensionError, GraphError
 
 __all__ = [
     "TOPOLOGIES",
@@ -45,6 +47,7 @@ __all__ = [
     "require_connected",
     "ring",
     "star",
+    "weighted",
 ]
 
 TOPOLOGIES: tuple[str, ...] = (
@@ -258,7 +261,7 @@ def _edge_lines(source: str | os.PathLike[str]) -> list[str]:
             return Path(source).read_text().splitlines()
         except OSError as e:
             raise GraphError(f"cannot read edge list {os.fspath(source)!r}: {e}") from e
-    return source.splitlines()
+    return os.fspath(source).splitlines()
 
 
 def _parse_edge(where: str, tokens: Iterable[Any], n: int) -> tuple[int, int]:
@@ -302,9 +305,11 @@ def from_edge_list(
     return require_connected(_from_pairs(n, ij[:, 0], ij[:, 1]))
 
 
-def _need(name: str, param: str, value: object) -> None:
+def _need(name: str, param: str, value: Any) -> Any:
+    """``value``, which topology ``name`` needs; GraphError when it is missing."""
     if value is None:
         raise GraphError(f"topology {name!r} needs {param}=...; pass it to build()")
+    return value
 
 
 def build(
@@ -333,21 +338,16 @@ def build(
         raise GraphError(f"unknown topology {name!r}; choose one of {', '.join(TOPOLOGIES)}")
     n = _check_n(n)
     if name in ("geometric", "knn"):
-        _need(name, "positions", positions)
-        x = _check_positions(positions)
+        x = _check_positions(_need(name, "positions", positions))
         if x.shape[0] != n:
             raise DimensionError("positions", f"({n}, d)", x.shape)
         if name == "geometric":
-            _need(name, "radius", radius)
-            return random_geometric(x, radius)
-        _need(name, "k", k)
-        return k_nearest(x, k)
+            return random_geometric(x, _need(name, "radius", radius))
+        return k_nearest(x, _need(name, "k", k))
     if name == "erdos-renyi":
-        _need(name, "p", p)
-        return erdos_renyi(n, p, seed)
+        return erdos_renyi(n, _need(name, "p", p), seed)
     if name == "edges":
-        _need(name, "edges", edges)
-        return from_edge_list(edges, n)
+        return from_edge_list(_need(name, "edges", edges), n)
     builders = {"complete": complete, "ring": ring, "path": path, "star": star, "grid": grid}
     return builders[name](n)
 
@@ -377,12 +377,57 @@ def neighbors(adj: np.ndarray, i: int) -> list[int]:
 
 
 def laplacian(adj: np.ndarray) -> np.ndarray:
-    """Graph Laplacian ``L = D - A``, float shape (n, n).
+    """Graph Laplacian ``L = D - S`` of the symmetrized graph S = (A + A') / 2, float (n, n)
+    (x' L x only sees the symmetric part; for a communication graph S = A).
 
     >>> laplacian(path(3))
     array([[ 1., -1.,  0.],
            [-1.,  2., -1.],
            [ 0., -1.,  1.]])
     """
-    a = check_adjacency(adj).astype(float)
-    return np.diag(a.sum(axis=1)) - a
+    a = np.asarray(adj)
+    a = (check_adjacency(a) if a.dtype == bool else a).astype(float)
+    s = 0.5 * (a + a.T)
+    return np.diag(s.sum(axis=1)) - s
+
+
+def weighted(spec: str | Iterable, n: int, where: str, *, directed: bool = False) -> np.ndarray:
+    """Weighted adjacency (n, n) of ``"ring" | "complete" | "path" | "star"`` or an edge list.
+
+    An edge list is ``[[i, j], ...]`` or ``[[i, j, w], ...]`` (as parsed by common/tables.py);
+    undirected unless ``directed`` (then ``[i, j]`` sets only A[i, j]: agent i looks at agent j).
+
+    >>> weighted("path", 3, "g")
+    array([[0., 1., 0.],
+           [1., 0., 1.],
+           [0., 1., 0.]])
+    """
+    A = np.zeros((n, n))
+    if isinstance(spec, str):
+        if spec not in ("ring", "complete", "path", "star"):
+            raise ConfigError(where, "expected one of ring, complete, path, star or an edge list, "
+                                     f"found {spec!r}")
+        if spec == "complete":
+            return np.ones((n, n)) - np.eye(n)
+        edges = [(i, i + 1, 1.0) for i in range(n - 1)]
+        if spec == "ring" and n > 2:
+            edges.append((n - 1, 0, 1.0))
+        if spec == "star":
+            edges = [(0, i, 1.0) for i in range(1, n)]
+        directed = False
+    else:
+        edges = []
+        for e, item in enumerate(spec):
+            item = list(item)
+            ok = len(item) in (2, 3) and all(
+                isinstance(v, int | np.integer) and not isinstance(v, bool) and 0 <= v < n for v in item[:2])
+            if not ok or (len(item) == 3 and not isinstance(item[2], int | float)):
+                raise ConfigError(f"{where}[{e}]", f"expected [i, j] or [i, j, weight], ids in 0..{n - 1}")
+            if item[0] == item[1]:
+                raise ConfigError(f"{where}[{e}]", "self-loops are not edges")
+            edges.append((int(item[0]), int(item[1]), float(item[2]) if len(item) == 3 else 1.0))
+    for i, j, w in edges:
+        A[i, j] += w
+        if not directed:
+            A[j, i] += w
+    return A
