@@ -106,5 +106,18 @@ def test_predicted_mode_reproduces_broadcast_when_unconstrained_and_noiseless(tm
         np.testing.assert_allclose(f["x"], pred.x, rtol=0, atol=1e-9)
         xbar = np.stack([deep(xk, sc.alpha) for xk in f["x"]])
         np.testing.assert_allclose(f["xbar"], xbar, atol=1e-12)
-    # No communication after registration: per agent, register + T states + report (+ cloud).
-    assert summary["messages"] <= 8 * (30 + 3) + 10
+    # No communication after registration: per agent T states (for the log) and one report;
+    # the cloud answers the registrations once (parameters and the registered deep state) and
+    # reports once. Registrations are retried with back-off when unanswered: at least one each.
+    rep = json.loads((tmp_path / "recording.json").read_text())
+    assert rep["complete"] and rep["totals"]["missing"] == 0
+    written = {key: c["written"] for key, c in rep["channels"].items()}
+    root = f"deepteams/{summary['run']}"
+    for i in range(8):
+        assert written[f"{root}/agent/{i}/state"] == 30, i
+        assert written[f"{root}/agent/{i}/report"] == 1, i
+        assert written[f"{root}/agent/{i}/register"] >= 1, i
+    assert written[f"{root}/cloud/deep"] == written[f"{root}/cloud/params"] == 1
+    assert written[f"{root}/cloud/report"] == 1
+    assert not any(key.endswith("/round") for key in written)
+    assert summary["messages"] == sum(written.values())
