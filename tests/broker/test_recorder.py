@@ -134,10 +134,12 @@ def test_every_published_message_is_written(recorded_run: RecordedRun) -> None:
         assert ch["published"] is not None, key
         assert ch["written"] == ch["published"] and ch["missing"] == 0 and ch["seq_gaps"] == 0, key
     keys = Keys(recorded_run.run)
-    assert report["channels"][keys.state(0)]["written"] == T
-    assert report["channels"][keys.deep]["written"] == T
-    assert report["channels"][keys.register(n - 1)]["written"] >= 1  # the very first traffic
-    assert report["totals"]["written"] == report["totals"]["published"] > n * T + T
+    written = {key: ch["written"] for key, ch in report["channels"].items()}
+    for i in range(n):  # exact where the protocol fixes the count
+        assert (written[keys.state(i)], written[keys.report(i)]) == (T, 1), i
+        assert written[keys.register(i)] >= 1, i  # retried with back-off when unanswered
+    assert (written[keys.deep], written[keys.params], written[keys.report(CLOUD)]) == (T, 1, 1)
+    assert report["totals"]["written"] == report["totals"]["published"] == sum(written.values())
     assert is_finished(recorded_run.mcap)
     assert json.loads(read_metadata(recorded_run.mcap)[META_REPORT]["report"])["totals"] == report["totals"]
     (att,) = read_attachments(recorded_run.mcap)
