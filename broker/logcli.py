@@ -1,21 +1,18 @@
 """Subcommands for logs: ``record``, ``replay``, ``analyze`` and ``log recover``.
 
-``add_log_commands(sub)`` adds them to the ``deepteams`` parser's subparsers (idempotent).
-``python -m deepteams.broker.logcli ...`` runs them alone, with the same exit codes as
-``deepteams``: 0 success, 1 a failure, 2 invalid input, 130 interrupted.
+``add_log_commands(sub)`` adds them to the ``deepteams`` parser's subparsers (idempotent); they
+run as ``deepteams record|replay|analyze|log recover`` with its exit codes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
-from collections.abc import Sequence
 from pathlib import Path
 
 from deepteams.common.errors import ConfigError
 
-__all__ = ["add_log_commands", "main"]
+__all__ = ["add_log_commands"]
 
 
 def _existing(path: Path) -> Path:
@@ -52,7 +49,13 @@ def cmd_record(args: argparse.Namespace) -> int:
         live = f"; live on ws://127.0.0.1:{rec.live.port}" if rec.live is not None else ""
         print(f"recording deepteams/{args.run}/** to {args.out}{live} (Ctrl-C to finish)", flush=True)
 
-    code = record(opts, on_ready=ready)
+    security = None
+    if args.certs is not None:
+        from deepteams.common.certs import RECORDER
+        from deepteams.common.security import Security
+
+        security = Security(args.certs, RECORDER)
+    code = record(opts, on_ready=ready, security=security)
     if code == 0:
         from deepteams.broker.recording.layout import META_REPORT
         from deepteams.broker.recording.reader import read_metadata
@@ -68,9 +71,16 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from deepteams.broker.replay import replay
 
+    security = None
+    if args.certs is not None:
+        from deepteams.common.security import Security
+
+        security = Security(args.certs, args.role or "server")
+    elif args.role is not None:
+        raise ConfigError("--role", "a role is a certificate: give --certs DIR too")
     counts = replay(_existing(args.file), speed=args.speed, loop=args.loop, topics=args.topics,
                     connect=args.connect, listen=[args.listen] if args.listen else None,
-                    delay_s=args.delay, liveliness=not args.no_liveliness)
+                    delay_s=args.delay, liveliness=not args.no_liveliness, security=security)
     print(f"replayed {sum(counts.values())} messages on {len(counts)} keys from {args.file}")
     return 0
 
@@ -164,6 +174,9 @@ def add_log_commands(sub) -> None:
     p.add_argument("--report", type=Path, metavar="FILE.json",
                    help="also write the closing report (written vs published per channel) here")
     p.add_argument("--overwrite", action="store_true", help="replace FILE.mcap if it exists")
+    p.add_argument("--certs", type=Path, metavar="DIR",
+                   help="mutual TLS as 'recorder' with the certificates of 'deepteams certs' in DIR "
+                        "(DIR/ca.pem, recorder.pem, recorder.key); endpoints must be tls/HOST:PORT")
     p.add_argument("--foxglove", type=int, metavar="PORT",
                    help="also serve the channels live to Foxglove on ws://127.0.0.1:PORT (0: any free "
                         "port, printed when recording starts)")
@@ -188,6 +201,11 @@ def add_log_commands(sub) -> None:
                    help="wait S seconds before the first message (let subscribers connect)")
     p.add_argument("--no-liveliness", action="store_true",
                    help="do not replay the recorded liveliness tokens")
+    p.add_argument("--certs", type=Path, metavar="DIR",
+                   help="mutual TLS with the certificates of 'deepteams certs' in DIR (the default "
+                        "endpoint becomes tls/; subscribers need a certificate of the same CA)")
+    p.add_argument("--role", metavar="NAME",
+                   help="with --certs: whose certificate to use (default server)")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser(
@@ -216,14 +234,3 @@ def add_log_commands(sub) -> None:
     r.add_argument("--out", type=Path, metavar="OUT",
                    help="where to write (default FILE's stem + .recovered.mcap)")
     r.set_defaults(func=cmd_log_recover)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """The log commands alone (``python -m deepteams.broker.logcli``): the deepteams CLI."""
-    from deepteams.agents.cli import main as cli_main
-
-    return cli_main(argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

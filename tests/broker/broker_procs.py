@@ -24,7 +24,7 @@ from deepteams.common.simulate import simulate
 from deepteams.common.wire import CLOUD, Deep, Event, Keys, Register, Report, State, encode
 
 CLI = [sys.executable, "-m", "deepteams.agents.cli"]
-LOGCLI = [sys.executable, "-m", "deepteams.broker.logcli"]
+LOGCLI = CLI  # the log commands are deepteams subcommands
 NODE_DIR = Path(__file__).resolve().parents[1] / "node"
 SCENARIO = "example1-constrained"
 N, STEPS = 6, 30

@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
-from deepteams.broker.logcli import main
+from deepteams.agents.cli import main
 from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
 from deepteams.broker.recording.recover import recover
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter, decode_raw
