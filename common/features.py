@@ -40,7 +40,8 @@ numbers; :class:`FeatureAgentController` is agent i's row of :class:`Decompositi
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -103,6 +104,9 @@ def riccati_cross(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, N:
 # ----------------------------------------------------------------------------- terms
 
 
+_JOINT = ("JQ", "JR", "JN", "jq", "const")
+
+
 @dataclass(frozen=True)
 class Term:
     """One quadratic term of the team cost, in joint form (true) and feature form (for the decomposition).
@@ -110,15 +114,14 @@ class Term:
     Joint form over the stacked x = (x_1..x_n): |x|_{JQ} - 2 jq_t' x + |u|_{JR} + 2 x' JN u + const_t.
     Feature form: gamma-weighted local weights (Q, R, N) and f features F (n, f) with the global
     weights over the stacked (X^1..X^f): Qf (f d_x)^2, Rf (f d_u)^2, Nf (f d_x, f d_u), qf (T, f d_x).
+
+    The joint form is (n d_x)^2 numbers: it is built on first use only (``joint`` returns it as a
+    dict of the names in ``_JOINT``), so an agent or the cloud server, which need only the
+    feature form and their own row of F, never hold an n-sized matrix.
     """
 
     name: str
     stages: str
-    JQ: np.ndarray
-    JR: np.ndarray
-    JN: np.ndarray
-    jq: np.ndarray  # (T, n d_x)
-    const: np.ndarray  # (T,)
     Q: np.ndarray
     R: np.ndarray
     N: np.ndarray
@@ -127,8 +130,37 @@ class Term:
     Rf: np.ndarray
     Nf: np.ndarray
     qf: np.ndarray  # (T, f d_x)
+    joint: Callable[[], dict[str, np.ndarray]] = field(repr=False, compare=False, default=dict)
     labels: tuple[str, ...] = ()
     table: str = "features"  # the scenario table it comes from, for error messages
+    _cache: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def _joint(self, name: str) -> np.ndarray:
+        if not self._cache:
+            self._cache.update(self.joint())
+        return self._cache[name]
+
+    @property
+    def JQ(self) -> np.ndarray:
+        return self._joint("JQ")
+
+    @property
+    def JR(self) -> np.ndarray:
+        return self._joint("JR")
+
+    @property
+    def JN(self) -> np.ndarray:
+        return self._joint("JN")
+
+    @property
+    def jq(self) -> np.ndarray:
+        """(T, n d_x)"""
+        return self._joint("jq")
+
+    @property
+    def const(self) -> np.ndarray:
+        """(T,)"""
+        return self._joint("const")
 
     def active(self, T: int) -> np.ndarray:
         """Boolean (T,): the stages at which the term is counted."""
@@ -140,29 +172,40 @@ class Term:
 
 def _zeros_term(name: str, stages: str, n: int, T: int, d_x: int, d_u: int, f: int) -> dict[str, Any]:
     return dict(
-        name=name, stages=stages, JQ=np.zeros((n * d_x, n * d_x)), JR=np.zeros((n * d_u, n * d_u)),
-        JN=np.zeros((n * d_x, n * d_u)), jq=np.zeros((T, n * d_x)), const=np.zeros(T),
+        name=name, stages=stages,
         Q=np.zeros((d_x, d_x)), R=np.zeros((d_u, d_u)), N=np.zeros((d_x, d_u)), F=np.zeros((n, f)),
         Qf=np.zeros((f * d_x, f * d_x)), Rf=np.zeros((f * d_u, f * d_u)), Nf=np.zeros((f * d_x, f * d_u)),
         qf=np.zeros((T, f * d_x)),
     )
 
 
+def _joint_zeros(n: int, T: int, d_x: int, d_u: int, **parts: np.ndarray) -> dict[str, np.ndarray]:
+    """A joint form: the given parts, zeros for the others."""
+    out = dict(JQ=np.zeros((n * d_x, n * d_x)), JR=np.zeros((n * d_u, n * d_u)),
+               JN=np.zeros((n * d_x, n * d_u)), jq=np.zeros((T, n * d_x)), const=np.zeros(T))
+    out.update(parts)
+    return out
+
+
 def base_term(sc: Scenario) -> Term:
     """The scenario's own cost, eq. (per_step_cost): feature 0 is alpha."""
     n, T, d_x, d_u = sc.n, sc.T, sc.d_x, sc.d_u
     t = _zeros_term("base", "all", n, T, d_x, d_u, 1)
-    C = sc.alpha[None, :] / n
-    w = np.diag(sc.gamma / n)
     Qbar_in = sc.Qbar if sc.Qbar_input is None else sc.Qbar_input
-    t.update(
-        JQ=np.kron(w, sc.Q) + np.kron(C.T @ C, sc.Qbar), JR=np.kron(w, sc.R) + np.kron(C.T @ C, sc.Rbar),
-        jq=((sc.gamma / n)[:, None] * (sc.r @ sc.Q.T)).reshape(1, -1) + np.kron(C, sc.qbar).reshape(T, -1),
-        const=np.full(T, float(np.sum(sc.gamma * np.einsum("id,de,ie->i", sc.r, sc.Q, sc.r))) / n)
-        + np.einsum("td,de,te->t", sc.s, Qbar_in, sc.s),
-        Q=sc.Q, R=sc.R, F=sc.alpha[:, None].copy(), Qf=sc.Qbar, Rf=sc.Rbar, qf=sc.qbar.copy(),
-        labels=("alpha",), table="cost",
-    )
+
+    def joint() -> dict[str, np.ndarray]:
+        C = sc.alpha[None, :] / n
+        w = np.diag(sc.gamma / n)
+        return _joint_zeros(
+            n, T, d_x, d_u,
+            JQ=np.kron(w, sc.Q) + np.kron(C.T @ C, sc.Qbar), JR=np.kron(w, sc.R) + np.kron(C.T @ C, sc.Rbar),
+            jq=((sc.gamma / n)[:, None] * (sc.r @ sc.Q.T)).reshape(1, -1)
+            + np.kron(C, sc.qbar).reshape(T, -1),
+            const=np.full(T, float(np.sum(sc.gamma * np.einsum("id,de,ie->i", sc.r, sc.Q, sc.r))) / n)
+            + np.einsum("td,de,te->t", sc.s, Qbar_in, sc.s))
+
+    t.update(Q=sc.Q, R=sc.R, F=sc.alpha[:, None].copy(), Qf=sc.Qbar, Rf=sc.Rbar, qf=sc.qbar.copy(),
+             labels=("alpha",), table="cost", joint=joint)
     return Term(**t)
 
 
@@ -171,11 +214,14 @@ def feature_set_term(sc: Scenario, alpha: np.ndarray, Qbar: np.ndarray, Rbar: np
     """An extra set of influence factors with cost |X - s_t|_Qbar + |U|_Rbar (s: (T, d_x))."""
     n, T = sc.n, sc.T
     t = _zeros_term(name, "all", n, T, sc.d_x, sc.d_u, 1)
-    C = alpha[None, :] / n
     q = s @ Qbar.T
-    t.update(JQ=np.kron(C.T @ C, Qbar), JR=np.kron(C.T @ C, Rbar), jq=np.kron(C, q).reshape(T, -1),
-             const=np.einsum("td,de,te->t", s, Qbar, s), F=alpha[:, None].copy(), Qf=Qbar, Rf=Rbar, qf=q,
-             labels=(name,))
+
+    def joint() -> dict[str, np.ndarray]:
+        C = alpha[None, :] / n
+        return _joint_zeros(n, T, sc.d_x, sc.d_u, JQ=np.kron(C.T @ C, Qbar), JR=np.kron(C.T @ C, Rbar),
+                            jq=np.kron(C, q).reshape(T, -1), const=np.einsum("td,de,te->t", s, Qbar, s))
+
+    t.update(F=alpha[:, None].copy(), Qf=Qbar, Rf=Rbar, qf=q, labels=(name,), joint=joint)
     return Term(**t)
 
 
@@ -195,7 +241,8 @@ def cohesive_term(sc: Scenario, adjacency: np.ndarray, weight: float, W: np.ndar
     keep = dominant(lam, k)
     f = keep.size
     t = _zeros_term("cohesive", "all", n, T, d_x, sc.d_u, f)
-    t.update(JQ=(weight / n) * np.kron(Lg, W), F=np.sqrt(n) * V[:, keep],
+    t.update(joint=lambda: _joint_zeros(n, T, d_x, sc.d_u, JQ=(weight / n) * np.kron(Lg, W)),
+             F=np.sqrt(n) * V[:, keep],
              Qf=scipy.linalg.block_diag(*[weight * lam[j] * W for j in keep]) if f else t["Qf"],
              labels=tuple(f"cohesive:lambda={lam[j]:.4g}" for j in keep))
     return Term(**t)

@@ -61,9 +61,14 @@ def soft_term(name: str, gamma: np.ndarray, T: int, G: np.ndarray, h: float, K: 
     n = gamma.size
     m, d_x = K.shape
     d_u = Mu.shape[1]
-    Wg = (weight / n) * np.kron(np.diag(gamma), np.eye(m))
-    Ex = np.kron(np.eye(n), Mx) - h * np.kron(G, K)
-    Eu = np.kron(np.eye(n), Mu)
+
+    def joint() -> dict[str, np.ndarray]:
+        Wg = (weight / n) * np.kron(np.diag(gamma), np.eye(m))
+        Ex = np.kron(np.eye(n), Mx) - h * np.kron(G, K)
+        Eu = np.kron(np.eye(n), Mu)
+        return dict(JQ=Ex.T @ Wg @ Ex, JR=Eu.T @ Wg @ Eu, JN=Ex.T @ Wg @ Eu, jq=np.zeros((T, n * d_x)),
+                    const=np.zeros(T))
+
     Pm, sig, Vt = np.linalg.svd(np.sqrt(gamma)[:, None] * G)
     keep = dominant(sig, k) if h != 0 else np.array([], dtype=int)
     kk = keep.size
@@ -79,8 +84,7 @@ def soft_term(name: str, gamma: np.ndarray, T: int, G: np.ndarray, h: float, K: 
         Qf[b, a] += -weight * h * s * K.T @ Mx
         Nf[b, j * d_u:(j + 1) * d_u] += -weight * h * s * K.T @ Mu
     return Term(
-        name=name, stages="decisions", JQ=Ex.T @ Wg @ Ex, JR=Eu.T @ Wg @ Eu, JN=Ex.T @ Wg @ Eu,
-        jq=np.zeros((T, n * d_x)), const=np.zeros(T), Q=weight * Mx.T @ Mx, R=weight * Mu.T @ Mu,
+        name=name, stages="decisions", joint=joint, Q=weight * Mx.T @ Mx, R=weight * Mu.T @ Mu,
         N=weight * Mx.T @ Mu, F=F, Qf=Qf, Rf=np.zeros((f * d_u, f * d_u)), Nf=Nf, qf=np.zeros((T, f * d_x)),
         labels=tuple(f"{name}:{side}{j}" for side in ("a", "b") for j in range(kk)), table="structural",
     )
