@@ -1,7 +1,8 @@
 """Foxglove messages as plain dicts, and the official JSON schemas they follow.
 
-The schemas in ``foxglove_schemas/`` are verbatim copies of the ``jsonschema`` export of the
-npm package ``@foxglove/schemas`` 2.1.0 (``tests/broker/test_foxglove_node.py`` checks that
+The schemas in ``foxglove_schemas/`` (``foxglove.SceneUpdate``, ``foxglove.Log``,
+``foxglove.FrameTransform``) are verbatim copies of the ``jsonschema`` export of the npm package
+``@foxglove/schemas`` 2.1.0 (``tests/broker/test_foxglove_node.py`` checks that
 they still match it). Register a channel with them and write what the builders return::
 
     log.channel("/scene", foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE))
@@ -16,8 +17,8 @@ import copy
 import functools
 import json
 import operator
-from collections.abc import Collection, Sequence
-from dataclasses import dataclass
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, replace
 from enum import IntEnum
 from importlib import resources
 from typing import Any
@@ -30,6 +31,7 @@ from deepteams.common.errors import DimensionError, LogError
 __all__ = [
     "SCENE_UPDATE",
     "LOG",
+    "FRAME_TRANSFORM",
     "SCHEMA_NAMES",
     "LogLevel",
     "SceneStyle",
@@ -37,16 +39,22 @@ __all__ = [
     "timestamp",
     "log_message",
     "scene_update",
+    "frame_transform",
+    "dashes",
 ]
 
 SCENE_UPDATE = "foxglove.SceneUpdate"
 LOG = "foxglove.Log"
-SCHEMA_NAMES = (SCENE_UPDATE, LOG)
+FRAME_TRANSFORM = "foxglove.FrameTransform"
+SCHEMA_NAMES = (SCENE_UPDATE, LOG, FRAME_TRANSFORM)
 
 Color = tuple[float, float, float, float]
 """RGBA, each in [0, 1]."""
 
-_LINE_LIST = 2  # foxglove.LineType: segments 0-1, 2-3, ...
+_LINE_STRIP = 0  # foxglove.LineType: 0-1, 1-2, ...
+_LINE_LOOP = 1  # 0-1, 1-2, ..., (n-1)-0
+_LINE_LIST = 2  # segments 0-1, 2-3, ...
+_RING_SIDES = 32
 _IDENTITY_POSE = {
     "position": {"x": 0.0, "y": 0.0, "z": 0.0},
     "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
@@ -143,16 +151,44 @@ def log_message(
 
 @dataclass(frozen=True)
 class SceneStyle:
-    """Sizes (world units, except the line width in pixels) and colors of ``scene_update``."""
+    """Sizes (world units, except line widths in pixels) and colors of ``scene_update``.
+
+    The deep state and the target are drawn as rings (hollow, so the agents inside stay
+    visible) with a small dot at their center. Trails: an agent's is a thin solid line (red and
+    dashed when it is attacked), the deep state's (the team's center of mass) a blue dotted
+    line; ``dash``/``dot`` are the lengths of a dash or dot and of the gap after it.
+    """
 
     agent_diameter: float = 0.15
     marker_diameter: float = 0.35
+    center_diameter: float = 0.05
     line_width_px: float = 1.5
+    marker_width_px: float = 3.0
+    trail_width_px: float = 1.5
+    com_width_px: float = 3.0
+    dash: tuple[float, float] = (0.06, 0.04)
+    dot: tuple[float, float] = (0.012, 0.03)
     agent_color: Color = (0.20, 0.45, 0.90, 1.0)
     attacked_color: Color = (0.90, 0.10, 0.10, 1.0)
     deep_state_color: Color = (0.10, 0.75, 0.30, 0.9)
-    target_color: Color = (1.00, 0.75, 0.00, 0.6)
+    target_color: Color = (1.00, 0.60, 0.00, 0.9)
     edge_color: Color = (0.55, 0.55, 0.55, 0.6)
+    trail_color: Color = (0.35, 0.55, 0.85, 0.55)
+    com_color: Color = (0.00, 0.20, 1.00, 1.0)
+
+    def scaled(self, factor: float) -> SceneStyle:
+        """The same style with every world size times ``factor`` (for scenes of another extent)."""
+        f = float(factor)
+        if not (np.isfinite(f) and f > 0):
+            raise LogError(f"scale factor {factor!r} must be finite and > 0")
+        return replace(
+            self,
+            agent_diameter=self.agent_diameter * f,
+            marker_diameter=self.marker_diameter * f,
+            center_diameter=self.center_diameter * f,
+            dash=(self.dash[0] * f, self.dash[1] * f),
+            dot=(self.dot[0] * f, self.dot[1] * f),
+        )
 
 
 def _color(rgba: Color) -> dict[str, float]:
@@ -168,6 +204,15 @@ def _point3(field: str, p: ArrayLike) -> dict[str, float]:
         raise LogError(f"{field} = {v.tolist()} is not finite; cannot draw it")
     x, y, z = (*v.tolist(), 0.0)[:3]
     return {"x": x, "y": y, "z": z}
+
+
+def _points3(field: str, path: ArrayLike) -> np.ndarray:
+    """A path as an (m, 3) array (z = 0 for 2-D paths); rows that are not finite are dropped."""
+    v = np.asarray(path, dtype=float)
+    if v.ndim != 2 or v.shape[1] not in (2, 3):
+        raise DimensionError(field, "(m, 2) or (m, 3)", v.shape)
+    v = v[np.isfinite(v).all(axis=1)]
+    return v if v.shape[1] == 3 else np.column_stack([v, np.zeros(len(v))])
 
 
 def _entity(
@@ -199,6 +244,71 @@ def _sphere(position: dict[str, float], diameter: float, rgba: Color) -> dict[st
     }
 
 
+def _line(kind: int, points: Sequence[dict[str, float]], rgba: Color, width_px: float) -> dict[str, Any]:
+    return {
+        "type": kind,
+        "pose": copy.deepcopy(_IDENTITY_POSE),
+        "thickness": float(width_px),
+        "scale_invariant": True,
+        "points": list(points),
+        "color": _color(rgba),
+        "colors": [],
+        "indices": [],
+    }
+
+
+def _xyz(rows: np.ndarray) -> list[dict[str, float]]:
+    return [{"x": x, "y": y, "z": z} for x, y, z in rows.tolist()]
+
+
+def dashes(path: ArrayLike, on: float, off: float) -> np.ndarray:
+    """The dashes of a polyline as segment end points, pairs of rows for a LINE_LIST.
+
+    Measured along the path: ``on`` drawn, ``off`` skipped, repeated from the first point, so
+    the pattern does not depend on how far apart the points are. ``path``: (m, d) rows.
+
+    >>> dashes([[0.0, 0.0], [1.0, 0.0]], 0.25, 0.25).tolist()
+    [[0.0, 0.0], [0.25, 0.0], [0.5, 0.0], [0.75, 0.0]]
+    """
+    p = np.asarray(path, dtype=float)
+    if p.ndim != 2:
+        raise DimensionError("path", "(m, d)", p.shape)
+    if not (on > 0 and off >= 0):
+        raise LogError(f"dash {on!r} must be > 0 and gap {off!r} >= 0")
+    if len(p) < 2:
+        return np.zeros((0, p.shape[1]))
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    if total <= 0:
+        return np.zeros((0, p.shape[1]))
+    period = on + off
+    starts = np.arange(0.0, total, period)
+    ends = np.minimum(starts + on, total)
+    keep = ends > starts
+    along = np.column_stack([starts[keep], ends[keep]]).ravel()
+    out = np.column_stack([np.interp(along, cum, p[:, c]) for c in range(p.shape[1])])
+    return out
+
+
+def _trail(path: np.ndarray, rgba: Color, width_px: float,
+           pattern: tuple[float, float] | None) -> list[dict[str, Any]]:
+    if len(path) < 2:
+        return []
+    if pattern is None:
+        return [_line(_LINE_STRIP, _xyz(path), rgba, width_px)]
+    pts = dashes(path, *pattern)
+    return [_line(_LINE_LIST, _xyz(pts), rgba, width_px)] if len(pts) else []
+
+
+def _ring(center: dict[str, float], diameter: float, rgba: Color, width_px: float) -> dict[str, Any]:
+    a = np.linspace(0.0, 2 * np.pi, _RING_SIDES, endpoint=False)
+    r = diameter / 2
+    pts = [{"x": center["x"] + r * float(np.cos(t)), "y": center["y"] + r * float(np.sin(t)),
+            "z": center["z"]} for t in a]
+    return _line(_LINE_LOOP, pts, rgba, width_px)
+
+
 def scene_update(
     timestamp_ns: int,
     frame_id: str,
@@ -208,14 +318,20 @@ def scene_update(
     attacked: Collection[int] = frozenset(),
     edges: Sequence[tuple[int, int]] | None = None,
     *,
+    trails: Mapping[int, ArrayLike] | None = None,
+    com_trail: ArrayLike | None = None,
     style: SceneStyle = SceneStyle(),  # noqa: B008 (frozen, so sharing the default is safe)
 ) -> dict[str, Any]:
-    """A ``foxglove.SceneUpdate`` of the swarm at one instant.
+    """A ``foxglove.SceneUpdate`` of the swarm at one instant, and the paths so far.
 
     Entities: ``agent/<i>`` (a sphere per agent, red if ``i`` is in ``attacked``; metadata
-    ``attacked`` = "true"/"false"), ``deep_state`` and ``target`` (larger spheres of their own
-    colors) and, when ``edges`` is given, ``graph``: one line list with a segment per edge
-    ``(i, j)`` (no lines for an empty list, so the previous graph is cleared).
+    ``attacked`` = "true"/"false"), ``deep_state`` and ``target`` (a ring of their own color
+    around a small dot, so agents inside stay visible) and, when ``edges`` is given, ``graph``:
+    one line list with a segment per edge ``(i, j)`` (no lines for an empty list, so the
+    previous graph is cleared). With ``trails`` (agent -> its positions so far, (m, 2) or
+    (m, 3), oldest first): ``trail/<i>``, a line strip, red and dashed for an attacked agent;
+    with ``com_trail`` (the deep state's positions so far): ``trail/deep_state``, blue dotted.
+    Rows of a trail that are not finite (steps not seen) are left out.
 
     ``agents``: positions, shape (n, 2) or (n, 3) (z = 0 when 2-D); ``deep_state`` and
     ``target``: the position part, shape (2,) or (3,).
@@ -244,12 +360,41 @@ def scene_update(
         ("deep_state", deep_state, style.deep_state_color),
         ("target", target, style.target_color),
     ):
-        sphere = _sphere(_point3(entity_id, where), style.marker_diameter, color)
-        entities.append(_entity(time, frame_id, entity_id, spheres=[sphere], lines=[]))
+        center = _point3(entity_id, where)
+        dot = _sphere(center, style.center_diameter, color)
+        ring = _ring(center, style.marker_diameter, color, style.marker_width_px)
+        entities.append(_entity(time, frame_id, entity_id, spheres=[dot], lines=[ring]))
     if edges is not None:
         lines = _graph_lines(points, edges, style)
         entities.append(_entity(time, frame_id, "graph", spheres=[], lines=lines))
+    for i, path in sorted((trails or {}).items()):
+        i = operator.index(i)
+        if not 0 <= i < n:
+            raise LogError(f"trail of agent {i}: not in 0..{n - 1}")
+        lines = (_trail(_points3(f"trails[{i}]", path), style.attacked_color, style.trail_width_px,
+                        style.dash) if i in hit else
+                 _trail(_points3(f"trails[{i}]", path), style.trail_color, style.trail_width_px, None))
+        entities.append(_entity(time, frame_id, f"trail/{i}", spheres=[], lines=lines))
+    if com_trail is not None:
+        lines = _trail(_points3("com_trail", com_trail), style.com_color, style.com_width_px, style.dot)
+        entities.append(_entity(time, frame_id, "trail/deep_state", spheres=[], lines=lines))
     return {"deletions": [], "entities": entities}
+
+
+def frame_transform(timestamp_ns: int, parent: str, child: str,
+                    translation: ArrayLike = (0.0, 0.0, 0.0)) -> dict[str, Any]:
+    """A ``foxglove.FrameTransform``: ``child`` at ``translation`` in ``parent``, not rotated.
+
+    Published once at the start (``/deepteams/tf``) so that viewers know the ``world`` frame
+    before the first scene arrives.
+    """
+    return {
+        "timestamp": timestamp(timestamp_ns),
+        "parent_frame_id": str(parent),
+        "child_frame_id": str(child),
+        "translation": _point3("translation", translation),
+        "rotation": dict(_IDENTITY_POSE["orientation"]),
+    }
 
 
 def _graph_lines(
@@ -264,15 +409,6 @@ def _graph_lines(
         indices += [i, j]
     if not indices:
         return []
-    return [
-        {
-            "type": _LINE_LIST,
-            "pose": copy.deepcopy(_IDENTITY_POSE),
-            "thickness": float(style.line_width_px),
-            "scale_invariant": True,
-            "points": points,
-            "color": _color(style.edge_color),
-            "colors": [],
-            "indices": indices,
-        }
-    ]
+    line = _line(_LINE_LIST, points, style.edge_color, style.line_width_px)
+    line["indices"] = indices
+    return [line]
