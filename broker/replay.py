@@ -1,7 +1,8 @@
 """Replay a recording onto Zenoh: the recorded payloads, byte for byte, at their original keys.
 
-Only the ``<key>/raw`` channels are replayed (see broker/recording/layout.py), in log-time order, so a
-recording of a replay carries exactly the original payloads; the derived ``/deepteams/...``
+Only the raw channels (``raw/<key>``, or ``<key>/raw`` in older files; see
+broker/recording/layout.py) are replayed, in log-time order, so a recording of a replay carries
+exactly the original payloads; the derived ``/deepteams/...``
 channels are not. Timing: a message recorded ``dt`` after the first one is published ``dt / speed``
 after the replay starts (``speed`` 0 or infinity: as fast as possible). Liveliness tokens that
 were recorded are declared and undeclared again at their times.
@@ -22,11 +23,12 @@ from pathlib import Path
 import zenoh
 from mcap.reader import make_reader
 
-from deepteams.broker.recording.layout import LIVELINESS_SCHEMA_NAME
+from deepteams.broker.recording.layout import LIVELINESS_SCHEMA_NAME, raw_key
 from deepteams.broker.recording.reader import is_finished, read_messages
-from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, decode_raw
+from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, decode_raw
 from deepteams.common.bus import DEFAULT_ENDPOINT, make_config
 from deepteams.common.errors import ConfigError, LogError
+from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
 __all__ = ["RawSample", "iter_raw", "replay"]
 
@@ -63,8 +65,8 @@ def iter_raw(path: str | Path, *, pattern: str | None = None) -> Iterator[RawSam
     if not path.is_file():
         raise ConfigError(str(path), "no such recording")
     for m in read_messages(path, topics=_wanted_topics(path)):
-        if m.schema_name == RAW_SCHEMA_NAME and m.topic.endswith(RAW_SUFFIX):
-            key = m.topic[: -len(RAW_SUFFIX)]
+        key = raw_key(m.topic) if m.schema_name == RAW_SCHEMA_NAME else None
+        if key is not None:
             sample = RawSample(m.log_time_ns, key, decode_raw(m.message))
         elif m.schema_name == LIVELINESS_SCHEMA_NAME:
             sample = RawSample(m.log_time_ns, m.topic, None, bool(m.message.get("alive")))
@@ -85,12 +87,15 @@ def replay(
     delay_s: float = 0.0,
     liveliness: bool = True,
     stop: threading.Event | None = None,
+    security: Security | None = None,
 ) -> dict[str, int]:
     """Publish the recording at ``path``; returns the messages published per key (all passes).
 
     ``connect``: router endpoints to connect to as a client; without it the replay is itself a
     router listening on ``listen`` (default the standard endpoint), and ``delay_s`` gives
     subscribers time to connect. ``loop`` repeats until SIGINT/SIGTERM or ``stop``.
+    ``security``: mutual TLS with that role's certificate (``tls/`` endpoints only; the default
+    listen endpoint becomes the ``tls/`` twin of the standard one).
     """
     if not (isinstance(speed, int | float) and speed >= 0):  # also rejects NaN
         raise ConfigError("speed", f"expected a factor >= 0 (0 = as fast as possible), found {speed!r}")
@@ -102,8 +107,18 @@ def replay(
                        "was it written by the deepteams recorder?")
     scale = 0.0 if speed == 0 or math.isinf(speed) else 1e-9 / speed
     stop = stop if stop is not None else threading.Event()
+    if not connect and not listen:
+        listen = [tls_endpoint(DEFAULT_ENDPOINT) if security is not None else DEFAULT_ENDPOINT]
+    for ep in connect or listen or []:
+        option = "--connect" if connect else "--listen"
+        if security is None:
+            plain_endpoint(ep, option)
+        else:
+            tls_endpoint(ep, option, strict=True)
     conf = (make_config("client", connect=connect) if connect
-            else make_config("router", listen=listen or [DEFAULT_ENDPOINT]))
+            else make_config("router", listen=listen))
+    if security is not None:
+        security.apply(conf)
     old = {}
     if threading.current_thread() is threading.main_thread():
         old = {sig: signal.signal(sig, lambda _s, _f: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -2,10 +2,17 @@
 
 Topics start with ``/`` (never a Zenoh key, never replayed); their names and schemas are in
 :mod:`.layout`. ``/deepteams/scene`` (``foxglove.SceneUpdate`` on every Deep message: a sphere
-per agent at its latest state, the deep state, the target s, the scenario's attacked agents in
-red), ``/deepteams/log`` (``foxglove.Log``), ``/deepteams/plot/deep_state``,
-``/deepteams/plot/team_cost`` (needs the scenario), ``/deepteams/plot/solve`` (slack and solve
-times) and ``/deepteams/plot/consensus`` (consensus mode: the error after each round).
+per agent at its latest state, the scenario's attacked agents in red, the deep state and the
+target s as rings, and the paths so far: a trail per agent for at most :data:`TRAIL_AGENTS`
+of them (:func:`trail_agents`; the attacked ones red and dashed) and the deep state's, the
+team's center of mass, blue and dotted), ``/deepteams/tf`` (``foxglove.FrameTransform``: the
+``world`` frame, once at the start), ``/deepteams/log`` (``foxglove.Log``),
+``/deepteams/plot/deep_state``, ``/deepteams/plot/team_cost`` (needs the scenario),
+``/deepteams/plot/solve`` (slack and solve times) and ``/deepteams/plot/consensus`` (consensus
+mode: the error after each round).
+
+Dimensions: a state is drawn at itself in 2-D and 3-D, at (x, 0) in 1-D and at its first two
+components for d_x > 3 (:func:`position`); the plots carry the full vectors.
 """
 
 from __future__ import annotations
@@ -25,12 +32,18 @@ from deepteams.broker.recording.layout import (
     PLOT_SCHEMAS,
     PLOT_SOLVE_TOPIC,
     SCENE_TOPIC,
+    TF_TOPIC,
+    WORLD_FRAME,
 )
 from deepteams.common.cost import step_costs
 from deepteams.common.scenario import Scenario
 from deepteams.common.wire import CLOUD, SUPERVISOR, Deep, Event, Round, State
 
-__all__ = ["Derived", "derived_schemas", "event_line"]
+__all__ = ["Derived", "derived_schemas", "event_line", "position", "trail_agents", "scene_style",
+           "TRAIL_AGENTS"]
+
+TRAIL_AGENTS = 30
+"""At most this many agents get a trail (the paper's figures show 30); every agent a sphere."""
 
 _EVENT_LEVELS = {"straggled": foxglove.LogLevel.WARNING, "attack": foxglove.LogLevel.WARNING,
                  "left": foxglove.LogLevel.WARNING, "infeasible": foxglove.LogLevel.ERROR,
@@ -42,6 +55,7 @@ def derived_schemas() -> dict[str, tuple[str, Mapping[str, Any]]]:
     return {
         SCENE_TOPIC: (foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE)),
         LOG_TOPIC: (foxglove.LOG, foxglove.json_schema(foxglove.LOG)),
+        TF_TOPIC: (foxglove.FRAME_TRANSFORM, foxglove.json_schema(foxglove.FRAME_TRANSFORM)),
         **PLOT_SCHEMAS,
     }
 
@@ -53,11 +67,49 @@ def event_line(msg: Event) -> tuple[foxglove.LogLevel, str, str]:
     return level, _who(msg.sender), text
 
 
-def _position(v: np.ndarray) -> np.ndarray:
+def position(v: np.ndarray) -> np.ndarray:
     """Where to draw a state: itself in 2-D or 3-D, (x, 0) in 1-D, the first two entries else."""
+    v = np.asarray(v, dtype=float)
     if v.size == 1:
         return np.array([v[0], 0.0])
     return v if v.size in (2, 3) else v[:2]
+
+
+_position = position
+
+
+def trail_agents(n: int, attacked: tuple[int, ...] = (), limit: int = TRAIL_AGENTS) -> list[int]:
+    """The agents drawn with a trail: all of them up to ``limit``; else the attacked ones and
+    evenly spaced others (always agent 0), ``limit`` in all, sorted.
+
+    >>> trail_agents(5), trail_agents(100, (7,), limit=4)
+    ([0, 1, 2, 3, 4], [0, 7, 33, 66])
+    """
+    if n <= limit:
+        return list(range(n))
+    chosen = {i for i in attacked if 0 <= i < n}
+    for i in np.linspace(0, n, max(limit - len(chosen), 0), endpoint=False).astype(int).tolist():
+        if len(chosen) >= limit:
+            break
+        chosen.add(i)
+    return sorted(chosen)[:limit]
+
+
+def scene_style(sc: Scenario | None) -> foxglove.SceneStyle:
+    """The default style scaled to the scenario's extent (initial states and targets)."""
+    if sc is None:
+        return foxglove.SceneStyle()
+    pts = np.array([position(v) for v in (*sc.x0, *sc.s)])
+    extent = float(np.max(np.ptp(pts, axis=0))) if len(pts) else 0.0
+    # The default sizes suit a scene about 2 units across.
+    return foxglove.SceneStyle().scaled(min(max(extent / 2.0, 0.05), 1e3)) if extent > 0 else \
+        foxglove.SceneStyle()
+
+
+def _path(by_step: Mapping[int, np.ndarray], dim: int) -> np.ndarray:
+    """The positions of a path in step order, those of the scene's dimension only."""
+    rows = [by_step[k] for k in sorted(by_step) if by_step[k].size == dim]
+    return np.array(rows) if rows else np.zeros((0, dim))
 
 
 def _who(sender: int) -> str:
@@ -71,6 +123,7 @@ class Derived:
                  from_states: bool = False) -> None:
         self.sc = sc
         self.edges = [tuple(e) for e in edges] if edges else None  # the communication graph
+        self.consensus = self.edges is not None  # only consensus runs have a graph
         # No cloud broadcast every step (consensus, predicted modes): draw scenes from states.
         self.from_states = from_states
         self.reported: dict[int, int] = defaultdict(int)
@@ -81,6 +134,11 @@ class Derived:
         self.solve_ns: dict[int, int] = {}
         self.stage = 0  # stages 0..stage-1 have been costed
         self.cost = 0.0
+        self.style = scene_style(sc)
+        self.trailed: set[int] = set(trail_agents(sc.n, sc.attacked_agents)) if sc is not None \
+            else set(range(TRAIL_AGENTS))
+        self.paths: dict[int, dict[int, np.ndarray]] = defaultdict(dict)  # agent -> step -> pos
+        self.com_path: dict[int, np.ndarray] = {}  # step -> drawn deep state
         if sc is not None:
             self.x = np.full((sc.T, sc.n, sc.d_x), np.nan)
             self.u = np.full((sc.T, sc.n, sc.d_u), np.nan)
@@ -89,6 +147,8 @@ class Derived:
     def on_state(self, st: State) -> list[tuple[str, dict[str, Any]]]:
         i, k = st.sender, st.step
         self.latest[i] = np.asarray(st.x, dtype=float)
+        if i in self.trailed and k >= 0 and self.latest[i].size:
+            self.paths[i][k] = position(self.latest[i])
         self.slack[i] = st.slack
         self.solve_ns[i] = st.solve_ns
         sc = self.sc
@@ -162,8 +222,14 @@ class Derived:
         attacked = [i for i in (sc.attacked_agents if sc is not None else ()) if i < n]
         agents = np.array(rows) if rows else np.zeros((0, _position(xbar).size))
         edges = [(i, j) for i, j in self.edges if i < n and j < n] if self.edges else None
-        return foxglove.scene_update(max(d.stamp_ns, 0), "world", agents, _position(xbar),
-                                     _position(s), attacked, edges)
+        here = _position(xbar)
+        if d.step >= 0:
+            self.com_path[d.step] = here
+        dim = agents.shape[1]
+        trails = {i: _path(self.paths[i], dim) for i in sorted(self.trailed) if i < n and self.paths.get(i)}
+        com = _path(self.com_path, dim) if self.com_path else None
+        return foxglove.scene_update(max(d.stamp_ns, 0), WORLD_FRAME, agents, here, _position(s),
+                                     attacked, edges, trails=trails, com_trail=com, style=self.style)
 
     def _costs(self) -> list[dict[str, Any]]:
         sc = self.sc

@@ -2,28 +2,33 @@
 
 The recorder (:mod:`.recorder`) writes these; replay and analysis read them.
 
-Channels written
+Channels written (in the order a viewer's topic list sorts them: ``/`` first, ``raw/`` last)
+    Derived channels, topics starting with ``/`` (never a Zenoh key, never replayed): what a
+    user opens. ``/deepteams/scene`` (``foxglove.SceneUpdate`` on every Deep message: a sphere
+    per agent at its latest state, the deep state and the target s as rings, the scenario's
+    attacked agents in red, trails of the paths so far), ``/deepteams/tf``
+    (``foxglove.FrameTransform``: the ``world`` frame, once, at the start of the recording),
+    ``/deepteams/log`` (``foxglove.Log``: Event messages, malformed samples, the recorder's
+    closing line), ``/deepteams/plot/deep_state``, ``/deepteams/plot/team_cost`` (needs the
+    scenario), ``/deepteams/plot/solve`` (slack and solve times) and
+    ``/deepteams/plot/consensus`` (consensus mode); built by :mod:`.channels`.
     ``<key>`` (one per Zenoh key expression, e.g. ``deepteams/<run>/agent/3/state``)
         The decoded message as JSON, under one schema per message type (``deepteams.wire.State``,
         ...; generated from the wire classes by :func:`wire_schema`; root object, nothing
         external). Log time = receive time, publish time = the sender's ``stamp_ns``, sequence =
         the message's ``seq``.
-    ``<key>/raw``
-        The exact msgpack payload beside it (:data:`.writer.RAW_SUFFIX`), same times and sequence.
-        A sample that does not decode (or comes from the wrong sender) goes here only and is
-        counted as malformed; it never stops the recorder.
     ``deepteams/<run>/alive/<i>``
         Liveliness changes, ``deepteams.Liveliness`` ``{"key", "alive"}``.
-    Derived channels, topics starting with ``/`` (never a Zenoh key, never replayed):
-        ``/deepteams/scene`` (``foxglove.SceneUpdate`` on every Deep message: a sphere per agent at
-        its latest state, the deep state, the target s, the scenario's attacked agents in red),
-        ``/deepteams/log`` (``foxglove.Log``: Event messages, malformed samples, the recorder's
-        closing line), ``/deepteams/plot/deep_state``, ``/deepteams/plot/team_cost`` (needs the
-        scenario), ``/deepteams/plot/solve`` (slack and solve times) and
-        ``/deepteams/plot/consensus`` (consensus mode); built by :mod:`.channels`.
+    ``raw/<key>`` (:func:`raw_topic`)
+        The exact msgpack payload of each sample on ``<key>`` (schema ``deepteams.RawPayload``),
+        same times and sequence as its JSON. A sample that does not decode (or comes from the
+        wrong sender) goes here only and is counted as malformed; it never stops the recorder.
+        All raw channels share the prefix so that they sort after everything a user browses
+        (files written before this layout have ``<key>/raw`` instead; :func:`raw_key` reads
+        both).
 
 Exact replay and analysis
-    Both read the ``/raw`` channels, never the JSON: the payloads are the bytes the senders put.
+    Both read the raw channels, never the JSON: the payloads are the bytes the senders put.
     (JSON of finite float64 round-trips too, but a raw copy also keeps malformed samples and
     needs no second decoder.)
 
@@ -75,6 +80,11 @@ __all__ = [
     "PLOT_SCHEMAS",
     "LIVELINESS_SCHEMA_NAME",
     "LIVELINESS_SCHEMA",
+    "TF_TOPIC",
+    "WORLD_FRAME",
+    "RAW_PREFIX",
+    "raw_topic",
+    "raw_key",
 ]
 
 META_RUN = "deepteams.run"
@@ -86,7 +96,34 @@ PLOT_DEEP_TOPIC = "/deepteams/plot/deep_state"
 PLOT_COST_TOPIC = "/deepteams/plot/team_cost"
 PLOT_SOLVE_TOPIC = "/deepteams/plot/solve"
 PLOT_CONSENSUS_TOPIC = "/deepteams/plot/consensus"
+TF_TOPIC = "/deepteams/tf"
+WORLD_FRAME = "world"
 LIVELINESS_SCHEMA_NAME = "deepteams.Liveliness"
+RAW_PREFIX = "raw/"
+_OLD_RAW_SUFFIX = "/raw"  # the raw channels of files written before RAW_PREFIX
+
+
+def raw_topic(key: str) -> str:
+    """The topic of the raw payloads received on ``key``: ``raw/<key>``.
+
+    >>> raw_topic("deepteams/r1/agent/3/state")
+    'raw/deepteams/r1/agent/3/state'
+    """
+    return RAW_PREFIX + key
+
+
+def raw_key(topic: str) -> str | None:
+    """The key whose payloads a raw channel holds (``raw/<key>``, or ``<key>/raw`` in files
+    written before); None for a topic that is neither.
+
+    >>> raw_key("raw/deepteams/r1/cloud/deep"), raw_key("deepteams/r1/cloud/deep/raw")
+    ('deepteams/r1/cloud/deep', 'deepteams/r1/cloud/deep')
+    """
+    if topic.startswith(RAW_PREFIX):
+        return topic[len(RAW_PREFIX):]
+    if topic.endswith(_OLD_RAW_SUFFIX):
+        return topic[: -len(_OLD_RAW_SUFFIX)]
+    return None
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,6 +144,8 @@ _KIND_SCHEMA: dict[str, dict[str, Any]] = {
     "u": {"type": "array", "items": {"type": "number"}, "description": "d_u numbers"},
     "z": {"type": "array", "items": {"type": "number"}, "description": "consensus vector"},
     "xs": {"type": "array", "items": {"type": "number"}, "description": "rows of d_x numbers"},
+    "rows": {"type": "array", "items": {"type": "number"},
+             "description": "m rows of d_x numbers, row after row"},
     "floats": {"type": "array", "items": {"type": "number"}},
     "ints": {"type": "array", "items": {"type": "integer"}},
 }
@@ -128,7 +167,8 @@ def wire_schema(cls: type[Message]) -> dict[str, Any]:
                                       "description": "message type"}}
     props.update({name: dict(schema) for name, schema in _HEADER_SCHEMA.items()})
     for name, kind in cls.KINDS.items():
-        # A kind this module does not know yet is documented, not constrained.
+        # A kind this module does not know yet is documented, not constrained (a viewer then
+        # reports "Unsupported type": every kind in common/wire.py should be in _KIND_SCHEMA).
         props[name] = dict(_KIND_SCHEMA.get(kind, {"description": f"wire kind {kind!r}"}))
     doc = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
     return {

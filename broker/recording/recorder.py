@@ -26,13 +26,18 @@ from deepteams.broker.recording.layout import (
     META_REPORT,
     META_RUN,
     META_SCENARIO,
+    PLOT_CONSENSUS_TOPIC,
+    TF_TOPIC,
+    WORLD_FRAME,
     key_kind,
+    raw_topic,
     schema_name,
     wire_json,
     wire_schema,
 )
 from deepteams.broker.recording.live import LiveView
-from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter
+from deepteams.broker.recording.panels import LAYOUT_NAME, layout_path, viewer_layout, write_layout
+from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, LogWriter
 from deepteams.common.errors import ConfigError, LogError, ProtocolError
 from deepteams.common.scenario import Scenario, load_text
 from deepteams.common.wire import VERSION, Deep, Event, Keys, Message, Report, Round, Shapes, State, decode
@@ -112,6 +117,8 @@ def open_recording(opts: RecorderOptions) -> Recorder:
     """A new MCAP file at ``opts.out`` with the run's metadata, and the Recorder writing to it.
 
     No Zenoh here: feed it with :meth:`Recorder.on_sample`, end with :meth:`Recorder.finish`.
+    Also writes the viewer layout beside the file (:func:`.panels.layout_path`; attached to the
+    file too) and the ``world`` frame (``/deepteams/tf``) as the first message.
     """
     keys = check_options(opts)
     sc = (load_text(opts.scenario_text, name=opts.scenario_name, overrides=dict(opts.overrides))
@@ -121,16 +128,23 @@ def open_recording(opts: RecorderOptions) -> Recorder:
     out = Path(opts.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     log = LogWriter(out, overwrite=opts.overwrite)
+    consensus = opts.params.get("mode") == "consensus"
+    layout = viewer_layout(sc, consensus=consensus)
     try:
         for name, data in meta.items():
             log.add_metadata(name, data)
         if opts.scenario_text:
             log.add_attachment("scenario.toml", "application/toml", opts.scenario_text.encode(), started)
+        log.add_attachment(LAYOUT_NAME, "application/json", json.dumps(layout, indent=1).encode(),
+                           started)
+        write_layout(layout_path(out), layout)
+        rec = Recorder(log, keys, sc, started_ns=started, edges=opts.params.get("edges"),
+                       from_states=opts.params.get("mode") in ("consensus", "predicted"))
+        rec.start_frame(started)
     except BaseException:
         log.finish()
         raise
-    return Recorder(log, keys, sc, started_ns=started, edges=opts.params.get("edges"),
-                    from_states=opts.params.get("mode") in ("consensus", "predicted"))
+    return rec
 
 
 @dataclass
@@ -148,7 +162,7 @@ class Recorder:
                  live: LiveView | None = None, edges: list | None = None,
                  from_states: bool = False) -> None:
         self.log = log
-        self.live = live
+        self._live: LiveView | None = None
         self.started_ns = started_ns
         self.keys = keys
         self.sc = sc
@@ -168,6 +182,26 @@ class Recorder:
         self._derived = Derived(sc, edges, from_states)
         self._derived_schemas = derived_schemas()
         self._derived_seq: dict[str, int] = defaultdict(int)
+        self._frame: dict[str, Any] | None = None
+        self.live = live
+
+    # -- the live view
+    @property
+    def live(self) -> LiveView | None:
+        return self._live
+
+    @live.setter
+    def live(self, view: LiveView | None) -> None:
+        """Serve the channels on ``view`` too; every derived channel is announced at once."""
+        self._live = view
+        if view is None:
+            return
+        for topic, (name, schema) in self._derived_schemas.items():
+            if topic == PLOT_CONSENSUS_TOPIC and not self._derived.consensus:
+                continue
+            view.announce(topic, name, schema)
+        if self._frame is not None:
+            view.log(TF_TOPIC, *self._derived_schemas[TF_TOPIC], self._frame, self.started_ns)
 
     # -- writing
     def _ensure(self, topic: str, name: str, schema: Mapping[str, Any]) -> None:
@@ -189,6 +223,12 @@ class Recorder:
                        sequence=self._derived_seq[topic] % _UINT32)
         self.derived_written += 1
         self._serve(topic, message, log_time)
+
+    def start_frame(self, t_ns: int) -> None:
+        """The static ``world`` frame, the recording's first message (viewers find it at once)."""
+        self._frame = foxglove.frame_transform(t_ns, WORLD_FRAME, "swarm")
+        name, schema = self._derived_schemas[TF_TOPIC]
+        self._write_derived(TF_TOPIC, name, schema, self._frame, t_ns, t_ns)
 
     def _log_line(self, t_ns: int, stamp: int, level: foxglove.LogLevel, name: str, text: str) -> None:
         name_, schema = self._derived_schemas[LOG_TOPIC]
@@ -213,10 +253,11 @@ class Recorder:
         try:
             if key not in self._topics:
                 self._ensure(key, schema_name(type(msg)), wire_schema(type(msg)))
-            self.log.write(key, js, log_time_ns=t_ns, publish_time_ns=stamp, sequence=seq, raw=payload)
+            self.log.write(key, js, log_time_ns=t_ns, publish_time_ns=stamp, sequence=seq)
         except LogError as exc:  # e.g. another message type on a key already seen
             self._malformed(t_ns, key, payload, str(exc))
             return
+        self._write_raw(t_ns, key, payload, stamp, seq)
         self._serve(key, js, t_ns)
         ch.seqs.add(msg.seq)
         self.senders.add(msg.sender)
@@ -226,13 +267,17 @@ class Recorder:
         ch = self.channels[key]
         ch.malformed += 1
         self.malformed += 1
-        raw_topic = key + RAW_SUFFIX
-        self._ensure(raw_topic, RAW_SCHEMA_NAME, RAW_SCHEMA)
-        data = {"encoding": "msgpack", "data": base64.b64encode(payload).decode("ascii")}
-        self.log.write(raw_topic, data, log_time_ns=t_ns)
+        self._write_raw(t_ns, key, payload, t_ns, 0)
         if self.malformed <= _MAX_MALFORMED_LOGS:
             self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
                            f"malformed sample on {key} ({len(payload)} bytes): {why}")
+
+    def _write_raw(self, t_ns: int, key: str, payload: bytes, publish_ns: int, seq: int) -> None:
+        """The exact payload on ``raw/<key>`` (same times and sequence as its JSON)."""
+        topic = raw_topic(key)
+        self._ensure(topic, RAW_SCHEMA_NAME, RAW_SCHEMA)
+        data = {"encoding": "msgpack", "data": base64.b64encode(payload).decode("ascii")}
+        self.log.write(topic, data, log_time_ns=t_ns, publish_time_ns=publish_ns, sequence=seq)
 
     def _derive(self, t_ns: int, key: str, msg: Message) -> None:
         try:

@@ -21,8 +21,11 @@ from deepteams.broker.recording.layout import (
     META_REPORT,
     PLOT_COST_TOPIC,
     PLOT_DEEP_TOPIC,
+    RAW_PREFIX,
     SCENE_TOPIC,
     key_kind,
+    raw_key,
+    raw_topic,
     scenario_from_metadata,
     schema_name,
     wire_json,
@@ -31,7 +34,7 @@ from deepteams.broker.recording.layout import (
 from deepteams.broker.recording.loop import record
 from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
 from deepteams.broker.recording.recorder import RecorderOptions, open_recording
-from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter, decode_raw
+from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, LogWriter, decode_raw
 from deepteams.broker.replay import iter_raw
 from deepteams.common.bus import free_endpoint, make_config
 from deepteams.common.cost import team_cost
@@ -142,8 +145,10 @@ def test_every_published_message_is_written(recorded_run: RecordedRun) -> None:
     assert report["totals"]["written"] == report["totals"]["published"] == sum(written.values())
     assert is_finished(recorded_run.mcap)
     assert json.loads(read_metadata(recorded_run.mcap)[META_REPORT]["report"])["totals"] == report["totals"]
-    (att,) = read_attachments(recorded_run.mcap)
-    assert att.name == "scenario.toml" and att.data.decode() == recorded_run.scenario.source
+    att = {a.name: a for a in read_attachments(recorded_run.mcap)}
+    assert set(att) == {"scenario.toml", "layout.json"}
+    assert att["scenario.toml"].data.decode() == recorded_run.scenario.source
+    assert json.loads(att["layout.json"].data) == json.loads((recorded_run.dir / "layout.json").read_text())
     assert "0 missing" in recorded_run.recorder_out
     # Independently of the Reports: the senders' own counters, from their result files.
     own: dict[str, int] = {}
@@ -164,7 +169,7 @@ def test_json_channels_mirror_the_raw_payloads(recorded_run: RecordedRun) -> Non
     raw: dict[str, list] = defaultdict(list)
     for m in read_messages(recorded_run.mcap):
         if m.schema_name == RAW_SCHEMA_NAME:
-            raw[m.topic[: -len(RAW_SUFFIX)]].append((m.log_time_ns, m.publish_time_ns, m.sequence,
+            raw[raw_key(m.topic)].append((m.log_time_ns, m.publish_time_ns, m.sequence,
                                                      decode_raw(m.message)))
         elif m.schema_name.startswith("deepteams.wire."):
             typed[m.topic].append((m.log_time_ns, m.publish_time_ns, m.sequence, m.message))
@@ -209,7 +214,7 @@ def test_malformed_samples_are_kept_raw_and_the_tail_is_not_dropped(procs: Procs
     endpoint, run = free_endpoint(), new_run_id("bad")
     keys = Keys(run)
     out, report_path = tmp_path / "bad.mcap", tmp_path / "bad.json"
-    raw_topic = keys.state(0) + RAW_SUFFIX
+    raw_state = raw_topic(keys.state(0))
     procs.router(endpoint)
     # The Report below claims a registration that never comes, so the drain cannot complete:
     # it lasts until the second signal (the finish timeout is only a backstop).
@@ -223,7 +228,7 @@ def test_malformed_samples_are_kept_raw_and_the_tail_is_not_dropped(procs: Procs
                             u_prev=(0.0, 0.0)))
 
     def raws(messages: list) -> list[bytes]:
-        return [decode_raw(m.message) for m in messages if m.topic == raw_topic]
+        return [decode_raw(m.message) for m in messages if m.topic == raw_state]
 
     report = encode(Report(0, -1, 1, time.time_ns(), per_key=json.dumps(
         {keys.state(0): 5, keys.register(0): 1, keys.report(0): 1})))
@@ -272,7 +277,7 @@ def test_sigkill_leaves_a_recoverable_file(recorded_run: RecordedRun, procs: Pro
     replay = procs.start([*LOGCLI, "replay", str(recorded_run.mcap), "--connect", endpoint,
                           "--topics", states, "--loop"])
     # Kill once more than one pass of the replay is on disk (seen in the unfinished file).
-    before = wait_on_disk(out, lambda ms: sum(m.topic.endswith(RAW_SUFFIX) for m in ms) > one_pass,
+    before = wait_on_disk(out, lambda ms: sum(m.topic.startswith(RAW_PREFIX) for m in ms) > one_pass,
                           60, "more than one pass of the replay")
     rec.proc.send_signal(signal.SIGKILL)
     rec.wait(10)
