@@ -29,19 +29,12 @@ from __future__ import annotations
 import numpy as np
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.features import (
-    TeamProblem,
-    Term,
-    dominant,
-    feature_terms,
-    problem_from_scenario,
-    refuse_unsupported,
-    simulate_team,
-)
+from deepteams.common.features import feature_terms, problem_from_scenario, refuse_unsupported, simulate_team
 from deepteams.common.graphs import weighted
 from deepteams.common.results import Result
 from deepteams.common.scenario import Scenario
 from deepteams.common.tables import OPERATORS
+from deepteams.common.team_problem import TeamProblem, Term, dominant
 
 __all__ = ["OPERATORS", "graph_operator", "soft_term", "structural_terms", "simulate_structural",
            "team_problem", "runtime_problem"]
