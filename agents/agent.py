@@ -21,10 +21,12 @@ import numpy as np
 import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
+from deepteams.common.certs import agent_role
 from deepteams.common.errors import ProtocolError
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
-from deepteams.common.wire import Control, Deep, Keys, Params, Register, State, decode, rows
+from deepteams.common.security import apply_tls
+from deepteams.common.wire import CLOUD, Control, Deep, Keys, Params, Register, State, decode, rows
 
 __all__ = ["AgentOptions", "Agent", "run_agent"]
 
@@ -43,6 +45,7 @@ class AgentOptions:
     templates: dict | None = None  # shared QP templates, built before fork
     progress_fd: int | None = None  # predicted mode: agent 0 reports its steps
     structure: TeamStructure | None = None  # built before fork; else from the scenario
+    certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.certs); None: plain TCP
 
 
 REPORT_LINGER_S = 0.3
@@ -79,6 +82,8 @@ class Agent:
         self.dropped = 0
         self.solve_ns = self.msg_ns = self.last_solve_ns = 0
         self.out = Outbox(session, i)
+        self._source = {"params": self.keys.params, "deep": self.keys.deep,
+                        "stop": self.keys.ctl("stop")}
 
     # -- publishing
     def publish_state(self) -> None:
@@ -162,17 +167,26 @@ class Agent:
             self.status = "stopped: " + c.reason
         raise _Done
 
-    def handle(self, tag: str, payload: bytes, inbox: Inbox) -> None:
-        """One message; ProtocolError when it is malformed or does not fit this run."""
+    def handle(self, tag: str, payload: bytes, inbox: Inbox, key: str | None = None) -> None:
+        """One message; ProtocolError when it is malformed or does not fit this run.
+
+        Parameters, deep states and stops are taken only from the server's own keys (the
+        subscriptions are exact; ``key``, when given, is checked too) with the server as sender;
+        in a secure run the router lets no one else put on them.
+        """
+        if key is not None and key != self._source[tag]:
+            raise ProtocolError(f"a {tag} message on {key!r}, expected {self._source[tag]!r}")
         t = time.thread_time_ns()
         if tag == "params":
-            p = decode(payload, self.shapes, expect=Params, sender=-1)
+            p = decode(payload, self.shapes, expect=Params, sender=CLOUD)
+            if p.n != self.sc.n:
+                raise ProtocolError(f"params for n = {p.n}, this run has n = {self.sc.n}")
             self.msg_ns += time.thread_time_ns() - t
             self.on_params(p)
         elif tag == "stop":
-            self.on_stop(decode(payload, self.shapes, expect=Control, sender=-1), inbox)
+            self.on_stop(decode(payload, self.shapes, expect=Control, sender=CLOUD), inbox)
         else:
-            d = decode(payload, self.shapes, expect=Deep, sender=-1)
+            d = decode(payload, self.shapes, expect=Deep, sender=CLOUD)
             self.msg_ns += time.thread_time_ns() - t
             self.on_deep(d)
 
@@ -196,7 +210,10 @@ def run_agent(opts: AgentOptions) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     cpu0 = time.process_time_ns()
     code = 0
-    with zenoh.open(make_config("client", connect=opts.connect)) as session:
+    conf = make_config("client", connect=opts.connect)
+    if opts.certs is not None:
+        apply_tls(conf, opts.certs, agent_role(opts.agent))
+    with zenoh.open(conf) as session:
         agent = Agent(opts, session)
         subs = [inbox.subscribe(session, keys.params, "params"),
                 inbox.subscribe(session, keys.deep, "deep"),
@@ -224,7 +241,7 @@ def run_agent(opts: AgentOptions) -> int:
                     continue
                 last_heard = now
                 try:
-                    agent.handle(item[0], item[2], inbox)
+                    agent.handle(item[0], item[2], inbox, item[1])
                 except ProtocolError:
                     agent.dropped += 1
         except _Done:
@@ -250,7 +267,7 @@ def _drain_last(inbox: Inbox, agent: Agent, shapes, wait_s: float = 0.2) -> None
         if item is None or item[0] != "deep":
             continue
         try:
-            agent.on_deep(decode(item[2], shapes, expect=Deep, sender=-1))
+            agent.on_deep(decode(item[2], shapes, expect=Deep, sender=CLOUD))
         except ProtocolError:
             continue
         except _Done:

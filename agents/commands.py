@@ -69,6 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         listen=args.listen, step_timeout=args.step_timeout, period=args.period,
         progress=not args.no_progress and not args.json, timeout=args.timeout,
         consensus=consensus, record=not args.no_record, foxglove=args.foxglove,
+        secure=args.secure, certs=args.certs,
     ))
     if args.json:
         print(json.dumps(summary))
@@ -101,14 +102,25 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _default_endpoint(given: str | None, certs: Path | None) -> str:
+    """The given endpoint, else the default one (``tls/`` with certificates)."""
+    from deepteams.common.bus import DEFAULT_ENDPOINT
+    from deepteams.common.security import tls_endpoint
+
+    if given is not None:
+        return given
+    return tls_endpoint(DEFAULT_ENDPOINT) if certs is not None else DEFAULT_ENDPOINT
+
+
 def cmd_broker(args: argparse.Namespace) -> int:
     from deepteams.broker.server import BrokerOptions, serve
 
     sc = _load(args)
     return serve(BrokerOptions(
-        scenario=sc, run=args.run, listen=[args.listen], connect=args.connect or [],
-        step_timeout=args.step_timeout, register_timeout=args.register_timeout,
-        period=args.period, out=args.out,
+        scenario=sc, run=args.run, listen=[_default_endpoint(args.listen, args.certs)],
+        connect=args.connect or [], step_timeout=args.step_timeout,
+        register_timeout=args.register_timeout, period=args.period, out=args.out,
+        certs=args.certs, outputs=args.out is not None,
     ))
 
 
@@ -120,8 +132,22 @@ def cmd_agent(args: argparse.Namespace) -> int:
         from deepteams.common.errors import ConfigError
 
         raise ConfigError("--id", f"expected an agent id in 0..{sc.n - 1}, found {args.id}")
+    from deepteams.common.security import plain_endpoint, tls_endpoint
+
+    connect = _default_endpoint(args.connect, args.certs)
+    if args.certs is None:
+        plain_endpoint(connect, "--connect")
+    else:
+        tls_endpoint(connect, "--connect", strict=True)
     return run_agent(AgentOptions(scenario=sc, agent=args.id, run=args.run,
-                                  connect=[args.connect], method=args.method, out=args.out))
+                                  connect=[connect], method=args.method, out=args.out,
+                                  certs=args.certs))
+
+
+def _certs_arg(p: argparse.ArgumentParser, role: str) -> None:
+    p.add_argument("--certs", type=Path, metavar="DIR",
+                   help=f"mutual TLS with the certificates of 'deepteams certs' in DIR (this "
+                        f"process uses DIR/ca.pem and {role}); endpoints must then be tls/HOST:PORT")
 
 
 def _common(p: argparse.ArgumentParser, scenario_required: bool = True) -> None:
@@ -198,6 +224,14 @@ def add_all(sub) -> None:
                    help="serve the recorded channels live on the Foxglove WebSocket protocol on "
                         "127.0.0.1:PORT (0: a free port, printed), to watch the swarm move; "
                         "combine with --period to slow the run down to watching speed")
+    g = p.add_argument_group("security")
+    g.add_argument("--secure", action="store_true",
+                   help="mutual TLS on every link (tls/ endpoints) and default-deny access "
+                        "control per role: agent i may publish only its own keys, and receives "
+                        "only the server's (see docs/security.md)")
+    g.add_argument("--certs", type=Path, metavar="DIR",
+                   help="the certificates of 'deepteams certs DIR --n N' (implies --secure; "
+                        "default: made into RUN_DIR/certs)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -242,9 +276,10 @@ def add_all(sub) -> None:
     )
     _common(p)
     p.add_argument("--run", required=True, help="run id shared by the broker and its agents")
-    p.add_argument("--listen", default=DEFAULT_ENDPOINT,
-                   help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT}; use "
-                        "tcp/0.0.0.0:PORT to accept other machines)")
+    p.add_argument("--listen", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT}, with --certs "
+                        "its tls/ twin; use tls/0.0.0.0:PORT with --certs to accept other "
+                        "machines)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="connect to an external Zenoh router instead of being one")
     p.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
@@ -253,7 +288,10 @@ def add_all(sub) -> None:
                    help="how long to wait for all n registrations (default 120)")
     p.add_argument("--period", type=float, default=0.0, metavar="S",
                    help="real-time pacing in seconds per step (default 0)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="write DIR/broker.json")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="write DIR/broker.json, and DIR/summary.json and DIR/trajectory.npz (x, u, "
+                        "xbar as 'deepteams run' writes them) from the states the server received")
+    _certs_arg(p, "server.pem/server.key; as a router it enforces access control per role")
     p.set_defaults(func=cmd_broker)
 
     p = sub.add_parser(
@@ -264,11 +302,13 @@ def add_all(sub) -> None:
     _common(p)
     p.add_argument("--id", type=int, required=True, help="this agent's id, 0..n-1")
     p.add_argument("--run", required=True, help="run id shared with the broker")
-    p.add_argument("--connect", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
-                   help=f"the broker's Zenoh endpoint, tcp/HOST:PORT (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--connect", metavar="ENDPOINT",
+                   help=f"the broker's Zenoh endpoint, tcp/HOST:PORT or with --certs tls/HOST:PORT "
+                        f"(default {DEFAULT_ENDPOINT}, or its tls/ twin)")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="gauge of the local/global problems")
     p.add_argument("--out", type=Path, metavar="DIR", help="write DIR/agents/<id>.npz at the end")
+    _certs_arg(p, "agent-<id>.pem/agent-<id>.key")
     p.set_defaults(func=cmd_agent)
 
 

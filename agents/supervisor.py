@@ -4,6 +4,12 @@ The supervisor imports everything and loads the scenario once, then forks each p
 any Zenoh session exists (a fork starts an agent in milliseconds; a fresh interpreter takes
 ~0.4 s). Children die with the supervisor (PR_SET_PDEATHSIG); on SIGINT/SIGTERM, or when any
 child fails, every child is stopped, and none is left behind.
+
+``secure`` (``deepteams run --secure [--certs DIR]``): every endpoint is ``tls/`` with mutual
+TLS, each process holds its own role's certificate (made into RUN_DIR/certs when no DIR is
+given), the server's router enforces default-deny access control per role, and in consensus
+mode each peer admits neighbour j only on ``agent/<j>/**`` (deepteams.common.security). The
+trajectory is the plain run's, bit for bit.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from deepteams.common.bus import free_endpoint, free_endpoints
 from deepteams.common.errors import ConfigError, RunError
 from deepteams.common.results import save_trajectory
 from deepteams.common.scenario import Scenario
+from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
 
 __all__ = ["RunOptions", "supervise", "new_run_id"]
@@ -49,6 +56,8 @@ class RunOptions:
     consensus: object | None = None  # deepteams.consensus.protocol.ConsensusConfig
     record: bool = True  # RUN_DIR/run.mcap by a recorder process
     foxglove: int | None = None  # serve the channels live on the Foxglove WebSocket protocol
+    secure: bool = False  # mutual TLS and access control (implied by certs)
+    certs: Path | None = None  # the run's certificates (deepteams certs); default RUN_DIR/certs
     extra: dict = field(default_factory=dict)
 
 
@@ -131,7 +140,7 @@ RECORDER_FINISH_S = 10.0
 
 def _fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: list[str],
                    listen: list[str], close: list[int], edges: list | None = None,
-                   rounds: int | None = None) -> int:
+                   rounds: int | None = None, certs: Path | None = None) -> int:
     """Fork the recorder and wait until it is subscribed (it writes b"R" on its own pipe)."""
     from deepteams.broker.recording.loop import record
     from deepteams.broker.recording.recorder import RecorderOptions
@@ -150,7 +159,13 @@ def _fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect:
         mode="client" if connect else "peer", finish_timeout=RECORDER_FINISH_S, overwrite=True,
         foxglove_port=opts.foxglove,
     )
-    pid = _fork(lambda: record(rec_opts), [*close, ready_r])
+    security = None
+    if certs is not None:  # a client of the server's router, or (consensus) a peer of every agent
+        from deepteams.common.certs import RECORDER
+        from deepteams.common.security import Security, recorder_access_control
+
+        security = Security(certs, RECORDER, None if connect else recorder_access_control(run, sc.n))
+    pid = _fork(lambda: record(rec_opts, security=security), [*close, ready_r])
     os.close(ready_w)
     try:
         ready, _, _ = select.select([ready_r], [], [], 30.0)
@@ -191,17 +206,19 @@ def _recording(out: Path) -> dict | None:
 
 
 def _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                    extra_connect: list[str], structure) -> None:
+                    extra_connect: list[str], structure, certs: Path | None = None) -> None:
     from deepteams.consensus.node import NodeOptions, run_node
 
     endpoints = free_endpoints(sc.n)
+    if certs is not None:
+        endpoints = [tls_endpoint(e) for e in endpoints]
     cfg = opts.consensus
     for i in range(sc.n):
         n_opts = NodeOptions(scenario=sc, agent=i, run=run, endpoints=endpoints, topology=topology,
                              accel=cfg.accel, method=opts.method, out=out,
                              round_timeout=cfg.round_timeout, templates=templates, structure=structure,
                              progress_fd=w_fd if i == 0 else None,
-                             extra_connect=extra_connect)
+                             extra_connect=extra_connect, certs=certs)
         keep = [r_fd] if i == 0 else [r_fd, w_fd]
         children.add(_fork(lambda a=n_opts: run_node(a), keep), f"agent {i}")
 
@@ -216,6 +233,38 @@ def _wait_ready(fd: int, children: _Children, timeout: float) -> None:
         for name, code in children.reap():
             raise RunError(f"{name} exited with code {code} before listening")
     raise RunError(f"the cloud server did not start listening within {timeout:g} s")
+
+
+def _secure_certs(opts: RunOptions, out: Path, n: int, endpoint: str) -> Path:
+    """The run's certificates: ``opts.certs`` checked, else RUN_DIR/certs (made if absent)."""
+    from deepteams.common.certs import RECORDER, SERVER, agent_role, generate
+    from deepteams.common.security import check_certs
+
+    roles = [SERVER, RECORDER, *(agent_role(i) for i in range(n))]
+    if opts.certs is not None:
+        if not Path(opts.certs).is_dir():
+            raise ConfigError("--certs", f"{opts.certs} is not a directory of certificates "
+                                         f"(make one with 'deepteams certs DIR --n {n}')")
+        for role in roles:
+            check_certs(opts.certs, role)
+        return Path(opts.certs)
+    certs = out / "certs"
+    if certs.is_dir() and any(certs.iterdir()):
+        for role in roles:  # a RUN_DIR used before: its certificates, if complete
+            check_certs(certs, role)
+        return certs
+    host = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
+    extra = [host] if host and host not in ("0.0.0.0", "::", "localhost", "127.0.0.1") else []
+    generate(certs, n, extra)
+    return certs
+
+
+def _local(endpoint: str) -> str:
+    """Where this machine's processes connect to a listener on ``endpoint`` (0.0.0.0: loopback,
+    whose name the certificates carry)."""
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.rpartition(":")
+    return f"{proto}/127.0.0.1:{port}" if host in ("0.0.0.0", "[::]") else endpoint
 
 
 def supervise(opts: RunOptions) -> dict:
@@ -233,7 +282,17 @@ def supervise(opts: RunOptions) -> dict:
     for old in (out / "agents").glob("*.npz") if (out / "agents").exists() else []:
         old.unlink()
     (out / "broker.json").unlink(missing_ok=True)
-    endpoint = opts.listen or free_endpoint()
+    secure = opts.secure or opts.certs is not None
+    t_certs = time.monotonic()
+    if secure:
+        endpoint = tls_endpoint(opts.listen, strict=True) if opts.listen else tls_endpoint(free_endpoint())
+        certs = _secure_certs(opts, out, sc.n, endpoint)
+        connect = _local(endpoint)
+    else:
+        endpoint = plain_endpoint(opts.listen) if opts.listen else free_endpoint()
+        certs = None
+        connect = endpoint
+    certs_s = time.monotonic() - t_certs
     templates = structure.templates(opts.method)  # the QP matrices, built once before forking
     t0 = time.time()
     t0m = time.monotonic()
@@ -261,10 +320,13 @@ def supervise(opts: RunOptions) -> dict:
             rec_endpoint = []
             if opts.record:
                 rec_endpoint = [free_endpoint()]
+                if certs is not None:
+                    rec_endpoint = [tls_endpoint(e) for e in rec_endpoint]
                 recorder.append(_fork_recorder(sc, run, opts, out, [], rec_endpoint, [r_fd, w_fd],
-                                               edges=topology.edges(), rounds=topology.rounds))
+                                               edges=topology.edges(), rounds=topology.rounds,
+                                               certs=certs))
             _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                            rec_endpoint, structure)
+                            rec_endpoint, structure, certs)
             endpoint = "peer-to-peer"
         else:
             predicted = opts.mode == "predicted"
@@ -272,16 +334,18 @@ def supervise(opts: RunOptions) -> dict:
                                         step_timeout=opts.step_timeout,
                                         register_timeout=opts.register_timeout, period=opts.period,
                                         out=out, progress_fd=w_fd,
-                                        predicted=predicted, structure=structure)
+                                        predicted=predicted, structure=structure, certs=certs)
             children.add(_fork(lambda: serve(broker_opts), [r_fd]), "broker")
             _wait_ready(r_fd, children, opts.register_timeout)
             if opts.record:  # subscribed before any agent speaks: nothing is missed
-                recorder.append(_fork_recorder(sc, run, opts, out, [endpoint], [], [r_fd, w_fd]))
+                recorder.append(_fork_recorder(sc, run, opts, out, [connect], [], [r_fd, w_fd],
+                                               certs=certs))
             for i in range(sc.n):
-                a_opts = AgentOptions(scenario=sc, agent=i, run=run, connect=[endpoint],
+                a_opts = AgentOptions(scenario=sc, agent=i, run=run, connect=[connect],
                                       method=opts.method, out=out, templates=templates,
                                       mode=opts.mode, structure=structure,
-                                      progress_fd=w_fd if predicted and i == 0 else None)
+                                      progress_fd=w_fd if predicted and i == 0 else None,
+                                      certs=certs)
                 keep = [r_fd] if predicted and i == 0 else [r_fd, w_fd]
                 children.add(_fork(lambda a=a_opts: run_agent(a), keep), f"agent {i}")
         os.close(w_fd)
@@ -323,6 +387,9 @@ def supervise(opts: RunOptions) -> dict:
             os.close(w_fd)
     status = "interrupted" if interrupted["flag"] else ("failed" if failure else "finished")
     summary = _summarize(structure, out, run, opts, status, failure, t0, t_forked, endpoint)
+    summary["secure"] = certs is not None
+    if certs is not None:
+        summary["certs"], summary["certs_s"] = str(certs), certs_s
     summary["recording"] = _recording(out) if opts.record else None
     summary["wall_s"] = time.time() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -8,6 +8,18 @@ per step t: collect the live agents' states, compute the aggregate X_t = (1/n) s
 broadcast it. Step t + 1 starts when every live agent has reported step t, or after
 ``step_timeout``: a straggler's last contribution is used and an event recorded. The work per
 step is O(n m d_x).
+
+Trust: a registration counts only on the key of the agent it names (the decoder checks that the
+sender field equals the key's) and only once per phase: a repeat with the same content is a
+retry (the parameters are sent again), a different one for a phase already registered, or one
+for a phase the run has not reached, is dropped. In a secure run (``certs``: mutual TLS, and the
+router's access control of deepteams.common.security) only agent i's certificate may put on
+agent i's keys, so these checks bind each registration to an identity.
+
+``--out DIR`` of ``deepteams broker`` (``outputs``) also writes DIR/summary.json and
+DIR/trajectory.npz (x, u, xbar as ``deepteams run`` writes them), rebuilt from what the server
+received: x_t from each step's State, u_t from the next State's ``u_prev`` (u_T = 0, as the
+cost has it), so a run launched by hand across machines has the outputs of ``deepteams run``.
 """
 
 from __future__ import annotations
@@ -23,8 +35,11 @@ import numpy as np
 import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
+from deepteams.common.certs import SERVER
 from deepteams.common.errors import ProtocolError, RunError
+from deepteams.common.results import save_trajectory
 from deepteams.common.scenario import Scenario
+from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import (
     CLOUD,
@@ -34,6 +49,7 @@ from deepteams.common.wire import (
     Keys,
     Params,
     Register,
+    Report,
     State,
     decode,
     rows,
@@ -55,6 +71,12 @@ class BrokerOptions:
     progress_fd: int | None = None
     predicted: bool = False  # --mode predicted: registration and the first deep state only
     structure: TeamStructure | None = None  # built before fork; else from the scenario
+    certs: Path | None = None  # mutual TLS as "server", and the router's access control
+    outputs: bool = False  # also write out/summary.json and out/trajectory.npz (deepteams broker)
+    report_wait: float = 3.0  # outputs: seconds to wait for the agents' closing Reports
+
+
+REPORT_KEYS = "agent/*/report"
 
 
 class _Stop(Exception):
@@ -84,11 +106,20 @@ class Broker:
         self.late = 0
         self.stopping = False
         self.params: Params | None = None
+        self.k = -1  # the step being collected (-1: registration)
+        n, T = sc.n, sc.T
+        self.x = np.full((T, n, sc.d_x), np.nan)  # what the states said, for --out
+        self.u = np.zeros((T, n, sc.d_u))
+        self.reports: dict[int, Report] = {}
+        self.max_slack = 0.0
         self.subs = [
             self.inbox.subscribe(session, self.keys.all_registers, "register"),
             self.inbox.subscribe(session, self.keys.all_states, "state"),
             self.inbox.liveliness(session, self.keys.all_alive),
         ]
+        if opts.outputs:
+            self.subs.append(self.inbox.subscribe(session, f"{self.keys.root}/{REPORT_KEYS}",
+                                                  "report"))
 
     # -- helpers
     def stamp(self) -> int:
@@ -174,19 +205,77 @@ class Broker:
             if not 0 <= i < self.sc.n:
                 raise ProtocolError(f"agent id {i} outside 0..{self.sc.n - 1}")
             self.st.check_member(i, np.array(reg.c), reg.gamma)
+            now = self.sc.phase_index(max(self.k, 0))
+            if not 0 <= reg.epoch <= now:
+                raise ProtocolError(f"registration for phase {reg.epoch}: the run is in phase {now}")
         except ProtocolError as exc:
             self.drop(exc)
             return
-        first = i not in self.regs
-        if not first and reg.epoch < self.regs[i].epoch:
+        prev = self.regs.get(i)
+        if prev is not None and reg.epoch < prev.epoch:
             return  # a stale retry of an earlier phase
-        self.regs[i] = reg
-        if first:
-            self.event("joined", i, f"agent {i} registered (pid {reg.pid})")
-        elif self.params is not None and reg.epoch == self.params.epoch:
+        if prev is not None and reg.epoch == prev.epoch:
+            if reg.body() != prev.body():  # once per phase: the first one stands
+                self.drop(ProtocolError(f"registration: a second, different one of agent {i} "
+                                        f"for phase {reg.epoch}"))
+                return
+        else:
+            self.regs[i] = reg
+            if prev is None:
+                self.event("joined", i, f"agent {i} registered (pid {reg.pid})")
+                return
+        if self.params is not None and reg.epoch == self.params.epoch:
             # It missed the broadcast: repeat it (a new sequence number on the same key).
             self.params = Params(**{**self.params.__dict__, "seq": self.out.next_seq(self.keys.params)})
             self.out.put(self.keys.params, self.params)
+
+    def on_state(self, key: str, payload: bytes) -> State | None:
+        """A valid State of this run (its x and u_prev kept for --out), else None (dropped)."""
+        n, T = self.sc.n, self.sc.T
+        try:
+            i = self.keys.sender_of(key)
+            st = decode(payload, self.shapes, expect=State, sender=i)
+            if not 0 <= i < n:
+                raise ProtocolError(f"agent id {i} outside 0..{n - 1}")
+            rows(st.contrib, self.st.m, self.sc.d_x, "contrib")  # m rows c_i x_i'
+        except ProtocolError as exc:
+            self.drop(exc)
+            return None
+        self.max_slack = max(self.max_slack, st.slack)
+        if 0 <= st.step < T and not np.isfinite(self.x[st.step, i]).all():
+            self.x[st.step, i] = st.x
+            if st.step > 0:
+                self.u[st.step - 1, i] = st.u_prev
+        return st
+
+    def on_report(self, key: str, payload: bytes) -> None:
+        try:
+            i = self.keys.sender_of(key)
+            rep = decode(payload, None, expect=Report, sender=i)
+            if not 0 <= i < self.sc.n:
+                raise ProtocolError(f"agent id {i} outside 0..{self.sc.n - 1}")
+        except ProtocolError as exc:
+            self.drop(exc)
+            return
+        self.reports.setdefault(i, rep)
+
+    def wait_reports(self, timeout: float) -> None:
+        """The closing Reports of the agents that took part (bounded by ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        expected = set(self.regs) - self.gone
+        while not expected <= set(self.reports):
+            try:
+                item = self.next_item(deadline)
+            except _Stop:
+                return
+            if item is None:
+                return
+            tag, key, payload = item
+            if tag == "report":
+                self.on_report(key, payload)
+            elif tag == "gone":
+                self.liveliness(tag, key, self.sc.T)
+                expected = set(self.regs) - self.gone
 
     def run_steps(self) -> dict:
         sc = self.sc
@@ -199,6 +288,7 @@ class Broker:
         t_first = time.monotonic()
         starts = sc.phase_starts
         for k in range(T):
+            self.k = k
             t_step = time.monotonic()
             epoch = sc.phase_index(k)
             deadline = t_step + (self.opts.step_timeout if k > 0 else self.opts.register_timeout)
@@ -217,18 +307,15 @@ class Broker:
                     self.liveliness(tag, key, k)
                 elif tag == "register":
                     self.on_register(key, payload)
+                elif tag == "report":
+                    self.on_report(key, payload)
                 elif tag == "state":
-                    try:
-                        i = self.keys.sender_of(key)
-                        st = decode(payload, self.shapes, expect=State, sender=i)
-                        if not 0 <= i < n:
-                            raise ProtocolError(f"agent id {i} outside 0..{n - 1}")
-                        c_i = rows(st.contrib, m, d, "contrib")  # m rows c_i x_i'
-                    except ProtocolError as exc:
-                        self.drop(exc)
+                    st = self.on_state(key, payload)
+                    if st is None:
                         continue
+                    i = st.sender
                     if st.step == k:
-                        contrib[i] = c_i
+                        contrib[i] = rows(st.contrib, m, d, "contrib")
                         have[i] = True
                     elif st.step > k:
                         pending[i] = st
@@ -276,12 +363,29 @@ def _write(out: Path | None, summary: dict) -> None:
     tmp.replace(out / "broker.json")
 
 
+def server_config(opts: BrokerOptions) -> zenoh.Config:
+    """The server's Zenoh config: a router on ``listen`` or a client of ``connect``; with
+    ``certs``, mutual TLS as ``server`` and (as a router) default-deny access control per role."""
+    mode = "client" if opts.connect else "router"
+    endpoints = opts.connect or opts.listen
+    for ep in endpoints:
+        if opts.certs is None:
+            plain_endpoint(ep, "--connect" if opts.connect else "--listen")
+        else:
+            tls_endpoint(ep, "--connect" if opts.connect else "--listen", strict=True)
+    conf = make_config(mode, listen=[] if opts.connect else opts.listen, connect=opts.connect)
+    if opts.certs is not None:
+        acl = None if opts.connect else router_access_control(opts.run, opts.scenario.n)
+        secure_config(conf, opts.certs, SERVER, acl)
+    return conf
+
+
 def serve(opts: BrokerOptions) -> int:
     """Run the cloud server until the run ends; returns the exit code."""
-    mode = "client" if opts.connect else "router"
-    conf = make_config(mode, listen=[] if opts.connect else opts.listen, connect=opts.connect)
+    conf = server_config(opts)
     summary: dict = {"status": "starting", "run": opts.run}
     code = 0
+    t_open = time.time()
     with zenoh.open(conf) as session:
         broker = Broker(opts, session)
         if opts.progress_fd is not None:
@@ -313,6 +417,8 @@ def serve(opts: BrokerOptions) -> int:
             broker.out.put(stop_key, Control(CLOUD, -1, broker.out.next_seq(stop_key),
                                              time.time_ns(), reason=stop_reason))
         send_report(broker.out, broker.keys.report(CLOUD), CLOUD, -1)
+        if opts.outputs:
+            broker.wait_reports(opts.report_wait)
         summary.update({
             "dropped": broker.dropped, "drop_reasons": broker.drop_reasons,
             "stragglers": broker.stragglers, "late": broker.late, "events": broker.events,
@@ -322,4 +428,41 @@ def serve(opts: BrokerOptions) -> int:
             summary["params"] = broker.st.describe_public(np.array(broker.params.public))
         time.sleep(0.2)  # let the stop message and the report leave before the session closes
     _write(opts.out, summary)
+    if opts.outputs and opts.out is not None:
+        _write_outputs(opts, broker, summary, t_open)
     return code
+
+
+def _write_outputs(opts: BrokerOptions, broker: Broker, served: dict, t_open: float) -> dict:
+    """DIR/summary.json and DIR/trajectory.npz from what the server received (deepteams broker)."""
+    sc, st = opts.scenario, broker.st
+    x, u = broker.x, broker.u
+    complete = bool(np.isfinite(x).all())
+    stepping = served.get("stepping_s")
+    reported = broker.reports.values()
+    summary = {
+        "scenario": sc.name, "run": opts.run, "mode": "predicted" if opts.predicted else "broadcast",
+        "status": served["status"], "interrupted": served["status"] == "interrupted",
+        "n": sc.n, "T": sc.T,
+        "cost": st.cost(x, u) if complete else None,
+        "max_violation": st.violation(x, u) if complete else None,
+        "max_slack": broker.max_slack,
+        "wall_s": time.time() - t_open,
+        "steps_per_s": (sc.T / stepping) if stepping else None,
+        "launch_s": (served["registered_at"] - t_open) if "registered_at" in served else None,
+        "messages": served.get("messages", 0) + sum(r.published for r in reported),
+        "bytes": served.get("bytes", 0) + sum(r.bytes for r in reported),
+        "stragglers": served.get("stragglers", 0), "dropped": served.get("dropped", 0),
+        "agents_reporting": len(broker.reports), "states_complete": complete,
+        "endpoint": (opts.connect or opts.listen or [""])[0], "secure": opts.certs is not None,
+        "run_dir": str(opts.out), "source": "deepteams broker (what the server received)",
+    }
+    if "error" in served:
+        summary["error"] = served["error"]
+    out = Path(opts.out)
+    save_trajectory(out / "trajectory.npz", x, u, st.deep_series(x), sc.s, sc.attacked_agents,
+                    summary)
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    tmp.replace(out / "summary.json")
+    return summary

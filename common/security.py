@@ -24,20 +24,27 @@ Facts of the Zenoh ACL that shape the rules (measured with the eclipse-zenoh whe
   for that receiver's subject;
 - the answers to a liveliness query (the recorder's, at start) travel as ``liveliness_token``
   messages, so the egress ``liveliness_token`` allow covers them; no ``reply`` rule is needed;
-- the clients' puts reach the router without any subscriber declaration sent to them, so
-  nothing about the server's or recorder's subscriptions is disclosed to agents;
+- a client's declared publisher sends only while it knows of a matching subscriber
+  (write-side filtering): without the subscriber declarations of the server and the recorder
+  (egress ``declare_subscriber``) an agent's publisher lets only its first put through, so
+  agents receive those declarations (the key expressions the server and recorder subscribe
+  to; nothing secret);
 - only TLS (or QUIC) links carry a certificate common name; a subject with
   ``cert_common_names`` never matches a TCP link, so a plain TCP client gets nothing through.
 
 Key layout (``deepteams.common.wire.Keys``): ``deepteams/<run>/agent/<i>/{register,state,round,
 report}``, ``alive/<i>`` (liveliness), ``cloud/{params,deep,report}``, ``ctl/<command>``,
-``event/<who>``. The recorder's own keys are ``event/recorder`` and ``recorder/**``.
+``event/<who>``. The recorder publishes nothing (it only subscribes), so no rule lets it put.
+
+:class:`Security` bundles what one process needs (certificates directory, role, optional access
+control) and applies it to the config the process builds; the runtime's options carry one.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,8 +52,8 @@ from deepteams.common.certs import RECORDER, SERVER, agent_role, cert_path, key_
 from deepteams.common.errors import ConfigError
 
 __all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
-           "apply_access_control", "secure_config", "tls_endpoint", "check_certs", "role_of_agent",
-           "ALL_MESSAGES"]
+           "recorder_access_control", "apply_access_control", "secure_config", "tls_endpoint",
+           "check_certs", "role_of_agent", "plain_endpoint", "Security", "ALL_MESSAGES"]
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -110,16 +117,20 @@ def apply_access_control(conf: Any, acl: Mapping[str, Any]) -> Any:
     return _insert(conf, "access_control", dict(acl))
 
 
-def tls_endpoint(endpoint: str) -> str:
-    """``tcp/HOST:PORT`` -> ``tls/HOST:PORT``; a ``tls/`` endpoint unchanged; anything else refused."""
+def tls_endpoint(endpoint: str, option: str = "--listen", *, strict: bool = False) -> str:
+    """``tcp/HOST:PORT`` -> ``tls/HOST:PORT``; a ``tls/`` endpoint unchanged; anything else refused.
+
+    ``strict``: refuse a ``tcp/`` endpoint too (ConfigError naming ``option``) instead of
+    converting it, where a process was explicitly given one.
+    """
     proto, sep, rest = endpoint.partition("/")
-    if not sep or not rest:
-        raise ConfigError("--listen", f"expected tls/HOST:PORT, found {endpoint!r}")
+    if not sep or not rest or ":" not in rest:
+        raise ConfigError(option, f"expected tls/HOST:PORT, found {endpoint!r}")
     if proto == "tls":
         return endpoint
-    if proto == "tcp":
+    if proto == "tcp" and not strict:
         return f"tls/{rest}"
-    raise ConfigError("--listen", f"a secure run needs tls/HOST:PORT endpoints, found {endpoint!r}")
+    raise ConfigError(option, f"a secure run needs tls/HOST:PORT endpoints, found {endpoint!r}")
 
 
 class _Acl:
@@ -136,15 +147,19 @@ class _Acl:
             self.subjects.append({"id": sid, "cert_common_names": [cn]})
         return sid
 
-    def allow(self, cn: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> None:
+    def allow(self, cn: str | Iterable[str], flow: str, messages: Iterable[str],
+              key_exprs: Iterable[str]) -> None:
+        """One rule for one subject, or for several (``cn`` a list: one rule, one policy)."""
+        cns = [cn] if isinstance(cn, str) else list(cn)
         keys = sorted(set(key_exprs))
         msgs = list(messages)
-        if not keys or not msgs:
+        if not keys or not msgs or not cns:
             return
-        rid = f"{cn}:{flow}:{len(self.rules)}"
+        rid = f"{cns[0] if len(cns) == 1 else 'all'}:{flow}:{len(self.rules)}"
         self.rules.append({"id": rid, "messages": msgs, "flows": [flow], "permission": "allow",
                            "key_exprs": keys})
-        self.policies.append({"id": f"p:{rid}", "rules": [rid], "subjects": [self.subject(cn)]})
+        self.policies.append({"id": f"p:{rid}", "rules": [rid],
+                              "subjects": [self.subject(c) for c in cns]})
 
     def block(self) -> dict[str, Any]:
         return {"enabled": True, "default_permission": "deny", "rules": self.rules,
@@ -165,8 +180,11 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
       ``alive/<i>``, subscribe only to ``cloud/**`` and ``ctl/**``, and receives only those;
     - ``server`` (when it is a client of another router, ``server_remote``) may put on
       ``cloud/**``, ``ctl/**``, ``event/**``, subscribe to ``agent/**`` and ``alive/**``;
-    - ``recorder`` may subscribe to everything of the run (samples and liveliness) and put only
-      on ``event/recorder`` and ``recorder/**``.
+    - ``recorder`` may subscribe to everything of the run (samples and liveliness) and put
+      nothing (it publishes no key).
+
+    The rules every agent shares (its subscriptions, what it receives) are one rule each with
+    all agent subjects, so the block grows by two rules per agent.
 
     The server's own session inside the router is local: the ACL filters links only, so its
     puts reach the agents through the agents' egress rules.
@@ -176,13 +194,16 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
     root = _root(run)
     acl = _Acl()
     cloud_in = [f"{root}/cloud/**", f"{root}/ctl/**"]
-    for i in range(n):
-        cn = agent_role(i)
-        own = [f"{root}/agent/{i}/**"]
-        acl.allow(cn, "ingress", ["put"], own)
+    agents = [agent_role(i) for i in range(n)]
+    for i, cn in enumerate(agents):
+        acl.allow(cn, "ingress", ["put"], [f"{root}/agent/{i}/**"])
         acl.allow(cn, "ingress", ["liveliness_token"], [f"{root}/alive/{i}"])
-        acl.allow(cn, "ingress", ["declare_subscriber"], cloud_in)
-        acl.allow(cn, "egress", ["put"], cloud_in)
+    acl.allow(agents, "ingress", ["declare_subscriber"], cloud_in)
+    acl.allow(agents, "egress", ["put"], cloud_in)
+    # The subscriptions to the agents' keys (the server's, the recorder's) must reach them:
+    # a client's publisher sends only while it knows a matching subscriber (write-side
+    # filtering), so without these declarations only its first put would leave.
+    acl.allow(agents, "egress", ["declare_subscriber"], [f"{root}/**"])
     if server_remote:
         acl.allow(SERVER, "ingress", ["put"], [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"])
         acl.allow(SERVER, "ingress", ["declare_subscriber"], [f"{root}/agent/**"])
@@ -194,7 +215,6 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
                   [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"])
     if recorder:
         everything = [f"{root}/**"]
-        acl.allow(RECORDER, "ingress", ["put"], [f"{root}/event/recorder", f"{root}/recorder/**"])
         acl.allow(RECORDER, "ingress", ["declare_subscriber"], everything)
         acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                   [f"{root}/alive/**"])
@@ -233,6 +253,27 @@ def peer_access_control(run: str, i: int, neighbours: Iterable[int], *,
     return acl.block()
 
 
+def recorder_access_control(run: str, n: int) -> dict[str, Any]:
+    """``access_control`` of the recorder when it is a consensus peer that every agent connects to.
+
+    ``agent-<j>`` may put only on ``agent/<j>/**`` and declare only its token ``alive/<j>``; the
+    recorder's own subscriptions (to the whole run and its liveliness) go out to every agent;
+    nothing else crosses (the recorder publishes nothing).
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError("--n", f"expected a number of agents >= 1, found {n!r}")
+    root = _root(run)
+    acl = _Acl()
+    agents = [agent_role(j) for j in range(n)]
+    for j, cn in enumerate(agents):
+        acl.allow(cn, "ingress", ["put"], [f"{root}/agent/{j}/**"])
+        acl.allow(cn, "ingress", ["liveliness_token"], [f"{root}/alive/{j}"])
+    acl.allow(agents, "egress", ["declare_subscriber"], [f"{root}/**"])
+    acl.allow(agents, "egress", ["declare_liveliness_subscriber", "liveliness_query"],
+              [f"{root}/alive/**"])
+    return acl.block()
+
+
 def secure_config(conf: Any, certs_dir: str | Path, role: str,
                   acl: Mapping[str, Any] | None = None) -> Any:
     """TLS for ``role`` and, when given, an access-control block, inserted into ``conf``."""
@@ -240,3 +281,27 @@ def secure_config(conf: Any, certs_dir: str | Path, role: str,
     if acl is not None:
         apply_access_control(conf, acl)
     return conf
+
+
+def plain_endpoint(endpoint: str, option: str = "--listen") -> str:
+    """ConfigError naming ``option`` when a run without certificates is given a ``tls/`` endpoint."""
+    if endpoint.startswith("tls/"):
+        raise ConfigError(option, f"{endpoint!r} is a TLS endpoint: give --certs DIR (or run "
+                                  "with --secure) to use it")
+    return endpoint
+
+
+@dataclass(frozen=True)
+class Security:
+    """What one process needs for a secure session: the certificates, its role, its ACL (if any)."""
+
+    certs: Path
+    role: str
+    acl: Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        check_certs(self.certs, self.role)
+
+    def apply(self, conf: Any) -> Any:
+        """TLS for the role (and the access control, when set) inserted into ``conf``."""
+        return secure_config(conf, self.certs, self.role, self.acl)

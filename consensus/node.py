@@ -9,6 +9,11 @@ counted. The rounds run on the agent's contribution c_i x_i' (m d_x numbers), so
 it holds an estimate of the team's aggregate X (common/structures), whatever the structure.
 Registration (the public parameters, as averages and maxima of the structure's summands) is
 itself a consensus: Chebyshev rounds for the averages, max-consensus for the maxima.
+
+With ``certs`` (``deepteams run --mode consensus --secure``) every link is ``tls/`` with mutual
+TLS as ``agent-<i>``, and the peer's own access control (default deny) admits neighbour j only
+on ``agent/<j>/**`` of this run and forwards to it only agent i's keys; a recorder (a peer every
+agent connects to) may subscribe to everything (deepteams.common.security.peer_access_control).
 """
 
 from __future__ import annotations
@@ -24,9 +29,11 @@ import numpy as np
 import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
+from deepteams.common.certs import agent_role
 from deepteams.common.errors import ProtocolError
 from deepteams.common.rhc import HorizonTemplate
 from deepteams.common.scenario import Scenario
+from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode
 from deepteams.consensus.iterate import chebyshev_omegas, node_step
@@ -53,6 +60,20 @@ class NodeOptions:
     templates: dict[int, HorizonTemplate] | None = None
     progress_fd: int | None = None
     structure: TeamStructure | None = None  # built before fork; else from the scenario
+    certs: Path | None = None  # mutual TLS as agent-<i> and this peer's access control
+
+
+def node_config(opts: NodeOptions) -> zenoh.Config:
+    """Peer mode: listen on the own endpoint, connect to the lower-id neighbours (and extras)."""
+    i, topo = opts.agent, opts.topology
+    connect = [opts.endpoints[j] for j in topo.neighbors(i) if j < i] + opts.extra_connect
+    conf = make_config("peer", listen=[opts.endpoints[i]], connect=connect)
+    if opts.certs is not None:
+        for ep in [opts.endpoints[i], *connect]:
+            tls_endpoint(ep, "endpoints", strict=True)
+        acl = peer_access_control(opts.run, i, topo.neighbors(i), recorder=bool(opts.extra_connect))
+        secure_config(conf, opts.certs, agent_role(i), acl)
+    return conf
 
 
 class _Stopped(Exception):
@@ -175,8 +196,7 @@ def run_node(opts: NodeOptions) -> int:
     U = np.zeros((sc.T, sc.d_u))
     est = np.full((sc.T, sc.d_x), np.nan)
     X[0] = plant.x
-    connect = [opts.endpoints[j] for j in topo.neighbors(i) if j < i] + opts.extra_connect
-    conf = make_config("peer", listen=[opts.endpoints[i]], connect=connect)
+    conf = node_config(opts)
     status, code = "starting", 0
     steps = 0
     solve_ns = msg_ns = last_solve = 0

@@ -40,12 +40,21 @@ from deepteams.broker.recording.live import LiveView
 from deepteams.broker.recording.recorder import Recorder, RecorderOptions, check_options, open_recording
 from deepteams.common.bus import make_config
 from deepteams.common.errors import ConfigError
+from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
 __all__ = ["record", "UNREPORTED_WAIT_S"]
 
 
-def _config(opts: RecorderOptions) -> zenoh.Config:
+def _config(opts: RecorderOptions, security: Security | None = None) -> zenoh.Config:
+    """The recorder's Zenoh config; ``security``: mutual TLS as its role (and its ACL, if any)."""
+    for ep in [*opts.connect, *opts.listen]:
+        if security is None:
+            plain_endpoint(ep, "--connect" if ep in opts.connect else "--listen")
+        else:
+            tls_endpoint(ep, "--connect" if ep in opts.connect else "--listen", strict=True)
     conf = make_config(opts.mode, listen=opts.listen, connect=opts.connect)
+    if security is not None:
+        security.apply(conf)
     if opts.mode == "client" and opts.wait_s > 0:
         conf.insert_json5("connect/timeout_ms", str(int(opts.wait_s * 1000)))
         conf.insert_json5("connect/retry", json.dumps(
@@ -54,10 +63,13 @@ def _config(opts: RecorderOptions) -> zenoh.Config:
 
 
 def record(opts: RecorderOptions, *, stop: threading.Event | None = None,
-           on_ready: Callable[[Recorder], None] | None = None) -> int:
+           on_ready: Callable[[Recorder], None] | None = None,
+           security: Security | None = None) -> int:
     """Record the run ``opts.run`` until SIGINT/SIGTERM (or ``stop``); returns the exit code.
 
     ``on_ready(recorder)`` is called once subscribed, right after ``b"R"`` went to ``ready_fd``.
+    ``security``: mutual TLS (the recorder's certificate, ``tls/`` endpoints only) and, as a
+    consensus peer, its access control (deepteams.common.security.recorder_access_control).
 
     0: the file was finished (losses, if any, are in the report); 1: Zenoh could not be opened.
     ConfigError for invalid options or scenario, LogError if ``opts.out`` cannot be created.
@@ -66,6 +78,7 @@ def record(opts: RecorderOptions, *, stop: threading.Event | None = None,
     check_options(opts)
     if opts.mode == "client" and not opts.connect:
         raise ConfigError("connect", "client mode needs at least one router endpoint to connect to")
+    conf = _config(opts, security)  # bad endpoints or certificates: ConfigError before any file
     stop = stop if stop is not None else threading.Event()
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     signals = {"count": 0}
@@ -79,13 +92,14 @@ def record(opts: RecorderOptions, *, stop: threading.Event | None = None,
     if threading.current_thread() is threading.main_thread():
         old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return _record(opts, stop, inbox, signals, on_ready)
+        return _record(opts, conf, stop, inbox, signals, on_ready)
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
 
 
-def _record(opts: RecorderOptions, stop: threading.Event, inbox: queue.SimpleQueue, signals: dict,
+def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
+            inbox: queue.SimpleQueue, signals: dict,
             on_ready: Callable[[Recorder], None] | None) -> int:
     def on_sample(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -99,7 +113,7 @@ def _record(opts: RecorderOptions, stop: threading.Event, inbox: queue.SimpleQue
         if opts.foxglove_port is not None:
             rec.live = LiveView(opts.foxglove_port)
         try:
-            session_cm = zenoh.open(_config(opts))
+            session_cm = zenoh.open(conf)
         except zenoh.ZError as exc:
             print(f"deepteams record: cannot open Zenoh ({exc}); is the router at "
                   f"{', '.join(opts.connect) or '-'} up?", file=sys.stderr)

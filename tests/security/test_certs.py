@@ -179,8 +179,9 @@ def test_router_acl_gives_each_role_only_its_keys() -> None:
     assert _allowed(acl, "server", "ingress", "put") == {f"{root}/cloud/**", f"{root}/ctl/**",
                                                          f"{root}/event/**"}
     assert _allowed(acl, "recorder", "ingress", "declare_subscriber") == {f"{root}/**"}
-    assert _allowed(acl, "recorder", "ingress", "put") == {f"{root}/event/recorder",
-                                                           f"{root}/recorder/**"}
+    assert _allowed(acl, "recorder", "ingress", "put") == set()  # the recorder publishes nothing
+    # every agent learns of the subscriptions to its keys (write-side filtering needs them)
+    assert _allowed(acl, "agent-2", "egress", "declare_subscriber") == {f"{root}/**"}
     assert _allowed(acl, "agent-4", "ingress", "put") == set()  # n = 4: ids 0..3
     with pytest.raises(ConfigError):
         router_access_control("r7", 0)
