@@ -15,6 +15,13 @@ In the exact gauge kappa_i = alpha_i / (gamma_i mu) may exceed 1 even when alpha
 lambda + (1 - lambda) |kappa_i| / kappa* <= 1 and both proofs go through unchanged. With
 kappa_i <= 1 (the paper's setting, Example 1) kappa* = 1 and the boxes are the paper's.
 The paper's method uses the boxes exactly as printed.
+
+``announced`` (docs/split.md) replaces the fixed split by one announced per step from the global
+plan: each agent keeps its own box B_i = [lo, hi] n (kappa_i / g) [lobar, hibar] (g the deep
+gain), the global problem may use (1 - lambda) of the largest box G_max with kappa_i G_max in
+B_i for every agent, and agent i's local problem gets exactly the rest, B_i - kappa_i (plan),
+at every step of its horizon. Any u_i in B_i meets Problem 2 (own box for the agent, and the
+deep sum because alpha_i kappa_i >= 0 and (1/n) sum_i alpha_i kappa_i = g, whatever the signs).
 """
 
 from __future__ import annotations
@@ -26,17 +33,55 @@ import numpy as np
 from deepteams.common.errors import ConfigError
 from deepteams.common.gauge import Gauge, make_gauge, public_quantities
 
-__all__ = ["Boxes", "make_boxes", "kappa_star", "check_guarantee", "combined_ranges"]
+__all__ = ["Boxes", "OwnBox", "ANNOUNCED", "make_boxes", "kappa_star", "check_guarantee",
+           "combined_ranges"]
+
+ANNOUNCED = "announced"
+
+
+@dataclass(frozen=True)
+class OwnBox:
+    """One variable's own box of an agent: [lo, hi] n kappa_i [deep_lo, deep_hi] (announced).
+
+    ``deep_lo, deep_hi`` are the deep box divided by the deep gain g. The kappa term is the
+    agent's share of the deep box; it is dropped for kappa_i = 0 (such an agent does not move
+    the deep state). Public: the scenario's constraints, g, and the agent's own kappa_i.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    deep_lo: np.ndarray
+    deep_hi: np.ndarray
+
+    def of(self, kappa: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo_i, hi_i) for a scalar kappa_i -> (d,), or for kappa (n,) -> (n, d)."""
+        k = np.asarray(kappa, dtype=float)[..., None]
+        a, b = _scale(k, self.deep_lo), _scale(k, self.deep_hi)
+        zero = k == 0
+        lo = np.maximum(self.lo, np.where(zero, -np.inf, np.minimum(a, b)))
+        hi = np.minimum(self.hi, np.where(zero, np.inf, np.maximum(a, b)))
+        return lo, hi
 
 
 @dataclass(frozen=True)
 class Boxes:
-    """Local box (same for every agent) and global box; each side shape (d_x,) or (d_u,)."""
+    """Local box (same for every agent) and global box; each side shape (d_x,) or (d_u,).
+
+    With the announced split, ``own_x``/``own_u`` give every agent's own box and the local
+    boxes are per step, B_i - kappa_i (global plan); ``local_x``/``local_u`` are then the own
+    boxes of an agent with kappa_i = kappa_max, kept for the template's row pattern.
+    """
 
     local_x: tuple[np.ndarray, np.ndarray]
     local_u: tuple[np.ndarray, np.ndarray]
     global_x: tuple[np.ndarray, np.ndarray]
     global_u: tuple[np.ndarray, np.ndarray]
+    own_x: OwnBox | None = None
+    own_u: OwnBox | None = None
+
+    @property
+    def announced(self) -> bool:
+        return self.own_u is not None
 
 
 def _scale(k: float | np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -70,6 +115,28 @@ def kappa_star(gauge: Gauge, kappa_max: float) -> float:
     return max(1.0, kappa_max) if gauge.method == "decomposed" else 1.0
 
 
+def _announced(lo: np.ndarray, hi: np.ndarray, lo_bar: np.ndarray, hi_bar: np.ndarray,
+               deep_gain: float, kappa_max: float, lam: float, what: str):
+    """(own box, global box, pattern box) of one variable for the announced split."""
+    if (lo > 0).any() or (hi < 0).any() or (lo_bar > 0).any() or (hi_bar < 0).any():
+        raise ConfigError(
+            "rhc.bounds",
+            f"announced needs {what}_min, {what}bar_min <= 0 <= {what}_max, {what}bar_max in every "
+            "component (the constraints must contain the origin)",
+        )
+    own = OwnBox(lo=lo, hi=hi, deep_lo=lo_bar / deep_gain, deep_hi=hi_bar / deep_gain)
+    # Largest G with kappa G inside [lo, hi] for every |kappa| <= kappa_max, whatever its sign,
+    # and g G inside the deep box: then every agent's own box contains kappa_i G.
+    m = np.minimum(hi, -lo)
+    g_lo = np.maximum(_scale(1.0 / kappa_max, -m), own.deep_lo)
+    g_hi = np.minimum(_scale(1.0 / kappa_max, m), own.deep_hi)
+    glob = (_scale(1.0 - lam, g_lo), _scale(1.0 - lam, g_hi))
+    # Template rows: a side is bounded for some agent if it is for kappa = +-kappa_max.
+    (p_lo, p_hi), (n_lo, n_hi) = own.of(kappa_max), own.of(-kappa_max)
+    pattern = (np.where(np.isfinite(p_lo), p_lo, n_lo), np.where(np.isfinite(p_hi), p_hi, n_hi))
+    return own, glob, pattern
+
+
 def make_boxes(scenario, gauge: Gauge, kappa_max: float) -> Boxes:
     """The boxes of Problems 3 and 4 for the scenario's bound construction.
 
@@ -77,6 +144,12 @@ def make_boxes(scenario, gauge: Gauge, kappa_max: float) -> Boxes:
     """
     c = scenario.constraints
     lam = scenario.rhc.lam
+    if scenario.rhc.bounds == ANNOUNCED:
+        ox, gx, lx = _announced(c.x_min, c.x_max, c.xbar_min, c.xbar_max, gauge.deep_gain,
+                                kappa_max, lam, "x")
+        ou, gu, lu = _announced(c.u_min, c.u_max, c.ubar_min, c.ubar_max, gauge.deep_gain,
+                                kappa_max, lam, "u")
+        return Boxes(local_x=lx, local_u=lu, global_x=gx, global_u=gu, own_x=ox, own_u=ou)
     if scenario.rhc.bounds == "theorem2":
         lx, gx = _theorem2(c.x_min, c.x_max, c.xbar_min, c.xbar_max, gauge.alpha_bar, lam)
         lu, gu = _theorem2(c.u_min, c.u_max, c.ubar_min, c.ubar_max, gauge.alpha_bar, lam)
@@ -114,10 +187,61 @@ def _exceeds(found: np.ndarray, limit: np.ndarray, upper: bool) -> np.ndarray:
     return bad | np.isnan(found)
 
 
+def _check_announced(scenario, boxes: Boxes, kappa: np.ndarray, deep_gain: float) -> None:
+    """The interval argument of docs/split.md on the team's own factors (raises ConfigError).
+
+    (i) every agent's own box contains kappa_i G (its local problem may always answer 0, so no
+    action box is ever empty); (ii) the own boxes lie in [lo, hi]; (iii) (1/n) sum_i alpha_i B_i,
+    in interval arithmetic, lies in the deep box.
+    """
+    c = scenario.constraints
+    alpha = scenario.alpha
+    n = alpha.size
+    for var, own, glob, lo_bar, hi_bar in (
+        ("x", boxes.own_x, boxes.global_x, c.xbar_min, c.xbar_max),
+        ("u", boxes.own_u, boxes.global_u, c.ubar_min, c.ubar_max),
+    ):
+        assert own is not None
+        b_lo, b_hi = own.of(kappa)  # (n, d)
+        k = kappa[:, None]
+        a, b = _scale(k, glob[0][None, :]), _scale(k, glob[1][None, :])
+        for found, limit, upper in ((np.minimum(a, b), b_lo, False), (np.maximum(a, b), b_hi, True)):
+            bad = _exceeds(found, limit, upper)
+            if bad.any():
+                i, j = map(int, np.argwhere(bad)[0])
+                raise ConfigError(
+                    "rhc.bounds",
+                    f"announced: the global {var}-box reaches {found[i, j]:.6g} for agent {i} "
+                    f"(kappa = {kappa[i]:.6g}) beyond its own box {limit[i, j]:.6g} in {var}[{j}]",
+                )
+        for found, limit, upper, key in ((b_lo, own.lo, False, f"{var}_min"),
+                                         (b_hi, own.hi, True, f"{var}_max")):
+            if _exceeds(found, limit[None, :], upper).any():
+                raise ConfigError("rhc.bounds", f"announced does not guarantee constraints.{key}")
+        al = alpha[:, None]
+        a, b = _scale(al, b_lo), _scale(al, b_hi)
+        deep_lo, deep_hi = np.minimum(a, b).sum(axis=0) / n, np.maximum(a, b).sum(axis=0) / n
+        for found, limit, upper, key in ((deep_lo, lo_bar, False, f"{var}bar_min"),
+                                         (deep_hi, hi_bar, True, f"{var}bar_max")):
+            bad = _exceeds(found, limit, upper)
+            if bad.any():
+                j = int(np.argmax(bad))
+                raise ConfigError(
+                    "rhc.bounds",
+                    f"announced does not guarantee constraints.{key}: the deep {var}[{j}] can "
+                    f"reach {found[j]:.6g} beyond {limit[j]:.6g} (deep gain {deep_gain:.6g})",
+                )
+
+
 def check_guarantee(scenario, method: str = "decomposed") -> Boxes:
     """Raise ConfigError unless the chosen construction provably keeps Problem 2's constraints."""
     mu, alpha_bar, r_bar, _ = public_quantities(scenario.alpha, scenario.gamma, scenario.r)
     gauge = make_gauge(method, mu, alpha_bar, r_bar)
+    if scenario.rhc.bounds == ANNOUNCED:
+        kappa = gauge.kappa(scenario.alpha, scenario.gamma)
+        boxes = make_boxes(scenario, gauge, float(np.max(np.abs(kappa))))
+        _check_announced(scenario, boxes, kappa, gauge.deep_gain)
+        return boxes
     if scenario.rhc.bounds == "theorem2" and alpha_bar <= 0:
         raise ConfigError(
             "rhc.bounds", f"theorem2 needs alphabar > 0 (found {alpha_bar:.6g}); use theorem3"

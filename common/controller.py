@@ -1,7 +1,10 @@
 """The per-agent strategy: local problem + global problem, combined (Theorems 1, 2, 3).
 
 One step of agent i reads: split x_i into dx_i = x_i - kappa_i xbar (gauge), solve the local
-problem for dv_i and the global problem for vbar, apply u_i = dv_i + kappa_i vbar. The same
+problem for dv_i and the global problem for vbar, apply u_i = dv_i + kappa_i vbar. With the
+announced split (docs/split.md) the global problem is solved first and its plan sets the local
+boxes of this step: B_i - kappa_i (vbar_tau, ybar_tau) per step of the horizon; the action is
+then u_i projected on B_i (it moves by at most the QP tolerance). The same
 objects serve the in-process simulator (all agents at once, vectorized where the law is linear)
 and the agent processes (one row each), so both compute the same numbers.
 """
@@ -15,7 +18,7 @@ import numpy as np
 from deepteams.common.bounds import Boxes, make_boxes
 from deepteams.common.gauge import Gauge, make_gauge
 from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import HorizonTemplate, RecedingHorizon
+from deepteams.common.rhc import HorizonTemplate, RecedingHorizon, StepBounds
 from deepteams.common.riccati import correction_operator, corrections, riccati
 from deepteams.common.scenario import Scenario
 
@@ -72,6 +75,13 @@ class GlobalPolicy:
     def last_slack(self) -> float:
         return self.rhc.last_slack if self.rhc is not None else 0.0
 
+    @property
+    def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(vbar_0..vbar_{h-1} (h, d_u), ybar_1..ybar_h (h, d_x)) of the last RHC solve."""
+        if self.rhc is None or self.rhc.last_actions is None or self.rhc.last_plan is None:
+            return None
+        return self.rhc.last_actions, self.rhc.last_plan
+
     def act(self, k: int, xbar: np.ndarray) -> np.ndarray:
         if k >= self.T - 1:
             return np.zeros(self.d_u)
@@ -101,10 +111,13 @@ class LocalLQ:
 
 
 class LocalRHC:
-    """Local RHC (Problem 3) of one agent: its own piqp instances, shared matrices."""
+    """Local RHC (Problem 3) of one agent: its own piqp instances, shared matrices.
+
+    ``kappa`` is the agent's own kappa_i: the announced split needs it for the agent's own box.
+    """
 
     def __init__(self, scenario: Scenario, boxes: Boxes, templates: dict[int, HorizonTemplate],
-                 settings: QPSettings = QPSettings(), agent: int = 0) -> None:
+                 settings: QPSettings = QPSettings(), agent: int = 0, kappa: float = 0.0) -> None:
         sc = scenario
         self.T = sc.T
         self.Q = sc.Q
@@ -115,26 +128,69 @@ class LocalRHC:
         )
         self._dr_key = b""
         self._q = np.zeros((sc.T, sc.d_x))
+        self.kappa = float(kappa)
+        self.own_u: tuple[np.ndarray, np.ndarray] | None = None
+        self.own_x: tuple[np.ndarray, np.ndarray] | None = None
+        if boxes.own_u is not None and boxes.own_x is not None:
+            self.own_u = boxes.own_u.of(self.kappa)
+            self.own_x = boxes.own_x.of(self.kappa)
 
     @property
     def last_slack(self) -> float:
         return self.rhc.last_slack
 
-    def act(self, k: int, dx: np.ndarray, dr: np.ndarray) -> np.ndarray:
-        """dx, dr: (d_x,) -> dv (d_u,)."""
+    def step_bounds(self, k: int, plan: tuple[np.ndarray, np.ndarray] | None) -> StepBounds | None:
+        """The announced local boxes B_i - kappa_i (plan) over this step's horizon (else None).
+
+        ``plan`` = (vbar (h, d_u), ybar (h, d_x)) of the global problem at this step; None (no
+        horizon left, or an unconstrained global) stands for a zero plan.
+        """
+        if self.own_u is None or self.own_x is None:
+            return None
+        h = self.rhc.horizon(k)
+        if h <= 0:
+            return None
+        k_ = self.kappa
+        (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
+        if plan is None:
+            vb, yb = np.zeros((h, ulo.size)), np.zeros((h, xlo.size))
+        else:
+            vb, yb = plan
+        return StepBounds(v_lo=ulo - k_ * vb, v_hi=uhi - k_ * vb, y_lo=xlo - k_ * yb,
+                          y_hi=xhi - k_ * yb)
+
+    def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
+            plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only)."""
         key = dr.tobytes()
         if key != self._dr_key:  # the linear terms of a constant reference, built once
             self._q = np.tile(self.Q @ dr, (self.T, 1))
             self._dr_key = key
-        return self.rhc.act(k, dx, self._q)
+        bounds = self.step_bounds(k, plan)
+        if bounds is None:
+            return self.rhc.act(k, dx, self._q)
+        return self.rhc.act(k, dx, self._q, bounds)
+
+    def project(self, u: np.ndarray) -> np.ndarray:
+        """u on the agent's own action box (announced split; the identity otherwise)."""
+        if self.own_u is None:
+            return u
+        return np.minimum(np.maximum(u, self.own_u[0]), self.own_u[1])
 
 
-def local_rhc_factory(scenario: Scenario, boxes: Boxes, settings: QPSettings = QPSettings()):
-    """A function agent -> LocalRHC sharing one set of horizon templates."""
+def local_rhc_factory(scenario: Scenario, boxes: Boxes, settings: QPSettings = QPSettings(),
+                      kappa: np.ndarray | None = None):
+    """A function agent -> LocalRHC sharing one set of horizon templates.
+
+    ``kappa`` (n,): the agents' kappa_i, needed by the announced split (own boxes).
+    """
     templates: dict[int, HorizonTemplate] = {}
+    if boxes.announced and kappa is None:
+        raise ValueError("the announced split needs every agent's kappa_i")
 
     def make(agent: int) -> LocalRHC:
-        return LocalRHC(scenario, boxes, templates, settings, agent)
+        k = 0.0 if kappa is None else float(kappa[agent])
+        return LocalRHC(scenario, boxes, templates, settings, agent, kappa=k)
 
     return make
 
@@ -155,7 +211,7 @@ class AgentController:
             self.local: LocalLQ | LocalRHC = LocalLQ(scenario)
         else:
             self.local = LocalRHC(scenario, boxes, templates if templates is not None else {},
-                                  settings, agent)
+                                  settings, agent, kappa=self.kappa)
         self.last_global = np.zeros(scenario.d_u)
 
     @property
@@ -170,5 +226,6 @@ class AgentController:
         if isinstance(self.local, LocalLQ):
             dv = self.local.act(k, dx[None, :], self.dr[None, :])[0]
         else:
-            dv = self.local.act(k, dx, self.dr)
+            dv = self.local.act(k, dx, self.dr, self.glob.plan)
+            return self.local.project(dv + self.kappa * vbar)
         return dv + self.kappa * vbar

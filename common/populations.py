@@ -405,6 +405,14 @@ def public_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
     c = sc.constraints
     if c is None:
         raise ConfigError("constraints", "the receding-horizon version needs a [constraints] table")
+    if sc.rhc.bounds == "announced":
+        # docs/split.md: the own box of an agent needs the deep box divided among the
+        # populations' deep states, which this construction does not do yet.
+        raise ConfigError(
+            "rhc.bounds",
+            "announced is not implemented for [[populations]]: the agents' own boxes would need "
+            "the deep box shared out among the sub-population deep states; use theorem2 or theorem3",
+        )
     lam = sc.rhc.lam
     act = public.active
     pi = np.array([1.0 / public.kappa_abs[s] for s in act])

@@ -43,9 +43,14 @@ class _QP:
     what: str
 
     def solve(self, *, c: np.ndarray | None = None, b: np.ndarray | None = None,
-              h_u: np.ndarray | None = None) -> np.ndarray:
-        """Update the given vectors (others keep their values) and return the minimizer."""
-        kwargs = {k: v for k, v in (("c", c), ("b", b), ("h_u", h_u)) if v is not None}
+              h_u: np.ndarray | None = None, x_l: np.ndarray | None = None,
+              x_u: np.ndarray | None = None) -> np.ndarray:
+        """Update the given vectors (others keep their values) and return the minimizer.
+
+        ``h_u`` must stay finite: piqp drops a row of G for good once its bound is infinite.
+        """
+        kwargs = {k: v for k, v in (("c", c), ("b", b), ("h_u", h_u), ("x_l", x_l), ("x_u", x_u))
+                  if v is not None}
         if kwargs:
             self._solver.update(**kwargs)
         _status_check(self._solver.solve(), self.what)

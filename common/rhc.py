@@ -13,6 +13,10 @@ the soft solution is the hard one whenever the hard problem is feasible, and any
 reported. The horizon shrinks at the end of the run (t + h <= T) so that H = T reproduces the
 finite-horizon LQ solution (Remark after Theorem 3). Matrices are built once per horizon length;
 each solve only updates the vector c (and h_u for state constraints).
+
+A solve may also be given boxes that change along the horizon (:class:`StepBounds`, the
+announced split of docs/split.md): they replace the template's boxes for that solve only,
+through piqp's vector updates (x_l, x_u, h_u), so the matrices stay shared.
 """
 
 from __future__ import annotations
@@ -23,7 +27,22 @@ import numpy as np
 
 from deepteams.common.qp import DenseQP, QPSettings
 
-__all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon"]
+__all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon", "StepBounds"]
+
+# A state row of the template that one agent does not need (its side is infinite) gets this
+# bound instead: piqp drops a row of G for good once its bound is infinite.
+_FAR = 1e12
+
+
+@dataclass(frozen=True)
+class StepBounds:
+    """Boxes per step of one horizon: v_lo, v_hi (h, d_u) for v_0..v_{h-1}, y_lo, y_hi (h, d_x)
+    for y_1..y_h."""
+
+    v_lo: np.ndarray
+    v_hi: np.ndarray
+    y_lo: np.ndarray
+    y_hi: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -106,18 +125,29 @@ class HorizonQP:
         self._qp = DenseQP(tpl.P, c, G=tpl.G, h_u=h_u, x_l=x_l, x_u=x_u, settings=settings,
                            what=what)
 
-    def solve(self, y0: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """(v (h, d_u), planned y_1..y_h (h, d_x), largest slack) for y0 (d_x,), q (h, d_x)."""
+    def solve(self, y0: np.ndarray, q: np.ndarray,
+              bounds: StepBounds | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+        """(v (h, d_u), planned y_1..y_h (h, d_x), largest slack) for y0 (d_x,), q (h, d_x).
+
+        ``bounds``: this solve's boxes per step instead of the template's.
+        """
         tpl = self.tpl
         nv = tpl.v_lo.size
         c = self._c
         c[:nv] = tpl.c_y0 @ y0 - tpl.GammaT @ q.reshape(-1)
         h_u = None
         free = tpl.Phi @ y0
+        y_lo, y_hi = tpl.y_lo, tpl.y_hi
+        x_l = x_u = None
+        if bounds is not None:
+            y_lo = np.maximum(bounds.y_lo.reshape(-1), -_FAR)
+            y_hi = np.minimum(bounds.y_hi.reshape(-1), _FAR)
+            x_l = np.concatenate([bounds.v_lo.reshape(-1), np.zeros(tpl.n_slack)])
+            x_u = np.concatenate([bounds.v_hi.reshape(-1), np.full(tpl.n_slack, np.inf)])
         if tpl.G is not None:
-            h_u = np.concatenate([tpl.y_hi[tpl.rows_hi] - free[tpl.rows_hi],
-                                  free[tpl.rows_lo] - tpl.y_lo[tpl.rows_lo]])
-        z = self._qp.solve(c=c, h_u=h_u)
+            h_u = np.concatenate([y_hi[tpl.rows_hi] - free[tpl.rows_hi],
+                                  free[tpl.rows_lo] - y_lo[tpl.rows_lo]])
+        z = self._qp.solve(c=c, h_u=h_u, x_l=x_l, x_u=x_u)
         v = z[:nv]
         y = free + tpl.Gamma @ v
         slack = float(z[nv:].max()) if tpl.n_slack else 0.0
@@ -143,7 +173,8 @@ class RecedingHorizon:
         self.what = what
         self._qps: dict[int, HorizonQP] = {}
         self.last_slack = 0.0
-        self.last_plan: np.ndarray | None = None
+        self.last_plan: np.ndarray | None = None  # planned y_1..y_h (h, d_x) of the last solve
+        self.last_actions: np.ndarray | None = None  # its v_0..v_{h-1} (h, d_u)
 
     def template(self, h: int) -> HorizonTemplate:
         if h not in self.templates:
@@ -152,14 +183,21 @@ class RecedingHorizon:
             )
         return self.templates[h]
 
-    def act(self, k: int, y: np.ndarray, q: np.ndarray) -> np.ndarray:
-        h = min(self.H, self.T - 1 - k)
+    def horizon(self, k: int) -> int:
+        """h = min(H, T - 1 - k): the number of actions planned at 0-based step k."""
+        return min(self.H, self.T - 1 - k)
+
+    def act(self, k: int, y: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None) -> np.ndarray:
+        h = self.horizon(k)
         d_u = self.B.shape[1]
         if h <= 0:
-            self.last_slack, self.last_plan = 0.0, None
+            self.last_slack, self.last_plan, self.last_actions = 0.0, None, None
             return np.zeros(d_u)  # u_T = 0
         if h not in self._qps:
             self._qps[h] = HorizonQP(self.template(h), self.settings, f"{self.what} (h={h})")
-        v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h])
-        self.last_slack, self.last_plan = slack, plan
+        if bounds is None:
+            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h])
+        else:
+            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h], bounds)
+        self.last_slack, self.last_plan, self.last_actions = slack, plan, v.copy()
         return v[0].copy()

@@ -50,7 +50,7 @@ __all__ = [
     "deep_state_reference_to_standard",
 ]
 
-BOUND_CONSTRUCTIONS = ("theorem2", "theorem3")
+BOUND_CONSTRUCTIONS = ("theorem2", "theorem3", "announced")
 ATTACK_KINDS = ("physical", "dos", "leader", "factor")
 DEFENCES = ("none", "isolated", "protected")
 

@@ -211,8 +211,11 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
         local = LocalLQ(sc)
         locals_ = None
     else:
-        make = local_rhc_factory(sc, boxes, settings)
+        make = local_rhc_factory(sc, boxes, settings, kappa=kappa)
         locals_ = [make(i) for i in range(n)]
+    own = None
+    if boxes is not None and boxes.announced:
+        own = (np.stack([loc.own_u[0] for loc in locals_]), np.stack([loc.own_u[1] for loc in locals_]))
     for k in range(first, end):
         xbar[k] = deep(x[k], sc.alpha)
         vbar = glob.act(k, xbar[k])
@@ -220,10 +223,13 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
         if locals_ is None:
             dv = local.act(k, dx, dr)
         else:
-            dv = np.stack([loc.act(k, dx[i], dr[i]) for i, loc in enumerate(locals_)])
+            plan = glob.plan if own is not None else None
+            dv = np.stack([loc.act(k, dx[i], dr[i], plan) for i, loc in enumerate(locals_)])
             max_slack = max(max_slack, max(loc.last_slack for loc in locals_))
         max_slack = max(max_slack, glob.last_slack)
         u[k] = dv + kappa[:, None] * vbar[None, :]
+        if own is not None:  # LocalRHC.project, for all agents at once (same arithmetic)
+            u[k] = np.minimum(np.maximum(u[k], own[0]), own[1])
         if k < T - 1:
             x[k + 1] = _step(sc, x[k], u[k], w[k])
     return max_slack
