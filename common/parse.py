@@ -17,6 +17,7 @@ deepteams.common.errors.ConfigError: features.cohesive.wieght: unknown key; allo
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,7 @@ import numpy as np
 from deepteams.common.errors import ConfigError, DimensionError
 
 __all__ = ["PSD_TOL", "matrix", "vector", "symmetric", "require_psd", "number", "whole", "check_keys",
-           "boolean", "string"]
+           "boolean", "string", "check_memory", "memory_bytes"]
 
 PSD_TOL = 1e-10
 
@@ -123,3 +124,23 @@ def check_keys(table: Any, allowed: set[str], where: str) -> dict[str, Any]:
             f"{prefix}{unknown[0]}", f"unknown key; allowed keys here: {', '.join(sorted(allowed))}"
         )
     return table
+
+
+def memory_bytes() -> int:
+    """Physical memory of this machine, in bytes."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError):  # pragma: no cover - not POSIX
+        return 1 << 40
+
+
+def check_memory(needed: float, field_name: str, what: str, *, share: float = 0.5) -> None:
+    """ConfigError naming ``field_name`` when ``needed`` bytes exceed ``share`` of the memory.
+
+    A size that cannot fit is a clear error (exit 2) before any allocation, not a MemoryError
+    after gigabytes of swapping.
+    """
+    limit = share * memory_bytes()
+    if needed > limit:
+        raise ConfigError(field_name, f"{what} would need about {needed / 2**30:.3g} GiB; this machine "
+                          f"has {memory_bytes() / 2**30:.3g} GiB (at most {share:.0%} of it is used)")

@@ -13,13 +13,14 @@ from typing import Protocol
 
 import numpy as np
 
+from deepteams.common.parse import check_memory
 from deepteams.common.qp import QPSettings
 from deepteams.common.results import Result
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import structure_of
 from deepteams.common.structures.base import METHODS, public_of
 
-__all__ = ["METHODS", "Result", "simulate", "simulate_informed", "public_of", "Estimator"]
+__all__ = ["METHODS", "Result", "simulate", "simulate_informed", "public_of", "Estimator", "check_size"]
 
 
 class Estimator(Protocol):
@@ -30,8 +31,16 @@ class Estimator(Protocol):
         ...
 
 
+def check_size(sc: Scenario) -> None:
+    """ConfigError (exit 2) when the trajectories of all agents cannot fit in memory."""
+    per_step = 8.0 * sc.n * (3 * sc.d_x + 2 * sc.d_u)  # x, u, the noise, and a copy of each
+    field = "team.T" if sc.n < sc.T else "team.n"
+    check_memory(per_step * sc.T, field, f"the trajectories of {sc.n} agents over T = {sc.T} steps")
+
+
 def simulate(sc: Scenario, method: str = "decomposed", settings: QPSettings = QPSettings()) -> Result:
     """Run the scenario with all agents in this process (``deepteams solve``)."""
+    check_size(sc)
     return structure_of(sc).simulate(method, settings)
 
 
@@ -45,6 +54,7 @@ def simulate_informed(sc: Scenario, info: str | Estimator, method: str = "decomp
     ``extra["deep_error"]`` is max_i |Xhat_i - X| per step, shape (T,).
     """
     t0 = time.perf_counter()
+    check_size(sc)
     st = structure_of(sc)
     predicted = isinstance(info, str)
     st.check_runtime("predicted" if predicted else "consensus", method)

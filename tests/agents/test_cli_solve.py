@@ -82,3 +82,16 @@ def test_a_misspelt_section4_key_exits_2_naming_it(tmp_path: Path) -> None:
         p = run(*command)
         assert p.returncode == 2, p.stderr
         assert "features.cohesive.wieght" in p.stderr and "unknown key" in p.stderr
+
+
+@pytest.mark.parametrize(("args", "field"), [
+    (("--n", "1000000000"), "team.n"),
+    (("--steps", "1000000000"), "team.T"),
+    (("--n", "100000", "--steps", "100000"), "team.n"),
+])
+def test_a_size_that_cannot_fit_exits_2_before_allocating(args: tuple, field: str) -> None:
+    """n = 10^9 used to end in a MemoryError traceback at 8 GB resident."""
+    p = run("solve", "example1", *args, "--json")
+    assert p.returncode == 2, p.stderr[-500:]
+    assert p.stderr.startswith(f"deepteams solve: {field}: ") and "GiB" in p.stderr
+    assert "Traceback" not in p.stderr
