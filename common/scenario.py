@@ -28,6 +28,7 @@ import numpy as np
 
 from deepteams.common.errors import ConfigError, DimensionError
 from deepteams.common.parse import check_keys as _check_keys
+from deepteams.common.parse import check_memory
 from deepteams.common.parse import matrix as _matrix
 from deepteams.common.parse import number as _float
 from deepteams.common.parse import require_psd as _require_psd
@@ -367,6 +368,9 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
             raise ConfigError(f"team.{key}", "required")
     n = _int(team["n"], "team.n", 1)
     T = _int(team["T"], "team.T", 1)
+    # The per-agent and per-step arrays of a scenario (x0, r, factors; s and its linear terms).
+    check_memory(8.0 * n * 16, "team.n", f"a team of {n} agents")
+    check_memory(8.0 * T * 16, "team.T", f"a horizon of T = {T} steps")
 
     dyn = data["dynamics"]
     for key in ("A", "B"):
