@@ -214,8 +214,9 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
         make = local_rhc_factory(sc, boxes, settings, kappa=kappa)
         locals_ = [make(i) for i in range(n)]
     own = None
-    if boxes is not None and boxes.announced:
-        own = (np.stack([loc.own_u[0] for loc in locals_]), np.stack([loc.own_u[1] for loc in locals_]))
+    if locals_ is not None and boxes is not None and boxes.announced:
+        own_u = [loc.own_u for loc in locals_ if loc.own_u is not None]
+        own = (np.stack([b[0] for b in own_u]), np.stack([b[1] for b in own_u]))
     for k in range(first, end):
         xbar[k] = deep(x[k], sc.alpha)
         vbar = glob.act(k, xbar[k])
