@@ -28,7 +28,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.optimize import lsq_linear
 
-from deepteams.common import rhc
+from deepteams.common import qp, rhc
 from deepteams.common.generate import random_scenario, random_tables
 from deepteams.common.scenario import from_dict, load
 from deepteams.common.simulate import simulate
@@ -137,22 +137,30 @@ def kkt_residuals(s: Solved) -> dict[str, float]:
     G = np.array(ineq_rows).reshape(-1, nw)
     gaps_a = np.array(gaps)
     primal = max(primal, float(np.max(-gaps_a, initial=0.0)))
-    # grad + E' nu + G' lam = 0 (stationarity) and lam_i gap_i = 0 (complementarity), nu free
-    # and lam >= 0 (dual feasibility, by the bounds), as one bounded least-squares problem: the
-    # complementarity rows keep multipliers off constraints with room. Both residuals are in
-    # units of the largest gradient entry; gaps relative to the constraint's size.
-    scale = max(1.0, float(np.abs(grad).max()))
     size = 1.0 + np.abs(G @ np.concatenate([v, y, sigma]))
+    return {"primal": primal, **multipliers(grad, E, G, gaps_a, size)}
+
+
+def multipliers(grad: np.ndarray, E: np.ndarray, G: np.ndarray, gaps: np.ndarray,
+                size: np.ndarray) -> dict[str, float]:
+    """Stationarity and complementarity residuals of the best multipliers.
+
+    grad + E' nu + G' lam = 0 (stationarity) and lam_i gap_i = 0 (complementarity), nu free and
+    lam >= 0 (dual feasibility, by the bounds), as one bounded least-squares problem: the
+    complementarity rows keep multipliers off constraints with room. Both residuals are in
+    units of the largest gradient entry; gaps relative to the constraint's ``size``.
+    """
+    nw = grad.size
+    scale = max(1.0, float(np.abs(grad).max()))
     n_eq, n_in = E.shape[0], G.shape[0]
-    M = np.vstack([np.hstack([E.T, G.T]), np.hstack([np.zeros((n_in, n_eq)), np.diag(gaps_a / size)])])
+    M = np.vstack([np.hstack([E.T, G.T]), np.hstack([np.zeros((n_in, n_eq)), np.diag(gaps / size)])])
     rhs = np.concatenate([-grad, np.zeros(n_in)]) / scale
     lb = np.concatenate([np.full(n_eq, -np.inf), np.zeros(n_in)])
     fit = lsq_linear(M / scale, rhs, bounds=(lb, np.full(n_eq + n_in, np.inf)), method="bvls",
                      tol=1e-15)
     r = M @ fit.x / scale - rhs
     lam = fit.x[n_eq:]
-    return {"primal": primal, "stationarity": float(np.abs(r[:nw]).max()),
-            "complementarity": float(np.abs(r[nw:]).max()),
+    return {"stationarity": float(np.abs(r[:nw]).max()), "complementarity": float(np.abs(r[nw:]).max()),
             "active": int((lam > 1e-9 * scale).sum())}
 
 
@@ -243,3 +251,90 @@ def test_kkt_on_many_random_scenarios(bounds: str, solved_qps: list[Solved]) -> 
         check_all(solved_qps)
         qps += len(solved_qps)
     assert qps >= 8 * 3 * 13
+
+
+# --- the centralized baseline -------------------------------------------------------------
+# test_rhc.py compares the decomposed controller with the joint RHC of common/centralized.py;
+# that comparison means something only if the joint QPs are solved to optimality. Here the
+# check is on the QP as handed to piqp (min 1/2 z'Pz + c'z, Az = b, Gz <= h_u, x_l <= z <= x_u),
+# with every vector update replayed, and the minimizer piqp returned.
+
+
+@dataclass
+class GenericQP:
+    P: np.ndarray
+    c: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    G: np.ndarray
+    h_u: np.ndarray
+    x_l: np.ndarray
+    x_u: np.ndarray
+    z: np.ndarray
+
+
+@pytest.fixture
+def sparse_qps(monkeypatch: pytest.MonkeyPatch) -> list[GenericQP]:
+    record: list[GenericQP] = []
+    init, solve = qp.SparseQP.__init__, qp._QP.solve
+
+    def spy_init(self, P, c, *, A=None, b=None, G=None, h_u=None, x_l=None, x_u=None, **kwargs):
+        init(self, P, c, A=A, b=b, G=G, h_u=h_u, x_l=x_l, x_u=x_u, **kwargs)
+        n = P.shape[0]
+
+        def dense(M):
+            return np.zeros((0, n)) if M is None else sp.csr_matrix(M).toarray()
+
+        self._kkt = {"P": sp.csr_matrix(P).toarray(), "c": np.array(c, float),
+                     "A": dense(A), "b": np.zeros(0) if b is None else np.array(b, float),
+                     "G": dense(G), "h_u": np.zeros(0) if h_u is None else np.array(h_u, float),
+                     "x_l": np.full(n, -np.inf) if x_l is None else np.array(x_l, float),
+                     "x_u": np.full(n, np.inf) if x_u is None else np.array(x_u, float)}
+
+    def spy_solve(self, *, c=None, b=None, h_u=None):
+        z = solve(self, c=c, b=b, h_u=h_u)
+        data = getattr(self, "_kkt", None)
+        if data is not None:  # a SparseQP: keep the vectors as piqp now has them
+            for name, value in (("c", c), ("b", b), ("h_u", h_u)):
+                if value is not None:
+                    data[name] = np.array(value, float)
+            record.append(GenericQP(**{k: v.copy() for k, v in data.items()}, z=np.array(z, float)))
+        return z
+
+    monkeypatch.setattr(qp.SparseQP, "__init__", spy_init)
+    monkeypatch.setattr(qp._QP, "solve", spy_solve)
+    return record
+
+
+def generic_kkt(q: GenericQP) -> dict[str, float]:
+    z = q.z
+    rows = [q.G]
+    gaps = [q.h_u - q.G @ z]
+    n = z.size
+    fin_u, fin_l = np.isfinite(q.x_u), np.isfinite(q.x_l)
+    rows += [np.eye(n)[fin_u], -np.eye(n)[fin_l]]
+    gaps += [(q.x_u - z)[fin_u], (z - q.x_l)[fin_l]]
+    G, gap = np.vstack(rows), np.concatenate(gaps)
+    primal = max(float(np.abs(q.A @ z - q.b).max(initial=0.0)), float(np.max(-gap, initial=0.0)))
+    grad = q.P @ z + q.c
+    return {"primal": primal, **multipliers(grad, q.A, G, gap, 1.0 + np.abs(G @ z))}
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_every_qp_of_the_centralized_rhc_satisfies_kkt(seed: int, sparse_qps: list[GenericQP]) -> None:
+    sc = random_scenario(seed, n=4, T=8, H=4, constrained="theorem2", recursively_feasible=True)
+    simulate(sc, "centralized")
+    assert len(sparse_qps) == sc.T - 1  # one joint QP per step with a horizon left
+    active = 0
+    for q in sparse_qps:
+        res = generic_kkt(q)
+        assert res["primal"] <= 1e-7, res
+        assert res["stationarity"] <= STATIONARY and res["complementarity"] <= COMPLEMENTARY, res
+        active += res["active"] > 0
+    assert active > 0  # constrained optima, not only unconstrained ones
+    # The check can tell: the same point is not optimal for slightly different linear terms.
+    q = sparse_qps[0]
+    noise = np.random.default_rng(seed).standard_normal(q.c.size)
+    moved = GenericQP(**{**q.__dict__, "c": q.c + 1e-4 * np.abs(q.c).max() * noise})
+    res = generic_kkt(moved)
+    assert max(res["stationarity"], res["complementarity"]) > 1e-6, res
