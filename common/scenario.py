@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from deepteams.common.attacks import Attack, apply_attacks, parse_attacks
 from deepteams.common.errors import ConfigError, DimensionError
 from deepteams.common.parse import check_keys as _check_keys
 from deepteams.common.parse import check_memory
@@ -52,8 +53,6 @@ __all__ = [
 ]
 
 BOUND_CONSTRUCTIONS = ("theorem2", "theorem3", "announced")
-ATTACK_KINDS = ("physical", "dos", "leader", "factor")
-DEFENCES = ("none", "isolated", "protected")
 
 _TOP_KEYS = {"name", "seed", "team", "dynamics", "cost", "agents", "constraints", "rhc", "attacks"}
 # Tables of the generalizations of Section 4: parsed into typed records (common/tables.py).
@@ -68,7 +67,6 @@ _SECTION_KEYS = {
     },
     "rhc": {"H", "lambda", "bounds", "penalty"},
 }
-_ATTACK_KEYS = {"kind", "agents", "start", "end", "defence", "rho", "factor", "epsilon"}
 
 
 @dataclass(frozen=True)
@@ -100,20 +98,6 @@ class RHCSettings:
     lam: float = 0.5
     bounds: str = "theorem2"
     penalty: float = 1e4  # exact-penalty weight of the soft state constraints
-
-
-@dataclass(frozen=True)
-class Attack:
-    """A cyber-physical attack of Section 5 with its defence; steps are 1-based, inclusive."""
-
-    kind: str
-    agents: tuple[int, ...]
-    start: int
-    end: int
-    defence: str = "none"
-    rho: float = 0.9
-    factor: float = 0.0
-    epsilon: float = 1e-3
 
 
 @dataclass(frozen=True)
@@ -253,74 +237,6 @@ def _sample_states(spec: Any, field_name: str, n: int, d: int, rng: np.random.Ge
     return arr
 
 
-def _attacks(items: Any, n: int, T: int) -> tuple[Attack, ...]:
-    if not isinstance(items, list):
-        raise ConfigError("attacks", "expected an array of tables [[attacks]]")
-    out = []
-    for k, raw in enumerate(items):
-        where = f"attacks[{k}]"
-        raw = _check_keys(raw, _ATTACK_KEYS, where)
-        kind = raw.get("kind", "physical")
-        if kind not in ATTACK_KINDS:
-            raise ConfigError(f"{where}.kind", f"expected one of {', '.join(ATTACK_KINDS)}")
-        agents_raw = raw.get("agents", [] if kind == "leader" else None)
-        if agents_raw is None:
-            raise ConfigError(f"{where}.agents", "required: the list of attacked agent ids")
-        if not isinstance(agents_raw, list) or not all(
-            isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in agents_raw
-        ):
-            raise ConfigError(f"{where}.agents", f"expected a list of agent ids in 0..{n - 1}")
-        start = _int(raw.get("start", 1), f"{where}.start", 1)
-        if start > T:
-            raise ConfigError(f"{where}.start", f"expected a step in 1..{T}, found {start}")
-        end = _int(raw.get("end", T), f"{where}.end", start)
-        end = min(end, T)
-        defence = raw.get("defence", "none")
-        if defence not in DEFENCES:
-            raise ConfigError(f"{where}.defence", f"expected one of {', '.join(DEFENCES)}")
-        rho = _float(raw.get("rho", 0.9), f"{where}.rho")
-        if not 0.0 <= rho <= 1.0:
-            raise ConfigError(f"{where}.rho", f"expected a level in [0, 1], found {rho}")
-        out.append(
-            Attack(
-                kind=kind, agents=tuple(agents_raw), start=start, end=end, defence=defence,
-                rho=rho, factor=_float(raw.get("factor", 0.0), f"{where}.factor"),
-                epsilon=_float(raw.get("epsilon", 1e-3), f"{where}.epsilon"),
-            )
-        )
-    return tuple(out)
-
-
-def _apply_attacks(alpha: np.ndarray, attacks: tuple[Attack, ...]) -> tuple[np.ndarray, tuple[Attack, ...]]:
-    """Perturbed influence factors of Section 5 (static attacks)."""
-    alpha = alpha.copy()
-    resolved = []
-    n = alpha.size
-    for k, atk in enumerate(attacks):
-        agents = atk.agents
-        if atk.kind == "leader":
-            agents = agents or (int(np.argmax(alpha)),)
-        atk = dataclasses.replace(atk, agents=tuple(agents))
-        idx = np.array(agents, dtype=int)
-        z = np.zeros(n, dtype=bool)
-        z[idx] = True
-        if atk.kind in ("dos", "leader"):
-            alpha[z] = 0.0  # denial of service: alpha_i z_i with z_i = 0
-        elif atk.kind == "factor":
-            alpha[z] = atk.factor
-        if atk.defence == "isolated":
-            alpha[z] = atk.epsilon
-        elif atk.defence == "protected":
-            m = int(z.sum())
-            if m in (0, n):
-                raise ConfigError(f"attacks[{k}].agents", "protection needs 1..n-1 attacked agents")
-            # Example 1: alpha_i = n rho z_i + n/(n-1) (1 - rho)(1 - z_i), for m attacked agents.
-            alpha[z] = n * atk.rho / m
-            alpha[~z] = n * (1.0 - atk.rho) / (n - m)
-        resolved.append(atk)
-    return alpha, tuple(resolved)
-
-
 def deep_state_reference_to_standard(
     Q: np.ndarray, Qbar: np.ndarray, alpha: np.ndarray, gamma: np.ndarray
 ) -> np.ndarray:
@@ -416,7 +332,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
     agents = data["agents"]
     rng = np.random.default_rng(seed)
     alpha0 = _per_agent(agents.get("alpha", 1.0), "agents.alpha", n)
-    attacks = _attacks(data.get("attacks", []), n, T)
+    attacks = parse_attacks(data.get("attacks", []), n, T)
     gamma_raw = agents.get("gamma", "alpha")
     if isinstance(gamma_raw, str) and gamma_raw != "alpha":
         raise ConfigError("agents.gamma", 'expected a number, a list of n numbers, or "alpha"')
@@ -426,7 +342,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
     phase_factors = []
     for t in starts:
         active = tuple(a for a in attacks if a.start <= t <= a.end)
-        alpha_p, resolved = _apply_attacks(alpha0, active)
+        alpha_p, resolved = apply_attacks(alpha0, active)
         gamma_p = alpha_p.copy() if gamma_fixed is None else gamma_fixed
         if (gamma_p <= 0).any():
             i = int(np.argmax(gamma_p <= 0))
@@ -437,7 +353,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
             )
         phase_factors.append((t - 1, alpha_p, gamma_p))
     # Leader attacks name their agent (the largest base factor) once resolved.
-    attacks = tuple(_apply_attacks(alpha0, (a,))[1][0] for a in attacks)
+    attacks = tuple(apply_attacks(alpha0, (a,))[1][0] for a in attacks)
     alpha, gamma = phase_factors[0][1], phase_factors[0][2]
     if "x0" not in agents:
         raise ConfigError("agents.x0", "required: n vectors or a sampling table")

@@ -16,7 +16,8 @@ PACKAGES = ("agents", "broker", "consensus", "common", "scenarios")
 # scenario declares; everything else goes through deepteams.common.structures.
 MODEL_MODULES = {"common/scenario.py", "common/tables.py", "common/populations.py", "common/features.py",
                  "common/structural.py"}
-MODEL_BRANCH = re.compile(r"\.tables\.(populations|features|structural)\b|\.kind\s*==|\.extensions\b")
+MODEL_BRANCH = re.compile(r"\.tables\.(populations|features|structural)\b|\b(sc|scp|scenario)\.kind\b"
+                          r"|\.extensions\b")
 
 
 def _modules() -> dict[str, Path]:
