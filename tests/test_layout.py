@@ -17,7 +17,7 @@ PACKAGES = ("agents", "broker", "consensus", "common", "scenarios")
 MODEL_MODULES = {"common/scenario.py", "common/tables.py", "common/populations.py", "common/features.py",
                  "common/structural.py"}
 MODEL_BRANCH = re.compile(r"\.tables\.(populations|features|structural)\b|\b(sc|scp|scenario)\.kind\b"
-                          r"|\.extensions\b")
+                          r"""|\.kind\s*[!=]=\s*["'](base|populations|features)["']|\.extensions\b""")
 
 
 def _modules() -> dict[str, Path]:
