@@ -175,3 +175,71 @@ def test_unknown_event_sender_is_a_protocol_error() -> None:
     assert k.sender_of("deepteams/r1/event/4") == 4
     with pytest.raises(ProtocolError):
         k.sender_of("deepteams/r1/event/somebody")
+
+
+GENUINE = [
+    Register(3, -1, 1, 5, alpha=90.0, c=(90.0,), gamma=90.0, r=(0.5, -1.0), pid=42, epoch=0),
+    Params(-1, 0, 2, 6, n=10, epoch=0, public=(0.7, 1.0, 1.3, 0.0, 0.1)),
+    GOOD,
+    Deep(-1, 4, 9, 7, xbar=(1.0, 2.0), X=(1.0, 2.0), s=(2.0, 2.0), live=10),
+    Control(-1, -1, 1, 8, reason="finished"),
+    Event(-1, 3, 4, 9, kind="straggled", agent=7, text="late"),
+    Round(5, 3, 11, 10, round=7, z=(1.0, 2.0, 3.0)),
+    Report(5, 99, 12, 11, published=100, bytes=9000, last_seq=12, per_key="{}"),
+]
+
+
+def _mutations(rng, raw: list) -> list:
+    """Truncations, and one field (header included) replaced by a value of another type,
+    length or sign: what a buggy or hostile peer might send."""
+    out = [raw[:k] for k in range(len(raw))]
+    bad_values = [None, True, False, "x", b"\x00", -1, 2**70, 1.5, float("nan"), float("inf"), [], [1.0],
+                  [1.0, 2.0, 3.0], ["a", "b"], [True, 1.0], {"a": 1}, [[1.0, 2.0]]]
+    for _ in range(120):
+        m = list(raw)
+        j = int(rng.integers(0, len(m)))
+        m[j] = bad_values[int(rng.integers(0, len(bad_values)))]
+        out.append(m)
+    return out
+
+
+def _same_kind(a, b, kind: str) -> bool:
+    """b is an acceptable value where a stood (a mutation that keeps the message valid)."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return False
+    if isinstance(a, list) and isinstance(b, list):
+        finite = all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in b)
+        # "floats": any length, the receiver checks it against its structure (TeamStructure).
+        return finite and (kind == "floats" or len(a) == len(b))
+    if isinstance(a, float) and isinstance(b, int | float):
+        return math.isfinite(b)
+    return type(a) is type(b)
+
+
+def test_fuzzed_genuine_messages_are_refused_or_decode_to_valid_records() -> None:
+    """10^4 truncated and mutated messages of every type: ProtocolError or a valid message,
+    never another exception, and never a malformed message accepted."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    cases = accepted = 0
+    while cases < 10_000:
+        for msg in GENUINE:
+            raw = msgpack.unpackb(encode(msg))
+            for m in _mutations(rng, raw):
+                cases += 1
+                try:
+                    payload = msgpack.packb(m)
+                except (TypeError, ValueError, OverflowError):
+                    continue  # not even msgpack: nothing could send it
+                try:
+                    got = decode(payload, SH, expect=type(msg))
+                except ProtocolError:
+                    continue
+                accepted += 1
+                # Accepted: every field of the original's kind and length, the tag and version intact.
+                assert len(m) == len(raw) and m[0] == raw[0] and m[1] == raw[1] and m[1] is not True
+                kinds = ["int"] * 4 + list(type(msg).KINDS.values())
+                assert all(_same_kind(a, b, k) for a, b, k in zip(raw[2:], m[2:], kinds, strict=True)), m
+                assert decode(encode(got), SH, expect=type(msg)) == got
+    assert cases >= 10_000 and accepted > 0
