@@ -7,9 +7,11 @@ SPEC: {"mode", "listen", "connect", "certs" (or null), "role", "tls" (a raw
 The session is opened here, in a fresh process, never before a fork.
 
 Commands on stdin, one per line: ``sub KEY``, ``put KEY TEXT`` (session put), ``pput KEY TEXT``
-(through a declared publisher), ``token KEY``, ``lsub KEY``, ``lget KEY``, ``quit``. Events on stdout:
+(through a declared publisher), ``bsub KEY`` (binary payloads), ``bput KEY HEX`` (bytes, through a
+declared publisher), ``token KEY``, ``lsub KEY``, ``lget KEY``, ``quit``. Events on stdout:
 ``OPEN <zid>``, ``FAIL <error>``, ``OK <command>`` after each command, ``GOT KEY TEXT`` per
-sample, ``ALIVE KEY`` / ``GONE KEY`` per liveliness change, ``LREPLY KEY`` per token found.
+sample (``GOTB KEY HEX`` for ``bsub``), ``ALIVE KEY`` / ``GONE KEY`` per liveliness change,
+``LREPLY KEY`` per token found.
 """
 
 from __future__ import annotations
@@ -55,6 +57,9 @@ def main() -> int:
         def on_sample(sample) -> None:
             emit(f"GOT {sample.key_expr} {sample.payload.to_string()}")
 
+        def on_bytes(sample) -> None:
+            emit(f"GOTB {sample.key_expr} {sample.payload.to_bytes().hex()}")
+
         def on_token(sample) -> None:
             emit(f"{'ALIVE' if sample.kind == zenoh.SampleKind.PUT else 'GONE'} {sample.key_expr}")
 
@@ -64,6 +69,14 @@ def main() -> int:
                 break
             if cmd == "sub":
                 keep.append(session.declare_subscriber(rest, on_sample))
+            elif cmd == "bsub":
+                keep.append(session.declare_subscriber(rest, on_bytes))
+            elif cmd == "bput":
+                key, _, hexed = rest.partition(" ")
+                if key not in publishers:
+                    publishers[key] = session.declare_publisher(key)
+                    keep.append(publishers[key])
+                publishers[key].put(bytes.fromhex(hexed))
             elif cmd == "put":
                 key, _, text = rest.partition(" ")
                 session.put(key, text)
