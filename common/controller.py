@@ -18,7 +18,7 @@ import numpy as np
 from deepteams.common.bounds import Boxes, make_boxes
 from deepteams.common.gauge import Gauge, make_gauge
 from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import HorizonTemplate, RecedingHorizon, StepBounds
+from deepteams.common.rhc import FAR, HorizonTemplate, RecedingHorizon, StepBounds
 from deepteams.common.riccati import correction_operator, corrections, riccati
 from deepteams.common.scenario import Scenario
 
@@ -134,6 +134,7 @@ class LocalRHC:
         if boxes.own_u is not None and boxes.own_x is not None:
             self.own_u = boxes.own_u.of(self.kappa)
             self.own_x = boxes.own_x.of(self.kappa)
+        self._tiles: dict[int, tuple[np.ndarray, ...]] = {}
 
     @property
     def last_slack(self) -> float:
@@ -150,14 +151,16 @@ class LocalRHC:
         h = self.rhc.horizon(k)
         if h <= 0:
             return None
-        k_ = self.kappa
-        (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
+        if h not in self._tiles:  # the own boxes stacked over the horizon (state sides finite)
+            (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
+            self._tiles[h] = (np.tile(ulo, h), np.tile(uhi, h), np.tile(np.maximum(xlo, -FAR), h),
+                              np.tile(np.minimum(xhi, FAR), h))
+        ulo_t, uhi_t, xlo_t, xhi_t = self._tiles[h]
         if plan is None:
-            vb, yb = np.zeros((h, ulo.size)), np.zeros((h, xlo.size))
-        else:
-            vb, yb = plan
-        return StepBounds(v_lo=ulo - k_ * vb, v_hi=uhi - k_ * vb, y_lo=xlo - k_ * yb,
-                          y_hi=xhi - k_ * yb)
+            return StepBounds(v_lo=ulo_t, v_hi=uhi_t, y_lo=xlo_t, y_hi=xhi_t)
+        kv = self.kappa * plan[0].reshape(-1)
+        ky = self.kappa * plan[1].reshape(-1)
+        return StepBounds(v_lo=ulo_t - kv, v_hi=uhi_t - kv, y_lo=xlo_t - ky, y_hi=xhi_t - ky)
 
     def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
             plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:

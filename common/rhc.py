@@ -27,17 +27,17 @@ import numpy as np
 
 from deepteams.common.qp import DenseQP, QPSettings
 
-__all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon", "StepBounds"]
+__all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon", "StepBounds", "FAR"]
 
 # A state row of the template that one agent does not need (its side is infinite) gets this
 # bound instead: piqp drops a row of G for good once its bound is infinite.
-_FAR = 1e12
+FAR = 1e12
 
 
 @dataclass(frozen=True)
 class StepBounds:
-    """Boxes per step of one horizon: v_lo, v_hi (h, d_u) for v_0..v_{h-1}, y_lo, y_hi (h, d_x)
-    for y_1..y_h."""
+    """Boxes per step of one horizon, stacked: v_lo, v_hi (h d_u,) for v_0..v_{h-1}, y_lo, y_hi
+    (h d_x,) for y_1..y_h. State sides must be finite (use +-_FAR for a side that is not)."""
 
     v_lo: np.ndarray
     v_hi: np.ndarray
@@ -122,6 +122,7 @@ class HorizonQP:
         x_u = np.concatenate([tpl.v_hi, np.full(tpl.n_slack, np.inf)])
         h_u = None if tpl.G is None else np.zeros(tpl.G.shape[0])
         self._c = c
+        self._x_l, self._x_u = x_l.copy(), x_u.copy()  # buffers for per-solve boxes
         self._qp = DenseQP(tpl.P, c, G=tpl.G, h_u=h_u, x_l=x_l, x_u=x_u, settings=settings,
                            what=what)
 
@@ -140,10 +141,10 @@ class HorizonQP:
         y_lo, y_hi = tpl.y_lo, tpl.y_hi
         x_l = x_u = None
         if bounds is not None:
-            y_lo = np.maximum(bounds.y_lo.reshape(-1), -_FAR)
-            y_hi = np.minimum(bounds.y_hi.reshape(-1), _FAR)
-            x_l = np.concatenate([bounds.v_lo.reshape(-1), np.zeros(tpl.n_slack)])
-            x_u = np.concatenate([bounds.v_hi.reshape(-1), np.full(tpl.n_slack, np.inf)])
+            y_lo, y_hi = bounds.y_lo, bounds.y_hi
+            x_l, x_u = self._x_l, self._x_u
+            x_l[:nv] = bounds.v_lo
+            x_u[:nv] = bounds.v_hi
         if tpl.G is not None:
             h_u = np.concatenate([y_hi[tpl.rows_hi] - free[tpl.rows_hi],
                                   free[tpl.rows_lo] - y_lo[tpl.rows_lo]])

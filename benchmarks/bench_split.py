@@ -1,0 +1,96 @@
+"""Per-agent time per step, announced split vs the paper's split, as a ratio measured in one run.
+
+    .venv/bin/python benchmarks/bench_split.py [--scenario example1-constrained] [--rounds 7]
+
+What one agent process computes per step (common/controller.py, AgentController.act): the
+global QP, its own local QP (with the announced split: the per-step boxes from the global plan
+and the projection on its own box), and the combination. Each construction replays its own
+closed-loop trajectory (from ``deepteams solve``) for agents 0, n/2 and n-1; the rounds alternate
+step by step between the two constructions so that both see the same load on a shared machine;
+times are the CPU time of the calling thread. The figure is the median over rounds of (time of
+all steps, announced) / (time of all steps, paper split).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from deepteams.common.controller import AgentController  # noqa: E402
+from deepteams.common.scenario import load  # noqa: E402
+from deepteams.common.simulate import public_of, simulate  # noqa: E402
+
+
+def _paper_split(sc):
+    """The same scenario with the paper's construction (theorem3 where the file says so)."""
+    bounds = "theorem3" if sc.rhc.bounds == "theorem3" else "theorem2"
+    return bounds
+
+
+def _controllers(sc, agents: list[int]) -> list[AgentController]:
+    public = public_of(sc)
+    return [AgentController(sc, public, "decomposed", float(sc.alpha[i]), float(sc.gamma[i]),
+                            sc.r[i], agent=i) for i in agents]
+
+
+def one_round(runs: dict, agents: list[int], first: str) -> dict[str, float]:
+    """CPU seconds of AgentController.act per construction over all steps and the given agents.
+
+    Fresh controllers; the first solve of each builds the QPs (setup is not a step). The two
+    constructions alternate step by step (``first`` starts), so both see the same machine.
+    """
+    ctrls = {name: _controllers(sc, agents) for name, (sc, _, _) in runs.items()}
+    for name, (_, x, xbar) in runs.items():
+        for c, i in zip(ctrls[name], agents, strict=True):
+            c.act(0, x[0, i], xbar[0])
+    order = (first, next(k for k in runs if k != first))
+    spent = dict.fromkeys(runs, 0.0)
+    T = next(iter(runs.values()))[0].T
+    for k in range(T):
+        for name in order:
+            _, x, xbar = runs[name]
+            for c, i in zip(ctrls[name], agents, strict=True):
+                t = time.thread_time()
+                c.act(k, x[k, i], xbar[k])
+                spent[name] += time.thread_time() - t
+    return spent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scenario", default="example1-constrained")
+    ap.add_argument("--rounds", type=int, default=7)
+    args = ap.parse_args()
+    base = load(args.scenario)
+    paper = load(args.scenario, overrides={"rhc.bounds": _paper_split(base), "rhc.lambda": 0.5})
+    new = load(args.scenario, overrides={"rhc.bounds": "announced"})
+    runs = {}
+    for name, sc in (("paper", paper), ("announced", new)):
+        res = simulate(sc, "decomposed")
+        runs[name] = (sc, res.x, res.xbar)
+    n = base.n
+    agents = sorted({0, n // 2, n - 1})
+    ratios, per = [], {"paper": [], "announced": []}
+    for r in range(args.rounds):
+        spent = one_round(runs, agents, "paper" if r % 2 == 0 else "announced")
+        for name in per:
+            per[name].append(spent[name] / (len(agents) * base.T))
+        ratios.append(spent["announced"] / spent["paper"])
+    us = {k: 1e6 * float(np.median(v)) for k, v in per.items()}
+    print(f"{args.scenario}: n = {n}, T = {base.T}, H = {base.rhc.H}, agents {agents}, "
+          f"{args.rounds} rounds (CPU time of the calling thread)")
+    print(f"  per-agent time per step, paper split ({paper.rhc.bounds}, lambda 0.5): "
+          f"{us['paper']:.1f} us")
+    print(f"  per-agent time per step, announced (lambda {new.rhc.lam:g}): "
+          f"{us['announced']:.1f} us")
+    print(f"  ratio announced / paper: median {float(np.median(ratios)):.3f} "
+          f"(rounds {min(ratios):.3f} .. {max(ratios):.3f})")
+
+
+if __name__ == "__main__":
+    main()
