@@ -331,7 +331,8 @@ def scene_update(
     previous graph is cleared). With ``trails`` (agent -> its positions so far, (m, 2) or
     (m, 3), oldest first): ``trail/<i>``, a line strip, red and dashed for an attacked agent;
     with ``com_trail`` (the deep state's positions so far): ``trail/deep_state``, blue dotted.
-    Rows of a trail that are not finite (steps not seen) are left out.
+    Rows of a trail that are not finite (steps not seen) are left out. In a 2-D scene the rings
+    and trails are drawn one agent diameter above the plane (z), over the agents' spheres.
 
     ``agents``: positions, shape (n, 2) or (n, 3) (z = 0 when 2-D); ``deep_state`` and
     ``target``: the position part, shape (2,) or (3,).
@@ -346,6 +347,8 @@ def scene_update(
     time = timestamp(timestamp_ns)
     points = [_point3(f"agents[{i}]", p) for i, p in enumerate(pos)]
     hit = {operator.index(i) for i in attacked}
+    # A flat scene: markers and trails just above the agents' spheres, so none hides them.
+    lift = style.agent_diameter if pos.shape[1] == 2 else 0.0
     entities = []
     for i, p in enumerate(points):
         color = style.attacked_color if i in hit else style.agent_color
@@ -361,6 +364,7 @@ def scene_update(
         ("target", target, style.target_color),
     ):
         center = _point3(entity_id, where)
+        center["z"] += lift
         dot = _sphere(center, style.center_diameter, color)
         ring = _ring(center, style.marker_diameter, color, style.marker_width_px)
         entities.append(_entity(time, frame_id, entity_id, spheres=[dot], lines=[ring]))
@@ -371,12 +375,13 @@ def scene_update(
         i = operator.index(i)
         if not 0 <= i < n:
             raise LogError(f"trail of agent {i}: not in 0..{n - 1}")
-        lines = (_trail(_points3(f"trails[{i}]", path), style.attacked_color, style.trail_width_px,
-                        style.dash) if i in hit else
-                 _trail(_points3(f"trails[{i}]", path), style.trail_color, style.trail_width_px, None))
+        rows = _points3(f"trails[{i}]", path) + [0.0, 0.0, lift]
+        lines = (_trail(rows, style.attacked_color, style.trail_width_px, style.dash) if i in hit
+                 else _trail(rows, style.trail_color, style.trail_width_px, None))
         entities.append(_entity(time, frame_id, f"trail/{i}", spheres=[], lines=lines))
     if com_trail is not None:
-        lines = _trail(_points3("com_trail", com_trail), style.com_color, style.com_width_px, style.dot)
+        rows = _points3("com_trail", com_trail) + [0.0, 0.0, lift]
+        lines = _trail(rows, style.com_color, style.com_width_px, style.dot)
         entities.append(_entity(time, frame_id, "trail/deep_state", spheres=[], lines=lines))
     return {"deletions": [], "entities": entities}
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -96,14 +97,21 @@ def trail_agents(n: int, attacked: tuple[int, ...] = (), limit: int = TRAIL_AGEN
 
 
 def scene_style(sc: Scenario | None) -> foxglove.SceneStyle:
-    """The default style scaled to the scenario's extent (initial states and targets)."""
+    """The default style scaled to the scenario's extent (initial states and targets), with
+    agents small enough that n of them do not cover each other where they start."""
     if sc is None:
         return foxglove.SceneStyle()
     pts = np.array([position(v) for v in (*sc.x0, *sc.s)])
     extent = float(np.max(np.ptp(pts, axis=0))) if len(pts) else 0.0
     # The default sizes suit a scene about 2 units across.
-    return foxglove.SceneStyle().scaled(min(max(extent / 2.0, 0.05), 1e3)) if extent > 0 else \
+    style = foxglove.SceneStyle().scaled(min(max(extent / 2.0, 0.05), 1e3)) if extent > 0 else \
         foxglove.SceneStyle()
+    start = np.array([position(v) for v in sc.x0])
+    spread = float(np.max(np.ptp(start, axis=0))) if len(start) > 1 else 0.0
+    if spread > 0:
+        room = 0.6 * spread / sc.n ** (1 / start.shape[1])  # n agents in a square (cube)
+        style = replace(style, agent_diameter=min(style.agent_diameter, room))
+    return style
 
 
 def _path(by_step: Mapping[int, np.ndarray], dim: int) -> np.ndarray:

@@ -26,6 +26,7 @@ import json
 import queue
 import socket
 import threading
+import time
 from collections import deque
 from collections.abc import Mapping
 from typing import Any
@@ -115,6 +116,10 @@ class LiveView:
             topic = self._resend.get()
             if topic is None:
                 return
+            channel = self._channels.get(topic)
+            deadline = time.monotonic() + 1.0  # the subscription may still be on its way in
+            while channel is not None and not channel.has_sinks() and time.monotonic() < deadline:
+                time.sleep(0.005)
             with self._lock:
                 channel = self._channels.get(topic)
                 for message, log_time in self._kept.get(topic, ()):
@@ -134,6 +139,9 @@ class _Listener:
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
         self._view._subscribed(channel.topic)
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        pass
 
 
 # --------------------------------------------------------------------------------------------

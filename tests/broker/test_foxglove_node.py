@@ -82,6 +82,49 @@ def test_scene_update_graph_entity_only_when_edges_are_given() -> None:
     assert empty["entities"][-1]["id"] == "graph" and empty["entities"][-1]["lines"] == []
 
 
+def test_trails_are_strips_dashes_and_dots() -> None:
+    agents = np.array([[1.0, 0.0], [0.0, 1.0]])
+    trails = {0: [[0.0, 0.0], [np.nan, np.nan], [1.0, 0.0]], 1: [[0.0, 0.0], [0.0, 1.0]]}
+    style = foxglove.SceneStyle()
+    scene = foxglove.scene_update(0, "world", agents, [0.5, 0.5], [2, 2], attacked={1}, trails=trails,
+                                  com_trail=[[0.0, 0.0], [0.5, 0.5]])
+    by_id = {e["id"]: e for e in scene["entities"]}
+    (strip,) = by_id["trail/0"]["lines"]
+    lift = style.agent_diameter  # a flat scene: drawn above the agents' spheres
+    assert strip["type"] == 0 and [(p["x"], p["y"], p["z"]) for p in strip["points"]] == [
+        (0.0, 0.0, lift), (1.0, 0.0, lift)]  # the step not seen (NaN) is left out
+    (dashed,) = by_id["trail/1"]["lines"]
+    assert dashed["type"] == 2 and len(dashed["points"]) % 2 == 0
+    assert dashed["color"] == dict(zip("rgba", style.attacked_color, strict=True))
+    on, off = style.dash
+    assert len(dashed["points"]) == 2 * int(np.ceil(1.0 / (on + off)))
+    (dotted,) = by_id["trail/deep_state"]["lines"]
+    assert dotted["type"] == 2 and dotted["color"] == dict(zip("rgba", style.com_color, strict=True))
+    ring = by_id["deep_state"]["lines"][0]
+    assert ring["type"] == 1 and by_id["deep_state"]["spheres"][0]["size"]["x"] < style.agent_diameter
+    r = [np.hypot(p["x"] - 0.5, p["y"] - 0.5) for p in ring["points"]]
+    assert np.allclose(r, style.marker_diameter / 2)
+    three = foxglove.scene_update(0, "world", np.zeros((1, 3)), [0, 0, 0], [0, 0, 1],
+                                  trails={0: [[0, 0, 0], [0, 0, 1]]})
+    trail = next(e for e in three["entities"] if e["id"] == "trail/0")
+    assert {p["z"] for p in trail["lines"][0]["points"]} == {0.0, 1.0}  # 3-D: drawn where it is
+
+
+def test_dashes_follow_the_arc_length() -> None:
+    d = foxglove.dashes([[0.0, 0.0], [0.3, 0.0], [0.3, 0.7]], 0.2, 0.3)
+    assert np.allclose(d, [[0.0, 0.0], [0.2, 0.0], [0.3, 0.2], [0.3, 0.4]])  # a dash per 0.5 of length
+    assert foxglove.dashes([[1.0, 1.0]], 0.1, 0.1).shape == (0, 2)
+    with pytest.raises(LogError, match="dash"):
+        foxglove.dashes([[0, 0], [1, 1]], 0.0, 0.1)
+
+
+def test_frame_transform() -> None:
+    tf = foxglove.frame_transform(3_000_000_001, "world", "swarm")
+    assert tf == {"timestamp": {"sec": 3, "nsec": 1}, "parent_frame_id": "world",
+                  "child_frame_id": "swarm", "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
+                  "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+
 def test_scene_update_refuses_bad_input() -> None:
     with pytest.raises(DimensionError, match="agents"):
         foxglove.scene_update(0, "w", np.zeros((3, 4)), [0, 0], [0, 0])
@@ -156,7 +199,8 @@ def validate(node: str, path: Path, *flags: str) -> tuple[int, dict[str, Any]]:
 def official_schemas(node: str) -> dict[str, Any]:
     script = (
         "const s = require('@foxglove/schemas/jsonschema');"
-        "console.log(JSON.stringify({SceneUpdate: s.SceneUpdate, Log: s.Log}));"
+        "console.log(JSON.stringify({SceneUpdate: s.SceneUpdate, Log: s.Log,"
+        " FrameTransform: s.FrameTransform}));"
     )
     done = subprocess.run(
         [node, "-e", script], cwd=NODE_DIR, capture_output=True, text=True, timeout=60, check=True
@@ -165,9 +209,14 @@ def official_schemas(node: str) -> dict[str, Any]:
 
 
 def write_run(path: Path, *, steps: int = 20, chunk_size: int = 64 * 1024) -> int:
-    """A small run: scenes (2-D and 3-D), logs of every level, a custom channel, raw payloads."""
+    """A small run: scenes (2-D and 3-D, with trails), logs of every level, a frame, a custom
+    channel, raw payloads."""
     rng = np.random.default_rng(11)
     with LogWriter(path, chunk_size=chunk_size) as log:
+        log.channel("/tf", foxglove.FRAME_TRANSFORM, foxglove.json_schema(foxglove.FRAME_TRANSFORM))
+        log.write("/tf", foxglove.frame_transform(1_700_000_000_000_000_000, "world", "swarm"),
+                  log_time_ns=1_700_000_000_000_000_000)
+        paths = []
         log.channel("/scene", foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE))
         log.channel("/scene3d", foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE))
         log.channel("/log", foxglove.LOG, foxglove.json_schema(foxglove.LOG))
@@ -176,18 +225,23 @@ def write_run(path: Path, *, steps: int = 20, chunk_size: int = 64 * 1024) -> in
         for k in range(steps):
             t = 1_700_000_000_000_000_000 + k * 50_000_000
             x = rng.standard_normal((6, 2))
+            paths.append(x)
             attacked = {k % 6}
             edges = [(i, (i + 1) % 6) for i in range(6)]
+            trails = {i: np.array(paths)[:, i] for i in range(6)}
+            com = np.array(paths).mean(axis=1)
             log.write(
                 "/scene",
-                foxglove.scene_update(t, "world", x, x.mean(axis=0), [2.0, 2.0], attacked, edges),
+                foxglove.scene_update(t, "world", x, x.mean(axis=0), [2.0, 2.0], attacked, edges,
+                                      trails=trails, com_trail=com),
                 log_time_ns=t,
                 sequence=k,
             )
             x3 = rng.standard_normal((4, 3))
             log.write(
                 "/scene3d",
-                foxglove.scene_update(t, "world", x3, x3.mean(axis=0), [0, 0, 1], edges=None),
+                foxglove.scene_update(t, "world", x3, x3.mean(axis=0), [0, 0, 1], edges=None,
+                                      attacked={1}, trails={1: x3[:2], 2: x3}, com_trail=x3[1:]),
                 log_time_ns=t,
             )
             level = foxglove.LogLevel(k % 6)
@@ -202,6 +256,7 @@ def test_embedded_schemas_are_the_official_ones(node: str) -> None:
     official = official_schemas(node)
     assert foxglove.json_schema(foxglove.SCENE_UPDATE) == official["SceneUpdate"]
     assert foxglove.json_schema(foxglove.LOG) == official["Log"]
+    assert foxglove.json_schema(foxglove.FRAME_TRANSFORM) == official["FrameTransform"]
 
 
 def test_a_deepteams_log_passes_foxglove_conformance(node: str, tmp_path: Path) -> None:
@@ -211,7 +266,7 @@ def test_a_deepteams_log_passes_foxglove_conformance(node: str, tmp_path: Path) 
     assert report["errors"] == [] and rc == 0
     assert report["reader"] == "indexed" and report["finished"]
     assert report["messages"] == written == report["validated"]
-    assert report["channels"] == 5  # /scene, /scene3d, /log, /agents, /agents/raw
+    assert report["channels"] == 6  # /tf, /scene, /scene3d, /log, /agents, /agents/raw
 
 
 def test_truncated_and_recovered_logs_pass(node: str, tmp_path: Path) -> None:
