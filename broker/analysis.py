@@ -1,10 +1,15 @@
 """A run rebuilt from its MCAP log alone: trajectories, cost, violations, deep-state error, traffic.
 
 Everything comes from the recorded raw payloads (decoded by the wire module) and the scenario in
-the log's metadata, and goes through the same functions as the run's summary
-(:func:`deepteams.common.cost.team_cost`, :func:`max_violation`, :func:`deepteams.common.gauge.deep`)
-on the same arrays: x (T, n, d_x) from the State of each step, u (T, n, d_u) from the next step's
-``u_prev`` with u_T = 0. So a complete log gives the summary's cost and max violation exactly.
+the log's metadata, and goes through the same functions as the run's summary (the team
+structure's ``cost``, ``violation`` and ``deep_series``) on the same arrays: x (T, n, d_x) from
+the State of each step, u (T, n, d_u) from the next step's ``u_prev`` with u_T = 0. So a complete
+log gives the summary's cost and max violation exactly.
+
+The history checker (:func:`consistency`) reads the log as evidence: every recorded aggregate
+equals the aggregate of the recorded contributions of its step, every contribution is its
+agent's loadings times its state, every agent's states follow its plant with its recorded
+actions and noise, and no step is missing or recorded twice with different content.
 """
 
 from __future__ import annotations
@@ -20,11 +25,12 @@ import numpy as np
 from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
 from deepteams.broker.replay import iter_raw
-from deepteams.common.cost import max_violation, team_cost
 from deepteams.common.errors import LogError, ProtocolError
 from deepteams.common.gauge import deep
+from deepteams.common.noise import agent_noise
 from deepteams.common.results import Trajectory
 from deepteams.common.scenario import Scenario
+from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import (
     Deep,
     Event,
@@ -39,7 +45,7 @@ from deepteams.common.wire import (
     decode,
 )
 
-__all__ = ["ARRAYS", "analyze", "trajectory_from_log", "scalars"]
+__all__ = ["ARRAYS", "analyze", "trajectory_from_log", "scalars", "consistency", "segments"]
 
 ARRAYS = ("x", "u", "xbar", "xbar_broadcast")
 """Keys of :func:`analyze`'s result that hold numpy arrays."""
@@ -52,10 +58,23 @@ def _run_id(meta: dict[str, dict[str, str]], path: Path) -> str:
     return run
 
 
-def _decoded(path: Path, keys: Keys, shapes: Shapes | None) -> tuple[list[tuple[str, int, Message]], int]:
+def segments(path: str | Path) -> list[Path]:
+    """The MCAP files of a recording: ``path`` itself, or every ``*.mcap`` of a run directory
+    (a run whose recorder was restarted spans several segments), in name order."""
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(f for f in path.glob("*.mcap") if f.is_file())
+        if not files:
+            raise LogError(f"{path}: no .mcap recording in this directory")
+        return files
+    return [path]
+
+
+def _decoded(paths: list[Path], keys: Keys,
+             shapes: Shapes | None) -> tuple[list[tuple[str, int, Message]], int]:
     out: list[tuple[str, int, Message]] = []
     malformed = 0
-    for s in iter_raw(path):
+    for s in (s for path in paths for s in iter_raw(path)):
         if s.payload is None:
             continue
         cls, sender = key_kind(keys, s.key)
@@ -95,11 +114,13 @@ def analyze(path: str | Path) -> dict[str, Any]:
     in total and per step (``*_per_step``, shape (T,); traffic outside steps 0..T-1 apart).
     """
     path = Path(path)
-    meta = read_metadata(path)
-    keys = Keys(_run_id(meta, path))
+    files = segments(path)
+    meta = read_metadata(files[0])
+    keys = Keys(_run_id(meta, files[0]))
     sc = scenario_from_metadata(meta)
-    shapes = Shapes(sc.d_x, sc.d_u) if sc is not None else None
-    msgs, malformed = _decoded(path, keys, shapes)
+    st = structure_of(sc) if sc is not None else None
+    shapes = st.shapes if st is not None else None
+    msgs, malformed = _decoded(files, keys, shapes)
     n, T, d_x, d_u, alpha = _sizes(sc, msgs)
 
     x = np.full((T, n, d_x), np.nan)
@@ -146,7 +167,10 @@ def analyze(path: str | Path) -> dict[str, Any]:
             rounds += 1
 
     complete = bool(seen_x.all() and seen_u.all())
-    xbar = np.stack([deep(x[k], alpha) for k in range(T)]) if T else np.zeros((0, d_x))
+    if st is not None:
+        xbar = st.deep_series(np.nan_to_num(x, nan=np.nan))
+    else:
+        xbar = np.stack([deep(x[k], alpha) for k in range(T)]) if T else np.zeros((0, d_x))
     both = np.isfinite(xbar_b).all(axis=1) & np.isfinite(xbar).all(axis=1)
     deep_err = float(np.max(np.abs(xbar_b[both] - xbar[both]), initial=0.0)) if both.any() else None
 
@@ -165,8 +189,9 @@ def analyze(path: str | Path) -> dict[str, Any]:
         "file": str(path), "run": keys.run, "scenario": sc.name if sc is not None else None,
         "params": params, "n": n, "T": T, "d_x": d_x, "d_u": d_u,
         "complete": complete, "states_missing": int((~seen_x).sum()), "duplicates": duplicates,
-        "cost": team_cost(sc, x, u) if complete and sc is not None else None,
-        "max_violation": max_violation(sc, x, u) if complete and sc is not None else None,
+        "cost": st.cost(x, u) if complete and st is not None else None,
+        "max_violation": st.violation(x, u) if complete and st is not None else None,
+        "consistency": consistency(st, msgs) if st is not None else None,
         "deep_state_error": deep_err, "consensus_rounds": rounds,
         "messages": sum(written.values()), "bytes": sum(t["bytes"] for t in traffic.values()),
         "malformed": malformed, "published": dict(published), "missing": missing,
@@ -184,9 +209,72 @@ def scalars(result: dict[str, Any]) -> dict[str, Any]:
 def trajectory_from_log(path: str | Path) -> Trajectory:
     """The recorded run as a :class:`Trajectory` (for ``deepteams plot FILE.mcap``)."""
     res = analyze(path)
-    sc = scenario_from_metadata(read_metadata(path))
+    sc = scenario_from_metadata(read_metadata(segments(path)[0]))
     s = sc.s if sc is not None else np.full_like(res["xbar"], np.nan)
     attacked = np.array(sc.attacked_agents if sc is not None else (), dtype=int)
     meta = {k: res[k] for k in ("file", "run", "scenario", "n", "T", "cost", "max_violation",
                                 "deep_state_error", "complete", "messages", "bytes")}
     return Trajectory(x=res["x"], u=res["u"], xbar=res["xbar"], s=s, attacked=attacked, meta=meta)
+
+
+def consistency(st: TeamStructure, msgs: list[tuple[str, int, Message]], tol: float = 1e-9) -> dict[str, Any]:
+    """The history check of a recorded run (0 violations on every clean or recovered run).
+
+    ``violations`` counts: aggregates unequal to the aggregate of the recorded contributions of
+    their step (when every contribution of that step is recorded), contributions unequal to the
+    agent's loadings times its state, states that do not follow the agent's plant with its
+    recorded action and noise, and (agent, step) or step recorded twice with different content,
+    or missing between an agent's first and last recorded step. ``first`` lists the first few.
+    """
+    sc = st.sc
+    n, T, m, d = sc.n, sc.T, st.m, sc.d_x
+    states: dict[tuple[int, int], list[State]] = defaultdict(list)
+    deeps: dict[int, list[Deep]] = defaultdict(list)
+    for _, _, msg in msgs:
+        if isinstance(msg, State) and 0 <= msg.sender < n and 0 <= msg.step < T:
+            states[(msg.step, msg.sender)].append(msg)
+        elif isinstance(msg, Deep) and 0 <= msg.step < T:
+            deeps[msg.step].append(msg)
+    found: list[str] = []
+    counts = {"aggregate": 0, "contribution": 0, "plant": 0, "duplicate": 0, "missing": 0}
+
+    def bad(kind: str, text: str) -> None:
+        counts[kind] += 1
+        if len(found) < 20:
+            found.append(f"{kind}: {text}")
+
+    def close(a, b) -> bool:
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        return a.shape == b.shape and bool(np.all(np.abs(a - b) <= tol * np.maximum(1.0, np.abs(b))))
+
+    one: dict[tuple[int, int], State] = {}
+    for (k, i), got in states.items():
+        if any(g.x != got[0].x or g.contrib != got[0].contrib or g.u_prev != got[0].u_prev for g in got[1:]):
+            bad("duplicate", f"agent {i} step {k}: {len(got)} different states")
+        one[(k, i)] = got[0]
+    for k, got in deeps.items():
+        if any(g.X != got[0].X or g.xbar != got[0].xbar for g in got[1:]):
+            bad("duplicate", f"step {k}: {len(got)} different aggregates")
+    members = {}
+    for (k, i), s in sorted(one.items()):
+        phase = sc.phase_index(k)
+        mb = members.get((i, phase)) or members.setdefault((i, phase), st.member(i, phase))
+        if not close(s.contrib, st.contribution(mb, np.array(s.x)).reshape(-1)):
+            bad("contribution", f"agent {i} step {k}: the contribution is not c_i x_i'")
+        prev = one.get((k - 1, i))
+        if prev is not None:
+            w = agent_noise(sc.seed, i, sc.T, d, sc.noise_std)[k - 1]
+            want = (np.array(prev.x)[None, :] @ mb.A.T + np.array(s.u_prev)[None, :] @ mb.B.T)[0] + w
+            if not close(s.x, want):
+                bad("plant", f"agent {i} step {k}: x does not follow the plant from step {k - 1}")
+    for i in range(n):
+        steps = sorted(k for (k, j) in one if j == i)
+        if steps:
+            for k in sorted(set(range(steps[0], steps[-1] + 1)) - set(steps)):
+                bad("missing", f"agent {i} step {k}")
+    for k, got in deeps.items():
+        if all((k, i) in one for i in range(n)):
+            contrib = np.stack([np.array(one[(k, i)].contrib).reshape(m, d) for i in range(n)])
+            if not close(np.array(got[0].X).reshape(m, d), st.aggregate(contrib)):
+                bad("aggregate", f"step {k}: the broadcast aggregate is not that of the recorded states")
+    return {"violations": sum(counts.values()), "by_kind": counts, "first": found}

@@ -21,6 +21,13 @@ def _existing(path: Path) -> Path:
     return path
 
 
+def _recording(path: Path) -> Path:
+    """A recording file, or a run directory holding its segments."""
+    if path.is_dir():
+        return path
+    return _existing(path)
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from deepteams.broker.recording.loop import record
     from deepteams.broker.recording.recorder import RecorderOptions
@@ -118,7 +125,7 @@ def _human(res: dict) -> str:
 def cmd_analyze(args: argparse.Namespace) -> int:
     from deepteams.broker.analysis import analyze, scalars
 
-    res = analyze(_existing(args.file))
+    res = analyze(_recording(args.file))
     if args.out:
         from deepteams.broker.analysis import trajectory_from_log
         from deepteams.common.results import save_trajectory
@@ -187,7 +194,8 @@ def add_log_commands(sub) -> None:
         description="Publish the recorded raw payloads of FILE.mcap at their original keys, in "
                     "order, with the recorded gaps divided by --speed.",
     )
-    p.add_argument("file", type=Path, metavar="FILE.mcap", help="a recording")
+    p.add_argument("file", type=Path, metavar="FILE.mcap|RUN_DIR",
+                   help="a recording, or a run directory (every .mcap segment in it)")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     p.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
