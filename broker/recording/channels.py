@@ -84,12 +84,13 @@ def trail_agents(n: int, attacked: tuple[int, ...] = (), limit: int = TRAIL_AGEN
     evenly spaced others (always agent 0), ``limit`` in all, sorted.
 
     >>> trail_agents(5), trail_agents(100, (7,), limit=4)
-    ([0, 1, 2, 3, 4], [0, 7, 33, 66])
+    ([0, 1, 2, 3, 4], [0, 7, 25, 50])
     """
     if n <= limit:
         return list(range(n))
     chosen = {i for i in attacked if 0 <= i < n}
-    for i in np.linspace(0, n, max(limit - len(chosen), 0), endpoint=False).astype(int).tolist():
+    spaced = np.linspace(0, n, limit, endpoint=False).astype(int).tolist()
+    for i in [*spaced, *range(n)]:  # evenly spaced first; any other to fill a collision
         if len(chosen) >= limit:
             break
         chosen.add(i)

@@ -1,0 +1,107 @@
+"""What a viewer is given: the shipped layout.json, a topic list with the user-facing channels
+first and the raw ones last (sorted as the viewers sort it), trails for a subset at large n."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+from broker_procs import NODE_DIR, simulated_samples
+
+from deepteams.broker.recording.channels import TRAIL_AGENTS, derived_schemas, trail_agents
+from deepteams.broker.recording.layout import (
+    PLOT_CONSENSUS_TOPIC,
+    RAW_PREFIX,
+    SCENE_TOPIC,
+    TF_TOPIC,
+    raw_key,
+)
+from deepteams.broker.recording.panels import layout_path, viewer_layout
+from deepteams.broker.recording.reader import read_messages
+from deepteams.broker.recording.recorder import RecorderOptions, open_recording
+from deepteams.broker.replay import iter_raw
+from deepteams.common.scenario import load
+from deepteams.common.wire import Keys
+
+
+def record(tmp_path: Path, n: int, T: int, **params) -> tuple[Path, object]:
+    sc = load("example1-attacked", overrides={"team.n": n, "team.T": T})
+    _, samples = simulated_samples(sc, Keys("view"))
+    out = tmp_path / "run.mcap"
+    rec = open_recording(RecorderOptions("view", [], out, scenario_text=sc.source, scenario_name=sc.name,
+                                         overrides={"team.n": n, "team.T": T}, params=params))
+    for t, (key, payload) in enumerate(samples):
+        rec.on_sample(rec.started_ns + 1 + t, key, payload)  # received after the start
+    rec.finish()
+    return out, sc
+
+
+def _plotted(layout: dict) -> set[str]:
+    return {p["value"].split(".")[0] for k, c in layout["configById"].items() if k.startswith("Plot!")
+            for p in c["paths"]}
+
+
+def test_every_recording_ships_its_layout(tmp_path: Path) -> None:
+    out, sc = record(tmp_path, 5, 6, mode="broadcast")
+    layout = json.loads((tmp_path / "layout.json").read_text())
+    assert layout == viewer_layout(sc)
+    panels = layout["configById"]
+    three_d = panels["3D!deepteams"]
+    assert three_d["followTf"] == "world" and three_d["topics"][SCENE_TOPIC]["visible"]
+    assert panels["RosOut!deepteams"]["topicToRender"] == "/deepteams/log"
+    topics = {m.topic for m in read_messages(out)}
+    assert _plotted(layout) <= topics  # every plot is of a channel the file has
+    assert PLOT_CONSENSUS_TOPIC not in _plotted(layout)
+    # Every panel of the layout tree is configured, and every configured panel is placed.
+    placed, stack = [], [layout["layout"]]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, str):
+            placed.append(node)
+        else:
+            stack += [node["first"], node["second"]]
+    assert sorted(placed) == sorted(panels)
+    first = next(iter(read_messages(out)))
+    assert first.topic == TF_TOPIC and first.message["parent_frame_id"] == "world"
+
+
+def test_consensus_layout_plots_the_consensus_error() -> None:
+    sc = load("example1-constrained", overrides={"team.n": 4, "team.T": 5})
+    assert PLOT_CONSENSUS_TOPIC in _plotted(viewer_layout(sc, consensus=True))
+    assert set(_plotted(viewer_layout(sc, consensus=True))) <= set(derived_schemas())
+    assert str(layout_path(Path("a") / "b.mcap")) == str(Path("a") / "b.layout.json")
+
+
+def test_topics_sort_user_facing_first_and_raw_last(tmp_path: Path, node: str) -> None:
+    out, _ = record(tmp_path, 6, 4)
+    topics = sorted({m.topic for m in read_messages(out)})
+    # Sorted as Lichtblick's topic list sorts them (String.prototype.localeCompare).
+    done = subprocess.run([node, "-e", "const t = JSON.parse(process.argv[1]);"
+                           "console.log(JSON.stringify(t.sort((a, b) => a.localeCompare(b))))",
+                           json.dumps(topics)], cwd=NODE_DIR, capture_output=True, text=True,
+                          timeout=60, check=True)
+    shown = json.loads(done.stdout)
+    derived = [t for t in shown if t.startswith("/")]
+    raw = [t for t in shown if t.startswith(RAW_PREFIX)]
+    assert shown[: len(derived)] == derived and len(derived) >= 6
+    assert shown[len(shown) - len(raw):] == raw and raw
+    # Replay still finds every key's payloads.
+    assert {s.key for s in iter_raw(out) if s.payload is not None} == {raw_key(t) for t in raw}
+
+
+@pytest.mark.parametrize(("n", "attacked"), [(5, ()), (100, (7,)), (1000, (3, 999))])
+def test_trail_subset(n: int, attacked: tuple[int, ...]) -> None:
+    chosen = trail_agents(n, attacked)
+    assert len(chosen) == min(n, TRAIL_AGENTS) == len(set(chosen)) and set(attacked) <= set(chosen)
+    assert all(0 <= i < n for i in chosen) and chosen == sorted(chosen)
+
+
+def test_large_run_draws_every_agent_and_a_subset_of_trails(tmp_path: Path) -> None:
+    out, sc = record(tmp_path, 60, 3)
+    last = list(read_messages(out, topics=[SCENE_TOPIC]))[-1].message
+    ids = [e["id"] for e in last["entities"]]
+    assert sum(i.startswith("agent/") for i in ids) == 60
+    trails = {int(i.split("/")[1]) for i in ids if i.startswith("trail/") and i != "trail/deep_state"}
+    assert trails == set(trail_agents(60, sc.attacked_agents)) and len(trails) == TRAIL_AGENTS
