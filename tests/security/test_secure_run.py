@@ -211,3 +211,55 @@ def test_the_same_attacks_change_a_plain_run(tmp_path, certs, reference) -> None
     # states and agent 4's forged states moved the agents while they still ran.
     ran = np.isfinite(x).all(axis=(1, 2))
     assert ran[: got["first"] + 1].all() and np.any(x[ran] != reference.x[ran])
+
+
+def test_secure_consensus_run_is_the_plain_one(tmp_path) -> None:
+    """Peers over mTLS, each with its own access control, and the recorder as a peer with its
+    own: the same trajectory as the plain consensus run, and a complete recording."""
+    common = ["run", "example1", "--n", "6", "--steps", "10", "--mode", "consensus",
+              "--rounds", "5", "--no-progress", "--json"]
+    got = {}
+    for name, extra in (("plain", []), ("secure", ["--secure"])):
+        launched = Launched(*common, "--out", str(tmp_path / name), *extra)
+        try:
+            code, stdout, err = launched.wait(RUN_S)
+            assert code == 0, err[-2000:]
+            assert launched.leftovers() == []
+        finally:
+            launched.close()
+        got[name] = json.loads(stdout)
+        assert got[name]["status"] == "finished" and got[name]["recording"]["complete"], got[name]
+    assert got["secure"]["secure"] is True and (tmp_path / "secure" / "certs" / "ca.pem").is_file()
+    with (np.load(tmp_path / "plain" / "trajectory.npz") as p,
+          np.load(tmp_path / "secure" / "trajectory.npz") as s):
+        for name in ("x", "u", "xbar"):
+            assert np.array_equal(p[name], s[name]), name
+    assert got["secure"]["cost"] == got["plain"]["cost"]
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--listen", "tls/127.0.0.1:7"], "--listen"),  # a TLS endpoint without certificates
+    (["--secure", "--listen", "tcp/127.0.0.1:7"], "--listen"),  # a secure run on plain TCP
+    (["--certs", "no-such-dir"], "--certs"),
+])
+def test_run_refuses_inconsistent_security_options(tmp_path, capsys, args, option) -> None:
+    code = main(["run", "example1", "--n", "2", "--steps", "2", "--no-progress",
+                 "--out", str(tmp_path / "run"), *args])
+    assert code == 2
+    assert f"deepteams run: {option}:" in capsys.readouterr().err
+
+
+def test_a_certs_dir_missing_a_role_is_refused(tmp_path, capsys) -> None:
+    certs = tmp_path / "certs"
+    assert main(["certs", str(certs), "--n", "2"]) == 0
+    (certs / "agent-1.key").unlink()
+    code = main(["run", "example1", "--n", "2", "--steps", "2", "--no-progress",
+                 "--out", str(tmp_path / "run"), "--certs", str(certs)])
+    assert code == 2 and "agent-1.key is missing" in capsys.readouterr().err
+    for cmd in (["broker", "example1", "--n", "2", "--run", "r", "--certs", str(tmp_path / "none")],
+                ["agent", "example1", "--n", "2", "--id", "1", "--run", "r", "--certs", str(certs)],
+                ["agent", "example1", "--n", "2", "--id", "0", "--run", "r",
+                 "--connect", "tls/127.0.0.1:7"]):
+        assert main(cmd) == 2, cmd
+        err = capsys.readouterr().err
+        assert "--certs" in err or "--connect" in err, err
