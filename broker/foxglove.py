@@ -161,6 +161,7 @@ class SceneStyle:
 
     agent_diameter: float = 0.15
     marker_diameter: float = 0.35
+    target_diameter: float = 0.45  # larger than the deep state's ring: both show when they meet
     center_diameter: float = 0.05
     line_width_px: float = 1.5
     marker_width_px: float = 3.0
@@ -185,6 +186,7 @@ class SceneStyle:
             self,
             agent_diameter=self.agent_diameter * f,
             marker_diameter=self.marker_diameter * f,
+            target_diameter=self.target_diameter * f,
             center_diameter=self.center_diameter * f,
             dash=(self.dash[0] * f, self.dash[1] * f),
             dot=(self.dot[0] * f, self.dot[1] * f),
@@ -359,14 +361,14 @@ def scene_update(
             {"key": "attacked", "value": "true" if i in hit else "false"},
         ]
         entities.append(entity)
-    for entity_id, where, color in (
-        ("deep_state", deep_state, style.deep_state_color),
-        ("target", target, style.target_color),
+    for entity_id, where, color, diameter in (
+        ("deep_state", deep_state, style.deep_state_color, style.marker_diameter),
+        ("target", target, style.target_color, style.target_diameter),
     ):
         center = _point3(entity_id, where)
         center["z"] += lift
         dot = _sphere(center, style.center_diameter, color)
-        ring = _ring(center, style.marker_diameter, color, style.marker_width_px)
+        ring = _ring(center, diameter, color, style.marker_width_px)
         entities.append(_entity(time, frame_id, entity_id, spheres=[dot], lines=[ring]))
     if edges is not None:
         lines = _graph_lines(points, edges, style)
