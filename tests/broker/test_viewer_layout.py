@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 from broker_procs import NODE_DIR, simulated_samples
 
-from deepteams.broker.recording.channels import TRAIL_AGENTS, derived_schemas, trail_agents
+from deepteams.broker import foxglove
+from deepteams.broker.recording.channels import TRAIL_AGENTS, Derived, derived_schemas, trail_agents
 from deepteams.broker.recording.layout import (
     PLOT_CONSENSUS_TOPIC,
     RAW_PREFIX,
@@ -23,7 +24,7 @@ from deepteams.broker.recording.reader import read_messages
 from deepteams.broker.recording.recorder import RecorderOptions, open_recording
 from deepteams.broker.replay import iter_raw
 from deepteams.common.scenario import load
-from deepteams.common.wire import Keys
+from deepteams.common.wire import CLOUD, Deep, Keys, State
 
 
 def record(tmp_path: Path, n: int, T: int, **params) -> tuple[Path, object]:
@@ -105,3 +106,23 @@ def test_large_run_draws_every_agent_and_a_subset_of_trails(tmp_path: Path) -> N
     assert sum(i.startswith("agent/") for i in ids) == 60
     trails = {int(i.split("/")[1]) for i in ids if i.startswith("trail/") and i != "trail/deep_state"}
     assert trails == set(trail_agents(60, sc.attacked_agents)) and len(trails) == TRAIL_AGENTS
+
+
+@pytest.mark.parametrize("d", [1, 3, 4])
+def test_states_of_other_dimensions_are_drawn(d: int) -> None:
+    """1-D at (x, 0), 3-D as is, more than 3 at the first two components (no scenario: the
+    default style, trails for agents 0..29)."""
+    der = Derived(None)
+    for k in range(3):
+        for i in range(2):
+            der.on_state(State(i, k, k + 1, 10 + k, x=tuple(float(10 * i + k + c) for c in range(d))))
+        made = der.on_deep(Deep(CLOUD, k, k + 1, 20 + k, xbar=(0.5,) * d, s=(1.0,) * d, live=2))
+    scene = next(m for t, m in made if t == SCENE_TOPIC)
+    by_id = {e["id"]: e for e in scene["entities"]}
+    want = {1: (12.0, 0.0, 0.0), 3: (12.0, 13.0, 14.0), 4: (12.0, 13.0, 0.0)}[d]
+    p = by_id["agent/1"]["spheres"][0]["pose"]["position"]
+    assert (p["x"], p["y"], p["z"]) == want
+    lift = 0.0 if d == 3 else foxglove.SceneStyle().agent_diameter
+    trail = by_id["trail/1"]["lines"][0]["points"]
+    assert [(q["x"], q["y"]) for q in trail] == [(10.0 + k, 0.0 if d == 1 else 11.0 + k) for k in range(3)]
+    assert {q["z"] for q in trail} == ({lift} if d != 3 else {12.0, 13.0, 14.0})
