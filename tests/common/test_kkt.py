@@ -56,6 +56,10 @@ class Solved:
     what: str
 
 
+def _free(side: np.ndarray) -> np.ndarray:
+    return np.where(np.abs(side) >= 0.5 * rhc.FAR, np.sign(side) * np.inf, side)
+
+
 @pytest.fixture
 def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
     """Every HorizonQP.solve during the test, with the RecedingHorizon that asked for it."""
@@ -63,23 +67,32 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
     current: list[rhc.RecedingHorizon] = []
     act, solve = rhc.RecedingHorizon.act, rhc.HorizonQP.solve
 
-    def spy_act(self, k, y, q):
+    def spy_act(self, k, y, q, *bounds):
         current.append(self)
         try:
-            return act(self, k, y, q)
+            return act(self, k, y, q, *bounds)
         finally:
             current.pop()
 
-    def spy_solve(self, y0, q):
-        v, y, slack = solve(self, y0, q)
+    def spy_solve(self, y0, q, *bounds):
+        v, y, slack = solve(self, y0, q, *bounds)
         o = current[-1]
-        record.append(Solved(o.A, o.B, o.Q, o.R, o.v_box, o.y_box, o.penalty, y0.copy(), q.copy(),
+        # The announced split gives each solve its own boxes per step (stacked over the horizon);
+        # a state side at +-rhc.FAR stands for no bound.
+        v_box = (bounds[0].v_lo.copy(), bounds[0].v_hi.copy()) if bounds else o.v_box
+        y_box = (_free(bounds[0].y_lo), _free(bounds[0].y_hi)) if bounds else o.y_box
+        record.append(Solved(o.A, o.B, o.Q, o.R, v_box, y_box, o.penalty, y0.copy(), q.copy(),
                              v.copy(), y.copy(), slack, o.what))
         return v, y, slack
 
     monkeypatch.setattr(rhc.RecedingHorizon, "act", spy_act)
     monkeypatch.setattr(rhc.HorizonQP, "solve", spy_solve)
     return record
+
+
+def _per_step(side: np.ndarray, h: int, d: int) -> np.ndarray:
+    """A box side stacked over the horizon: one box (d,) tiled, or per-step sides (h d,) as given."""
+    return side if side.size == h * d else np.tile(side, h)
 
 
 def kkt_residuals(s: Solved) -> dict[str, float]:
@@ -93,8 +106,8 @@ def kkt_residuals(s: Solved) -> dict[str, float]:
     for tau in range(h):
         prev = s.A @ prev + s.B @ s.v[tau]
         y_sim[tau] = prev
-    lo_v, hi_v = np.tile(s.v_box[0], h), np.tile(s.v_box[1], h)
-    lo_y, hi_y = np.tile(s.y_box[0], h), np.tile(s.y_box[1], h)
+    lo_v, hi_v = _per_step(s.v_box[0], h, d_u), _per_step(s.v_box[1], h, d_u)
+    lo_y, hi_y = _per_step(s.y_box[0], h, d_x), _per_step(s.y_box[1], h, d_x)
     rows = np.flatnonzero(np.isfinite(lo_y) | np.isfinite(hi_y))  # one slack per bounded row
     sigma = np.maximum.reduce([np.zeros(rows.size), y[rows] - hi_y[rows], lo_y[rows] - y[rows]])
     ns = rows.size
@@ -193,11 +206,17 @@ def test_every_qp_of_example1_constrained_satisfies_kkt(name: str, solved_qps: l
 
 
 @pytest.mark.parametrize("seed", range(4))
-@pytest.mark.parametrize("bounds", ["theorem2", "theorem3"])
+@pytest.mark.parametrize("bounds", ["theorem2", "theorem3", "announced/theorem2", "announced/theorem3"])
 def test_every_qp_of_random_constrained_runs_satisfies_kkt(seed: int, bounds: str,
                                                            solved_qps: list[Solved]) -> None:
-    """State and action boxes, heterogeneous factors, random dynamics."""
-    sc = random_scenario(seed, n=4, T=10, H=4, constrained=bounds, recursively_feasible=True)
+    """State and action boxes, heterogeneous factors, random dynamics (announced: the local
+    boxes of every solve are the ones the global plan announced)."""
+    split, _, theorem = bounds.rpartition("/")
+    tables = random_tables(np.random.default_rng(seed), n=4, T=10, H=4, constrained=theorem,
+                           recursively_feasible=True)
+    if split:
+        tables["rhc"] = {**tables["rhc"], "bounds": split, "lambda": 0.1}
+    sc = from_dict(tables, name=f"random-{seed}")
     simulate(sc, "decomposed")
     assert len(solved_qps) == (sc.n + 1) * (sc.T - 1)
     check_all(solved_qps)
