@@ -179,6 +179,7 @@ class Derived:
                                               "s": sc.s[k].tolist(), "live": sc.n,
                                               "distance_to_target":
                                                   float(np.linalg.norm(xbar - sc.s[k]))}))
+                out.append((PLOT_SOLVE_TOPIC, self._solve(k)))  # no Deep message to hang it on
         return out
 
     def on_round(self, r: Round) -> list[tuple[str, dict[str, Any]]]:
@@ -209,15 +210,19 @@ class Derived:
             out.append((PLOT_DEEP_TOPIC, {"step": d.step, "xbar": xbar.tolist(), "s": s.tolist(),
                                           "distance_to_target": float(np.linalg.norm(xbar - s)),
                                           "live": d.live}))
+        if not self.from_states:  # else drawn with each step's last state
+            out.append((PLOT_SOLVE_TOPIC, self._solve(d.step)))
+        out.extend((PLOT_COST_TOPIC, m) for m in self._costs())
+        return out
+
+    def _solve(self, step: int) -> dict[str, Any]:
         solve = [v / 1e6 for v in self.solve_ns.values()]
-        out.append((PLOT_SOLVE_TOPIC, {
-            "step": d.step, "agents": len(self.latest),
+        return {
+            "step": step, "agents": len(self.latest),
             "max_slack": max(self.slack.values(), default=0.0),
             "mean_solve_ms": float(np.mean(solve)) if solve else 0.0,
             "max_solve_ms": max(solve, default=0.0),
-        }))
-        out.extend((PLOT_COST_TOPIC, m) for m in self._costs())
-        return out
+        }
 
     def _scene(self, d: Deep, xbar: np.ndarray, s: np.ndarray) -> dict[str, Any]:
         sc = self.sc

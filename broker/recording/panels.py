@@ -38,6 +38,7 @@ __all__ = ["viewer_layout", "layout_path", "write_layout", "LAYOUT_NAME"]
 
 LAYOUT_NAME = "layout.json"
 _FOVY = 45.0
+_MARGIN = 2.0
 
 
 def layout_path(recording: str | Path) -> Path:
@@ -60,8 +61,8 @@ def _camera(sc: Scenario | None) -> dict[str, Any]:
         extent = max(float(np.max(hi - lo)), 1e-3)
         flat = pts.shape[1] == 2
     c = [float(v) for v in (*center.tolist(), 0.0)[:3]]
-    # Far enough that the whole extent (with a margin) fits in the field of view.
-    distance = 1.4 * extent / (2 * math.tan(math.radians(_FOVY) / 2))
+    # Far enough that the whole extent fits in the field of view twice over (paths may leave it).
+    distance = _MARGIN * extent / (2 * math.tan(math.radians(_FOVY) / 2))
     return {
         "distance": distance, "perspective": not flat, "phi": 0.0 if flat else 45.0,
         # Following the world frame, the camera looks at the frame's origin plus targetOffset.
@@ -91,7 +92,7 @@ def _column(ids: list[str]) -> str | dict[str, Any]:
 def viewer_layout(sc: Scenario | None, *, consensus: bool = False) -> dict[str, Any]:
     """The layout of a recording of ``sc`` (None: no scenario known; generic camera)."""
     camera = _camera(sc)
-    extent = camera["distance"] * 2 * math.tan(math.radians(_FOVY) / 2) / 1.4
+    extent = camera["distance"] * 2 * math.tan(math.radians(_FOVY) / 2) / _MARGIN
     dims = min(position(sc.x0[0]).size, 3) if sc is not None else 2
     dim_names = "xyz"
     deep = [(f"{PLOT_DEEP_TOPIC}.xbar[{c}]", f"deep state {dim_names[c]}") for c in range(dims)]

@@ -14,6 +14,7 @@ from deepteams.broker import foxglove
 from deepteams.broker.recording.channels import TRAIL_AGENTS, Derived, derived_schemas, trail_agents
 from deepteams.broker.recording.layout import (
     PLOT_CONSENSUS_TOPIC,
+    PLOT_SOLVE_TOPIC,
     RAW_PREFIX,
     SCENE_TOPIC,
     TF_TOPIC,
@@ -126,3 +127,18 @@ def test_states_of_other_dimensions_are_drawn(d: int) -> None:
     trail = by_id["trail/1"]["lines"][0]["points"]
     assert [(q["x"], q["y"]) for q in trail] == [(10.0 + k, 0.0 if d == 1 else 11.0 + k) for k in range(3)]
     assert {q["z"] for q in trail} == ({lift} if d != 3 else {12.0, 13.0, 14.0})
+
+
+def test_runs_without_broadcasts_plot_the_slack_of_every_step(tmp_path: Path) -> None:
+    """Consensus and predicted modes: scenes and the slack plot come from the states."""
+    sc = load("example1-attacked", overrides={"team.n": 4, "team.T": 5})
+    _, samples = simulated_samples(sc, Keys("view"))
+    out = tmp_path / "run.mcap"
+    rec = open_recording(RecorderOptions("view", [], out, scenario_text=sc.source, scenario_name=sc.name,
+                                         overrides={"team.n": 4, "team.T": 5}, params={"mode": "predicted"}))
+    for t, (key, payload) in enumerate(samples):
+        rec.on_sample(rec.started_ns + 1 + t, key, payload)
+    rec.finish()
+    solve = [m.message["step"] for m in read_messages(out, topics=[PLOT_SOLVE_TOPIC])]
+    scenes = list(read_messages(out, topics=[SCENE_TOPIC]))
+    assert solve == list(range(sc.T)) and len(scenes) == sc.T
