@@ -1,6 +1,8 @@
-"""Per-agent time per step, announced split vs the paper's split, as a ratio measured in one run.
+"""Per-agent time per step, announced split vs the paper's split, as a ratio measured in one run;
+with ``--costs``, the README's table of costs instead.
 
     .venv/bin/python benchmarks/bench_split.py [--scenario example1-constrained] [--rounds 7]
+    .venv/bin/python benchmarks/bench_split.py --costs [--seeds 20]
 
 What one agent process computes per step (common/controller.py, AgentController.act): the
 global QP, its own local QP (with the announced split: the per-step boxes from the global plan
@@ -16,13 +18,17 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import replace
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from deepteams.common.bounds import check_guarantee  # noqa: E402
 from deepteams.common.controller import AgentController  # noqa: E402
-from deepteams.common.scenario import load  # noqa: E402
+from deepteams.common.errors import ConfigError  # noqa: E402
+from deepteams.common.generate import random_tables  # noqa: E402
+from deepteams.common.scenario import builtin_names, from_dict, load  # noqa: E402
 from deepteams.common.simulate import public_of, simulate  # noqa: E402
 
 
@@ -61,11 +67,82 @@ def one_round(runs: dict, agents: list[int], first: str) -> dict[str, float]:
     return spent
 
 
+def _costs(sc, paper_bounds: str) -> dict[str, float | None]:
+    """Team costs: paper split (lambda 0.5), announced (the file's lambda, else 0.1), centralized
+    RHC, unconstrained LQ; None where a method refuses the scenario. Every constrained run must
+    keep Problem 2 (checked)."""
+    out: dict[str, float | None] = {}
+    new_lam = sc.rhc.lam if sc.rhc.bounds == "announced" else 0.1
+    runs = (
+        ("paper", sc.replace(rhc=replace(sc.rhc, lam=0.5, bounds=paper_bounds)), "decomposed"),
+        ("announced", sc.replace(rhc=replace(sc.rhc, lam=new_lam, bounds="announced")), "decomposed"),
+        ("centralized", sc, "centralized"),
+        ("lq", sc.replace(constraints=None), "decomposed"),
+    )
+    for name, scn, method in runs:
+        try:
+            if scn.constraints is not None:  # what loading the file would check, phase by phase
+                for p in range(len(scn.phase_starts)):
+                    check_guarantee(scn.for_phase(p))
+            res = simulate(scn, method)
+        except ConfigError:
+            out[name] = None
+            continue
+        if name != "lq":
+            assert res.max_violation <= 1e-9 and res.max_slack <= 1e-7, (sc.name, name, res.max_violation)
+        out[name] = res.cost
+    return out
+
+
+def _fmt(v: float | None) -> str:
+    return "—" if v is None else f"{v:.3f}"
+
+
+def _gap(v: float | None, ref: float | None) -> str:
+    return "—" if v is None or ref is None else f"{100 * (v / ref - 1):+.1f} %"
+
+
+def cost_table(seeds: int) -> None:
+    print("| scenario | decomposed, paper split (λ = 0.5) | decomposed, announced | centralized RHC "
+          "| unconstrained LQ | paper vs centralized | announced vs centralized |")
+    print("|---|---|---|---|---|---|---|")
+    for name in builtin_names():
+        sc = load(name)
+        if sc.constraints is None:
+            continue
+        paper_bounds = "theorem3" if name == "attack-leader" else "theorem2"
+        c = _costs(sc, paper_bounds)
+        print(f"| {name} | {_fmt(c['paper'])} | {_fmt(c['announced'])} | {_fmt(c['centralized'])} "
+              f"| {_fmt(c['lq'])} | {_gap(c['paper'], c['centralized'])} "
+              f"| {_gap(c['announced'], c['centralized'])} |")
+    for theorem in ("theorem2", "theorem3"):
+        gaps: dict[str, list[float]] = {"paper": [], "announced": []}
+        for seed in range(seeds):
+            tables = random_tables(np.random.default_rng(seed), n=10, T=20, H=5, constrained=theorem,
+                                   recursively_feasible=True)
+            sc = from_dict(tables, name=f"random-{seed}")
+            c = _costs(sc, theorem)
+            for k in gaps:
+                gaps[k].append(c[k] / c["centralized"] - 1)
+            if seed < 3:
+                print(f"| random {theorem} #{seed} (n = 10, T = 20) | {_fmt(c['paper'])} "
+                      f"| {_fmt(c['announced'])} | {_fmt(c['centralized'])} | {_fmt(c['lq'])} "
+                      f"| {_gap(c['paper'], c['centralized'])} | {_gap(c['announced'], c['centralized'])} |")
+        p, a = (100 * np.array(gaps[k]) for k in ("paper", "announced"))
+        print(f"| random {theorem}, {seeds} seeds: mean (max) gap | | | | | {p.mean():+.1f} % "
+              f"({p.max():+.1f} %) | {a.mean():+.1f} % ({a.max():+.1f} %) |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenario", default="example1-constrained")
     ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--costs", action="store_true", help="print the README's cost table instead")
+    ap.add_argument("--seeds", type=int, default=20, help="random scenarios per theorem (--costs)")
     args = ap.parse_args()
+    if args.costs:
+        cost_table(args.seeds)
+        return
     base = load(args.scenario)
     paper = load(args.scenario, overrides={"rhc.bounds": _paper_split(base), "rhc.lambda": 0.5})
     new = load(args.scenario, overrides={"rhc.bounds": "announced"})
