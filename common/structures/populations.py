@@ -12,14 +12,16 @@ from typing import Any
 import numpy as np
 
 from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.populations import (
+from deepteams.common.population_laws import (
     PopulationAgentController,
+    simulate_populations,
+)
+from deepteams.common.populations import (
     PopulationPublic,
     population_cost,
     population_public,
     population_violation,
     runtime_model,
-    simulate_populations,
 )
 from deepteams.common.qp import QPSettings
 from deepteams.common.results import Result

@@ -9,11 +9,13 @@ import pytest
 
 from deepteams.common.errors import ConfigError
 from deepteams.common.generate import random_tables
-from deepteams.common.populations import (
+from deepteams.common.population_laws import (
     JointPopulationLQ,
-    parse_populations,
     population_boxes,
     simulate_populations,
+)
+from deepteams.common.populations import (
+    parse_populations,
 )
 from deepteams.common.scenario import from_dict, load
 

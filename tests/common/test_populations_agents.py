@@ -16,18 +16,20 @@ import pytest
 from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.generate import random_tables
 from deepteams.common.noise import team_noise
-from deepteams.common.populations import (
+from deepteams.common.population_laws import (
     PopulationAgentController,
+    population_boxes,
+    public_boxes,
+    simulate_populations,
+)
+from deepteams.common.populations import (
     PopulationPublic,
     parse_populations,
-    population_boxes,
     population_cost,
     population_deep,
     population_public,
     population_violation,
-    public_boxes,
     runtime_model,
-    simulate_populations,
     with_population_factors,
 )
 from deepteams.common.scenario import Scenario, from_dict, load
