@@ -24,8 +24,8 @@ from deepteams.common.bus import Inbox, Outbox, make_config, send_report
 from deepteams.common.certs import agent_role
 from deepteams.common.errors import ProtocolError
 from deepteams.common.scenario import Scenario
-from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.security import apply_tls
+from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import CLOUD, Control, Deep, Keys, Params, Register, State, decode, rows
 
 __all__ = ["AgentOptions", "Agent", "run_agent"]
