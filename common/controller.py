@@ -121,6 +121,7 @@ class LocalRHC:
         sc = scenario
         self.T = sc.T
         self.Q = sc.Q
+        self.d_u = sc.d_u
         self.rhc = RecedingHorizon(
             sc.A, sc.B, sc.Q, sc.R, T=sc.T, H=sc.rhc.H, v_box=boxes.local_u, y_box=boxes.local_x,
             penalty=sc.rhc.penalty, settings=settings, templates=templates,
@@ -164,15 +165,34 @@ class LocalRHC:
 
     def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
             plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only)."""
+        """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only).
+
+        First the exact fast path (common/rhc.py): the unconstrained minimizer, computed as one
+        row of :meth:`RecedingHorizon.unconstrained_rows` (the in-process simulator computes
+        all agents' rows at once, to the same bits); piqp only when a bound would be violated.
+        """
+        h = self.rhc.horizon(k)
+        if h <= 0:
+            return self.rhc.act(k, dx, self._q)  # u_T = 0
+        bounds = self.step_bounds(k, plan)
+        tpl = self.rhc.template(h)
+        if bounds is None:
+            sides = (tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi)
+        else:
+            sides = (bounds.v_lo, bounds.v_hi, bounds.y_lo, bounds.y_hi)
+        V, Y, ok = self.rhc.unconstrained_rows(h, dx[None, :], dr[None, :], *sides)
+        if ok[0]:
+            rhc = self.rhc
+            rhc.last_slack, rhc.last_plan = 0.0, Y[0].reshape(h, -1)
+            rhc.last_actions = V[0].reshape(h, -1)
+            return V[0, :self.d_u].copy()
         key = dr.tobytes()
         if key != self._dr_key:  # the linear terms of a constant reference, built once
             self._q = np.tile(self.Q @ dr, (self.T, 1))
             self._dr_key = key
-        bounds = self.step_bounds(k, plan)
         if bounds is None:
-            return self.rhc.act(k, dx, self._q)
-        return self.rhc.act(k, dx, self._q, bounds)
+            return self.rhc.act(k, dx, self._q, try_fast=False)
+        return self.rhc.act(k, dx, self._q, bounds, try_fast=False)
 
     def project(self, u: np.ndarray) -> np.ndarray:
         """u on the agent's own action box (announced split; the identity otherwise)."""

@@ -17,6 +17,30 @@ each solve only updates the vector c (and h_u for state constraints).
 A solve may also be given boxes that change along the horizon (:class:`StepBounds`, the
 announced split of docs/split.md): they replace the template's boxes for that solve only,
 through piqp's vector updates (x_l, x_u, h_u), so the matrices stay shared.
+
+**The exact fast path.** Before calling piqp, a solve computes the unconstrained minimizer
+v* = -P_v^{-1} c of the quadratic (no boxes, zero slack) and its plan y* = Phi y0 + Gamma v*. If
+v* lies in its action box and y* in its state box, (v*, 0) is returned and piqp is not called.
+
+*Why (v*, 0) is then the optimum.* Write the QP over z = (v, sigma) as
+min f(v) + penalty 1'sigma over the set F of its constraints, f(v) = 1/2 v'P_v v + c'v with P_v
+positive definite (R > 0). Drop every constraint but sigma >= 0: the relaxation
+min {f(v) + penalty 1'sigma : sigma >= 0} separates, and since penalty > 0 its unique minimizer is
+(v*, 0), where grad f(v*) = 0. Its value is a lower bound on the QP's value (F is a subset of
+the relaxation's set). If v* meets v_lo <= v* <= v_hi and y_lo <= y* <= y_hi, then (v*, 0) is in F
+(the soft rows y(v) - sigma <= y_hi, y_lo <= y(v) + sigma hold with sigma = 0): a feasible point
+that attains the lower bound, hence optimal for the QP, and the only optimum (the objective is
+strictly convex in v, and any sigma > 0 at this v costs penalty * sigma more). The check has no
+tolerance: ``lo <= value <= hi`` on the very numbers returned, so a fast answer is feasible as
+returned; it is the exact minimizer up to the rounding of a few products (~1e-16 relative),
+where piqp stops at eps = 1e-10. When any bound would be violated, piqp solves the QP as before.
+
+The local problems of a team share their template and have constant references
+(q_tau = Q dr), so their minimizers are linear in (y0, dr):
+:meth:`RecedingHorizon.unconstrained_rows` computes them for many agents at once with
+elementwise products and sums only, in a fixed order (:func:`rows_times`): row i is the same
+bits whether it is computed alone (an agent process) or among 10^5 rows (the in-process
+simulator), which BLAS products of different shapes do not promise.
 """
 
 from __future__ import annotations
@@ -27,11 +51,65 @@ import numpy as np
 
 from deepteams.common.qp import DenseQP, QPSettings
 
-__all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon", "StepBounds", "FAR"]
+__all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon", "StepBounds", "FAR", "STATS",
+           "FastPathStats", "rows_times", "inside_rows"]
 
 # A state row of the template that one agent does not need (its side is infinite) gets this
 # bound instead: piqp drops a row of G for good once its bound is infinite.
 FAR = 1e12
+
+
+class FastPathStats:
+    """How many horizon QPs took the exact fast path and how many went to piqp, by kind
+    ("local" or "global", from the controller's name). Process-wide; benchmarks reset it."""
+
+    def __init__(self) -> None:
+        self.fast = {"local": 0, "global": 0}
+        self.solver = {"local": 0, "global": 0}
+
+    def reset(self) -> None:
+        self.__init__()
+
+    @staticmethod
+    def kind(what: str) -> str:
+        return "global" if "global" in what else "local"
+
+    def fraction(self, kind: str | None = None) -> float:
+        kinds = [kind] if kind else list(self.fast)
+        fast = sum(self.fast[k] for k in kinds)
+        total = fast + sum(self.solver[k] for k in kinds)
+        return fast / total if total else float("nan")
+
+    def as_dict(self) -> dict:
+        return {"fast": dict(self.fast), "solver": dict(self.solver)}
+
+
+STATS = FastPathStats()
+
+
+def rows_times(Z: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """Z @ W for Z (m, p), W (p, q), as sum_j Z[:, j] W[j] in the order j = 0..p-1.
+
+    Elementwise products and sums only (no BLAS): every entry is computed by the same IEEE
+    operations in the same order whatever m, so a row computed alone equals the same row
+    computed in a batch to the last bit.
+    """
+    out = Z[:, 0:1] * W[0]
+    for j in range(1, Z.shape[1]):
+        out += Z[:, j:j + 1] * W[j]
+    return out
+
+
+def inside_rows(V: np.ndarray, Y: np.ndarray, v_lo, v_hi, y_lo, y_hi) -> np.ndarray:
+    """(m,) bools: row i of V in [v_lo, v_hi] and of Y in [y_lo, y_hi] (sides (k,) or (m, k)).
+
+    Exact comparisons (no tolerance); an infinite side is always met.
+    """
+    ok = (V >= v_lo).all(axis=1)
+    ok &= (V <= v_hi).all(axis=1)
+    ok &= (Y >= y_lo).all(axis=1)
+    ok &= (Y <= y_hi).all(axis=1)
+    return ok
 
 
 @dataclass(frozen=True)
@@ -64,6 +142,9 @@ class HorizonTemplate:
     G: np.ndarray | None
     penalty: float
     n_slack: int
+    K: np.ndarray  # (h d_u, h d_u) = -P_v^{-1}: the unconstrained minimizer is v* = K c
+    # Constant references (q_tau = Q r for every tau): [v*; y*] = W' [y0; r], W (2 d_x, h(d_u + d_x)).
+    W: np.ndarray
 
     @staticmethod
     def build(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, h: int,
@@ -94,6 +175,14 @@ class HorizonTemplate:
         nv = h * d_u
         P = np.zeros((nv + n_slack, nv + n_slack))
         P[:nv, :nv] = Pv
+        K = -np.linalg.inv(Pv)
+        K = 0.5 * (K + K.T)
+        c_y0 = Gamma.T @ Qt @ Phi
+        # c = c_y0 y0 - Gamma' tile(Q r) = c_y0 y0 - (sum_tau Gamma_tau') Q r.
+        G_sum = Gamma.T.reshape(h * d_u, h, d_x).sum(axis=1)
+        Mv_y, Mv_r = K @ c_y0, -K @ G_sum @ Q
+        W = np.vstack([np.hstack([Mv_y.T, (Phi + Gamma @ Mv_y).T]),
+                       np.hstack([Mv_r.T, (Gamma @ Mv_r).T])])
         G = None
         if n_slack:
             slot = {int(r): k for k, r in enumerate(slack_rows)}
@@ -105,54 +194,80 @@ class HorizonTemplate:
                 G[rows_hi.size + k, :nv] = -Gamma[r]
                 G[rows_hi.size + k, nv + slot[int(r)]] = -1.0
         return HorizonTemplate(
-            h=h, Phi=Phi, Gamma=Gamma, P=P, c_y0=Gamma.T @ Qt @ Phi, GammaT=Gamma.T.copy(),
+            h=h, Phi=Phi, Gamma=Gamma, P=P, c_y0=c_y0, GammaT=Gamma.T.copy(),
             v_lo=np.tile(v_box[0], h), v_hi=np.tile(v_box[1], h), rows_hi=rows_hi,
             rows_lo=rows_lo, y_hi=y_hi, y_lo=y_lo, G=G, penalty=penalty, n_slack=n_slack,
+            K=K, W=np.ascontiguousarray(W),
         )
 
 
 class HorizonQP:
-    """One piqp instance for one template (one agent, one horizon length)."""
+    """One piqp instance for one template (one agent, one horizon length).
+
+    The piqp instance is set up at the first solve that needs it: a solve that takes the fast
+    path (module docstring) never touches piqp.
+    """
 
     def __init__(self, tpl: HorizonTemplate, settings: QPSettings, what: str) -> None:
         self.tpl = tpl
-        nv = tpl.v_lo.size
-        c = np.concatenate([np.zeros(nv), np.full(tpl.n_slack, tpl.penalty)])
-        x_l = np.concatenate([tpl.v_lo, np.zeros(tpl.n_slack)])
-        x_u = np.concatenate([tpl.v_hi, np.full(tpl.n_slack, np.inf)])
-        h_u = None if tpl.G is None else np.zeros(tpl.G.shape[0])
-        self._c = c
-        self._x_l, self._x_u = x_l.copy(), x_u.copy()  # buffers for per-solve boxes
-        self._qp = DenseQP(tpl.P, c, G=tpl.G, h_u=h_u, x_l=x_l, x_u=x_u, settings=settings,
-                           what=what)
+        self.settings = settings
+        self.what = what
+        self.kind = FastPathStats.kind(what)
+        self._qp: DenseQP | None = None
 
-    def solve(self, y0: np.ndarray, q: np.ndarray,
-              bounds: StepBounds | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    def _solver(self) -> DenseQP:
+        if self._qp is None:
+            tpl = self.tpl
+            nv = tpl.v_lo.size
+            c = np.concatenate([np.zeros(nv), np.full(tpl.n_slack, tpl.penalty)])
+            x_l = np.concatenate([tpl.v_lo, np.zeros(tpl.n_slack)])
+            x_u = np.concatenate([tpl.v_hi, np.full(tpl.n_slack, np.inf)])
+            h_u = None if tpl.G is None else np.zeros(tpl.G.shape[0])
+            self._c = c
+            self._x_l, self._x_u = x_l.copy(), x_u.copy()  # buffers for per-solve boxes
+            self._qp = DenseQP(tpl.P, c, G=tpl.G, h_u=h_u, x_l=x_l, x_u=x_u,
+                               settings=self.settings, what=self.what)
+        return self._qp
+
+    def solve(self, y0: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None, *,
+              try_fast: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
         """(v (h, d_u), planned y_1..y_h (h, d_x), largest slack) for y0 (d_x,), q (h, d_x).
 
-        ``bounds``: this solve's boxes per step instead of the template's.
+        ``bounds``: this solve's boxes per step instead of the template's. ``try_fast``: first
+        try the unconstrained minimizer (module docstring); False when the caller already did.
         """
         tpl = self.tpl
         nv = tpl.v_lo.size
-        c = self._c
-        c[:nv] = tpl.c_y0 @ y0 - tpl.GammaT @ q.reshape(-1)
-        h_u = None
+        d_u = nv // tpl.h
+        c_v = tpl.c_y0 @ y0 - tpl.GammaT @ q.reshape(-1)
         free = tpl.Phi @ y0
-        y_lo, y_hi = tpl.y_lo, tpl.y_hi
+        if bounds is None:
+            v_lo, v_hi, y_lo, y_hi = tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi
+        else:
+            v_lo, v_hi, y_lo, y_hi = bounds.v_lo, bounds.v_hi, bounds.y_lo, bounds.y_hi
+        if try_fast:
+            v = tpl.K @ c_v
+            y = free + tpl.Gamma @ v
+            if inside_rows(v[None, :], y[None, :], v_lo, v_hi, y_lo, y_hi)[0]:
+                STATS.fast[self.kind] += 1
+                return v.reshape(tpl.h, d_u), y.reshape(tpl.h, -1), 0.0
+        qp = self._solver()
+        c = self._c
+        c[:nv] = c_v
+        h_u = None
         x_l = x_u = None
         if bounds is not None:
-            y_lo, y_hi = bounds.y_lo, bounds.y_hi
             x_l, x_u = self._x_l, self._x_u
             x_l[:nv] = bounds.v_lo
             x_u[:nv] = bounds.v_hi
         if tpl.G is not None:
             h_u = np.concatenate([y_hi[tpl.rows_hi] - free[tpl.rows_hi],
                                   free[tpl.rows_lo] - y_lo[tpl.rows_lo]])
-        z = self._qp.solve(c=c, h_u=h_u, x_l=x_l, x_u=x_u)
+        z = qp.solve(c=c, h_u=h_u, x_l=x_l, x_u=x_u)
+        STATS.solver[self.kind] += 1
         v = z[:nv]
         y = free + tpl.Gamma @ v
         slack = float(z[nv:].max()) if tpl.n_slack else 0.0
-        d_u = tpl.v_lo.size // tpl.h
         return v.reshape(tpl.h, d_u), y.reshape(tpl.h, -1), max(slack, 0.0)
 
 
@@ -172,6 +287,7 @@ class RecedingHorizon:
         self.settings = settings
         self.templates = templates if templates is not None else {}
         self.what = what
+        self.kind = FastPathStats.kind(what)
         self._qps: dict[int, HorizonQP] = {}
         self.last_slack = 0.0
         self.last_plan: np.ndarray | None = None  # planned y_1..y_h (h, d_x) of the last solve
@@ -188,7 +304,8 @@ class RecedingHorizon:
         """h = min(H, T - 1 - k): the number of actions planned at 0-based step k."""
         return min(self.H, self.T - 1 - k)
 
-    def act(self, k: int, y: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None) -> np.ndarray:
+    def act(self, k: int, y: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None, *,
+            try_fast: bool = True) -> np.ndarray:
         h = self.horizon(k)
         d_u = self.B.shape[1]
         if h <= 0:
@@ -197,8 +314,26 @@ class RecedingHorizon:
         if h not in self._qps:
             self._qps[h] = HorizonQP(self.template(h), self.settings, f"{self.what} (h={h})")
         if bounds is None:
-            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h])
+            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h], try_fast=try_fast)
         else:
-            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h], bounds)
+            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h], bounds, try_fast=try_fast)
         self.last_slack, self.last_plan, self.last_actions = slack, plan, v.copy()
         return v[0].copy()
+
+    def unconstrained_rows(self, h: int, y0: np.ndarray, ref: np.ndarray, v_lo, v_hi, y_lo,
+                           y_hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The fast path of m QPs of horizon h >= 1 with constant references q_tau = Q ref.
+
+        y0, ref: (m, d_x). Box sides: (h d_u,) / (h d_x,) for all rows, or (m, ...) per row (the
+        template's boxes: ``template(h).v_lo`` etc.). Returns (V (m, h d_u), Y (m, h d_x), ok
+        (m,)): the unconstrained minimizers, their plans, and whether each lies in its boxes,
+        in which case it is that QP's optimum (module docstring). Row i does not depend on the
+        other rows, to the last bit (:func:`rows_times`). Rows with ok are counted as fast.
+        """
+        tpl = self.template(h)
+        nv = tpl.v_lo.size
+        VY = rows_times(np.concatenate([y0, ref], axis=1), tpl.W)
+        V, Y = VY[:, :nv], VY[:, nv:]
+        ok = inside_rows(V, Y, v_lo, v_hi, y_lo, y_hi)
+        STATS.fast[self.kind] += int(ok.sum())
+        return V, Y, ok

@@ -54,28 +54,40 @@ class Solved:
     y: np.ndarray  # (h, d_x)
     slack: float
     what: str
+    fast: bool = False  # answered by the exact fast path (common/rhc.py), not by piqp
 
 
 def _free(side: np.ndarray) -> np.ndarray:
     return np.where(np.abs(side) >= 0.5 * rhc.FAR, np.sign(side) * np.inf, side)
 
 
+def _row(side: np.ndarray, i: int) -> np.ndarray:
+    return (side[i] if np.ndim(side) == 2 else side).copy()
+
+
 @pytest.fixture
 def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
-    """Every HorizonQP.solve during the test, with the RecedingHorizon that asked for it."""
+    """Every horizon QP answered during the test, by piqp or by the exact fast path.
+
+    HorizonQP.solve (piqp, or its own fast path) with the RecedingHorizon that asked for it, and
+    every row of RecedingHorizon.unconstrained_rows found inside its boxes (the fast path of the
+    local problems, one agent or all agents at once): the returned minimizer is that QP's
+    answer, so it is checked like piqp's.
+    """
     record: list[Solved] = []
     current: list[rhc.RecedingHorizon] = []
     act, solve = rhc.RecedingHorizon.act, rhc.HorizonQP.solve
+    rows = rhc.RecedingHorizon.unconstrained_rows
 
-    def spy_act(self, k, y, q, *bounds):
+    def spy_act(self, k, y, q, *bounds, **kw):
         current.append(self)
         try:
-            return act(self, k, y, q, *bounds)
+            return act(self, k, y, q, *bounds, **kw)
         finally:
             current.pop()
 
-    def spy_solve(self, y0, q, *bounds):
-        v, y, slack = solve(self, y0, q, *bounds)
+    def spy_solve(self, y0, q, *bounds, **kw):
+        v, y, slack = solve(self, y0, q, *bounds, **kw)
         o = current[-1]
         # The announced split gives each solve its own boxes per step (stacked over the horizon);
         # a state side at +-rhc.FAR stands for no bound.
@@ -85,8 +97,19 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
                              v.copy(), y.copy(), slack, o.what))
         return v, y, slack
 
+    def spy_rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi):
+        V, Y, ok = rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi)
+        for i in np.flatnonzero(ok):
+            q = np.tile(self.Q @ ref[i], (h, 1))
+            record.append(Solved(self.A, self.B, self.Q, self.R, (_row(v_lo, i), _row(v_hi, i)),
+                                 (_free(_row(y_lo, i)), _free(_row(y_hi, i))), self.penalty,
+                                 y0[i].copy(), q, V[i].reshape(h, -1).copy(),
+                                 Y[i].reshape(h, -1).copy(), 0.0, self.what, fast=True))
+        return V, Y, ok
+
     monkeypatch.setattr(rhc.RecedingHorizon, "act", spy_act)
     monkeypatch.setattr(rhc.HorizonQP, "solve", spy_solve)
+    monkeypatch.setattr(rhc.RecedingHorizon, "unconstrained_rows", spy_rows)
     return record
 
 
@@ -203,6 +226,9 @@ def test_every_qp_of_example1_constrained_satisfies_kkt(name: str, solved_qps: l
     active = check_all(solved_qps)
     # The bounds bind: the check is about constrained optima, not unconstrained ones.
     assert active["local"] > 0 or active["global"] > 0, active
+    # Both kinds of answer were checked: the fast path's minimizers and piqp's.
+    fast = sum(s.fast for s in solved_qps)
+    assert 0 < fast < n_qp, fast
 
 
 @pytest.mark.parametrize("seed", range(4))
