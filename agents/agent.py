@@ -22,6 +22,7 @@ import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
 from deepteams.common.certs import agent_role
+from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import apply_tls
@@ -46,6 +47,7 @@ class AgentOptions:
     progress_fd: int | None = None  # predicted mode: agent 0 reports its steps
     structure: TeamStructure | None = None  # built before fork; else from the scenario
     certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.certs); None: plain TCP
+    resume: bool = False  # a restart: resume from RUN_DIR/agents/<i>.ckpt (common/checkpoint.py)
 
 
 REPORT_LINGER_S = 0.3
@@ -82,8 +84,33 @@ class Agent:
         self.dropped = 0
         self.solve_ns = self.msg_ns = self.last_solve_ns = 0
         self.out = Outbox(session, i)
+        self.X_prev = np.zeros((self.st.m, sc.d_x))  # the aggregate of the last step acted on
+        self.ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, self.st.m) \
+            if opts.out is not None else None
+        self.resumed = False
+        if opts.resume and self.ckpt is not None:
+            self._resume()
         self._source = {"params": self.keys.params, "deep": self.keys.deep,
                         "stop": self.keys.ctl("stop")}
+
+    def _resume(self) -> None:
+        """Back to the last step this agent reported before it was restarted."""
+        r = self.ckpt.read() if self.ckpt is not None else None
+        if r is None:
+            return  # killed before its first report: a fresh start is the same
+        for k, x in r.xs.items():
+            self.x[k] = x
+        for k, u in r.us.items():
+            self.u[k] = u
+        for k, X in r.Xs.items():
+            self.xhat[k] = self.st.deep_state(X)
+        self.k, self.steps, self.max_slack = r.step, r.step, r.slack
+        self.plant.x = r.x.copy()
+        self.u_prev = r.u_prev.copy()
+        self.X_prev = r.Xs.get(r.step - 1, self.X_prev)
+        self.phase = self.sc.phase_index(r.step)
+        self.member = self.st.member(self.i, self.phase)
+        self.resumed = True
 
     # -- publishing
     def publish_state(self) -> None:
@@ -93,6 +120,8 @@ class Agent:
             self.i, self.k, self.out.next_seq(key), time.time_ns(), x=tuple(self.plant.x),
             contrib=tuple(self.st.contribution(self.member, self.plant.x).reshape(-1)),
             u_prev=tuple(self.u_prev), slack=self.max_slack, solve_ns=self.last_solve_ns))
+        if self.ckpt is not None:
+            self.ckpt.append(self.k, self.max_slack, self.plant.x, self.u_prev, self.X_prev)
         self.msg_ns += time.thread_time_ns() - t
 
     def register(self) -> None:
@@ -111,7 +140,16 @@ class Agent:
         self.law = self.st.law(public, self.member, method=self.opts.method,
                                templates=self.opts.templates if self.phase == 0 else None)
         self.law_phase = self.phase
-        if self.phase == 0:
+        if self.resumed and self.opts.mode == "predicted" and self.k > 0:
+            self.resumed = False
+            self.status = "running"
+            self.publish_state()
+            # Its prediction of X_k: the plan of step k - 1 again, from what it acted on then.
+            self.law.act(self.k - 1, self.x[self.k - 1], self.X_prev)
+            self.step_from(self.law.predict(self.k - 1, self.X_prev))
+            return
+        if self.phase == 0 or self.resumed:
+            self.resumed = False
             self.status = "running"
             self.publish_state()
         if self.pending is not None and self.pending.step == self.k:
@@ -124,7 +162,10 @@ class Agent:
         if self.law is None or self.law_phase < self.phase:
             self.pending = d  # the new factors' parameters are on their way
             return
-        X = rows(d.X, self.st.m, self.sc.d_x, "X")
+        self.step_from(rows(d.X, self.st.m, self.sc.d_x, "X"))
+
+    def step_from(self, X: np.ndarray) -> None:
+        """Step on X; in predicted mode go on with the own predictions until the end."""
         while True:
             self.step(X)
             if self.opts.mode != "predicted":
@@ -136,6 +177,7 @@ class Agent:
         """Act on the aggregate X (m, d_x) at step k, advance, publish; _Done after the last step."""
         sc, k = self.sc, self.k
         self.xhat[k] = self.st.deep_state(X)
+        self.X_prev = X
         t = time.thread_time_ns()
         u = self.law.act(k, self.plant.x, X)
         self.last_solve_ns = time.thread_time_ns() - t
@@ -254,6 +296,8 @@ def run_agent(opts: AgentOptions) -> int:
         for s in subs:
             s.undeclare()
         counters = agent.out.counters()
+    if agent.ckpt is not None:
+        agent.ckpt.close()
     if opts.out is not None:
         _write_result(opts.out, agent, agent.result(counters, time.process_time_ns() - cpu0))
     return code

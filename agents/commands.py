@@ -69,13 +69,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         listen=args.listen, step_timeout=args.step_timeout, period=args.period,
         progress=not args.no_progress and not args.json, timeout=args.timeout,
         consensus=consensus, record=not args.no_record, foxglove=args.foxglove,
-        secure=args.secure, certs=args.certs,
+        secure=args.secure, certs=args.certs, restarts=args.restarts, nemesis=args.nemesis,
     ))
     if args.json:
         print(json.dumps(summary))
     else:
         print(_human(summary))
-    return {"finished": 0, "interrupted": 130}.get(summary["status"], 1)
+    return {"finished": 0, "interrupted": 130}.get(summary["status"], 1)  # stopped, failed: 1
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -220,6 +220,13 @@ def add_all(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--no-record", action="store_true",
                    help="do not record the traffic to RUN_DIR/run.mcap")
+    g = p.add_argument_group("faults")
+    g.add_argument("--restarts", type=int, default=3, metavar="N",
+                   help="restart a crashed agent up to N times (broadcast and consensus modes); it "
+                        "resumes from its last reported step and the run stays exact (default 3)")
+    g.add_argument("--nemesis", metavar="SPEC",
+                   help="inject faults, seeded: 'seed=1,kill-agents=10', 'kill-agent=I@STEP', "
+                        "'pause-agent=I@STEP:SECONDS' (see the README)")
     p.add_argument("--foxglove", type=int, metavar="PORT",
                    help="serve the recorded channels live on the Foxglove WebSocket protocol on "
                         "127.0.0.1:PORT (0: a free port, printed), to watch the swarm move; "

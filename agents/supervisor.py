@@ -14,7 +14,9 @@ trajectory is the plain run's, bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import dataclasses
 import json
 import os
 import secrets
@@ -28,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from deepteams.agents.faults import Faults, Nemesis, parse_nemesis
 from deepteams.common.bus import free_endpoint, free_endpoints
+from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ConfigError, RunError
 from deepteams.common.results import save_trajectory
 from deepteams.common.scenario import Scenario
@@ -58,6 +62,8 @@ class RunOptions:
     foxglove: int | None = None  # serve the channels live on the Foxglove WebSocket protocol
     secure: bool = False  # mutual TLS and access control (implied by certs)
     certs: Path | None = None  # the run's certificates (deepteams certs); default RUN_DIR/certs
+    restarts: int = 3  # per agent: a crashed agent is restarted this many times
+    nemesis: str | None = None  # faults to inject (agents/faults.py: parse_nemesis)
     extra: dict = field(default_factory=dict)
 
 
@@ -82,7 +88,8 @@ def _fork(target: Callable[[], int], close_fds: list[int]) -> int:
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
             _die_with_parent()
             for fd in close_fds:
-                os.close(fd)
+                with contextlib.suppress(OSError):  # closed in the parent since (a restart)
+                    os.close(fd)
             code = target()
         except BaseException as exc:  # noqa: BLE001 - report anything, then exit
             print(f"deepteams child {os.getpid()}: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -206,13 +213,14 @@ def _recording(out: Path) -> dict | None:
 
 
 def _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                    extra_connect: list[str], structure, certs: Path | None = None) -> None:
+                    extra_connect: list[str], structure, certs: Path | None = None) -> dict:
     from deepteams.consensus.node import NodeOptions, run_node
 
     endpoints = free_endpoints(sc.n)
     if certs is not None:
         endpoints = [tls_endpoint(e) for e in endpoints]
     cfg = opts.consensus
+    launch: dict[int, Callable[[], int]] = {}
     for i in range(sc.n):
         n_opts = NodeOptions(scenario=sc, agent=i, run=run, endpoints=endpoints, topology=topology,
                              accel=cfg.accel, method=opts.method, out=out,
@@ -221,6 +229,9 @@ def _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_f
                              extra_connect=extra_connect, certs=certs)
         keep = [r_fd] if i == 0 else [r_fd, w_fd]
         children.add(_fork(lambda a=n_opts: run_node(a), keep), f"agent {i}")
+        launch[i] = (lambda a=n_opts: _fork(
+            lambda: run_node(dataclasses.replace(a, resume=True, progress_fd=None)), [r_fd]))
+    return launch
 
 
 def _wait_ready(fd: int, children: _Children, timeout: float) -> None:
@@ -279,8 +290,9 @@ def supervise(opts: RunOptions) -> dict:
     run = opts.run or new_run_id()
     out = Path(opts.out) if opts.out else Path("logs") / run
     out.mkdir(parents=True, exist_ok=True)
-    for old in (out / "agents").glob("*.npz") if (out / "agents").exists() else []:
-        old.unlink()
+    for pattern in ("*.npz", "*.ckpt"):
+        for old in (out / "agents").glob(pattern) if (out / "agents").exists() else []:
+            old.unlink()
     (out / "broker.json").unlink(missing_ok=True)
     secure = opts.secure or opts.certs is not None
     t_certs = time.monotonic()
@@ -315,6 +327,9 @@ def supervise(opts: RunOptions) -> dict:
     failure = None
     bar = None
     recorder: list[int] = []
+    faults = Faults(out, opts.restarts)
+    nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
+    launch: dict[int, Callable[[], int]] = {}  # agent -> how to restart it
     try:
         if opts.mode == "consensus":
             rec_endpoint = []
@@ -325,8 +340,8 @@ def supervise(opts: RunOptions) -> dict:
                 recorder.append(_fork_recorder(sc, run, opts, out, [], rec_endpoint, [r_fd, w_fd],
                                                edges=topology.edges(), rounds=topology.rounds,
                                                certs=certs))
-            _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                            rec_endpoint, structure, certs)
+            launch = _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
+                                     rec_endpoint, structure, certs)
             endpoint = "peer-to-peer"
         else:
             predicted = opts.mode == "predicted"
@@ -336,6 +351,7 @@ def supervise(opts: RunOptions) -> dict:
                                         out=out, progress_fd=w_fd,
                                         predicted=predicted, structure=structure, certs=certs)
             children.add(_fork(lambda: serve(broker_opts), [r_fd]), "broker")
+            faults.started("server", next(iter(children.pids)))
             _wait_ready(r_fd, children, opts.register_timeout)
             if opts.record:  # subscribed before any agent speaks: nothing is missed
                 recorder.append(_fork_recorder(sc, run, opts, out, [connect], [], [r_fd, w_fd],
@@ -348,9 +364,18 @@ def supervise(opts: RunOptions) -> dict:
                                       certs=certs)
                 keep = [r_fd] if predicted and i == 0 else [r_fd, w_fd]
                 children.add(_fork(lambda a=a_opts: run_agent(a), keep), f"agent {i}")
+                if not predicted:  # predicted mode has no server to rejoin after registration
+                    launch[i] = (lambda a=a_opts: _fork(
+                        lambda: run_agent(dataclasses.replace(a, resume=True, progress_fd=None)), [r_fd]))
         os.close(w_fd)
         w_fd = -1
         t_forked = time.time()
+        if recorder:
+            faults.started("recorder", recorder[0])
+        for pid, name in children.pids.items():
+            if name.startswith("agent "):
+                faults.started("agent", pid, int(name.split()[1]), write=False)
+        faults.write()
         if opts.progress:
             from tqdm import tqdm
 
@@ -368,16 +393,32 @@ def supervise(opts: RunOptions) -> dict:
                 if bar is not None and chunk:
                     bar.update(len(chunk))
             for name, code in children.reap():
-                if code not in (0,) and failure is None:
+                if code in (0,) or failure is not None:
+                    continue
+                i = int(name.split()[1]) if name.startswith("agent ") else None
+                server_up = opts.mode == "consensus" or "broker" in children.pids.values()
+                if i is not None and i in launch and faults.may_restart(i) and server_up:
+                    killed = nemesis.killed_at.pop(i, None) if nemesis is not None else None
+                    faults.agent_died(i, code, _last_step(structure, out, i), killed, "restarted")
+                    pid = launch[i]()
+                    children.add(pid, name)
+                    faults.started("agent", pid, i)
+                else:
                     failure = f"{name} exited with code {code}"
             if failure:
                 break
+            faults.poll()
+            if nemesis is not None:
+                nemesis.tick(steps, {nm.split()[1]: p for p, nm in children.pids.items()
+                                     if nm.startswith("agent ")})
             if time.monotonic() > deadline:
                 failure = f"run timed out after {opts.timeout:g} s"
                 break
     finally:
         if bar is not None:
             bar.close()
+        if nemesis is not None:
+            nemesis.release()
         children.stop_all()
         _stop_recorder(recorder)
         signal.signal(signal.SIGINT, old_int)
@@ -387,6 +428,12 @@ def supervise(opts: RunOptions) -> dict:
             os.close(w_fd)
     status = "interrupted" if interrupted["flag"] else ("failed" if failure else "finished")
     summary = _summarize(structure, out, run, opts, status, failure, t0, t_forked, endpoint)
+    if summary["status"] == "finished" and any(s.startswith("stopped") for s in summary["agent_status"]):
+        summary["status"] = "stopped"  # a stop message ended the run early: never "finished"
+    faults.poll()
+    summary["faults"] = faults.entries + _hung(out)
+    if nemesis is not None:
+        summary["nemesis"] = nemesis.log
     summary["secure"] = certs is not None
     if certs is not None:
         summary["certs"], summary["certs_s"] = str(certs), certs_s
@@ -394,6 +441,24 @@ def supervise(opts: RunOptions) -> dict:
     summary["wall_s"] = time.time() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _last_step(structure: TeamStructure, out: Path, i: int) -> int:
+    """The last step agent i reported (its checkpoint), -1 before its first report."""
+    sc = structure.sc
+    r = Checkpoint(out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, structure.m).read()
+    return -1 if r is None else r.step
+
+
+def _hung(out: Path) -> list[dict]:
+    """The server's straggler events as faults: an agent that did not report in time."""
+    f = out / "broker.json"
+    if not f.exists():
+        return []
+    events = json.loads(f.read_text()).get("events", [])
+    return [{"kind": "agent late", "who": f"agent {e['agent']}", "step": e["step"],
+             "detected_after_s": None, "recovered_after_s": None, "action": e["text"]}
+            for e in events if e["kind"] == "straggled"]
 
 
 def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, status: str,

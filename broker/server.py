@@ -106,6 +106,7 @@ class Broker:
         self.late = 0
         self.stopping = False
         self.params: Params | None = None
+        self.last_deep: Deep | None = None  # the last broadcast, repeated for a rejoining agent
         self.k = -1  # the step being collected (-1: registration)
         n, T = sc.n, sc.T
         self.x = np.full((T, n, sc.d_x), np.nan)  # what the states said, for --out
@@ -215,19 +216,27 @@ class Broker:
         if prev is not None and reg.epoch < prev.epoch:
             return  # a stale retry of an earlier phase
         if prev is not None and reg.epoch == prev.epoch:
-            if reg.body() != prev.body():  # once per phase: the first one stands
+            if _without_pid(reg) != _without_pid(prev):  # once per phase: the first one stands
                 self.drop(ProtocolError(f"registration: a second, different one of agent {i} "
                                         f"for phase {reg.epoch}"))
                 return
+            if reg.pid != prev.pid:  # the same agent in a new process: it was restarted
+                self.regs[i] = reg
+                self.event("rejoined", i, f"agent {i} rejoined (pid {reg.pid}, was {prev.pid})",
+                           max(self.k, -1))
         else:
             self.regs[i] = reg
             if prev is None:
                 self.event("joined", i, f"agent {i} registered (pid {reg.pid})")
                 return
         if self.params is not None and reg.epoch == self.params.epoch:
-            # It missed the broadcast: repeat it (a new sequence number on the same key).
+            # It missed the broadcast: repeat it (a new sequence number on the same key), and the
+            # last aggregate, which a restarted agent may be waiting for.
             self.params = Params(**{**self.params.__dict__, "seq": self.out.next_seq(self.keys.params)})
             self.out.put(self.keys.params, self.params)
+            if self.last_deep is not None:
+                self.last_deep = Deep(**{**self.last_deep.__dict__, "seq": self.out.next_seq(self.keys.deep)})
+                self.out.put(self.keys.deep, self.last_deep)
 
     def on_state(self, key: str, payload: bytes) -> State | None:
         """A valid State of this run (its x and u_prev kept for --out), else None (dropped)."""
@@ -273,6 +282,8 @@ class Broker:
             tag, key, payload = item
             if tag == "report":
                 self.on_report(key, payload)
+            elif tag == "register":  # a restarted agent (predicted mode: the run goes on)
+                self.on_register(key, payload)
             elif tag == "gone":
                 self.liveliness(tag, key, self.sc.T)
                 expected = set(self.regs) - self.gone
@@ -298,7 +309,9 @@ class Broker:
                     contrib[i] = rows(st.contrib, m, d, "contrib")
                     have[i] = True
             pending.clear()
-            while not all(have[i] and self.regs[i].epoch >= epoch for i in self.alive):
+            # Every registered agent, also one whose process died: its restart resumes where it
+            # was, and waiting for it (up to the step timeout) keeps the run exact.
+            while not all(have[i] and self.regs[i].epoch >= epoch for i in self.regs):
                 item = self.next_item(deadline)
                 if item is None:
                     break
@@ -327,7 +340,7 @@ class Broker:
                     self.event("straggled", i, f"agent {i} did not re-register for step {k}; "
                                "its previous factors are used", k)
                 self.publish_params(epoch, k)
-            missing = [i for i in sorted(self.alive) if not have[i]]
+            missing = [i for i in sorted(self.regs) if not have[i]]
             if missing:
                 self.stragglers += len(missing)
                 for i in missing:
@@ -338,10 +351,11 @@ class Broker:
                 if wait > 0:
                     time.sleep(wait)
             X = self.st.aggregate(contrib)
-            self.out.put(self.keys.deep, Deep(
+            self.last_deep = Deep(
                 CLOUD, k, self.out.next_seq(self.keys.deep), self.stamp(),
                 xbar=tuple(self.st.deep_state(X)), X=tuple(X.reshape(-1)), s=tuple(sc.s[k]),
-                live=len(self.alive)))
+                live=len(self.alive))
+            self.out.put(self.keys.deep, self.last_deep)
             step_wall.append(time.monotonic() - t_step)
             if self.opts.predicted:
                 break  # the agents predict the deep state from here on
@@ -352,6 +366,12 @@ class Broker:
                     self.opts.progress_fd = None
         t_last = time.monotonic()
         return {"stepping_s": t_last - t_first, "step_wall_median_s": float(np.median(step_wall))}
+
+
+def _without_pid(reg: Register) -> dict:
+    body = reg.body()
+    body.pop("pid")
+    return body
 
 
 def _write(out: Path | None, summary: dict) -> None:

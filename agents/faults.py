@@ -1,0 +1,180 @@
+"""Faults of a supervised run: the process table, the fault log, restarts and the nemesis.
+
+``RUN_DIR/pids.json`` is rewritten atomically whenever a process starts or restarts:
+``{"supervisor": pid, "server": pid, "recorder": pid, "agents": {"0": pid, ...}}`` (no
+``server`` in consensus mode). Every detected fault becomes one entry of the summary's
+``faults`` list: ``{"kind", "who", "step", "detected_after_s", "recovered_after_s", "action"}``.
+
+The nemesis injects faults for users' own fault studies, seeded and by step (the run's
+progress as the supervisor sees it). Its SPEC is a comma-separated list of items:
+
+* ``seed=N`` — the seed of the random choices (default 0);
+* ``kill-agents=K`` — SIGKILL K distinct agents, each at a random step in 1..T-2;
+* ``kill-agent=I@S`` — SIGKILL agent I when step S is reached;
+* ``pause-agent=I@S:SECONDS`` — SIGSTOP agent I at step S, SIGCONT it SECONDS later.
+
+>>> [(e.step, e.action, e.target) for e in parse_nemesis("kill-agent=3@5,pause-agent=1@2:0.5", 8, 20)]
+[(2, 'pause', 1), (5, 'kill', 3)]
+>>> parse_nemesis("kill-agent=9@5", 8, 20)
+Traceback (most recent call last):
+...
+deepteams.common.errors.ConfigError: --nemesis: kill-agent=9@5: agent 9 is not in 0..7
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from deepteams.common.errors import ConfigError
+
+__all__ = ["Faults", "NemesisEvent", "parse_nemesis", "Nemesis"]
+
+
+class Faults:
+    """The process table and the fault log of one run."""
+
+    def __init__(self, out: Path, restarts: int) -> None:
+        self.out, self.restarts = out, restarts
+        self.entries: list[dict] = []
+        self.pids: dict = {"supervisor": os.getpid(), "agents": {}}
+        self.restarted: dict[int, int] = {}  # agent -> restarts so far
+        self.open: dict[int, tuple[dict, float, int]] = {}  # agent -> (entry, restart time, ckpt size)
+
+    def started(self, role: str, pid: int, agent: int | None = None, *, write: bool = True) -> None:
+        if agent is None:
+            self.pids[role] = pid
+        else:
+            self.pids["agents"][str(agent)] = pid
+        if write:
+            self.write()
+
+    def write(self) -> None:
+        tmp = self.out / "pids.json.tmp"
+        tmp.write_text(json.dumps(self.pids))
+        tmp.replace(self.out / "pids.json")
+
+    def may_restart(self, agent: int) -> bool:
+        return self.restarted.get(agent, 0) < self.restarts
+
+    def agent_died(self, agent: int, code: int, step: int, killed_at: float | None, action: str) -> dict:
+        """Record agent ``agent``'s abnormal exit (code) at ``step`` (its last report), found now;
+        ``killed_at``: the nemesis's kill time if it did it, else the last sign of life (its
+        checkpoint's last write) bounds the delay from above."""
+        now = time.time()
+        ckpt = self.out / "agents" / f"{agent}.ckpt"
+        last_seen = ckpt.stat().st_mtime if ckpt.exists() else None
+        since = killed_at if killed_at is not None else last_seen
+        entry = {"kind": "agent crash", "who": f"agent {agent}", "step": step,
+                 "detected_after_s": (now - since) if since is not None else None,
+                 "recovered_after_s": None, "action": action, "exit_code": code}
+        self.entries.append(entry)
+        if action == "restarted":
+            self.restarted[agent] = self.restarted.get(agent, 0) + 1
+            self.open[agent] = (entry, now, ckpt.stat().st_size if ckpt.exists() else 0)
+        return entry
+
+    def poll(self) -> None:
+        """Close the entries of restarted agents that reported again (their checkpoint grew)."""
+        for agent, (entry, t, size) in list(self.open.items()):
+            ckpt = self.out / "agents" / f"{agent}.ckpt"
+            if ckpt.exists() and ckpt.stat().st_size > size:
+                entry["recovered_after_s"] = time.time() - t
+                del self.open[agent]
+
+
+@dataclass(frozen=True, order=True)
+class NemesisEvent:
+    step: int
+    action: str  # "kill" or "pause"
+    target: int  # agent id
+    seconds: float = 0.0
+
+
+def parse_nemesis(spec: str, n: int, T: int) -> list[NemesisEvent]:
+    """The events of a nemesis SPEC (see the module docstring), in step order."""
+    seed, random_kills, events = 0, 0, []
+    for item in (s.strip() for s in spec.split(",") if s.strip()):
+        name, _, arg = item.partition("=")
+        try:
+            if name == "seed":
+                seed = int(arg)
+            elif name == "kill-agents":
+                random_kills = int(arg)
+                if not 0 <= random_kills <= n:
+                    raise ValueError(f"{random_kills} kills of {n} agents")
+            elif name in ("kill-agent", "pause-agent"):
+                who, _, when = arg.partition("@")
+                step_s, _, secs = when.partition(":")
+                i, step = int(who), int(step_s)
+                if not 0 <= i < n:
+                    raise ConfigError("--nemesis", f"{item}: agent {i} is not in 0..{n - 1}")
+                if not 0 <= step < T:
+                    raise ConfigError("--nemesis", f"{item}: step {step} is not in 0..{T - 1}")
+                if name == "kill-agent":
+                    events.append(NemesisEvent(step, "kill", i))
+                else:
+                    seconds = float(secs)
+                    if not seconds > 0:
+                        raise ValueError("the pause needs SECONDS > 0")
+                    events.append(NemesisEvent(step, "pause", i, seconds))
+            else:
+                raise ConfigError("--nemesis", f"{item}: unknown item; expected seed=, kill-agents=, "
+                                  "kill-agent=I@S or pause-agent=I@S:SECONDS")
+        except ValueError as exc:
+            raise ConfigError("--nemesis", f"{item}: {exc}") from exc
+    if random_kills:
+        rng = np.random.default_rng(seed)
+        agents = rng.choice(n, size=random_kills, replace=False)
+        steps = rng.integers(1, max(T - 2, 2), size=random_kills)
+        events += [NemesisEvent(int(s), "kill", int(a)) for a, s in zip(agents, steps, strict=True)]
+    return sorted(events)
+
+
+@dataclass
+class Nemesis:
+    """Applies the events as the run's steps go by; ``log`` lists what was done and when."""
+
+    events: list[NemesisEvent]
+    log: list[dict] = field(default_factory=list)
+    resume_at: dict[int, float] = field(default_factory=dict)  # paused pid -> SIGCONT time
+    killed_at: dict[int, float] = field(default_factory=dict)  # agent -> kill time
+
+    def tick(self, step: int, pids: dict[str, int]) -> None:
+        now = time.monotonic()
+        for pid, t in list(self.resume_at.items()):
+            if now >= t:
+                _signal(pid, signal.SIGCONT)
+                del self.resume_at[pid]
+        while self.events and self.events[0].step <= step:
+            e = self.events.pop(0)
+            pid = pids.get(str(e.target))
+            if pid is None:
+                continue
+            if e.action == "kill":
+                _signal(pid, signal.SIGKILL)
+                self.killed_at[e.target] = time.time()
+            else:
+                _signal(pid, signal.SIGSTOP)
+                self.resume_at[pid] = now + e.seconds
+            self.log.append({"step": step, "action": e.action, "agent": e.target, "pid": pid,
+                             "seconds": e.seconds, "at": time.time()})
+
+    def release(self) -> None:
+        """SIGCONT every paused process (before stopping the run)."""
+        for pid in list(self.resume_at):
+            _signal(pid, signal.SIGCONT)
+        self.resume_at.clear()
+
+
+def _signal(pid: int, sig: int) -> None:
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
