@@ -24,7 +24,7 @@ from deepteams.common.scenario import Scenario
 
 __all__ = [
     "Public", "GlobalPolicy", "LocalLQ", "LocalRHC", "AgentController", "make_gauge_for",
-    "local_rhc_factory", "boxes_for",
+    "local_rhc_factory", "boxes_for", "LocalTeam",
 ]
 
 
@@ -215,7 +215,80 @@ def local_rhc_factory(scenario: Scenario, boxes: Boxes, settings: QPSettings = Q
         k = 0.0 if kappa is None else float(kappa[agent])
         return LocalRHC(scenario, boxes, templates, settings, agent, kappa=k)
 
+    make.templates = templates  # type: ignore[attr-defined]  (the shared dict, for LocalTeam)
     return make
+
+
+class LocalTeam:
+    """All agents' local problems at once (the in-process simulator), with the arithmetic of
+    :meth:`LocalRHC.act` row by row.
+
+    Per step: every agent's unconstrained minimizer in one pass (:meth:`RecedingHorizon.\
+unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elementwise as
+    :meth:`LocalRHC.step_bounds` builds them, and piqp only for the agents whose minimizer
+    leaves a box: those call their own :class:`LocalRHC` (made at first need), which repeats
+    the same check on its row and solves. So every agent's dv is the one its process computes.
+    """
+
+    def __init__(self, scenario: Scenario, boxes: Boxes, kappa: np.ndarray,
+                 settings: QPSettings = QPSettings()) -> None:
+        sc = scenario
+        self.make = local_rhc_factory(sc, boxes, settings, kappa=kappa)
+        self.locals: dict[int, LocalRHC] = {}
+        self.d_u = sc.d_u
+        self.n = kappa.size
+        self.kappa = kappa
+        self.rhc = RecedingHorizon(
+            sc.A, sc.B, sc.Q, sc.R, T=sc.T, H=sc.rhc.H, v_box=boxes.local_u, y_box=boxes.local_x,
+            penalty=sc.rhc.penalty, settings=settings, templates=self.make.templates,
+            what="local RHC of the team",
+        )
+        self.own_u: tuple[np.ndarray, np.ndarray] | None = None
+        self.own_x: tuple[np.ndarray, np.ndarray] | None = None
+        if boxes.own_u is not None and boxes.own_x is not None:  # OwnBox.of is elementwise
+            self.own_u = boxes.own_u.of(kappa)
+            self.own_x = boxes.own_x.of(kappa)
+        self._tiles: dict[int, tuple[np.ndarray, ...]] = {}
+        self.last_slack = 0.0
+        self.last_fast = 0  # agents answered by the fast path at the last step
+
+    def local(self, i: int) -> LocalRHC:
+        if i not in self.locals:
+            self.locals[i] = self.make(i)
+        return self.locals[i]
+
+    def _sides(self, h: int, plan: tuple[np.ndarray, np.ndarray] | None):
+        if self.own_u is None or self.own_x is None:
+            tpl = self.rhc.template(h)
+            return tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi
+        if h not in self._tiles:  # as LocalRHC.step_bounds, one row per agent
+            (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
+            self._tiles[h] = (np.tile(ulo, (1, h)), np.tile(uhi, (1, h)),
+                              np.tile(np.maximum(xlo, -FAR), (1, h)),
+                              np.tile(np.minimum(xhi, FAR), (1, h)))
+        ulo_t, uhi_t, xlo_t, xhi_t = self._tiles[h]
+        if plan is None:
+            return ulo_t, uhi_t, xlo_t, xhi_t
+        kv = self.kappa[:, None] * plan[0].reshape(-1)[None, :]
+        ky = self.kappa[:, None] * plan[1].reshape(-1)[None, :]
+        return ulo_t - kv, uhi_t - kv, xlo_t - ky, xhi_t - ky
+
+    def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
+            plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.act of agent i, to the last bit."""
+        h = self.rhc.horizon(k)
+        self.last_slack = 0.0
+        if h <= 0:
+            self.last_fast = 0
+            return np.zeros((self.n, self.d_u))
+        V, _, ok = self.rhc.unconstrained_rows(h, dx, dr, *self._sides(h, plan))
+        dv = V[:, :self.d_u].copy()
+        self.last_fast = int(ok.sum())
+        for i in np.flatnonzero(~ok):
+            loc = self.local(int(i))
+            dv[i] = loc.act(k, dx[i], dr[i], plan)
+            self.last_slack = max(self.last_slack, loc.last_slack)
+        return dv
 
 
 class AgentController:

@@ -19,6 +19,7 @@ from deepteams.common.controller import (
     AgentController,
     GlobalPolicy,
     LocalLQ,
+    LocalTeam,
     Public,
     boxes_for,
     local_rhc_factory,
@@ -159,8 +160,13 @@ def _step(sc: Scenario, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarr
     return x @ sc.A.T + u @ sc.B.T + w
 
 
-def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings = QPSettings()) -> Result:
+def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings = QPSettings(),
+                  vectorized: bool = True) -> Result:
     """Run the base model with all agents in this process.
+
+    ``vectorized``: the local RHC problems of all agents at once (LocalTeam: every unconstrained
+    minimizer in one pass, piqp only where a bound binds); False: one LocalRHC.act per agent,
+    as the agent processes do. Both give the same numbers to the last bit.
 
     When attacks change the factors mid-run, every phase starts from the state reached, with
     the public parameters, bounds and controllers recomputed for the new factors (the
@@ -177,7 +183,7 @@ def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings
     x[0] = sc.x0
     max_slack = 0.0
     for a, b, scp in sc.segments():
-        max_slack = max(max_slack, _run_phase(scp, method, settings, a, b, x, u, xbar, w))
+        max_slack = max(max_slack, _run_phase(scp, method, settings, a, b, x, u, xbar, w, vectorized))
     wall = time.perf_counter() - t0
     return Result(
         method=method, x=x, u=u, xbar=xbar, cost=team_cost(sc, x, u),
@@ -186,7 +192,8 @@ def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings
 
 
 def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end: int,
-               x: np.ndarray, u: np.ndarray, xbar: np.ndarray, w: np.ndarray) -> float:
+               x: np.ndarray, u: np.ndarray, xbar: np.ndarray, w: np.ndarray,
+               vectorized: bool = True) -> float:
     """Steps first..end-1 with this phase's factors; fills x, u, xbar in place."""
     n, T = sc.n, sc.T
     max_slack = 0.0
@@ -207,26 +214,31 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
     glob = GlobalPolicy(sc, gauge, boxes, settings)
     kappa = gauge.kappa(sc.alpha, sc.gamma)
     dr = sc.r - kappa[:, None] * public.r_bar[None, :]
+    team: LocalTeam | None = None
+    locals_ = None
     if boxes is None:
         local = LocalLQ(sc)
-        locals_ = None
+    elif vectorized:
+        team = LocalTeam(sc, boxes, kappa, settings)
     else:
         make = local_rhc_factory(sc, boxes, settings, kappa=kappa)
         locals_ = [make(i) for i in range(n)]
     own = None
-    if locals_ is not None and boxes is not None and boxes.announced:
-        own_u = [loc.own_u for loc in locals_ if loc.own_u is not None]
-        own = (np.stack([b[0] for b in own_u]), np.stack([b[1] for b in own_u]))
+    if boxes is not None and boxes.announced:
+        own = boxes.own_u.of(kappa)  # every agent's own action box (elementwise: LocalRHC's)
     for k in range(first, end):
         xbar[k] = deep(x[k], sc.alpha)
         vbar = glob.act(k, xbar[k])
         dx = x[k] - kappa[:, None] * xbar[k][None, :]
-        if locals_ is None:
-            dv = local.act(k, dx, dr)
-        else:
-            plan = glob.plan if own is not None else None
+        plan = glob.plan if own is not None else None
+        if team is not None:
+            dv = team.act(k, dx, dr, plan)
+            max_slack = max(max_slack, team.last_slack)
+        elif locals_ is not None:
             dv = np.stack([loc.act(k, dx[i], dr[i], plan) for i, loc in enumerate(locals_)])
             max_slack = max(max_slack, max(loc.last_slack for loc in locals_))
+        else:
+            dv = local.act(k, dx, dr)
         max_slack = max(max_slack, glob.last_slack)
         u[k] = dv + kappa[:, None] * vbar[None, :]
         if own is not None:  # LocalRHC.project, for all agents at once (same arithmetic)

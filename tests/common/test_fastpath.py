@@ -152,3 +152,54 @@ def test_most_local_qps_of_example1_constrained_take_the_fast_path(name: str) ->
     total = sum(rhc.STATS.fast.values()) + sum(rhc.STATS.solver.values())
     assert total == (sc.n + 1) * (sc.T - 1)  # every QP counted once
     assert rhc.STATS.fraction("local") > 0.8 and rhc.STATS.solver["local"] > 0
+
+
+def _agents_replay(sc, res) -> np.ndarray:
+    """u of every agent recomputed by its own law (the agent processes' code, one row each) from
+    the simulator's states; phases as the runtime does them."""
+    from deepteams.common.structures import structure_of
+
+    st = structure_of(sc)
+    u = np.zeros_like(res.u)
+    for k in range(sc.T):
+        if k in sc.phase_starts:
+            phase = sc.phase_index(k)
+            members = st.members(phase)
+            public = st.public_of_members(members)
+            templates = st.templates("decomposed") if phase == 0 else {}
+            laws = [st.law(public, mb, templates=templates) for mb in members]
+        for i, law in enumerate(laws):
+            u[k, i] = law.act(k, res.x[k, i], res.xbar[k][None, :])
+    return u
+
+
+@pytest.mark.parametrize("name", ["example1-constrained", "example1-constrained-attacked",
+                                  "attack-dos", "random-theorem2", "random-theorem3",
+                                  "random-announced"])
+def test_vectorized_simulator_is_the_agents_arithmetic(name: str) -> None:
+    """simulate_base, vectorized (all minimizers at once, piqp where a bound binds), equals the
+    per-agent loop and each agent's own law to the last bit."""
+    from deepteams.common.generate import random_tables
+    from deepteams.common.scenario import from_dict
+    from deepteams.common.structures.base import simulate_base
+
+    if name.startswith("random"):
+        theorem = "theorem3" if name.endswith("3") else "theorem2"
+        tables = random_tables(np.random.default_rng(5), n=7, T=14, H=5, constrained=theorem,
+                               recursively_feasible=True)
+        if name.endswith("announced"):
+            tables["rhc"] = {**tables["rhc"], "bounds": "announced", "lambda": 0.1}
+        sc = from_dict(tables, name=name)
+    else:
+        sc = load(name, overrides={"team.n": 25})
+    rhc.STATS.reset()
+    vec = simulate_base(sc, vectorized=True)
+    stats = rhc.STATS.as_dict()
+    rhc.STATS.reset()
+    loop = simulate_base(sc, vectorized=False)
+    assert rhc.STATS.as_dict() == stats  # the same QPs answered the same way
+    np.testing.assert_array_equal(vec.x, loop.x)
+    np.testing.assert_array_equal(vec.u, loop.u)
+    assert vec.cost == loop.cost and vec.max_slack == loop.max_slack
+    assert stats["fast"]["local"] > 0
+    np.testing.assert_array_equal(_agents_replay(sc, vec), vec.u)
