@@ -181,6 +181,8 @@ class LocalRHC:
         else:
             sides = (bounds.v_lo, bounds.v_hi, bounds.y_lo, bounds.y_hi)
         V, Y, ok = self.rhc.unconstrained_rows(h, dx[None, :], dr[None, :], *sides)
+        if not ok[0]:  # a bound binds: the active-set path, on this row alone
+            V, Y, ok = self.rhc.box_rows(h, dx[None, :], dr[None, :], V, *sides)
         if ok[0]:
             rhc = self.rhc
             rhc.last_slack, rhc.last_plan = 0.0, Y[0].reshape(h, -1)
@@ -281,8 +283,15 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         if h <= 0:
             self.last_fast = 0
             return np.zeros((self.n, self.d_u))
-        V, _, ok = self.rhc.unconstrained_rows(h, dx, dr, *self._sides(h, plan))
+        sides = self._sides(h, plan)
+        V, _, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides)
         dv = V[:, :self.d_u].copy()
+        bind = np.flatnonzero(~ok)
+        if bind.size:  # the active-set path for the rows where a bound binds (LocalRHC.act's)
+            sub = [side[bind] if np.ndim(side) == 2 else side for side in sides]
+            Vb, _, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub)
+            dv[bind[okb]] = Vb[okb, :self.d_u]
+            ok[bind[okb]] = True
         self.last_fast = int(ok.sum())
         for i in np.flatnonzero(~ok):
             loc = self.local(int(i))

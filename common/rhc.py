@@ -41,6 +41,19 @@ The local problems of a team share their template and have constant references
 elementwise products and sums only, in a fixed order (:func:`rows_times`): row i is the same
 bits whether it is computed alone (an agent process) or among 10^5 rows (the in-process
 simulator), which BLAS products of different shapes do not promise.
+
+**The active-set path** (:meth:`RecedingHorizon.box_rows`, same constant-reference rows) answers
+QPs whose action box binds but no state row: it guesses which action bounds are active (first
+from where v* leaves its box), solves the equality-constrained QP (those components at their
+bound, the gradient zero on the others) and accepts the point only if it meets the KKT
+conditions of the QP, checked on the returned numbers without tolerance: the free components
+in their box, the multipliers (the gradient on the active components) of the right sign
+(>= 0 at a lower bound, <= 0 at an upper one), and the plan inside every state box (so zero
+slack, as for v*). A convex QP's KKT point is its optimum: the same argument with the bounds
+that bind kept in the relaxation. Otherwise the guess is updated (primal-dual active set: add
+the violated bounds, drop the wrong-signed ones) up to a few times, then piqp. Each row's
+linear system is solved on its own (numpy's stacked solve factors each matrix separately, so
+again a row's bits do not depend on the batch).
 """
 
 from __future__ import annotations
@@ -64,7 +77,8 @@ class FastPathStats:
     ("local" or "global", from the controller's name). Process-wide; benchmarks reset it."""
 
     def __init__(self) -> None:
-        self.fast = {"local": 0, "global": 0}
+        self.fast = {"local": 0, "global": 0}  # without piqp (unconstrained or active-set answer)
+        self.box = {"local": 0, "global": 0}  # of which by the active-set path (box_rows)
         self.solver = {"local": 0, "global": 0}
 
     def reset(self) -> None:
@@ -81,7 +95,7 @@ class FastPathStats:
         return fast / total if total else float("nan")
 
     def as_dict(self) -> dict:
-        return {"fast": dict(self.fast), "solver": dict(self.solver)}
+        return {"fast": dict(self.fast), "box": dict(self.box), "solver": dict(self.solver)}
 
 
 STATS = FastPathStats()
@@ -145,6 +159,7 @@ class HorizonTemplate:
     K: np.ndarray  # (h d_u, h d_u) = -P_v^{-1}: the unconstrained minimizer is v* = K c
     # Constant references (q_tau = Q r for every tau): [v*; y*] = W' [y0; r], W (2 d_x, h(d_u + d_x)).
     W: np.ndarray
+    Wc: np.ndarray  # (2 d_x, h d_u): c = Wc' [y0; r] for constant references
 
     @staticmethod
     def build(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, h: int,
@@ -198,6 +213,7 @@ class HorizonTemplate:
             v_lo=np.tile(v_box[0], h), v_hi=np.tile(v_box[1], h), rows_hi=rows_hi,
             rows_lo=rows_lo, y_hi=y_hi, y_lo=y_lo, G=G, penalty=penalty, n_slack=n_slack,
             K=K, W=np.ascontiguousarray(W),
+            Wc=np.ascontiguousarray(np.vstack([c_y0.T, -(G_sum @ Q).T])),
         )
 
 
@@ -336,4 +352,49 @@ class RecedingHorizon:
         V, Y = VY[:, :nv], VY[:, nv:]
         ok = inside_rows(V, Y, v_lo, v_hi, y_lo, y_hi)
         STATS.fast[self.kind] += int(ok.sum())
+        return V, Y, ok
+
+    def box_rows(self, h: int, y0: np.ndarray, ref: np.ndarray, V0: np.ndarray, v_lo, v_hi,
+                 y_lo, y_hi, max_iter: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The active-set path (module docstring) for m rows of :meth:`unconstrained_rows`.
+
+        ``V0`` (m, h d_u): their unconstrained minimizers (the first guess of the active set).
+        Returns (V, Y, ok) as unconstrained_rows does: where ok, V is the QP's optimum (zero
+        slack) and Y its plan; other rows need piqp. Row i does not depend on the other rows.
+        """
+        tpl = self.template(h)
+        m, nv = V0.shape
+        lo = np.broadcast_to(v_lo, (m, nv))
+        hi = np.broadcast_to(v_hi, (m, nv))
+        Z = np.concatenate([y0, ref], axis=1)
+        C = rows_times(Z, tpl.Wc)
+        Pv = np.ascontiguousarray(tpl.P[:nv, :nv])
+        eye = np.eye(nv)
+        V = np.zeros((m, nv))
+        done = np.zeros(m, dtype=bool)
+        s_lo, s_hi = V0 < lo, V0 > hi
+        rows = np.arange(m)  # rows still iterating
+        for _ in range(max_iter):
+            if rows.size == 0:
+                break
+            lo_r, hi_r, C_r = lo[rows], hi[rows], C[rows]
+            act = s_lo | s_hi
+            M = np.where(act[:, :, None], eye[None], Pv[None])  # active rows: v_j = bound_j
+            rhs = np.where(s_lo, lo_r, np.where(s_hi, hi_r, -C_r))
+            X = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+            X = np.where(s_lo, lo_r, np.where(s_hi, hi_r, X))
+            grad = rows_times(X, Pv) + C_r
+            low, high = ~act & (X < lo_r), ~act & (X > hi_r)
+            wrong_lo, wrong_hi = s_lo & (grad < 0), s_hi & (grad > 0)
+            kkt = ~(low | high | wrong_lo | wrong_hi).any(axis=1)
+            V[rows[kkt]] = X[kkt]
+            done[rows[kkt]] = True
+            keep = ~kkt
+            rows = rows[keep]
+            s_lo = (low | (s_lo & ~wrong_lo))[keep]
+            s_hi = (high | (s_hi & ~wrong_hi))[keep]
+        Y = rows_times(y0, tpl.Phi.T) + rows_times(V, tpl.Gamma.T)
+        ok = done & (Y >= y_lo).all(axis=1) & (Y <= y_hi).all(axis=1)
+        STATS.fast[self.kind] += int(ok.sum())
+        STATS.box[self.kind] += int(ok.sum())
         return V, Y, ok

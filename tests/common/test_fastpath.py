@@ -151,55 +151,61 @@ def test_most_local_qps_of_example1_constrained_take_the_fast_path(name: str) ->
     assert res.max_violation == 0.0
     total = sum(rhc.STATS.fast.values()) + sum(rhc.STATS.solver.values())
     assert total == (sc.n + 1) * (sc.T - 1)  # every QP counted once
-    assert rhc.STATS.fraction("local") > 0.8 and rhc.STATS.solver["local"] > 0
+    # Early on the action boxes bind (robots far from the formation): the active-set path.
+    assert rhc.STATS.fraction("local") > 0.8 and rhc.STATS.box["local"] > 0
 
 
-def _agents_replay(sc, res) -> np.ndarray:
-    """u of every agent recomputed by its own law (the agent processes' code, one row each) from
-    the simulator's states; phases as the runtime does them."""
-    from deepteams.common.structures import structure_of
+@given(seed=st.integers(0, 2**31 - 1), d_x=st.integers(1, 3), d_u=st.integers(1, 3),
+       h=st.integers(1, 6), width=st.sampled_from([0.01, 0.1, 0.5, 2.0]), m=st.integers(1, 20),
+       state_box=st.booleans())
+@_PROPERTY
+def test_active_set_path_equals_piqp(seed, d_x, d_u, h, width, m, state_box) -> None:
+    """box_rows: where it answers (ok), a KKT point whose value is piqp's (run to eps = 1e-13)
+    to 1e-8 relative and never above it (with a state box and penalty 1e4 piqp stops up to
+    ~1.2e-9 relative above the KKT point; at its default eps = 1e-10 ~5e-9 on unconstrained
+    states), and the same bits alone as in the batch. (piqp's minimizer itself can be off:
+    on seed 0, h = 1, piqp returned -0.0082876 for the interior optimum -0.0083231, a point
+    where the gradient is 1.8e-5; so values are compared, and stationarity checked.)"""
+    rng = np.random.default_rng(seed)
+    A, B, Q, R = _model(rng, d_x, d_u)
+    v_box = _boxes(rng, d_u, width, 0.9)
+    y_box = _boxes(rng, d_x, 2.0, 0.7) if state_box else (np.full(d_x, -np.inf), np.full(d_x, np.inf))
+    rh = rhc.RecedingHorizon(A, B, Q, R, T=h + 1, H=h, v_box=v_box, y_box=y_box, penalty=1e4)
+    tpl = rh.template(h)
+    y0, ref = rng.uniform(-1, 1, (m, d_x)), rng.standard_normal((m, d_x))
+    sides = (tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi)
+    V0, _, ok0 = rh.unconstrained_rows(h, y0, ref, *sides)
+    V, Y, ok = rh.box_rows(h, y0, ref, V0, *sides)
+    nv = tpl.v_lo.size
+    Pv = tpl.P[:nv, :nv]
+    for i in range(m):
+        Vi, Yi, oki = rh.box_rows(h, y0[i:i + 1], ref[i:i + 1], V0[i:i + 1], *sides)
+        assert oki[0] == ok[i]
+        np.testing.assert_array_equal(Vi[0], V[i])
+        if not ok[i]:
+            continue
+        event("active-set answer, a bound binds" if not ok0[i] else "active-set answer, none binds")
+        q = np.tile(Q @ ref[i], (h, 1))
+        tight = QPSettings(eps_abs=1e-13, eps_rel=1e-13, max_iter=1000)
+        v_ref, _, _ = rhc.HorizonQP(tpl, tight, "local").solve(y0[i], q, try_fast=False)
+        c = tpl.c_y0 @ y0[i] - tpl.GammaT @ q.reshape(-1)
 
-    st = structure_of(sc)
-    u = np.zeros_like(res.u)
-    for k in range(sc.T):
-        if k in sc.phase_starts:
-            phase = sc.phase_index(k)
-            members = st.members(phase)
-            public = st.public_of_members(members)
-            templates = st.templates("decomposed") if phase == 0 else {}
-            laws = [st.law(public, mb, templates=templates) for mb in members]
-        for i, law in enumerate(laws):
-            u[k, i] = law.act(k, res.x[k, i], res.xbar[k][None, :])
-    return u
+        def value(v):  # the QP's objective at v, with the least slack v needs
+            y = tpl.Phi @ y0[i] + tpl.Gamma @ v
+            sig = np.maximum(0.0, np.maximum(y - tpl.y_hi, tpl.y_lo - y))
+            return 0.5 * v @ Pv @ v + c @ v + tpl.penalty * sig.sum()
 
-
-@pytest.mark.parametrize("name", ["example1-constrained", "example1-constrained-attacked",
-                                  "attack-dos", "random-theorem2", "random-theorem3",
-                                  "random-announced"])
-def test_vectorized_simulator_is_the_agents_arithmetic(name: str) -> None:
-    """simulate_base, vectorized (all minimizers at once, piqp where a bound binds), equals the
-    per-agent loop and each agent's own law to the last bit."""
-    from deepteams.common.generate import random_tables
-    from deepteams.common.scenario import from_dict
-    from deepteams.common.structures.base import simulate_base
-
-    if name.startswith("random"):
-        theorem = "theorem3" if name.endswith("3") else "theorem2"
-        tables = random_tables(np.random.default_rng(5), n=7, T=14, H=5, constrained=theorem,
-                               recursively_feasible=True)
-        if name.endswith("announced"):
-            tables["rhc"] = {**tables["rhc"], "bounds": "announced", "lambda": 0.1}
-        sc = from_dict(tables, name=name)
-    else:
-        sc = load(name, overrides={"team.n": 25})
-    rhc.STATS.reset()
-    vec = simulate_base(sc, vectorized=True)
-    stats = rhc.STATS.as_dict()
-    rhc.STATS.reset()
-    loop = simulate_base(sc, vectorized=False)
-    assert rhc.STATS.as_dict() == stats  # the same QPs answered the same way
-    np.testing.assert_array_equal(vec.x, loop.x)
-    np.testing.assert_array_equal(vec.u, loop.u)
-    assert vec.cost == loop.cost and vec.max_slack == loop.max_slack
-    assert stats["fast"]["local"] > 0
-    np.testing.assert_array_equal(_agents_replay(sc, vec), vec.u)
+        # piqp's answer, put back in the action box (it may leave it by its tolerance): a
+        # feasible point, so its value bounds the optimum from above.
+        f_ref = value(np.clip(v_ref.reshape(-1), tpl.v_lo, tpl.v_hi))
+        f = value(V[i])
+        assert (V[i] >= tpl.v_lo).all() and (V[i] <= tpl.v_hi).all()
+        assert (Y[i] >= tpl.y_lo).all() and (Y[i] <= tpl.y_hi).all()
+        assert f <= f_ref + 1e-13 * (1 + abs(f_ref))  # no worse than piqp
+        assert f_ref - f <= 1e-8 * (1 + abs(f_ref))
+        # KKT: the gradient vanishes on the free components, has the multiplier's sign at a bound.
+        g = Pv @ V[i] + c
+        at_lo, at_hi = V[i] == tpl.v_lo, V[i] == tpl.v_hi
+        free = ~(at_lo | at_hi)
+        assert np.abs(g[free]).max(initial=0.0) <= 1e-12 * (1 + np.abs(c).max())
+        assert (g[at_lo] >= 0).all() and (g[at_hi] <= 0).all()

@@ -70,14 +70,15 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
     """Every horizon QP answered during the test, by piqp or by the exact fast path.
 
     HorizonQP.solve (piqp, or its own fast path) with the RecedingHorizon that asked for it, and
-    every row of RecedingHorizon.unconstrained_rows found inside its boxes (the fast path of the
-    local problems, one agent or all agents at once): the returned minimizer is that QP's
-    answer, so it is checked like piqp's.
+    every row of RecedingHorizon.unconstrained_rows found inside its boxes and of box_rows found
+    to be a KKT point (the fast paths of the local problems, one agent or all agents at once):
+    the returned point is that QP's answer, so it is checked like piqp's.
     """
     record: list[Solved] = []
     current: list[rhc.RecedingHorizon] = []
     act, solve = rhc.RecedingHorizon.act, rhc.HorizonQP.solve
     rows = rhc.RecedingHorizon.unconstrained_rows
+    box_rows = rhc.RecedingHorizon.box_rows
 
     def spy_act(self, k, y, q, *bounds, **kw):
         current.append(self)
@@ -97,19 +98,28 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
                              v.copy(), y.copy(), slack, o.what))
         return v, y, slack
 
-    def spy_rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi):
-        V, Y, ok = rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi)
+    def keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi):
         for i in np.flatnonzero(ok):
             q = np.tile(self.Q @ ref[i], (h, 1))
             record.append(Solved(self.A, self.B, self.Q, self.R, (_row(v_lo, i), _row(v_hi, i)),
                                  (_free(_row(y_lo, i)), _free(_row(y_hi, i))), self.penalty,
                                  y0[i].copy(), q, V[i].reshape(h, -1).copy(),
                                  Y[i].reshape(h, -1).copy(), 0.0, self.what, fast=True))
+
+    def spy_rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi):
+        V, Y, ok = rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi)
+        keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi)
+        return V, Y, ok
+
+    def spy_box_rows(self, h, y0, ref, V0, v_lo, v_hi, y_lo, y_hi, **kw):
+        V, Y, ok = box_rows(self, h, y0, ref, V0, v_lo, v_hi, y_lo, y_hi, **kw)
+        keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi)
         return V, Y, ok
 
     monkeypatch.setattr(rhc.RecedingHorizon, "act", spy_act)
     monkeypatch.setattr(rhc.HorizonQP, "solve", spy_solve)
     monkeypatch.setattr(rhc.RecedingHorizon, "unconstrained_rows", spy_rows)
+    monkeypatch.setattr(rhc.RecedingHorizon, "box_rows", spy_box_rows)
     return record
 
 
@@ -226,9 +236,10 @@ def test_every_qp_of_example1_constrained_satisfies_kkt(name: str, solved_qps: l
     active = check_all(solved_qps)
     # The bounds bind: the check is about constrained optima, not unconstrained ones.
     assert active["local"] > 0 or active["global"] > 0, active
-    # Both kinds of answer were checked: the fast path's minimizers and piqp's.
+    # The fast paths' answers were checked, binding ones among them (active-set path).
     fast = sum(s.fast for s in solved_qps)
-    assert 0 < fast < n_qp, fast
+    assert fast > 0, fast
+    assert sum(s.fast and kkt_residuals(s)["active"] > 0 for s in solved_qps) > 0
 
 
 @pytest.mark.parametrize("seed", range(4))
