@@ -83,6 +83,10 @@ class _Stop(Exception):
     pass
 
 
+class _Stopped(Exception):
+    """Someone published the run's stop (ctl/stop) mid-run: the run ends, as 'stopped'."""
+
+
 class Broker:
     """State of one broadcast run, driven by :func:`serve`."""
 
@@ -117,6 +121,7 @@ class Broker:
             self.inbox.subscribe(session, self.keys.all_registers, "register"),
             self.inbox.subscribe(session, self.keys.all_states, "state"),
             self.inbox.liveliness(session, self.keys.all_alive),
+            self.inbox.subscribe(session, self.keys.ctl("stop"), "stop"),
         ]
         if opts.outputs:
             self.subs.append(self.inbox.subscribe(session, f"{self.keys.root}/{REPORT_KEYS}",
@@ -147,6 +152,13 @@ class Broker:
             item = self.inbox.get(timeout=min(remaining, 0.25))
             if item is None or item[0] == "wake":
                 continue
+            if item[0] == "stop":
+                try:
+                    c = decode(item[2], None, expect=Control)
+                except ProtocolError as exc:
+                    self.drop(exc)
+                    continue
+                raise _Stopped(c.reason)
             return item
 
     def liveliness(self, tag: str, key: str, step: int) -> None:
@@ -275,6 +287,8 @@ class Broker:
         while not expected <= set(self.reports):
             try:
                 item = self.next_item(deadline)
+            except _Stopped:  # its own closing stop comes back too
+                continue
             except _Stop:
                 return
             if item is None:
@@ -427,6 +441,10 @@ def serve(opts: BrokerOptions) -> int:
             summary["status"] = "interrupted"
             stop_reason = "interrupted"
             code = 3
+        except _Stopped as exc:
+            summary["status"] = "stopped"
+            summary["error"] = f"stopped by a ctl/stop message: {exc}"
+            stop_reason = f"stopped: {exc}"
         except RunError as exc:
             summary["status"] = "failed"
             summary["error"] = str(exc)

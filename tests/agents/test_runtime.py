@@ -49,6 +49,7 @@ class DeepWatcher:
         wait_for(lambda: _accepting(endpoint), timeout, f"the run's router on {endpoint}")
         self.step = -1
         self.seen = threading.Event()
+        self.endpoint = endpoint
         self.session = zenoh.open(make_config("client", connect=[endpoint]))
         self.sub = self.session.declare_subscriber(Keys(run).deep, self._on_sample)
 
@@ -147,13 +148,14 @@ def test_sigint_stops_everything_and_says_interrupted(tmp_path: Path) -> None:
         run.close()
 
 
-def test_a_crashed_agent_fails_the_run_and_leaves_nothing_behind(tmp_path: Path) -> None:
+def test_without_restarts_a_crashed_agent_fails_the_run_and_leaves_nothing_behind(tmp_path: Path) -> None:
     run, watcher = launch_watched("run", "example1", "--n", "4", "--period", "0.05", "--out",
-                                  str(tmp_path), "--json", run="crash")
+                                  str(tmp_path), "--json", "--restarts", "0", run="crash")
     try:
         step = watcher.wait_step(3, 60)
         assert step < 99, "the run finished before an agent could be killed"
-        victim = sorted(run.children())[-1]  # the last agent forked
+        victim = json.loads((tmp_path / "pids.json").read_text())["agents"]["3"]
+        assert victim in run.children()
         os.kill(victim, signal.SIGKILL)
         code, out, _ = run.wait(timeout=60)
         assert code == 1

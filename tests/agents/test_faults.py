@@ -1,0 +1,87 @@
+"""Faults over real processes: crashed agents restart and the run stays exact; stops are stops."""
+
+from __future__ import annotations
+
+import json
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from test_runtime import launch_watched
+from tests_agents_procs import run_json  # noqa: F401  (see conftest)
+
+from deepteams.broker.analysis import analyze
+from deepteams.common.bus import make_config
+from deepteams.common.scenario import load
+from deepteams.common.simulate import simulate
+from deepteams.common.wire import CLOUD, Control, Keys, encode
+
+pytestmark = pytest.mark.processes
+
+N, T = 8, 30
+
+
+def _reference(name: str):
+    return simulate(load(name, overrides={"team.n": N, "team.T": T}))
+
+
+@pytest.mark.parametrize("name", ["example1-constrained", "leader-follower"])
+def test_killed_agents_are_restarted_and_the_run_is_exactly_the_fault_free_one(name: str, tmp_path: Path) -> None:
+    summary = run_json("run", name, "--n", str(N), "--steps", str(T), "--out", str(tmp_path),
+                       "--nemesis", "seed=2,kill-agents=3")
+    assert summary["status"] == "finished", summary.get("error")
+    killed = {e["agent"]: e["pid"] for e in summary["nemesis"] if e["action"] == "kill"}
+    assert len(killed) == 3
+    crashes = [f for f in summary["faults"] if f["kind"] == "agent crash"]
+    assert sorted(f["who"] for f in crashes) == sorted(f"agent {i}" for i in killed)
+    for f in crashes:
+        assert f["action"] == "restarted" and f["exit_code"] == -signal.SIGKILL
+        assert f["detected_after_s"] >= 0 and f["recovered_after_s"] is not None
+    # pids.json holds the restarted processes, not the killed ones.
+    pids = json.loads((tmp_path / "pids.json").read_text())
+    assert set(pids["agents"]) == {str(i) for i in range(N)} and "server" in pids and "recorder" in pids
+    assert all(pids["agents"][str(i)] != pid for i, pid in killed.items())
+    ref = _reference(name)
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(f["u"], ref.u, rtol=0, atol=1e-9)
+    assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
+    assert summary["recording"]["complete"] and summary["recording"]["missing"] == 0
+    res = analyze(tmp_path)
+    assert res["consistency"]["violations"] == 0, res["consistency"]
+    assert res["cost"] == pytest.approx(ref.cost, rel=1e-9)
+
+
+def test_the_same_kills_without_restarts_fail_the_run(tmp_path: Path) -> None:
+    """The fault does harm without the defence: the run is lost."""
+    from tests_agents_procs import Launched
+
+    run = Launched("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--out", str(tmp_path),
+                   "--nemesis", "seed=2,kill-agents=3", "--restarts", "0", "--json", "--no-record")
+    try:
+        code, out, _ = run.wait(120)
+        summary = json.loads(out)
+        assert code == 1 and summary["status"] == "failed" and summary["cost"] is None
+        assert "exited with code -9" in summary["error"]
+    finally:
+        run.close()
+
+
+def test_a_stop_message_mid_run_is_stopped_and_exits_nonzero(tmp_path: Path) -> None:
+    """A ctl/stop mid-run used to end in 'finished', exit 0, cost null."""
+    run, watcher = launch_watched("run", "example1", "--n", "4", "--steps", "400", "--period", "0.05",
+                                  "--out", str(tmp_path), "--json", "--no-record", run="stopped")
+    try:
+        watcher.wait_step(3, 60)
+        key = Keys("stopped").ctl("stop")
+        with zenoh.open(make_config("client", connect=[watcher.endpoint])) as s:
+            s.put(key, encode(Control(CLOUD, -1, 1, 0, reason="operator")))
+        code, out, _ = run.wait(120)
+        summary = json.loads(out)
+        assert code == 1 and summary["status"] == "stopped", summary["status"]
+        assert any(k.startswith("stopped") for k in summary["agent_status"])
+    finally:
+        watcher.close()
+        run.close()
