@@ -290,7 +290,7 @@ def supervise(opts: RunOptions) -> dict:
     run = opts.run or new_run_id()
     out = Path(opts.out) if opts.out else Path("logs") / run
     out.mkdir(parents=True, exist_ok=True)
-    for pattern in ("*.npz", "*.ckpt"):
+    for pattern in ("*.npz", "*.ckpt", "*.npy"):
         for old in (out / "agents").glob(pattern) if (out / "agents").exists() else []:
             old.unlink()
     (out / "broker.json").unlink(missing_ok=True)

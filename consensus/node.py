@@ -30,6 +30,7 @@ import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
 from deepteams.common.certs import agent_role
+from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
 from deepteams.common.rhc import HorizonTemplate
 from deepteams.common.scenario import Scenario
@@ -61,12 +62,14 @@ class NodeOptions:
     progress_fd: int | None = None
     structure: TeamStructure | None = None  # built before fork; else from the scenario
     certs: Path | None = None  # mutual TLS as agent-<i> and this peer's access control
+    resume: bool = False  # a restart: resume from RUN_DIR/agents/<i>.ckpt at its last step
 
 
 def node_config(opts: NodeOptions) -> zenoh.Config:
     """Peer mode: listen on the own endpoint, connect to the lower-id neighbours (and extras)."""
     i, topo = opts.agent, opts.topology
-    connect = [opts.endpoints[j] for j in topo.neighbors(i) if j < i] + opts.extra_connect
+    # A restarted peer connects to every neighbour: the links of the higher ids died with it.
+    connect = [opts.endpoints[j] for j in topo.neighbors(i) if j < i or opts.resume] + opts.extra_connect
     conf = make_config("peer", listen=[opts.endpoints[i]], connect=connect)
     if opts.certs is not None:
         for ep in [opts.endpoints[i], *connect]:
@@ -100,6 +103,13 @@ class Node:
         self.subs = [self.inbox.subscribe(session, self.keys.round(j), f"r{j}") for j in self.nbrs]
         self.subs.append(self.inbox.liveliness(session, self.keys.all_alive))
         self.present: set[int] = set()
+        self.sent: dict[tuple[int, int], tuple[float, ...]] = {}  # this and the last step's rounds
+
+    def _resend(self) -> None:
+        """Repeat the rounds of this and the last step: a restarted neighbour missed them."""
+        for (step, r), z in sorted(self.sent.items()):
+            self.out.put(self.keys.round(self.i), Round(
+                self.i, step, self.out.next_seq(self.keys.round(self.i)), time.time_ns(), round=r, z=z))
 
     def _handle(self, item) -> None:
         tag, key, payload = item
@@ -112,6 +122,9 @@ class Node:
                 return
             if tag == "alive":
                 self.present.add(j)
+                if j in self.gone:  # back after a restart: it is waiting for our rounds
+                    self.gone.discard(j)
+                    self._resend()
             elif j in self.nbrs:
                 self.gone.add(j)
             return
@@ -145,14 +158,23 @@ class Node:
                max_from: int | None = None) -> np.ndarray:
         """R synchronous rounds from z0 (m,); components from ``max_from`` on use max-consensus."""
         z_prev = z = np.asarray(z0, dtype=float)
+        # Keep this step's rounds and the previous step's: a neighbour restarted from its last
+        # report may resume one step behind.
+        for key in [key for key in self.sent if key[0] != step and (key[0] < 0 or key[0] < step - 1)]:
+            del self.sent[key]
+        for key in [key for key in self.buffer if 0 <= key[0] < step]:  # repeats of past steps
+            del self.buffer[key]
         for r in range(R):
+            self.sent[(step, r)] = tuple(z)
             self.out.put(self.keys.round(self.i), Round(
                 self.i, step, self.out.next_seq(self.keys.round(self.i)), time.time_ns(),
                 round=r, z=tuple(z)))
             deadline = time.monotonic() + self.opts.round_timeout
             while True:
                 got = self.buffer.get((step, r), {})
-                waiting = [j for j in self.nbrs if j not in got and j not in self.gone]
+                # Also a neighbour whose process died: restarted, it resumes this round, and
+                # waiting for it (up to the round timeout) keeps the estimates exact.
+                waiting = [j for j in self.nbrs if j not in got]
                 if not waiting:
                     break
                 remaining = deadline - time.monotonic()
@@ -196,6 +218,8 @@ def run_node(opts: NodeOptions) -> int:
     U = np.zeros((sc.T, sc.d_u))
     est = np.full((sc.T, sc.d_x), np.nan)
     X[0] = plant.x
+    ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, m) if opts.out is not None else None
+    resume = ckpt.read() if opts.resume and ckpt is not None else None
     conf = node_config(opts)
     status, code = "starting", 0
     steps = 0
@@ -229,9 +253,17 @@ def run_node(opts: NodeOptions) -> int:
                             _omegas("chebyshev", topo.rho, R), max_from=avg.size if mx.size else None)
             public = st.public_from_summaries(z[:avg.size], z[avg.size:])
             st.check_public(public)
+            if opts.out is not None:  # what a restart of this agent will need
+                (opts.out / "agents").mkdir(parents=True, exist_ok=True)
+                np.save(opts.out / "agents" / f"{i}.public{phase}.npy", public)
             law = st.law(public, mb, method=opts.method,
                          templates=opts.templates if phase == 0 else None)
             return law, mb
+
+        def resumed(phase: int) -> tuple[AgentLaw, object]:
+            mb = st.member(i, phase)
+            public = np.load(opts.out / "agents" / f"{i}.public{phase}.npy")
+            return st.law(public, mb, method=opts.method), mb
 
         try:
             node.wait_for_neighbours()
@@ -242,13 +274,27 @@ def run_node(opts: NodeOptions) -> int:
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"agent {i}: the recorder never subscribed")
                     node.pump(0.01)
-            ctrl, member = register(0, -1)
+            k0 = 0
+            u_prev = np.zeros(sc.d_u)
+            Xhat_prev = np.zeros((m, d))
+            if resume is not None:  # back at the last step it reported before it was restarted
+                k0 = resume.step
+                for k, xk in resume.xs.items():
+                    X[k] = xk
+                for k, uk in resume.us.items():
+                    U[k] = uk
+                for k, Xk in resume.Xs.items():
+                    est[k] = st.deep_state(Xk)
+                plant.x, u_prev, max_slack, steps = resume.x.copy(), resume.u_prev.copy(), resume.slack, k0
+                Xhat_prev = resume.Xs.get(k0 - 1, Xhat_prev)
+                ctrl, member = resumed(sc.phase_index(k0))
+            else:
+                ctrl, member = register(0, -1)
             registered_at = time.time()
             status = "running"
             omegas = _omegas(opts.accel, topo.rho, topo.rounds)
-            u_prev = np.zeros(sc.d_u)
-            for k in range(sc.T):
-                if k > 0 and k in sc.phase_starts:
+            for k in range(k0, sc.T):
+                if k > 0 and k in sc.phase_starts and not (resume is not None and k == k0):
                     phase = sc.phase_index(k)
                     ctrl, member = register(phase, k)
                 t = time.thread_time_ns()
@@ -257,7 +303,10 @@ def run_node(opts: NodeOptions) -> int:
                                              x=tuple(plant.x), contrib=tuple(contrib),
                                              u_prev=tuple(u_prev), slack=max_slack,
                                              solve_ns=last_solve))
+                if ckpt is not None:
+                    ckpt.append(k, max_slack, plant.x, u_prev, Xhat_prev)
                 Xhat = node.rounds(k, contrib, topo.rounds, omegas).reshape(m, d)
+                Xhat_prev = Xhat
                 msg_ns += time.thread_time_ns() - t
                 est[k] = st.deep_state(Xhat)
                 t = time.thread_time_ns()
@@ -285,6 +334,8 @@ def run_node(opts: NodeOptions) -> int:
             s.undeclare()
         counters = out.counters()
         late, dropped = node.late, node.dropped
+    if ckpt is not None:
+        ckpt.close()
     cpu = time.process_time_ns() - cpu0
     if opts.out is not None:
         d = opts.out / "agents"

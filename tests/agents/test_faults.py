@@ -85,3 +85,23 @@ def test_a_stop_message_mid_run_is_stopped_and_exits_nonzero(tmp_path: Path) -> 
     finally:
         watcher.close()
         run.close()
+
+
+def test_killed_consensus_peers_are_restarted_and_rejoin_their_neighbours_exactly(tmp_path: Path) -> None:
+    from deepteams.common.simulate import simulate_informed
+    from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
+
+    K = 6
+    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--mode", "consensus",
+                       "--topology", "ring", "--rounds", str(K), "--out", str(tmp_path),
+                       "--nemesis", "seed=2,kill-agents=2")
+    assert summary["status"] == "finished", summary.get("error")
+    crashes = [f for f in summary["faults"] if f["kind"] == "agent crash"]
+    assert len(crashes) == 2 and all(f["recovered_after_s"] is not None for f in crashes)
+    assert summary["stragglers"] == 0  # the neighbours waited for the restart and repeated their rounds
+    sc = load("example1-constrained", overrides={"team.n": N, "team.T": T})
+    topo = build_topology(ConsensusConfig(topology="ring", rounds=K), N, sc.x0, sc.seed)
+    twin = simulate_informed(sc, ConsensusEstimator(topo, None))
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], twin.x, rtol=0, atol=1e-9)
+    assert summary["cost"] == pytest.approx(twin.cost, rel=1e-9)
