@@ -28,7 +28,7 @@ def _reference(name: str):
 
 
 @pytest.mark.parametrize("name", ["example1-constrained", "leader-follower"])
-def test_killed_agents_are_restarted_and_the_run_is_exactly_the_fault_free_one(name: str, tmp_path: Path) -> None:
+def test_killed_agents_are_restarted_and_the_run_is_the_fault_free_one(name: str, tmp_path: Path) -> None:
     summary = run_json("run", name, "--n", str(N), "--steps", str(T), "--out", str(tmp_path),
                        "--nemesis", "seed=2,kill-agents=3")
     assert summary["status"] == "finished", summary.get("error")
