@@ -119,10 +119,10 @@ def inside_rows(V: np.ndarray, Y: np.ndarray, v_lo, v_hi, y_lo, y_hi) -> np.ndar
 
     Exact comparisons (no tolerance); an infinite side is always met.
     """
-    ok = (V >= v_lo).all(axis=1)
-    ok &= (V <= v_hi).all(axis=1)
-    ok &= (Y >= y_lo).all(axis=1)
-    ok &= (Y <= y_hi).all(axis=1)
+    ok = (v_lo <= V).all(axis=1)
+    ok &= (v_hi >= V).all(axis=1)
+    ok &= (y_lo <= Y).all(axis=1)
+    ok &= (y_hi >= Y).all(axis=1)
     return ok
 
 
@@ -372,7 +372,7 @@ class RecedingHorizon:
         eye = np.eye(nv)
         V = np.zeros((m, nv))
         done = np.zeros(m, dtype=bool)
-        s_lo, s_hi = V0 < lo, V0 > hi
+        s_lo, s_hi = lo > V0, hi < V0
         rows = np.arange(m)  # rows still iterating
         for _ in range(max_iter):
             if rows.size == 0:
@@ -384,7 +384,7 @@ class RecedingHorizon:
             X = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
             X = np.where(s_lo, lo_r, np.where(s_hi, hi_r, X))
             grad = rows_times(X, Pv) + C_r
-            low, high = ~act & (X < lo_r), ~act & (X > hi_r)
+            low, high = ~act & (lo_r > X), ~act & (hi_r < X)
             wrong_lo, wrong_hi = s_lo & (grad < 0), s_hi & (grad > 0)
             kkt = ~(low | high | wrong_lo | wrong_hi).any(axis=1)
             V[rows[kkt]] = X[kkt]
@@ -394,7 +394,7 @@ class RecedingHorizon:
             s_lo = (low | (s_lo & ~wrong_lo))[keep]
             s_hi = (high | (s_hi & ~wrong_hi))[keep]
         Y = rows_times(y0, tpl.Phi.T) + rows_times(V, tpl.Gamma.T)
-        ok = done & (Y >= y_lo).all(axis=1) & (Y <= y_hi).all(axis=1)
+        ok = done & (y_lo <= Y).all(axis=1) & (y_hi >= Y).all(axis=1)
         STATS.fast[self.kind] += int(ok.sum())
         STATS.box[self.kind] += int(ok.sum())
         return V, Y, ok

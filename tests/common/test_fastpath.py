@@ -119,7 +119,8 @@ def test_rows_are_bit_identical_alone_or_in_a_batch(seed, d_x, d_u, h, m) -> Non
     bit, and equals the minimizer of the QP with q_tau = Q ref (to rounding)."""
     rng = np.random.default_rng(seed)
     A, B, Q, R = _model(rng, d_x, d_u)
-    inf_u, inf_x = (np.full(d_u, -np.inf), np.full(d_u, np.inf)), (np.full(d_x, -np.inf), np.full(d_x, np.inf))
+    inf_u = (np.full(d_u, -np.inf), np.full(d_u, np.inf))
+    inf_x = (np.full(d_x, -np.inf), np.full(d_x, np.inf))
     rh = rhc.RecedingHorizon(A, B, Q, R, T=h + 1, H=h, v_box=inf_u, y_box=inf_x, penalty=1e3)
     tpl = rh.template(h)
     y0, ref = rng.standard_normal((m, d_x)), rng.standard_normal((m, d_x))
@@ -190,7 +191,7 @@ def test_active_set_path_equals_piqp(seed, d_x, d_u, h, width, m, state_box) -> 
         v_ref, _, _ = rhc.HorizonQP(tpl, tight, "local").solve(y0[i], q, try_fast=False)
         c = tpl.c_y0 @ y0[i] - tpl.GammaT @ q.reshape(-1)
 
-        def value(v):  # the QP's objective at v, with the least slack v needs
+        def value(v, i=i, c=c):  # the QP's objective at v, with the least slack v needs
             y = tpl.Phi @ y0[i] + tpl.Gamma @ v
             sig = np.maximum(0.0, np.maximum(y - tpl.y_hi, tpl.y_lo - y))
             return 0.5 * v @ Pv @ v + c @ v + tpl.penalty * sig.sum()
