@@ -88,6 +88,7 @@ class Agent:
         self.ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, self.st.m) \
             if opts.out is not None else None
         self.resumed = False
+        self.lagged = 0  # steps missed while hung (catch_up)
         if opts.resume and self.ckpt is not None:
             self._resume()
         self._source = {"params": self.keys.params, "deep": self.keys.deep,
@@ -157,12 +158,29 @@ class Agent:
             self.on_deep(d)
 
     def on_deep(self, d: Deep) -> None:
+        if d.step > self.k and self.law is not None and self.opts.mode == "broadcast":
+            self.catch_up(d.step)  # the team went on while this process was hung
         if d.step != self.k:
             return  # a deep state for another step (a repeat)
         if self.law is None or self.law_phase < self.phase:
             self.pending = d  # the new factors' parameters are on their way
             return
         self.step_from(rows(d.X, self.st.m, self.sc.d_x, "X"))
+
+    def catch_up(self, step: int) -> None:
+        """Rejoin at ``step`` after a hang: the server used this agent's last state meanwhile;
+        its plant went on without actuation (u = 0) through the steps it missed."""
+        self.lagged += step - self.k
+        while self.k < step:
+            self.u[self.k] = 0.0
+            self.u_prev = np.zeros(self.sc.d_u)
+            self.plant.advance(self.k, self.u_prev)
+            self.k += 1
+            self.x[self.k] = self.plant.x
+        if self.sc.phase_index(step) != self.phase:  # the factors changed meanwhile
+            self.phase = self.sc.phase_index(step)
+            self.member = self.st.member(self.i, self.phase)
+            self.register()
 
     def step_from(self, X: np.ndarray) -> None:
         """Step on X; in predicted mode go on with the own predictions until the end."""
@@ -234,8 +252,8 @@ class Agent:
 
     def result(self, counters: dict, cpu_ns: int) -> dict:
         return {"agent": self.i, "steps": self.steps, "status": self.status, "max_slack": self.max_slack,
-                "finished_at": time.time(), "dropped": self.dropped, "solve_ns": self.solve_ns,
-                "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
+                "finished_at": time.time(), "dropped": self.dropped, "lagged": self.lagged,
+                "solve_ns": self.solve_ns, "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
 
 
 def run_agent(opts: AgentOptions) -> int:

@@ -105,3 +105,20 @@ def test_killed_consensus_peers_are_restarted_and_rejoin_their_neighbours_exactl
     with np.load(tmp_path / "trajectory.npz") as f:
         np.testing.assert_allclose(f["x"], twin.x, rtol=0, atol=1e-9)
     assert summary["cost"] == pytest.approx(twin.cost, rel=1e-9)
+
+
+def test_a_hung_agent_is_stepped_over_and_rejoins_at_the_current_step(tmp_path: Path) -> None:
+    """SIGSTOP for 2 s: the server uses its last state after the step timeout, and once it
+    runs again it rejoins where the team is (it used to wait out its idle timeout and fail)."""
+    summary = run_json("run", "example1-constrained", "--n", "6", "--steps", "60", "--period", "0.05",
+                       "--step-timeout", "0.3", "--nemesis", "pause-agent=2@10:2", "--out", str(tmp_path),
+                       "--no-record")
+    assert summary["status"] == "finished" and summary["agent_status"] == {"finished": 6}
+    late = [f for f in summary["faults"] if f["kind"] == "agent late"]
+    assert late and {f["who"] for f in late} == {"agent 2"} and min(f["step"] for f in late) >= 10
+    with np.load(tmp_path / "agents" / "2.npz") as z:
+        meta = json.loads(str(z["meta"]))
+        # It acted on every broadcast it had missed (queued while stopped) or, where one was
+        # lost, stepped its plant without actuation (lagged): either way a whole trajectory.
+        assert meta["status"] == "finished" and meta["steps"] == 60 and np.isfinite(z["x"]).all()
+        assert meta["lagged"] >= 0
