@@ -7,8 +7,12 @@ sends K round messages and receives K times its degree. Rounds are tagged (step,
 neighbour late by more than ``round_timeout`` is replaced by its last value, and the event is
 counted. The rounds run on the agent's contribution c_i x_i' (m d_x numbers), so after K rounds
 it holds an estimate of the team's aggregate X (common/structures), whatever the structure.
-Registration (the public parameters, as averages and maxima of the structure's summands) is
-itself a consensus: Chebyshev rounds for the averages, max-consensus for the maxima.
+Registration (the public parameters) is exact: every agent floods its registration (c_i,
+gamma_i, r_i) along the graph. In each of ``diameter`` rounds a node forwards the entries it
+learnt in the previous round (first its own), as Round messages of the registration step on its
+round key (z = [chunks, chunk, id, c, gamma, r, id, ...], at most FLOOD_FLOATS numbers each), so
+after ``diameter`` rounds every node knows all n registrations and computes the public
+parameters as the cloud server does (``TeamStructure.public`` in agent order): the same bits.
 
 With ``certs`` (``deepteams run --mode consensus --secure``) every link is ``tls/`` with mutual
 TLS as ``agent-<i>``, and the peer's own access control (default deny) admits neighbour j only
@@ -43,6 +47,7 @@ from deepteams.consensus.protocol import Topology
 __all__ = ["NodeOptions", "run_node"]
 
 REGISTRATION = -1  # the step tag of the registration rounds
+FLOOD_FLOATS = 16384  # numbers per registration flood message (far below the wire's caps)
 
 
 @dataclass
@@ -103,13 +108,16 @@ class Node:
         self.subs = [self.inbox.subscribe(session, self.keys.round(j), f"r{j}") for j in self.nbrs]
         self.subs.append(self.inbox.liveliness(session, self.keys.all_alive))
         self.present: set[int] = set()
-        self.sent: dict[tuple[int, int], tuple[float, ...]] = {}  # this and the last step's rounds
+        self.sent: dict[tuple[int, int], list[tuple[float, ...]]] = {}  # this and the last step's rounds
+        # registration flood messages: (step, round) -> sender -> chunk -> z
+        self.flood_buf: dict[tuple[int, int], dict[int, dict[int, tuple[float, ...]]]] = {}
 
     def _resend(self) -> None:
         """Repeat the rounds of this and the last step: a restarted neighbour missed them."""
-        for (step, r), z in sorted(self.sent.items()):
-            self.out.put(self.keys.round(self.i), Round(
-                self.i, step, self.out.next_seq(self.keys.round(self.i)), time.time_ns(), round=r, z=z))
+        for (step, r), zs in sorted(self.sent.items()):
+            for z in zs:
+                self.out.put(self.keys.round(self.i), Round(
+                    self.i, step, self.out.next_seq(self.keys.round(self.i)), time.time_ns(), round=r, z=z))
 
     def _handle(self, item) -> None:
         tag, key, payload = item
@@ -134,6 +142,13 @@ class Node:
         except ProtocolError:
             self.dropped += 1
             return
+        if msg.step < 0:  # a registration flood message: [chunks, chunk, entries...]
+            z = msg.z
+            if len(z) < 2 or not 1 <= z[0] == int(z[0]) or not 0 <= z[1] == int(z[1]) < z[0]:
+                self.dropped += 1
+                return
+            self.flood_buf.setdefault((msg.step, msg.round), {}).setdefault(j, {})[int(z[1])] = z
+            return
         self.buffer.setdefault((msg.step, msg.round), {})[j] = np.array(msg.z)
 
     def pump(self, timeout: float) -> None:
@@ -154,18 +169,101 @@ class Node:
                 raise TimeoutError(f"agent {self.i}: neighbours {missing} never appeared")
             self.pump(0.05)
 
+    def _forget(self, step: int) -> None:
+        for key in [key for key in self.sent if key[0] != step and (key[0] < 0 or key[0] < step - 1)]:
+            del self.sent[key]
+
+    def flood(self, step: int, mine: tuple[float, ...], R: int, n: int, width: int,
+              check=None) -> dict[int, tuple[float, ...]]:
+        """R flooding rounds from this agent's entry ``mine`` (``width`` numbers): every agent's.
+
+        Round r sends the entries learnt in round r - 1 (round 0: its own), in chunks; after
+        the graph's diameter of rounds every node knows all n. ``check(a, entry)`` raises
+        ProtocolError for an entry to refuse. Entries that reach us late still count; a
+        registration still incomplete ``round_timeout`` after the last round fails the run.
+        """
+        known: dict[int, tuple[float, ...]] = {self.i: tuple(mine)}
+        new = [self.i]
+        self._forget(step)
+        per = max(1, (FLOOD_FLOATS - 2) // (width + 1))
+        key = self.keys.round(self.i)
+
+        def merge(got: dict[int, dict[int, tuple[float, ...]]]) -> list[int]:
+            learnt = []
+            for j in sorted(got):
+                for z in (got[j][c] for c in sorted(got[j])):
+                    body = z[2:]
+                    if len(body) % (width + 1):
+                        self.dropped += 1
+                        continue
+                    for s in range(0, len(body), width + 1):
+                        a, entry = body[s], body[s + 1:s + 1 + width]
+                        if a != int(a) or not 0 <= a < n:
+                            self.dropped += 1
+                            continue
+                        a = int(a)
+                        if a in known:
+                            continue
+                        if check is not None:
+                            try:
+                                check(a, entry)
+                            except ProtocolError:
+                                self.dropped += 1
+                                continue
+                        known[a] = entry
+                        learnt.append(a)
+            return learnt
+
+        for r in range(R):
+            groups = [new[s:s + per] for s in range(0, len(new), per)] or [[]]
+            zs = []
+            for c, group in enumerate(groups):
+                z = [float(len(groups)), float(c)]
+                for a in group:
+                    z.append(float(a))
+                    z.extend(known[a])
+                zs.append(tuple(z))
+            self.sent[(step, r)] = zs
+            for z in zs:
+                self.out.put(key, Round(self.i, step, self.out.next_seq(key), time.time_ns(), round=r, z=z))
+            deadline = time.monotonic() + self.opts.round_timeout
+            while True:
+                got = self.flood_buf.get((step, r), {})
+                waiting = [j for j in self.nbrs
+                           if j not in got or len(got[j]) < int(next(iter(got[j].values()))[0])]
+                if not waiting:
+                    break
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    self.late += len(waiting)
+                    break
+                self.pump(min(remaining, 0.25))
+            new = sorted(merge(self.flood_buf.pop((step, r), {})))
+        deadline = time.monotonic() + self.opts.round_timeout
+        while len(known) < n:  # late messages of any round of this registration
+            for key_ in [k for k in self.flood_buf if k[0] == step]:
+                merge(self.flood_buf.pop(key_))
+            if len(known) >= n:
+                break
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                missing = sorted(set(range(n)) - set(known))
+                raise TimeoutError(f"agent {self.i}: registration incomplete, {len(missing)} agents "
+                                   f"unknown (first {missing[:5]})")
+            self.pump(min(remaining, 0.25))
+        return known
+
     def rounds(self, step: int, z0: np.ndarray, R: int, omegas: np.ndarray,
                max_from: int | None = None) -> np.ndarray:
         """R synchronous rounds from z0 (m,); components from ``max_from`` on use max-consensus."""
         z_prev = z = np.asarray(z0, dtype=float)
         # Keep this step's rounds and the previous step's: a neighbour restarted from its last
         # report may resume one step behind.
-        for key in [key for key in self.sent if key[0] != step and (key[0] < 0 or key[0] < step - 1)]:
-            del self.sent[key]
+        self._forget(step)
         for key in [key for key in self.buffer if 0 <= key[0] < step]:  # repeats of past steps
             del self.buffer[key]
         for r in range(R):
-            self.sent[(step, r)] = tuple(z)
+            self.sent[(step, r)] = [tuple(z)]
             self.out.put(self.keys.round(self.i), Round(
                 self.i, step, self.out.next_seq(self.keys.round(self.i)), time.time_ns(),
                 round=r, z=tuple(z)))
@@ -247,11 +345,19 @@ def run_node(opts: NodeOptions) -> int:
                                                time.time_ns(), alpha=mb.alpha, c=tuple(mb.c),
                                                gamma=mb.gamma, r=tuple(mb.r), pid=os.getpid(),
                                                epoch=phase))
-            avg, mx = st.summands(mb)
-            R = topo.registration_rounds
-            z = node.rounds(REGISTRATION - phase, np.concatenate([avg, mx]), R,
-                            _omegas("chebyshev", topo.rho, R), max_from=avg.size if mx.size else None)
-            public = st.public_from_summaries(z[:avg.size], z[avg.size:])
+            n, dx = topo.adj.shape[0], sc.d_x
+            width = st.m + 1 + dx
+
+            def check(a: int, entry: tuple[float, ...]) -> None:
+                st.check_member(a, np.array(entry[:st.m]), entry[st.m])
+
+            mine = (*np.asarray(mb.c, dtype=float).reshape(-1).tolist(), float(mb.gamma),
+                    *np.asarray(mb.r, dtype=float).reshape(-1).tolist())
+            known = node.flood(REGISTRATION - phase, mine, topo.registration_rounds, n, width, check)
+            E = np.array([known[a] for a in range(n)], dtype=float).reshape(n, width)
+            # Exactly what the cloud server computes from the registrations, in agent order.
+            public = st.public(np.ascontiguousarray(E[:, :st.m]), np.ascontiguousarray(E[:, st.m]),
+                               np.ascontiguousarray(E[:, st.m + 1:]))
             st.check_public(public)
             if opts.out is not None:  # what a restart of this agent will need
                 (opts.out / "agents").mkdir(parents=True, exist_ok=True)

@@ -34,7 +34,7 @@ class ConsensusConfig:
     k: int | None = None  # knn
     p: float | None = None  # erdos-renyi
     edges: str | None = None  # edge-list file
-    registration_tol: float = 1e-14
+    registration_tol: float = 1e-14  # unused: registration floods the exact registrations
     round_timeout: float = 5.0
 
     def __post_init__(self) -> None:
@@ -88,10 +88,9 @@ def build_topology(cfg: ConsensusConfig, n: int, positions: np.ndarray, seed: in
     else:
         K = min(analysis.predicted_rounds(W, cfg.tol, cfg.accel), cfg.max_rounds)
         K = max(K, 1)
-    # SLEM ~ 0 (e.g. a complete graph): one round is exact up to rounding.
-    reg = analysis.predicted_rounds(W, cfg.registration_tol, "chebyshev") if rho > 1e-9 else 1
+    # Registration floods every agent's registration along the graph: exact after the diameter.
     diameter = _diameter(adj)
-    return Topology(adj=adj, W=W, rho=rho, rounds=K, registration_rounds=max(reg, diameter, 1),
+    return Topology(adj=adj, W=W, rho=rho, rounds=K, registration_rounds=max(diameter, 1),
                     diameter=diameter)
 
 
