@@ -16,11 +16,13 @@ from deepteams.consensus.protocol import ConsensusConfig, build_topology
 pytestmark = pytest.mark.processes
 
 
-@pytest.mark.parametrize(("name", "topology"), [("example1-constrained", "ring"), ("leader-follower", "grid")])
-def test_flooded_registration_gives_the_exact_public_parameters(tmp_path: Path, name: str, topology: str) -> None:
+@pytest.mark.parametrize(("name", "topology"),
+                         [("example1-constrained", "ring"), ("leader-follower", "grid")])
+def test_flooded_registration_gives_the_exact_public_parameters(tmp_path: Path, name: str,
+                                                                 topology: str) -> None:
     n, T, K = 12, 4, 2
-    summary = run_json("run", name, "--n", str(n), "--steps", str(T), "--mode", "consensus", "--topology",
-                       topology, "--rounds", str(K), "--out", str(tmp_path))
+    summary = run_json("run", name, "--n", str(n), "--steps", str(T), "--mode", "consensus",
+                       "--topology", topology, "--rounds", str(K), "--out", str(tmp_path))
     assert summary["status"] == "finished"
     sc = load(name, overrides={"team.n": n, "team.T": T})
     st = structure_of(sc)

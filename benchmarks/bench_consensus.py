@@ -1,0 +1,62 @@
+"""Consensus rounds per second against the bare-ring floor, and the launch time, in one run.
+
+    .venv/bin/python benchmarks/bench_consensus.py [--n 100] [--rounds 20] [--steps 40] [--repeat 2]
+        [--record]
+
+Alternates benchmarks/bench_ring_floor.py's bare Zenoh ring of n peer processes (one small value
+per round with both neighbours) with ``deepteams run example1-constrained --mode consensus
+--topology ring --rounds K`` over the same n, and prints each run's launch time (first process
+started until every agent registered), its rounds per second (steps/s x K: the control work of
+a step counts against its rounds) and the ratio to the floor measured just before it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_ring_floor import ring  # noqa: E402
+
+
+def consensus(n: int, K: int, steps: int, record: bool) -> dict:
+    exe = Path(sys.executable).with_name("deepteams")
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [str(exe), "run", "example1-constrained", "--n", str(n), "--steps", str(steps),
+               "--mode", "consensus", "--topology", "ring", "--rounds", str(K), "--json", "--out", out]
+        if not record:
+            cmd.append("--no-record")
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        if res.returncode != 0:
+            raise RuntimeError(res.stderr[-2000:])
+        return json.loads(res.stdout)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--rounds", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--record", action="store_true", help="keep the recorder on (default off)")
+    args = ap.parse_args()
+    ratios = []
+    for rep in range(args.repeat):
+        floor = ring(args.n, 400)
+        s = consensus(args.n, args.rounds, args.steps, args.record)
+        rps = s["steps_per_s"] * args.rounds
+        ratios.append(rps / floor)
+        cpu = s["cpu_per_agent_step_us"]
+        print(f"[{rep}] ring floor {floor:.1f} rounds/s; consensus n={args.n} K={args.rounds}: "
+              f"launch {s['launch_s']:.2f} s, {s['steps_per_s']:.2f} steps/s = {rps:.1f} rounds/s, "
+              f"ratio {rps / floor:.2f}; CPU per agent-step us: solve {cpu['solve']:.0f}, "
+              f"messaging {cpu['messaging']:.0f}, overhead {cpu['overhead']:.0f}", flush=True)
+    print(f"ratio to the ring floor: min {min(ratios):.2f}, max {max(ratios):.2f} (goal >= 0.7)")
+
+
+if __name__ == "__main__":
+    main()
