@@ -24,15 +24,18 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
+import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Inbox, Outbox, make_config, send_report
+from deepteams.common.bus import Outbox, make_config, send_report
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
@@ -41,7 +44,7 @@ from deepteams.common.scenario import Scenario
 from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode
-from deepteams.consensus.iterate import chebyshev_omegas, node_step
+from deepteams.consensus.iterate import chebyshev_omegas
 from deepteams.consensus.protocol import Topology
 
 __all__ = ["NodeOptions", "run_node"]
@@ -88,6 +91,63 @@ class _Stopped(Exception):
     pass
 
 
+class Mailbox:
+    """The node's inbox with one wakeup per round: callbacks append to a deque and signal the
+    main thread only when the messages it waits for have all arrived (liveliness changes and
+    ``wake`` signal at once). ``arm(k)``: wake me after k more round messages, unless some are
+    already queued (then False: drain first)."""
+
+    def __init__(self) -> None:
+        self.items: deque = deque()
+        self.signal: queue.SimpleQueue = queue.SimpleQueue()
+        self.lock = threading.Lock()
+        self.need = 0
+
+    def _push(self, item, counts: bool) -> None:
+        with self.lock:
+            self.items.append(item)
+            if counts:
+                self.need -= 1
+                fire = self.need == 0
+            else:
+                fire = True
+        if fire:
+            self.signal.put(None)
+
+    def subscribe(self, session: zenoh.Session, key: str, tag: str):
+        push = self._push
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            push((tag, None, sample.payload.to_bytes()), True)
+
+        return session.declare_subscriber(key, on_sample)
+
+    def liveliness(self, session: zenoh.Session, key: str):
+        push = self._push
+
+        def on_token(sample: zenoh.Sample) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            push(("alive" if alive else "gone", str(sample.key_expr), b""), False)
+
+        return session.liveliness().declare_subscriber(key, on_token, history=True)
+
+    def wake(self) -> None:
+        self._push(("wake", "", b""), False)
+
+    def arm(self, k: int) -> bool:
+        with self.lock:
+            if self.items:
+                return False
+            self.need = k
+            return True
+
+    def wait(self, timeout: float) -> None:
+        try:
+            self.signal.get(timeout=timeout)
+        except queue.Empty:
+            pass
+
+
 class Node:
     def __init__(self, opts: NodeOptions, session: zenoh.Session) -> None:
         self.opts = opts
@@ -96,12 +156,12 @@ class Node:
         self.topo = opts.topology
         self.nbrs = self.topo.neighbors(self.i)
         self.w_ii = float(self.topo.W[self.i, self.i])
-        self.w_ij = np.array([self.topo.W[self.i, j] for j in self.nbrs])
-        self.inbox = Inbox()
+        self.w_ij = [float(self.topo.W[self.i, j]) for j in self.nbrs]
+        self.inbox = Mailbox()
         self.out = Outbox(session, self.i)
         self.stop = False
-        self.buffer: dict[tuple[int, int], dict[int, np.ndarray]] = {}
-        self.last: dict[int, np.ndarray] = {}
+        self.buffer: dict[tuple[int, int], dict[int, tuple[float, ...]]] = {}
+        self.last: dict[int, tuple[float, ...]] = {}
         self.gone: set[int] = set()
         self.late = 0
         self.dropped = 0
@@ -149,16 +209,26 @@ class Node:
                 return
             self.flood_buf.setdefault((msg.step, msg.round), {}).setdefault(j, {})[int(z[1])] = z
             return
-        self.buffer.setdefault((msg.step, msg.round), {})[j] = np.array(msg.z)
+        got = self.buffer.get((msg.step, msg.round))
+        if got is None:
+            got = self.buffer[(msg.step, msg.round)] = {}
+        got[j] = msg.z
 
-    def pump(self, timeout: float) -> None:
+    def drain(self) -> None:
+        items = self.inbox.items
+        while items:
+            self._handle(items.popleft())
         if self.stop:
             raise _Stopped
-        item = self.inbox.get(timeout=timeout)
-        if item is not None:
-            self._handle(item)
+
+    def pump(self, timeout: float, missing: int = 0) -> None:
+        """Handle what has arrived; if nothing had, wait up to ``timeout`` for ``missing`` more
+        round messages (0: for anything)."""
         if self.stop:
             raise _Stopped
+        if self.inbox.arm(missing if missing > 0 else -1):  # -1: only liveliness or wake
+            self.inbox.wait(timeout)
+        self.drain()
 
     def wait_for_neighbours(self) -> None:
         """Every neighbour's token seen: its subscription to our key has reached us too."""
@@ -237,7 +307,7 @@ class Node:
                 if remaining <= 0:
                     self.late += len(waiting)
                     break
-                self.pump(min(remaining, 0.25))
+                self.pump(min(remaining, 0.25), len(waiting))
             new = sorted(merge(self.flood_buf.pop((step, r), {})))
         deadline = time.monotonic() + self.opts.round_timeout
         while len(known) < n:  # late messages of any round of this registration
@@ -250,51 +320,56 @@ class Node:
                 missing = sorted(set(range(n)) - set(known))
                 raise TimeoutError(f"agent {self.i}: registration incomplete, {len(missing)} agents "
                                    f"unknown (first {missing[:5]})")
-            self.pump(min(remaining, 0.25))
+            self.pump(min(remaining, 0.25), 1)
         return known
 
-    def rounds(self, step: int, z0: np.ndarray, R: int, omegas: np.ndarray,
-               max_from: int | None = None) -> np.ndarray:
-        """R synchronous rounds from z0 (m,); components from ``max_from`` on use max-consensus."""
-        z_prev = z = np.asarray(z0, dtype=float)
+    def rounds(self, step: int, z0: np.ndarray, R: int, omegas: np.ndarray) -> np.ndarray:
+        """R synchronous rounds from z0 (m,): plain Python floats, one wakeup per round."""
+        z_prev = z = tuple(float(a) for a in np.asarray(z0, dtype=float).reshape(-1))
+        size = len(z)
         # Keep this step's rounds and the previous step's: a neighbour restarted from its last
         # report may resume one step behind.
         self._forget(step)
         for key in [key for key in self.buffer if 0 <= key[0] < step]:  # repeats of past steps
             del self.buffer[key]
+        key = self.keys.round(self.i)
+        out, nbrs, buffer, last = self.out, self.nbrs, self.buffer, self.last
+        w_ii, w_ij = self.w_ii, self.w_ij
+        timeout = self.opts.round_timeout
+        omegas = [float(o) for o in omegas]
         for r in range(R):
-            self.sent[(step, r)] = [tuple(z)]
-            self.out.put(self.keys.round(self.i), Round(
-                self.i, step, self.out.next_seq(self.keys.round(self.i)), time.time_ns(),
-                round=r, z=tuple(z)))
-            deadline = time.monotonic() + self.opts.round_timeout
+            self.sent[(step, r)] = [z]
+            out.put(key, Round(self.i, step, out.next_seq(key), time.time_ns(), round=r, z=z))
+            deadline = None
             while True:
-                got = self.buffer.get((step, r), {})
+                got = buffer.get((step, r))
                 # Also a neighbour whose process died: restarted, it resumes this round, and
                 # waiting for it (up to the round timeout) keeps the estimates exact.
-                waiting = [j for j in self.nbrs if j not in got]
-                if not waiting:
+                missing = len(nbrs) if got is None else sum(1 for j in nbrs if j not in got)
+                if not missing:
                     break
-                remaining = deadline - time.monotonic()
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + timeout
+                remaining = deadline - now
                 if remaining <= 0:
-                    self.late += len(waiting)
+                    self.late += missing
                     break
-                self.pump(min(remaining, 0.25))
-            got = self.buffer.pop((step, r), {})
-            vals = []
-            for j in self.nbrs:
+                self.pump(min(remaining, 0.25), missing)
+            got = buffer.pop((step, r), None) or {}
+            mixed = [w_ii * a for a in z]
+            for j, w in zip(nbrs, w_ij, strict=True):
                 v = got.get(j)
-                if v is None or v.shape != z.shape:  # late or gone: its last value, else ours
-                    prev = self.last.get(j)
-                    v = prev if prev is not None and prev.shape == z.shape else z
-                self.last[j] = v
-                vals.append(v)
-            V = np.array(vals).reshape(len(self.nbrs), z.size)
-            new = node_step(self.w_ii, z, self.w_ij, V, z_prev, float(omegas[r]))
-            if max_from is not None:
-                new[max_from:] = np.maximum(z[max_from:], V[:, max_from:].max(axis=0, initial=-np.inf))
-            z_prev, z = z, new
-        return z
+                if v is None or len(v) != size:  # late or gone: its last value, else ours
+                    prev = last.get(j)
+                    v = prev if prev is not None and len(prev) == size else z
+                last[j] = v
+                mixed = [a + w * b for a, b in zip(mixed, v, strict=True)]
+            omega = omegas[r]
+            if omega != 1.0:
+                mixed = [omega * a + (1.0 - omega) * b for a, b in zip(mixed, z_prev, strict=True)]
+            z_prev, z = z, tuple(mixed)
+        return np.array(z)
 
 
 def _omegas(accel: str | None, rho: float, R: int) -> np.ndarray:
