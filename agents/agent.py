@@ -48,6 +48,7 @@ class AgentOptions:
     structure: TeamStructure | None = None  # built before fork; else from the scenario
     certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.certs); None: plain TCP
     resume: bool = False  # a restart: resume from RUN_DIR/agents/<i>.ckpt (common/checkpoint.py)
+    rejoin_after: float = 1.0  # silence mid-run (s) after which the agent registers again
 
 
 REPORT_LINGER_S = 0.3
@@ -125,10 +126,26 @@ class Agent:
             self.ckpt.append(self.k, self.max_slack, self.plant.x, self.u_prev, self.X_prev)
         self.msg_ns += time.thread_time_ns() - t
 
+    def rejoin(self) -> None:
+        """Register again (header step: the current one) and repeat the states of the last two
+        steps, so that a restarted cloud server can resume where the team is."""
+        self.register()
+        for j in (self.k - 1, self.k):
+            if j < 0:
+                continue
+            mb = self.st.member(self.i, self.sc.phase_index(j))
+            key = self.keys.state(self.i)
+            self.out.put(key, State(
+                self.i, j, self.out.next_seq(key), time.time_ns(), x=tuple(self.x[j]),
+                contrib=tuple(self.st.contribution(mb, self.x[j]).reshape(-1)),
+                u_prev=tuple(self.u[j - 1] if j > 0 else np.zeros(self.sc.d_u)), slack=self.max_slack,
+                solve_ns=self.last_solve_ns))
+
     def register(self) -> None:
         key, mb = self.keys.register(self.i), self.member
+        running = self.phase > 0 or self.status == "running"
         self.out.put(key, Register(
-            self.i, self.k if self.phase else -1, self.out.next_seq(key), time.time_ns(),
+            self.i, self.k if running else -1, self.out.next_seq(key), time.time_ns(),
             alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r), pid=os.getpid(),
             epoch=self.phase))
 
@@ -295,6 +312,13 @@ def run_agent(opts: AgentOptions) -> int:
                         agent.register()
                         retry = min(2.0 * retry, 8.0)
                         next_retry = now + retry
+                    elif agent.status == "running" and now - last_heard > opts.rejoin_after \
+                            and now >= next_retry:
+                        # Silence mid-run: the cloud server may have been restarted. Register
+                        # again with the current step and repeat the last two states, from which
+                        # a new server resumes (the old one repeats its last broadcast).
+                        agent.rejoin()
+                        next_retry = now + opts.rejoin_after
                     if now - last_heard > opts.idle_timeout:
                         agent.status, code = "timed out", 1
                         break

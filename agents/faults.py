@@ -11,7 +11,8 @@ progress as the supervisor sees it). Its SPEC is a comma-separated list of items
 * ``seed=N`` — the seed of the random choices (default 0);
 * ``kill-agents=K`` — SIGKILL K distinct agents, each at a random step in 1..T-2;
 * ``kill-agent=I@S`` — SIGKILL agent I when step S is reached;
-* ``pause-agent=I@S:SECONDS`` — SIGSTOP agent I at step S, SIGCONT it SECONDS later.
+* ``pause-agent=I@S:SECONDS`` — SIGSTOP agent I at step S, SIGCONT it SECONDS later;
+* ``kill-server@S`` — SIGKILL the cloud server when step S is reached (broadcast mode).
 
 >>> [(e.step, e.action, e.target) for e in parse_nemesis("kill-agent=3@5,pause-agent=1@2:0.5", 8, 20)]
 [(2, 'pause', 1), (5, 'kill', 3)]
@@ -46,6 +47,7 @@ class Faults:
         self.pids: dict = {"supervisor": os.getpid(), "agents": {}}
         self.restarted: dict[int, int] = {}  # agent -> restarts so far
         self.open: dict[int, tuple[dict, float, int]] = {}  # agent -> (entry, restart time, ckpt size)
+        self.server_open: tuple[dict, float] | None = None
 
     def started(self, role: str, pid: int, agent: int | None = None, *, write: bool = True) -> None:
         if agent is None:
@@ -80,6 +82,23 @@ class Faults:
             self.open[agent] = (entry, now, ckpt.stat().st_size if ckpt.exists() else 0)
         return entry
 
+    def server_died(self, code: int, killed_at: float | None) -> None:
+        """The cloud server exited abnormally: it is restarted; recovered at the next step."""
+        now = time.time()
+        entry = {"kind": "server crash", "who": "server", "step": None,
+                 "detected_after_s": (now - killed_at) if killed_at is not None else None,
+                 "recovered_after_s": None, "action": "restarted", "exit_code": code}
+        self.entries.append(entry)
+        self.restarted[-1] = self.restarted.get(-1, 0) + 1
+        self.server_open = (entry, now)
+
+    def progressed(self) -> None:
+        """A step went by: a restarted server has recovered."""
+        if self.server_open is not None:
+            entry, t = self.server_open
+            entry["recovered_after_s"] = time.time() - t
+            self.server_open = None
+
     def poll(self) -> None:
         """Close the entries of restarted agents that reported again (their checkpoint grew)."""
         for agent, (entry, t, size) in list(self.open.items()):
@@ -109,6 +128,11 @@ def parse_nemesis(spec: str, n: int, T: int) -> list[NemesisEvent]:
                 random_kills = int(arg)
                 if not 0 <= random_kills <= n:
                     raise ValueError(f"{random_kills} kills of {n} agents")
+            elif name.startswith("kill-server@") and not arg:
+                step = int(name.partition("@")[2])
+                if not 0 <= step < T:
+                    raise ConfigError("--nemesis", f"{item}: step {step} is not in 0..{T - 1}")
+                events.append(NemesisEvent(step, "kill", -1))
             elif name in ("kill-agent", "pause-agent"):
                 who, _, when = arg.partition("@")
                 step_s, _, secs = when.partition(":")
@@ -126,7 +150,7 @@ def parse_nemesis(spec: str, n: int, T: int) -> list[NemesisEvent]:
                     events.append(NemesisEvent(step, "pause", i, seconds))
             else:
                 raise ConfigError("--nemesis", f"{item}: unknown item; expected seed=, kill-agents=, "
-                                  "kill-agent=I@S or pause-agent=I@S:SECONDS")
+                                  "kill-agent=I@S, pause-agent=I@S:SECONDS or kill-server@S")
         except ValueError as exc:
             raise ConfigError("--nemesis", f"{item}: {exc}") from exc
     if random_kills:
@@ -147,6 +171,7 @@ class Nemesis:
     killed_at: dict[int, float] = field(default_factory=dict)  # agent -> kill time
 
     def tick(self, step: int, pids: dict[str, int]) -> None:
+        """Apply the events due at ``step``; ``pids``: agent id (or "server") -> pid."""
         now = time.monotonic()
         for pid, t in list(self.resume_at.items()):
             if now >= t:
@@ -154,7 +179,7 @@ class Nemesis:
                 del self.resume_at[pid]
         while self.events and self.events[0].step <= step:
             e = self.events.pop(0)
-            pid = pids.get(str(e.target))
+            pid = pids.get("server" if e.target == -1 else str(e.target))
             if pid is None:
                 continue
             if e.action == "kill":

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import functools
 import json
 import os
 import secrets
@@ -330,6 +331,7 @@ def supervise(opts: RunOptions) -> dict:
     faults = Faults(out, opts.restarts)
     nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
     launch: dict[int, Callable[[], int]] = {}  # agent -> how to restart it
+    launch_server: Callable[[], int] | None = None
     try:
         if opts.mode == "consensus":
             rec_endpoint = []
@@ -352,6 +354,8 @@ def supervise(opts: RunOptions) -> dict:
                                         predicted=predicted, structure=structure, certs=certs)
             children.add(_fork(lambda: serve(broker_opts), [r_fd]), "broker")
             faults.started("server", next(iter(children.pids)))
+            if not predicted:  # a new server resumes from the agents' registrations and states
+                launch_server = functools.partial(_fork, lambda: serve(broker_opts), [r_fd])
             _wait_ready(r_fd, children, opts.register_timeout)
             if opts.record:  # subscribed before any agent speaks: nothing is missed
                 recorder.append(_fork_recorder(sc, run, opts, out, [connect], [], [r_fd, w_fd],
@@ -367,8 +371,9 @@ def supervise(opts: RunOptions) -> dict:
                 if not predicted:  # predicted mode has no server to rejoin after registration
                     launch[i] = (lambda a=a_opts: _fork(
                         lambda: run_agent(dataclasses.replace(a, resume=True, progress_fd=None)), [r_fd]))
-        os.close(w_fd)
-        w_fd = -1
+        if launch_server is None:  # else kept open: a restarted server reports its steps on it
+            os.close(w_fd)
+            w_fd = -1
         t_forked = time.time()
         if recorder:
             faults.started("recorder", recorder[0])
@@ -389,11 +394,21 @@ def supervise(opts: RunOptions) -> dict:
             ready, _, _ = select.select([r_fd], [], [], 0.1)
             if ready:
                 chunk = os.read(r_fd, 4096)
-                steps += len(chunk)
-                if bar is not None and chunk:
-                    bar.update(len(chunk))
+                got = chunk.count(b"s")  # b"R": a (restarted) server listens
+                steps += got
+                if bar is not None and got:
+                    bar.update(got)
+                if got:
+                    faults.progressed()
             for name, code in children.reap():
                 if code in (0,) or failure is not None:
+                    continue
+                if name == "broker" and launch_server is not None and faults.may_restart(-1):
+                    killed = nemesis.killed_at.pop(-1, None) if nemesis is not None else None
+                    faults.server_died(code, killed)
+                    pid = launch_server()
+                    children.add(pid, name)
+                    faults.started("server", pid)
                     continue
                 i = int(name.split()[1]) if name.startswith("agent ") else None
                 server_up = opts.mode == "consensus" or "broker" in children.pids.values()
@@ -409,8 +424,8 @@ def supervise(opts: RunOptions) -> dict:
                 break
             faults.poll()
             if nemesis is not None:
-                nemesis.tick(steps, {nm.split()[1]: p for p, nm in children.pids.items()
-                                     if nm.startswith("agent ")})
+                nemesis.tick(steps, {("server" if nm == "broker" else nm.split()[1]): p
+                                     for p, nm in children.pids.items()})
             if time.monotonic() > deadline:
                 failure = f"run timed out after {opts.timeout:g} s"
                 break

@@ -111,6 +111,8 @@ class Broker:
         self.stopping = False
         self.params: Params | None = None
         self.last_deep: Deep | None = None  # the last broadcast, repeated for a rejoining agent
+        self.held: dict[tuple[int, int], State] = {}  # (step, agent) -> a state ahead of the clock
+        self.k0 = 0  # the first step of this server (> 0 after a restart)
         self.k = -1  # the step being collected (-1: registration)
         n, T = sc.n, sc.T
         self.x = np.full((T, n, sc.d_x), np.nan)  # what the states said, for --out
@@ -189,11 +191,22 @@ class Broker:
             if tag in ("alive", "gone"):
                 self.liveliness(tag, key, -1)
                 continue
+            if tag == "state":  # a restarted server: the agents repeat their last two states
+                st = self.on_state(key, payload)
+                if st is not None:
+                    self.held[(st.step, st.sender)] = st
+                continue
             if tag != "register":
-                continue  # states before params are impossible; ignore stray traffic
+                continue
             self.on_register(key, payload)
         self.alive |= set(self.regs) - self.gone
-        return self.publish_params(0, 0)
+        # A fresh run registers at step -1; after a restart of this server the agents register
+        # with the step they are at, and the run resumes at the earliest of them.
+        self.k0 = max(min(self.regs[i].step for i in self.regs), 0)
+        if self.k0 > 0:
+            self.event("resumed", -1, f"cloud server restarted: resuming at step {self.k0}", self.k0)
+        epoch = self.sc.phase_index(self.k0)
+        return self.publish_params(epoch, self.k0)
 
     def publish_params(self, epoch: int, step: int) -> Params:
         """The structure's public parameters from the latest registrations, in agent order."""
@@ -218,7 +231,7 @@ class Broker:
             if not 0 <= i < self.sc.n:
                 raise ProtocolError(f"agent id {i} outside 0..{self.sc.n - 1}")
             self.st.check_member(i, np.array(reg.c), reg.gamma)
-            now = self.sc.phase_index(max(self.k, 0))
+            now = self.sc.phase_index(max(self.k, reg.step, 0))  # a restarted server: their step
             if not 0 <= reg.epoch <= now:
                 raise ProtocolError(f"registration for phase {reg.epoch}: the run is in phase {now}")
         except ProtocolError as exc:
@@ -308,21 +321,21 @@ class Broker:
         m, d = self.st.m, sc.d_x
         contrib = np.zeros((n, m, d))
         have = np.zeros(n, dtype=bool)
-        pending: dict[int, State] = {}
         step_wall = []
         t_first = time.monotonic()
         starts = sc.phase_starts
-        for k in range(T):
+        for k in range(self.k0, T):
             self.k = k
             t_step = time.monotonic()
             epoch = sc.phase_index(k)
             deadline = t_step + (self.opts.step_timeout if k > 0 else self.opts.register_timeout)
             have[:] = False
-            for i, st in list(pending.items()):
-                if st.step == k:
+            for (j, i), st in list(self.held.items()):
+                if j == k:
                     contrib[i] = rows(st.contrib, m, d, "contrib")
                     have[i] = True
-            pending.clear()
+                if j <= k:
+                    del self.held[(j, i)]
             # Every registered agent, also one whose process died: its restart resumes where it
             # was, and waiting for it (up to the step timeout) keeps the run exact.
             while not all(have[i] and self.regs[i].epoch >= epoch for i in self.regs):
@@ -345,7 +358,7 @@ class Broker:
                         contrib[i] = rows(st.contrib, m, d, "contrib")
                         have[i] = True
                     elif st.step > k:
-                        pending[i] = st
+                        self.held[(st.step, i)] = st
                     else:
                         self.late += 1
             if k in starts and k > 0:

@@ -122,3 +122,20 @@ def test_a_hung_agent_is_stepped_over_and_rejoins_at_the_current_step(tmp_path: 
         # lost, stepped its plant without actuation (lagged): either way a whole trajectory.
         assert meta["status"] == "finished" and meta["steps"] == 60 and np.isfinite(z["x"]).all()
         assert meta["lagged"] >= 0
+
+
+def test_a_killed_server_is_restarted_and_resumes_where_the_agents_are(tmp_path: Path) -> None:
+    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--period", "0.05",
+                       "--out", str(tmp_path), "--nemesis", "kill-server@12", "--no-record")
+    assert summary["status"] == "finished", summary.get("error")
+    (crash,) = [f for f in summary["faults"] if f["kind"] == "server crash"]
+    assert crash["action"] == "restarted" and crash["recovered_after_s"] is not None
+    pids = json.loads((tmp_path / "pids.json").read_text())
+    killed = [e["pid"] for e in summary["nemesis"]]
+    assert pids["server"] not in killed
+    ref = _reference("example1-constrained")
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
+    assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
+    events = json.loads((tmp_path / "broker.json").read_text())["events"]
+    assert any(e["kind"] == "resumed" and e["step"] >= 11 for e in events)
