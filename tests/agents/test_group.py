@@ -1,0 +1,41 @@
+"""Grouped agents (--agents-per-process): K agents in one process reproduce deepteams solve."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepteams.agents.group import groups, run_grouped_team
+from deepteams.common.errors import ConfigError
+from deepteams.common.scenario import load
+from deepteams.common.simulate import simulate
+
+pytestmark = pytest.mark.processes
+
+
+def test_groups_cover_the_agents_in_order() -> None:
+    assert groups(7, 3) == [[0, 1, 2], [3, 4, 5], [6]]
+    assert groups(2, 1) == [[0], [1]]
+    with pytest.raises(ConfigError):
+        groups(3, 0)
+
+
+@pytest.mark.parametrize(("name", "n", "K"), [("example1-constrained", 12, 12), ("leader-follower", 10, 4)])
+def test_a_router_and_grouped_agents_reproduce_solve(tmp_path: Path, name: str, n: int, K: int) -> None:
+    sc = load(name, overrides={"team.n": n, "team.T": 8})
+    res = run_grouped_team(sc, K, tmp_path, timeout=120)
+    assert res["server_code"] == 0 and set(res["group_codes"]) == {0}, res
+    ref = simulate(sc)
+    tol = 0.0 if sc.kind == "base" else 1e-12
+    np.testing.assert_allclose(res["x"], ref.x, rtol=0, atol=tol)
+    np.testing.assert_allclose(res["u"], ref.u, rtol=0, atol=tol)
+    for i in range(n):  # every agent its own result, keys and counters
+        with np.load(tmp_path / "agents" / f"{i}.npz") as f:
+            meta = json.loads(str(f["meta"]))
+        assert meta["agent"] == i and meta["status"] == "finished" and meta["steps"] == sc.T
+        keys = set(meta["per_key"])
+        assert any(k.endswith(f"/agent/{i}/state") for k in keys)
+        assert all(f"/agent/{i}/" in k for k in keys)
