@@ -12,7 +12,8 @@ progress as the supervisor sees it). Its SPEC is a comma-separated list of items
 * ``kill-agents=K`` — SIGKILL K distinct agents, each at a random step in 1..T-2;
 * ``kill-agent=I@S`` — SIGKILL agent I when step S is reached;
 * ``pause-agent=I@S:SECONDS`` — SIGSTOP agent I at step S, SIGCONT it SECONDS later;
-* ``kill-server@S`` — SIGKILL the cloud server when step S is reached (broadcast mode).
+* ``kill-server@S`` — SIGKILL the cloud server when step S is reached (broadcast mode);
+* ``kill-recorder@S`` — SIGKILL the recorder when step S is reached.
 
 >>> [(e.step, e.action, e.target) for e in parse_nemesis("kill-agent=3@5,pause-agent=1@2:0.5", 8, 20)]
 [(2, 'pause', 1), (5, 'kill', 3)]
@@ -48,6 +49,7 @@ class Faults:
         self.restarted: dict[int, int] = {}  # agent -> restarts so far
         self.open: dict[int, tuple[dict, float, int]] = {}  # agent -> (entry, restart time, ckpt size)
         self.server_open: tuple[dict, float] | None = None
+        self.recorder_open: tuple[dict, float] | None = None
 
     def started(self, role: str, pid: int, agent: int | None = None, *, write: bool = True) -> None:
         if agent is None:
@@ -92,6 +94,21 @@ class Faults:
         self.restarted[-1] = self.restarted.get(-1, 0) + 1
         self.server_open = (entry, now)
 
+    def recorder_died(self, killed_at: float | None, recovered: dict) -> None:
+        """The recorder exited: it is restarted into a new segment, its file recovered."""
+        now = time.time()
+        self.entries.append({"kind": "recorder crash", "who": "recorder", "step": None,
+                             "detected_after_s": (now - killed_at) if killed_at is not None else None,
+                             "recovered_after_s": None, "action": "restarted", "segment": recovered})
+        self.restarted[-2] = self.restarted.get(-2, 0) + 1
+        self.recorder_open = (self.entries[-1], now)
+
+    def recorder_ready(self) -> None:
+        if self.recorder_open is not None:
+            entry, t = self.recorder_open
+            entry["recovered_after_s"] = time.time() - t
+            self.recorder_open = None
+
     def progressed(self) -> None:
         """A step went by: a restarted server has recovered."""
         if self.server_open is not None:
@@ -128,11 +145,11 @@ def parse_nemesis(spec: str, n: int, T: int) -> list[NemesisEvent]:
                 random_kills = int(arg)
                 if not 0 <= random_kills <= n:
                     raise ValueError(f"{random_kills} kills of {n} agents")
-            elif name.startswith("kill-server@") and not arg:
+            elif name.partition("@")[0] in ("kill-server", "kill-recorder") and not arg:
                 step = int(name.partition("@")[2])
                 if not 0 <= step < T:
                     raise ConfigError("--nemesis", f"{item}: step {step} is not in 0..{T - 1}")
-                events.append(NemesisEvent(step, "kill", -1))
+                events.append(NemesisEvent(step, "kill", -1 if name.startswith("kill-server") else -2))
             elif name in ("kill-agent", "pause-agent"):
                 who, _, when = arg.partition("@")
                 step_s, _, secs = when.partition(":")
@@ -150,7 +167,7 @@ def parse_nemesis(spec: str, n: int, T: int) -> list[NemesisEvent]:
                     events.append(NemesisEvent(step, "pause", i, seconds))
             else:
                 raise ConfigError("--nemesis", f"{item}: unknown item; expected seed=, kill-agents=, "
-                                  "kill-agent=I@S, pause-agent=I@S:SECONDS or kill-server@S")
+                                  "kill-agent=I@S, pause-agent=I@S:SECONDS, kill-server@S or kill-recorder@S")
         except ValueError as exc:
             raise ConfigError("--nemesis", f"{item}: {exc}") from exc
     if random_kills:
@@ -179,7 +196,7 @@ class Nemesis:
                 del self.resume_at[pid]
         while self.events and self.events[0].step <= step:
             e = self.events.pop(0)
-            pid = pids.get("server" if e.target == -1 else str(e.target))
+            pid = pids.get({-1: "server", -2: "recorder"}.get(e.target, str(e.target)))
             if pid is None:
                 continue
             if e.action == "kill":

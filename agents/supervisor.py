@@ -146,9 +146,15 @@ class _Children:
 RECORDER_FINISH_S = 10.0
 
 
+def _segment(out: Path, segment: int, suffix: str) -> Path:
+    """RUN_DIR/run.mcap, then run.1.mcap, ... after recorder restarts (likewise recording.json)."""
+    stem = "run" if suffix == ".mcap" else "recording"
+    return out / (f"{stem}{suffix}" if segment == 0 else f"{stem}.{segment}{suffix}")
+
+
 def _fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: list[str],
                    listen: list[str], close: list[int], edges: list | None = None,
-                   rounds: int | None = None, certs: Path | None = None) -> int:
+                   rounds: int | None = None, certs: Path | None = None, segment: int = 0) -> int:
     """Fork the recorder and wait until it is subscribed (it writes b"R" on its own pipe)."""
     from deepteams.broker.recording.loop import record
     from deepteams.broker.recording.recorder import RecorderOptions
@@ -159,11 +165,11 @@ def _fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect:
         opts.foxglove = port
         print(f"Foxglove live view: connect to ws://127.0.0.1:{port}", file=sys.stderr)
     rec_opts = RecorderOptions(
-        run=run, connect=connect, listen=listen, out=out / "run.mcap", scenario_text=sc.source,
+        run=run, connect=connect, listen=listen, out=_segment(out, segment, ".mcap"), scenario_text=sc.source,
         scenario_name=sc.name, overrides={"team.n": sc.n, "team.T": sc.T},
         params={"mode": opts.mode, "method": opts.method, "run": run,
                 **({"edges": [list(e) for e in edges], "rounds": rounds} if edges else {})},
-        ready_fd=ready_w, report_path=out / "recording.json",
+        ready_fd=ready_w, report_path=_segment(out, segment, ".json"),
         mode="client" if connect else "peer", finish_timeout=RECORDER_FINISH_S, overwrite=True,
         foxglove_port=opts.foxglove,
     )
@@ -184,9 +190,34 @@ def _fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect:
     return pid
 
 
+def _exited(pid: int) -> bool:
+    """True once the child ``pid`` has exited (reaped here)."""
+    try:
+        got, _ = os.waitpid(pid, os.WNOHANG)
+    except ChildProcessError:
+        return True
+    return got != 0
+
+
+def _recover_segment(path: Path) -> dict:
+    """Rewrite a killed recorder's file as a finished one, in place; what it kept."""
+    from deepteams.broker.recording.recover import recover
+
+    if not path.exists():
+        return {"file": str(path), "recovered": False}
+    tmp = path.with_name(path.stem + ".recovering.mcap")
+    try:
+        report = recover(path, tmp)
+    except Exception as exc:  # noqa: BLE001 - a fault report, not a crash of the run
+        tmp.unlink(missing_ok=True)
+        return {"file": str(path), "recovered": False, "error": f"{type(exc).__name__}: {exc}"}
+    os.replace(tmp, path)
+    return {"file": str(path), "recovered": True, "messages": getattr(report, "messages", None)}
+
+
 def _stop_recorder(recorder: list[int]) -> None:
     """SIGTERM after every other process is gone: it drains the tail, then finishes the file."""
-    for pid in recorder:
+    for pid in recorder[-1:]:  # the earlier ones (restarted) are gone
         try:
             os.kill(pid, signal.SIGTERM)
         except ProcessLookupError:
@@ -202,15 +233,26 @@ def _stop_recorder(recorder: list[int]) -> None:
             os.waitpid(pid, 0)
 
 
-def _recording(out: Path) -> dict | None:
-    f = out / "recording.json"
+def _recording(out: Path, segments: int = 1) -> dict | None:
+    """The recording's totals: the recorder's own report, or, when it was restarted, every
+    segment read back against the senders' reports (deepteams.broker.analysis)."""
+    f = _segment(out, segments - 1, ".json")
     if not f.exists():
         return {"file": str(out / "run.mcap"), "complete": False, "error": "no recorder report"}
     rep = json.loads(f.read_text())
     t = rep["totals"]
-    return {"file": str(out / "run.mcap"), "complete": rep["complete"], "written": t["written"],
-            "published": t["published"], "missing": t["missing"], "malformed": t["malformed"],
-            "unreported": t["unreported"], "senders_unreported": rep["senders_unreported"]}
+    summary = {"file": str(out / "run.mcap"), "complete": rep["complete"], "written": t["written"],
+               "published": t["published"], "missing": t["missing"], "malformed": t["malformed"],
+               "unreported": t["unreported"], "senders_unreported": rep["senders_unreported"]}
+    if segments > 1:
+        from deepteams.broker.analysis import analyze
+
+        res = analyze(out)
+        summary.update(segments=[str(_segment(out, k, ".mcap")) for k in range(segments)],
+                       written=res["messages"], published=sum(res["published"].values()),
+                       missing=res["missing"], malformed=res["malformed"])
+        summary["complete"] = bool(rep["complete"] and res["missing"] == 0 and res["malformed"] == 0)
+    return summary
 
 
 def _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
@@ -332,6 +374,7 @@ def supervise(opts: RunOptions) -> dict:
     nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
     launch: dict[int, Callable[[], int]] = {}  # agent -> how to restart it
     launch_server: Callable[[], int] | None = None
+    launch_recorder: Callable[..., int] | None = None
     try:
         if opts.mode == "consensus":
             rec_endpoint = []
@@ -339,9 +382,10 @@ def supervise(opts: RunOptions) -> dict:
                 rec_endpoint = [free_endpoint()]
                 if certs is not None:
                     rec_endpoint = [tls_endpoint(e) for e in rec_endpoint]
-                recorder.append(_fork_recorder(sc, run, opts, out, [], rec_endpoint, [r_fd, w_fd],
-                                               edges=topology.edges(), rounds=topology.rounds,
-                                               certs=certs))
+                launch_recorder = functools.partial(
+                    _fork_recorder, sc, run, opts, out, [], rec_endpoint, [r_fd, w_fd],
+                    edges=topology.edges(), rounds=topology.rounds, certs=certs)
+                recorder.append(launch_recorder())
             launch = _fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
                                      rec_endpoint, structure, certs)
             endpoint = "peer-to-peer"
@@ -358,8 +402,9 @@ def supervise(opts: RunOptions) -> dict:
                 launch_server = functools.partial(_fork, lambda: serve(broker_opts), [r_fd])
             _wait_ready(r_fd, children, opts.register_timeout)
             if opts.record:  # subscribed before any agent speaks: nothing is missed
-                recorder.append(_fork_recorder(sc, run, opts, out, [connect], [], [r_fd, w_fd],
-                                               certs=certs))
+                launch_recorder = functools.partial(_fork_recorder, sc, run, opts, out, [connect], [],
+                                                    [r_fd, w_fd], certs=certs)
+                recorder.append(launch_recorder())
             for i in range(sc.n):
                 a_opts = AgentOptions(scenario=sc, agent=i, run=run, connect=[connect],
                                       method=opts.method, out=out, templates=templates,
@@ -423,9 +468,20 @@ def supervise(opts: RunOptions) -> dict:
             if failure:
                 break
             faults.poll()
+            if recorder and launch_recorder is not None and _exited(recorder[-1]) \
+                    and faults.may_restart(-2):
+                killed = nemesis.killed_at.pop(-2, None) if nemesis is not None else None
+                segment = len(recorder)
+                faults.recorder_died(killed, _recover_segment(_segment(out, segment - 1, ".mcap")))
+                recorder.append(launch_recorder(segment=segment))
+                faults.recorder_ready()  # it has subscribed: nothing published from now on is missed
+                faults.started("recorder", recorder[-1])
             if nemesis is not None:
-                nemesis.tick(steps, {("server" if nm == "broker" else nm.split()[1]): p
-                                     for p, nm in children.pids.items()})
+                targets = {("server" if nm == "broker" else nm.split()[1]): p
+                           for p, nm in children.pids.items()}
+                if recorder:
+                    targets["recorder"] = recorder[-1]
+                nemesis.tick(steps, targets)
             if time.monotonic() > deadline:
                 failure = f"run timed out after {opts.timeout:g} s"
                 break
@@ -452,7 +508,7 @@ def supervise(opts: RunOptions) -> dict:
     summary["secure"] = certs is not None
     if certs is not None:
         summary["certs"], summary["certs_s"] = str(certs), certs_s
-    summary["recording"] = _recording(out) if opts.record else None
+    summary["recording"] = _recording(out, len(recorder)) if opts.record else None
     summary["wall_s"] = time.time() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary

@@ -139,3 +139,21 @@ def test_a_killed_server_is_restarted_and_resumes_where_the_agents_are(tmp_path:
     assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
     events = json.loads((tmp_path / "broker.json").read_text())["events"]
     assert any(e["kind"] == "resumed" and e["step"] >= 11 for e in events)
+
+
+def test_a_killed_recorder_is_restarted_into_a_new_segment_and_every_loss_is_counted(tmp_path: Path) -> None:
+    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--period", "0.05",
+                       "--out", str(tmp_path), "--nemesis", "kill-recorder@10")
+    assert summary["status"] == "finished"
+    (crash,) = [f for f in summary["faults"] if f["kind"] == "recorder crash"]
+    assert crash["segment"]["recovered"] and crash["recovered_after_s"] is not None
+    rec = summary["recording"]
+    assert rec["segments"] == [str(tmp_path / "run.mcap"), str(tmp_path / "run.1.mcap")]
+    res = analyze(tmp_path)  # both segments, against the senders' own counts
+    assert rec["missing"] == res["missing"] and rec["published"] == sum(res["published"].values())
+    assert rec["complete"] == (res["missing"] == 0)
+    # Losses are gaps, never wrong data: what the segments hold is consistent, and a state
+    # missing from them is counted as missing against its sender's report.
+    assert res["consistency"]["by_kind"]["plant"] == res["consistency"]["by_kind"]["aggregate"] == 0
+    assert res["consistency"]["by_kind"]["duplicate"] == 0
+    assert (res["states_missing"] > 0) <= (rec["missing"] > 0)
