@@ -125,7 +125,7 @@ class Broker:
             self.inbox.liveliness(session, self.keys.all_alive),
             self.inbox.subscribe(session, self.keys.ctl("stop"), "stop"),
         ]
-        if opts.outputs:
+        if opts.outputs or not opts.predicted:
             self.subs.append(self.inbox.subscribe(session, f"{self.keys.root}/{REPORT_KEYS}",
                                                   "report"))
 
@@ -468,7 +468,9 @@ def serve(opts: BrokerOptions) -> int:
             broker.out.put(stop_key, Control(CLOUD, -1, broker.out.next_seq(stop_key),
                                              time.time_ns(), reason=stop_reason))
         send_report(broker.out, broker.keys.report(CLOUD), CLOUD, -1)
-        if opts.outputs:
+        if opts.outputs or not opts.predicted:
+            # This router is the agents' only way out: close it only once their closing Reports
+            # say the last broadcast and the stop reached them (bounded).
             broker.wait_reports(opts.report_wait)
         summary.update({
             "dropped": broker.dropped, "drop_reasons": broker.drop_reasons,
