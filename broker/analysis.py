@@ -24,7 +24,7 @@ import numpy as np
 
 from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
-from deepteams.broker.replay import iter_raw
+from deepteams.broker.replay import iter_raw, segments
 from deepteams.common.errors import LogError, ProtocolError
 from deepteams.common.gauge import deep
 from deepteams.common.noise import agent_noise
@@ -58,23 +58,11 @@ def _run_id(meta: dict[str, dict[str, str]], path: Path) -> str:
     return run
 
 
-def segments(path: str | Path) -> list[Path]:
-    """The MCAP files of a recording: ``path`` itself, or every ``*.mcap`` of a run directory
-    (a run whose recorder was restarted spans several segments), in name order."""
-    path = Path(path)
-    if path.is_dir():
-        files = sorted(f for f in path.glob("*.mcap") if f.is_file())
-        if not files:
-            raise LogError(f"{path}: no .mcap recording in this directory")
-        return files
-    return [path]
-
-
 def _decoded(paths: list[Path], keys: Keys,
              shapes: Shapes | None) -> tuple[list[tuple[str, int, Message]], int]:
     out: list[tuple[str, int, Message]] = []
     malformed = 0
-    for s in (s for path in paths for s in iter_raw(path)):
+    for s in (s for path in paths for s in iter_raw(path)):  # segment after segment
         if s.payload is None:
             continue
         cls, sender = key_kind(keys, s.key)

@@ -85,7 +85,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         security = Security(args.certs, args.role or "server")
     elif args.role is not None:
         raise ConfigError("--role", "a role is a certificate: give --certs DIR too")
-    counts = replay(_existing(args.file), speed=args.speed, loop=args.loop, topics=args.topics,
+    counts = replay(_recording(args.file), speed=args.speed, loop=args.loop, topics=args.topics,
                     connect=args.connect, listen=[args.listen] if args.listen else None,
                     delay_s=args.delay, liveliness=not args.no_liveliness, security=security)
     print(f"replayed {sum(counts.values())} messages on {len(counts)} keys from {args.file}")

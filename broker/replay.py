@@ -30,7 +30,7 @@ from deepteams.common.bus import DEFAULT_ENDPOINT, make_config
 from deepteams.common.errors import ConfigError, LogError
 from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
-__all__ = ["RawSample", "iter_raw", "replay"]
+__all__ = ["RawSample", "iter_raw", "replay", "segments"]
 
 
 @dataclass(frozen=True)
@@ -61,9 +61,30 @@ def iter_raw(path: str | Path, *, pattern: str | None = None) -> Iterator[RawSam
 
     ``pattern``: a shell-style glob on the key (``*`` also matches ``/``).
     """
+    for seg in segments(path):
+        yield from _iter_file(seg, pattern)
+
+
+def segments(path: str | Path) -> list[Path]:
+    """The MCAP files of a recording: ``path`` itself, or every ``*.mcap`` of a run directory
+    (a run whose recorder was restarted spans several segments: run.mcap, run.1.mcap, ...),
+    in the order they were written."""
     path = Path(path)
+    if path.is_dir():
+        def order(f: Path) -> tuple[int, str]:
+            parts = f.name.split(".")
+            return (int(parts[1]) if len(parts) == 3 and parts[1].isdigit() else 0, f.name)
+
+        files = sorted((f for f in path.glob("*.mcap") if f.is_file()), key=order)
+        if not files:
+            raise ConfigError(str(path), "no .mcap recording in this directory")
+        return files
     if not path.is_file():
         raise ConfigError(str(path), "no such recording")
+    return [path]
+
+
+def _iter_file(path: Path, pattern: str | None) -> Iterator[RawSample]:
     for m in read_messages(path, topics=_wanted_topics(path)):
         key = raw_key(m.topic) if m.schema_name == RAW_SCHEMA_NAME else None
         if key is not None:

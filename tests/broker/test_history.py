@@ -70,3 +70,24 @@ def test_every_tampering_is_a_violation_of_its_kind(tamper: str, tmp_path: Path)
     got = _record(tmp_path, samples)["consistency"]
     assert got["violations"] > 0
     assert {k for k, v in got["by_kind"].items() if v} >= want, got
+
+
+def test_a_run_directory_is_read_as_its_segments_in_order(tmp_path: Path) -> None:
+    """After a recorder restart a run spans run.mcap, run.1.mcap, ...: analysis and replay read
+    them all, in the order they were written (run.10.mcap after run.2.mcap)."""
+    from deepteams.broker.replay import iter_raw, segments
+
+    _, samples = simulated_samples(SC, KEYS)
+    cut = len(samples) // 3
+    parts = [samples[:cut], samples[cut:2 * cut], samples[2 * cut:]]
+    names = ["run.mcap", "run.2.mcap", "run.10.mcap"]
+    for name, part in zip(names, parts, strict=True):
+        rec = open_recording(RecorderOptions("sim", [], tmp_path / name, scenario_text=SC.source,
+                                             scenario_name=SC.name, overrides={"team.n": N, "team.T": T}))
+        for t, (key, payload) in enumerate(part):
+            rec.on_sample(1_000 + t, key, payload)
+        rec.finish(drain="test")
+    assert [p.name for p in segments(tmp_path)] == names
+    assert [s.payload for s in iter_raw(tmp_path) if s.payload is not None] == [p for _, p in samples]
+    res = analyze(tmp_path)
+    assert res["complete"] and res["missing"] == 0 and res["consistency"]["violations"] == 0
