@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from deepteams.common.bounds import ANNOUNCED, OwnBox
 from deepteams.common.errors import ConfigError, DimensionError
 from deepteams.common.noise import team_noise
 from deepteams.common.populations import (
@@ -32,22 +33,36 @@ from deepteams.common.populations import (
 )
 from deepteams.common.qp import QPSettings
 from deepteams.common.results import Result
-from deepteams.common.rhc import HorizonTemplate, RecedingHorizon
+from deepteams.common.rhc import FAR, HorizonTemplate, RecedingHorizon, StepBounds
 from deepteams.common.riccati import correction_operator, corrections, riccati
 from deepteams.common.scenario import Scenario
 
-__all__ = ["PopulationBoxes", "population_boxes", "public_boxes", "PopulationGlobal", "PopulationLQ",
-           "PopulationRHC", "PopulationAgentController", "JointPopulationLQ", "simulate_populations"]
+__all__ = ["PopulationBoxes", "population_boxes", "public_boxes", "deep_shares", "check_announced",
+           "PopulationGlobal", "PopulationLQ", "PopulationRHC", "PopulationAgentController",
+           "JointPopulationLQ", "simulate_populations"]
 
 
 @dataclass(frozen=True)
 class PopulationBoxes:
-    """RHC boxes: one local box (every agent) and the stacked global boxes of the active xbar_s."""
+    """RHC boxes: one local box (every agent) and the stacked global boxes of the active xbar_s.
+
+    With the announced split (docs/split.md, "Sub-populations") ``own_x``/``own_u`` hold one
+    :class:`OwnBox` per population, whose deep part is the population's share w_s of the deep
+    box; agent i's own box is ``own_u[s(i)].of(kappa_i)``, and its local boxes are per step,
+    B_i - kappa_i (vbar_s, ybar_s) of the global plan. ``local_x``/``local_u`` are then only the
+    templates' row pattern (a side is finite there wherever some agent's own box is finite).
+    """
 
     local_x: tuple[np.ndarray, np.ndarray]
     local_u: tuple[np.ndarray, np.ndarray]
     global_x: tuple[np.ndarray, np.ndarray]  # (S' d_x,)
     global_u: tuple[np.ndarray, np.ndarray]  # (S' d_u,)
+    own_x: tuple[OwnBox, ...] | None = None  # (S,)
+    own_u: tuple[OwnBox, ...] | None = None
+
+    @property
+    def announced(self) -> bool:
+        return self.own_u is not None
 
 
 def _mul(k: np.ndarray | float, v: np.ndarray) -> np.ndarray:
@@ -77,14 +92,8 @@ def public_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
     c = sc.constraints
     if c is None:
         raise ConfigError("constraints", "the receding-horizon version needs a [constraints] table")
-    if sc.rhc.bounds == "announced":
-        # docs/split.md: the own box of an agent needs the deep box divided among the
-        # populations' deep states, which this construction does not do yet.
-        raise ConfigError(
-            "rhc.bounds",
-            "announced is not implemented for [[populations]]: the agents' own boxes would need "
-            "the deep box shared out among the sub-population deep states; use theorem2 or theorem3",
-        )
+    if sc.rhc.bounds == ANNOUNCED:
+        return _announced_boxes(sc, public)
     lam = sc.rhc.lam
     act = public.active
     pi = np.array([1.0 / public.kappa_abs[s] for s in act])
@@ -129,6 +138,130 @@ def public_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
                            global_u=out["u"][1])
 
 
+def deep_shares(public: PopulationPublic) -> np.ndarray:
+    """w_s (S,): each population's share of the deep box, w_s = pi_s / sum_t pi_t, pi_s = 1 / max_{N_s}
+    |kappa_i| on the active populations, 0 elsewhere; the w_s are > 0 there and sum to 1.
+
+    Public (kappa_min_s, kappa_max_s), so every agent computes the same bits. With this choice the
+    global box of population s is (1/kappa_abs_s) ([-m, m] n c D) with the same c = 1 / sum pi
+    for every s: no population's global part is favoured (docs/split.md).
+    """
+    act = public.active
+    w = np.zeros(public.S)
+    pi = 1.0 / public.kappa_abs[act]
+    w[act] = pi / pi.sum()
+    return w
+
+
+def _announced_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
+    """The announced split for sub-populations (docs/split.md, "Sub-populations"), public data only.
+
+    Own box of agent i in N_s: B_i = [lo, hi] n kappa_i w_s [lobar, hibar]. Global box of xbar_s:
+    G_s = (1 - lambda) ([-m / kappa_abs_s, m / kappa_abs_s] n w_s [lobar, hibar]), m = min(hi, -lo).
+    Checked here on the public extremes kappa_min_s, kappa_max_s (Lemma 2': kappa G_s in the own
+    box is linear in kappa); :func:`check_announced` checks Lemma 1' on the team's own factors.
+    """
+    c = sc.constraints
+    lam = sc.rhc.lam
+    act = public.active
+    w = deep_shares(public)
+    kabs = public.kappa_abs
+    out: dict[str, tuple] = {}
+    for var, lo, hi, lo_bar, hi_bar in (("x", c.x_min, c.x_max, c.xbar_min, c.xbar_max),
+                                        ("u", c.u_min, c.u_max, c.ubar_min, c.ubar_max)):
+        if (lo > 0).any() or (hi < 0).any() or (lo_bar > 0).any() or (hi_bar < 0).any():
+            raise ConfigError(
+                "rhc.bounds",
+                f"announced needs {var}_min, {var}bar_min <= 0 <= {var}_max, {var}bar_max in every "
+                "component (the constraints must contain the origin)",
+            )
+        own = tuple(OwnBox(lo=lo, hi=hi, deep_lo=_mul(w[s], lo_bar), deep_hi=_mul(w[s], hi_bar))
+                    for s in range(public.S))
+        m = np.minimum(hi, -lo)
+        g_lo, g_hi = [], []
+        for s in act:
+            g_lo.append(_mul(1.0 - lam, np.maximum(_mul(1.0 / kabs[s], -m), own[s].deep_lo)))
+            g_hi.append(_mul(1.0 - lam, np.minimum(_mul(1.0 / kabs[s], m), own[s].deep_hi)))
+        for slot, s in enumerate(act):  # Lemma 2' at both ends of the population's kappa range
+            for kap in (public.kappa_min[s], public.kappa_max[s]):
+                b_lo, b_hi = own[s].of(kap)
+                k_lo, k_hi = _interval(np.asarray(kap), g_lo[slot], g_hi[slot])
+                tol = 1e-12 * np.maximum(1.0, np.abs(np.where(np.isfinite(b_hi), b_hi, 0.0)))
+                if (k_lo < b_lo - tol).any() or (k_hi > b_hi + tol).any():
+                    raise ConfigError("rhc.bounds", f"announced: the global {var}-box of population "
+                                                    f"{s} leaves the own box of kappa = {kap:.6g}")
+        # Template rows: finite wherever some agent's own box is (kappa = +-1, w > 0: same sides).
+        pat = OwnBox(lo=lo, hi=hi, deep_lo=lo_bar, deep_hi=hi_bar)
+        (p_lo, p_hi), (n_lo, n_hi) = pat.of(1.0), pat.of(-1.0)
+        pattern = (np.where(np.isfinite(p_lo), p_lo, n_lo), np.where(np.isfinite(p_hi), p_hi, n_hi))
+        out[var] = (pattern, (np.concatenate(g_lo), np.concatenate(g_hi)), own)
+    return PopulationBoxes(local_x=out["x"][0], local_u=out["u"][0], global_x=out["x"][1],
+                           global_u=out["u"][1], own_x=out["x"][2], own_u=out["u"][2])
+
+
+def check_announced(sc: Scenario, model: PopulationModel, boxes: PopulationBoxes) -> None:
+    """Lemma 1' of docs/split.md on the team's own factors, by interval arithmetic (ConfigError).
+
+    Every B_i lies in [lo, hi], and sum_s (1/n) sum_{N_s} alpha_i B_i lies in the deep box.
+    """
+    c = sc.constraints
+    n = sc.n
+    for var, own, lo, hi, lo_bar, hi_bar in (
+        ("x", boxes.own_x, c.x_min, c.x_max, c.xbar_min, c.xbar_max),
+        ("u", boxes.own_u, c.u_min, c.u_max, c.ubar_min, c.ubar_max),
+    ):
+        assert own is not None
+        d = lo.size
+        b_lo, b_hi = np.empty((n, d)), np.empty((n, d))
+        for s, p in enumerate(model.pops):
+            b_lo[p.members], b_hi[p.members] = own[s].of(model.kappa[p.members])
+        al = model.alpha[:, None]
+        a, b = _mul(al, b_lo), _mul(al, b_hi)
+        deep_lo, deep_hi = np.minimum(a, b).sum(axis=0) / n, np.maximum(a, b).sum(axis=0) / n
+        for found, limit, upper, key in ((b_lo, lo[None], False, f"{var}_min"),
+                                         (b_hi, hi[None], True, f"{var}_max"),
+                                         (deep_lo, lo_bar, False, f"{var}bar_min"),
+                                         (deep_hi, hi_bar, True, f"{var}bar_max")):
+            tol = 1e-12 * np.maximum(1.0, np.abs(np.where(np.isfinite(limit), limit, 0.0)))
+            with np.errstate(invalid="ignore"):
+                bad = found > limit + tol if upper else found < limit - tol
+            if (bad | np.isnan(found)).any():
+                raise ConfigError("rhc.bounds", f"announced does not guarantee constraints.{key} "
+                                                "for these sub-populations")
+
+
+class _OwnSteps:
+    """Agent i's announced local boxes over a horizon, B_i - kappa_i (plan of its population).
+
+    The same arithmetic as LocalRHC.step_bounds (common/controller.py), for one population's
+    block of the global plan; used alike by PopulationRHC and PopulationAgentController.
+    """
+
+    def __init__(self, boxes: PopulationBoxes, s: int, kappa: float, slot: int, d_u: int, d_x: int) -> None:
+        assert boxes.own_u is not None and boxes.own_x is not None
+        self.kappa, self.slot, self.d_u, self.d_x = float(kappa), slot, d_u, d_x
+        self.own_u = boxes.own_u[s].of(self.kappa)
+        self.own_x = boxes.own_x[s].of(self.kappa)
+        self._tiles: dict[int, tuple[np.ndarray, ...]] = {}
+
+    def bounds(self, h: int, actions: np.ndarray | None, plan: np.ndarray | None) -> StepBounds:
+        """``actions`` (h, S' d_u), ``plan`` (h, S' d_x): the global plan of this step."""
+        if h not in self._tiles:
+            (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
+            self._tiles[h] = (np.tile(ulo, h), np.tile(uhi, h), np.tile(np.maximum(xlo, -FAR), h),
+                              np.tile(np.minimum(xhi, FAR), h))
+        ulo_t, uhi_t, xlo_t, xhi_t = self._tiles[h]
+        if self.slot < 0 or actions is None or plan is None:  # no deep state: the own box
+            return StepBounds(v_lo=ulo_t, v_hi=uhi_t, y_lo=xlo_t, y_hi=xhi_t)
+        j = self.slot
+        kv = self.kappa * actions[:h, j * self.d_u:(j + 1) * self.d_u].reshape(-1)
+        ky = self.kappa * plan[:h, j * self.d_x:(j + 1) * self.d_x].reshape(-1)
+        return StepBounds(v_lo=ulo_t - kv, v_hi=uhi_t - kv, y_lo=xlo_t - ky, y_hi=xhi_t - ky)
+
+    def project(self, u: np.ndarray) -> np.ndarray:
+        return np.minimum(np.maximum(u, self.own_u[0]), self.own_u[1])
+
+
 class PopulationGlobal:
     """The global problem over the stacked active deep states X (S' d_x,): LQ, or RHC with boxes.
 
@@ -152,6 +285,13 @@ class PopulationGlobal:
     @property
     def last_slack(self) -> float:
         return self.rhc.last_slack if self.rhc is not None else 0.0
+
+    @property
+    def plan(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(vbar plan (h, S' d_u), ybar plan (h, S' d_x)) of the last RHC solve."""
+        if self.rhc is None:
+            return None, None
+        return self.rhc.last_actions, self.rhc.last_plan
 
     def act(self, k: int, X: np.ndarray) -> np.ndarray:
         if k >= self.T - 1:
@@ -221,10 +361,14 @@ class PopulationRHC(_Split):
         super().__init__(sc, model)
         self.boxes = public_boxes(sc, self.public)
         bx = self.boxes
+        if bx.announced:
+            check_announced(sc, model, bx)
         self.glob = PopulationGlobal(sc, model.pops, self.public, bx, settings)
         self.local: list[RecedingHorizon] = [None] * sc.n  # type: ignore[list-item]
+        self.own: list[_OwnSteps | None] = [None] * sc.n
         self.q_local = np.empty((sc.n, sc.d_x))
-        for p in model.pops:
+        slots = {int(s): j for j, s in enumerate(model.active)}
+        for s, p in enumerate(model.pops):
             templates: dict[int, HorizonTemplate] = {}
             for i in p.members:
                 self.local[i] = RecedingHorizon(
@@ -232,6 +376,9 @@ class PopulationRHC(_Split):
                     penalty=sc.rhc.penalty, settings=settings, templates=templates,
                     what=f"local RHC of agent {i} ({p.name})")
                 self.q_local[i] = p.Q @ self.dr[i]
+                if bx.announced:
+                    self.own[i] = _OwnSteps(bx, s, float(model.kappa[i]), slots.get(s, -1),
+                                            sc.d_u, sc.d_x)
         self.last_slack = 0.0
 
     def act(self, k: int, x: np.ndarray) -> np.ndarray:
@@ -241,10 +388,21 @@ class PopulationRHC(_Split):
             return np.zeros((sc.n, sc.d_u))
         X, dx = self.split(x)
         vbar = self.glob.act(k, X)
-        dv = np.stack([loc.act(k, dx[i], np.broadcast_to(self.q_local[i], (sc.T, sc.d_x)))
-                       for i, loc in enumerate(self.local)])
+        actions, plan = self.glob.plan
+        dv = np.empty((sc.n, sc.d_u))
+        for i, loc in enumerate(self.local):
+            q = np.broadcast_to(self.q_local[i], (sc.T, sc.d_x))
+            own = self.own[i]
+            if own is None:
+                dv[i] = loc.act(k, dx[i], q)
+            else:
+                dv[i] = loc.act(k, dx[i], q, own.bounds(loc.horizon(k), actions, plan))
         self.last_slack = max([self.glob.last_slack] + [loc.last_slack for loc in self.local])
-        return self.combine(dv, vbar)
+        u = self.combine(dv, vbar)
+        if self.boxes.announced:
+            for i, own in enumerate(self.own):
+                u[i] = own.project(u[i])  # type: ignore[union-attr]
+        return u
 
 
 class PopulationAgentController:
@@ -282,6 +440,8 @@ class PopulationAgentController:
                 templates=templates if templates is not None else {},
                 what=f"local RHC of agent {agent} ({p.name})")
             self.q_local = np.broadcast_to(p.Q @ self.dr, (sc.T, sc.d_x))
+        self.own = (_OwnSteps(boxes, s, self.kappa, self.slot, sc.d_u, sc.d_x)
+                    if boxes is not None and boxes.announced else None)
         self.last_slack = 0.0
         self.last_global = np.zeros(sc.d_u)
         self.last_vbar = np.zeros(self.active.size * sc.d_u)  # every population's global action
@@ -296,11 +456,17 @@ class PopulationAgentController:
         dx = x - self.kappa * X[self.s]
         if self.rhc is None:
             dv = (dx[None, :] @ self.theta[k].T + self.dr[None, :] @ self.M[k].T)[0]
-        else:
+        elif self.own is None:
             dv = self.rhc.act(k, dx, self.q_local)
+            self.last_slack = max(self.glob.last_slack, self.rhc.last_slack)
+        else:  # the announced split: the rest of the own box, given the global plan
+            actions, plan = self.glob.plan
+            dv = self.rhc.act(k, dx, self.q_local, self.own.bounds(self.rhc.horizon(k), actions, plan))
             self.last_slack = max(self.glob.last_slack, self.rhc.last_slack)
         mine = vbar.reshape(self.active.size, -1)[self.slot] if self.slot >= 0 else np.zeros(self.d_u)
         self.last_global = mine
+        if self.own is not None:
+            return self.own.project(dv + self.kappa * mine)
         return dv + self.kappa * mine
 
 
