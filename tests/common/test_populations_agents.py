@@ -7,6 +7,7 @@ computes from the registrations and the S deep states, must give the same trajec
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from typing import Any
 
@@ -64,6 +65,10 @@ def _random(seed: int, S: int, **kw: Any) -> Scenario:
     return from_dict(tables)
 
 
+def _announced(sc: Scenario) -> Scenario:
+    return sc.replace(rhc=dataclasses.replace(sc.rhc, bounds="announced", lam=0.1))
+
+
 def _per_agent(sc: Scenario):
     """The runtime's arithmetic in one process: n controllers, public data and S deep states only."""
     model = parse_populations(sc)
@@ -96,6 +101,14 @@ CASES = {
                                     recursively_feasible=True),
     "S=3 theorem3": lambda: _random(3002, 3, n=7, T=8, H=4, constrained="theorem3",
                                     recursively_feasible=True),
+    "leader-follower-constrained theorem2": lambda: load(
+        "leader-follower-constrained",
+        overrides={"team.n": 7, "rhc.bounds": "theorem2", "rhc.lambda": 0.5}),
+    "S=2 announced": lambda: _announced(_random(2001, 2, n=6, T=8, H=4, constrained="theorem2",
+                                                recursively_feasible=True)),
+    "S=3 announced theorem3": lambda: _announced(_random(3002, 3, n=7, T=8, H=4,
+                                                         constrained="theorem3",
+                                                         recursively_feasible=True)),
 }
 
 

@@ -138,6 +138,7 @@ def test_refusals_say_why() -> None:
     tables["constraints"]["u_min"] = [0.01] * len(tables["constraints"]["u_min"])
     with pytest.raises(ConfigError, match="contain the origin"):
         from_dict(announced(tables))
+    # Sub-populations have their own announced split (tests/common/test_populations_split.py).
     sc = load("leader-follower-constrained", overrides={"rhc.bounds": "announced", "team.n": 5})
-    with pytest.raises(ConfigError, match="not implemented for \\[\\[populations\\]\\]"):
-        simulate(sc)
+    res = simulate(sc)
+    assert res.max_violation == 0.0 and res.max_slack <= 1e-7
