@@ -168,6 +168,8 @@ def parse_nemesis(spec: str, n: int, T: int) -> list[NemesisEvent]:
             else:
                 raise ConfigError("--nemesis", f"{item}: unknown item; expected seed=, kill-agents=, "
                                   "kill-agent=I@S, pause-agent=I@S:SECONDS, kill-server@S or kill-recorder@S")
+        except ConfigError:
+            raise
         except ValueError as exc:
             raise ConfigError("--nemesis", f"{item}: {exc}") from exc
     if random_kills:

@@ -217,7 +217,7 @@ def local_rhc_factory(scenario: Scenario, boxes: Boxes, settings: QPSettings = Q
         k = 0.0 if kappa is None else float(kappa[agent])
         return LocalRHC(scenario, boxes, templates, settings, agent, kappa=k)
 
-    make.templates = templates  # type: ignore[attr-defined]  (the shared dict, for LocalTeam)
+    make.templates = templates  # type: ignore[attr-defined]  # the shared dict, for LocalTeam
     return make
 
 

@@ -82,7 +82,7 @@ class FastPathStats:
         self.solver = {"local": 0, "global": 0}
 
     def reset(self) -> None:
-        self.__init__()
+        type(self).__init__(self)
 
     @staticmethod
     def kind(what: str) -> str:

@@ -72,7 +72,14 @@ def test_plot_writes_a_png(tmp_path: Path) -> None:
     png = tmp_path / "a.png"
     p = run("plot", str(npz), "--out", str(png))
     assert p.returncode == 0, p.stderr
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    from matplotlib import image
+
+    img = image.imread(png)[..., :3]
+    assert img.shape[:2] == (624, 768)  # plot_swarm: 6.4 x 5.2 in at 120 dpi
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    # The attacked robot's red path and the blue center of mass are drawn, not an empty frame.
+    assert ((r > 0.7) & (g < 0.3) & (b < 0.3)).sum() > 200
+    assert ((b > 0.6) & (r < 0.3)).sum() > 200
 
 
 def test_a_misspelt_section4_key_exits_2_naming_it(tmp_path: Path) -> None:

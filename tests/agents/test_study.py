@@ -36,4 +36,10 @@ def test_study_writes_the_table_and_plots(tmp_path: Path) -> None:
                    and r["accel"] == "none"), key=lambda r: int(r["rounds"]))
     assert float(ring[-1]["deep_error"]) < float(ring[0]["deep_error"])  # more rounds, less error
     png = tmp_path / "tradeoff.png"
-    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
+    from matplotlib import image
+
+    img = image.imread(png)[..., :3]
+    assert img.shape[:2] == (528, 1320)  # two panels, 12 x 4.8 in at 110 dpi
+    for half in (img[:, :660], img[:, 660:]):  # each panel holds curves, not only axes
+        colored = (half.max(axis=2) - half.min(axis=2)) > 0.3
+        assert colored.sum() > 500
