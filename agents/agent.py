@@ -49,6 +49,7 @@ class AgentOptions:
     certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.certs); None: plain TCP
     resume: bool = False  # a restart: resume from RUN_DIR/agents/<i>.ckpt (common/checkpoint.py)
     rejoin_after: float = 1.0  # silence mid-run (s) after which the agent registers again
+    stop_drain_s: float = 0.2  # on a final stop, how long to wait for a deep state still queued
 
 
 REPORT_LINGER_S = 0.3
@@ -239,7 +240,7 @@ class Agent:
         if c.reason == "finished" and self.status != "finished":
             # The stop may overtake the last deep state (another subscription): handle what is
             # already queued before leaving.
-            _drain_last(inbox, self, self.shapes)
+            _drain_last(inbox, self, self.shapes, self.opts.stop_drain_s)
         if self.status != "finished":
             self.status = "stopped: " + c.reason
         raise _Done

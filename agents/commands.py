@@ -70,6 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=not args.no_progress and not args.json, timeout=args.timeout,
         consensus=consensus, record=not args.no_record, foxglove=args.foxglove,
         secure=args.secure, certs=args.certs, restarts=args.restarts, nemesis=args.nemesis,
+        agents_per_process=args.agents_per_process,
     ))
     if args.json:
         print(json.dumps(summary))
@@ -220,6 +221,10 @@ def add_all(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--no-record", action="store_true",
                    help="do not record the traffic to RUN_DIR/run.mcap")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                   help="scale studies: K agents share one process and one Zenoh session, each "
+                        "with its own keys, messages, controller and plant (default 1: one process "
+                        "per agent; broadcast and predicted modes)")
     g = p.add_argument_group("faults")
     g.add_argument("--restarts", type=int, default=3, metavar="N",
                    help="restart a crashed agent up to N times (broadcast and consensus modes); it "

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from deepteams.agents.faults import Faults, Nemesis, parse_nemesis
+from deepteams.agents.group import groups, run_group
 from deepteams.common.bus import free_endpoint, free_endpoints
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ConfigError, RunError
@@ -64,6 +65,7 @@ class RunOptions:
     secure: bool = False  # mutual TLS and access control (implied by certs)
     certs: Path | None = None  # the run's certificates (deepteams certs); default RUN_DIR/certs
     restarts: int = 3  # per agent: a crashed agent is restarted this many times
+    agents_per_process: int = 1  # > 1: K agents share a process and a Zenoh session (scale studies)
     nemesis: str | None = None  # faults to inject (agents/faults.py: parse_nemesis)
     extra: dict = field(default_factory=dict)
 
@@ -330,6 +332,12 @@ def supervise(opts: RunOptions) -> dict:
     sc = opts.scenario
     structure = structure_of(sc)  # once, before the forks: every process shares it
     structure.check_runtime(opts.mode, opts.method)
+    if opts.agents_per_process < 1:
+        raise ConfigError("--agents-per-process",
+                          f"expected an integer >= 1, found {opts.agents_per_process}")
+    if opts.agents_per_process > 1 and (opts.mode == "consensus" or opts.secure or opts.certs):
+        raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode "
+                          "without --secure (one process holds one identity and one session)")
     run = opts.run or new_run_id()
     out = Path(opts.out) if opts.out else Path("logs") / run
     out.mkdir(parents=True, exist_ok=True)
@@ -375,6 +383,7 @@ def supervise(opts: RunOptions) -> dict:
     launch: dict[int, Callable[[], int]] = {}  # agent -> how to restart it
     launch_server: Callable[[], int] | None = None
     launch_recorder: Callable[..., int] | None = None
+    launch_group: dict[str, Callable[[], int]] = {}  # "agents a-b" -> how to restart that group
     try:
         if opts.mode == "consensus":
             rec_endpoint = []
@@ -405,7 +414,20 @@ def supervise(opts: RunOptions) -> dict:
                 launch_recorder = functools.partial(_fork_recorder, sc, run, opts, out, [connect], [],
                                                     [r_fd, w_fd], certs=certs)
                 recorder.append(launch_recorder())
-            for i in range(sc.n):
+            per = opts.agents_per_process
+            for ids in (groups(sc.n, per) if per > 1 else []):  # scale studies: K agents a process
+                g = [AgentOptions(scenario=sc, agent=i, run=run, connect=[connect], method=opts.method,
+                                  out=out, templates=templates, mode=opts.mode, structure=structure,
+                                  progress_fd=w_fd if predicted and i == 0 else None,
+                                  rejoin_after=max(1.0, opts.step_timeout), stop_drain_s=0.0)
+                     for i in ids]
+                keep = [r_fd] if predicted and ids[0] == 0 else [r_fd, w_fd]
+                name = f"agents {ids[0]}-{ids[-1]}"
+                children.add(_fork(lambda g=g: run_group(g), keep), name)
+                if not predicted:
+                    launch_group[name] = (lambda g=g: _fork(lambda: run_group(
+                        [dataclasses.replace(a, resume=True, progress_fd=None) for a in g]), [r_fd]))
+            for i in (range(sc.n) if per == 1 else []):
                 a_opts = AgentOptions(scenario=sc, agent=i, run=run, connect=[connect],
                                       method=opts.method, out=out, templates=templates,
                                       mode=opts.mode, structure=structure,
@@ -422,9 +444,8 @@ def supervise(opts: RunOptions) -> dict:
         t_forked = time.time()
         if recorder:
             faults.started("recorder", recorder[0])
-        for pid, name in children.pids.items():
-            if name.startswith("agent "):
-                faults.started("agent", pid, int(name.split()[1]), write=False)
+        for i, pid in _agent_pids(children).items():
+            faults.started("agent", pid, int(i), write=False)
         faults.write()
         if opts.progress:
             from tqdm import tqdm
@@ -455,6 +476,20 @@ def supervise(opts: RunOptions) -> dict:
                     children.add(pid, name)
                     faults.started("server", pid)
                     continue
+                if name in launch_group and faults.may_restart(_first(name)):
+                    first = _first(name)
+                    killed = None
+                    if nemesis is not None:
+                        killed = min((nemesis.killed_at.pop(j) for j in _ids(name) if j in nemesis.killed_at),
+                                     default=None)
+                    faults.agent_died(first, code, _last_step(structure, out, first), killed, "restarted")
+                    faults.entries[-1]["who"] = name
+                    pid = launch_group[name]()
+                    children.add(pid, name)
+                    for j in _ids(name):
+                        faults.started("agent", pid, j, write=False)
+                    faults.write()
+                    continue
                 i = int(name.split()[1]) if name.startswith("agent ") else None
                 server_up = opts.mode == "consensus" or "broker" in children.pids.values()
                 if i is not None and i in launch and faults.may_restart(i) and server_up:
@@ -477,8 +512,10 @@ def supervise(opts: RunOptions) -> dict:
                 faults.recorder_ready()  # it has subscribed: nothing published from now on is missed
                 faults.started("recorder", recorder[-1])
             if nemesis is not None:
-                targets = {("server" if nm == "broker" else nm.split()[1]): p
-                           for p, nm in children.pids.items()}
+                targets = dict(_agent_pids(children))
+                for p, nm in children.pids.items():
+                    if nm == "broker":
+                        targets["server"] = p
                 if recorder:
                     targets["recorder"] = recorder[-1]
                 nemesis.tick(steps, targets)
@@ -512,6 +549,22 @@ def supervise(opts: RunOptions) -> dict:
     summary["wall_s"] = time.time() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _ids(name: str) -> list[int]:
+    """The agent ids of a child's name: "agent 3" or "agents 0-499" (a group)."""
+    tag = name.split()[1]
+    a, _, b = tag.partition("-")
+    return list(range(int(a), int(b or a) + 1))
+
+
+def _first(name: str) -> int:
+    return _ids(name)[0]
+
+
+def _agent_pids(children: _Children) -> dict[str, int]:
+    """Agent id (as a string) -> the pid of the process that runs it."""
+    return {str(i): pid for pid, nm in children.pids.items() if nm.startswith("agent") for i in _ids(nm)}
 
 
 def _last_step(structure: TeamStructure, out: Path, i: int) -> int:

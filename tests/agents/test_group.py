@@ -39,3 +39,19 @@ def test_a_router_and_grouped_agents_reproduce_solve(tmp_path: Path, name: str, 
         keys = set(meta["per_key"])
         assert any(k.endswith(f"/agent/{i}/state") for k in keys)
         assert all(f"/agent/{i}/" in k for k in keys)
+
+
+def test_run_agents_per_process_is_exact_and_a_killed_group_restarts(tmp_path: Path) -> None:
+    """deepteams run --agents-per-process: the supervisor's groups, one of them killed."""
+    from tests_agents_procs import run_json
+
+    summary = run_json("run", "example1-constrained", "--n", "40", "--steps", "30",
+                       "--agents-per-process", "10", "--nemesis", "kill-agent=13@10", "--out", str(tmp_path))
+    assert summary["status"] == "finished" and summary["recording"]["complete"]
+    (crash,) = summary["faults"]
+    assert crash["who"] == "agents 10-19" and crash["action"] == "restarted"
+    pids = json.loads((tmp_path / "pids.json").read_text())["agents"]
+    assert len({pids[str(i)] for i in range(40)}) == 4
+    ref = simulate(load("example1-constrained", overrides={"team.n": 40, "team.T": 30}))
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
