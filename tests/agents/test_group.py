@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepteams.agents.group import groups, run_grouped_team
+from deepteams.agents.group import groups
 from deepteams.common.errors import ConfigError
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
@@ -25,9 +25,24 @@ def test_groups_cover_the_agents_in_order() -> None:
 
 @pytest.mark.parametrize(("name", "n", "K"), [("example1-constrained", 12, 12), ("leader-follower", 10, 4)])
 def test_a_router_and_grouped_agents_reproduce_solve(tmp_path: Path, name: str, n: int, K: int) -> None:
+    import subprocess
+    import sys
+
     sc = load(name, overrides={"team.n": n, "team.T": 8})
-    res = run_grouped_team(sc, K, tmp_path, timeout=120)
-    assert res["server_code"] == 0 and set(res["group_codes"]) == {0}, res
+    # In a fresh interpreter: run_grouped_team forks, and this test process may hold Zenoh's
+    # threads from earlier tests (a fork is safe only before any session is opened).
+    code = (f"import json, numpy as np; from deepteams.agents.group import run_grouped_team; "
+            f"from deepteams.common.scenario import load; "
+            f"res = run_grouped_team(load({name!r}, overrides={{'team.n': {n}, 'team.T': 8}}), {K}, "
+            f"{str(tmp_path)!r}, timeout=120); "
+            f"np.savez({str(tmp_path / 'res.npz')!r}, x=res['x'], u=res['u']); "
+            f"print(json.dumps({{'server': res['server_code'], 'groups': res['group_codes']}}))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-2000:]
+    codes = json.loads(p.stdout.strip().splitlines()[-1])
+    assert codes["server"] == 0 and set(codes["groups"]) == {0}, codes
+    with np.load(tmp_path / "res.npz") as z:
+        res = {"x": z["x"], "u": z["u"]}
     ref = simulate(sc)
     tol = 0.0 if sc.kind == "base" else 1e-12
     np.testing.assert_allclose(res["x"], ref.x, rtol=0, atol=tol)

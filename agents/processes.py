@@ -1,0 +1,327 @@
+"""The processes of a supervised run: options, forks, the child table, recorder and consensus launch.
+
+What ``deepteams run`` (agents/supervisor.py) starts and how: every child is a fork of the
+preloaded parent, opened no Zenoh session before the fork, and dies with the supervisor
+(PR_SET_PDEATHSIG). The recorder writes run.mcap, then run.1.mcap, ... after restarts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import dataclasses
+import json
+import os
+import secrets
+import select
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from deepteams.common.bus import free_endpoint, free_endpoints
+from deepteams.common.errors import ConfigError, RunError
+from deepteams.common.scenario import Scenario
+from deepteams.common.security import tls_endpoint
+
+__all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segment_path", "fork_recorder",
+           "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
+           "secure_certs", "local_endpoint", "ids_of", "first_id", "agent_pids"]
+
+MODES = ("broadcast", "consensus", "predicted")
+
+
+@dataclass
+class RunOptions:
+    scenario: Scenario
+    mode: str = "broadcast"
+    method: str = "decomposed"
+    out: Path | None = None
+    run: str | None = None
+    listen: str | None = None
+    step_timeout: float = 5.0
+    register_timeout: float = 60.0
+    period: float = 0.0
+    progress: bool = True
+    timeout: float = 600.0
+    consensus: object | None = None  # deepteams.consensus.protocol.ConsensusConfig
+    record: bool = True  # RUN_DIR/run.mcap by a recorder process
+    foxglove: int | None = None  # serve the channels live on the Foxglove WebSocket protocol
+    secure: bool = False  # mutual TLS and access control (implied by certs)
+    certs: Path | None = None  # the run's certificates (deepteams certs); default RUN_DIR/certs
+    restarts: int = 3  # per agent: a crashed agent is restarted this many times
+    agents_per_process: int = 1  # > 1: K agents share a process and a Zenoh session (scale studies)
+    nemesis: str | None = None  # faults to inject (agents/faults.py: parse_nemesis)
+    extra: dict = field(default_factory=dict)
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(2)
+
+
+def die_with_parent() -> None:
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:  # not Linux: the supervisor's own cleanup still applies
+        pass
+
+
+def fork_child(target: Callable[[], int], close_fds: list[int]) -> int:
+    pid = os.fork()
+    if pid == 0:  # child: never return into the parent's stack
+        code = 1
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            die_with_parent()
+            for fd in close_fds:
+                with contextlib.suppress(OSError):  # closed in the parent since (a restart)
+                    os.close(fd)
+            code = target()
+        except BaseException as exc:  # noqa: BLE001 - report anything, then exit
+            print(f"deepteams child {os.getpid()}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+    return pid
+
+
+class Children:
+    def __init__(self) -> None:
+        self.pids: dict[int, str] = {}
+        self.codes: dict[str, int] = {}
+
+    def add(self, pid: int, name: str) -> None:
+        self.pids[pid] = name
+
+    def reap(self) -> list[tuple[str, int]]:
+        done = []
+        for pid in list(self.pids):
+            try:
+                got, status = os.waitpid(pid, os.WNOHANG)
+            except ChildProcessError:
+                got, status = pid, 0
+            if got:
+                name = self.pids.pop(pid)
+                code = os.waitstatus_to_exitcode(status)
+                self.codes[name] = code
+                done.append((name, code))
+        return done
+
+    def signal_all(self, sig: int) -> None:
+        for pid in self.pids:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def stop_all(self, grace: float = 5.0) -> None:
+        self.signal_all(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        while self.pids and time.monotonic() < deadline:
+            self.reap()
+            time.sleep(0.02)
+        if self.pids:
+            self.signal_all(signal.SIGKILL)
+            while self.pids:
+                self.reap()
+                time.sleep(0.01)
+
+
+RECORDER_FINISH_S = 10.0
+
+
+def segment_path(out: Path, segment: int, suffix: str) -> Path:
+    """RUN_DIR/run.mcap, then run.1.mcap, ... after recorder restarts (likewise recording.json)."""
+    stem = "run" if suffix == ".mcap" else "recording"
+    return out / (f"{stem}{suffix}" if segment == 0 else f"{stem}.{segment}{suffix}")
+
+
+def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: list[str],
+                   listen: list[str], close: list[int], edges: list | None = None,
+                   rounds: int | None = None, certs: Path | None = None, segment: int = 0) -> int:
+    """Fork the recorder and wait until it is subscribed (it writes b"R" on its own pipe)."""
+    from deepteams.broker.recording.loop import record
+    from deepteams.broker.recording.recorder import RecorderOptions
+
+    ready_r, ready_w = os.pipe()
+    if opts.foxglove is not None:
+        port = opts.foxglove or int(free_endpoint().rsplit(":", 1)[1])  # 0: a free port
+        opts.foxglove = port
+        print(f"Foxglove live view: connect to ws://127.0.0.1:{port}", file=sys.stderr)
+    rec_opts = RecorderOptions(
+        run=run, connect=connect, listen=listen, out=segment_path(out, segment, ".mcap"),
+        scenario_text=sc.source,
+        scenario_name=sc.name, overrides={"team.n": sc.n, "team.T": sc.T},
+        params={"mode": opts.mode, "method": opts.method, "run": run,
+                **({"edges": [list(e) for e in edges], "rounds": rounds} if edges else {})},
+        ready_fd=ready_w, report_path=segment_path(out, segment, ".json"),
+        mode="client" if connect else "peer", finish_timeout=RECORDER_FINISH_S, overwrite=True,
+        foxglove_port=opts.foxglove,
+    )
+    security = None
+    if certs is not None:  # a client of the server's router, or (consensus) a peer of every agent
+        from deepteams.common.certs import RECORDER
+        from deepteams.common.security import Security, recorder_access_control
+
+        security = Security(certs, RECORDER, None if connect else recorder_access_control(run, sc.n))
+    pid = fork_child(lambda: record(rec_opts, security=security), [*close, ready_r])
+    os.close(ready_w)
+    try:
+        ready, _, _ = select.select([ready_r], [], [], 30.0)
+        if not ready or os.read(ready_r, 1) != b"R":
+            raise RunError("the recorder did not subscribe within 30 s")
+    finally:
+        os.close(ready_r)
+    return pid
+
+
+def exited(pid: int) -> bool:
+    """True once the child ``pid`` has exited (reaped here)."""
+    try:
+        got, _ = os.waitpid(pid, os.WNOHANG)
+    except ChildProcessError:
+        return True
+    return got != 0
+
+
+def recover_segment(path: Path) -> dict:
+    """Rewrite a killed recorder's file as a finished one, in place; what it kept."""
+    from deepteams.broker.recording.recover import recover
+
+    if not path.exists():
+        return {"file": str(path), "recovered": False}
+    tmp = path.with_name(path.stem + ".recovering.mcap")
+    try:
+        report = recover(path, tmp)
+    except Exception as exc:  # noqa: BLE001 - a fault report, not a crash of the run
+        tmp.unlink(missing_ok=True)
+        return {"file": str(path), "recovered": False, "error": f"{type(exc).__name__}: {exc}"}
+    os.replace(tmp, path)
+    return {"file": str(path), "recovered": True, "messages": getattr(report, "messages", None)}
+
+
+def stop_recorder(recorder: list[int]) -> None:
+    """SIGTERM after every other process is gone: it drains the tail, then finishes the file."""
+    for pid in recorder[-1:]:  # the earlier ones (restarted) are gone
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            continue
+        deadline = time.monotonic() + RECORDER_FINISH_S + 5.0
+        while time.monotonic() < deadline:
+            got, _ = os.waitpid(pid, os.WNOHANG)
+            if got:
+                break
+            time.sleep(0.02)
+        else:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+
+
+def recording_totals(out: Path, segments: int = 1) -> dict | None:
+    """The recording's totals: the recorder's own report, or, when it was restarted, every
+    segment read back against the senders' reports (deepteams.broker.analysis)."""
+    f = segment_path(out, segments - 1, ".json")
+    if not f.exists():
+        return {"file": str(out / "run.mcap"), "complete": False, "error": "no recorder report"}
+    rep = json.loads(f.read_text())
+    t = rep["totals"]
+    summary = {"file": str(out / "run.mcap"), "complete": rep["complete"], "written": t["written"],
+               "published": t["published"], "missing": t["missing"], "malformed": t["malformed"],
+               "unreported": t["unreported"], "senders_unreported": rep["senders_unreported"]}
+    if segments > 1:
+        from deepteams.broker.analysis import analyze
+
+        res = analyze(out)
+        summary.update(segments=[str(segment_path(out, k, ".mcap")) for k in range(segments)],
+                       written=res["messages"], published=sum(res["published"].values()),
+                       missing=res["missing"], malformed=res["malformed"])
+        summary["complete"] = bool(rep["complete"] and res["missing"] == 0 and res["malformed"] == 0)
+    return summary
+
+
+def fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
+                    extra_connect: list[str], structure, certs: Path | None = None) -> dict:
+    from deepteams.consensus.node import NodeOptions, run_node
+
+    endpoints = free_endpoints(sc.n)
+    if certs is not None:
+        endpoints = [tls_endpoint(e) for e in endpoints]
+    cfg = opts.consensus
+    launch: dict[int, Callable[[], int]] = {}
+    for i in range(sc.n):
+        n_opts = NodeOptions(scenario=sc, agent=i, run=run, endpoints=endpoints, topology=topology,
+                             accel=cfg.accel, method=opts.method, out=out,
+                             round_timeout=cfg.round_timeout, templates=templates, structure=structure,
+                             progress_fd=w_fd if i == 0 else None,
+                             extra_connect=extra_connect, certs=certs)
+        keep = [r_fd] if i == 0 else [r_fd, w_fd]
+        children.add(fork_child(lambda a=n_opts: run_node(a), keep), f"agent {i}")
+        launch[i] = (lambda a=n_opts: fork_child(
+            lambda: run_node(dataclasses.replace(a, resume=True, progress_fd=None)), [r_fd]))
+    return launch
+
+
+def wait_ready(fd: int, children: Children, timeout: float) -> None:
+    """Block until the cloud server listens (it writes b"R"), so agents connect at once."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], 0.05)
+        if ready and os.read(fd, 1) == b"R":
+            return
+        for name, code in children.reap():
+            raise RunError(f"{name} exited with code {code} before listening")
+    raise RunError(f"the cloud server did not start listening within {timeout:g} s")
+
+
+def secure_certs(opts: RunOptions, out: Path, n: int, endpoint: str) -> Path:
+    """The run's certificates: ``opts.certs`` checked, else RUN_DIR/certs (made if absent)."""
+    from deepteams.common.certs import RECORDER, SERVER, agent_role, generate
+    from deepteams.common.security import check_certs
+
+    roles = [SERVER, RECORDER, *(agent_role(i) for i in range(n))]
+    if opts.certs is not None:
+        if not Path(opts.certs).is_dir():
+            raise ConfigError("--certs", f"{opts.certs} is not a directory of certificates "
+                                         f"(make one with 'deepteams certs DIR --n {n}')")
+        for role in roles:
+            check_certs(opts.certs, role)
+        return Path(opts.certs)
+    certs = out / "certs"
+    if certs.is_dir() and any(certs.iterdir()):
+        for role in roles:  # a RUN_DIR used before: its certificates, if complete
+            check_certs(certs, role)
+        return certs
+    host = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
+    extra = [host] if host and host not in ("0.0.0.0", "::", "localhost", "127.0.0.1") else []
+    generate(certs, n, extra)
+    return certs
+
+
+def local_endpoint(endpoint: str) -> str:
+    """Where this machine's processes connect to a listener on ``endpoint`` (0.0.0.0: loopback,
+    whose name the certificates carry)."""
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.rpartition(":")
+    return f"{proto}/127.0.0.1:{port}" if host in ("0.0.0.0", "[::]") else endpoint
+
+
+def ids_of(name: str) -> list[int]:
+    """The agent ids of a child's name: "agent 3" or "agents 0-499" (a group)."""
+    tag = name.split()[1]
+    a, _, b = tag.partition("-")
+    return list(range(int(a), int(b or a) + 1))
+
+
+def first_id(name: str) -> int:
+    return ids_of(name)[0]
+
+
+def agent_pids(children: Children) -> dict[str, int]:
+    """Agent id (as a string) -> the pid of the process that runs it."""
+    return {str(i): pid for pid, nm in children.pids.items() if nm.startswith("agent") for i in ids_of(nm)}
