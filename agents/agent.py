@@ -118,13 +118,15 @@ class Agent:
     # -- publishing
     def publish_state(self) -> None:
         t = time.thread_time_ns()
+        # The record first: a state the team has seen always has one, so a restart never
+        # resumes behind what it published (it would take the broadcast for a lost one).
+        if self.ckpt is not None:
+            self.ckpt.append(self.k, self.max_slack, self.plant.x, self.u_prev, self.X_prev)
         key = self.keys.state(self.i)
         self.out.put(key, State(
             self.i, self.k, self.out.next_seq(key), time.time_ns(), x=tuple(self.plant.x),
             contrib=tuple(self.st.contribution(self.member, self.plant.x).reshape(-1)),
             u_prev=tuple(self.u_prev), slack=self.max_slack, solve_ns=self.last_solve_ns))
-        if self.ckpt is not None:
-            self.ckpt.append(self.k, self.max_slack, self.plant.x, self.u_prev, self.X_prev)
         self.msg_ns += time.thread_time_ns() - t
 
     def rejoin(self) -> None:

@@ -480,12 +480,12 @@ def run_node(opts: NodeOptions) -> int:
                     ctrl, member = register(phase, k)
                 t = time.thread_time_ns()
                 contrib = st.contribution(member, plant.x).reshape(-1)
+                if ckpt is not None:  # before anyone sees step k: a restart resumes at k
+                    ckpt.append(k, max_slack, plant.x, u_prev, Xhat_prev)
                 out.put(keys.state(i), State(i, k, out.next_seq(keys.state(i)), time.time_ns(),
                                              x=tuple(plant.x), contrib=tuple(contrib),
                                              u_prev=tuple(u_prev), slack=max_slack,
                                              solve_ns=last_solve))
-                if ckpt is not None:
-                    ckpt.append(k, max_slack, plant.x, u_prev, Xhat_prev)
                 Xhat = node.rounds(k, contrib, topo.rounds, omegas).reshape(m, d)
                 Xhat_prev = Xhat
                 msg_ns += time.thread_time_ns() - t
