@@ -23,7 +23,7 @@ import zenoh
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
-from deepteams.common.errors import ProtocolError
+from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import apply_tls
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
@@ -91,6 +91,8 @@ class Agent:
             if opts.out is not None else None
         self.resumed = False
         self.lagged = 0  # steps missed while hung (catch_up)
+        self.qp_failures = 0  # steps whose law failed (no actuation instead)
+        self.last_failure = ""
         if opts.resume and self.ckpt is not None:
             self._resume()
         self._source = {"params": self.keys.params, "deep": self.keys.deep,
@@ -217,7 +219,16 @@ class Agent:
         self.xhat[k] = self.st.deep_state(X)
         self.X_prev = X
         t = time.thread_time_ns()
-        u = self.law.act(k, self.plant.x, X)
+        try:
+            u = self.law.act(k, self.plant.x, X)
+            if not np.isfinite(u).all():
+                raise SolverError(f"agent {self.i}: a non-finite action at step {k}")
+        except (SolverError, InfeasibleError) as exc:
+            # No single message may kill an agent: a QP that fails (a corrupted aggregate, say)
+            # gives no actuation this step, inside every box (they contain 0); counted.
+            u = np.zeros(sc.d_u)
+            self.qp_failures += 1
+            self.last_failure = f"step {k}: {exc}"
         self.last_solve_ns = time.thread_time_ns() - t
         self.solve_ns += self.last_solve_ns
         self.max_slack = max(self.max_slack, self.law.last_slack)
@@ -273,6 +284,7 @@ class Agent:
     def result(self, counters: dict, cpu_ns: int) -> dict:
         return {"agent": self.i, "steps": self.steps, "status": self.status, "max_slack": self.max_slack,
                 "finished_at": time.time(), "dropped": self.dropped, "lagged": self.lagged,
+                "qp_failures": self.qp_failures, "last_failure": self.last_failure,
                 "solve_ns": self.solve_ns, "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
 
 
