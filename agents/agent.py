@@ -92,6 +92,7 @@ class Agent:
         self.resumed = False
         self.lagged = 0  # steps missed while hung (catch_up)
         self.qp_failures = 0  # steps whose law failed (no actuation instead)
+        self.t_published = time.monotonic()  # when this agent last reported its state
         self.last_failure = ""
         if opts.resume and self.ckpt is not None:
             self._resume()
@@ -125,6 +126,7 @@ class Agent:
         if self.ckpt is not None:
             self.ckpt.append(self.k, self.max_slack, self.plant.x, self.u_prev, self.X_prev)
         key = self.keys.state(self.i)
+        self.t_published = time.monotonic()
         self.out.put(key, State(
             self.i, self.k, self.out.next_seq(key), time.time_ns(), x=tuple(self.plant.x),
             contrib=tuple(self.st.contribution(self.member, self.plant.x).reshape(-1)),
@@ -180,8 +182,11 @@ class Agent:
             self.on_deep(d)
 
     def on_deep(self, d: Deep) -> None:
-        if d.step > self.k and self.law is not None and self.opts.mode == "broadcast":
-            self.catch_up(d.step)  # the team went on while this process was hung
+        if d.step > self.k and self.law is not None and self.opts.mode == "broadcast" \
+                and time.monotonic() - self.t_published > self.opts.rejoin_after:
+            # The team went on while this process was hung (its broadcast was lost). Only after
+            # a silence: a future step announced right after our report is a forgery.
+            self.catch_up(d.step)
         if d.step != self.k:
             return  # a deep state for another step (a repeat)
         if self.law is None or self.law_phase < self.phase:
