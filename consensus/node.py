@@ -413,8 +413,8 @@ def run_node(opts: NodeOptions) -> int:
         out = node.out
 
         def register(phase: int, step: int) -> tuple[AgentLaw, object]:
-            """Registration by consensus: averages and maxima of the structure's summands;
-            rerun whenever the factors change (attacks)."""
+            """Registration by flooding the registrations over the graph, then the structure's
+            exact public parameters; rerun whenever the factors change (attacks)."""
             mb = st.member(i, phase)
             out.put(keys.register(i), Register(i, step, out.next_seq(keys.register(i)),
                                                time.time_ns(), alpha=mb.alpha, c=tuple(mb.c),

@@ -13,8 +13,8 @@ the in-process simulators and the summary never ask which kind they have:
 * server side: :meth:`TeamStructure.public` (the public parameters from the registrations, in
   agent order), :meth:`TeamStructure.check_member` (what a registration may claim) and
   :meth:`TeamStructure.aggregate` (X from the contributions c_i x_i');
-* consensus: :meth:`TeamStructure.summands` and :meth:`TeamStructure.public_from_summaries`
-  (the public parameters as averages and maxima, computable by consensus rounds);
+* consensus: every peer learns the registrations by flooding and calls the same
+  :meth:`TeamStructure.public`, so the public parameters are exact;
 * whole team: :meth:`TeamStructure.simulate`, :meth:`cost`, :meth:`violation`,
   :meth:`deep_series`.
 

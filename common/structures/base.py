@@ -116,14 +116,6 @@ class BaseStructure(TeamStructure):
                                agent=member.agent, templates=templates, settings=settings)
         return BaseLaw(ctrl, member.A, member.B)
 
-    def summands(self, member: Member) -> tuple[np.ndarray, np.ndarray]:
-        a, g = member.alpha, member.gamma
-        return np.concatenate([[a * a / g, a], a * member.r]), np.array([abs(a) / g])
-
-    def public_from_summaries(self, avg: np.ndarray, mx: np.ndarray) -> np.ndarray:
-        mu = float(avg[0])
-        return np.concatenate([[mu, avg[1], mx[0] / mu], avg[2:]])
-
     def check_runtime(self, mode: str, method: str) -> None:
         super().check_runtime(mode, method)
 

@@ -141,15 +141,6 @@ class TeamStructure(ABC):
         """The deep state xbar (d_x,) of the aggregate X (m, d_x), for display and the recorder."""
         return X[0]
 
-    # -- consensus
-    @abstractmethod
-    def summands(self, member: Member) -> tuple[np.ndarray, np.ndarray]:
-        """(terms averaged over the agents, terms maximized over the agents) for registration."""
-
-    @abstractmethod
-    def public_from_summaries(self, avg: np.ndarray, mx: np.ndarray) -> np.ndarray:
-        """:meth:`public` from the averages and maxima of :meth:`summands` (consensus)."""
-
     # -- runtime options
     def check_runtime(self, mode: str, method: str) -> None:
         """ConfigError when this structure cannot run in ``mode`` with ``method``."""

@@ -87,17 +87,6 @@ class FeatureStructure(TeamStructure):
         return FeatureLaw(FeatureAgentController(self.prob, self._public(public), member.c, member.gamma,
                                                  member.r))
 
-    def summands(self, member: Member) -> tuple[np.ndarray, np.ndarray]:
-        c = member.c
-        avg = np.concatenate([np.outer(c, c).reshape(-1) / member.gamma, np.outer(c, member.r).reshape(-1)])
-        return avg, np.zeros(0)
-
-    def public_from_summaries(self, avg: np.ndarray, mx: np.ndarray) -> np.ndarray:
-        f = self.m
-        M = avg[:f * f].reshape(f, f)
-        M = 0.5 * (M + M.T)  # symmetric to the last bit whatever the rounds did
-        return np.concatenate([[float(f)], M.reshape(-1), avg[f * f:]])
-
     def check_runtime(self, mode: str, method: str) -> None:
         if method != "decomposed":
             raise ConfigError("--method", "[features] and [structural] have the decomposed controller only")

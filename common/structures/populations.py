@@ -30,8 +30,6 @@ from deepteams.common.structures.core import Member, TeamStructure
 
 __all__ = ["PopulationStructure", "PopulationLaw"]
 
-# Max-consensus needs a finite "nothing here" for the agents outside a population.
-_NOTHING = -1e300
 
 
 class PopulationLaw:
@@ -114,29 +112,6 @@ class PopulationStructure(TeamStructure):
         ctrl = PopulationAgentController(self.sc, self.model, self._public(public), member.agent,
                                          member.alpha, member.gamma, member.r, settings=settings)
         return PopulationLaw(ctrl, self.model.pops)
-
-    def summands(self, member: Member) -> tuple[np.ndarray, np.ndarray]:
-        S, s = self.model.S, int(self.model.of[member.agent])
-        a, g = member.alpha, member.gamma
-        mu = np.zeros(S)
-        mu[s] = a * a / g
-        rbar = np.zeros((S, self.sc.d_x))
-        rbar[s] = a * member.r
-        avg = np.concatenate([mu, rbar.reshape(-1), [abs(a), max(a, 0.0), min(a, 0.0)]])
-        mx = np.full(2 * S, _NOTHING)
-        mx[2 * s], mx[2 * s + 1] = a / g, -a / g
-        return avg, mx
-
-    def public_from_summaries(self, avg: np.ndarray, mx: np.ndarray) -> np.ndarray:
-        S, d = self.model.S, self.sc.d_x
-        mu = avg[:S]
-        rbar = avg[S:S + S * d].reshape(S, d)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            kmax = np.where(mu > 0, mx[0::2] / mu, 0.0)
-            kmin = np.where(mu > 0, -mx[1::2] / mu, 0.0)
-        p = PopulationPublic(n=self.sc.n, mu=mu.copy(), rbar=rbar.copy(), kappa_min=kmin, kappa_max=kmax,
-                             alpha_abs=float(avg[-3]), alpha_pos=float(avg[-2]), alpha_neg=float(avg[-1]))
-        return p.to_vector()
 
     def check_runtime(self, mode: str, method: str) -> None:
         if method != "decomposed":

@@ -187,17 +187,6 @@ def test_the_structures_cost_and_violation_are_the_population_versions() -> None
     assert st.violation(res.x, u) == pytest.approx(0.15)
 
 
-def test_public_parameters_by_consensus_summands_equal_the_servers() -> None:
-    """Averages and maxima of each member's summands give the server's public vector."""
-    sc = load("leader-follower-constrained", overrides={"team.n": 7})
-    st = structure_of(sc)
-    parts = [st.summands(mb) for mb in st.members()]
-    avg = np.mean([p[0] for p in parts], axis=0)
-    mx = np.max([p[1] for p in parts], axis=0)
-    np.testing.assert_allclose(st.public_from_summaries(avg, mx), st.public_of_members(st.members()),
-                               rtol=1e-14, atol=1e-15)
-
-
 def test_with_population_factors_keeps_the_model_and_sets_the_factors() -> None:
     sc = load("leader-follower", overrides={"team.n": 7})
     eff = with_population_factors(sc)
