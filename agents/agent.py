@@ -29,7 +29,7 @@ from deepteams.common.security import apply_tls
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import CLOUD, Control, Deep, Keys, Params, Register, State, decode, rows
 
-__all__ = ["AgentOptions", "Agent", "run_agent"]
+__all__ = ["AgentOptions", "Agent", "run_agent", "run_agents"]
 
 
 @dataclass
@@ -49,7 +49,6 @@ class AgentOptions:
     certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.certs); None: plain TCP
     resume: bool = False  # a restart: resume from RUN_DIR/agents/<i>.ckpt (common/checkpoint.py)
     rejoin_after: float = 1.0  # silence mid-run (s) after which the agent registers again
-    stop_drain_s: float = 0.2  # on a final stop, how long to wait for a deep state still queued
 
 
 REPORT_LINGER_S = 0.3
@@ -254,16 +253,13 @@ class Agent:
             self.register()
         self.publish_state()
 
-    def on_stop(self, c: Control, inbox: Inbox) -> None:
-        if c.reason == "finished" and self.status != "finished":
-            # The stop may overtake the last deep state (another subscription): handle what is
-            # already queued before leaving.
-            _drain_last(inbox, self, self.shapes, self.opts.stop_drain_s)
+    def on_stop(self, c: Control) -> None:
+        """The run's stop (:func:`run_agents` first hands over the deep states it overtook)."""
         if self.status != "finished":
             self.status = "stopped: " + c.reason
         raise _Done
 
-    def handle(self, tag: str, payload: bytes, inbox: Inbox, key: str | None = None) -> None:
+    def handle(self, tag: str, payload: bytes, key: str | None = None) -> None:
         """One message; ProtocolError when it is malformed or does not fit this run.
 
         Parameters, deep states and stops are taken only from the server's own keys (the
@@ -280,7 +276,7 @@ class Agent:
             self.msg_ns += time.thread_time_ns() - t
             self.on_params(p)
         elif tag == "stop":
-            self.on_stop(decode(payload, self.shapes, expect=Control, sender=CLOUD), inbox)
+            self.on_stop(decode(payload, self.shapes, expect=Control, sender=CLOUD))
         else:
             d = decode(payload, self.shapes, expect=Deep, sender=CLOUD)
             self.msg_ns += time.thread_time_ns() - t
@@ -293,9 +289,21 @@ class Agent:
                 "solve_ns": self.solve_ns, "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
 
 
+STOP_DRAIN_S = 0.2  # on the stop: deep states it may have overtaken (another subscription)
+
+
 def run_agent(opts: AgentOptions) -> int:
     """Run agent ``opts.agent`` until the run ends. Exit codes: 0 done, 3 interrupted, 1 failed."""
-    keys = Keys(opts.run)
+    return run_agents([opts])
+
+
+def run_agents(opts_list: list[AgentOptions]) -> int:
+    """Run these agents (one, or a group of ``--agents-per-process``) on one Zenoh session until
+    the run ends; each keeps its own keys, token, checkpoint and result. The server's parameters,
+    deep states and stop are subscribed once and handed to every agent in agent order.
+    Exit codes: 0 done, 3 interrupted, 1 failed (an agent timed out)."""
+    first = opts_list[0]
+    keys = Keys(first.run)
     stop = {"flag": False}
     inbox = Inbox()
 
@@ -307,77 +315,89 @@ def run_agent(opts: AgentOptions) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     cpu0 = time.process_time_ns()
     code = 0
-    conf = make_config("client", connect=opts.connect)
-    if opts.certs is not None:
-        apply_tls(conf, opts.certs, agent_role(opts.agent))
+    conf = make_config("client", connect=first.connect)
+    if first.certs is not None:  # one session, one identity: a single agent (the group refuses it)
+        apply_tls(conf, first.certs, agent_role(first.agent))
     with zenoh.open(conf) as session:
-        agent = Agent(opts, session)
+        agents = [Agent(o, session) for o in opts_list]
+        live = list(agents)  # not yet done, in agent order
         subs = [inbox.subscribe(session, keys.params, "params"),
                 inbox.subscribe(session, keys.deep, "deep"),
                 inbox.subscribe(session, keys.ctl("stop"), "stop")]
-        token = session.liveliness().declare_token(keys.alive(opts.agent))
-        agent.register()
-        retry = opts.register_retry  # doubles up to 8 s: a slow launch is not a registration storm
+        tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]
+        for a in agents:
+            a.register()
+        retry = first.register_retry  # doubles up to 8 s: a slow launch is not a registration storm
         next_retry = time.monotonic() + retry
         last_heard = time.monotonic()
+
+        def deliver(tag: str, payload: bytes, key: str | None) -> None:
+            for a in list(live):
+                try:
+                    a.handle(tag, payload, key)
+                except ProtocolError:
+                    a.dropped += 1
+                except _Done:
+                    live.remove(a)
+
         try:
-            while True:
+            while live:
                 if stop["flag"]:
-                    agent.status, code = "interrupted", 3
+                    for a in live:
+                        a.status = "interrupted"
+                    code = 3
                     break
                 item = inbox.get(timeout=0.25)
                 now = time.monotonic()
                 if item is None or item[0] == "wake":
-                    if agent.law_phase < agent.phase and now >= next_retry:
-                        agent.register()
+                    if any(a.law_phase < a.phase for a in live) and now >= next_retry:
+                        for a in live:
+                            if a.law_phase < a.phase:
+                                a.register()
                         retry = min(2.0 * retry, 8.0)
                         next_retry = now + retry
-                    elif agent.status == "running" and now - last_heard > opts.rejoin_after \
-                            and now >= next_retry:
+                    elif now - last_heard > first.rejoin_after and now >= next_retry:
                         # Silence mid-run: the cloud server may have been restarted. Register
                         # again with the current step and repeat the last two states, from which
                         # a new server resumes (the old one repeats its last broadcast).
-                        agent.rejoin()
-                        next_retry = now + opts.rejoin_after
-                    if now - last_heard > opts.idle_timeout:
-                        agent.status, code = "timed out", 1
+                        for a in live:
+                            if a.status == "running":
+                                a.rejoin()
+                        next_retry = now + first.rejoin_after
+                    if now - last_heard > first.idle_timeout:
+                        for a in live:
+                            a.status = "timed out"
+                        code = 1
                         break
                     continue
                 last_heard = now
-                try:
-                    agent.handle(item[0], item[2], inbox, item[1])
-                except ProtocolError:
-                    agent.dropped += 1
-        except _Done:
-            pass
-        send_report(agent.out, keys.report(opts.agent), opts.agent, agent.k)
-        # Let the Report leave before the session closes: a query to the router is not a flush
-        # (a client may answer it locally), so give the transmission queue time to drain.
-        time.sleep(REPORT_LINGER_S)
-        token.undeclare()
-        for s in subs:
-            s.undeclare()
-        counters = agent.out.counters()
-    if agent.ckpt is not None:
-        agent.ckpt.close()
-    if opts.out is not None:
-        _write_result(opts.out, agent, agent.result(counters, time.process_time_ns() - cpu0))
+                tag, key, payload = item
+                if tag == "stop":
+                    # The stop may overtake the last deep state: hand what follows it first.
+                    deadline = time.monotonic() + STOP_DRAIN_S
+                    while any(a.status != "finished" for a in live) and time.monotonic() < deadline:
+                        more = inbox.get(timeout=0.02)
+                        if more is not None and more[0] == "deep":
+                            deliver("deep", more[2], more[1])
+                deliver(tag, payload, key)
+        finally:
+            for a in agents:
+                send_report(a.out, keys.report(a.i), a.i, a.k)
+            # Let the Reports leave before the session closes: a query to the router is not a
+            # flush (a client may answer it locally), so give the transmission queue time to drain.
+            time.sleep(REPORT_LINGER_S)
+            for t in tokens:
+                t.undeclare()
+            for sub in subs:
+                sub.undeclare()
+            counters = [a.out.counters() for a in agents]
+    cpu = (time.process_time_ns() - cpu0) // len(agents)  # the process's CPU, shared evenly
+    for a, c in zip(agents, counters, strict=True):
+        if a.ckpt is not None:
+            a.ckpt.close()
+        if a.opts.out is not None:
+            _write_result(a.opts.out, a, a.result(c, cpu))
     return code
-
-
-def _drain_last(inbox: Inbox, agent: Agent, shapes, wait_s: float = 0.2) -> None:
-    """Feed the deep states still queued (for up to ``wait_s``) to the agent until it finishes."""
-    deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline:
-        item = inbox.get(timeout=0.02)
-        if item is None or item[0] != "deep":
-            continue
-        try:
-            agent.on_deep(decode(item[2], shapes, expect=Deep, sender=CLOUD))
-        except ProtocolError:
-            continue
-        except _Done:
-            return
 
 
 def _write_result(out: Path, agent: Agent, meta: dict) -> None:

@@ -14,16 +14,10 @@ from __future__ import annotations
 import signal
 import time
 
-import zenoh
-
-from deepteams.agents.agent import REPORT_LINGER_S, Agent, AgentOptions, _Done, _write_result
-from deepteams.common.bus import Inbox, make_config, send_report
-from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.wire import Keys
+from deepteams.agents.agent import AgentOptions, run_agents
+from deepteams.common.errors import ConfigError
 
 __all__ = ["run_group", "groups"]
-
-STOP_DRAIN_S = 0.2  # as agents/agent.py: deep states the stop may have overtaken
 
 
 def groups(n: int, per_process: int) -> list[list[int]]:
@@ -47,104 +41,10 @@ def _check(opts_list: list[AgentOptions]) -> None:
 
 
 def run_group(opts_list: list[AgentOptions]) -> int:
-    """Run the agents of ``opts_list`` in this process until the run ends.
-
-    Exit codes as :func:`deepteams.agents.agent.run_agent`: 0 done, 3 interrupted, 1 failed
-    (any agent timed out).
-    """
+    """Run the agents of ``opts_list`` in this process until the run ends (exit codes as
+    :func:`deepteams.agents.agent.run_agents`, the same loop as one agent alone)."""
     _check(opts_list)
-    first = opts_list[0]
-    keys = Keys(first.run)
-    stop = {"flag": False}
-    inbox = Inbox()
-
-    def on_signal(signum, _frame) -> None:
-        stop["flag"] = True
-        inbox.wake()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    cpu0 = time.process_time_ns()
-    code = 0
-    with zenoh.open(make_config("client", connect=first.connect)) as session:
-        agents = [Agent(o, session) for o in opts_list]
-        live = list(agents)  # not yet done, in agent order
-        subs = [inbox.subscribe(session, keys.params, "params"),
-                inbox.subscribe(session, keys.deep, "deep"),
-                inbox.subscribe(session, keys.ctl("stop"), "stop")]
-        tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]
-        for a in agents:
-            a.register()
-        retry = first.register_retry
-        next_retry = time.monotonic() + retry
-        last_heard = time.monotonic()
-        empty = Inbox()  # what an agent's own stop handling may drain: the group drains itself
-
-        def deliver(tag: str, payload: bytes, key: str | None) -> None:
-            for a in list(live):
-                try:
-                    a.handle(tag, payload, empty, key)
-                except ProtocolError:
-                    a.dropped += 1
-                except _Done:
-                    live.remove(a)
-
-        try:
-            while live:
-                if stop["flag"]:
-                    for a in live:
-                        a.status = "interrupted"
-                    code = 3
-                    break
-                item = inbox.get(timeout=0.25)
-                now = time.monotonic()
-                if item is None or item[0] == "wake":
-                    if any(a.law_phase < a.phase for a in live) and now >= next_retry:
-                        for a in live:
-                            if a.law_phase < a.phase:
-                                a.register()
-                        retry = min(2.0 * retry, 8.0)
-                        next_retry = now + retry
-                    elif now - last_heard > first.rejoin_after and now >= next_retry:
-                        for a in live:
-                            if a.status == "running":
-                                a.rejoin()
-                        next_retry = now + first.rejoin_after
-                    if now - last_heard > first.idle_timeout:
-                        for a in live:
-                            a.status = "timed out"
-                        code = 1
-                        break
-                    continue
-                last_heard = now
-                tag, key, payload = item
-                if tag == "stop":
-                    # The stop may overtake the last deep state: hand what follows it first.
-                    deadline = time.monotonic() + STOP_DRAIN_S
-                    while any(a.status != "finished" for a in live) and time.monotonic() < deadline:
-                        more = inbox.get(timeout=0.02)
-                        if more is not None and more[0] == "deep":
-                            deliver("deep", more[2], more[1])
-                deliver(tag, payload, key)
-        except Exception:
-            code = 1
-            raise
-        finally:
-            for a in agents:
-                send_report(a.out, keys.report(a.i), a.i, a.k)
-            time.sleep(REPORT_LINGER_S)
-            for t in tokens:
-                t.undeclare()
-            for s in subs:
-                s.undeclare()
-            counters = [a.out.counters() for a in agents]
-    cpu = (time.process_time_ns() - cpu0) // len(agents)  # the process's CPU, shared evenly
-    for a, c in zip(agents, counters, strict=True):
-        if a.ckpt is not None:
-            a.ckpt.close()
-        if a.opts.out is not None:
-            _write_result(a.opts.out, a, a.result(c, cpu))
-    return code
+    return run_agents(opts_list)
 
 
 def run_grouped_team(sc, per_process: int, out, *, run: str = "grouped", method: str = "decomposed",

@@ -154,7 +154,7 @@ def supervise(opts: RunOptions) -> dict:
                 g = [AgentOptions(scenario=sc, agent=i, run=run, connect=[connect], method=opts.method,
                                   out=out, templates=templates, mode=opts.mode, structure=structure,
                                   progress_fd=w_fd if predicted and i == 0 else None,
-                                  rejoin_after=max(1.0, opts.step_timeout), stop_drain_s=0.0)
+                                  rejoin_after=max(1.0, opts.step_timeout))
                      for i in ids]
                 keep = [r_fd] if predicted and ids[0] == 0 else [r_fd, w_fd]
                 name = f"agents {ids[0]}-{ids[-1]}"
