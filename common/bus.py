@@ -11,7 +11,8 @@ from __future__ import annotations
 import json
 import queue
 import socket
-from collections import defaultdict
+import threading
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 
 import zenoh
@@ -19,7 +20,7 @@ import zenoh
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
-           "Outbox", "Inbox", "send_report"]
+           "Outbox", "Inbox", "send_report", "Mailbox"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -180,3 +181,60 @@ def send_report(out: Outbox, key: str, sender: int, step: int) -> None:
     per_key[key] = per_key.get(key, 0) + 1
     out.put(key, Report(sender, step, seq, time.time_ns(), published=out.messages + 1,
                         bytes=out.bytes, last_seq=seq, per_key=json.dumps(per_key)))
+
+
+class Mailbox:
+    """The node's inbox with one wakeup per round: callbacks append to a deque and signal the
+    main thread only when the messages it waits for have all arrived (liveliness changes and
+    ``wake`` signal at once). ``arm(k)``: wake me after k more round messages, unless some are
+    already queued (then False: drain first)."""
+
+    def __init__(self) -> None:
+        self.items: deque = deque()
+        self.signal: queue.SimpleQueue = queue.SimpleQueue()
+        self.lock = threading.Lock()
+        self.need = 0
+
+    def _push(self, item, counts: bool) -> None:
+        with self.lock:
+            self.items.append(item)
+            if counts:
+                self.need -= 1
+                fire = self.need == 0
+            else:
+                fire = True
+        if fire:
+            self.signal.put(None)
+
+    def subscribe(self, session: zenoh.Session, key: str, tag: str):
+        push = self._push
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            push((tag, None, sample.payload.to_bytes()), True)
+
+        return session.declare_subscriber(key, on_sample)
+
+    def liveliness(self, session: zenoh.Session, key: str):
+        push = self._push
+
+        def on_token(sample: zenoh.Sample) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            push(("alive" if alive else "gone", str(sample.key_expr), b""), False)
+
+        return session.liveliness().declare_subscriber(key, on_token, history=True)
+
+    def wake(self) -> None:
+        self._push(("wake", "", b""), False)
+
+    def arm(self, k: int) -> bool:
+        with self.lock:
+            if self.items:
+                return False
+            self.need = k
+            return True
+
+    def wait(self, timeout: float) -> None:
+        try:
+            self.signal.get(timeout=timeout)
+        except queue.Empty:
+            pass

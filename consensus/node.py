@@ -24,18 +24,15 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
-import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Outbox, make_config, send_report
+from deepteams.common.bus import Mailbox, Outbox, make_config, send_report
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
@@ -89,63 +86,6 @@ def node_config(opts: NodeOptions) -> zenoh.Config:
 
 class _Stopped(Exception):
     pass
-
-
-class Mailbox:
-    """The node's inbox with one wakeup per round: callbacks append to a deque and signal the
-    main thread only when the messages it waits for have all arrived (liveliness changes and
-    ``wake`` signal at once). ``arm(k)``: wake me after k more round messages, unless some are
-    already queued (then False: drain first)."""
-
-    def __init__(self) -> None:
-        self.items: deque = deque()
-        self.signal: queue.SimpleQueue = queue.SimpleQueue()
-        self.lock = threading.Lock()
-        self.need = 0
-
-    def _push(self, item, counts: bool) -> None:
-        with self.lock:
-            self.items.append(item)
-            if counts:
-                self.need -= 1
-                fire = self.need == 0
-            else:
-                fire = True
-        if fire:
-            self.signal.put(None)
-
-    def subscribe(self, session: zenoh.Session, key: str, tag: str):
-        push = self._push
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            push((tag, None, sample.payload.to_bytes()), True)
-
-        return session.declare_subscriber(key, on_sample)
-
-    def liveliness(self, session: zenoh.Session, key: str):
-        push = self._push
-
-        def on_token(sample: zenoh.Sample) -> None:
-            alive = sample.kind == zenoh.SampleKind.PUT
-            push(("alive" if alive else "gone", str(sample.key_expr), b""), False)
-
-        return session.liveliness().declare_subscriber(key, on_token, history=True)
-
-    def wake(self) -> None:
-        self._push(("wake", "", b""), False)
-
-    def arm(self, k: int) -> bool:
-        with self.lock:
-            if self.items:
-                return False
-            self.need = k
-            return True
-
-    def wait(self, timeout: float) -> None:
-        try:
-            self.signal.get(timeout=timeout)
-        except queue.Empty:
-            pass
 
 
 class Node:
