@@ -3,7 +3,9 @@
 ``RUN_DIR/pids.json`` is rewritten atomically whenever a process starts or restarts:
 ``{"supervisor": pid, "server": pid, "recorder": pid, "agents": {"0": pid, ...}}`` (no
 ``server`` in consensus mode). Every detected fault becomes one entry of the summary's
-``faults`` list: ``{"kind", "who", "step", "detected_after_s", "recovered_after_s", "action"}``.
+``faults`` list: ``{"kind", "who", "step", "detected_after_s", "recovered_after_s", "action"}``;
+``RUN_DIR/faults.json`` holds that list as it grows (rewritten atomically at every change), for
+the recorder, which writes each entry into the recording as a ``foxglove.Log`` event.
 
 The nemesis injects faults for users' own fault studies, seeded and by step (the run's
 progress as the supervisor sees it). Its SPEC is a comma-separated list of items:
@@ -60,9 +62,11 @@ class Faults:
             self.write()
 
     def write(self) -> None:
-        tmp = self.out / "pids.json.tmp"
-        tmp.write_text(json.dumps(self.pids))
-        tmp.replace(self.out / "pids.json")
+        _write_json(self.out / "pids.json", self.pids)
+
+    def save(self) -> None:
+        """``RUN_DIR/faults.json``: the entries so far (called at every change)."""
+        _write_json(self.out / "faults.json", self.entries)
 
     def may_restart(self, agent: int) -> bool:
         return self.restarted.get(agent, 0) < self.restarts
@@ -82,6 +86,7 @@ class Faults:
         if action == "restarted":
             self.restarted[agent] = self.restarted.get(agent, 0) + 1
             self.open[agent] = (entry, now, ckpt.stat().st_size if ckpt.exists() else 0)
+        self.save()
         return entry
 
     def server_died(self, code: int, killed_at: float | None) -> None:
@@ -93,6 +98,7 @@ class Faults:
         self.entries.append(entry)
         self.restarted[-1] = self.restarted.get(-1, 0) + 1
         self.server_open = (entry, now)
+        self.save()
 
     def recorder_died(self, killed_at: float | None, recovered: dict) -> None:
         """The recorder exited: it is restarted into a new segment, its file recovered."""
@@ -102,12 +108,14 @@ class Faults:
                              "recovered_after_s": None, "action": "restarted", "segment": recovered})
         self.restarted[-2] = self.restarted.get(-2, 0) + 1
         self.recorder_open = (self.entries[-1], now)
+        self.save()
 
     def recorder_ready(self) -> None:
         if self.recorder_open is not None:
             entry, t = self.recorder_open
             entry["recovered_after_s"] = time.time() - t
             self.recorder_open = None
+            self.save()
 
     def progressed(self) -> None:
         """A step went by: a restarted server has recovered."""
@@ -115,6 +123,7 @@ class Faults:
             entry, t = self.server_open
             entry["recovered_after_s"] = time.time() - t
             self.server_open = None
+            self.save()
 
     def poll(self) -> None:
         """Close the entries of restarted agents that reported again (their checkpoint grew)."""
@@ -123,6 +132,7 @@ class Faults:
             if ckpt.exists() and ckpt.stat().st_size > size:
                 entry["recovered_after_s"] = time.time() - t
                 del self.open[agent]
+                self.save()
 
 
 @dataclass(frozen=True, order=True)
@@ -215,6 +225,12 @@ class Nemesis:
         for pid in list(self.resume_at):
             _signal(pid, signal.SIGCONT)
         self.resume_at.clear()
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj))
+    tmp.replace(path)
 
 
 def _signal(pid: int, sig: int) -> None:

@@ -219,6 +219,7 @@ def supervise(opts: RunOptions) -> dict:
                                       if j in nemesis.killed_at), default=None)
                     faults.agent_died(first, code, _last_step(structure, out, first), killed, "restarted")
                     faults.entries[-1]["who"] = name
+                    faults.save()
                     pid = launch_group[name]()
                     children.add(pid, name)
                     for j in ids_of(name):
