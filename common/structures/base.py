@@ -9,6 +9,7 @@ runs reproduce ``deepteams solve`` to the last bit.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -29,13 +30,14 @@ from deepteams.common.cost import max_violation, step_costs, team_cost
 from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.gauge import deep, public_quantities
 from deepteams.common.noise import team_noise
+from deepteams.common.parse import require_psd
 from deepteams.common.qp import QPSettings
 from deepteams.common.results import Result
 from deepteams.common.rhc import HorizonTemplate
-from deepteams.common.scenario import Scenario
-from deepteams.common.structures.core import Member, TeamStructure
+from deepteams.common.scenario import Phase, Scenario, deep_state_reference_to_standard
+from deepteams.common.structures.core import Member, TeamStructure, team_phases
 
-__all__ = ["BaseStructure", "BaseLaw", "public_of", "simulate_base", "METHODS"]
+__all__ = ["BaseStructure", "BaseLaw", "public_of", "simulate_base", "METHODS", "team_scenario"]
 
 METHODS = ("decomposed", "paper", "centralized")
 
@@ -44,6 +46,48 @@ def public_of(sc: Scenario) -> Public:
     """The public parameters of the scenario's own factors (what the server would compute)."""
     mu, alpha_bar, r_bar, kappa_max = public_quantities(sc.alpha, sc.gamma, sc.r)
     return Public(n=sc.n, mu=mu, alpha_bar=alpha_bar, r_bar=r_bar, kappa_max=kappa_max)
+
+
+def team_scenario(scp: Scenario, present: tuple[int, ...]) -> Scenario:
+    """The scenario of one phase (``scp = sc.for_phase(p)``) for the agents ``present`` alone.
+
+    A permanent loss makes a new phase on the slow time scale, as a time-varying attack does:
+    n is the number of agents present, and what depends on the team is recomputed from their
+    factors: mu, alphabar, rbar and kappa_max (from the registrations, by whoever computes the
+    public parameters), Example 1's standard-form Qbar (gammabar changes with the team,
+    deep_state_reference_to_standard), Assumption 1 and the bound construction's guarantee
+    (Theorems 2/3 or the announced split: ConfigError when the smaller team has none).
+    The whole team gives ``scp`` itself.
+    """
+    if len(present) == scp.n:
+        return scp
+    if not present:
+        raise ConfigError("--on-loss", "every agent is lost: no team is left")
+    idx = np.array(present, dtype=int)
+    alpha, gamma = scp.alpha[idx], scp.gamma[idx]
+    Qbar = scp.Qbar
+    if scp.local_reference == "deep_state":
+        Qbar_in = scp.Qbar if scp.Qbar_input is None else scp.Qbar_input
+        Qbar = deep_state_reference_to_standard(scp.Q, Qbar_in, alpha, gamma)
+    mu = float(np.mean(alpha**2 / gamma))
+    what = f"without agent(s) {sorted(set(range(scp.n)) - set(present))}"
+    if mu <= 0:
+        raise ConfigError("--on-loss", f"the agents left have no deep state ({what}: all factors zero)")
+    require_psd(scp.Q / mu + Qbar, "--on-loss", definite=False, what=f" as Q/mu + Qbar {what}")
+    require_psd(scp.R / mu + scp.Rbar, "--on-loss", definite=True, what=f" as R/mu + Rbar {what}")
+    team = scp.replace(n=int(idx.size), alpha=alpha, gamma=gamma, x0=scp.x0[idx], r=scp.r[idx], Qbar=Qbar,
+                       phases=(Phase(start=0, alpha=alpha, gamma=gamma, Qbar=Qbar),))
+    if team.constraints is not None:
+        try:
+            check_guarantee(team, method="decomposed")
+        except ConfigError as exc:
+            raise ConfigError("--on-loss", f"{what}: {exc}") from exc
+    return team
+
+
+def _window(team: Scenario, sc: Scenario, a: int, b: int) -> Scenario:
+    """``team`` (one phase) over steps a..b-1 of ``sc``: for per-step costs and violations."""
+    return team.replace(T=b - a, s=sc.s[a:b], qbar=sc.qbar[a:b])
 
 
 def _public_vector(p: Public) -> np.ndarray:
@@ -73,6 +117,7 @@ class BaseStructure(TeamStructure):
 
     kind = "base"
     methods = ("decomposed", "paper")
+    supports_loss = True
 
     @property
     def m(self) -> int:
@@ -96,9 +141,9 @@ class BaseStructure(TeamStructure):
         mu, alpha_bar, r_bar, kappa_max = public_quantities(C[:, 0], gamma, r)
         return np.concatenate([[mu, alpha_bar, kappa_max], r_bar])
 
-    def _public(self, v: np.ndarray) -> Public:
-        return Public(n=self.sc.n, mu=float(v[0]), alpha_bar=float(v[1]), r_bar=np.array(v[3:]),
-                      kappa_max=float(v[2]))
+    def _public(self, v: np.ndarray, n: int | None = None) -> Public:
+        return Public(n=self.sc.n if n is None else n, mu=float(v[0]), alpha_bar=float(v[1]),
+                      r_bar=np.array(v[3:]), kappa_max=float(v[2]))
 
     def check_public(self, public: np.ndarray) -> None:
         super().check_public(public)
@@ -110,11 +155,66 @@ class BaseStructure(TeamStructure):
         return {"mu": p.mu, "alpha_bar": p.alpha_bar, "r_bar": p.r_bar.tolist(), "kappa_max": p.kappa_max}
 
     def law(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
-            templates: dict | None = None, settings: QPSettings = QPSettings()) -> BaseLaw:
+            templates: dict | None = None, settings: QPSettings = QPSettings(),
+            n: int | None = None) -> BaseLaw:
         scp = self.sc.for_phase(member.phase)
-        ctrl = AgentController(scp, self._public(public), method, member.alpha, member.gamma, member.r,
+        p = self._public(public, n)
+        if p.n != self.sc.n and scp.local_reference == "deep_state":
+            # A smaller team (a permanent loss): Example 1's standard-form Qbar has gammabar in
+            # it, gammabar = k alphabar with the agent's own k = gamma_i / alpha_i (the form
+            # needs gamma proportional to alpha), as team_scenario computes it from all factors.
+            k = member.gamma / member.alpha
+            Qbar_in = scp.Qbar if scp.Qbar_input is None else scp.Qbar_input
+            scp = scp.replace(Qbar=Qbar_in + (k * p.alpha_bar - 2.0 * k) * scp.Q)
+        ctrl = AgentController(scp, p, method, member.alpha, member.gamma, member.r,
                                agent=member.agent, templates=templates, settings=settings)
         return BaseLaw(ctrl, member.A, member.B)
+
+    def check_team(self, phase: int, present: tuple[int, ...]) -> None:
+        team_scenario(self.sc.for_phase(phase), present)
+
+    def simulate_losses(self, losses: Mapping[int, int], method: str = "decomposed",
+                        settings: QPSettings = QPSettings()) -> Result:
+        return simulate_base(self.sc, method, settings, losses=losses)
+
+    def losses_cost(self, x: np.ndarray, u: np.ndarray, losses: Mapping[int, int] | None) -> float:
+        if not losses:
+            return self.cost(x, u)
+        total = 0.0
+        for ph in team_phases(self.sc, losses):
+            a, b, idx = ph.start, ph.end, list(ph.present)
+            team = _window(team_scenario(self.sc.for_phase(ph.phase), ph.present), self.sc, a, b)
+            total += float(step_costs(team, x[a:b][:, idx], u[a:b][:, idx]).sum())
+        return total
+
+    def losses_violation(self, x: np.ndarray, u: np.ndarray, losses: Mapping[int, int] | None) -> float:
+        if not losses:
+            return self.violation(x, u)
+        c = self.sc.constraints
+        if c is None:
+            return 0.0
+        worst = 0.0
+        for ph in team_phases(self.sc, losses):
+            idx = list(ph.present)
+            alpha = team_scenario(self.sc.for_phase(ph.phase), ph.present).alpha
+            xs = x[ph.start:ph.end][:, idx]
+            us = u[ph.start:min(ph.end, self.sc.T - 1)][:, idx]  # u_T = 0 is no decision
+            for v, lo, hi in ((xs, c.x_min, c.x_max), (us, c.u_min, c.u_max),
+                              (np.einsum("i,tid->td", alpha, xs) / len(idx), c.xbar_min, c.xbar_max),
+                              (np.einsum("i,tid->td", alpha, us) / len(idx), c.ubar_min, c.ubar_max)):
+                worst = max(worst, float(np.max(v - hi, initial=0.0)), float(np.max(lo - v, initial=0.0)))
+        return worst
+
+    def losses_deep_series(self, x: np.ndarray, losses: Mapping[int, int] | None) -> np.ndarray:
+        if not losses:
+            return self.deep_series(x)
+        out = np.empty((self.sc.T, self.sc.d_x))
+        for ph in team_phases(self.sc, losses):
+            alpha = team_scenario(self.sc.for_phase(ph.phase), ph.present).alpha
+            idx = list(ph.present)
+            for k in range(ph.start, ph.end):
+                out[k] = deep(x[k, idx], alpha)
+        return out
 
     def check_runtime(self, mode: str, method: str) -> None:
         super().check_runtime(mode, method)
@@ -153,7 +253,7 @@ def _step(sc: Scenario, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarr
 
 
 def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings = QPSettings(),
-                  vectorized: bool = True) -> Result:
+                  vectorized: bool = True, losses: Mapping[int, int] | None = None) -> Result:
     """Run the base model with all agents in this process.
 
     ``vectorized``: the local RHC problems of all agents at once (LocalTeam: every unconstrained
@@ -163,6 +263,10 @@ def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings
     When attacks change the factors mid-run, every phase starts from the state reached, with
     the public parameters, bounds and controllers recomputed for the new factors (the
     two-time-scale view of Section 5's Remark): what the runtime does on re-registration.
+
+    ``losses``: agent i leaves the team from step ``losses[i]`` (a permanent loss, ``deepteams
+    run --on-loss continue``): from there the phase is that of the agents present alone
+    (:func:`team_scenario`); a lost agent's states from its last step on are NaN, its actions 0.
     """
     if method not in METHODS:
         raise ConfigError("method", f"expected one of {', '.join(METHODS)}, found {method!r}")
@@ -174,12 +278,28 @@ def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings
     w = team_noise(sc.seed, n, T, sc.d_x, sc.noise_std)
     x[0] = sc.x0
     max_slack = 0.0
-    for a, b, scp in sc.segments():
-        max_slack = max(max_slack, _run_phase(scp, method, settings, a, b, x, u, xbar, w, vectorized))
-    wall = time.perf_counter() - t0
+    if not losses:
+        for a, b, scp in sc.segments():
+            max_slack = max(max_slack, _run_phase(scp, method, settings, a, b, x, u, xbar, w, vectorized))
+        return Result(
+            method=method, x=x, u=u, xbar=xbar, cost=team_cost(sc, x, u),
+            max_violation=max_violation(sc, x, u), wall_s=time.perf_counter() - t0, max_slack=max_slack,
+        )
+    for ph in team_phases(sc, losses):
+        idx = list(ph.present)
+        team = team_scenario(sc.for_phase(ph.phase), ph.present)
+        xs, us = x[:, idx], u[:, idx]  # the agents present, in agent order
+        max_slack = max(max_slack, _run_phase(team, method, settings, ph.start, ph.end, xs, us, xbar,
+                                              w[:, idx], vectorized))
+        x[:, idx], u[:, idx] = xs, us
+    for i, k in losses.items():  # not in the team from step k on
+        x[k:, i] = np.nan
+        u[k:, i] = 0.0
+    st = BaseStructure(sc)
     return Result(
-        method=method, x=x, u=u, xbar=xbar, cost=team_cost(sc, x, u),
-        max_violation=max_violation(sc, x, u), wall_s=wall, max_slack=max_slack,
+        method=method, x=x, u=u, xbar=xbar, cost=st.losses_cost(x, u, losses),
+        max_violation=st.losses_violation(x, u, losses), wall_s=time.perf_counter() - t0,
+        max_slack=max_slack, extra={"losses": {str(i): int(k) for i, k in losses.items()}},
     )
 
 

@@ -6,6 +6,7 @@ See :mod:`deepteams.common.structures` for what each method is for.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
@@ -17,7 +18,58 @@ from deepteams.common.qp import QPSettings
 from deepteams.common.scenario import Scenario
 from deepteams.common.wire import Shapes
 
-__all__ = ["Member", "AgentLaw", "TeamStructure", "Plant"]
+__all__ = ["Member", "AgentLaw", "TeamStructure", "Plant", "TeamPhase", "team_phases", "epoch_at",
+           "present_mask"]
+
+
+@dataclass(frozen=True)
+class TeamPhase:
+    """Steps start..end-1 with one set of factors and one set of agents (the slow time scale).
+
+    ``phase``: the scenario's own attack phase in force (Scenario.phase_index); ``present``: the
+    agents of the team, in agent order; ``epoch``: this phase's number, the Params' ``epoch``.
+    """
+
+    start: int
+    end: int
+    epoch: int
+    phase: int
+    present: tuple[int, ...]
+
+
+def team_phases(sc: Scenario, losses: Mapping[int, int] | None = None) -> list[TeamPhase]:
+    """The run's phases when agent i leaves the team from step ``losses[i]`` (a permanent loss).
+
+    A new phase starts at every step where the scenario's factors change (time-varying attacks)
+    and at every step from which an agent is removed; the epoch counts these starts, so epoch e
+    is in force from the e-th distinct start on (epoch 0 from step 0). Without losses the phases
+    are the scenario's own and the epoch is its attack phase.
+
+    >>> from deepteams.common.scenario import load
+    >>> sc = load("example1-attacked", overrides={"team.n": 4, "team.T": 30})
+    >>> sc.phase_starts
+    (0,)
+    >>> [(p.start, p.end, p.epoch, p.present) for p in team_phases(sc, {2: 10})]
+    [(0, 10, 0, (0, 1, 2, 3)), (10, 30, 1, (0, 1, 3))]
+    """
+    losses = dict(losses or {})
+    starts = sorted(set(sc.phase_starts) | {k for k in losses.values() if 0 < k < sc.T})
+    out = []
+    for e, (a, b) in enumerate(zip(starts, [*starts[1:], sc.T], strict=True)):
+        present = tuple(i for i in range(sc.n) if losses.get(i, sc.T) > a)
+        out.append(TeamPhase(start=a, end=b, epoch=e, phase=sc.phase_index(a), present=present))
+    return out
+
+
+def epoch_at(phases: list[TeamPhase], k: int) -> TeamPhase:
+    """The phase in force at step k (the first one before step 0)."""
+    return max((p for p in phases if p.start <= k), key=lambda p: p.start, default=phases[0])
+
+
+def present_mask(sc: Scenario, losses: Mapping[int, int] | None) -> np.ndarray:
+    """(T, n) bool: agent i is in the team at step t (t < losses[i])."""
+    until = np.array([dict(losses or {}).get(i, sc.T) for i in range(sc.n)])
+    return np.arange(sc.T)[:, None] < until[None, :]
 
 
 @dataclass(frozen=True)
@@ -67,6 +119,8 @@ class TeamStructure(ABC):
     kind: ClassVar[str] = ""
     #: kinds that can run with --method other than decomposed
     methods: ClassVar[tuple[str, ...]] = ("decomposed",)
+    #: kinds whose team can lose an agent mid-run (deepteams run --on-loss continue)
+    supports_loss: ClassVar[bool] = False
 
     def __init__(self, sc: Scenario) -> None:
         self.sc = sc
@@ -97,8 +151,10 @@ class TeamStructure(ABC):
 
     @abstractmethod
     def law(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
-            templates: dict | None = None, settings: QPSettings = QPSettings()) -> AgentLaw:
-        """Agent i's law from the public parameters (a vector of :meth:`public`)."""
+            templates: dict | None = None, settings: QPSettings = QPSettings(),
+            n: int | None = None) -> AgentLaw:
+        """Agent i's law from the public parameters (a vector of :meth:`public`) of a team of
+        ``n`` agents (the Params' n; None: the scenario's, the whole team)."""
 
     def contribution(self, member: Member, x: np.ndarray) -> np.ndarray:
         """c_i x_i' (m, d_x): what agent i contributes to the aggregate."""
@@ -154,6 +210,41 @@ class TeamStructure(ABC):
     def templates(self, method: str) -> dict:
         """QP templates to build once before forking the agents ({} when there are none)."""
         return {}
+
+    # -- permanent loss of agents (a new phase with the agents present)
+    def check_team(self, phase: int, present: tuple[int, ...]) -> None:
+        """ConfigError unless the agents ``present`` can go on as a team in attack phase
+        ``phase`` (after a permanent loss): the kind must support it, and the smaller team must
+        still meet Assumption 1 and the bound construction's guarantee."""
+        if len(present) != self.n:
+            self._refuse_losses()
+
+    def _refuse_losses(self) -> None:
+        raise ConfigError("--on-loss", f"a {self.kind} team cannot lose an agent mid-run (only the "
+                                       "base model can): use --on-loss fail")
+
+    def simulate_losses(self, losses: Mapping[int, int], method: str = "decomposed",
+                        settings: QPSettings = QPSettings()):
+        """The in-process run in which agent i leaves the team from step ``losses[i]``."""
+        if losses:
+            self._refuse_losses()
+        return self.simulate(method, settings)
+
+    def losses_cost(self, x: np.ndarray, u: np.ndarray, losses: Mapping[int, int] | None) -> float:
+        """The team cost counting, at each step, the agents present (see :func:`team_phases`)."""
+        if losses:
+            self._refuse_losses()
+        return self.cost(x, u)
+
+    def losses_violation(self, x: np.ndarray, u: np.ndarray, losses: Mapping[int, int] | None) -> float:
+        if losses:
+            self._refuse_losses()
+        return self.violation(x, u)
+
+    def losses_deep_series(self, x: np.ndarray, losses: Mapping[int, int] | None) -> np.ndarray:
+        if losses:
+            self._refuse_losses()
+        return self.deep_series(x)
 
     # -- the whole team, in one process
     @abstractmethod

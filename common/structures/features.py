@@ -71,8 +71,8 @@ class FeatureStructure(TeamStructure):
     def public(self, C: np.ndarray, gamma: np.ndarray, r: np.ndarray) -> np.ndarray:
         return feature_public(C, gamma, r).to_vector()
 
-    def _public(self, v: np.ndarray) -> FeaturePublic:
-        return FeaturePublic.from_vector(v, self.sc.n, self.m, self.sc.d_x)
+    def _public(self, v: np.ndarray, n: int | None = None) -> FeaturePublic:
+        return FeaturePublic.from_vector(v, self.sc.n if n is None else n, self.m, self.sc.d_x)
 
     def check_public(self, public: np.ndarray) -> None:
         super().check_public(public)
@@ -83,8 +83,9 @@ class FeatureStructure(TeamStructure):
         return {"M": p.M.tolist(), "FR": p.FR.tolist(), "feat": [float(v) for v in public]}
 
     def law(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
-            templates: dict | None = None, settings: QPSettings = QPSettings()) -> FeatureLaw:
-        return FeatureLaw(FeatureAgentController(self.prob, self._public(public), member.c, member.gamma,
+            templates: dict | None = None, settings: QPSettings = QPSettings(),
+            n: int | None = None) -> FeatureLaw:
+        return FeatureLaw(FeatureAgentController(self.prob, self._public(public, n), member.c, member.gamma,
                                                  member.r))
 
     def check_runtime(self, mode: str, method: str) -> None:

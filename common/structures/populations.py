@@ -94,8 +94,8 @@ class PopulationStructure(TeamStructure):
     def public(self, C: np.ndarray, gamma: np.ndarray, r: np.ndarray) -> np.ndarray:
         return population_public(self.model, self._alpha(C), gamma, r).to_vector()
 
-    def _public(self, v: np.ndarray) -> PopulationPublic:
-        return PopulationPublic.from_vector(v, self.sc.n, self.model.S, self.sc.d_x)
+    def _public(self, v: np.ndarray, n: int | None = None) -> PopulationPublic:
+        return PopulationPublic.from_vector(v, self.sc.n if n is None else n, self.model.S, self.sc.d_x)
 
     def check_public(self, public: np.ndarray) -> None:
         super().check_public(public)
@@ -107,9 +107,10 @@ class PopulationStructure(TeamStructure):
                 "kappa_max": p.kappa_max.tolist(), "pop": [float(v) for v in public]}
 
     def law(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
-            templates: dict | None = None, settings: QPSettings = QPSettings()) -> PopulationLaw:
+            templates: dict | None = None, settings: QPSettings = QPSettings(),
+            n: int | None = None) -> PopulationLaw:
         # Own templates: the shared ones of the supervisor are for one model.
-        ctrl = PopulationAgentController(self.sc, self.model, self._public(public), member.agent,
+        ctrl = PopulationAgentController(self.sc, self.model, self._public(public, n), member.agent,
                                          member.alpha, member.gamma, member.r, settings=settings)
         return PopulationLaw(ctrl, self.model.pops)
 
