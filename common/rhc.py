@@ -108,10 +108,19 @@ def rows_times(Z: np.ndarray, W: np.ndarray) -> np.ndarray:
     operations in the same order whatever m, so a row computed alone equals the same row
     computed in a batch to the last bit.
     """
+    m, p = Z.shape
+    if m * p * W.shape[1] <= _ACCUMULATE_MAX:
+        # The same sum in one call: add.accumulate is sequential by definition (r_j = r_{j-1}
+        # + P_j), so these are the loop's operations in the loop's order, 5x faster for one row.
+        return np.add.accumulate(Z[:, :, None] * W[None, :, :], axis=1)[:, -1]
     out = Z[:, 0:1] * W[0]
-    for j in range(1, Z.shape[1]):
+    for j in range(1, p):
         out += Z[:, j:j + 1] * W[j]
     return out
+
+
+_ACCUMULATE_MAX = 1 << 16
+"""Largest m p q for which :func:`rows_times` builds the (m, p, q) products at once (512 KiB)."""
 
 
 def inside_rows(V: np.ndarray, Y: np.ndarray, v_lo, v_hi, y_lo, y_hi) -> np.ndarray:
@@ -305,6 +314,7 @@ class RecedingHorizon:
         self.what = what
         self.kind = FastPathStats.kind(what)
         self._qps: dict[int, HorizonQP] = {}
+        self._box: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.last_slack = 0.0
         self.last_plan: np.ndarray | None = None  # planned y_1..y_h (h, d_x) of the last solve
         self.last_actions: np.ndarray | None = None  # its v_0..v_{h-1} (h, d_u)
@@ -336,6 +346,14 @@ class RecedingHorizon:
         self.last_slack, self.last_plan, self.last_actions = slack, plan, v.copy()
         return v[0].copy()
 
+    def _box_matrices(self, h: int) -> tuple[np.ndarray, np.ndarray]:
+        """(P_v (nv, nv) contiguous, I_nv) of horizon h, made once."""
+        mats = self._box.get(h)
+        if mats is None:
+            nv = self.template(h).v_lo.size
+            mats = self._box[h] = (np.ascontiguousarray(self.template(h).P[:nv, :nv]), np.eye(nv))
+        return mats
+
     def unconstrained_rows(self, h: int, y0: np.ndarray, ref: np.ndarray, v_lo, v_hi, y_lo,
                            y_hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The fast path of m QPs of horizon h >= 1 with constant references q_tau = Q ref.
@@ -364,22 +382,23 @@ class RecedingHorizon:
         """
         tpl = self.template(h)
         m, nv = V0.shape
-        lo = np.broadcast_to(v_lo, (m, nv))
-        hi = np.broadcast_to(v_hi, (m, nv))
-        Z = np.concatenate([y0, ref], axis=1)
-        C = rows_times(Z, tpl.Wc)
-        Pv = np.ascontiguousarray(tpl.P[:nv, :nv])
-        eye = np.eye(nv)
+        Pv, eye = self._box_matrices(h)
+        lo_all = np.ndim(v_lo) == 2  # per-row sides (else one side for all rows: broadcast)
+        hi_all = np.ndim(v_hi) == 2
+        C = rows_times(np.concatenate([y0, ref], axis=1), tpl.Wc)
         V = np.zeros((m, nv))
         done = np.zeros(m, dtype=bool)
-        s_lo, s_hi = lo > V0, hi < V0
+        s_lo, s_hi = v_lo > V0, v_hi < V0
         rows = np.arange(m)  # rows still iterating
         for _ in range(max_iter):
             if rows.size == 0:
                 break
-            lo_r, hi_r, C_r = lo[rows], hi[rows], C[rows]
+            every = rows.size == m
+            lo_r = v_lo[rows] if lo_all and not every else v_lo
+            hi_r = v_hi[rows] if hi_all and not every else v_hi
+            C_r = C if every else C[rows]
             act = s_lo | s_hi
-            M = np.where(act[:, :, None], eye[None], Pv[None])  # active rows: v_j = bound_j
+            M = np.where(act[:, :, None], eye, Pv)  # active rows: v_j = bound_j
             rhs = np.where(s_lo, lo_r, np.where(s_hi, hi_r, -C_r))
             X = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
             X = np.where(s_lo, lo_r, np.where(s_hi, hi_r, X))

@@ -138,6 +138,19 @@ def test_rows_are_bit_identical_alone_or_in_a_batch(seed, d_x, d_u, h, m) -> Non
         np.testing.assert_allclose(Y[i], y_star, rtol=0, atol=1e-11 * (1 + np.abs(y_star).max()))
 
 
+def test_rows_times_one_row_equals_that_row_of_a_large_batch() -> None:
+    """Small products go through add.accumulate, large ones through the column loop: a row
+    computed alone (an agent) equals the same row of the team's batch (``solve``) bit for bit."""
+    rng = np.random.default_rng(7)
+    for p, q in ((4, 40), (20, 20), (1, 3)):
+        W = rng.standard_normal((p, q)) * 10.0 ** rng.uniform(-3, 3, (p, q))
+        m = rhc._ACCUMULATE_MAX // (p * q) + 50  # the batch takes the loop
+        Z = rng.standard_normal((m, p)) * 10.0 ** rng.uniform(-3, 3, (m, p))
+        batch = rhc.rows_times(Z, W)
+        for i in (0, m // 3, m - 1):
+            np.testing.assert_array_equal(rhc.rows_times(Z[i:i + 1], W)[0], batch[i])
+
+
 def test_rows_times_is_the_matrix_product() -> None:
     rng = np.random.default_rng(1)
     Z, W = rng.standard_normal((7, 5)), rng.standard_normal((5, 3))
