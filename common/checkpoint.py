@@ -50,8 +50,11 @@ class Checkpoint:
         if self._fd is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        rec = np.concatenate([[float(k), float(slack)], x, u_prev, np.nan_to_num(X_prev).reshape(-1)])
-        os.write(self._fd, rec.astype(np.float64).tobytes())
+        X = np.asarray(X_prev, dtype=np.float64).reshape(-1)
+        if not np.isfinite(X).all():
+            X = np.nan_to_num(X)
+        rec = np.concatenate([(float(k), float(slack)), x, u_prev, X])
+        os.write(self._fd, rec.astype(np.float64, copy=False).tobytes())
 
     def close(self) -> None:
         if self._fd is not None:

@@ -173,7 +173,9 @@ MESSAGE_TYPES: dict[int, type[Message]] = {
 
 
 def _vec(v: Any) -> list[float]:
-    return [float(a) for a in np.asarray(v, dtype=float).reshape(-1)]
+    if type(v) is tuple and all(type(a) is float for a in v):
+        return list(v)  # already flat Python floats (every decoded message)
+    return np.asarray(v, dtype=float).reshape(-1).tolist()
 
 
 def encode(msg: Message) -> bytes:
