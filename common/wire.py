@@ -14,6 +14,7 @@ sender matches the key the message came on. Failures raise :class:`ProtocolError
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -190,10 +191,14 @@ def encode(msg: Message) -> bytes:
         elif kind == "int":
             value = int(value)
         body.append(value)
-    return msgpack.packb(
-        [msg.TAG, VERSION, int(msg.sender), int(msg.step), int(msg.seq), int(msg.stamp_ns), *body],
-        use_bin_type=True,
-    )
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:  # one per thread (a Packer is not thread-safe); packb builds one per call
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(
+        [msg.TAG, VERSION, int(msg.sender), int(msg.step), int(msg.seq), int(msg.stamp_ns), *body])
+
+
+_PACKERS = threading.local()
 
 
 def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
@@ -225,6 +230,8 @@ def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
         want = {"x": shapes.d_x, "u": shapes.d_u, "z": shapes.d_z}[kind]
         if want and len(value) != want:
             raise ProtocolError(f"field {name}: expected {want} numbers, found {len(value)}")
+    if all(type(a) is float for a in value) and all(map(math.isfinite, value)):
+        return tuple(value)  # what encode writes: the common case, checked in two C-level passes
     out = []
     for a in value:
         if isinstance(a, bool) or not isinstance(a, int | float) or not math.isfinite(a):
