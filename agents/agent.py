@@ -71,7 +71,9 @@ class Agent:
         self.member = self.st.member(i, 0)
         self.plant = self.st.plant(self.member)
         self.law: AgentLaw | None = None
-        self.law_phase = -1
+        self.law_phase = -1  # the attack phase of the law in force
+        self.law_epoch = -1  # the Params' epoch of the law in force (a permanent loss: a new one)
+        self.team_n = sc.n  # the Params' n of the law in force
         self.pending: Deep | None = None
         self.k = 0
         self.u_prev = np.zeros(sc.d_u)
@@ -157,13 +159,22 @@ class Agent:
 
     # -- messages
     def on_params(self, p: Params) -> None:
-        if p.epoch != self.phase or self.law_phase >= self.phase:
+        """New public parameters: the law from the Params' n and public vector.
+
+        The epoch counts the phases of the run (attack boundaries and permanent losses, in step
+        order; common/structures: team_phases), so this agent takes a Params of its own attack
+        phase (that of the Params' step) with a newer epoch than its law's: new factors, or the
+        team without an agent lost for good, from the Params' step on.
+        """
+        if self.sc.phase_index(max(p.step, 0)) != self.phase or p.epoch <= self.law_epoch:
             return
         public = np.array(p.public)
         self.st.check_public(public)
-        self.law = self.st.law(public, self.member, method=self.opts.method,
-                               templates=self.opts.templates if self.phase == 0 else None)
-        self.law_phase = self.phase
+        first = self.law is None
+        # The shared templates are the whole team's of phase 0: not for a smaller team's boxes.
+        shared = self.opts.templates if self.phase == 0 and p.n == self.sc.n else None
+        self.law = self.st.law(public, self.member, method=self.opts.method, templates=shared, n=p.n)
+        self.law_phase, self.law_epoch, self.team_n = self.phase, p.epoch, p.n
         if self.resumed and self.opts.mode == "predicted" and self.k > 0:
             self.resumed = False
             self.status = "running"
@@ -172,7 +183,7 @@ class Agent:
             self.law.act(self.k - 1, self.x[self.k - 1], self.X_prev)
             self.step_from(self.law.predict(self.k - 1, self.X_prev))
             return
-        if self.phase == 0 or self.resumed:
+        if first and (self.phase == 0 or self.resumed):
             self.resumed = False
             self.status = "running"
             self.publish_state()
@@ -271,7 +282,7 @@ class Agent:
         t = time.thread_time_ns()
         if tag == "params":
             p = decode(payload, self.shapes, expect=Params, sender=CLOUD)
-            if p.n != self.sc.n:
+            if not 1 <= p.n <= self.sc.n:  # fewer after a permanent loss, never more
                 raise ProtocolError(f"params for n = {p.n}, this run has n = {self.sc.n}")
             self.msg_ns += time.thread_time_ns() - t
             self.on_params(p)
@@ -286,6 +297,7 @@ class Agent:
         return {"agent": self.i, "steps": self.steps, "status": self.status, "max_slack": self.max_slack,
                 "finished_at": time.time(), "dropped": self.dropped, "lagged": self.lagged,
                 "qp_failures": self.qp_failures, "last_failure": self.last_failure,
+                "epoch": self.law_epoch, "team_n": self.team_n,
                 "solve_ns": self.solve_ns, "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
 
 

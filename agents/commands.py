@@ -70,7 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=not args.no_progress and not args.json, timeout=args.timeout,
         consensus=consensus, record=not args.no_record, foxglove=args.foxglove,
         secure=args.secure, certs=args.certs, restarts=args.restarts, nemesis=args.nemesis,
-        agents_per_process=args.agents_per_process,
+        agents_per_process=args.agents_per_process, extra={"on_loss": args.on_loss},
     ))
     if args.json:
         print(json.dumps(summary))
@@ -229,6 +229,11 @@ def add_all(sub) -> None:
     g.add_argument("--restarts", type=int, default=3, metavar="N",
                    help="restart a crashed agent up to N times (broadcast and consensus modes); it "
                         "resumes from its last reported step and the run stays exact (default 3)")
+    g.add_argument("--on-loss", choices=("continue", "fail"), default=None,
+                   help="an agent that dies with its restarts used up: 'continue' (default) removes "
+                        "it from the team as a new phase (n, mu, alphabar and the bounds of the "
+                        "agents left) and the run finishes; 'fail' fails the run. Broadcast mode "
+                        "only: consensus and predicted runs fail on a loss and refuse 'continue'")
     g.add_argument("--nemesis", metavar="SPEC",
                    help="inject faults, seeded: 'seed=1,kill-agents=10', 'kill-agent=I@STEP', "
                         "'pause-agent=I@STEP:SECONDS' (see the README)")

@@ -7,6 +7,12 @@
 ``RUN_DIR/faults.json`` holds that list as it grows (rewritten atomically at every change), for
 the recorder, which writes each entry into the recording as a ``foxglove.Log`` event.
 
+Permanent loss: an agent that dies with its restarts used up is, with ``--on-loss continue``,
+an ``agent crash`` entry with action ``removed``: :meth:`Faults.lost` tells the cloud server
+(RUN_DIR/lost.json, broker/server.py) and the entry is closed (``recovered_after_s``,
+``removed_from_step``) once the server has removed it from the team (RUN_DIR/removed.json).
+With ``--on-loss fail`` the entry's action is ``run failed`` and the run fails.
+
 The nemesis injects faults for users' own fault studies, seeded and by step (the run's
 progress as the supervisor sees it). Its SPEC is a comma-separated list of items:
 
@@ -36,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepteams.broker.server import read_removed, write_lost
 from deepteams.common.errors import ConfigError
 
 __all__ = ["Faults", "NemesisEvent", "parse_nemesis", "Nemesis"]
@@ -52,6 +59,8 @@ class Faults:
         self.open: dict[int, tuple[dict, float, int]] = {}  # agent -> (entry, restart time, ckpt size)
         self.server_open: tuple[dict, float] | None = None
         self.recorder_open: tuple[dict, float] | None = None
+        self.lost_agents: set[int] = set()  # lost for good, removed from the team by the server
+        self.removal_open: dict[int, tuple[dict, float]] = {}  # agent -> (entry, time declared)
 
     def started(self, role: str, pid: int, agent: int | None = None, *, write: bool = True) -> None:
         if agent is None:
@@ -88,6 +97,19 @@ class Faults:
             self.open[agent] = (entry, now, ckpt.stat().st_size if ckpt.exists() else 0)
         self.save()
         return entry
+
+    def lost(self, agents: list[int], code: int, step: int, killed_at: float | None, who: str) -> None:
+        """``agents`` (one process) died with their restarts used up: they leave the team. The
+        cloud server removes them from the earliest step it has not broadcast (a new phase)."""
+        first = agents[0]
+        entry = self.agent_died(first, code, step, killed_at, "removed")
+        entry["who"] = who
+        self.lost_agents |= set(agents)
+        write_lost(self.out, self.lost_agents)
+        now = time.time()
+        for i in agents:
+            self.removal_open[i] = (entry, now)
+        self.save()
 
     def server_died(self, code: int, killed_at: float | None) -> None:
         """The cloud server exited abnormally: it is restarted; recovered at the next step."""
@@ -126,13 +148,22 @@ class Faults:
             self.save()
 
     def poll(self) -> None:
-        """Close the entries of restarted agents that reported again (their checkpoint grew)."""
+        """Close the entries of restarted agents that reported again (their checkpoint grew),
+        and of lost agents the cloud server has removed from the team."""
         for agent, (entry, t, size) in list(self.open.items()):
             ckpt = self.out / "agents" / f"{agent}.ckpt"
             if ckpt.exists() and ckpt.stat().st_size > size:
                 entry["recovered_after_s"] = time.time() - t
                 del self.open[agent]
                 self.save()
+        if self.removal_open:
+            removed = read_removed(self.out)
+            for agent, (entry, t) in list(self.removal_open.items()):
+                if agent in removed:
+                    entry["recovered_after_s"] = time.time() - t
+                    entry["removed_from_step"] = removed[agent]
+                    del self.removal_open[agent]
+                    self.save()
 
 
 @dataclass(frozen=True, order=True)

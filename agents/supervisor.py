@@ -10,6 +10,17 @@ TLS, each process holds its own role's certificate (made into RUN_DIR/certs when
 given), the server's router enforces default-deny access control per role, and in consensus
 mode each peer admits neighbour j only on ``agent/<j>/**`` (deepteams.common.security). The
 trajectory is the plain run's, bit for bit.
+
+Permanent loss (``--on-loss``, in ``RunOptions.extra["on_loss"]``): an agent that dies with its
+``--restarts`` used up fails the run (``fail``) or, with ``continue`` (the default in broadcast
+mode), leaves the team: the cloud server removes it from the earliest step it has not broadcast
+as a new phase (n, mu, alphabar and the bounds of the agents present; broker/server.py) and the
+run finishes. The summary's cost, violation and deep state count the agents present at each
+step (common/structures: team_phases), ``removed`` maps each lost agent to the step it left
+from, ``phases`` lists every phase (first step, epoch, n), and the lost agent's trajectory is its
+checkpoint's up to its last step in the team (NaN after). Consensus and predicted runs have no
+server to announce a new phase: a loss fails them, and an explicit ``--on-loss continue`` is
+refused at the start.
 """
 
 from __future__ import annotations
@@ -49,14 +60,40 @@ from deepteams.agents.processes import (
     stop_recorder,
     wait_ready,
 )
+from deepteams.broker.server import read_removed
 from deepteams.common.bus import free_endpoint
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ConfigError
 from deepteams.common.results import save_trajectory
 from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
+from deepteams.common.structures.core import present_mask, team_phases
 
-__all__ = ["RunOptions", "supervise", "new_run_id"]
+__all__ = ["RunOptions", "supervise", "new_run_id", "ON_LOSS", "on_loss_policy"]
+
+ON_LOSS = ("continue", "fail")
+
+
+def on_loss_policy(opts: RunOptions, structure: TeamStructure) -> bool:
+    """True when a permanent loss removes the agent (--on-loss continue), False when it fails
+    the run. ConfigError (exit 2) for an explicit continue that this run cannot do."""
+    on_loss = opts.extra.get("on_loss")
+    if on_loss is not None and on_loss not in ON_LOSS:
+        raise ConfigError("--on-loss", f"expected one of {', '.join(ON_LOSS)}, found {on_loss!r}")
+    if on_loss == "fail":
+        return False
+    if opts.mode != "broadcast":
+        if on_loss == "continue":
+            why = ("consensus peers have no cloud server to announce a new phase (n and the "
+                   "neighbours' weights would change)" if opts.mode == "consensus" else
+                   "predicted agents hear nothing after registration, so no new phase reaches them")
+            raise ConfigError("--on-loss", f"continue needs broadcast mode: {why}; use --on-loss fail")
+        return False
+    if not structure.supports_loss:
+        if on_loss == "continue":
+            structure.check_team(0, ())  # says which kinds can
+        return False  # the default for a kind that cannot: fail, as --on-loss fail
+    return True
 
 def supervise(opts: RunOptions) -> dict:
     """Run the scenario over real processes; return the summary (also written to RUN_DIR)."""
@@ -67,6 +104,7 @@ def supervise(opts: RunOptions) -> dict:
     sc = opts.scenario
     structure = structure_of(sc)  # once, before the forks: every process shares it
     structure.check_runtime(opts.mode, opts.method)
+    removable = on_loss_policy(opts, structure)
     if opts.agents_per_process < 1:
         raise ConfigError("--agents-per-process",
                           f"expected an integer >= 1, found {opts.agents_per_process}")
@@ -234,6 +272,9 @@ def supervise(opts: RunOptions) -> dict:
                     pid = launch[i]()
                     children.add(pid, name)
                     faults.started("agent", pid, i)
+                elif name.startswith("agent") and not faults.may_restart(first_id(name)):
+                    # Its restarts are used up: a permanent loss.
+                    failure = _lose(structure, faults, nemesis, out, name, code, removable)
                 else:
                     failure = f"{name} exited with code {code}"
             if failure:
@@ -287,11 +328,52 @@ def supervise(opts: RunOptions) -> dict:
     return summary
 
 
+def _lose(structure: TeamStructure, faults: Faults, nemesis: Nemesis | None, out: Path, name: str,
+          code: int, removable: bool) -> str | None:
+    """Agent process ``name`` died for good: remove its agents from the team (None) or fail the
+    run (the failure's text), recording the fault either way."""
+    ids = ids_of(name)
+    killed = min((t for j in ids if nemesis is not None and (t := nemesis.killed_at.pop(j, None))),
+                 default=None)
+    step = _last_step(structure, out, ids[0])
+    failure = f"{name} exited with code {code}"
+    if removable:
+        left = tuple(i for i in range(structure.n) if i not in faults.lost_agents | set(ids))
+        try:
+            for p in range(len(structure.sc.phase_starts)):
+                structure.check_team(p, left)
+        except ConfigError as exc:
+            failure += f"; it is lost for good and the team cannot go on without it: {exc}"
+        else:
+            faults.lost(ids, code, step, killed, name)
+            return None
+    faults.agent_died(ids[0], code, step, killed, "run failed")
+    faults.entries[-1]["who"] = name
+    faults.save()
+    return failure
+
+
 def _last_step(structure: TeamStructure, out: Path, i: int) -> int:
     """The last step agent i reported (its checkpoint), -1 before its first report."""
     sc = structure.sc
     r = Checkpoint(out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, structure.m).read()
     return -1 if r is None else r.step
+
+
+def _lost_trajectory(structure: TeamStructure, out: Path, i: int, until: int, x: np.ndarray,
+                     u: np.ndarray) -> None:
+    """Agent i's states and actions while it was in the team (steps < ``until``), from its
+    checkpoint; its last action counts 0 (no actuation) if it died before recording it."""
+    sc = structure.sc
+    r = Checkpoint(out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, structure.m).read()
+    if r is None:
+        return
+    for k, xk in r.xs.items():
+        if k < until:
+            x[k, i] = xk
+    for k, uk in r.us.items():
+        if k < until:
+            u[k, i] = uk
 
 
 def _hung(out: Path) -> list[dict]:
@@ -308,6 +390,7 @@ def _hung(out: Path) -> list[dict]:
 def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, status: str,
                failure: str | None, t0: float, t_forked: float, endpoint: str) -> dict:
     sc = structure.sc
+    losses = read_removed(out)  # the cloud server's removals: agent -> the step it left from
     x = np.full((sc.T, sc.n, sc.d_x), np.nan)
     u = np.zeros((sc.T, sc.n, sc.d_u))
     messages = bytes_ = 0
@@ -322,6 +405,8 @@ def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, 
         f = out / "agents" / f"{i}.npz"
         if not f.exists():
             missing.append(i)
+            if i in losses:
+                _lost_trajectory(structure, out, i, losses[i], x, u)
             continue
         with np.load(f) as z:
             x[:, i], u[:, i] = z["x"], z["u"]
@@ -346,8 +431,9 @@ def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, 
         broker = json.loads(bf.read_text())
         messages += broker.get("messages", 0)
         bytes_ += broker.get("bytes", 0)
-    complete = not missing and np.isfinite(x).all()
-    xbar = structure.deep_series(x)
+    present = present_mask(sc, losses)
+    complete = set(missing) <= set(losses) and bool(np.isfinite(x[present]).all())
+    xbar = structure.losses_deep_series(x, losses)
     stepping = broker.get("stepping_s")
     if opts.mode in ("consensus", "predicted") and finished:
         start = max(registered) if registered else broker.get("registered_at")
@@ -360,8 +446,8 @@ def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, 
     summary = {
         "scenario": sc.name, "run": run, "mode": opts.mode, "method": opts.method,
         "status": status, "interrupted": status == "interrupted", "n": sc.n, "T": sc.T,
-        "cost": structure.cost(x, u) if complete else None,
-        "max_violation": structure.violation(x, u) if complete else None,
+        "cost": structure.losses_cost(x, u, losses) if complete else None,
+        "max_violation": structure.losses_violation(x, u, losses) if complete else None,
         "max_slack": max_slack,
         "wall_s": None,
         "steps_per_s": (sc.T / stepping) if stepping else None,
@@ -377,12 +463,17 @@ def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, 
             "overhead": (cpu_ns - solve_ns - msg_ns) / 1e3 / max(agent_steps, 1),
         },
         "endpoint": endpoint, "run_dir": str(out),
+        # Permanent losses: the cost above counts the agents present at each step.
+        "removed": {str(i): k for i, k in sorted(losses.items())},
+        "phases": [{"step": p.start, "epoch": p.epoch, "n": len(p.present)}
+                   for p in team_phases(sc, losses)],
     }
     if failure:
         summary["error"] = failure
     if "error" in broker:
         summary["error"] = broker["error"]
-    save_trajectory(out / "trajectory.npz", x, u, xbar, sc.s, sc.attacked_agents, summary)
+    save_trajectory(out / "trajectory.npz", x, u, xbar, sc.s, sc.attacked_agents, summary,
+                    present=present if losses else None)
     if np.isfinite(xhat).any():
         np.save(out / "xhat.npy", xhat)
     return summary

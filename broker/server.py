@@ -16,6 +16,16 @@ for a phase the run has not reached, is dropped. In a secure run (``certs``: mut
 router's access control of deepteams.common.security) only agent i's certificate may put on
 agent i's keys, so these checks bind each registration to an identity.
 
+Permanent loss (``deepteams run --on-loss continue``): the supervisor lists the agents it will
+not restart again in RUN_DIR/lost.json (:func:`write_lost`); the server reads it whenever it
+waits (at least every 0.25 s) and removes such an agent from the earliest step it has not
+broadcast yet. That step starts a new phase (common/structures: team_phases): new Params with
+the next epoch, n = the agents present and the public parameters of their registrations; from
+then on the aggregate is theirs, (1/n) over them. Its decisions go to RUN_DIR/removed.json
+(agent -> step), which a restarted server reads back, so a removal survives a server restart.
+Epochs count the phase starts, attack boundaries and removal steps together (one epoch per
+distinct step); agents take the Params of their own attack phase (that of the Params' step).
+
 ``--out DIR`` of ``deepteams broker`` (``outputs``) also writes DIR/summary.json and
 DIR/trajectory.npz (x, u, xbar as ``deepteams run`` writes them), rebuilt from what the server
 received: x_t from each step's State, u_t from the next State's ``u_prev`` (u_T = 0, as the
@@ -36,11 +46,12 @@ import zenoh
 
 from deepteams.common.bus import Inbox, Outbox, make_config, send_report
 from deepteams.common.certs import SERVER
-from deepteams.common.errors import ProtocolError, RunError
+from deepteams.common.errors import ConfigError, ProtocolError, RunError
 from deepteams.common.results import save_trajectory
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
+from deepteams.common.structures.core import TeamPhase, epoch_at, present_mask, team_phases
 from deepteams.common.wire import (
     CLOUD,
     Control,
@@ -55,7 +66,47 @@ from deepteams.common.wire import (
     rows,
 )
 
-__all__ = ["BrokerOptions", "serve"]
+__all__ = ["BrokerOptions", "serve", "LOST_FILE", "REMOVED_FILE", "write_lost", "read_lost", "read_removed"]
+
+LOST_FILE = "lost.json"
+"""RUN_DIR/lost.json: ``{"agents": [i, ...]}``, the agents lost for good (the supervisor's)."""
+
+REMOVED_FILE = "removed.json"
+"""RUN_DIR/removed.json: ``{"i": step}``, the step agent i left the team from (the server's)."""
+
+LOSS_POLL_S = 0.25
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj))
+    tmp.replace(path)
+
+
+def write_lost(out: Path, agents: set[int]) -> None:
+    """Tell the cloud server that these agents are lost for good (atomic rewrite)."""
+    _write_json(Path(out) / LOST_FILE, {"agents": sorted(agents)})
+
+
+def read_lost(out: Path | None) -> set[int]:
+    f = None if out is None else Path(out) / LOST_FILE
+    if f is None or not f.exists():
+        return set()
+    try:
+        return {int(i) for i in json.loads(f.read_text())["agents"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return set()
+
+
+def read_removed(out: Path | None) -> dict[int, int]:
+    """The server's removals so far: agent -> the first step it is not in the team."""
+    f = None if out is None else Path(out) / REMOVED_FILE
+    if f is None or not f.exists():
+        return {}
+    try:
+        return {int(i): int(k) for i, k in json.loads(f.read_text()).items()}
+    except (OSError, ValueError, AttributeError, TypeError):
+        return {}
 
 
 @dataclass
@@ -114,6 +165,13 @@ class Broker:
         self.held: dict[tuple[int, int], State] = {}  # (step, agent) -> a state ahead of the clock
         self.k0 = 0  # the first step of this server (> 0 after a restart)
         self.k = -1  # the step being collected (-1: registration)
+        # Permanent losses: the removals decided so far (a restarted server reads them back).
+        self.removed: dict[int, int] = read_removed(opts.out)
+        self.phases: list[TeamPhase] = team_phases(sc, self.removed)
+        self.present = tuple(i for i in range(sc.n) if i not in self.removed)  # the team now
+        self.pending_lost: set[int] = set()  # declared lost during registration: removed at k0
+        self.lost_seen: tuple[float, int] | None = None  # (mtime, size) of lost.json read last
+        self.next_poll = 0.0
         n, T = sc.n, sc.T
         self.x = np.full((T, n, sc.d_x), np.nan)  # what the states said, for --out
         self.u = np.zeros((T, n, sc.d_u))
@@ -144,14 +202,21 @@ class Broker:
         reason = str(exc).split(":")[0][:60]
         self.drop_reasons[reason] = self.drop_reasons.get(reason, 0) + 1
 
-    def next_item(self, deadline: float):
+    def next_item(self, deadline: float, idle=None):
+        """The next message before ``deadline`` (None when it passed); ``idle()`` is called at
+        least every LOSS_POLL_S and, when it returns True, ("poke", "", b"") is returned."""
         while True:
             if self.stopping:
                 raise _Stop
-            remaining = deadline - time.monotonic()
+            now = time.monotonic()
+            if idle is not None and now >= self.next_poll:
+                self.next_poll = now + LOSS_POLL_S
+                if idle():
+                    return ("poke", "", b"")
+            remaining = deadline - now
             if remaining <= 0:
                 return None
-            item = self.inbox.get(timeout=min(remaining, 0.25))
+            item = self.inbox.get(timeout=min(remaining, LOSS_POLL_S))
             if item is None or item[0] == "wake":
                 continue
             if item[0] == "stop":
@@ -177,14 +242,66 @@ class Broker:
             self.gone.add(i)
             self.event("left", i, f"agent {i} left (liveliness token gone)", step)
 
+    # -- permanent loss
+    def lost_news(self) -> set[int]:
+        """Agents the supervisor declared lost that this server has not removed yet."""
+        f = None if self.opts.out is None else Path(self.opts.out) / LOST_FILE
+        try:
+            stat = f.stat() if f is not None else None
+        except OSError:
+            stat = None
+        if stat is None:
+            return set()
+        seen = (stat.st_mtime, stat.st_size)
+        if seen == self.lost_seen:
+            return set()
+        self.lost_seen = seen
+        return read_lost(self.opts.out) - set(self.removed)
+
+    def remove(self, agents: set[int], k: int) -> bool:
+        """Remove ``agents`` from step k on (the earliest step not broadcast): a new phase."""
+        agents = {i for i in agents if 0 <= i < self.sc.n and i not in self.removed}
+        if not agents:
+            return False
+        left = tuple(i for i in self.present if i not in agents)
+        try:
+            self.st.check_team(self.sc.phase_index(max(k, 0)), left)
+            for ph in team_phases(self.sc, {**self.removed, **dict.fromkeys(agents, k)}):
+                if ph.start >= k:  # the attack phases still to come, with the agents left
+                    self.st.check_team(ph.phase, ph.present)
+        except ConfigError as exc:
+            raise RunError(f"agent(s) {sorted(agents)} lost for good, and the team cannot go on "
+                           f"without them: {exc}") from exc
+        for i in sorted(agents):
+            self.removed[i] = max(k, 0)
+        self.phases = team_phases(self.sc, self.removed)
+        self.present = left
+        if self.opts.out is not None:  # first on disk: a restarted server keeps the decision
+            _write_json(Path(self.opts.out) / REMOVED_FILE, {str(i): s for i, s in self.removed.items()})
+        for i in sorted(agents):
+            self.event("removed", i, f"agent {i} lost for good: removed from the team from step "
+                       f"{max(k, 0)}, n = {len(left)} (epoch {epoch_at(self.phases, max(k, 0)).epoch})",
+                       max(k, 0))
+        return True
+
+    def check_lost(self) -> bool:
+        """Poll RUN_DIR/lost.json; True when agents were removed from the current step."""
+        news = self.lost_news()
+        return self.remove(news, self.k) if news else False
+
+    def note_lost(self) -> bool:
+        """Registration: agents declared lost are not waited for (removed at the first step)."""
+        news = self.lost_news()
+        self.pending_lost |= news
+        return bool(news)
+
     # -- phases
     def register_all(self) -> Params:
-        sc = self.sc
         deadline = time.monotonic() + self.opts.register_timeout
-        while len(self.regs) < sc.n:
-            item = self.next_item(deadline)
+        while not set(self.present) - self.pending_lost <= set(self.regs):
+            item = self.next_item(deadline, self.note_lost)
             if item is None:
-                missing = sorted(set(range(sc.n)) - set(self.regs))
+                missing = sorted(set(self.present) - self.pending_lost - set(self.regs))
                 raise RunError(f"registration timed out after {self.opts.register_timeout:g} s: "
                                f"{len(missing)} agents missing (first: {missing[:5]})")
             tag, key, payload = item
@@ -202,26 +319,30 @@ class Broker:
         self.alive |= set(self.regs) - self.gone
         # A fresh run registers at step -1; after a restart of this server the agents register
         # with the step they are at, and the run resumes at the earliest of them.
-        self.k0 = max(min(self.regs[i].step for i in self.regs), 0)
+        lost = self.pending_lost | read_lost(self.opts.out)
+        self.k0 = max(min((self.regs[i].step for i in self.present if i not in lost), default=0), 0)
         if self.k0 > 0:
             self.event("resumed", -1, f"cloud server restarted: resuming at step {self.k0}", self.k0)
-        epoch = self.sc.phase_index(self.k0)
-        return self.publish_params(epoch, self.k0)
+        self.remove(lost - set(self.removed), self.k0)  # lost before the first step of this server
+        return self.publish_params(self.k0)
 
-    def publish_params(self, epoch: int, step: int) -> Params:
-        """The structure's public parameters from the latest registrations, in agent order."""
-        n = self.sc.n
-        C = np.array([self.regs[i].c for i in range(n)]).reshape(n, self.st.m)
-        gamma = np.array([self.regs[i].gamma for i in range(n)])
-        r = np.array([self.regs[i].r for i in range(n)])
+    def publish_params(self, step: int) -> Params:
+        """The structure's public parameters of the phase in force at ``step``, from the latest
+        registrations of the agents present, in agent order."""
+        ph = epoch_at(self.phases, step)
+        idx, n = ph.present, len(ph.present)
+        C = np.array([self.regs[i].c for i in idx]).reshape(n, self.st.m)
+        gamma = np.array([self.regs[i].gamma for i in idx])
+        r = np.array([self.regs[i].r for i in idx])
         public = self.st.public(C, gamma, r)
         self.params = Params(CLOUD, step, self.out.next_seq(self.keys.params), self.stamp(), n=n,
-                             epoch=epoch, public=tuple(public))
+                             epoch=ph.epoch, public=tuple(public))
         self.out.put(self.keys.params, self.params)
-        if epoch:
+        if ph.epoch:
             described = ", ".join(f"{k} = {v:.6g}" for k, v in self.st.describe_public(public).items()
                                   if isinstance(v, float))
-            self.event("reregistered", -1, f"factors changed at step {step}: {described}", step)
+            self.event("reregistered", -1, f"phase {ph.epoch} from step {step} (n = {n}): {described}",
+                       step)
         return self.params
 
     def on_register(self, key: str, payload: bytes) -> None:
@@ -234,6 +355,8 @@ class Broker:
             now = self.sc.phase_index(max(self.k, reg.step, 0))  # a restarted server: their step
             if not 0 <= reg.epoch <= now:
                 raise ProtocolError(f"registration for phase {reg.epoch}: the run is in phase {now}")
+            if i in self.removed:
+                raise ProtocolError(f"registration: agent {i} was removed from the team (lost)")
         except ProtocolError as exc:
             self.drop(exc)
             return
@@ -254,7 +377,8 @@ class Broker:
             if prev is None:
                 self.event("joined", i, f"agent {i} registered (pid {reg.pid})")
                 return
-        if self.params is not None and reg.epoch == self.params.epoch:
+        # (Register.epoch is the agent's attack phase; the Params' is that of its step.)
+        if self.params is not None and reg.epoch == self.sc.phase_index(max(self.params.step, 0)):
             # It missed the broadcast: repeat it (a new sequence number on the same key), and the
             # last aggregate, which a restarted agent may be waiting for.
             self.params = Params(**{**self.params.__dict__, "seq": self.out.next_seq(self.keys.params)})
@@ -296,7 +420,7 @@ class Broker:
     def wait_reports(self, timeout: float) -> None:
         """The closing Reports of the agents that took part (bounded by ``timeout``)."""
         deadline = time.monotonic() + timeout
-        expected = set(self.regs) - self.gone
+        expected = set(self.regs) - self.gone - set(self.removed)
         while not expected <= set(self.reports):
             try:
                 item = self.next_item(deadline)
@@ -313,7 +437,7 @@ class Broker:
                 self.on_register(key, payload)
             elif tag == "gone":
                 self.liveliness(tag, key, self.sc.T)
-                expected = set(self.regs) - self.gone
+                expected = set(self.regs) - self.gone - set(self.removed)
 
     def run_steps(self) -> dict:
         sc = self.sc
@@ -323,11 +447,10 @@ class Broker:
         have = np.zeros(n, dtype=bool)
         step_wall = []
         t_first = time.monotonic()
-        starts = sc.phase_starts
         for k in range(self.k0, T):
             self.k = k
             t_step = time.monotonic()
-            epoch = sc.phase_index(k)
+            phase = sc.phase_index(k)  # the scenario's attack phase: the registrations' epoch
             deadline = t_step + (self.opts.step_timeout if k > 0 else self.opts.register_timeout)
             have[:] = False
             for (j, i), st in list(self.held.items()):
@@ -336,10 +459,12 @@ class Broker:
                     have[i] = True
                 if j <= k:
                     del self.held[(j, i)]
-            # Every registered agent, also one whose process died: its restart resumes where it
-            # was, and waiting for it (up to the step timeout) keeps the run exact.
-            while not all(have[i] and self.regs[i].epoch >= epoch for i in self.regs):
-                item = self.next_item(deadline)
+            self.check_lost()
+            # Every agent present, also one whose process died: its restart resumes where it
+            # was, and waiting for it (up to the step timeout) keeps the run exact. An agent the
+            # supervisor declares lost for good is removed from this step on (check_lost).
+            while not all(have[i] and self.regs[i].epoch >= phase for i in self.present):
+                item = self.next_item(deadline, self.check_lost)
                 if item is None:
                     break
                 tag, key, payload = item
@@ -361,13 +486,15 @@ class Broker:
                         self.held[(st.step, i)] = st
                     else:
                         self.late += 1
-            if k in starts and k > 0:
-                stale = [i for i in sorted(self.alive) if self.regs[i].epoch < epoch]
+            present = list(self.present)
+            assert self.params is not None
+            if epoch_at(self.phases, k).epoch != self.params.epoch:  # new factors or a loss
+                stale = [i for i in sorted(self.alive) if i in present and self.regs[i].epoch < phase]
                 for i in stale:
                     self.event("straggled", i, f"agent {i} did not re-register for step {k}; "
                                "its previous factors are used", k)
-                self.publish_params(epoch, k)
-            missing = [i for i in sorted(self.regs) if not have[i]]
+                self.publish_params(k)
+            missing = [i for i in present if not have[i]]
             if missing:
                 self.stragglers += len(missing)
                 for i in missing:
@@ -377,11 +504,11 @@ class Broker:
                 wait = t_first + k * self.opts.period - time.monotonic()
                 if wait > 0:
                     time.sleep(wait)
-            X = self.st.aggregate(contrib)
+            X = self.st.aggregate(contrib if len(present) == n else contrib[present])
             self.last_deep = Deep(
                 CLOUD, k, self.out.next_seq(self.keys.deep), self.stamp(),
                 xbar=tuple(self.st.deep_state(X)), X=tuple(X.reshape(-1)), s=tuple(sc.s[k]),
-                live=len(self.alive))
+                live=len(self.alive - set(self.removed)))
             self.out.put(self.keys.deep, self.last_deep)
             step_wall.append(time.monotonic() - t_step)
             if self.opts.predicted:
@@ -476,6 +603,7 @@ def serve(opts: BrokerOptions) -> int:
             "dropped": broker.dropped, "drop_reasons": broker.drop_reasons,
             "stragglers": broker.stragglers, "late": broker.late, "events": broker.events,
             "gone": sorted(broker.gone), **broker.out.counters(),
+            "removed": {str(i): k for i, k in sorted(broker.removed.items())},
         })
         if broker.params is not None:
             summary["params"] = broker.st.describe_public(np.array(broker.params.public))
@@ -490,16 +618,17 @@ def _write_outputs(opts: BrokerOptions, broker: Broker, served: dict, t_open: fl
     """DIR/summary.json and DIR/trajectory.npz from what the server received (deepteams broker)."""
     sc, st = opts.scenario, broker.st
     x, u = broker.x, broker.u
-    complete = bool(np.isfinite(x).all())
+    losses = broker.removed  # the agents present at each step count (permanent losses)
+    complete = bool(np.isfinite(x[present_mask(sc, losses)]).all())
     stepping = served.get("stepping_s")
     reported = broker.reports.values()
     summary = {
         "scenario": sc.name, "run": opts.run, "mode": "predicted" if opts.predicted else "broadcast",
         "status": served["status"], "interrupted": served["status"] == "interrupted",
         "n": sc.n, "T": sc.T,
-        "cost": st.cost(x, u) if complete else None,
-        "max_violation": st.violation(x, u) if complete else None,
-        "max_slack": broker.max_slack,
+        "cost": st.losses_cost(x, u, losses) if complete else None,
+        "max_violation": st.losses_violation(x, u, losses) if complete else None,
+        "max_slack": broker.max_slack, "removed": {str(i): k for i, k in sorted(losses.items())},
         "wall_s": time.time() - t_open,
         "steps_per_s": (sc.T / stepping) if stepping else None,
         "launch_s": (served["registered_at"] - t_open) if "registered_at" in served else None,
@@ -513,8 +642,8 @@ def _write_outputs(opts: BrokerOptions, broker: Broker, served: dict, t_open: fl
     if "error" in served:
         summary["error"] = served["error"]
     out = Path(opts.out)
-    save_trajectory(out / "trajectory.npz", x, u, st.deep_series(x), sc.s, sc.attacked_agents,
-                    summary)
+    save_trajectory(out / "trajectory.npz", x, u, st.losses_deep_series(x, losses), sc.s,
+                    sc.attacked_agents, summary)
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))
     tmp.replace(out / "summary.json")

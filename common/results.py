@@ -1,7 +1,9 @@
 """Trajectory files (.npz) shared by ``solve --out``, ``run --out`` and ``plot``.
 
 Keys: ``x`` (T, n, d_x), ``u`` (T, n, d_u), ``xbar`` (T, d_x), ``s`` (T, d_x), ``attacked``
-(indices), ``meta`` (a JSON string with the summary).
+(indices), ``meta`` (a JSON string with the summary); after a permanent loss (``deepteams run
+--on-loss continue``) also ``present`` (T, n) bool: agent i is in the team at step t (a lost
+agent's states are NaN from the step it left from).
 """
 
 from __future__ import annotations
@@ -49,11 +51,15 @@ class Trajectory:
     meta: dict
 
 
-def save_trajectory(path: str | Path, x, u, xbar, s, attacked, meta: dict) -> Path:
+def save_trajectory(path: str | Path, x, u, xbar, s, attacked, meta: dict,
+                    present: np.ndarray | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, x=x, u=u, xbar=xbar, s=s, attacked=np.asarray(attacked, dtype=int),
-             meta=np.array(json.dumps(meta)))
+    arrays = {"x": x, "u": u, "xbar": xbar, "s": s, "attacked": np.asarray(attacked, dtype=int),
+              "meta": np.array(json.dumps(meta))}
+    if present is not None:
+        arrays["present"] = np.asarray(present, dtype=bool)
+    np.savez(path, **arrays)
     return path
 
 
