@@ -10,6 +10,13 @@ The history checker (:func:`consistency`) reads the log as evidence: every recor
 equals the aggregate of the recorded contributions of its step, every contribution is its
 agent's loadings times its state, every agent's states follow its plant with its recorded
 actions and noise, and no step is missing or recorded twice with different content.
+
+A run may span several segments (the recorder was restarted): they are read in order, and a
+message recorded twice (same key, seq, stamp and bytes: the copies a restarted recorder gets
+again from the publishers' caches; broker/recording/dedup.py) is read once. Such copies are
+counted as ``duplicates``, never as messages nor as consistency violations; ``conflicts``
+counts messages with the identity of another but other bytes (kept: the history checker
+compares their content).
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
 from deepteams.broker.replay import iter_raw, segments
@@ -58,11 +66,12 @@ def _run_id(meta: dict[str, dict[str, str]], path: Path) -> str:
     return run
 
 
-def _decoded(paths: list[Path], keys: Keys,
-             shapes: Shapes | None) -> tuple[list[tuple[str, int, Message]], int]:
+def _decoded(paths: list[Path], keys: Keys, shapes: Shapes | None,
+             seen: Seen | None = None) -> tuple[list[tuple[str, int, Message]], int]:
     out: list[tuple[str, int, Message]] = []
     malformed = 0
-    for s in (s for path in paths for s in iter_raw(path)):  # segment after segment
+    seen = seen if seen is not None else Seen()  # one for all segments: duplicates across them
+    for s in (s for path in paths for s in iter_raw(path, seen=seen)):  # segment after segment
         if s.payload is None:
             continue
         cls, sender = key_kind(keys, s.key)
@@ -98,7 +107,9 @@ def analyze(path: str | Path) -> dict[str, Any]:
 
     Returns scalars (``cost``, ``max_violation`` — None unless every state was recorded —,
     ``deep_state_error``: the largest |broadcast x̄ₜ − (1/n)Σαᵢxᵢ,ₜ|∞, 0 for broadcast runs),
-    the arrays of :data:`ARRAYS`, the events, and ``traffic``: per channel the messages and bytes
+    the arrays of :data:`ARRAYS`, the events, ``duplicates`` (messages recorded twice, read once),
+    ``conflicts``, ``states_repeated`` (a step's State of an agent sent again, e.g. after a
+    restart: the first one is used), and ``traffic``: per channel the messages and bytes
     in total and per step (``*_per_step``, shape (T,); traffic outside steps 0..T-1 apart).
     """
     path = Path(path)
@@ -108,7 +119,8 @@ def analyze(path: str | Path) -> dict[str, Any]:
     sc = scenario_from_metadata(meta)
     st = structure_of(sc) if sc is not None else None
     shapes = st.shapes if st is not None else None
-    msgs, malformed = _decoded(files, keys, shapes)
+    seen = Seen()
+    msgs, malformed = _decoded(files, keys, shapes, seen)
     n, T, d_x, d_u, alpha = _sizes(sc, msgs)
 
     x = np.full((T, n, d_x), np.nan)
@@ -116,7 +128,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
     seen_x = np.zeros((T, n), dtype=bool)
     seen_u = np.zeros((max(T - 1, 0), n), dtype=bool)
     xbar_b = np.full((T, d_x), np.nan)
-    duplicates = 0
+    repeated = 0
     events: list[dict[str, Any]] = []
     reports: dict[int, dict[str, int]] = {}
     rounds = 0
@@ -138,7 +150,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
         if isinstance(m, State) and 0 <= m.sender < n and 0 <= m.step < T:
             k, i = m.step, m.sender
             if seen_x[k, i]:
-                duplicates += 1
+                repeated += 1
                 continue
             x[k, i], seen_x[k, i] = m.x, True
             if k >= 1:
@@ -176,7 +188,8 @@ def analyze(path: str | Path) -> dict[str, Any]:
     return {
         "file": str(path), "run": keys.run, "scenario": sc.name if sc is not None else None,
         "params": params, "n": n, "T": T, "d_x": d_x, "d_u": d_u,
-        "complete": complete, "states_missing": int((~seen_x).sum()), "duplicates": duplicates,
+        "complete": complete, "states_missing": int((~seen_x).sum()),
+        "states_repeated": repeated, "duplicates": seen.duplicates, "conflicts": seen.conflicts,
         "cost": st.cost(x, u) if complete and st is not None else None,
         "max_violation": st.violation(x, u) if complete and st is not None else None,
         "consistency": consistency(st, msgs) if st is not None else None,

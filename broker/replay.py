@@ -6,6 +6,11 @@ exactly the original payloads; the derived ``/deepteams/...``
 channels are not. Timing: a message recorded ``dt`` after the first one is published ``dt / speed``
 after the replay starts (``speed`` 0 or infinity: as fast as possible). Liveliness tokens that
 were recorded are declared and undeclared again at their times.
+
+A run recorded in several segments (the recorder was restarted) is read segment after segment;
+a message that a later segment holds again (same key, seq, stamp and bytes: what a restarted
+recorder got from the publishers' caches; see broker/recording/dedup.py) is read, replayed and
+analyzed once.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from pathlib import Path
 import zenoh
 from mcap.reader import make_reader
 
+from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import LIVELINESS_SCHEMA_NAME, raw_key
 from deepteams.broker.recording.reader import is_finished, read_messages
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, decode_raw
@@ -56,13 +62,26 @@ def _wanted_topics(path: Path) -> set[str] | None:
             if names.get(c.schema_id) in (RAW_SCHEMA_NAME, LIVELINESS_SCHEMA_NAME)}
 
 
-def iter_raw(path: str | Path, *, pattern: str | None = None) -> Iterator[RawSample]:
-    """The recorded samples (raw payloads and liveliness changes), in log-time order.
+def iter_raw(path: str | Path, *, pattern: str | None = None, dedup: bool = True,
+             seen: Seen | None = None) -> Iterator[RawSample]:
+    """The recorded samples (raw payloads and liveliness changes), in log-time order per segment.
 
-    ``pattern``: a shell-style glob on the key (``*`` also matches ``/``).
+    ``pattern``: a shell-style glob on the key (``*`` also matches ``/``). ``dedup``: skip a
+    payload that an earlier segment holds (a duplicate, see broker/recording/dedup.py);
+    ``seen``: the :class:`Seen` to use (it counts the duplicates and conflicts; pass the same
+    one to calls on successive segments).
     """
+    seen = seen if seen is not None else Seen()
     for seg in segments(path):
-        yield from _iter_file(seg, pattern)
+        here: list[tuple[str, bytes]] = []
+        for s in _iter_file(seg, pattern):
+            if dedup and s.payload is not None:
+                if not seen.first(s.key, s.payload, add=False):
+                    continue
+                here.append((s.key, s.payload))
+            yield s
+        for key, payload in here:  # from the next segment on, copies of these are duplicates
+            seen.add(key, payload)
 
 
 def segments(path: str | Path) -> list[Path]:

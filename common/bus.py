@@ -9,6 +9,7 @@ Subscriber callbacks run on Zenoh's threads: they only hand bytes to a queue.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import socket
 import threading
@@ -16,11 +17,13 @@ from collections import defaultdict, deque
 from dataclasses import dataclass, field
 
 import zenoh
+import zenoh.ext
 
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
-           "Outbox", "Inbox", "send_report", "Mailbox"]
+           "Outbox", "Inbox", "send_report", "Mailbox", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
+           "CachingPublisher"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -33,6 +36,37 @@ MAX_SESSIONS = 10_000
 
 ACCEPT_PENDING = 1_000
 """Handshakes a router or peer runs at once (zenoh's default is 100)."""
+
+
+PUBLISHER_CACHE = 64
+"""Samples each :class:`Outbox` publisher keeps per key for a restarted recorder (0: none).
+
+A killed recorder loses what it had not flushed (at most ~0.2 s of traffic, see
+broker/recording/loop.py) and everything published until its successor has subscribed (the
+supervisor notices the exit, recovers the file and forks a new recorder: about 1.2 s measured
+on the 100-agent nemesis run, 2 cores). Each key carries at most one message per step (State,
+Deep, Register, Report; consensus Rounds a few per step), and a run steps at most ~10 times a
+second at n = 100 (slower at n = 1000), so that gap is ~15 samples per key; 64 keeps four
+times that, at ~64 x 200 B per key of memory. The new recorder's subscription asks every
+publisher for its cache (Zenoh's advanced pub/sub: a queryable under ``<key>/@adv/pub/...``)
+and drops what it already has (broker/recording: duplicates by key, seq and stamp).
+"""
+
+CACHE_ENV = "DEEPTEAMS_PUBLISHER_CACHE"
+"""Environment variable overriding :data:`PUBLISHER_CACHE` (``0`` turns the caches off), read
+when an :class:`Outbox` is made; forked processes inherit it. For fault studies and tests."""
+
+
+def publisher_cache() -> int:
+    """:data:`PUBLISHER_CACHE`, or the ``DEEPTEAMS_PUBLISHER_CACHE`` environment override."""
+    value = os.environ.get(CACHE_ENV, "").strip()
+    if not value:
+        return PUBLISHER_CACHE
+    try:
+        samples = int(value)
+    except ValueError:
+        return PUBLISHER_CACHE
+    return max(samples, 0)
 
 
 def make_config(mode: str, *, listen: list[str] | None = None,
@@ -92,16 +126,59 @@ def free_endpoints(count: int, host: str = "127.0.0.1") -> list[str]:
             s.close()
 
 
+class CachingPublisher:
+    """A Zenoh advanced publisher keeping its last ``samples`` for late subscribers (a restarted
+    recorder), with what callers use of a plain ``zenoh.Publisher`` (``put``, ``key_expr``,
+    ``matching_status``, ``undeclare``)."""
+
+    def __init__(self, session: zenoh.Session, key: str, samples: int) -> None:
+        self._session, self._key = session, key
+        self._plain: zenoh.Publisher | None = None
+        self._adv = zenoh.ext.declare_advanced_publisher(
+            session, key, congestion_control=zenoh.CongestionControl.BLOCK,
+            cache=zenoh.ext.CacheConfig(samples),
+            # Sequence numbers instead of timestamps (which need the session's timestamping);
+            # no heartbeats: nothing is sent besides the samples.
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
+
+    def put(self, payload: bytes) -> None:
+        self._adv.put(payload)
+
+    @property
+    def key_expr(self) -> zenoh.KeyExpr:
+        return self._adv.key_expr
+
+    @property
+    def matching_status(self) -> zenoh.MatchingStatus:
+        """Whether a subscriber matches the key (an advanced publisher has no such query: a plain
+        publisher on the same key, declared on first use, answers it)."""
+        if self._plain is None:
+            self._plain = self._session.declare_publisher(self._key)
+        return self._plain.matching_status
+
+    def undeclare(self) -> None:
+        if self._plain is not None:
+            self._plain.undeclare()
+        self._adv.undeclare()
+
+
 @dataclass
 class Outbox:
-    """Publishes encoded messages and counts messages, bytes and the last sequence per key."""
+    """Publishes encoded messages and counts messages, bytes and the last sequence per key.
+
+    Each key's publisher is a Zenoh advanced publisher that keeps its last ``cache`` samples
+    (default :func:`publisher_cache`) for a recorder that subscribes later (after a crash) and
+    numbers them (sample-miss detection without heartbeats: no extra traffic); ``cache`` 0
+    declares plain publishers.
+    """
 
     session: zenoh.Session
     sender: int
     messages: int = 0
     bytes: int = 0
     per_key: dict[str, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0, -1]))
-    _publishers: dict[str, zenoh.Publisher] = field(default_factory=dict)
+    cache: int = field(default_factory=publisher_cache)
+    _publishers: dict[str, zenoh.Publisher | CachingPublisher] = field(default_factory=dict)
     _seq: dict[str, int] = field(default_factory=dict)
 
     def next_seq(self, key: str) -> int:
@@ -110,12 +187,14 @@ class Outbox:
         self._seq[key] = seq
         return seq
 
-    def publisher(self, key: str) -> zenoh.Publisher:
+    def publisher(self, key: str) -> zenoh.Publisher | CachingPublisher:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            if self.cache > 0:
+                pub = CachingPublisher(self.session, key, self.cache)
+            else:
+                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[key] = pub
         return pub
 
     def put(self, key: str, msg: Message) -> int:

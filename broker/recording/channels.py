@@ -17,6 +17,7 @@ components for d_x > 3 (:func:`position`); the plots carry the full vectors.
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import replace
@@ -40,8 +41,8 @@ from deepteams.common.cost import step_costs
 from deepteams.common.scenario import Scenario
 from deepteams.common.wire import CLOUD, SUPERVISOR, Deep, Event, Round, State
 
-__all__ = ["Derived", "derived_schemas", "event_line", "position", "trail_agents", "scene_style",
-           "TRAIL_AGENTS"]
+__all__ = ["Derived", "derived_schemas", "event_line", "fault_line", "position", "trail_agents",
+           "scene_style", "TRAIL_AGENTS"]
 
 TRAIL_AGENTS = 30
 """At most this many agents get a trail (the paper's figures show 30); every agent a sphere."""
@@ -119,6 +120,32 @@ def _path(by_step: Mapping[int, np.ndarray], dim: int) -> np.ndarray:
     """The positions of a path in step order, those of the scene's dimension only."""
     rows = [by_step[k] for k in sorted(by_step) if by_step[k].size == dim]
     return np.array(rows) if rows else np.zeros((0, dim))
+
+
+def fault_line(entry: Mapping[str, Any], *, update: bool = False) -> tuple[foxglove.LogLevel, str, str]:
+    """A fault entry of ``RUN_DIR/faults.json`` as a ``/deepteams/log`` line: level, who, text.
+
+    WARNING for a fault the run recovered from or is recovering from (``recovered_after_s``
+    still null), ERROR when its action is not a restart (the agent was removed, the run failed).
+    ``update``: the entry was logged before and has changed (e.g. its recovery time arrived).
+    """
+    def secs(name: str) -> str:
+        v = entry.get(name)
+        return f"{v * 1000:.0f} ms" if isinstance(v, int | float) and not isinstance(v, bool) else "-"
+
+    action = str(entry.get("action", "?"))
+    step = entry.get("step")
+    where = f" at step {step}" if isinstance(step, int) and not isinstance(step, bool) else ""
+    recovered = action in ("restarted", "rejoined", "resumed")
+    level = foxglove.LogLevel.WARNING if recovered else foxglove.LogLevel.ERROR
+    extra = {k: v for k, v in entry.items()
+             if k not in ("kind", "who", "step", "detected_after_s", "recovered_after_s", "action")}
+    tag = "[fault update]" if update else "[fault]"
+    text = (f"{tag} {entry.get('kind', '?')} of {entry.get('who', '?')}{where}: {action}; detected "
+            f"after {secs('detected_after_s')}, recovered after {secs('recovered_after_s')}")
+    if extra:
+        text += f" {json.dumps(extra, sort_keys=True, default=str)}"
+    return level, "supervisor", text
 
 
 def _who(sender: int) -> str:

@@ -17,6 +17,21 @@ Ready / finish protocol (how a supervisor drives it)
     SIGKILL leaves every complete chunk readable: chunks close every 0.2 s under load and after
     50 ms without traffic, so a crash loses at most the last 0.2 s received; ``deepteams log
     recover`` rewrites such a file.
+
+Restarts lose nothing
+    The subscription is Zenoh's advanced subscriber with history: on declaration it asks
+    every publisher's cache (``deepteams.common.bus.Outbox``: the last
+    :data:`~deepteams.common.bus.PUBLISHER_CACHE` samples per key) for what it holds, so a
+    recorder started after its predecessor was killed receives what was published while none
+    was running, and the unflushed tail the killed one lost. Before handling any sample it
+    takes in the earlier segments (:meth:`.recorder.Recorder.seed`: the recovered file of the
+    killed one), so the copies it gets again are dropped as duplicates (:mod:`.dedup`) and its
+    report counts the whole run.
+
+Faults on the log channel
+    With a fault log (``RUN_DIR/faults.json`` beside the output, kept by the supervisor) the
+    loop checks its modification time every :data:`FAULTS_POLL_S` and writes every new or
+    changed entry as a ``foxglove.Log`` line (:meth:`.recorder.Recorder.on_faults`).
     If Zenoh cannot be opened (router down and ``wait_s`` = 0) it exits 1 without writing
     ``b"R"`` and removes the empty file.
 """
@@ -36,13 +51,26 @@ from typing import Any
 
 import zenoh
 
+from deepteams.broker.recording.journal import Journal, journal_path
 from deepteams.broker.recording.live import LiveView
-from deepteams.broker.recording.recorder import Recorder, RecorderOptions, check_options, open_recording
-from deepteams.common.bus import make_config
+from deepteams.broker.recording.recorder import (
+    Recorder,
+    RecorderOptions,
+    check_options,
+    faults_path,
+    open_recording,
+)
+from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.errors import ConfigError
 from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
-__all__ = ["record", "UNREPORTED_WAIT_S"]
+__all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES"]
+
+HISTORY_SAMPLES = PUBLISHER_CACHE
+"""Samples per key the recorder asks each publisher's cache for when it subscribes."""
+
+FAULTS_POLL_S = 0.2
+"""How often the recorder looks at the fault log's modification time."""
 
 
 def _config(opts: RecorderOptions, security: Security | None = None) -> zenoh.Config:
@@ -86,7 +114,7 @@ def record(opts: RecorderOptions, *, stop: threading.Event | None = None,
     def on_signal(signum: int, _frame: object) -> None:
         signals["count"] += 1
         stop.set()
-        inbox.put(("wake", 0, "", b""))
+        inbox.put(("wake", 0, "", b"", False))
 
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -101,15 +129,31 @@ def record(opts: RecorderOptions, *, stop: threading.Event | None = None,
 def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             inbox: queue.SimpleQueue, signals: dict,
             on_ready: Callable[[Recorder], None] | None) -> int:
+    journal: Journal | None = None
+
     def on_sample(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            inbox.put(("sample", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        item = ("sample", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(),
+                sample.source_info is not None)
+        if journal is None:
+            inbox.put(item)
+            return
+        with journal.lock:  # journaled, then queued: never cleared in between
+            try:
+                journal.append(item[1], item[2], item[3], item[4])
+            except OSError:
+                pass  # e.g. a full disk: the sample is still recorded, just not journaled
+            inbox.put(item)
 
     def on_token(sample: zenoh.Sample) -> None:
-        inbox.put(("alive", time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        inbox.put(("alive", time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, False))
 
     rec = open_recording(opts)
+    finished = False
     try:
+        if opts.journal:
+            journal = Journal(journal_path(opts.out))
         if opts.foxglove_port is not None:
             rec.live = LiveView(opts.foxglove_port)
         try:
@@ -119,10 +163,15 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                   f"{', '.join(opts.connect) or '-'} up?", file=sys.stderr)
             rec.log.finish()
             rec.log.path.unlink(missing_ok=True)  # nothing recorded: leave no file in the way
+            if journal is not None:
+                journal.close(remove=True)
+                journal = None
             return 1
         with session_cm as session:
             keys = rec.keys
-            subs = [session.declare_subscriber(keys.all, on_sample),
+            subs = [zenoh.ext.declare_advanced_subscriber(
+                        session, keys.all, on_sample,
+                        history=zenoh.ext.HistoryConfig(max_samples=HISTORY_SAMPLES)),
                     session.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)]
             # A query answered by the router after the declarations: they are in place.
             for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
@@ -130,7 +179,9 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             _ready(opts)
             if on_ready is not None:
                 on_ready(rec)
-            drain = _loop(rec, inbox, stop, signals, opts)
+            rec.seed()  # the earlier segments, while the samples queue up
+            watch = _FaultWatch(faults_path(opts))
+            drain = _loop(rec, inbox, stop, signals, opts, watch, journal)
             for sub in subs:
                 sub.undeclare()
         while True:  # whatever the callbacks queued before the undeclarations
@@ -138,8 +189,15 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 _handle(rec, inbox.get_nowait())
             except queue.Empty:
                 break
+        watch.poll(rec, force=True)
         report = rec.finish(**drain)
+        finished = True
     finally:
+        if journal is not None:  # finished: the file holds everything, the journals are done
+            journal.close(remove=finished)
+            if finished:
+                for path in rec.earlier:
+                    journal_path(path).unlink(missing_ok=True)
         rec.log.finish()  # a no-op when finished above; else the file still gets its footer
         if rec.live is not None:
             rec.live.stop()
@@ -150,6 +208,37 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
         tmp.write_text(json.dumps(report, indent=1))
         tmp.replace(path)
     return 0
+
+
+class _FaultWatch:
+    """The fault log, read again whenever its modification time or size changes."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self.stamp: tuple[int, int] | None = None
+        self.next = 0.0
+
+    def poll(self, rec: Recorder, now: float | None = None, *, force: bool = False) -> None:
+        if self.path is None:
+            return
+        now = time.monotonic() if now is None else now
+        if not force and now < self.next:
+            return
+        self.next = now + FAULTS_POLL_S
+        try:
+            st = self.path.stat()
+        except OSError:
+            return
+        stamp = (st.st_mtime_ns, st.st_size)
+        if stamp == self.stamp:
+            return
+        try:
+            entries = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return  # mid-write cannot happen (it is replaced atomically); unreadable: next time
+        self.stamp = stamp
+        if isinstance(entries, list):
+            rec.on_faults(time.time_ns(), entries)
 
 
 def _ready(opts: RecorderOptions) -> None:
@@ -165,9 +254,9 @@ def _ready(opts: RecorderOptions) -> None:
 
 
 def _handle(rec: Recorder, item: tuple) -> bool:
-    kind, t_ns, key, data = item
+    kind, t_ns, key, data, cached = item
     if kind == "sample":
-        rec.on_sample(t_ns, key, data)
+        rec.on_sample(t_ns, key, data, cached)
     elif kind == "alive":
         rec.on_liveliness(t_ns, key, data)
     else:
@@ -179,7 +268,8 @@ UNREPORTED_WAIT_S = 2.0
 
 
 def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signals: dict,
-          opts: RecorderOptions) -> dict[str, Any]:
+          opts: RecorderOptions, watch: _FaultWatch | None = None,
+          journal: Journal | None = None) -> dict[str, Any]:
     """Record until stopped, then drain: see the module docstring."""
     last_rx = time.monotonic()
     t_stop: float | None = None
@@ -190,6 +280,8 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
         except queue.Empty:
             item = None
         now = time.monotonic()
+        if watch is not None:
+            watch.poll(rec, now)
         if item is not None and _handle(rec, item):
             last_rx = now
         elif rec.log.messages_written != flushed:
@@ -197,6 +289,12 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
             # nothing (under load the writer flushes every FLUSH_INTERVAL_S by itself).
             rec.log.flush()
             flushed = rec.log.messages_written
+        if item is None and journal is not None and journal.dirty:
+            with journal.lock:  # idle, queue empty, file flushed: the journal holds nothing new
+                if inbox.empty():
+                    rec.log.flush()
+                    flushed = rec.log.messages_written
+                    journal.clear()
         if t_stop is None:
             if not stop.is_set():
                 continue

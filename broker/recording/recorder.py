@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import time
 from collections import defaultdict
 from collections.abc import Mapping
@@ -18,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from deepteams.broker import foxglove
-from deepteams.broker.recording.channels import Derived, derived_schemas, event_line
+from deepteams.broker.recording.channels import Derived, derived_schemas, event_line, fault_line
+from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import (
     LIVELINESS_SCHEMA,
     LIVELINESS_SCHEMA_NAME,
@@ -42,9 +44,14 @@ from deepteams.common.errors import ConfigError, LogError, ProtocolError
 from deepteams.common.scenario import Scenario, load_text
 from deepteams.common.wire import VERSION, Deep, Event, Keys, Message, Report, Round, Shapes, State, decode
 
-__all__ = ["RecorderOptions", "Recorder", "open_recording", "check_options", "MODES"]
+__all__ = ["RecorderOptions", "Recorder", "open_recording", "check_options", "MODES", "JOURNAL_ENV",
+           "earlier_segments", "faults_path"]
 
 MODES = ("client", "peer", "router")
+
+JOURNAL_ENV = "DEEPTEAMS_RECORDER_JOURNAL"
+"""Environment variable: ``0`` turns the recorder's journal off (:mod:`.journal`; for fault
+studies and tests, with ``DEEPTEAMS_PUBLISHER_CACHE=0`` to see what a crash loses without them)."""
 _MAX_MALFORMED_LOGS = 100  # foxglove.Log lines about malformed samples; the count goes on
 _UINT32 = 2**32
 _UINT64 = 2**64
@@ -60,6 +67,14 @@ class RecorderOptions:
     mode, keep trying to reach the router this long (0: fail at once if it is not up).
     ``foxglove_port``: also serve the JSON and derived channels live on the Foxglove WebSocket
     protocol on 127.0.0.1 (0 picks a free port, printed with the ready line of the CLI).
+    ``earlier``: the segments this recording continues (a restarted recorder's predecessors;
+    what they hold counts as recorded and is not written again); None: found by name, for an
+    ``out`` named ``<stem>.<k>.mcap`` the existing ``<stem>.mcap`` .. ``<stem>.<k-1>.mcap``
+    (:func:`earlier_segments`). ``faults``: a JSON list of fault entries (the supervisor's
+    ``RUN_DIR/faults.json``) whose new or changed entries go on the log channel; None: the
+    ``faults.json`` beside ``out``; ``False``: none. ``journal``: append every sample to
+    ``<out stem>.wal`` before queueing it (:mod:`.journal`), so a SIGKILL loses nothing that
+    was received.
     """
 
     run: str
@@ -78,6 +93,27 @@ class RecorderOptions:
     wait_s: float = 0.0
     overwrite: bool = False
     foxglove_port: int | None = None
+    journal: bool = field(default_factory=lambda: os.environ.get(JOURNAL_ENV, "1").strip() != "0")
+    earlier: list[Path] | None = None
+    faults: Path | None | bool = None
+
+
+def earlier_segments(out: Path) -> list[Path]:
+    """The segments before ``out`` = ``<stem>.<k>.mcap`` (k >= 1) that exist, in order."""
+    parts = Path(out).name.split(".")
+    if len(parts) != 3 or parts[2] != "mcap" or not parts[1].isdigit() or int(parts[1]) < 1:
+        return []
+    names = [f"{parts[0]}.mcap", *(f"{parts[0]}.{j}.mcap" for j in range(1, int(parts[1])))]
+    return [p for p in (Path(out).with_name(nm) for nm in names) if p.is_file()]
+
+
+def faults_path(opts: RecorderOptions) -> Path | None:
+    """The fault log the recorder watches (see :class:`RecorderOptions`), or None."""
+    if opts.faults is False:
+        return None
+    if opts.faults is None or opts.faults is True:
+        return Path(opts.out).parent / "faults.json"
+    return Path(opts.faults)
 
 
 def check_options(opts: RecorderOptions) -> Keys:
@@ -141,6 +177,7 @@ def open_recording(opts: RecorderOptions) -> Recorder:
         rec = Recorder(log, keys, sc, started_ns=started, edges=opts.params.get("edges"),
                        from_states=opts.params.get("mode") in ("consensus", "predicted"))
         rec.start_frame(started)
+        rec.earlier = list(earlier_segments(out) if opts.earlier is None else opts.earlier)
     except BaseException:
         log.finish()
         raise
@@ -153,6 +190,8 @@ class _Channel:
     malformed: int = 0
     bytes: int = 0
     seqs: set[int] = field(default_factory=set)
+    duplicates: int = 0
+    earlier: int = 0  # of ``written``: in earlier segments
 
 
 class Recorder:
@@ -183,6 +222,12 @@ class Recorder:
         self._derived_schemas = derived_schemas()
         self._derived_seq: dict[str, int] = defaultdict(int)
         self._frame: dict[str, Any] | None = None
+        self.seen = Seen()
+        self.earlier: list[Path] = []  # the segments this one continues (see :meth:`seed`)
+        self.earlier_messages = 0
+        self.journaled = 0  # samples of the earlier segments' journals written into this one
+        self.earlier_errors: list[str] = []
+        self._faults: list[str] = []  # the fault entries logged so far, as JSON
         self.live = live
 
     # -- the live view
@@ -236,9 +281,16 @@ class Recorder:
                             t_ns, stamp)
 
     # -- samples
-    def on_sample(self, t_ns: int, key: str, payload: bytes) -> None:
-        """One received sample; never raises for anything the sample contains."""
+    def on_sample(self, t_ns: int, key: str, payload: bytes, cached: bool = False) -> None:
+        """One received sample; never raises for anything the sample contains.
+
+        ``cached``: it comes from a caching publisher (it carries Zenoh source info), which may
+        send it again. A duplicate (:mod:`.dedup`) is counted on its channel and dropped.
+        """
         ch = self.channels[key]
+        if not self.seen.first(key, payload, add=cached):
+            ch.duplicates += 1
+            return
         ch.written += 1
         ch.bytes += len(payload)
         cls, sender = key_kind(self.keys, key)
@@ -262,6 +314,73 @@ class Recorder:
         ch.seqs.add(msg.seq)
         self.senders.add(msg.sender)
         self._derive(t_ns, key, msg)
+
+    def seed(self, paths: list[Path] | None = None) -> None:
+        """Take in what the earlier segments hold (default :attr:`earlier`), without writing it.
+
+        Their messages count as written (for ``complete`` and the report, so a restarted
+        recorder's report covers the whole run), their identities as seen (so the copies the
+        publishers' caches send again are dropped), their Reports as received. A segment that
+        cannot be read is listed in the report's ``earlier.errors``.
+        """
+        from deepteams.broker.recording.journal import journal_path, read_journal
+        from deepteams.broker.replay import iter_raw  # replay reads segments; no Zenoh session
+
+        paths = self.earlier if paths is None else paths
+        for path in paths:
+            try:
+                for s in iter_raw(path):
+                    if s.payload is not None:
+                        self._seed_one(s.key, s.payload)
+            except (LogError, OSError, ConfigError) as exc:
+                self.earlier_errors.append(f"{path}: {exc}")
+        # What a killed recorder had received but not yet written (its journal): into this one.
+        for path in paths:
+            for t_ns, key, payload, cached in read_journal(journal_path(path)):
+                if not self.seen.contains(key, payload):
+                    self.on_sample(t_ns, key, payload, cached)
+                    self.journaled += 1
+
+    def _seed_one(self, key: str, payload: bytes) -> None:
+        ch = self.channels[key]
+        if not self.seen.first(key, payload):
+            ch.duplicates += 1
+            return
+        ch.written += 1
+        ch.earlier += 1
+        ch.bytes += len(payload)
+        self.earlier_messages += 1
+        cls, sender = key_kind(self.keys, key)
+        try:
+            msg = decode(payload, self.shapes, expect=cls, sender=sender)
+        except ProtocolError:
+            ch.malformed += 1
+            self.malformed += 1
+            return
+        ch.seqs.add(msg.seq)
+        self.senders.add(msg.sender)
+        if isinstance(msg, Report):
+            self._on_report(msg)
+
+    def on_faults(self, t_ns: int, entries: list) -> int:
+        """Log each fault entry (``RUN_DIR/faults.json``) that is new or changed since the last
+        call as a ``foxglove.Log`` line; returns how many were logged."""
+        logged = 0
+        for i, entry in enumerate(entries):
+            if not isinstance(entry, dict):
+                continue
+            text = json.dumps(entry, sort_keys=True, default=str)
+            if i < len(self._faults) and self._faults[i] == text:
+                continue
+            update = i < len(self._faults)
+            if update:
+                self._faults[i] = text
+            else:
+                self._faults.extend([""] * (i - len(self._faults)) + [text])
+            level, who, line = fault_line(entry, update=update)
+            self._log_line(t_ns, t_ns, level, who, line)
+            logged += 1
+        return logged
 
     def _malformed(self, t_ns: int, key: str, payload: bytes, why: str) -> None:
         ch = self.channels[key]
@@ -354,7 +473,8 @@ class Recorder:
         """Per channel: written, published (from the Reports; None without), missing, ..."""
         per_channel: dict[str, dict[str, Any]] = {}
         totals = {"written": 0, "published": 0, "missing": 0, "unreported": 0,
-                  "malformed": self.malformed, "bytes": 0}
+                  "malformed": self.malformed, "bytes": 0, "duplicates": self.seen.duplicates,
+                  "conflicts": self.seen.conflicts}
         for key in sorted(set(self.channels) | set(self.published)):
             ch = self.channels.get(key, _Channel())
             published = self.published.get(key)
@@ -363,6 +483,7 @@ class Recorder:
                 "written": ch.written, "published": published,
                 "missing": None if published is None else published - ch.written,
                 "malformed": ch.malformed, "bytes": ch.bytes, "seq_gaps": seq_gaps,
+                "duplicates": ch.duplicates, "earlier": ch.earlier,
             }
             totals["written"] += ch.written
             totals["bytes"] += ch.bytes
@@ -380,6 +501,9 @@ class Recorder:
                        "bad_reports": self.bad_reports, "mcap_messages": self.log.messages_written},
             "senders_reported": sorted(self.reports),
             "senders_unreported": unreported,
+            # ``written`` counts the earlier segments' messages too (those it continues)
+            "earlier": {"segments": [str(p) for p in self.earlier], "messages": self.earlier_messages,
+                        "from_journals": self.journaled, "errors": self.earlier_errors},
             **extra,
             "channels": per_channel,
         }

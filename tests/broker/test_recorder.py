@@ -250,7 +250,8 @@ def test_malformed_samples_are_kept_raw_and_the_tail_is_not_dropped(procs: Procs
     state_ch = rep["channels"][keys.state(0)]
     assert (state_ch["written"], state_ch["malformed"], state_ch["missing"]) == (5, 3, 0)
     assert rep["channels"][keys.register(0)] == {
-        "written": 0, "published": 1, "missing": 1, "malformed": 0, "bytes": 0, "seq_gaps": 0}
+        "written": 0, "published": 1, "missing": 1, "malformed": 0, "bytes": 0, "seq_gaps": 0,
+        "duplicates": 0, "earlier": 0}
     assert rep["drain"] == "second signal" and not rep["complete"]
     assert rep["totals"]["malformed"] == 3
     assert raws(list(read_messages(out))) == sent
@@ -276,9 +277,10 @@ def test_sigkill_leaves_a_recoverable_file(recorded_run: RecordedRun, procs: Pro
     one_pass = sum(map(len, original.values()))
     replay = procs.start([*LOGCLI, "replay", str(recorded_run.mcap), "--connect", endpoint,
                           "--topics", states, "--loop"])
-    # Kill once more than one pass of the replay is on disk (seen in the unfinished file).
-    before = wait_on_disk(out, lambda ms: sum(m.topic.startswith(RAW_PREFIX) for m in ms) > one_pass,
-                          60, "more than one pass of the replay")
+    # Kill once a whole pass of the replay is on disk (seen in the unfinished file), while the
+    # replay goes on (the recorder drops the later passes as duplicates: same key, seq, stamp).
+    before = wait_on_disk(out, lambda ms: sum(m.topic.startswith(RAW_PREFIX) for m in ms) >= one_pass,
+                          60, "one pass of the replay")
     rec.proc.send_signal(signal.SIGKILL)
     rec.wait(10)
     replay.stop(signal.SIGINT)

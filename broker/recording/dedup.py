@@ -1,0 +1,103 @@
+"""Duplicates: the same message recorded twice, dropped once and counted.
+
+Why there are any
+    Every publisher keeps its last samples per key (``deepteams.common.bus.PUBLISHER_CACHE``)
+    and the recorder's subscription asks for them when it starts, so a recorder restarted
+    after a crash gets what it missed while it was down, and again what its predecessor had
+    already written. Those second copies are duplicates.
+
+What a duplicate is
+    A message is identified by its key, its ``seq`` (numbered per key from 1 by its sender)
+    and its sender's ``stamp_ns``. ((Key, seq) alone is not enough: a restarted sender numbers
+    its keys from 1 again, with new stamps, and its messages are new ones.) A sample with the
+    identity and the bytes of a message that can be sent again is a duplicate:
+
+    - in the recorder: of a message of an earlier segment (the recorder seeds its
+      :class:`Seen` with them: the recovered file of the recorder it replaces), or of a sample
+      it received in this segment from a caching publisher (a sample with Zenoh source info;
+      Zenoh's advanced subscriber already delivers each of those once, this is a guard);
+    - in :func:`deepteams.broker.replay.iter_raw` (hence ``deepteams replay`` and
+      ``deepteams analyze``): of a message of an earlier segment.
+
+    Samples of plain publishers (``deepteams replay --loop`` sends the same bytes pass after
+    pass) are never duplicates within a segment. A duplicate is not written by the recorder,
+    not read back, not a message in any count and not a consistency violation; it is counted
+    apart (``duplicates`` in the recorder report's totals and per channel, and in ``deepteams
+    analyze --json``). The same identity with other bytes is not a duplicate but a conflict
+    (a sender reusing a number, or a forgery): kept, counted as ``conflicts``; the history
+    checker compares its content. Payloads without a readable header (malformed) are never
+    duplicates: each one counts as malformed.
+"""
+
+from __future__ import annotations
+
+import msgpack
+
+__all__ = ["message_id", "Seen"]
+
+
+def message_id(payload: bytes) -> tuple[int, int] | None:
+    """``(seq, stamp_ns)`` from a wire message's header, or None if it has no readable one.
+
+    Reads the msgpack array ``[tag, version, sender, step, seq, stamp_ns, ...]`` with the wire
+    module's limits; it does not validate the rest (``deepteams.common.wire.decode`` does).
+    """
+    try:
+        raw = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
+                              max_bin_len=0, max_ext_len=0, max_map_len=0,
+                              max_str_len=1 << 14, max_array_len=1 << 16)
+    except Exception:  # noqa: BLE001 - msgpack raises many types on hostile input
+        return None
+    if not isinstance(raw, list) or len(raw) < 6:
+        return None
+    seq, stamp = raw[4], raw[5]
+    if type(seq) is not int or type(stamp) is not int:  # bool is not a number here
+        return None
+    return seq, stamp
+
+
+class Seen:
+    """The identities met so far: :meth:`first` says whether a sample is new.
+
+    Memory: one dict entry per distinct message (about 150 bytes).
+    """
+
+    def __init__(self) -> None:
+        self._ids: dict[tuple[str, int, int], int] = {}
+        self.duplicates = 0
+        self.conflicts = 0
+
+    def first(self, key: str, payload: bytes, *, add: bool = True) -> bool:
+        """False for a duplicate of a sample seen (added) before: same key, seq, stamp and bytes.
+
+        ``add``: remember this sample (if new) so that its copies are duplicates.
+        """
+        mid = message_id(payload)
+        if mid is None:
+            return True
+        ident = (key, mid[0], mid[1])
+        digest = hash(payload)
+        old = self._ids.get(ident)
+        if old is None:
+            if add:
+                self._ids[ident] = digest
+            return True
+        if old == digest:
+            self.duplicates += 1
+            return False
+        self.conflicts += 1
+        return True
+
+    def contains(self, key: str, payload: bytes) -> bool:
+        """Whether this sample (identity and bytes) was added before; counts nothing."""
+        mid = message_id(payload)
+        return mid is not None and self._ids.get((key, mid[0], mid[1])) == hash(payload)
+
+    def add(self, key: str, payload: bytes) -> None:
+        """Remember a sample without counting anything (its copies are duplicates from now on)."""
+        mid = message_id(payload)
+        if mid is not None:
+            self._ids.setdefault((key, mid[0], mid[1]), hash(payload))
+
+    def __len__(self) -> int:
+        return len(self._ids)
