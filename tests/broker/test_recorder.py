@@ -277,10 +277,9 @@ def test_sigkill_leaves_a_recoverable_file(recorded_run: RecordedRun, procs: Pro
     one_pass = sum(map(len, original.values()))
     replay = procs.start([*LOGCLI, "replay", str(recorded_run.mcap), "--connect", endpoint,
                           "--topics", states, "--loop"])
-    # Kill once a whole pass of the replay is on disk (seen in the unfinished file), while the
-    # replay goes on (the recorder drops the later passes as duplicates: same key, seq, stamp).
-    before = wait_on_disk(out, lambda ms: sum(m.topic.startswith(RAW_PREFIX) for m in ms) >= one_pass,
-                          60, "one pass of the replay")
+    # Kill once more than one pass of the replay is on disk (seen in the unfinished file).
+    before = wait_on_disk(out, lambda ms: sum(m.topic.startswith(RAW_PREFIX) for m in ms) > one_pass,
+                          60, "more than one pass of the replay")
     rec.proc.send_signal(signal.SIGKILL)
     rec.wait(10)
     replay.stop(signal.SIGINT)
