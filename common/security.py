@@ -32,9 +32,20 @@ Facts of the Zenoh ACL that shape the rules (measured with the eclipse-zenoh whe
 - only TLS (or QUIC) links carry a certificate common name; a subject with
   ``cert_common_names`` never matches a TCP link, so a plain TCP client gets nothing through.
 
+- the publishers' caches (``deepteams.common.bus.Outbox``: Zenoh advanced publishers) are
+  queryables on ``<key>/@adv/pub/<zid>/<eid>/...``; a recorder's history query is a ``query``
+  on ``deepteams/<run>/**/@adv/**`` (parameters ``_max=N;_anyke``) and its answers are
+  ``reply`` messages on the publication keys. ``**`` never matches a chunk starting with ``@``,
+  so these need rules of their own (:func:`_cache_rules`): each sender may declare the cache
+  queryables of its own keys and reply on its own keys; only the recorder may send the query;
+  senders receive it (a query carries nothing but its key) and nobody but the recorder
+  receives queryable declarations or replies. No liveliness is involved (publisher and
+  subscriber detection are off).
+
 Key layout (``deepteams.common.wire.Keys``): ``deepteams/<run>/agent/<i>/{register,state,round,
 report}``, ``alive/<i>`` (liveliness), ``cloud/{params,deep,report}``, ``ctl/<command>``,
-``event/<who>``. The recorder publishes nothing (it only subscribes), so no rule lets it put.
+``event/<who>``. The recorder publishes nothing (it only subscribes and queries the caches),
+so no rule lets it put.
 
 :class:`Security` bundles what one process needs (certificates directory, role, optional access
 control) and applies it to the config the process builds; the runtime's options carry one.
@@ -53,7 +64,7 @@ from deepteams.common.errors import ConfigError
 
 __all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
            "recorder_access_control", "apply_access_control", "secure_config", "tls_endpoint",
-           "check_certs", "role_of_agent", "plain_endpoint", "Security", "ALL_MESSAGES"]
+           "check_certs", "role_of_agent", "plain_endpoint", "Security", "ALL_MESSAGES", "cache_query"]
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -166,6 +177,29 @@ class _Acl:
                 "subjects": self.subjects, "policies": self.policies}
 
 
+def cache_query(root: str) -> str:
+    """The key expression of the recorder's history query (every cache of the run)."""
+    return f"{root}/**/@adv/**"
+
+
+def _cache_rules(acl: _Acl, root: str, senders: dict[str, list[str]], recorder: bool,
+                 *, queried: Iterable[str] | None = None) -> None:
+    """The publishers' caches (see the module docstring): ``senders`` maps a subject to the
+    key expressions it publishes on; each may declare their cache queryables and reply on them,
+    and receives the recorder's query; the recorder (when ``recorder``) may query and receives
+    the declarations and replies of ``queried`` (default: the whole run)."""
+    for cn, keys in senders.items():
+        acl.allow(cn, "ingress", ["declare_queryable"], [f"{k}/@adv/**" for k in keys])
+        acl.allow(cn, "ingress", ["reply"], [*keys, *(f"{k}/@adv/**" for k in keys)])
+    if senders:
+        acl.allow(list(senders), "egress", ["query"], [cache_query(root)])
+    if recorder:
+        answers = list(queried) if queried is not None else [f"{root}/**"]
+        acl.allow(RECORDER, "ingress", ["query"], [cache_query(root)])
+        acl.allow(RECORDER, "egress", ["declare_queryable"], [f"{k}/@adv/**" for k in answers])
+        acl.allow(RECORDER, "egress", ["reply"], [*answers, *(f"{k}/@adv/**" for k in answers)])
+
+
 def _root(run: str) -> str:
     from deepteams.common.wire import Keys
 
@@ -220,6 +254,10 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
                   [f"{root}/alive/**"])
         acl.allow(RECORDER, "egress", ["put"], everything)
         acl.allow(RECORDER, "egress", ["liveliness_token"], [f"{root}/alive/**"])
+    senders = {cn: [f"{root}/agent/{i}/**"] for i, cn in enumerate(agents)}
+    if server_remote:
+        senders[SERVER] = [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"]
+    _cache_rules(acl, root, senders, recorder)
     return acl.block()
 
 
@@ -250,6 +288,8 @@ def peer_access_control(run: str, i: int, neighbours: Iterable[int], *,
                   [f"{root}/alive/**"])
         acl.allow(RECORDER, "egress", ["put"], mine)
         acl.allow(RECORDER, "egress", ["liveliness_token"], [f"{root}/alive/{i}"])
+    # Peer i's own caches (its session is local here): only the recorder queries them.
+    _cache_rules(acl, root, {}, recorder, queried=mine)
     return acl.block()
 
 
@@ -271,6 +311,8 @@ def recorder_access_control(run: str, n: int) -> dict[str, Any]:
     acl.allow(agents, "egress", ["declare_subscriber"], [f"{root}/**"])
     acl.allow(agents, "egress", ["declare_liveliness_subscriber", "liveliness_query"],
               [f"{root}/alive/**"])
+    # The recorder's own session is local here: its query goes out to each agent's caches.
+    _cache_rules(acl, root, {cn: [f"{root}/agent/{j}/**"] for j, cn in enumerate(agents)}, False)
     return acl.block()
 
 

@@ -8,10 +8,12 @@ The session is opened here, in a fresh process, never before a fork.
 
 Commands on stdin, one per line: ``sub KEY``, ``put KEY TEXT`` (session put), ``pput KEY TEXT``
 (through a declared publisher), ``bsub KEY`` (binary payloads), ``bput KEY HEX`` (bytes, through a
-declared publisher), ``token KEY``, ``lsub KEY``, ``lget KEY``, ``quit``. Events on stdout:
+declared publisher), ``cput KEY TEXT`` (through deepteams' caching publisher, as the Outbox
+does), ``hget SELECTOR`` (a query as the recorder's history makes), ``token KEY``, ``lsub KEY``,
+``lget KEY``, ``quit``. Events on stdout:
 ``OPEN <zid>``, ``FAIL <error>``, ``OK <command>`` after each command, ``GOT KEY TEXT`` per
 sample (``GOTB KEY HEX`` for ``bsub``), ``ALIVE KEY`` / ``GONE KEY`` per liveliness change,
-``LREPLY KEY`` per token found.
+``LREPLY KEY`` per token found, ``HREPLY KEY TEXT`` per reply to ``hget``.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ def main() -> int:
     spec = json.loads(sys.argv[1])
     import zenoh
 
-    from deepteams.common.bus import make_config
+    from deepteams.common.bus import CachingPublisher, make_config
     from deepteams.common.security import apply_access_control, apply_tls
 
     lock = threading.Lock()
@@ -86,6 +88,16 @@ def main() -> int:
                     publishers[key] = session.declare_publisher(key)
                     keep.append(publishers[key])
                 publishers[key].put(text)
+            elif cmd == "cput":  # a caching publisher: a queryable on KEY/@adv/pub/...
+                key, _, text = rest.partition(" ")
+                if key not in publishers:
+                    publishers[key] = CachingPublisher(session, key, 16)
+                    keep.append(publishers[key])
+                publishers[key].put(text.encode())
+            elif cmd == "hget":  # the recorder's history query (its parameters included)
+                for reply in session.get(rest, timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE):
+                    if reply.ok is not None:
+                        emit(f"HREPLY {reply.ok.key_expr} {reply.ok.payload.to_string()}")
             elif cmd == "token":
                 keep.append(session.liveliness().declare_token(rest))
             elif cmd == "lget":  # a liveliness query, as the recorder makes at start

@@ -1,0 +1,83 @@
+"""A killed recorder loses nothing: real runs (deepteams run with the nemesis), real MCAP files.
+
+Without the publishers' caches and the recorder's journal (both turned off through their
+environment variables) the same kill loses messages: the loss the mechanism removes is real.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deepteams.broker.analysis import analyze
+from deepteams.broker.recording.reader import read_messages
+from deepteams.broker.recording.recorder import JOURNAL_ENV
+from deepteams.common.bus import CACHE_ENV
+
+pytestmark = pytest.mark.processes
+
+CLI = [sys.executable, "-m", "deepteams.agents.cli"]
+N, T = 8, 30
+NEMESIS = "kill-agent=3@5,kill-recorder@10"
+
+
+def _run(out: Path, **env: str) -> dict:
+    cmd = [*CLI, "run", "example1-constrained", "--n", str(N), "--steps", str(T), "--period", "0.05",
+           "--out", str(out), "--nemesis", NEMESIS, "--json", "--no-progress"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, **env})
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout)
+
+
+def _log_lines(path: Path) -> list[str]:
+    return [m.message["message"] for m in read_messages(path, topics=["/deepteams/log"])]
+
+
+def test_without_caches_and_journal_a_recorder_kill_loses_messages(tmp_path: Path) -> None:
+    summary = _run(tmp_path, **{CACHE_ENV: "0", JOURNAL_ENV: "0"})
+    assert summary["status"] == "finished"
+    assert summary["recording"]["missing"] > 0 and not summary["recording"]["complete"]
+    res = analyze(tmp_path)
+    assert res["missing"] == summary["recording"]["missing"]
+    assert res["consistency"]["by_kind"]["missing"] > 0  # states absent from the history
+
+
+def test_a_recorder_kill_loses_nothing_and_faults_are_log_lines(tmp_path: Path) -> None:
+    summary = _run(tmp_path)
+    assert summary["status"] == "finished"
+    rec = summary["recording"]
+    assert rec["segments"] == [str(tmp_path / "run.mcap"), str(tmp_path / "run.1.mcap")]
+    assert rec["missing"] == 0 and rec["complete"], rec
+    report = json.loads((tmp_path / "recording.1.json").read_text())
+    # The restarted recorder counted the whole run, got the caches' copies again and dropped them.
+    assert report["complete"] and report["earlier"]["segments"] == [str(tmp_path / "run.mcap")]
+    assert report["totals"]["duplicates"] > 0 and report["totals"]["conflicts"] == 0
+    assert not list(tmp_path.glob("*.wal"))  # the journals are gone once the file is finished
+    res = analyze(tmp_path)
+    assert res["missing"] == 0 and res["states_missing"] == 0 and res["complete"]
+    assert res["consistency"]["violations"] == 0, res["consistency"]
+    assert res["duplicates"] == 0 and res["messages"] == rec["written"]
+    # Both faults, from RUN_DIR/faults.json, are lines of the new segment's log channel.
+    lines = _log_lines(tmp_path / "run.1.mcap")
+    assert any(s.startswith("[fault] agent crash of agent 3") for s in lines), lines
+    assert any(s.startswith("[fault] recorder crash of recorder") for s in lines), lines
+
+    # A segment holding everything again (as a restarted recorder that kept every copy would):
+    # read once, counted as duplicates, no violation.
+    shutil.copyfile(tmp_path / "run.mcap", tmp_path / "run.2.mcap")
+    again = analyze(tmp_path)
+    assert again["messages"] == res["messages"] and again["missing"] == 0
+    assert again["duplicates"] == sum(1 for _ in _raw(tmp_path / "run.mcap"))
+    assert again["consistency"]["violations"] == 0 and again["states_repeated"] == res["states_repeated"]
+
+
+def _raw(path: Path):
+    from deepteams.broker.replay import iter_raw
+
+    return (s for s in iter_raw(path) if s.payload is not None)
