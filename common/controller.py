@@ -89,6 +89,36 @@ class GlobalPolicy:
             return self.rhc.act(k, xbar, self.q)
         return self.gains.theta[k] @ xbar + self.gains.L[k] @ self.g[k + 1]
 
+    def horizon(self, k: int) -> int:
+        """The number of global actions the RHC plans at step k (0: LQ, or none left)."""
+        return min(self.rhc.H, self.T - 1 - k) if self.rhc is not None and k < self.T - 1 else 0
+
+    def solution(self, k: int, vbar: np.ndarray) -> np.ndarray:
+        """:meth:`act` at step k (which returned vbar) as one vector, for the cloud server's
+        broadcast: [slack, vbar (d_u), then with an RHC plan vbar_0..vbar_{h-1} (h d_u),
+        ybar_1..ybar_h (h d_x)]."""
+        parts = [np.array([self.last_slack]), np.asarray(vbar, dtype=float).reshape(-1)]
+        plan = self.plan
+        if self.horizon(k) > 0 and plan is not None:
+            parts += [plan[0].reshape(-1), plan[1].reshape(-1)]
+        return np.concatenate(parts)
+
+    def take(self, k: int, solution: np.ndarray, d_x: int) -> np.ndarray:
+        """vbar at step k from the server's :meth:`solution` instead of solving: the same
+        numbers (the same code ran on the same public parameters and deep state). ValueError
+        when its length does not fit step k."""
+        d_u, h = self.d_u, self.horizon(k)
+        sol = np.asarray(solution, dtype=float).reshape(-1)
+        want = 1 + d_u + h * (d_u + d_x)
+        if sol.size != want:
+            raise ValueError(f"a global solution of {sol.size} numbers for step {k}, expected {want}")
+        if self.rhc is not None:
+            self.rhc.last_slack = float(sol[0])
+            if h > 0:  # (at the last step act plans nothing and leaves the last plan as it is)
+                self.rhc.last_actions = sol[1 + d_u:1 + d_u + h * d_u].reshape(h, d_u)
+                self.rhc.last_plan = sol[1 + d_u + h * d_u:].reshape(h, d_x)
+        return sol[1:1 + d_u].copy()
+
 
 class LocalLQ:
     """Local LQ law of Theorem 1 for many agents at once: dv = theta dx + L G dr."""
@@ -323,9 +353,13 @@ class AgentController:
     def last_slack(self) -> float:
         return max(self.glob.last_slack, self.local.last_slack)
 
-    def act(self, k: int, x: np.ndarray, xbar: np.ndarray) -> np.ndarray:
-        """u_i at step k from the own state x (d_x,) and the deep state xbar (d_x,)."""
-        vbar = self.glob.act(k, xbar)
+    def act(self, k: int, x: np.ndarray, xbar: np.ndarray,
+            solution: np.ndarray | None = None) -> np.ndarray:
+        """u_i at step k from the own state x (d_x,) and the deep state xbar (d_x,).
+
+        ``solution``: the global problem's solution at this step as the cloud server broadcast
+        it (:meth:`GlobalPolicy.solution`); None: solve it here, as in the paper."""
+        vbar = self.glob.act(k, xbar) if solution is None else self.glob.take(k, solution, x.size)
         self.last_global = vbar
         dx = x - self.kappa * xbar
         if isinstance(self.local, LocalLQ):
