@@ -170,7 +170,7 @@ class Broker:
         self.phases: list[TeamPhase] = team_phases(sc, self.removed)
         self.present = tuple(i for i in range(sc.n) if i not in self.removed)  # the team now
         self.pending_lost: set[int] = set()  # declared lost during registration: removed at k0
-        self.lost_seen: tuple[float, int] | None = None  # (mtime, size) of lost.json read last
+        self.lost_seen: tuple[int, int] | None = None  # (mtime, size) of lost.json read last
         self.next_poll = 0.0
         n, T = sc.n, sc.T
         self.x = np.full((T, n, sc.d_x), np.nan)  # what the states said, for --out
@@ -252,7 +252,7 @@ class Broker:
             stat = None
         if stat is None:
             return set()
-        seen = (stat.st_mtime, stat.st_size)
+        seen = (stat.st_mtime_ns, stat.st_size)
         if seen == self.lost_seen:
             return set()
         self.lost_seen = seen
