@@ -59,7 +59,8 @@ def test_the_same_kills_without_restarts_fail_the_run(tmp_path: Path) -> None:
     from tests_agents_procs import Launched
 
     run = Launched("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--out", str(tmp_path),
-                   "--nemesis", "seed=2,kill-agents=3", "--restarts", "0", "--json", "--no-record")
+                   "--nemesis", "seed=2,kill-agents=3", "--restarts", "0", "--on-loss", "fail", "--json",
+                   "--no-record")
     try:
         code, out, _ = run.wait(120)
         summary = json.loads(out)

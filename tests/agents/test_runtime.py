@@ -150,7 +150,8 @@ def test_sigint_stops_everything_and_says_interrupted(tmp_path: Path) -> None:
 
 def test_without_restarts_a_crashed_agent_fails_the_run_and_leaves_nothing_behind(tmp_path: Path) -> None:
     run, watcher = launch_watched("run", "example1", "--n", "4", "--period", "0.05", "--out",
-                                  str(tmp_path), "--json", "--restarts", "0", run="crash")
+                                  str(tmp_path), "--json", "--restarts", "0", "--on-loss", "fail",
+                                  run="crash")
     try:
         step = watcher.wait_step(3, 60)
         assert step < 99, "the run finished before an agent could be killed"
