@@ -74,6 +74,7 @@ class Agent:
         self.law_phase = -1  # the attack phase of the law in force
         self.law_epoch = -1  # the Params' epoch of the law in force (a permanent loss: a new one)
         self.team_n = sc.n  # the Params' n of the law in force
+        self.take_global = False  # the server sends the global solution with each deep state
         self.pending: Deep | None = None
         self.k = 0
         self.u_prev = np.zeros(sc.d_u)
@@ -175,6 +176,8 @@ class Agent:
         shared = self.opts.templates if self.phase == 0 and p.n == self.sc.n else None
         self.law = self.st.law(public, self.member, method=self.opts.method, templates=shared, n=p.n)
         self.law_phase, self.law_epoch, self.team_n = self.phase, p.epoch, p.n
+        # The server solves the global problem of this phase (for our method): take its solution.
+        self.take_global = p.solver == self.opts.method and self.opts.mode == "broadcast"
         if self.resumed and self.opts.mode == "predicted" and self.k > 0:
             self.resumed = False
             self.status = "running"
@@ -202,7 +205,8 @@ class Agent:
         if self.law is None or self.law_phase < self.phase:
             self.pending = d  # the new factors' parameters are on their way
             return
-        self.step_from(rows(d.X, self.st.m, self.sc.d_x, "X"))
+        solution = np.array(d.glob) if d.glob and self.take_global else None
+        self.step_from(rows(d.X, self.st.m, self.sc.d_x, "X"), solution)
 
     def catch_up(self, step: int) -> None:
         """Rejoin at ``step`` after a hang: the server used this agent's last state meanwhile;
@@ -219,23 +223,31 @@ class Agent:
             self.member = self.st.member(self.i, self.phase)
             self.register()
 
-    def step_from(self, X: np.ndarray) -> None:
-        """Step on X; in predicted mode go on with the own predictions until the end."""
+    def step_from(self, X: np.ndarray, solution: np.ndarray | None = None) -> None:
+        """Step on X (and the server's global solution, if any); in predicted mode go on with
+        the own predictions until the end."""
         while True:
-            self.step(X)
+            self.step(X, solution)
             if self.opts.mode != "predicted":
                 return
+            solution = None
             # Fully decentralized (Section 3C): predict the next aggregate from the own law.
             X = self.law.predict(self.k - 1, X)
 
-    def step(self, X: np.ndarray) -> None:
-        """Act on the aggregate X (m, d_x) at step k, advance, publish; _Done after the last step."""
+    def step(self, X: np.ndarray, solution: np.ndarray | None = None) -> None:
+        """Act on the aggregate X (m, d_x) at step k, advance, publish; _Done after the last step.
+
+        ``solution``: the global problem's solution the server sent with X (None: solve it)."""
         sc, k = self.sc, self.k
         self.xhat[k] = self.st.deep_state(X)
         self.X_prev = X
         t = time.thread_time_ns()
         try:
-            u = self.law.act(k, self.plant.x, X)
+            try:
+                u = self.law.act(k, self.plant.x, X, solution)
+            except ProtocolError:  # a solution that does not fit this step: solve it here
+                self.dropped += 1
+                u = self.law.act(k, self.plant.x, X)
             if not np.isfinite(u).all():
                 raise SolverError(f"agent {self.i}: a non-finite action at step {k}")
         except (SolverError, InfeasibleError) as exc:

@@ -10,6 +10,7 @@ from pathlib import Path
 __all__ = ["add_all"]
 
 DEFAULT_SCENARIO = "example1-constrained"
+GLOBAL_SOLVERS = ("server", "agents")
 
 
 def _load(args: argparse.Namespace):
@@ -71,6 +72,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         consensus=consensus, record=not args.no_record, foxglove=args.foxglove,
         secure=args.secure, certs=args.certs, restarts=args.restarts, nemesis=args.nemesis,
         agents_per_process=args.agents_per_process, extra={"on_loss": args.on_loss},
+        global_solver=args.global_solver,
     ))
     if args.json:
         print(json.dumps(summary))
@@ -121,7 +123,8 @@ def cmd_broker(args: argparse.Namespace) -> int:
         scenario=sc, run=args.run, listen=[_default_endpoint(args.listen, args.certs)],
         connect=args.connect or [], step_timeout=args.step_timeout,
         register_timeout=args.register_timeout, period=args.period, out=args.out,
-        certs=args.certs, outputs=args.out is not None,
+        certs=args.certs, outputs=args.out is not None, method=args.method,
+        global_solver=args.global_solver,
     ))
 
 
@@ -201,6 +204,10 @@ def add_all(sub) -> None:
                    help="seconds to wait for a neighbour's round before using its last value")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="gauge of the local/global problems (default: the exact one)")
+    p.add_argument("--global-solver", choices=GLOBAL_SOLVERS, default="server",
+                   help="broadcast mode: 'server' (default) solves the global problem once per step "
+                        "and sends its solution with the deep state; 'agents': every agent solves "
+                        "it itself, as in the paper (the same numbers, n times the work)")
     p.add_argument("--out", type=Path, metavar="RUN_DIR",
                    help="output folder (default logs/<run id>)")
     p.add_argument("--run", help="run id: the Zenoh keys live under deepteams/<run>/ "
@@ -303,6 +310,13 @@ def add_all(sub) -> None:
                    help="straggler timeout per step (default 5)")
     p.add_argument("--register-timeout", type=float, default=120.0, metavar="S",
                    help="how long to wait for all n registrations (default 120)")
+    p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
+                   help="the agents' gauge: the global solution is sent for this method only "
+                        "(agents of another method solve the global problem themselves)")
+    p.add_argument("--global-solver", choices=GLOBAL_SOLVERS, default="server",
+                   help="broadcast mode: 'server' (default) solves the global problem once per step "
+                        "and sends its solution with the deep state; 'agents': every agent solves "
+                        "it itself, as in the paper (the same numbers, n times the work)")
     p.add_argument("--period", type=float, default=0.0, metavar="S",
                    help="real-time pacing in seconds per step (default 0)")
     p.add_argument("--out", type=Path, metavar="DIR",

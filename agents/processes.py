@@ -54,6 +54,7 @@ class RunOptions:
     restarts: int = 3  # per agent: a crashed agent is restarted this many times
     agents_per_process: int = 1  # > 1: K agents share a process and a Zenoh session (scale studies)
     nemesis: str | None = None  # faults to inject (agents/faults.py: parse_nemesis)
+    global_solver: str = "server"  # broadcast: who solves the global problem ("agents": each of them)
     extra: dict = field(default_factory=dict)
 
 
@@ -157,7 +158,7 @@ def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: 
         run=run, connect=connect, listen=listen, out=segment_path(out, segment, ".mcap"),
         scenario_text=sc.source,
         scenario_name=sc.name, overrides={"team.n": sc.n, "team.T": sc.T},
-        params={"mode": opts.mode, "method": opts.method, "run": run,
+        params={"mode": opts.mode, "method": opts.method, "global_solver": opts.global_solver, "run": run,
                 **({"edges": [list(e) for e in edges], "rounds": rounds} if edges else {})},
         ready_fd=ready_w, report_path=segment_path(out, segment, ".json"),
         mode="client" if connect else "peer", finish_timeout=RECORDER_FINISH_S, overwrite=True,

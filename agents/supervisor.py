@@ -177,7 +177,8 @@ def supervise(opts: RunOptions) -> dict:
                                         step_timeout=opts.step_timeout,
                                         register_timeout=opts.register_timeout, period=opts.period,
                                         out=out, progress_fd=w_fd,
-                                        predicted=predicted, structure=structure, certs=certs)
+                                        predicted=predicted, structure=structure, certs=certs,
+                                        method=opts.method, global_solver=opts.global_solver)
             children.add(fork_child(lambda: serve(broker_opts), [r_fd]), "broker")
             faults.started("server", next(iter(children.pids)))
             if not predicted:  # a new server resumes from the agents' registrations and states
@@ -445,6 +446,7 @@ def _summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, 
     deep_error = float(np.nanmax(err)) if np.isfinite(err).any() else None
     summary = {
         "scenario": sc.name, "run": run, "mode": opts.mode, "method": opts.method,
+        "global_solver": broker.get("global_solver", "agents"),
         "status": status, "interrupted": status == "interrupted", "n": sc.n, "T": sc.T,
         "cost": structure.losses_cost(x, u, losses) if complete else None,
         "max_violation": structure.losses_violation(x, u, losses) if complete else None,

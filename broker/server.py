@@ -50,7 +50,7 @@ from deepteams.common.errors import ConfigError, ProtocolError, RunError
 from deepteams.common.results import save_trajectory
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
-from deepteams.common.structures import TeamStructure, structure_of
+from deepteams.common.structures import GlobalSolver, TeamStructure, structure_of
 from deepteams.common.structures.core import TeamPhase, epoch_at, present_mask, team_phases
 from deepteams.common.wire import (
     CLOUD,
@@ -125,6 +125,8 @@ class BrokerOptions:
     certs: Path | None = None  # mutual TLS as "server", and the router's access control
     outputs: bool = False  # also write out/summary.json and out/trajectory.npz (deepteams broker)
     report_wait: float = 3.0  # outputs: seconds to wait for the agents' closing Reports
+    method: str = "decomposed"  # the agents' gauge, for the global solution
+    global_solver: str = "server"  # "server": solve the global problem once per step; "agents": they do
 
 
 REPORT_KEYS = "agent/*/report"
@@ -161,6 +163,8 @@ class Broker:
         self.late = 0
         self.stopping = False
         self.params: Params | None = None
+        self.global_solver: GlobalSolver | None = None  # the phase's global problem, if we solve it
+        self.solve_ns = 0  # thread CPU of those solves
         self.last_deep: Deep | None = None  # the last broadcast, repeated for a rejoining agent
         self.held: dict[tuple[int, int], State] = {}  # (step, agent) -> a state ahead of the clock
         self.k0 = 0  # the first step of this server (> 0 after a restart)
@@ -335,8 +339,14 @@ class Broker:
         gamma = np.array([self.regs[i].gamma for i in idx])
         r = np.array([self.regs[i].r for i in idx])
         public = self.st.public(C, gamma, r)
+        self.global_solver = None
+        if self.opts.global_solver == "server" and not self.opts.predicted:
+            # Any member's law holds the team's global problem: solve it here, once per step.
+            member = self.st.member(idx[0], self.sc.phase_index(step))
+            self.global_solver = self.st.global_solver(public, member, method=self.opts.method, n=n)
         self.params = Params(CLOUD, step, self.out.next_seq(self.keys.params), self.stamp(), n=n,
-                             epoch=ph.epoch, public=tuple(public))
+                             epoch=ph.epoch, public=tuple(public),
+                             solver=self.opts.method if self.global_solver is not None else "")
         self.out.put(self.keys.params, self.params)
         if ph.epoch:
             described = ", ".join(f"{k} = {v:.6g}" for k, v in self.st.describe_public(public).items()
@@ -505,10 +515,15 @@ class Broker:
                 if wait > 0:
                     time.sleep(wait)
             X = self.st.aggregate(contrib if len(present) == n else contrib[present])
+            glob: tuple[float, ...] = ()
+            if self.global_solver is not None:
+                t_solve = time.thread_time_ns()
+                glob = tuple(self.global_solver.solution(k, X).tolist())
+                self.solve_ns += time.thread_time_ns() - t_solve
             self.last_deep = Deep(
                 CLOUD, k, self.out.next_seq(self.keys.deep), self.stamp(),
                 xbar=tuple(self.st.deep_state(X)), X=tuple(X.reshape(-1)), s=tuple(sc.s[k]),
-                live=len(self.alive - set(self.removed)))
+                live=len(self.alive - set(self.removed)), glob=glob)
             self.out.put(self.keys.deep, self.last_deep)
             step_wall.append(time.monotonic() - t_step)
             if self.opts.predicted:
@@ -604,6 +619,8 @@ def serve(opts: BrokerOptions) -> int:
             "stragglers": broker.stragglers, "late": broker.late, "events": broker.events,
             "gone": sorted(broker.gone), **broker.out.counters(),
             "removed": {str(i): k for i, k in sorted(broker.removed.items())},
+            "global_solver": "server" if broker.global_solver is not None else "agents",
+            "global_solve_ns": broker.solve_ns,
         })
         if broker.params is not None:
             summary["params"] = broker.st.describe_public(np.array(broker.params.public))

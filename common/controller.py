@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from deepteams.common.bounds import Boxes, make_boxes
+from deepteams.common.errors import ProtocolError
 from deepteams.common.gauge import Gauge, make_gauge
 from deepteams.common.qp import QPSettings
 from deepteams.common.rhc import FAR, HorizonTemplate, RecedingHorizon, StepBounds
@@ -105,13 +106,13 @@ class GlobalPolicy:
 
     def take(self, k: int, solution: np.ndarray, d_x: int) -> np.ndarray:
         """vbar at step k from the server's :meth:`solution` instead of solving: the same
-        numbers (the same code ran on the same public parameters and deep state). ValueError
-        when its length does not fit step k."""
+        numbers (the same code ran on the same public parameters and deep state).
+        ProtocolError when its length does not fit step k."""
         d_u, h = self.d_u, self.horizon(k)
         sol = np.asarray(solution, dtype=float).reshape(-1)
         want = 1 + d_u + h * (d_u + d_x)
         if sol.size != want:
-            raise ValueError(f"a global solution of {sol.size} numbers for step {k}, expected {want}")
+            raise ProtocolError(f"a global solution of {sol.size} numbers for step {k}, expected {want}")
         if self.rhc is not None:
             self.rhc.last_slack = float(sol[0])
             if h > 0:  # (at the last step act plans nothing and leaves the last plan as it is)

@@ -87,14 +87,17 @@ class Register(Message):
 class Params(Message):
     """The run's public parameters, computed by the cloud server from all registrations.
 
-    ``public``: the structure's parameter vector (TeamStructure.public); ``epoch``: the phase.
+    ``public``: the structure's parameter vector (TeamStructure.public); ``epoch``: the phase;
+    ``solver``: the method (decomposed, paper) of the global solution the server sends with
+    each deep state ("": none, every agent solves the global problem itself).
     """
 
     n: int = 0
     epoch: int = 0
     public: tuple[float, ...] = ()
+    solver: str = ""
     TAG: ClassVar[int] = 2
-    KINDS: ClassVar[dict[str, str]] = {"n": "int", "epoch": "int", "public": "floats"}
+    KINDS: ClassVar[dict[str, str]] = {"n": "int", "epoch": "int", "public": "floats", "solver": "str"}
 
 
 @dataclass(frozen=True)
@@ -114,15 +117,17 @@ class State(Message):
 
 @dataclass(frozen=True)
 class Deep(Message):
-    """The cloud broadcast of step t: the aggregate X_t (m rows), its deep state xbar_t, s_t and
-    the number of live agents."""
+    """The cloud broadcast of step t: the aggregate X_t (m rows), its deep state xbar_t, s_t,
+    the number of live agents and ``glob``, the global problem's solution at step t when the
+    server solves it (GlobalPolicy.solution; empty: the agents solve it)."""
 
     xbar: tuple[float, ...] = ()
     X: tuple[float, ...] = ()
     s: tuple[float, ...] = ()
     live: int = 0
+    glob: tuple[float, ...] = ()
     TAG: ClassVar[int] = 4
-    KINDS: ClassVar[dict[str, str]] = {"xbar": "x", "X": "rows", "s": "x", "live": "int"}
+    KINDS: ClassVar[dict[str, str]] = {"xbar": "x", "X": "rows", "s": "x", "live": "int", "glob": "floats"}
 
 
 @dataclass(frozen=True)

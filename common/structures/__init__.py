@@ -25,11 +25,11 @@ from __future__ import annotations
 
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures.base import BaseStructure
-from deepteams.common.structures.core import AgentLaw, Member, Plant, TeamStructure
+from deepteams.common.structures.core import AgentLaw, GlobalSolver, Member, Plant, TeamStructure
 from deepteams.common.structures.features import FeatureStructure
 from deepteams.common.structures.populations import PopulationStructure
 
-__all__ = ["Member", "AgentLaw", "Plant", "TeamStructure", "KINDS", "structure_of"]
+__all__ = ["Member", "AgentLaw", "GlobalSolver", "Plant", "TeamStructure", "KINDS", "structure_of"]
 
 #: every kind of structure, by the name the scenario parser gives it (Scenario.kind)
 KINDS: dict[str, type[TeamStructure]] = {

@@ -104,12 +104,22 @@ class BaseLaw:
     def last_slack(self) -> float:
         return self.ctrl.last_slack
 
-    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
-        return self.ctrl.act(k, x, X[0])
+    def act(self, k: int, x: np.ndarray, X: np.ndarray, solution: np.ndarray | None = None) -> np.ndarray:
+        return self.ctrl.act(k, x, X[0], solution)
 
     def predict(self, k: int, X: np.ndarray) -> np.ndarray:
         # Section 3C, fully decentralized: the deep action is the own global action.
         return (self.A @ X[0] + self.B @ self.ctrl.last_global)[None, :]
+
+
+class BaseGlobal:
+    """The global problem of :class:`AgentController` alone (the cloud server's copy)."""
+
+    def __init__(self, glob: GlobalPolicy) -> None:
+        self.glob = glob
+
+    def solution(self, k: int, X: np.ndarray) -> np.ndarray:
+        return self.glob.solution(k, self.glob.act(k, X[0]))
 
 
 class BaseStructure(TeamStructure):
@@ -169,6 +179,12 @@ class BaseStructure(TeamStructure):
         ctrl = AgentController(scp, p, method, member.alpha, member.gamma, member.r,
                                agent=member.agent, templates=templates, settings=settings)
         return BaseLaw(ctrl, member.A, member.B)
+
+    def global_solver(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
+                      n: int | None = None) -> BaseGlobal:
+        # The global problem is the same in every agent's law (it depends on the public
+        # parameters only): the server's copy is that of any member.
+        return BaseGlobal(self.law(public, member, method=method, n=n).ctrl.glob)
 
     def check_team(self, phase: int, present: tuple[int, ...]) -> None:
         team_scenario(self.sc.for_phase(phase), present)

@@ -18,8 +18,8 @@ from deepteams.common.qp import QPSettings
 from deepteams.common.scenario import Scenario
 from deepteams.common.wire import Shapes
 
-__all__ = ["Member", "AgentLaw", "TeamStructure", "Plant", "TeamPhase", "team_phases", "epoch_at",
-           "present_mask"]
+__all__ = ["Member", "AgentLaw", "GlobalSolver", "TeamStructure", "Plant", "TeamPhase", "team_phases",
+           "epoch_at", "present_mask"]
 
 
 @dataclass(frozen=True)
@@ -104,12 +104,23 @@ class AgentLaw(Protocol):
 
     last_slack: float
 
-    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
-        """u_i (d_u,) at 0-based step k from the own state x (d_x,) and the aggregate X (m, d_x)."""
+    def act(self, k: int, x: np.ndarray, X: np.ndarray, solution: np.ndarray | None = None) -> np.ndarray:
+        """u_i (d_u,) at 0-based step k from the own state x (d_x,) and the aggregate X (m, d_x).
+
+        ``solution``: the global problem's solution at step k from the cloud server
+        (:meth:`TeamStructure.global_solver`); None: the agent solves it (the paper's form)."""
         ...
 
     def predict(self, k: int, X: np.ndarray) -> np.ndarray:
         """X_{k+1} (m, d_x) predicted from X_k and the global action of the last :meth:`act`."""
+        ...
+
+
+class GlobalSolver(Protocol):
+    """The global problem alone, solved once per step by the cloud server (broadcast mode)."""
+
+    def solution(self, k: int, X: np.ndarray) -> np.ndarray:
+        """The solution at step k for the aggregate X (m, d_x), as agents take it in ``act``."""
         ...
 
 
@@ -155,6 +166,13 @@ class TeamStructure(ABC):
             n: int | None = None) -> AgentLaw:
         """Agent i's law from the public parameters (a vector of :meth:`public`) of a team of
         ``n`` agents (the Params' n; None: the scenario's, the whole team)."""
+
+    def global_solver(self, public: np.ndarray, member: Member, *, method: str = "decomposed",
+                      n: int | None = None) -> GlobalSolver | None:
+        """The global problem of the team with these public parameters, for the cloud server to
+        solve once per step and broadcast (``member``: any agent of the team, whose law it is
+        part of). None: this structure's agents solve their global problems themselves."""
+        return None
 
     def contribution(self, member: Member, x: np.ndarray) -> np.ndarray:
         """c_i x_i' (m, d_x): what agent i contributes to the aggregate."""

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.common.errors import ConfigError
+from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.features import (
     FeatureAgentController,
     FeaturePublic,
@@ -34,7 +34,9 @@ class FeatureLaw:
         self.ctrl = ctrl
         self.last_slack = 0.0
 
-    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
+    def act(self, k: int, x: np.ndarray, X: np.ndarray, solution: np.ndarray | None = None) -> np.ndarray:
+        if solution is not None:
+            raise ProtocolError("a global solution for a team with features: its agents solve their own")
         return self.ctrl.act(k, x, X)
 
     def predict(self, k: int, X: np.ndarray) -> np.ndarray:

@@ -40,7 +40,9 @@ class PopulationLaw:
     def last_slack(self) -> float:
         return self.ctrl.last_slack
 
-    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
+    def act(self, k: int, x: np.ndarray, X: np.ndarray, solution: np.ndarray | None = None) -> np.ndarray:
+        if solution is not None:
+            raise ProtocolError("a global solution for a team of sub-populations: its agents solve their own")
         return self.ctrl.act(k, x, X)
 
     def predict(self, k: int, X: np.ndarray) -> np.ndarray:

@@ -56,6 +56,21 @@ def test_broadcast_reproduces_solve(name: str, tmp_path: Path) -> None:
     _check(tmp_path, summary, simulate(sc), 0.0 if sc.kind == "base" else 1e-12)
 
 
+@pytest.mark.parametrize("name", ["example1-constrained-attacked", "attack-timevarying"])
+def test_agents_solving_the_global_problem_is_the_same_run(name: str, tmp_path: Path) -> None:
+    """The paper's form (every agent solves the global problem, ``--global-solver agents``)
+    and the default (the server solves it once per step and sends its solution) are one run:
+    both are ``solve`` to the last bit, across the attack's phases too."""
+    sc = _scenario(name)
+    twin = simulate(sc)
+    for solver in ("agents", "server"):
+        out = tmp_path / solver
+        summary = run_json("run", name, "--n", str(N), "--steps", str(sc.T), "--out", str(out),
+                           "--no-record", "--global-solver", solver)
+        assert summary["global_solver"] == solver
+        _check(out, summary, twin, 0.0)
+
+
 @pytest.mark.parametrize("name", PREDICTABLE)
 def test_predicted_reproduces_its_twin(name: str, tmp_path: Path) -> None:
     summary = run_json("run", name, "--mode", "predicted", "--n", str(N), "--steps", str(_steps(name)),

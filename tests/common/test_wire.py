@@ -122,10 +122,12 @@ def test_a_boolean_is_not_a_protocol_version() -> None:
 
 
 @pytest.mark.parametrize(("payload", "match"), [
-    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [1.0, 2.0, 3.0], [2.0, 2.0], 4), "rows of 2"),
-    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [1.0, math.inf], [2.0, 2.0], 4), "finite"),
-    (_raw(2, VERSION, -1, 0, 1, 0, 10, 0, [1.0, math.nan]), "finite"),
-    (_raw(2, VERSION, -1, 0, 1, 0, 10, 0, "1.0"), "list of numbers"),
+    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [1.0, 2.0, 3.0], [2.0, 2.0], 4, []), "rows of 2"),
+    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [1.0, math.inf], [2.0, 2.0], 4, []), "finite"),
+    (_raw(4, VERSION, -1, 3, 1, 0, [1.0, 2.0], [1.0, 2.0], [2.0, 2.0], 4, [0.0, math.nan]), "finite"),
+    (_raw(2, VERSION, -1, 0, 1, 0, 10, 0, [1.0, math.nan], ""), "finite"),
+    (_raw(2, VERSION, -1, 0, 1, 0, 10, 0, "1.0", ""), "list of numbers"),
+    (_raw(2, VERSION, -1, 0, 1, 0, 10, 0, [1.0], 5), "string"),
     (_raw(1, VERSION, 2, -1, 1, 0, 1.0, [1.0], 1.0, [0.0, 0.0], 7, 1.5), "integer"),
 ])
 def test_hostile_aggregate_fields_raise_protocol_error(payload: bytes, match: str) -> None:
