@@ -27,6 +27,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--scenario", default="example1-constrained")
     ap.add_argument("--extra", nargs="*", default=[], help="extra options for deepteams run")
+    ap.add_argument("--global-solver", choices=("server", "agents"), default="server",
+                    help="who solves the global problem (deepteams run --global-solver)")
     args = ap.parse_args()
     from deepteams.common.scenario import load
     from deepteams.common.simulate import simulate
@@ -39,7 +41,8 @@ def main() -> None:
         t = time.perf_counter()
         p = subprocess.run(
             [sys.executable, "-m", "deepteams.agents.cli", "run", args.scenario, "--n", str(args.n),
-             "--steps", str(args.steps), "--out", d, "--json", *args.extra],
+             "--steps", str(args.steps), "--out", d, "--json", "--global-solver", args.global_solver,
+             *args.extra],
             capture_output=True, text=True, check=True,
         )
         cmd_s = time.perf_counter() - t
@@ -49,7 +52,8 @@ def main() -> None:
     cores = os.cpu_count() or 1
     floor_s = per_step_cpu_s / cores
     step_s = 1.0 / s["steps_per_s"]
-    print(f"{args.scenario} broadcast, n={args.n}, T={args.steps}, {cores} cores")
+    print(f"{args.scenario} broadcast, n={args.n}, T={args.steps}, {cores} cores, "
+          f"global problem solved by the {args.global_solver}")
     print(f"  launch (first process -> all registered): {s['launch_s']:.2f} s (forking {s['fork_s']:.2f} s)")
     print(f"  steps per second: {s['steps_per_s']:.1f}   (step {step_s * 1e3:.1f} ms)")
     print(f"  wall, command to summary: {cmd_s:.2f} s   (in-process simulator: {sim_s:.2f} s,"
