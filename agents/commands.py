@@ -284,7 +284,8 @@ def add_all(sub) -> None:
                    help="radius of the geometric topology (default 0.6)")
     p.add_argument("--p", type=float, help="edge probability of erdos-renyi")
     p.add_argument("--zenoh-rounds", type=int,
-                   help="rounds of the real-process check per topology (default: smallest > 1)")
+                   help="one K for the real-process check of every topology (default: every K of "
+                        "the grid on the first topology, the smallest K > 1 on the others)")
     p.add_argument("--no-zenoh", action="store_true",
                    help="skip the real-process check (in-process grid only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

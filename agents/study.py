@@ -4,8 +4,10 @@ For one scenario, runs a grid of consensus configurations (topology x weights x 
 rounds per step) plus the broadcast and predicted baselines, and writes ``DIR/study.csv`` and PNG
 plots of the trade-off. Grid points use the in-process twin of the distributed protocol
 (:func:`simulate_informed` with :class:`ConsensusEstimator`), which the tests show equal to the
-Zenoh protocol to 1e-12 in the estimates; one point per topology is also run over real Zenoh
-processes and its agreement with the twin is reported in the CSV (``source = zenoh``).
+Zenoh protocol to 1e-12 in the estimates. Real Zenoh processes check the grid
+(``source = zenoh`` rows, with their cost's distance to the twin's in ``zenoh_cost_diff``): the
+first topology at every K of the grid, every other topology at the smallest K > 1 (or one K
+for all with ``zenoh_rounds``).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ class StudyOptions:
     knn: int = 4
     radius: float | None = None
     p: float | None = None
-    zenoh_rounds: int | None = None  # K of the real-process check (default: the smallest > 1)
+    zenoh_rounds: int | None = None  # one K for every real-process check (default: see _zenoh_plan)
     zenoh: bool = True
     progress: bool = True
     overrides: tuple[str, ...] = ()
@@ -86,7 +88,7 @@ def _zenoh_point(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> 
         cmd = [sys.executable, "-m", "deepteams.agents.cli", "run", opts.scenario_arg,
                *opts.overrides, "--mode", "consensus", "--topology", topo, "--weights", weights,
                "--rounds", str(K), "--knn", str(opts.knn), "--round-timeout", "120", "--json",
-               "--no-progress", "--out", d]
+               "--no-progress", "--no-record", "--out", d]
         if accel:
             cmd += ["--accel", accel]
         if opts.radius is not None:
@@ -99,12 +101,23 @@ def _zenoh_point(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> 
         return json.loads(p.stdout)
 
 
+def _zenoh_plan(opts: StudyOptions) -> list[tuple[str, int]]:
+    """(topology, K) of the real-process rows: every K of the grid on the first topology, the
+    smallest K > 1 on the others (``zenoh_rounds``: that K on every topology)."""
+    if opts.zenoh_rounds:
+        return [(t, opts.zenoh_rounds) for t in opts.topologies]
+    small = min([k for k in opts.rounds if k > 1] or opts.rounds)
+    first, *others = opts.topologies
+    return [(first, K) for K in sorted(set(opts.rounds))] + [(t, small) for t in others]
+
+
 def run_study(opts: StudyOptions) -> list[dict]:
     sc = opts.scenario
     opts.out.mkdir(parents=True, exist_ok=True)
     grid = [(t, w, a, K) for t in opts.topologies for w in opts.weights for a in opts.accels
             for K in opts.rounds]
-    total = len(grid) + 2 + (len(opts.topologies) if opts.zenoh else 0)
+    plan = _zenoh_plan(opts) if opts.zenoh else []
+    total = len(grid) + 2 + len(plan)
     bar = None
     if opts.progress:
         from tqdm import tqdm
@@ -135,9 +148,8 @@ def run_study(opts: StudyOptions) -> list[dict]:
         twins[(topo_name, weights, accel, K)] = row
         if bar:
             bar.update()
-    if opts.zenoh:
-        K = opts.zenoh_rounds or min([k for k in opts.rounds if k > 1] or opts.rounds)
-        for topo_name in opts.topologies:
+    if plan:
+        for topo_name, K in plan:
             weights, accel = opts.weights[0], opts.accels[0]
             s = _zenoh_point(opts, topo_name, weights, accel, K)
             twin = twins.get((topo_name, weights, accel, K))

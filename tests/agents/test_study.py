@@ -29,7 +29,9 @@ def test_study_writes_the_table_and_plots(tmp_path: Path) -> None:
     assert {"broadcast", "predicted", "ring", "complete"} <= topologies
     assert float(next(r for r in rows if r["topology"] == "broadcast")["gap_pct"]) == 0.0
     zenoh = [r for r in rows if r["source"] == "zenoh"]
-    assert {r["topology"] for r in zenoh} == {"ring", "complete"}
+    # Real processes check every K of the grid (on the first topology) and every topology.
+    assert sorted((r["topology"], int(r["rounds"])) for r in zenoh) == [
+        ("complete", 3), ("ring", 1), ("ring", 3)]
     for r in zenoh:
         assert float(r["zenoh_cost_diff"]) < 1e-9  # the twin is the protocol
     ring = sorted((r for r in rows if r["topology"] == "ring" and r["source"] == "in-process"
