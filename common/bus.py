@@ -23,7 +23,7 @@ from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
            "Outbox", "Inbox", "send_report", "Mailbox", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
-           "CachingPublisher"]
+           "CachingPublisher", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV", "lease_ms"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -36,6 +36,24 @@ MAX_SESSIONS = 10_000
 
 ACCEPT_PENDING = 1_000
 """Handshakes a router or peer runs at once (zenoh's default is 100)."""
+
+LEASE_MS = 10_000
+"""Zenoh's session lease (``transport/link/tx/lease``, zenoh's default kept): a peer that sends
+nothing for this long (a SIGSTOPped agent: its keep-alive task stops with it) is closed, its
+liveliness tokens vanish, and the server sees it gone. Both ends announce their lease at the
+handshake and each expires the other by the announced one, so every process sets it.
+
+2 s would see a hung agent within ~1.5 s (measured), and is safe at n = 300 processes on 2
+cores (20 steps: no liveliness loss), but not at n = 1000: while the router takes 1000
+sessions' first states it reads keep-alives late, and 2 s lost 992 live agents at step 0,
+5 s lost 429 (``deepteams run --n 1000 --steps 5``, shared 2-core machine); 10 s lost none.
+``DEEPTEAMS_ZENOH_LEASE_MS`` (:data:`LEASE_ENV`) sets it for smaller runs or faster machines."""
+
+KEEP_ALIVES = 4
+"""Keep-alive messages per lease on an idle link (``transport/link/tx/keep_alive``, zenoh's
+default: one every ``lease / 4``); a lease expires only after this many in a row are late. They
+are sent by Zenoh's own threads, not Python's, so a busy interpreter does not delay them; a
+saturated router reading them late does (see :data:`LEASE_MS`)."""
 
 
 PUBLISHER_CACHE = 64
@@ -69,6 +87,19 @@ def publisher_cache() -> int:
     return max(samples, 0)
 
 
+LEASE_ENV = "DEEPTEAMS_ZENOH_LEASE_MS"
+"""Environment variable overriding :data:`LEASE_MS` (milliseconds, >= 500), for studies of the
+trade-off between detecting hung processes fast and losing busy ones."""
+
+
+def lease_ms() -> int:
+    """:data:`LEASE_MS`, or the ``DEEPTEAMS_ZENOH_LEASE_MS`` environment override."""
+    try:
+        return max(int(os.environ.get(LEASE_ENV, "") or LEASE_MS), 500)
+    except ValueError:
+        return LEASE_MS
+
+
 def make_config(mode: str, *, listen: list[str] | None = None,
                 connect: list[str] | None = None,
                 connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Config:
@@ -86,6 +117,9 @@ def make_config(mode: str, *, listen: list[str] | None = None,
     ``connect_timeout_ms`` (``-1``: forever; ``0``: one try, zenoh's client default) before
     ``zenoh.open`` raises, so agents may start before the router listens or while it is busy
     accepting hundreds of others.
+
+    The session lease is :func:`lease_ms` (:data:`LEASE_MS`, 10 s, unless overridden) with
+    :data:`KEEP_ALIVES` keep-alives per lease.
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -94,6 +128,8 @@ def make_config(mode: str, *, listen: list[str] | None = None,
     conf.insert_json5("listen/endpoints", json.dumps(listen or []))
     conf.insert_json5("connect/endpoints", json.dumps(connect or []))
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    conf.insert_json5("transport/link/tx/lease", json.dumps(lease_ms()))
+    conf.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES))
     if mode == "client":
         conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
         conf.insert_json5("connect/exit_on_failure", "true")

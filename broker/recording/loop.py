@@ -19,11 +19,13 @@ Ready / finish protocol (how a supervisor drives it)
     recover`` rewrites such a file.
 
 Restarts lose nothing
-    The subscription is Zenoh's advanced subscriber with history: on declaration it asks
-    every publisher's cache (``deepteams.common.bus.Outbox``: the last
-    :data:`~deepteams.common.bus.PUBLISHER_CACHE` samples per key) for what it holds, so a
-    recorder started after its predecessor was killed receives what was published while none
-    was running, and the unflushed tail the killed one lost. Before handling any sample it
+    Once subscribed, the recorder asks every publisher's cache (``deepteams.common.bus.Outbox``:
+    Zenoh advanced publishers keeping the last :data:`~deepteams.common.bus.PUBLISHER_CACHE`
+    samples per key) for what it holds, with the query Zenoh's advanced subscriber makes for
+    its history (:func:`history_selector`), so a recorder started after its predecessor was
+    killed receives what was published while none was running. (A plain subscriber and one
+    query rather than the advanced subscriber itself: that one keeps per-publisher state and
+    reorders what it delivers, which slowed a 1000-agent run to a halt.) Before handling any sample it
     takes in the earlier segments (:meth:`.recorder.Recorder.seed`: the recovered file of the
     killed one), so the copies it gets again are dropped as duplicates (:mod:`.dedup`) and its
     report counts the whole run.
@@ -64,10 +66,21 @@ from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.errors import ConfigError
 from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
-__all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES"]
+__all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "HISTORY_TIMEOUT_S",
+           "history_selector"]
 
 HISTORY_SAMPLES = PUBLISHER_CACHE
 """Samples per key the recorder asks each publisher's cache for when it subscribes."""
+
+HISTORY_TIMEOUT_S = 30.0
+"""How long the caches may take to answer the recorder's history query."""
+
+
+def history_selector(root: str) -> str:
+    """The query of every cache of the run: the last :data:`HISTORY_SAMPLES` of each key, answered
+    on the publication keys (``_anyke``), as zenoh's advanced subscriber asks for its history."""
+    return f"{root}/**/@adv/**?_max={HISTORY_SAMPLES};_anyke"
+
 
 FAULTS_POLL_S = 0.2
 """How often the recorder looks at the fault log's modification time."""
@@ -146,6 +159,10 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 pass  # e.g. a full disk: the sample is still recorded, just not journaled
             inbox.put(item)
 
+    def on_reply(reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            on_sample(reply.ok)
+
     def on_token(sample: zenoh.Sample) -> None:
         inbox.put(("alive", time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, False))
 
@@ -169,14 +186,15 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             return 1
         with session_cm as session:
             keys = rec.keys
-            subs = [zenoh.ext.declare_advanced_subscriber(
-                        session, keys.all, on_sample,
-                        history=zenoh.ext.HistoryConfig(max_samples=HISTORY_SAMPLES)),
+            subs = [session.declare_subscriber(keys.all, on_sample),
                     session.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)]
             # A query answered by the router after the declarations: they are in place.
             for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
                 pass
             _ready(opts)
+            # The caches' contents, through the same callback (replies end by the timeout).
+            session.get(history_selector(keys.root), on_reply, consolidation=zenoh.ConsolidationMode.NONE,
+                        timeout=HISTORY_TIMEOUT_S)
             if on_ready is not None:
                 on_ready(rec)
             rec.seed()  # the earlier segments, while the samples queue up
