@@ -19,13 +19,11 @@ Ready / finish protocol (how a supervisor drives it)
     recover`` rewrites such a file.
 
 Restarts lose nothing
-    Once subscribed, the recorder asks every publisher's cache (``deepteams.common.bus.Outbox``:
-    Zenoh advanced publishers keeping the last :data:`~deepteams.common.bus.PUBLISHER_CACHE`
-    samples per key) for what it holds, with the query Zenoh's advanced subscriber makes for
-    its history (:func:`history_selector`), so a recorder started after its predecessor was
-    killed receives what was published while none was running. (A plain subscriber and one
-    query rather than the advanced subscriber itself: that one keeps per-publisher state and
-    reorders what it delivers, which slowed a 1000-agent run to a halt.) Before handling any sample it
+    The subscription is Zenoh's advanced subscriber with history: on declaration it asks every
+    publisher's cache (``deepteams.common.bus.Outbox``: Zenoh advanced publishers keeping the
+    last :data:`~deepteams.common.bus.PUBLISHER_CACHE` samples per key) for what it holds
+    (the query :func:`history_selector`), so a recorder started after its predecessor was
+    killed receives what was published while none was running. Before handling any sample it
     takes in the earlier segments (:meth:`.recorder.Recorder.seed`: the recovered file of the
     killed one), so the copies it gets again are dropped as duplicates (:mod:`.dedup`) and its
     report counts the whole run.
@@ -66,19 +64,15 @@ from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.errors import ConfigError
 from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
-__all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "HISTORY_TIMEOUT_S",
-           "history_selector"]
+__all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "history_selector"]
 
 HISTORY_SAMPLES = PUBLISHER_CACHE
 """Samples per key the recorder asks each publisher's cache for when it subscribes."""
 
-HISTORY_TIMEOUT_S = 30.0
-"""How long the caches may take to answer the recorder's history query."""
-
-
 def history_selector(root: str) -> str:
-    """The query of every cache of the run: the last :data:`HISTORY_SAMPLES` of each key, answered
-    on the publication keys (``_anyke``), as zenoh's advanced subscriber asks for its history."""
+    """The query the recorder's advanced subscriber sends for its history (zenoh 1.10): the last
+    :data:`HISTORY_SAMPLES` of each key of the run, answered on the publication keys
+    (``_anyke``). For access-control rules and tests; the subscriber builds it itself."""
     return f"{root}/**/@adv/**?_max={HISTORY_SAMPLES};_anyke"
 
 
@@ -159,10 +153,6 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 pass  # e.g. a full disk: the sample is still recorded, just not journaled
             inbox.put(item)
 
-    def on_reply(reply: zenoh.Reply) -> None:
-        if reply.ok is not None:
-            on_sample(reply.ok)
-
     def on_token(sample: zenoh.Sample) -> None:
         inbox.put(("alive", time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, False))
 
@@ -186,15 +176,14 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             return 1
         with session_cm as session:
             keys = rec.keys
-            subs = [session.declare_subscriber(keys.all, on_sample),
+            subs = [zenoh.ext.declare_advanced_subscriber(
+                        session, keys.all, on_sample,
+                        history=zenoh.ext.HistoryConfig(max_samples=HISTORY_SAMPLES)),
                     session.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)]
             # A query answered by the router after the declarations: they are in place.
             for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
                 pass
             _ready(opts)
-            # The caches' contents, through the same callback (replies end by the timeout).
-            session.get(history_selector(keys.root), on_reply, consolidation=zenoh.ConsolidationMode.NONE,
-                        timeout=HISTORY_TIMEOUT_S)
             if on_ready is not None:
                 on_ready(rec)
             rec.seed()  # the earlier segments, while the samples queue up
