@@ -15,6 +15,7 @@ import socket
 import threading
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 import zenoh.ext
@@ -185,9 +186,10 @@ class CachingPublisher:
         return self._adv.key_expr
 
     @property
-    def matching_status(self) -> zenoh.MatchingStatus:
+    def matching_status(self) -> Any:
         """Whether a subscriber matches the key (an advanced publisher has no such query: a plain
-        publisher on the same key, declared on first use, answers it)."""
+        publisher on the same key, declared on first use, answers it). A ``zenoh.MatchingStatus``
+        (``.matching``) at run time; zenoh's stubs (1.10) say ``bool``, hence ``Any``."""
         if self._plain is None:
             self._plain = self._session.declare_publisher(self._key)
         return self._plain.matching_status
