@@ -88,6 +88,8 @@ class Agent:
         self.dropped = 0
         self.solve_ns = self.msg_ns = self.last_solve_ns = 0
         self.out = Outbox(session, i)
+        if opts.out is not None:  # a restart continues the counts (and sequence numbers) per key
+            self.out.persist(opts.out / "agents" / f"{i}.out.json", restore=opts.resume, run=opts.run)
         self.X_prev = np.zeros((self.st.m, sc.d_x))  # the aggregate of the last step acted on
         self.ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, self.st.m) \
             if opts.out is not None else None
@@ -337,6 +339,8 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if all(_reported_last_step(o) for o in opts_list):
+        return _finish_resumed(opts_list)
     cpu0 = time.process_time_ns()
     code = 0
     conf = make_config("client", connect=first.connect)
@@ -417,11 +421,62 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
             counters = [a.out.counters() for a in agents]
     cpu = (time.process_time_ns() - cpu0) // len(agents)  # the process's CPU, shared evenly
     for a, c in zip(agents, counters, strict=True):
+        a.out.close()
         if a.ckpt is not None:
             a.ckpt.close()
         if a.opts.out is not None:
             _write_result(a.opts.out, a, a.result(c, cpu))
     return code
+
+
+FINISH_CONNECT_MS = 2000  # a restart after the last step: how long to try to send the Report
+
+
+def _reported_last_step(o: AgentOptions) -> bool:
+    """A restart whose checkpoint already holds the state of the run's last step."""
+    if not o.resume or o.out is None:
+        return False
+    st = o.structure if o.structure is not None else structure_of(o.scenario)
+    sc = o.scenario
+    r = Checkpoint(o.out / "agents" / f"{o.agent}.ckpt", sc.d_x, sc.d_u, st.m).read()
+    return r is not None and r.step == sc.T - 1
+
+
+def _finish_resumed(opts_list: list[AgentOptions]) -> int:
+    """Killed after reporting the last step's state: its last action is u_T = 0 (no horizon
+    left), so only the result file and the closing Report are left to do. The Report goes out
+    if the server still listens (it waits for the agents' Reports), else the result is written
+    without it."""
+    first = opts_list[0]
+    keys = Keys(first.run)
+    conf = make_config("client", connect=first.connect, connect_timeout_ms=FINISH_CONNECT_MS)
+    if first.certs is not None:
+        apply_tls(conf, first.certs, agent_role(first.agent))
+    cpu0 = time.process_time_ns()
+
+    def finish(session) -> list[Agent]:
+        agents = [Agent(o, session) for o in opts_list]
+        for a in agents:
+            a.steps, a.status = a.sc.T, "finished"  # u[T - 1] stays 0
+        return agents
+
+    try:
+        with zenoh.open(conf) as session:
+            agents = finish(session)
+            for a in agents:
+                send_report(a.out, keys.report(a.i), a.i, a.k)
+            time.sleep(REPORT_LINGER_S)
+            counters = [a.out.counters() for a in agents]
+    except Exception:  # noqa: BLE001 - zenoh raises its own error type: the server is gone
+        agents = finish(None)
+        counters = [a.out.counters() for a in agents]
+    cpu = (time.process_time_ns() - cpu0) // len(agents)
+    for a, c in zip(agents, counters, strict=True):
+        a.out.close()
+        if a.ckpt is not None:
+            a.ckpt.close()
+        _write_result(first.out if a.opts.out is None else a.opts.out, a, a.result(c, cpu))
+    return 0
 
 
 def _write_result(out: Path, agent: Agent, meta: dict) -> None:

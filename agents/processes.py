@@ -17,11 +17,12 @@ import select
 import signal
 import sys
 import time
+from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deepteams.common.bus import free_endpoint, free_endpoints
+from deepteams.common.bus import free_endpoint, free_endpoints, lost_with_killed
 from deepteams.common.errors import ConfigError, RunError
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import tls_endpoint
@@ -243,7 +244,34 @@ def recording_totals(out: Path, segments: int = 1) -> dict | None:
                        written=res["messages"], published=sum(res["published"].values()),
                        missing=res["missing"], malformed=res["malformed"])
         summary["complete"] = bool(rep["complete"] and res["missing"] == 0 and res["malformed"] == 0)
+        summary["lost_with_killed_senders"] = res["lost_with_killed_senders"]  # already apart
+        return summary
+    summary["lost_with_killed_senders"] = 0
+    if summary["missing"]:
+        # A killed sender's last message may never have left it (Zenoh's send queue dies with
+        # the process): not a loss of the network or the recorder, and counted apart.
+        lost = lost_with_killed(out, _recorded_seqs(out))
+        summary["lost_with_killed_senders"] = lost
+        summary["missing"] = max(summary["missing"] - lost, 0)
+        if summary["missing"] == 0 and summary["malformed"] == 0 and summary["unreported"] == 0 \
+                and not summary["senders_unreported"]:
+            summary["complete"] = True
     return summary
+
+
+def _recorded_seqs(out: Path) -> dict[str, set[int]]:
+    """Key -> the sequence numbers in the recording (every segment)."""
+    import msgpack
+
+    from deepteams.broker.replay import iter_raw
+
+    seqs: dict[str, set[int]] = defaultdict(set)
+    for s in iter_raw(out):
+        if s.payload is None:
+            continue
+        with contextlib.suppress(Exception):  # a malformed sample is counted elsewhere
+            seqs[s.key].add(int(msgpack.unpackb(s.payload)[4]))
+    return seqs
 
 
 def fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,

@@ -33,6 +33,7 @@ from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
 from deepteams.broker.replay import iter_raw, segments
+from deepteams.common.bus import lost_with_killed
 from deepteams.common.errors import LogError, ProtocolError
 from deepteams.common.gauge import deep
 from deepteams.common.noise import agent_noise
@@ -133,7 +134,9 @@ def analyze(path: str | Path) -> dict[str, Any]:
     reports: dict[int, dict[str, int]] = {}
     rounds = 0
     traffic: dict[str, dict[str, Any]] = {}
+    recorded: dict[str, set[int]] = defaultdict(set)
     for key, size, m in msgs:
+        recorded[key].add(m.seq)
         t = traffic.get(key)
         if t is None:
             t = traffic[key] = {"messages": 0, "bytes": 0, "messages_per_step": np.zeros(T, dtype=int),
@@ -180,6 +183,9 @@ def analyze(path: str | Path) -> dict[str, Any]:
             published[k] += v
     written = {k: t["messages"] for k, t in traffic.items()}
     missing = sum(max(p - written.get(k, 0), 0) for k, p in published.items())
+    # A killed sender's last message that never left it (bus.Outbox.persist) is counted apart.
+    lost_killed = lost_with_killed(path, recorded) if missing and path.is_dir() else 0
+    missing = max(missing - lost_killed, 0)
     for t in traffic.values():
         t["messages_per_step"] = t["messages_per_step"].tolist()
         t["bytes_per_step"] = t["bytes_per_step"].tolist()
@@ -196,6 +202,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
         "deep_state_error": deep_err, "consensus_rounds": rounds,
         "messages": sum(written.values()), "bytes": sum(t["bytes"] for t in traffic.values()),
         "malformed": malformed, "published": dict(published), "missing": missing,
+        "lost_with_killed_senders": lost_killed,
         "recorder_complete": None if recorder is None else recorder.get("complete"),
         "events": events, "traffic": traffic,
         "x": x, "u": u, "xbar": xbar, "xbar_broadcast": xbar_b,

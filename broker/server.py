@@ -152,6 +152,8 @@ class Broker:
         self.shapes = self.st.shapes
         self.inbox = Inbox()
         self.out = Outbox(session, CLOUD)
+        if opts.out is not None:  # a restarted server continues its counts (same run, same file)
+            self.out.persist(Path(opts.out) / "server.out.json", restore=True, run=opts.run)
         self.session = session
         self.regs: dict[int, Register] = {}
         self.alive: set[int] = set()

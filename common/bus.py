@@ -15,6 +15,7 @@ import socket
 import threading
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -24,7 +25,7 @@ from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
            "Outbox", "Inbox", "send_report", "Mailbox", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
-           "CachingPublisher", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV", "lease_ms"]
+           "CachingPublisher", "lost_with_killed", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV", "lease_ms"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -208,6 +209,13 @@ class Outbox:
     (default :func:`publisher_cache`) for a recorder that subscribes later (after a crash) and
     numbers them (sample-miss detection without heartbeats: no extra traffic); ``cache`` 0
     declares plain publishers.
+
+    :meth:`persist` keeps the counts in a small file, rewritten after every put, from which a
+    restarted process continues them: its closing Report then counts the whole run's messages,
+    the killed process's too. A message counts once Zenoh took it; one still in Zenoh's send
+    queue when a SIGKILL came never left the process: the file keeps each killed process's
+    last sequence number per key (``killed_last``), so that :func:`lost_with_killed` can tell
+    such a message from one lost on the way (a restarted agent publishes its state again).
     """
 
     session: zenoh.Session
@@ -218,6 +226,37 @@ class Outbox:
     cache: int = field(default_factory=publisher_cache)
     _publishers: dict[str, zenoh.Publisher | CachingPublisher] = field(default_factory=dict)
     _seq: dict[str, int] = field(default_factory=dict)
+    _counts_fd: int | None = None
+    _counts_len: int = 1024
+    _counts_run: str = ""
+    killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
+
+    def persist(self, path: Path, *, restore: bool, run: str) -> None:
+        """Keep the counts in ``path``; ``restore``: continue those a killed process of the same
+        run left there."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._counts_run = run
+        if restore:
+            try:
+                saved = json.loads(path.read_bytes().strip() or b"{}")
+            except (OSError, ValueError):
+                saved = {}
+            if saved.get("run") != run:
+                saved = {}
+            self.messages, self.bytes = int(saved.get("messages", 0)), int(saved.get("bytes", 0))
+            self.killed_last = {k: [int(s) for s in v] for k, v in saved.get("killed_last", {}).items()}
+            for key, (count, size, last) in saved.get("per_key", {}).items():
+                self.per_key[key] = [int(count), int(size), int(last)]
+                self._seq[key] = max(self._seq.get(key, 0), int(last), int(count))
+                # The killed process's last message on this key may still have been in Zenoh's
+                # send queue: if the recording lacks it, it was lost with the process.
+                self.killed_last.setdefault(key, []).append(int(last))
+        self._counts_fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+
+    def close(self) -> None:
+        if self._counts_fd is not None:
+            os.close(self._counts_fd)
+            self._counts_fd = None
 
     def next_seq(self, key: str) -> int:
         """Sequence numbers count per key from 1, so a reader can spot gaps per channel."""
@@ -244,6 +283,12 @@ class Outbox:
         entry[0] += 1
         entry[1] += len(payload)
         entry[2] = msg.seq
+        if self._counts_fd is not None:  # counted once handed to Zenoh
+            saved = json.dumps({"run": self._counts_run, "messages": self.messages,
+                                "bytes": self.bytes, "per_key": self.per_key,
+                                "killed_last": self.killed_last}).encode()
+            self._counts_len = max(self._counts_len, len(saved))  # pad over any longer earlier one
+            os.pwrite(self._counts_fd, saved.ljust(self._counts_len), 0)  # a kill cannot tear it
         return len(payload)
 
     def published_per_key(self) -> dict[str, int]:
@@ -253,6 +298,21 @@ class Outbox:
         return {"messages": self.messages, "bytes": self.bytes,
                 "per_key": {k: {"messages": v[0], "bytes": v[1], "last_seq": v[2]}
                             for k, v in self.per_key.items()}}
+
+
+def lost_with_killed(out: Path, recorded: dict[str, set[int]]) -> int:
+    """Messages that were the last of a killed process on their key and are not in the
+    recording (``recorded``: key -> the sequence numbers recorded), from the counts files
+    (``*.out.json``) under ``out``: they never left their process."""
+    lost = 0
+    for f in sorted(Path(out).rglob("*.out.json")):
+        try:
+            saved = json.loads(f.read_bytes().strip() or b"{}")
+        except (OSError, ValueError):
+            continue
+        for key, seqs in saved.get("killed_last", {}).items():
+            lost += sum(1 for s in set(seqs) if s not in recorded.get(key, set()))
+    return lost
 
 
 class Inbox:

@@ -54,6 +54,20 @@ def test_killed_agents_are_restarted_and_the_run_is_the_fault_free_one(name: str
     assert res["cost"] == pytest.approx(ref.cost, rel=1e-9)
 
 
+def test_agents_killed_at_the_last_step_finish_the_run_exactly(tmp_path: Path) -> None:
+    """A restart after the agent reported the last step's state has nothing left to act on: it
+    writes its result (u_T = 0) and its Report, instead of failing on a server that is done."""
+    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--out",
+                       str(tmp_path), "--no-record", "--nemesis",
+                       f"kill-agent=1@{T - 1},kill-agent=4@{T - 1},kill-agent=6@{T - 2}")
+    assert summary["status"] == "finished", summary.get("error")
+    assert len([f for f in summary["faults"] if f["kind"] == "agent crash"]) == 3
+    ref = _reference("example1-constrained")
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_array_equal(f["x"], ref.x)
+        np.testing.assert_array_equal(f["u"], ref.u)
+
+
 def test_the_same_kills_without_restarts_fail_the_run(tmp_path: Path) -> None:
     """The fault does harm without the defence: the run is lost."""
     from tests_agents_procs import Launched
