@@ -122,9 +122,11 @@ class Faults:
         self.server_open = (entry, now)
         self.save()
 
-    def recorder_died(self, killed_at: float | None, recovered: dict) -> None:
-        """The recorder exited: it is restarted into a new segment, its file recovered."""
-        now = time.time()
+    def recorder_died(self, killed_at: float | None, recovered: dict,
+                      detected_at: float | None = None) -> None:
+        """The recorder exited (seen at ``detected_at``): it is restarted into a new segment, its
+        file recovered; the recovery time counts from its detection."""
+        now = detected_at if detected_at is not None else time.time()
         self.entries.append({"kind": "recorder crash", "who": "recorder", "step": None,
                              "detected_after_s": (now - killed_at) if killed_at is not None else None,
                              "recovered_after_s": None, "action": "restarted", "segment": recovered})

@@ -285,7 +285,9 @@ def supervise(opts: RunOptions) -> dict:
                     and faults.may_restart(-2):
                 killed = nemesis.killed_at.pop(-2, None) if nemesis is not None else None
                 segment = len(recorder)
-                faults.recorder_died(killed, recover_segment(segment_path(out, segment - 1, ".mcap")))
+                detected = time.time()  # before the killed file's recovery, which takes a while
+                faults.recorder_died(killed, recover_segment(segment_path(out, segment - 1, ".mcap")),
+                                     detected_at=detected)
                 recorder.append(launch_recorder(segment=segment))
                 faults.recorder_ready()  # it has subscribed: nothing published from now on is missed
                 faults.started("recorder", recorder[-1])
