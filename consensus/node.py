@@ -99,6 +99,8 @@ class Node:
         self.w_ij = [float(self.topo.W[self.i, j]) for j in self.nbrs]
         self.inbox = Mailbox()
         self.out = Outbox(session, self.i)
+        if opts.out is not None:  # a restart continues the counts (and sequence numbers) per key
+            self.out.persist(opts.out / "agents" / f"{self.i}.out.json", restore=opts.resume, run=opts.run)
         self.stop = False
         self.buffer: dict[tuple[int, int], dict[int, tuple[float, ...]]] = {}
         self.last: dict[int, tuple[float, ...]] = {}
@@ -457,6 +459,7 @@ def run_node(opts: NodeOptions) -> int:
         late, dropped = node.late, node.dropped
     if ckpt is not None:
         ckpt.close()
+    out.close()
     cpu = time.process_time_ns() - cpu0
     if opts.out is not None:
         d = opts.out / "agents"
