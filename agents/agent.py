@@ -315,7 +315,8 @@ class Agent:
                 "solve_ns": self.solve_ns, "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
 
 
-STOP_DRAIN_S = 0.2  # on the stop: deep states it may have overtaken (another subscription)
+SILENT_STEPS = 3.0  # silence of this many typical steps (and rejoin_after) before rejoining
+STOP_DRAIN_S = 2.0  # on the stop: at most this long for the deep states it overtook (ends when done)
 
 
 def run_agent(opts: AgentOptions) -> int:
@@ -356,6 +357,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
         for a in agents:
             a.register()
         retry = first.register_retry  # doubles up to 8 s: a slow launch is not a registration storm
+        step_gap, last_deep = 0.0, None  # (s) a running average of the time between deep states
         next_retry = time.monotonic() + retry
         last_heard = time.monotonic()
 
@@ -384,10 +386,13 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
                                 a.register()
                         retry = min(2.0 * retry, 8.0)
                         next_retry = now + retry
-                    elif now - last_heard > first.rejoin_after and now >= next_retry:
+                    elif now - last_heard > max(first.rejoin_after, SILENT_STEPS * step_gap) \
+                            and now >= next_retry:
                         # Silence mid-run: the cloud server may have been restarted. Register
                         # again with the current step and repeat the last two states, from which
-                        # a new server resumes (the old one repeats its last broadcast).
+                        # a new server resumes (the old one repeats its last broadcast). Silence
+                        # is counted in steps too: a 1000-agent step takes seconds on 2 cores,
+                        # and 1000 rejoins at once would swamp a server that is only slow.
                         for a in live:
                             if a.status == "running":
                                 a.rejoin()
@@ -400,6 +405,10 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
                     continue
                 last_heard = now
                 tag, key, payload = item
+                if tag == "deep":  # the time between deep states: how long a step takes now
+                    if last_deep is not None:
+                        step_gap = 0.7 * step_gap + 0.3 * (now - last_deep)
+                    last_deep = now
                 if tag == "stop":
                     # The stop may overtake the last deep state: hand what follows it first.
                     deadline = time.monotonic() + STOP_DRAIN_S

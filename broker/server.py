@@ -75,6 +75,7 @@ REMOVED_FILE = "removed.json"
 """RUN_DIR/removed.json: ``{"i": step}``, the step agent i left the team from (the server's)."""
 
 LOSS_POLL_S = 0.25
+REPEAT_MIN_S = 0.5  # at most one repeat of the last broadcast per this many seconds
 
 
 def _write_json(path: Path, obj) -> None:
@@ -168,6 +169,7 @@ class Broker:
         self.global_solver: GlobalSolver | None = None  # the phase's global problem, if we solve it
         self.solve_ns = 0  # thread CPU of those solves
         self.last_deep: Deep | None = None  # the last broadcast, repeated for a rejoining agent
+        self.repeat_due, self.next_repeat = False, 0.0  # a repeat asked for; when one may go out
         self.held: dict[tuple[int, int], State] = {}  # (step, agent) -> a state ahead of the clock
         self.k0 = 0  # the first step of this server (> 0 after a restart)
         self.k = -1  # the step being collected (-1: registration)
@@ -214,6 +216,7 @@ class Broker:
         while True:
             if self.stopping:
                 raise _Stop
+            self.repeat()  # a deferred one (rate-limited)
             now = time.monotonic()
             if idle is not None and now >= self.next_poll:
                 self.next_poll = now + LOSS_POLL_S
@@ -393,11 +396,21 @@ class Broker:
         if self.params is not None and reg.epoch == self.sc.phase_index(max(self.params.step, 0)):
             # It missed the broadcast: repeat it (a new sequence number on the same key), and the
             # last aggregate, which a restarted agent may be waiting for.
-            self.params = Params(**{**self.params.__dict__, "seq": self.out.next_seq(self.keys.params)})
-            self.out.put(self.keys.params, self.params)
-            if self.last_deep is not None:
-                self.last_deep = Deep(**{**self.last_deep.__dict__, "seq": self.out.next_seq(self.keys.deep)})
-                self.out.put(self.keys.deep, self.last_deep)
+            self.repeat_due = True
+            self.repeat()
+
+    def repeat(self) -> None:
+        """The repeat a re-registration asked for, at most every REPEAT_MIN_S: one repeat serves
+        every agent that asked (a broadcast), so many rejoining at once cost one, not many."""
+        now = time.monotonic()
+        if not self.repeat_due or now < self.next_repeat or self.params is None:
+            return
+        self.repeat_due, self.next_repeat = False, now + REPEAT_MIN_S
+        self.params = Params(**{**self.params.__dict__, "seq": self.out.next_seq(self.keys.params)})
+        self.out.put(self.keys.params, self.params)
+        if self.last_deep is not None:
+            self.last_deep = Deep(**{**self.last_deep.__dict__, "seq": self.out.next_seq(self.keys.deep)})
+            self.out.put(self.keys.deep, self.last_deep)
 
     def on_state(self, key: str, payload: bytes) -> State | None:
         """A valid State of this run (its x and u_prev kept for --out), else None (dropped)."""
