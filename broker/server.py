@@ -488,7 +488,10 @@ class Broker:
             # Every agent present, also one whose process died: its restart resumes where it
             # was, and waiting for it (up to the step timeout) keeps the run exact. An agent the
             # supervisor declares lost for good is removed from this step on (check_lost).
-            while not all(have[i] and self.regs[i].epoch >= phase for i in self.present):
+            # (The full check is O(n): run it only when the count of states says it may pass,
+            # not on every message, which made a step O(n^2): 10^4 agents, ~1 min a step.)
+            while int(have.sum()) < len(self.present) or \
+                    not all(have[i] and self.regs[i].epoch >= phase for i in self.present):
                 item = self.next_item(deadline, self.check_lost)
                 if item is None:
                     break
