@@ -39,6 +39,8 @@ def main() -> None:
           f"({len(res['group_codes'])} processes, {'ok' if ok else 'FAILED'}), solve {solve_s:.2f} s "
           f"(ratio {res['wall_s'] / solve_s:.0f}x); max |run - solve| = {err:.3g} (goal: <= 1e-9 "
           f"in <= 120 s)")
+    if not ok:
+        print(f"  exit codes: server {res['server_code']}, groups {res['group_codes']}")
 
 
 if __name__ == "__main__":
