@@ -13,6 +13,13 @@ DEFAULT_SCENARIO = "example1-constrained"
 GLOBAL_SOLVERS = ("server", "agents")
 
 
+def _global_solver_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--global-solver", choices=GLOBAL_SOLVERS, default="server",
+                   help="broadcast mode: 'server' (default) solves the global problem once per step "
+                        "and sends its solution with the deep state; 'agents': every agent solves "
+                        "it itself, as in the paper (the same numbers, n times the work)")
+
+
 def _load(args: argparse.Namespace):
     from deepteams.common.scenario import load
 
@@ -204,10 +211,7 @@ def add_all(sub) -> None:
                    help="seconds to wait for a neighbour's round before using its last value")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="gauge of the local/global problems (default: the exact one)")
-    p.add_argument("--global-solver", choices=GLOBAL_SOLVERS, default="server",
-                   help="broadcast mode: 'server' (default) solves the global problem once per step "
-                        "and sends its solution with the deep state; 'agents': every agent solves "
-                        "it itself, as in the paper (the same numbers, n times the work)")
+    _global_solver_arg(p)
     p.add_argument("--out", type=Path, metavar="RUN_DIR",
                    help="output folder (default logs/<run id>)")
     p.add_argument("--run", help="run id: the Zenoh keys live under deepteams/<run>/ "
@@ -314,10 +318,7 @@ def add_all(sub) -> None:
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="the agents' gauge: the global solution is sent for this method only "
                         "(agents of another method solve the global problem themselves)")
-    p.add_argument("--global-solver", choices=GLOBAL_SOLVERS, default="server",
-                   help="broadcast mode: 'server' (default) solves the global problem once per step "
-                        "and sends its solution with the deep state; 'agents': every agent solves "
-                        "it itself, as in the paper (the same numbers, n times the work)")
+    _global_solver_arg(p)
     p.add_argument("--period", type=float, default=0.0, metavar="S",
                    help="real-time pacing in seconds per step (default 0)")
     p.add_argument("--out", type=Path, metavar="DIR",
