@@ -29,7 +29,7 @@ from deepteams.common.security import tls_endpoint
 
 __all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segment_path", "fork_recorder",
            "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
-           "secure_certs", "local_endpoint", "ids_of", "first_id", "agent_pids"]
+           "secure_certs", "local_endpoint", "consensus_endpoints", "ids_of", "first_id", "agent_pids"]
 
 MODES = ("broadcast", "consensus", "predicted")
 
@@ -145,8 +145,12 @@ def segment_path(out: Path, segment: int, suffix: str) -> Path:
 
 def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: list[str],
                    listen: list[str], close: list[int], edges: list | None = None,
-                   rounds: int | None = None, certs: Path | None = None, segment: int = 0) -> int:
-    """Fork the recorder and wait until it is subscribed (it writes b"R" on its own pipe)."""
+                   rounds: int | None = None, certs: Path | None = None, segment: int = 0,
+                   peers: list[str] | None = None) -> int:
+    """Fork the recorder and wait until it is subscribed (it writes b"R" on its own pipe).
+
+    ``peers`` (consensus mode): the agents' endpoints, which a restarted recorder (segment > 0)
+    connects to itself: the peers connected to the first one and do not reconnect."""
     from deepteams.broker.recording.loop import record
     from deepteams.broker.recording.recorder import RecorderOptions
 
@@ -155,8 +159,9 @@ def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: 
         port = opts.foxglove or int(free_endpoint().rsplit(":", 1)[1])  # 0: a free port
         opts.foxglove = port
         print(f"Foxglove live view: connect to ws://127.0.0.1:{port}", file=sys.stderr)
+    peer_links = list(peers or []) if segment > 0 and not connect else []
     rec_opts = RecorderOptions(
-        run=run, connect=connect, listen=listen, out=segment_path(out, segment, ".mcap"),
+        run=run, connect=connect or peer_links, listen=listen, out=segment_path(out, segment, ".mcap"),
         scenario_text=sc.source,
         scenario_name=sc.name, overrides={"team.n": sc.n, "team.T": sc.T},
         params={"mode": opts.mode, "method": opts.method, "global_solver": opts.global_solver, "run": run,
@@ -243,8 +248,9 @@ def recording_totals(out: Path, segments: int = 1) -> dict | None:
         summary.update(segments=[str(segment_path(out, k, ".mcap")) for k in range(segments)],
                        written=res["messages"], published=sum(res["published"].values()),
                        missing=res["missing"], malformed=res["malformed"])
-        summary["complete"] = bool(rep["complete"] and res["missing"] == 0 and res["malformed"] == 0)
         summary["lost_with_killed_senders"] = res["lost_with_killed_senders"]  # already apart
+        summary["complete"] = bool(res["missing"] == 0 and res["malformed"] == 0
+                                   and not summary["unreported"] and not summary["senders_unreported"])
         return summary
     summary["lost_with_killed_senders"] = 0
     if summary["missing"]:
@@ -274,13 +280,19 @@ def _recorded_seqs(out: Path) -> dict[str, set[int]]:
     return seqs
 
 
+def consensus_endpoints(n: int, certs: Path | None = None) -> list[str]:
+    """One free loopback endpoint per consensus peer (``tls/`` with certificates)."""
+    endpoints = free_endpoints(n)
+    return [tls_endpoint(e) for e in endpoints] if certs is not None else endpoints
+
+
 def fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                    extra_connect: list[str], structure, certs: Path | None = None) -> dict:
+                    extra_connect: list[str], structure, certs: Path | None = None,
+                    endpoints: list[str] | None = None) -> dict:
     from deepteams.consensus.node import NodeOptions, run_node
 
-    endpoints = free_endpoints(sc.n)
-    if certs is not None:
-        endpoints = [tls_endpoint(e) for e in endpoints]
+    if endpoints is None:
+        endpoints = consensus_endpoints(sc.n, certs)
     cfg = opts.consensus
     launch: dict[int, Callable[[], int]] = {}
     for i in range(sc.n):

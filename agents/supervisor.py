@@ -45,6 +45,7 @@ from deepteams.agents.processes import (
     Children,
     RunOptions,
     agent_pids,
+    consensus_endpoints,
     exited,
     first_id,
     fork_child,
@@ -160,16 +161,17 @@ def supervise(opts: RunOptions) -> dict:
     try:
         if opts.mode == "consensus":
             rec_endpoint = []
+            peer_endpoints = consensus_endpoints(sc.n, certs)
             if opts.record:
                 rec_endpoint = [free_endpoint()]
                 if certs is not None:
                     rec_endpoint = [tls_endpoint(e) for e in rec_endpoint]
                 launch_recorder = functools.partial(
                     fork_recorder, sc, run, opts, out, [], rec_endpoint, [r_fd, w_fd],
-                    edges=topology.edges(), rounds=topology.rounds, certs=certs)
+                    edges=topology.edges(), rounds=topology.rounds, certs=certs, peers=peer_endpoints)
                 recorder.append(launch_recorder())
             launch = fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                                     rec_endpoint, structure, certs)
+                                     rec_endpoint, structure, certs, endpoints=peer_endpoints)
             endpoint = "peer-to-peer"
         else:
             predicted = opts.mode == "predicted"

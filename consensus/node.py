@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Mailbox, Outbox, make_config, send_report
+from deepteams.common.bus import Mailbox, Outbox, make_config, publisher_cache, send_report
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
@@ -98,7 +98,9 @@ class Node:
         self.w_ii = float(self.topo.W[self.i, self.i])
         self.w_ij = [float(self.topo.W[self.i, j]) for j in self.nbrs]
         self.inbox = Mailbox()
-        self.out = Outbox(session, self.i)
+        # Round keys carry R messages a step: their caches keep as many steps as the others'.
+        cache = publisher_cache()
+        self.out = Outbox(session, self.i, cache=cache * max(1, int(self.topo.rounds)) if cache else 0)
         if opts.out is not None:  # a restart continues the counts (and sequence numbers) per key
             self.out.persist(opts.out / "agents" / f"{self.i}.out.json", restore=opts.resume, run=opts.run)
         self.stop = False

@@ -69,6 +69,13 @@ __all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "h
 HISTORY_SAMPLES = PUBLISHER_CACHE
 """Samples per key the recorder asks each publisher's cache for when it subscribes."""
 
+def history_samples(opts: RecorderOptions) -> int:
+    """:data:`HISTORY_SAMPLES`, times the rounds per step of a consensus run (its peers' round
+    keys carry that many messages a step, and cache as many: consensus/node.py)."""
+    rounds = opts.params.get("rounds") if isinstance(opts.params, dict) else None
+    return HISTORY_SAMPLES * max(1, int(rounds or 1))
+
+
 def history_selector(root: str) -> str:
     """The query the recorder's advanced subscriber sends for its history (zenoh 1.10): the last
     :data:`HISTORY_SAMPLES` of each key of the run, answered on the publication keys
@@ -178,7 +185,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             keys = rec.keys
             subs = [zenoh.ext.declare_advanced_subscriber(
                         session, keys.all, on_sample,
-                        history=zenoh.ext.HistoryConfig(max_samples=HISTORY_SAMPLES)),
+                        history=zenoh.ext.HistoryConfig(max_samples=history_samples(opts))),
                     session.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)]
             # A query answered by the router after the declarations: they are in place.
             for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
