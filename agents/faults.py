@@ -123,14 +123,19 @@ class Faults:
         self.save()
 
     def recorder_died(self, killed_at: float | None, recovered: dict,
-                      detected_at: float | None = None) -> None:
+                      detected_at: float | None = None, rolled: bool = False) -> None:
         """The recorder exited (seen at ``detected_at``): it is restarted into a new segment, its
-        file recovered; the recovery time counts from its detection."""
+        file recovered; the recovery time counts from its detection. ``rolled``: the supervisor
+        ended it itself after a server restart (a ``recorder roll``, not a fault of its own)."""
         now = detected_at if detected_at is not None else time.time()
-        self.entries.append({"kind": "recorder crash", "who": "recorder", "step": None,
+        self.entries.append({"kind": "recorder roll" if rolled else "recorder crash", "who": "recorder",
+                             "step": None,
                              "detected_after_s": (now - killed_at) if killed_at is not None else None,
-                             "recovered_after_s": None, "action": "restarted", "segment": recovered})
-        self.restarted[-2] = self.restarted.get(-2, 0) + 1
+                             "recovered_after_s": None,
+                             "action": "new segment after the server's restart" if rolled else "restarted",
+                             "segment": recovered})
+        if not rolled:
+            self.restarted[-2] = self.restarted.get(-2, 0) + 1
         self.recorder_open = (self.entries[-1], now)
         self.save()
 

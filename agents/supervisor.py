@@ -25,6 +25,7 @@ refused at the start.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -158,6 +159,7 @@ def supervise(opts: RunOptions) -> dict:
     launch_server: Callable[[], int] | None = None
     launch_recorder: Callable[..., int] | None = None
     launch_group: dict[str, Callable[[], int]] = {}  # "agents a-b" -> how to restart that group
+    roll_recorder = False  # the recorder is being rolled after a server restart (not a crash)
     try:
         if opts.mode == "consensus":
             rec_endpoint = []
@@ -251,6 +253,13 @@ def supervise(opts: RunOptions) -> dict:
                     pid = launch_server()
                     children.add(pid, name)
                     faults.started("server", pid)
+                    if recorder and launch_recorder is not None:
+                        # Messages in flight through the killed router never reached the
+                        # recorder: roll it into a new segment (the crash path below), whose
+                        # subscription asks every publisher's cache for what it missed.
+                        roll_recorder = True
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(recorder[-1], signal.SIGKILL)
                     continue
                 if name in launch_group and faults.may_restart(first_id(name)):
                     first = first_id(name)
@@ -289,7 +298,8 @@ def supervise(opts: RunOptions) -> dict:
                 segment = len(recorder)
                 detected = time.time()  # before the killed file's recovery, which takes a while
                 faults.recorder_died(killed, recover_segment(segment_path(out, segment - 1, ".mcap")),
-                                     detected_at=detected)
+                                     detected_at=detected, rolled=roll_recorder)
+                roll_recorder = False
                 recorder.append(launch_recorder(segment=segment))
                 faults.recorder_ready()  # it has subscribed: nothing published from now on is missed
                 faults.started("recorder", recorder[-1])
