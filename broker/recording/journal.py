@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import struct
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -41,6 +42,7 @@ class Journal:
         self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
         self.lock = threading.Lock()
         self.dirty = False
+        self.failed = 0  # appends that could not be written (a full disk, say): reported at close
 
     def append(self, t_ns: int, key: str, payload: bytes, cached: bool) -> None:
         k = key.encode()
@@ -54,6 +56,9 @@ class Journal:
             self.dirty = False
 
     def close(self, *, remove: bool) -> None:
+        if self.failed:
+            print(f"deepteams record: {self.failed} samples were recorded but not journaled "
+                  f"({self.path}: write failed); a crash meanwhile could have lost them", file=sys.stderr)
         if self.fd >= 0:
             os.close(self.fd)
             self.fd = -1

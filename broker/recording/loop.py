@@ -156,8 +156,8 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
         with journal.lock:  # journaled, then queued: never cleared in between
             try:
                 journal.append(item[1], item[2], item[3], item[4])
-            except OSError:
-                pass  # e.g. a full disk: the sample is still recorded, just not journaled
+            except OSError:  # e.g. a full disk: the sample is still recorded, just not journaled
+                journal.failed += 1
             inbox.put(item)
 
     def on_token(sample: zenoh.Sample) -> None:
