@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -36,7 +37,10 @@ COLUMNS = (
     "source", "topology", "weights", "accel", "rounds", "cost", "gap_pct", "deep_error",
     "deep_error_mean", "theory_error", "messages_per_agent_step", "received_per_agent_step",
     "bytes_per_agent_step", "wall_per_step_s", "max_violation", "slem", "zenoh_cost_diff",
+    "zenoh_launch_s", "zenoh_stepping_s", "zenoh_wall_s", "zenoh_cpu_s",
 )
+# The last four: where a real run's time went (its launch to registered, its steps, the whole
+# run with the interpreter's start, and the CPU seconds of all its processes).
 
 
 @dataclass
@@ -75,6 +79,7 @@ def _row(source, topo_name, weights, accel, K, res, ref_cost, topo, sc, wall_per
         "received_per_agent_step": K * deg, "bytes_per_agent_step": K * _round_bytes(sc.d_x),
         "wall_per_step_s": wall_per_step, "max_violation": res.max_violation,
         "slem": topo.rho if topo is not None else "", "zenoh_cost_diff": "",
+        "zenoh_launch_s": "", "zenoh_stepping_s": "", "zenoh_wall_s": "", "zenoh_cpu_s": "",
     }
 
 
@@ -95,10 +100,20 @@ def _zenoh_point(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> 
             cmd += ["--radius", str(opts.radius)]
         if opts.p is not None:
             cmd += ["--p", str(opts.p)]
+        t0, cpu0 = time.perf_counter(), _children_cpu()
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
         if p.returncode != 0:
             raise RuntimeError(f"zenoh run of {topo} failed: {p.stderr[-500:]}")
-        return json.loads(p.stdout)
+        summary = json.loads(p.stdout)
+        summary["study_wall_s"] = time.perf_counter() - t0
+        summary["study_cpu_s"] = _children_cpu() - cpu0
+        return summary
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of every finished and reaped descendant of this process."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def _zenoh_plan(opts: StudyOptions) -> list[tuple[str, int]]:
@@ -169,6 +184,9 @@ def run_study(opts: StudyOptions) -> list[dict]:
                 "wall_per_step_s": 1.0 / s["steps_per_s"] if s.get("steps_per_s") else "",
                 "max_violation": s["max_violation"],
                 "zenoh_cost_diff": abs(s["cost"] - twin["cost"]),
+                "zenoh_launch_s": s.get("launch_s") or "",
+                "zenoh_stepping_s": sc.T / s["steps_per_s"] if s.get("steps_per_s") else "",
+                "zenoh_wall_s": s["study_wall_s"], "zenoh_cpu_s": s["study_cpu_s"],
             })
             rows.append(row)
             if bar:
