@@ -100,6 +100,7 @@ class Agent:
         self.last_failure = ""
         if opts.resume and self.ckpt is not None:
             self._resume()
+        self.state_key = self.keys.state(i)
         self._source = {"params": self.keys.params, "deep": self.keys.deep,
                         "stop": self.keys.ctl("stop")}
 
@@ -129,12 +130,14 @@ class Agent:
         # resumes behind what it published (it would take the broadcast for a lost one).
         if self.ckpt is not None:
             self.ckpt.append(self.k, self.max_slack, self.plant.x, self.u_prev, self.X_prev)
-        key = self.keys.state(self.i)
+        key = self.state_key
         self.t_published = time.monotonic()
+        x = self.plant.x
+        # Plain float tuples (tolist): what the encoder writes as is, without converting again.
         self.out.put(key, State(
-            self.i, self.k, self.out.next_seq(key), time.time_ns(), x=tuple(self.plant.x),
-            contrib=tuple(self.st.contribution(self.member, self.plant.x).reshape(-1)),
-            u_prev=tuple(self.u_prev), slack=self.max_slack, solve_ns=self.last_solve_ns))
+            self.i, self.k, self.out.next_seq(key), time.time_ns(), x=tuple(x.tolist()),
+            contrib=tuple(self.st.contribution(self.member, x).reshape(-1).tolist()),
+            u_prev=tuple(self.u_prev.tolist()), slack=self.max_slack, solve_ns=self.last_solve_ns))
         self.msg_ns += time.thread_time_ns() - t
 
     def rejoin(self) -> None:

@@ -230,6 +230,8 @@ class Outbox:
     _counts_len: int = 1024
     _counts_run: str = ""
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
+    _quoted: dict[str, str] = field(default_factory=dict)  # key -> its JSON string
+    _counts_head: str | None = None  # the counts file's constant part (made at the first put)
 
     def persist(self, path: Path, *, restore: bool, run: str) -> None:
         """Keep the counts in ``path``; ``restore``: continue those a killed process of the same
@@ -284,12 +286,26 @@ class Outbox:
         entry[1] += len(payload)
         entry[2] = msg.seq
         if self._counts_fd is not None:  # counted once handed to Zenoh
-            saved = json.dumps({"run": self._counts_run, "messages": self.messages,
-                                "bytes": self.bytes, "per_key": self.per_key,
-                                "killed_last": self.killed_last}).encode()
+            saved = self._counts_json().encode()
             self._counts_len = max(self._counts_len, len(saved))  # pad over any longer earlier one
             os.pwrite(self._counts_fd, saved.ljust(self._counts_len), 0)  # a kill cannot tear it
         return len(payload)
+
+    def _counts_json(self) -> str:
+        """The counts file's JSON object (what ``json.dumps`` of the counts gives), formatted
+        directly: the run id, the keys and ``killed_last`` are quoted once, not per put."""
+        quoted = self._quoted
+        parts = []
+        for key, (count, size, last) in self.per_key.items():
+            q = quoted.get(key)
+            if q is None:
+                q = quoted[key] = json.dumps(key)
+            parts.append(f"{q}: [{count}, {size}, {last}]")
+        if self._counts_head is None:
+            self._counts_head = f'{{"run": {json.dumps(self._counts_run)}, "killed_last": ' \
+                                f'{json.dumps(self.killed_last)}, '
+        return f'{self._counts_head}"messages": {self.messages}, "bytes": {self.bytes}, ' \
+               f'"per_key": {{{", ".join(parts)}}}}}'
 
     def published_per_key(self) -> dict[str, int]:
         return {k: v[0] for k, v in self.per_key.items()}
@@ -323,9 +339,12 @@ class Inbox:
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str):
         q = self.queue
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            q.put((tag, str(sample.key_expr), sample.payload.to_bytes()))
+        if "*" in key or "$" in key:
+            def on_sample(sample: zenoh.Sample) -> None:
+                q.put((tag, str(sample.key_expr), sample.payload.to_bytes()))
+        else:  # an exact key: every sample is on it (no key expression to format per sample)
+            def on_sample(sample: zenoh.Sample) -> None:
+                q.put((tag, key, sample.payload.to_bytes()))
 
         return session.declare_subscriber(key, on_sample)
 

@@ -45,16 +45,21 @@ class Checkpoint:
         self.path, self.d_x, self.d_u, self.m = Path(path), d_x, d_u, m
         self.width = 2 + d_x + d_u + m * d_x
         self._fd: int | None = None
+        self._rec = np.zeros(self.width)  # the record being written (reused: no allocation per step)
 
     def append(self, k: int, slack: float, x: np.ndarray, u_prev: np.ndarray, X_prev: np.ndarray) -> None:
         if self._fd is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        X = np.asarray(X_prev, dtype=np.float64).reshape(-1)
+        rec, d_x, d_u = self._rec, self.d_x, self.d_u
+        rec[0], rec[1] = k, slack
+        rec[2:2 + d_x] = x
+        rec[2 + d_x:2 + d_x + d_u] = u_prev
+        X = rec[2 + d_x + d_u:]
+        X[:] = np.asarray(X_prev, dtype=np.float64).reshape(-1)
         if not np.isfinite(X).all():
-            X = np.nan_to_num(X)
-        rec = np.concatenate([(float(k), float(slack)), x, u_prev, X])
-        os.write(self._fd, rec.astype(np.float64, copy=False).tobytes())
+            X[:] = np.nan_to_num(X)
+        os.write(self._fd, rec)  # one record, written from the buffer (no copy)
 
     def close(self) -> None:
         if self._fd is not None:

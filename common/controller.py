@@ -19,7 +19,7 @@ from deepteams.common.bounds import Boxes, make_boxes
 from deepteams.common.errors import ProtocolError
 from deepteams.common.gauge import Gauge, make_gauge
 from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import FAR, HorizonTemplate, RecedingHorizon, StepBounds
+from deepteams.common.rhc import FAR, STATS, HorizonTemplate, RecedingHorizon, StepBounds, rows_times
 from deepteams.common.riccati import correction_operator, corrections, riccati
 from deepteams.common.scenario import Scenario
 
@@ -167,10 +167,38 @@ class LocalRHC:
             self.own_u = boxes.own_u.of(self.kappa)
             self.own_x = boxes.own_x.of(self.kappa)
         self._tiles: dict[int, tuple[np.ndarray, ...]] = {}
+        self._stacked: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def last_slack(self) -> float:
         return self.rhc.last_slack
+
+    def _own_tiles(self, h: int) -> tuple[np.ndarray, ...]:
+        """The own boxes stacked over a horizon of h steps (state sides finite), made once."""
+        tiles = self._tiles.get(h)
+        if tiles is None:
+            assert self.own_u is not None and self.own_x is not None
+            (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
+            tiles = self._tiles[h] = (np.tile(ulo, h), np.tile(uhi, h), np.tile(np.maximum(xlo, -FAR), h),
+                                      np.tile(np.minimum(xhi, FAR), h))
+        return tiles
+
+    def _stacked_sides(self, h: int, tpl: HorizonTemplate,
+                       plan: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) over [v_0..v_{h-1}; y_1..y_h]: :meth:`step_bounds`' sides (or the
+        template's), elementwise the same numbers, stacked as the minimizer [v*; y*] is."""
+        base = self._stacked.get(h)
+        if base is None:
+            if self.own_u is None or self.own_x is None:
+                base = (np.concatenate((tpl.v_lo, tpl.y_lo)), np.concatenate((tpl.v_hi, tpl.y_hi)))
+            else:
+                ulo_t, uhi_t, xlo_t, xhi_t = self._own_tiles(h)
+                base = (np.concatenate((ulo_t, xlo_t)), np.concatenate((uhi_t, xhi_t)))
+            self._stacked[h] = base
+        if plan is None or self.own_u is None or self.own_x is None:
+            return base
+        kp = self.kappa * np.concatenate((plan[0].reshape(-1), plan[1].reshape(-1)))
+        return base[0] - kp, base[1] - kp
 
     def step_bounds(self, k: int, plan: tuple[np.ndarray, np.ndarray] | None) -> StepBounds | None:
         """The announced local boxes B_i - kappa_i (plan) over this step's horizon (else None).
@@ -183,11 +211,7 @@ class LocalRHC:
         h = self.rhc.horizon(k)
         if h <= 0:
             return None
-        if h not in self._tiles:  # the own boxes stacked over the horizon (state sides finite)
-            (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
-            self._tiles[h] = (np.tile(ulo, h), np.tile(uhi, h), np.tile(np.maximum(xlo, -FAR), h),
-                              np.tile(np.minimum(xhi, FAR), h))
-        ulo_t, uhi_t, xlo_t, xhi_t = self._tiles[h]
+        ulo_t, uhi_t, xlo_t, xhi_t = self._own_tiles(h)
         if plan is None:
             return StepBounds(v_lo=ulo_t, v_hi=uhi_t, y_lo=xlo_t, y_hi=xhi_t)
         kv = self.kappa * plan[0].reshape(-1)
@@ -205,15 +229,26 @@ class LocalRHC:
         h = self.rhc.horizon(k)
         if h <= 0:
             return self.rhc.act(k, dx, self._q)  # u_T = 0
-        bounds = self.step_bounds(k, plan)
         tpl = self.rhc.template(h)
+        rhc = self.rhc
+        # The minimizer [v*; y*] of one row (RecedingHorizon.unconstrained_rows' product) and
+        # its check against the boxes stacked the same way: the same comparisons, fewer calls.
+        VY = rows_times(np.concatenate((dx, dr))[None, :], tpl.W)[0]
+        lo, hi = self._stacked_sides(h, tpl, plan)
+        if (lo <= VY).all() and (hi >= VY).all():
+            STATS.fast[rhc.kind] += 1
+            nv = tpl.v_lo.size
+            rhc.last_slack, rhc.last_plan = 0.0, VY[nv:].reshape(h, -1)
+            rhc.last_actions = VY[:nv].reshape(h, -1)
+            return VY[:self.d_u].copy()
+        bounds = self.step_bounds(k, plan)
         if bounds is None:
             sides = (tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi)
         else:
             sides = (bounds.v_lo, bounds.v_hi, bounds.y_lo, bounds.y_hi)
-        V, Y, ok = self.rhc.unconstrained_rows(h, dx[None, :], dr[None, :], *sides)
-        if not ok[0]:  # a bound binds: the active-set path, on this row alone
-            V, Y, ok = self.rhc.box_rows(h, dx[None, :], dr[None, :], V, *sides)
+        V = VY[None, :tpl.v_lo.size]
+        # A bound binds: the active-set path, on this row alone.
+        V, Y, ok = self.rhc.box_rows(h, dx[None, :], dr[None, :], V, *sides)
         if ok[0]:
             rhc = self.rhc
             rhc.last_slack, rhc.last_plan = 0.0, Y[0].reshape(h, -1)
