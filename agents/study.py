@@ -7,17 +7,21 @@ plots of the trade-off. Grid points use the in-process twin of the distributed p
 Zenoh protocol to 1e-12 in the estimates. Real Zenoh processes check the grid
 (``source = zenoh`` rows, with their cost's distance to the twin's in ``zenoh_cost_diff``): the
 first topology at every K of the grid, every other topology at the smallest K > 1 (or one K
-for all with ``zenoh_rounds``).
+for all with ``zenoh_rounds``). The grid runs in worker processes in the background of the real
+runs, so its ``wall_per_step_s`` is each twin's CPU time per step (its wall time on a free core).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import json
-import resource
+import multiprocessing
+import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +63,11 @@ class StudyOptions:
     zenoh: bool = True
     progress: bool = True
     overrides: tuple[str, ...] = ()
+    workers: int | None = None  # processes of the in-process grid (default: one per core)
+    zenoh_jobs: int = 1  # real runs at the same time
+
+
+ZENOH_TIMEOUT = 1800.0  # s, one real run
 
 
 def _round_bytes(d_x: int) -> int:
@@ -88,32 +97,42 @@ def _config(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> Conse
                            radius=opts.radius, p=opts.p)
 
 
+def _zenoh_command(opts: StudyOptions, topo: str, weights: str, accel, K: int, out: str) -> list[str]:
+    cmd = [sys.executable, "-m", "deepteams.agents.cli", "run", opts.scenario_arg,
+           *opts.overrides, "--mode", "consensus", "--topology", topo, "--weights", weights,
+           "--rounds", str(K), "--knn", str(opts.knn), "--round-timeout", "120", "--json",
+           "--no-progress", "--no-record", "--out", out]
+    if accel:
+        cmd += ["--accel", accel]
+    if opts.radius is not None:
+        cmd += ["--radius", str(opts.radius)]
+    if opts.p is not None:
+        cmd += ["--p", str(opts.p)]
+    return cmd
+
+
 def _zenoh_point(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> dict:
+    """The JSON summary of one real run, with its wall and CPU seconds (all its processes)."""
     with tempfile.TemporaryDirectory() as d:
-        cmd = [sys.executable, "-m", "deepteams.agents.cli", "run", opts.scenario_arg,
-               *opts.overrides, "--mode", "consensus", "--topology", topo, "--weights", weights,
-               "--rounds", str(K), "--knn", str(opts.knn), "--round-timeout", "120", "--json",
-               "--no-progress", "--no-record", "--out", d]
-        if accel:
-            cmd += ["--accel", accel]
-        if opts.radius is not None:
-            cmd += ["--radius", str(opts.radius)]
-        if opts.p is not None:
-            cmd += ["--p", str(opts.p)]
-        t0, cpu0 = time.perf_counter(), _children_cpu()
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+        out, err = Path(d, "stdout"), Path(d, "stderr")
+        t0 = time.perf_counter()
+        with open(out, "w") as fo, open(err, "w") as fe:
+            p = subprocess.Popen(_zenoh_command(opts, topo, weights, accel, K, d), stdout=fo,
+                                 stderr=fe, text=True)
+        watchdog = threading.Timer(ZENOH_TIMEOUT, p.kill)
+        watchdog.start()
+        try:  # wait4: this run's own CPU time, even when other runs go on at the same time
+            _, status, usage = os.wait4(p.pid, 0)
+        finally:
+            watchdog.cancel()
+        p.returncode = os.waitstatus_to_exitcode(status)
         if p.returncode != 0:
-            raise RuntimeError(f"zenoh run of {topo} failed: {p.stderr[-500:]}")
-        summary = json.loads(p.stdout)
+            raise RuntimeError(f"zenoh run of {topo} K={K} failed ({p.returncode}): "
+                               f"{err.read_text()[-500:]}")
+        summary = json.loads(out.read_text())
         summary["study_wall_s"] = time.perf_counter() - t0
-        summary["study_cpu_s"] = _children_cpu() - cpu0
+        summary["study_cpu_s"] = usage.ru_utime + usage.ru_stime
         return summary
-
-
-def _children_cpu() -> float:
-    """CPU seconds (user + system) of every finished and reaped descendant of this process."""
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return ru.ru_utime + ru.ru_stime
 
 
 def _zenoh_plan(opts: StudyOptions) -> list[tuple[str, int]]:
@@ -126,79 +145,134 @@ def _zenoh_plan(opts: StudyOptions) -> list[tuple[str, int]]:
     return [(first, K) for K in sorted(set(opts.rounds))] + [(t, small) for t in others]
 
 
+_WORKER: dict = {}  # what every grid worker needs, set once in the worker
+
+
+def _init_worker(opts: StudyOptions, ref_cost: float, spread: float, background: bool) -> None:
+    _WORKER.update(opts=opts, ref_cost=ref_cost, spread=spread)
+    if background:  # only the CPU the real runs leave idle: they are not slowed down
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (AttributeError, OSError):
+            os.nice(19)
+
+
+def _grid_row(point: tuple[str, str, str | None, int]) -> dict:
+    """One in-process twin; ``wall_per_step_s`` is its CPU time per step (its wall time on a
+    free core), so that it stays a measure of the twin while real runs share the cores."""
+    opts, sc = _WORKER["opts"], _WORKER["opts"].scenario
+    topo_name, weights, accel, K = point
+    topo = build_topology(_config(opts, topo_name, weights, accel, K), sc.n, sc.x0, sc.seed)
+    cpu = time.process_time()
+    res = simulate_informed(sc, ConsensusEstimator(topo, accel))
+    return _row("in-process", topo_name, weights, accel, K, res, _WORKER["ref_cost"], topo, sc,
+                (time.process_time() - cpu) / sc.T, _WORKER["spread"])
+
+
+def _workers(opts: StudyOptions) -> int:
+    if opts.workers is not None:
+        return max(1, opts.workers)
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def run_study(opts: StudyOptions) -> list[dict]:
+    """The baselines, the in-process grid and the real-process rows; writes study.csv and plots.
+
+    The grid runs in worker processes (one per core) in the background of the real runs: they
+    get only the CPU the real runs leave idle (their launches, their rounds' message waits), and
+    all of it once the real runs are done. Real runs go one at a time (``zenoh_jobs``: that many
+    at once)."""
     sc = opts.scenario
     opts.out.mkdir(parents=True, exist_ok=True)
     grid = [(t, w, a, K) for t in opts.topologies for w in opts.weights for a in opts.accels
             for K in opts.rounds]
     plan = _zenoh_plan(opts) if opts.zenoh else []
-    total = len(grid) + 2 + len(plan)
-    bar = None
-    if opts.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc=f"study {sc.name}", unit="run", file=sys.stderr)
+    weights, accel = opts.weights[0], opts.accels[0]
+    extra = sorted({(t, weights, accel, K) for t, K in plan} - set(grid))  # twins off the grid
     t = time.perf_counter()
     ref = simulate(sc)
     ref_wall = (time.perf_counter() - t) / sc.T
     rows = [_row("in-process", "broadcast", "", None, 0, ref, ref.cost, None, sc, ref_wall, 0.0)]
     rows[0]["messages_per_agent_step"] = 1  # one state up; the broadcast down is one message
     rows[0]["received_per_agent_step"] = 1
-    if bar:
-        bar.update()
-    pred = simulate_informed(sc, "predicted")
-    rows.append(_row("in-process", "predicted", "", None, 0, pred, ref.cost, None, sc,
-                     pred.wall_s / sc.T, 0.0))
-    if bar:
-        bar.update()
     xbar0 = sc.alpha @ sc.x0 / sc.n
     spread = float(np.max(np.linalg.norm(sc.alpha[:, None] * sc.x0 - xbar0, axis=1)))
-    twins: dict[tuple, dict] = {}
-    for topo_name, weights, accel, K in grid:
-        topo = build_topology(_config(opts, topo_name, weights, accel, K), sc.n, sc.x0, sc.seed)
-        res = simulate_informed(sc, ConsensusEstimator(topo, accel))
-        row = _row("in-process", topo_name, weights, accel, K, res, ref.cost, topo, sc,
-                   res.wall_s / sc.T, spread)
-        rows.append(row)
-        twins[(topo_name, weights, accel, K)] = row
-        if bar:
+    # Forked before any thread of this process starts (the progress bar's, the pool's).
+    pool = multiprocessing.get_context("fork").Pool(
+        _workers(opts), initializer=_init_worker, initargs=(opts, ref.cost, spread, bool(plan)))
+    bar = None
+    try:
+        if opts.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(grid) + 2 + len(plan), desc=f"study {sc.name}", unit="run",
+                       file=sys.stderr)
             bar.update()
-    if plan:
-        for topo_name, K in plan:
-            weights, accel = opts.weights[0], opts.accels[0]
-            s = _zenoh_point(opts, topo_name, weights, accel, K)
-            twin = twins.get((topo_name, weights, accel, K))
-            if twin is None:
-                topo = build_topology(_config(opts, topo_name, weights, accel, K), sc.n, sc.x0,
-                                      sc.seed)
-                twin = _row("in-process", topo_name, weights, accel, K,
-                            simulate_informed(sc, ConsensusEstimator(topo, accel)), ref.cost, topo,
-                            sc, 0.0, spread)
-            row = dict(twin)
-            row.update({
-                "source": "zenoh", "cost": s["cost"],
-                "gap_pct": 100.0 * (s["cost"] - ref.cost) / abs(ref.cost),
-                "deep_error": s["deep_error"], "deep_error_mean": "",
-                "messages_per_agent_step": s["messages"] / (sc.n * sc.T),
-                "bytes_per_agent_step": s["bytes"] / (sc.n * sc.T),
-                "wall_per_step_s": 1.0 / s["steps_per_s"] if s.get("steps_per_s") else "",
-                "max_violation": s["max_violation"],
-                "zenoh_cost_diff": abs(s["cost"] - twin["cost"]),
-                "zenoh_launch_s": s.get("launch_s") or "",
-                "zenoh_stepping_s": sc.T / s["steps_per_s"] if s.get("steps_per_s") else "",
-                "zenoh_wall_s": s["study_wall_s"], "zenoh_cpu_s": s["study_cpu_s"],
-            })
-            rows.append(row)
-            if bar:
+
+        def done(_row: dict) -> None:
+            if bar is not None:
                 bar.update()
-    if bar:
-        bar.close()
+
+        pending = [pool.apply_async(_grid_row, (point,), callback=done) for point in grid]
+        pending_extra = [pool.apply_async(_grid_row, (point,)) for point in extra]
+        pool.close()
+        pred = simulate_informed(sc, "predicted")
+        rows.append(_row("in-process", "predicted", "", None, 0, pred, ref.cost, None, sc,
+                         pred.wall_s / sc.T, 0.0))
+        done({})
+        real = _real_runs(opts, plan, weights, accel, done)
+        grid_rows = [r.get() for r in pending]
+        twins = {point: row for point, row in zip(grid, grid_rows, strict=True)}
+        twins.update(zip(extra, (r.get() for r in pending_extra), strict=True))
+        pool.join()
+    finally:
+        pool.terminate()
+        if bar is not None:
+            bar.close()
+    rows += grid_rows
+    for (topo_name, K), s in zip(plan, real, strict=True):
+        twin = twins[(topo_name, weights, accel, K)]
+        row = dict(twin)
+        row.update({
+            "source": "zenoh", "cost": s["cost"],
+            "gap_pct": 100.0 * (s["cost"] - ref.cost) / abs(ref.cost),
+            "deep_error": s["deep_error"], "deep_error_mean": "",
+            "messages_per_agent_step": s["messages"] / (sc.n * sc.T),
+            "bytes_per_agent_step": s["bytes"] / (sc.n * sc.T),
+            "wall_per_step_s": 1.0 / s["steps_per_s"] if s.get("steps_per_s") else "",
+            "max_violation": s["max_violation"],
+            "zenoh_cost_diff": abs(s["cost"] - twin["cost"]),
+            "zenoh_launch_s": s.get("launch_s") or "",
+            "zenoh_stepping_s": sc.T / s["steps_per_s"] if s.get("steps_per_s") else "",
+            "zenoh_wall_s": s["study_wall_s"], "zenoh_cpu_s": s["study_cpu_s"],
+        })
+        rows.append(row)
     with open(opts.out / "study.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
     _plots(rows, opts.out, sc.name)
     return rows
+
+
+def _real_runs(opts: StudyOptions, plan: list[tuple[str, int]], weights: str, accel,
+               done) -> list[dict]:
+    """The summaries of the real runs of ``plan``, in its order; the longest start first."""
+    order = sorted(range(len(plan)), key=lambda i: -plan[i][1])
+    out: list[dict | None] = [None] * len(plan)
+
+    def one(i: int) -> None:
+        out[i] = _zenoh_point(opts, plan[i][0], weights, accel, plan[i][1])
+        done(out[i])
+
+    if opts.zenoh_jobs <= 1:
+        for i in order:
+            one(i)
+    else:
+        with concurrent.futures.ThreadPoolExecutor(opts.zenoh_jobs) as ex:
+            for f in [ex.submit(one, i) for i in order]:
+                f.result()
+    return out  # type: ignore[return-value]
 
 
 def _plots(rows: list[dict], out: Path, name: str) -> None:
