@@ -29,7 +29,8 @@ from deepteams.common.security import tls_endpoint
 
 __all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segment_path", "fork_recorder",
            "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
-           "secure_certs", "local_endpoint", "consensus_endpoints", "ids_of", "first_id", "agent_pids"]
+           "secure_certs", "local_endpoint", "consensus_endpoints", "ids_of", "first_id", "agent_pids",
+           "SERVER_HOLD_S"]
 
 MODES = ("broadcast", "consensus", "predicted")
 
@@ -114,27 +115,38 @@ class Children:
                 done.append((name, code))
         return done
 
-    def signal_all(self, sig: int) -> None:
-        for pid in self.pids:
+    def signal_all(self, sig: int, keep: tuple[str, ...] = ()) -> None:
+        for pid, name in self.pids.items():
+            if name in keep:
+                continue
             try:
                 os.kill(pid, sig)
             except ProcessLookupError:
                 pass
 
-    def stop_all(self, grace: float = 5.0) -> None:
-        self.signal_all(signal.SIGTERM)
+    def stop_all(self, grace: float = 5.0, keep: tuple[str, ...] = ()) -> None:
+        """SIGTERM every child but those named in ``keep``, SIGKILL what is left after ``grace``."""
+        def left() -> bool:
+            return any(name not in keep for name in self.pids.values())
+
+        self.signal_all(signal.SIGTERM, keep)
         deadline = time.monotonic() + grace
-        while self.pids and time.monotonic() < deadline:
+        while left() and time.monotonic() < deadline:
             self.reap()
             time.sleep(0.02)
-        if self.pids:
-            self.signal_all(signal.SIGKILL)
-            while self.pids:
+        if left():
+            self.signal_all(signal.SIGKILL, keep)
+            while left():
                 self.reap()
                 time.sleep(0.01)
 
 
 RECORDER_FINISH_S = 10.0
+
+SERVER_HOLD_S = RECORDER_FINISH_S + 20.0
+"""At most this long the cloud server keeps its router open after the run for the recorder
+(broker/server.py ``Broker.hold``): the supervisor stops the recorder (which drains for at most
+RECORDER_FINISH_S, and is killed 5 s later), then the server."""
 
 
 def segment_path(out: Path, segment: int, suffix: str) -> Path:
@@ -213,7 +225,8 @@ def recover_segment(path: Path) -> dict:
 
 
 def stop_recorder(recorder: list[int]) -> None:
-    """SIGTERM after every other process is gone: it drains the tail, then finishes the file."""
+    """SIGTERM once every agent is gone (in broadcast mode while the cloud server still holds
+    the router it receives through open): it drains the tail, then finishes the file."""
     for pid in recorder[-1:]:  # the earlier ones (restarted) are gone
         try:
             os.kill(pid, signal.SIGTERM)
@@ -241,6 +254,8 @@ def recording_totals(out: Path, segments: int = 1) -> dict | None:
     summary = {"file": str(out / "run.mcap"), "complete": rep["complete"], "written": t["written"],
                "published": t["published"], "missing": t["missing"], "malformed": t["malformed"],
                "unreported": t["unreported"], "senders_unreported": rep["senders_unreported"]}
+    if "router_connected" in rep:  # False: the router closed before the recorder had drained
+        summary["router_connected"] = rep["router_connected"]
     if segments > 1:
         from deepteams.broker.analysis import analyze
 

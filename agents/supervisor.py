@@ -43,6 +43,7 @@ from deepteams.agents.faults import Faults, Nemesis, parse_nemesis
 from deepteams.agents.group import groups, run_group
 from deepteams.agents.processes import (
     MODES,
+    SERVER_HOLD_S,
     Children,
     RunOptions,
     agent_pids,
@@ -160,6 +161,7 @@ def supervise(opts: RunOptions) -> dict:
     launch_recorder: Callable[..., int] | None = None
     launch_group: dict[str, Callable[[], int]] = {}  # "agents a-b" -> how to restart that group
     roll_recorder = False  # the recorder is being rolled after a server restart (not a crash)
+    ended = False  # the server said b"E": the run is over, it holds its router for the recorder
     try:
         if opts.mode == "consensus":
             rec_endpoint = []
@@ -182,7 +184,10 @@ def supervise(opts: RunOptions) -> dict:
                                         register_timeout=opts.register_timeout, period=opts.period,
                                         out=out, progress_fd=w_fd,
                                         predicted=predicted, structure=structure, certs=certs,
-                                        method=opts.method, global_solver=opts.global_solver)
+                                        method=opts.method, global_solver=opts.global_solver,
+                                        # the recorder receives through this router: it stays
+                                        # open until the recorder has finished (below)
+                                        hold_s=SERVER_HOLD_S if opts.record and not predicted else 0.0)
             children.add(fork_child(lambda: serve(broker_opts), [r_fd]), "broker")
             faults.started("server", next(iter(children.pids)))
             if not predicted:  # a new server resumes from the agents' registrations and states
@@ -235,9 +240,12 @@ def supervise(opts: RunOptions) -> dict:
         while children.pids:
             if interrupted["flag"]:
                 break
+            if ended and set(children.pids.values()) == {"broker"}:
+                break  # every agent is gone: the recorder drains, then the server closes (below)
             ready, _, _ = select.select([r_fd], [], [], 0.1)
             if ready:
                 chunk = os.read(r_fd, 4096)
+                ended = ended or b"E" in chunk
                 got = chunk.count(b"s")  # b"R": a (restarted) server listens
                 steps += got
                 if bar is not None and got:
@@ -319,8 +327,13 @@ def supervise(opts: RunOptions) -> dict:
             bar.close()
         if nemesis is not None:
             nemesis.release()
-        children.stop_all()
-        stop_recorder(recorder)
+        if ended:  # the recorder first, while the server holds the router its tail comes through
+            children.stop_all(keep=("broker",))
+            stop_recorder(recorder)
+            children.stop_all()
+        else:  # a failure or a stop mid-run: the server's stop and Report go to the recorder too
+            children.stop_all()
+            stop_recorder(recorder)
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
         os.close(r_fd)

@@ -126,6 +126,7 @@ class BrokerOptions:
     certs: Path | None = None  # mutual TLS as "server", and the router's access control
     outputs: bool = False  # also write out/summary.json and out/trajectory.npz (deepteams broker)
     report_wait: float = 3.0  # outputs: seconds to wait for the agents' closing Reports
+    hold_s: float = 0.0  # > 0: after the run, keep the router open until SIGTERM (at most this long)
     method: str = "decomposed"  # the agents' gauge, for the global solution
     global_solver: str = "server"  # "server": solve the global problem once per step; "agents": they do
 
@@ -464,6 +465,28 @@ class Broker:
                 self.liveliness(tag, key, self.sc.T)
                 expected = set(self.regs) - self.gone - set(self.removed)
 
+    def hold(self, timeout: float) -> None:
+        """Keep this router open after the run until SIGINT/SIGTERM, at most ``timeout`` s.
+
+        The recorder is a client of this router like every agent: what is still queued for it
+        when the router closes never reaches it. It may lag the run by seconds (1000 agents'
+        closing Reports arrive at once, and it writes each sample twice and derives more), so
+        ``deepteams run`` stops it first and this server after it (agents/supervisor.py). Late
+        Reports still count; nothing is published."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                item = self.next_item(deadline)
+            except _Stopped:  # its own closing stop, or someone's: the run is over anyway
+                continue
+            except _Stop:  # the supervisor: the recorder has finished its file
+                return
+            if item is None:
+                return
+            tag, key, payload = item
+            if tag == "report":
+                self.on_report(key, payload)
+
     def run_steps(self) -> dict:
         sc = self.sc
         n, T = sc.n, sc.T
@@ -628,10 +651,25 @@ def serve(opts: BrokerOptions) -> int:
             broker.out.put(stop_key, Control(CLOUD, -1, broker.out.next_seq(stop_key),
                                              time.time_ns(), reason=stop_reason))
         send_report(broker.out, broker.keys.report(CLOUD), CLOUD, -1)
+        t_reports = time.monotonic()
         if opts.outputs or not opts.predicted:
             # This router is the agents' only way out: close it only once their closing Reports
             # say the last broadcast and the stop reached them (bounded).
             broker.wait_reports(opts.report_wait)
+        summary["reports_wait_s"] = time.monotonic() - t_reports
+        if opts.hold_s > 0 and summary["status"] in ("finished", "stopped"):
+            if opts.progress_fd is not None:  # b"E": the run is over, this router stays open
+                try:
+                    os.write(opts.progress_fd, b"E")
+                except OSError:
+                    pass
+            t_hold = time.monotonic()
+            broker.hold(opts.hold_s)
+            summary["held_s"] = time.monotonic() - t_hold
+        else:
+            time.sleep(0.2)  # let the stop message and the report leave before the session closes
+        summary["reports"] = {"received": len(broker.reports),
+                              "registered": len(set(broker.regs) - set(broker.removed))}
         summary.update({
             "dropped": broker.dropped, "drop_reasons": broker.drop_reasons,
             "stragglers": broker.stragglers, "late": broker.late, "events": broker.events,
@@ -642,7 +680,6 @@ def serve(opts: BrokerOptions) -> int:
         })
         if broker.params is not None:
             summary["params"] = broker.st.describe_public(np.array(broker.params.public))
-        time.sleep(0.2)  # let the stop message and the report leave before the session closes
     _write(opts.out, summary)
     if opts.outputs and opts.out is not None:
         _write_outputs(opts, broker, summary, t_open)

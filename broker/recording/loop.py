@@ -9,11 +9,14 @@ Ready / finish protocol (how a supervisor drives it)
        declared and the router answered a query sent after them (so it has processed them):
        from then on no sample is missed. Start the agents only after that byte.
     3. At the end of the run, first let the run's processes exit (each publishes its Report),
-       then send SIGINT or SIGTERM to the recorder. It keeps receiving until every sender whose
-       Report it has seen is complete (written >= the Report's ``per_key``) and nothing arrived
-       for ``quiet_s``, or ``finish_timeout`` passed since the signal; a second signal cuts the
-       wait short. It then finishes the MCAP file (summary, footer, fsync), writes
-       ``report_path`` and exits 0. Wait for it for ``finish_timeout`` plus a few seconds.
+       then send SIGINT or SIGTERM to the recorder, and close the router it is a client of
+       only after it has exited (what the router still queues for it when it closes is lost;
+       the report's ``router_connected`` says whether it was still connected at the end). It
+       keeps receiving until every sender whose Report it has seen is complete (written >=
+       the Report's ``per_key``) and nothing arrived for ``quiet_s``, or ``finish_timeout``
+       passed since the signal; a second signal cuts the wait short. It then finishes the
+       MCAP file (summary, footer, fsync), writes ``report_path`` and exits 0. Wait for it
+       for ``finish_timeout`` plus a few seconds.
     SIGKILL leaves every complete chunk readable: chunks close every 0.2 s under load and after
     50 ms without traffic, so a crash loses at most the last 0.2 s received; ``deepteams log
     recover`` rewrites such a file.
@@ -196,6 +199,8 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             rec.seed()  # the earlier segments, while the samples queue up
             watch = _FaultWatch(faults_path(opts))
             drain = _loop(rec, inbox, stop, signals, opts, watch, journal)
+            if opts.mode == "client":  # False: the router closed first, and what it still held is lost
+                drain["router_connected"] = bool(session.info.routers_zid())
             for sub in subs:
                 sub.undeclare()
         while True:  # whatever the callbacks queued before the undeclarations

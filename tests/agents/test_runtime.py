@@ -268,3 +268,38 @@ def test_time_varying_attack_in_consensus_mode(tmp_path: Path) -> None:
     for k in range(T):
         alpha = sc.for_phase(sc.phase_index(k)).alpha
         np.testing.assert_allclose(xhat[k], WK @ (alpha[:, None] * x[k]), rtol=0, atol=1e-12)
+
+
+def test_the_server_keeps_its_router_open_until_the_recorder_has_drained(tmp_path: Path) -> None:
+    # The recorder receives through the cloud server's router: whatever that router still holds
+    # for it when it closes is lost (at n = 1000 the recorder lags by seconds, and up to a
+    # hundred agents' closing Reports were lost that way). Frozen mid-run, the recorder is
+    # behind every other process: the server must hold its router open, the agents gone, until
+    # the recorder has finished its file.
+    T = 40
+    run, watcher = launch_watched("run", "example1", "--n", "3", "--steps", str(T), "--period",
+                                  "0.05", "--out", str(tmp_path), "--json", run="hold")
+    try:
+        watcher.wait_step(2, 60)
+        pids = json.loads((tmp_path / "pids.json").read_text())
+        recorder, server = pids["recorder"], pids["server"]
+        agents = set(pids["agents"].values())
+        os.kill(recorder, signal.SIGSTOP)
+        try:
+            assert watcher.step < T - 1, "the run ended before the recorder could be frozen"
+            # (Frozen for less than the Zenoh lease, 10 s: its session stays up.)
+            wait_for(lambda: not agents & set(run.children()), 8, "every agent to exit")
+            assert server in run.children(), "the server closed its router before the recorder drained"
+        finally:
+            os.kill(recorder, signal.SIGCONT)
+        code, out, err = run.wait(timeout=60)
+        assert code == 0, err[-2000:]
+        summary = json.loads(out)
+        assert summary["status"] == "finished"
+        assert summary["recording"]["complete"] and summary["recording"]["missing"] == 0
+        assert summary["recording"]["router_connected"] is True
+        assert_broadcast_traffic(tmp_path, summary, 3, T)
+        assert run.leftovers() == []
+    finally:
+        watcher.close()
+        run.close()
