@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Inbox, Outbox, make_config, send_report
+from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
@@ -350,7 +350,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
     conf = make_config("client", connect=first.connect)
     if first.certs is not None:  # one session, one identity: a single agent (the group refuses it)
         apply_tls(conf, first.certs, agent_role(first.agent))
-    with zenoh.open(conf) as session:
+    with open_session(conf, f"agent {first.agent}") as session:
         agents = [Agent(o, session) for o in opts_list]
         live = list(agents)  # not yet done, in agent order
         subs = [inbox.subscribe(session, keys.params, "params"),
@@ -473,7 +473,7 @@ def _finish_resumed(opts_list: list[AgentOptions]) -> int:
         return agents
 
     try:
-        with zenoh.open(conf) as session:
+        with open_session(conf, f"agent {first.agent}") as session:
             agents = finish(session)
             for a in agents:
                 send_report(a.out, keys.report(a.i), a.i, a.k)

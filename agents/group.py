@@ -56,6 +56,7 @@ def run_grouped_team(sc, per_process: int, out, *, run: str = "grouped", method:
     """
     import os
     import select
+    import traceback
     from pathlib import Path
 
     import numpy as np
@@ -78,6 +79,8 @@ def run_grouped_team(sc, per_process: int, out, *, run: str = "grouped", method:
             try:
                 os.close(r)
                 code = target()
+            except BaseException:  # noqa: BLE001 - say why before the child exits
+                traceback.print_exc()
             finally:
                 os._exit(code)
         return pid

@@ -8,12 +8,15 @@ Subscriber callbacks run on Zenoh's threads: they only hand bytes to a queue.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
 import socket
+import sys
 import threading
 from collections import defaultdict, deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +28,8 @@ from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
            "Outbox", "Inbox", "send_report", "Mailbox", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
-           "CachingPublisher", "lost_with_killed", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV", "lease_ms"]
+           "CachingPublisher", "lost_with_killed", "open_session", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV",
+           "lease_ms"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -143,6 +147,25 @@ def make_config(mode: str, *, listen: list[str] | None = None,
         # Do not wait for the router at startup; connect attempts keep going in the background.
         conf.insert_json5("connect/timeout_ms", "-1" if connect else "0")
     return conf
+
+
+@contextlib.contextmanager
+def open_session(conf: zenoh.Config, what: str) -> Iterator[zenoh.Session]:
+    """``with zenoh.open(conf)``, except that a close that times out is reported, not raised.
+
+    Zenoh gives a session's close 10 s; a router with thousands of declarations (n = 4000
+    grouped agents) can take longer, and the ``ZError`` it then raises from the ``with`` would
+    lose what the process still has to write (its result, its summary) after the session ends.
+    Everything has been sent by then; the close's timeout only ends the wait for the teardown.
+    """
+    session = zenoh.open(conf)
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            print(f"deepteams: {what}: closing the Zenoh session: {exc}", file=sys.stderr)
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
