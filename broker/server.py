@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Inbox, Outbox, make_config, send_report
+from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.certs import SERVER
 from deepteams.common.errors import ConfigError, ProtocolError, RunError
 from deepteams.common.results import save_trajectory
@@ -616,7 +616,7 @@ def serve(opts: BrokerOptions) -> int:
     summary: dict = {"status": "starting", "run": opts.run}
     code = 0
     t_open = time.time()
-    with zenoh.open(conf) as session:
+    with open_session(conf, "cloud server") as session:
         broker = Broker(opts, session)
         if opts.progress_fd is not None:
             os.write(opts.progress_fd, b"R")  # listening: agents may connect now
