@@ -284,6 +284,7 @@ def _handle(rec: Recorder, item: tuple) -> bool:
 
 
 UNREPORTED_WAIT_S = 2.0
+DRAIN_CHECK_S = 0.05  # while draining a backlog: how often to check whether it is done
 
 
 def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signals: dict,
@@ -292,6 +293,8 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
     """Record until stopped, then drain: see the module docstring."""
     last_rx = time.monotonic()
     t_stop: float | None = None
+    t_done: float | None = None  # since when every sender's Report is in and complete
+    next_check = 0.0
     flushed = rec.log.messages_written
     while True:
         try:
@@ -318,12 +321,21 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
             if not stop.is_set():
                 continue
             t_stop = now
+        if item is not None and now < next_check:
+            continue  # busy draining: the checks below are O(keys), so at most every DRAIN_CHECK_S
+        next_check = now + DRAIN_CHECK_S
         # Complete, and every sender heard from has reported (a Report still in flight gets up
         # to UNREPORTED_WAIT_S; a crashed sender never reports, so do not wait for it forever).
-        done = rec.complete() and (not (rec.senders - set(rec.reports))
-                                   or now - t_stop >= UNREPORTED_WAIT_S)
+        reported = not (rec.senders - set(rec.reports))
+        done = rec.complete() and (reported or now - t_stop >= UNREPORTED_WAIT_S)
+        if done and reported and t_done is None:
+            t_done = now
         if done and now - last_rx >= opts.quiet_s:
             return {"drain": "complete", "drain_s": now - t_stop}
+        if t_done is not None and now - t_done >= UNREPORTED_WAIT_S:
+            # Everything every sender reported is in, yet samples keep coming (nothing counts
+            # them: a flood on the run's keys through a router still open): do not wait for quiet.
+            return {"drain": "complete, not quiet", "drain_s": now - t_stop}
         if now - t_stop >= opts.finish_timeout or signals["count"] >= 2:
             why = "timeout" if now - t_stop >= opts.finish_timeout else "second signal"
             return {"drain": why if not done else "complete, not quiet", "drain_s": now - t_stop}
