@@ -14,6 +14,7 @@ runs, so its ``wall_per_step_s`` is each twin's CPU time per step (its wall time
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import csv
 import json
 import multiprocessing
@@ -148,19 +149,27 @@ def _zenoh_plan(opts: StudyOptions) -> list[tuple[str, int]]:
 _WORKER: dict = {}  # what every grid worker needs, set once in the worker
 
 
-def _init_worker(opts: StudyOptions, ref_cost: float, spread: float, background: bool) -> None:
-    _WORKER.update(opts=opts, ref_cost=ref_cost, spread=spread)
-    if background:  # only the CPU the real runs leave idle: they are not slowed down
-        try:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        except (AttributeError, OSError):
-            os.nice(19)
+def _init_worker(opts: StudyOptions, ref_cost: float, spread: float, foreground) -> None:
+    """``foreground``: an Event, set when the real runs are done (None: there are none)."""
+    _WORKER.update(opts=opts, ref_cost=ref_cost, spread=spread, foreground=foreground)
+    if foreground is not None:  # only the CPU the real runs leave idle: they are not slowed
+        _set_idle(True)
+
+
+def _set_idle(idle: bool) -> None:
+    """SCHED_IDLE (runs only on an idle core) or back to the normal policy, where available."""
+    policy = os.SCHED_IDLE if idle else os.SCHED_OTHER
+    with contextlib.suppress(AttributeError, OSError):  # not Linux, or not allowed: stays as is
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+        _WORKER["idle"] = idle
 
 
 def _grid_row(point: tuple[str, str, str | None, int]) -> dict:
     """One in-process twin; ``wall_per_step_s`` is its CPU time per step (its wall time on a
     free core), so that it stays a measure of the twin while real runs share the cores."""
     opts, sc = _WORKER["opts"], _WORKER["opts"].scenario
+    if _WORKER.get("idle") and _WORKER["foreground"].is_set():  # on a shared machine the idle
+        _set_idle(False)  # CPU may never come: once the real runs are done, a fair share
     topo_name, weights, accel, K = point
     topo = build_topology(_config(opts, topo_name, weights, accel, K), sc.n, sc.x0, sc.seed)
     cpu = time.process_time()
@@ -198,8 +207,10 @@ def run_study(opts: StudyOptions) -> list[dict]:
     xbar0 = sc.alpha @ sc.x0 / sc.n
     spread = float(np.max(np.linalg.norm(sc.alpha[:, None] * sc.x0 - xbar0, axis=1)))
     # Forked before any thread of this process starts (the progress bar's, the pool's).
-    pool = multiprocessing.get_context("fork").Pool(
-        _workers(opts), initializer=_init_worker, initargs=(opts, ref.cost, spread, bool(plan)))
+    ctx = multiprocessing.get_context("fork")
+    foreground = ctx.Event() if plan else None
+    pool = ctx.Pool(_workers(opts), initializer=_init_worker,
+                    initargs=(opts, ref.cost, spread, foreground))
     bar = None
     try:
         if opts.progress:
@@ -221,6 +232,8 @@ def run_study(opts: StudyOptions) -> list[dict]:
                          pred.wall_s / sc.T, 0.0))
         done({})
         real = _real_runs(opts, plan, weights, accel, done)
+        if foreground is not None:
+            foreground.set()
         grid_rows = [r.get() for r in pending]
         twins = {point: row for point, row in zip(grid, grid_rows, strict=True)}
         twins.update(zip(extra, (r.get() for r in pending_extra), strict=True))

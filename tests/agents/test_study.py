@@ -34,6 +34,10 @@ def test_study_writes_the_table_and_plots(tmp_path: Path) -> None:
         ("complete", 3), ("ring", 1), ("ring", 3)]
     for r in zenoh:
         assert float(r["zenoh_cost_diff"]) < 1e-9  # the twin is the protocol
+        # Where its time went: launch and steps within the run's wall time, CPU of its processes.
+        launch, stepping = float(r["zenoh_launch_s"]), float(r["zenoh_stepping_s"])
+        assert launch > 0 and stepping > 0 and launch + stepping < float(r["zenoh_wall_s"])
+        assert float(r["zenoh_cpu_s"]) > 0
     ring = sorted((r for r in rows if r["topology"] == "ring" and r["source"] == "in-process"
                    and r["accel"] == "none"), key=lambda r: int(r["rounds"]))
     assert float(ring[-1]["deep_error"]) < float(ring[0]["deep_error"])  # more rounds, less error
@@ -45,3 +49,20 @@ def test_study_writes_the_table_and_plots(tmp_path: Path) -> None:
     for half in (img[:, :660], img[:, 660:]):  # each panel holds curves, not only axes
         colored = (half.max(axis=2) - half.min(axis=2)) > 0.3
         assert colored.sum() > 500
+
+
+def test_the_grid_is_the_same_in_one_or_many_workers(tmp_path: Path) -> None:
+    from deepteams.agents.study import StudyOptions, run_study
+    from deepteams.common.scenario import load
+
+    sc = load("example1-constrained", overrides={"team.n": 12, "team.T": 8})
+    timing = {"wall_per_step_s"}
+
+    def grid(workers: int) -> list[dict]:
+        rows = run_study(StudyOptions(
+            scenario=sc, scenario_arg="example1-constrained", out=tmp_path / str(workers),
+            topologies=("ring", "star"), rounds=(1, 4), zenoh=False, progress=False,
+            workers=workers))
+        return [{k: v for k, v in r.items() if k not in timing} for r in rows]
+
+    assert grid(1) == grid(2)
