@@ -144,9 +144,12 @@ class Children:
 RECORDER_FINISH_S = 10.0
 
 SERVER_HOLD_S = RECORDER_FINISH_S + 20.0
-"""At most this long the cloud server keeps its router open after the run for the recorder
-(broker/server.py ``Broker.hold``): the supervisor stops the recorder (which drains for at most
-RECORDER_FINISH_S, and is killed 5 s later), then the server."""
+"""How long after the run's ``--timeout`` the cloud server may still hold its router open for
+the recorder (broker/server.py ``Broker.hold``). The supervisor waits for the agents to exit
+(bounded by that timeout), stops the recorder (which drains for at most RECORDER_FINISH_S, and
+is killed 5 s later), then the server; the bound only ends a server whose supervisor cannot
+(its parent-death signal does that too). At n = 1000 on 2 busy cores the agents' exits took
+more than 30 s after the last step."""
 
 
 def segment_path(out: Path, segment: int, suffix: str) -> Path:

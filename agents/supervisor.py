@@ -187,7 +187,8 @@ def supervise(opts: RunOptions) -> dict:
                                         method=opts.method, global_solver=opts.global_solver,
                                         # the recorder receives through this router: it stays
                                         # open until the recorder has finished (below)
-                                        hold_s=SERVER_HOLD_S if opts.record and not predicted else 0.0)
+                                        hold_s=(opts.timeout + SERVER_HOLD_S
+                                                if opts.record and not predicted else 0.0))
             children.add(fork_child(lambda: serve(broker_opts), [r_fd]), "broker")
             faults.started("server", next(iter(children.pids)))
             if not predicted:  # a new server resumes from the agents' registrations and states

@@ -94,8 +94,9 @@ def run(n: int, steps: int, out: Path, interval: float, timeout: float, extra: l
     (out / "pids.json").unlink(missing_ok=True)
     sampler = Sampler()
     t0 = time.monotonic()
-    with tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err)
+    with tempfile.TemporaryFile() as outf, tempfile.TemporaryFile() as err:
+        # Files, not pipes: the summary of a big run exceeds a pipe's buffer, read only at the end.
+        proc = subprocess.Popen(cmd, stdout=outf, stderr=err)
         deadline = t0 + timeout + 60.0
         while proc.poll() is None and time.monotonic() < deadline:
             pids = _pids(out)
@@ -108,7 +109,8 @@ def run(n: int, steps: int, out: Path, interval: float, timeout: float, extra: l
         if proc.poll() is None:
             proc.terminate()
             proc.wait(timeout=30.0)
-        stdout = proc.stdout.read() if proc.stdout is not None else b""
+        outf.seek(0)
+        stdout = outf.read()
         err.seek(0)
         stderr = err.read().decode(errors="replace")
     try:
