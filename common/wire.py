@@ -245,6 +245,33 @@ def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
     return tuple(out)
 
 
+_SPECS: dict[tuple[type, Shapes | None], tuple[tuple[str, str, int], ...]] = {}
+
+
+def _spec(cls: type[Message], shapes: Shapes | None) -> tuple[tuple[str, str, int], ...]:
+    """(name, fast kind, length) per field of ``cls`` for :func:`decode`'s first test: kind
+    "vec" for a vector whose length is ``length`` (-1: any), "slow" where only :func:`_check`
+    decides (rows without a row count), else the field's own kind."""
+    spec = _SPECS.get((cls, shapes))
+    if spec is None:
+        out = []
+        for name, kind in cls.KINDS.items():
+            want = -1
+            if kind in ("x", "u", "z", "rows", "floats"):
+                if shapes is not None and kind == "rows":
+                    want = shapes.m * shapes.d_x
+                    kind = "vec" if want or not shapes.d_x else "slow"
+                    want = want or -1
+                elif shapes is not None and kind != "floats":
+                    want = {"x": shapes.d_x, "u": shapes.d_u, "z": shapes.d_z}[kind] or -1
+                    kind = "vec"
+                else:
+                    kind = "vec"
+            out.append((name, kind, want))
+        spec = _SPECS[(cls, shapes)] = tuple(out)
+    return spec
+
+
 def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message] | None = None,
            sender: int | None = None) -> Message:
     """Validate and decode one message; raise ProtocolError on anything unexpected."""
@@ -266,14 +293,34 @@ def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message
         raise ProtocolError(f"protocol version {version!r} not supported (this is {VERSION})")
     if expect is not None and cls is not expect:
         raise ProtocolError(f"expected a {expect.__name__} message here, got {cls.__name__}")
-    header = [_check("int", v, n, None) for v, n in zip(raw[2:6], _HEADER, strict=True)]
-    kinds = list(cls.KINDS.items())
+    header = raw[2:6]
+    if not (type(header[0]) is int and type(header[1]) is int and type(header[2]) is int
+            and type(header[3]) is int):
+        header = [_check("int", v, n, None) for v, n in zip(header, _HEADER, strict=True)]
+    spec = _spec(cls, shapes)
     body = raw[6:]
-    if len(body) < len(kinds):  # a message without its fields would take defaults: refuse it
-        missing = ", ".join(name for name, _ in kinds[len(body):])
+    if len(body) < len(spec):  # a message without its fields would take defaults: refuse it
+        missing = ", ".join(name for name, _, _ in spec[len(body):])
         raise ProtocolError(f"{cls.__name__}: missing field(s) {missing}")
-    body = body[: len(kinds)]  # newer minor additions at the end are ignored
-    values = {name: _check(kind, v, name, shapes) for (name, kind), v in zip(kinds, body, strict=False)}
+    values = {}
+    isfinite = math.isfinite
+    for (name, kind, want), v in zip(spec, body, strict=False):  # newer additions ignored
+        # What encode writes passes the first test (the checks of _check, in fewer calls);
+        # anything else goes through _check, which also says what is wrong.
+        if kind == "int":
+            ok = type(v) is int
+        elif kind == "vec":
+            ok = type(v) is list and (want < 0 or len(v) == want) and \
+                all(type(a) is float for a in v) and all(map(isfinite, v))
+            if ok:
+                v = tuple(v)
+        elif kind == "float":
+            ok = type(v) is float and isfinite(v)
+        elif kind == "str":
+            ok = type(v) is str and len(v) <= 16384
+        else:
+            ok = False
+        values[name] = v if ok else _check(cls.KINDS[name], v, name, shapes)
     if sender is not None and header[0] != sender:
         raise ProtocolError(f"sender {header[0]} does not match the key's sender {sender}")
     return cls(*header, **values)
