@@ -19,10 +19,9 @@ import csv
 import json
 import multiprocessing
 import os
-import subprocess
+import resource
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,41 +97,72 @@ def _config(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> Conse
                            radius=opts.radius, p=opts.p)
 
 
-def _zenoh_command(opts: StudyOptions, topo: str, weights: str, accel, K: int, out: str) -> list[str]:
-    cmd = [sys.executable, "-m", "deepteams.agents.cli", "run", opts.scenario_arg,
-           *opts.overrides, "--mode", "consensus", "--topology", topo, "--weights", weights,
-           "--rounds", str(K), "--knn", str(opts.knn), "--round-timeout", "120", "--json",
-           "--no-progress", "--no-record", "--out", out]
+def _zenoh_argv(opts: StudyOptions, topo: str, weights: str, accel, K: int, out: str) -> list[str]:
+    """The arguments of ``deepteams`` for one real-process row."""
+    argv = ["run", opts.scenario_arg, *opts.overrides, "--mode", "consensus", "--topology", topo,
+            "--weights", weights, "--rounds", str(K), "--knn", str(opts.knn), "--round-timeout",
+            "120", "--json", "--no-progress", "--no-record", "--out", out]
     if accel:
-        cmd += ["--accel", accel]
+        argv += ["--accel", accel]
     if opts.radius is not None:
-        cmd += ["--radius", str(opts.radius)]
+        argv += ["--radius", str(opts.radius)]
     if opts.p is not None:
-        cmd += ["--p", str(opts.p)]
-    return cmd
+        argv += ["--p", str(opts.p)]
+    return argv
 
 
-def _zenoh_point(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> dict:
+# What ``deepteams run`` imports: loaded once in the launcher, not again by each real run.
+PRELOAD = ["deepteams.agents.study", "deepteams.agents.cli", "deepteams.agents.commands",
+           "deepteams.agents.supervisor", "deepteams.consensus.node"]
+
+
+def _launcher():
+    """A forkserver with ``deepteams run``'s modules loaded (started at its first use): each real
+    run is a fork of it, a fresh process that does not start an interpreter and import again."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")  # as the deepteams command: many processes, few cores
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    return ctx
+
+
+def _cli(argv: list[str], d: str) -> None:
+    """In a fork of the launcher: ``deepteams ARGV`` with its output in files of ``d``, then the
+    CPU seconds of this process and all its (reaped) descendants in ``d/cpu``."""
+    for fd, name in ((1, "stdout"), (2, "stderr")):
+        f = os.open(Path(d, name), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(f, fd)
+        os.close(f)
+    from deepteams.agents import cli
+
+    code = 1
+    try:
+        code = cli.main(argv)
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        usage = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+        Path(d, "cpu").write_text(str(sum(u.ru_utime + u.ru_stime for u in usage)))
+    sys.exit(code)
+
+
+def _zenoh_point(launcher, opts: StudyOptions, topo: str, weights: str, accel, K: int) -> dict:
     """The JSON summary of one real run, with its wall and CPU seconds (all its processes)."""
     with tempfile.TemporaryDirectory() as d:
-        out, err = Path(d, "stdout"), Path(d, "stderr")
         t0 = time.perf_counter()
-        with open(out, "w") as fo, open(err, "w") as fe:
-            p = subprocess.Popen(_zenoh_command(opts, topo, weights, accel, K, d), stdout=fo,
-                                 stderr=fe, text=True)
-        watchdog = threading.Timer(ZENOH_TIMEOUT, p.kill)
-        watchdog.start()
-        try:  # wait4: this run's own CPU time, even when other runs go on at the same time
-            _, status, usage = os.wait4(p.pid, 0)
-        finally:
-            watchdog.cancel()
-        p.returncode = os.waitstatus_to_exitcode(status)
-        if p.returncode != 0:
-            raise RuntimeError(f"zenoh run of {topo} K={K} failed ({p.returncode}): "
-                               f"{err.read_text()[-500:]}")
-        summary = json.loads(out.read_text())
+        p = launcher.Process(target=_cli, args=(_zenoh_argv(opts, topo, weights, accel, K, d), d),
+                             name=f"deepteams run {topo} K={K}")
+        p.start()
+        p.join(ZENOH_TIMEOUT)
+        if p.exitcode is None:
+            p.kill()  # its children die with it (PR_SET_PDEATHSIG)
+            p.join()
+        if p.exitcode != 0:
+            raise RuntimeError(f"zenoh run of {topo} K={K} failed ({p.exitcode}): "
+                               f"{Path(d, 'stderr').read_text()[-500:]}")
+        summary = json.loads(Path(d, "stdout").read_text())
         summary["study_wall_s"] = time.perf_counter() - t0
-        summary["study_cpu_s"] = usage.ru_utime + usage.ru_stime
+        summary["study_cpu_s"] = float(Path(d, "cpu").read_text())
         return summary
 
 
@@ -149,27 +179,23 @@ def _zenoh_plan(opts: StudyOptions) -> list[tuple[str, int]]:
 _WORKER: dict = {}  # what every grid worker needs, set once in the worker
 
 
-def _init_worker(opts: StudyOptions, ref_cost: float, spread: float, foreground) -> None:
-    """``foreground``: an Event, set when the real runs are done (None: there are none)."""
-    _WORKER.update(opts=opts, ref_cost=ref_cost, spread=spread, foreground=foreground)
-    if foreground is not None:  # only the CPU the real runs leave idle: they are not slowed
-        _set_idle(True)
+def _init_worker(opts: StudyOptions, ref_cost: float, spread: float, idle: bool) -> None:
+    _WORKER.update(opts=opts, ref_cost=ref_cost, spread=spread)
+    if idle:  # only the CPU the real runs leave idle: they are not slowed
+        _set_idle(0, True)
 
 
-def _set_idle(idle: bool) -> None:
+def _set_idle(pid: int, idle: bool) -> None:
     """SCHED_IDLE (runs only on an idle core) or back to the normal policy, where available."""
     policy = os.SCHED_IDLE if idle else os.SCHED_OTHER
     with contextlib.suppress(AttributeError, OSError):  # not Linux, or not allowed: stays as is
-        os.sched_setscheduler(0, policy, os.sched_param(0))
-        _WORKER["idle"] = idle
+        os.sched_setscheduler(pid, policy, os.sched_param(0))
 
 
 def _grid_row(point: tuple[str, str, str | None, int]) -> dict:
     """One in-process twin; ``wall_per_step_s`` is its CPU time per step (its wall time on a
     free core), so that it stays a measure of the twin while real runs share the cores."""
     opts, sc = _WORKER["opts"], _WORKER["opts"].scenario
-    if _WORKER.get("idle") and _WORKER["foreground"].is_set():  # on a shared machine the idle
-        _set_idle(False)  # CPU may never come: once the real runs are done, a fair share
     topo_name, weights, accel, K = point
     topo = build_topology(_config(opts, topo_name, weights, accel, K), sc.n, sc.x0, sc.seed)
     cpu = time.process_time()
@@ -189,8 +215,8 @@ def run_study(opts: StudyOptions) -> list[dict]:
 
     The grid runs in worker processes (one per core) in the background of the real runs: they
     get only the CPU the real runs leave idle (their launches, their rounds' message waits), and
-    all of it once the real runs are done. Real runs go one at a time (``zenoh_jobs``: that many
-    at once)."""
+    a fair share once the real runs are done. Real runs go one at a time (``zenoh_jobs``: that
+    many at once), each a fork of a launcher that has loaded ``deepteams run`` once."""
     sc = opts.scenario
     opts.out.mkdir(parents=True, exist_ok=True)
     grid = [(t, w, a, K) for t in opts.topologies for w in opts.weights for a in opts.accels
@@ -207,10 +233,8 @@ def run_study(opts: StudyOptions) -> list[dict]:
     xbar0 = sc.alpha @ sc.x0 / sc.n
     spread = float(np.max(np.linalg.norm(sc.alpha[:, None] * sc.x0 - xbar0, axis=1)))
     # Forked before any thread of this process starts (the progress bar's, the pool's).
-    ctx = multiprocessing.get_context("fork")
-    foreground = ctx.Event() if plan else None
-    pool = ctx.Pool(_workers(opts), initializer=_init_worker,
-                    initargs=(opts, ref.cost, spread, foreground))
+    pool = multiprocessing.get_context("fork").Pool(
+        _workers(opts), initializer=_init_worker, initargs=(opts, ref.cost, spread, bool(plan)))
     bar = None
     try:
         if opts.progress:
@@ -232,8 +256,8 @@ def run_study(opts: StudyOptions) -> list[dict]:
                          pred.wall_s / sc.T, 0.0))
         done({})
         real = _real_runs(opts, plan, weights, accel, done)
-        if foreground is not None:
-            foreground.set()
+        for worker in multiprocessing.active_children():  # on a shared machine idle CPU may
+            _set_idle(worker.pid, False)  # never come: once the real runs are done, a fair share
         grid_rows = [r.get() for r in pending]
         twins = {point: row for point, row in zip(grid, grid_rows, strict=True)}
         twins.update(zip(extra, (r.get() for r in pending_extra), strict=True))
@@ -273,9 +297,10 @@ def _real_runs(opts: StudyOptions, plan: list[tuple[str, int]], weights: str, ac
     """The summaries of the real runs of ``plan``, in its order; the longest start first."""
     order = sorted(range(len(plan)), key=lambda i: -plan[i][1])
     out: list[dict | None] = [None] * len(plan)
+    launcher = _launcher() if plan else None
 
     def one(i: int) -> None:
-        out[i] = _zenoh_point(opts, plan[i][0], weights, accel, plan[i][1])
+        out[i] = _zenoh_point(launcher, opts, plan[i][0], weights, accel, plan[i][1])
         done(out[i])
 
     if opts.zenoh_jobs <= 1:

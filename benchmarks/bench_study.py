@@ -5,8 +5,8 @@
 Runs ``deepteams study`` as a subprocess (the arguments after the script are passed on; the
 default is the default study) and prints from its study.csv: the in-process grid's wall time,
 then per real-process row its launch (to registered), stepping, whole wall time (with the
-interpreter's start and the summary) and CPU seconds of all its processes, and the whole study's
-wall and CPU time. On a shared machine the CPU seconds are steadier than the wall times.
+launcher's fork and the summary) and CPU seconds of all its processes, and the whole study's
+wall time. On a shared machine the CPU seconds are steadier than the wall times.
 """
 
 from __future__ import annotations
@@ -56,7 +56,8 @@ def main(argv: list[str]) -> int:
     grid = [r for r in rows if r["source"] == "in-process"]
     real = [r for r in rows if r["source"] == "zenoh"]
     grid_s = sum(float(r["wall_per_step_s"]) * T for r in grid)
-    print(f"in-process: {len(grid)} runs, {grid_s:.1f} s")
+    print(f"in-process: {len(grid)} runs, {grid_s:.1f} s (the grid's: CPU seconds, in the "
+          f"background of the real runs)")
     print(f"{'topology':>10} {'K':>3} {'launch_s':>9} {'stepping_s':>10} {'wall_s':>7} "
           f"{'cpu_s':>7} {'cost_diff':>9}")
     for r in real:
@@ -68,8 +69,9 @@ def main(argv: list[str]) -> int:
           f"{sum(float(r['zenoh_launch_s']) for r in real):.1f} s, stepping "
           f"{sum(float(r['zenoh_stepping_s']) for r in real):.1f} s, CPU "
           f"{sum(float(r['zenoh_cpu_s']) for r in real):.1f} s)")
-    print(f"study: wall {wall:.1f} s, CPU {ru.ru_utime + ru.ru_stime:.1f} s, "
-          f"other {wall - grid_s - real_s:.1f} s (start, plots, grid bookkeeping)")
+    print(f"study: wall {wall:.1f} s, CPU {ru.ru_utime + ru.ru_stime:.1f} s (without the real "
+          f"runs': they are not its children), outside the real runs {wall - real_s:.1f} s "
+          f"(start, baselines, what is left of the grid, plots)")
     return 0
 
 
