@@ -308,13 +308,19 @@ class Broker:
     # -- phases
     def register_all(self) -> Params:
         deadline = time.monotonic() + self.opts.register_timeout
-        while not set(self.present) - self.pending_lost <= set(self.regs):
+        # The agents still to register, kept up to date per message: recomputing it from the
+        # whole team for every message was O(n) each, so that 10^4 agents' registrations (and
+        # their retries) took longer than the retry period and registration never ended.
+        missing = set(self.present) - self.pending_lost - set(self.regs)
+        while missing:
             item = self.next_item(deadline, self.note_lost)
             if item is None:
-                missing = sorted(set(self.present) - self.pending_lost - set(self.regs))
                 raise RunError(f"registration timed out after {self.opts.register_timeout:g} s: "
-                               f"{len(missing)} agents missing (first: {missing[:5]})")
+                               f"{len(missing)} agents missing (first: {sorted(missing)[:5]})")
             tag, key, payload = item
+            if tag == "poke":  # the supervisor declared agents lost: they need not register
+                missing = set(self.present) - self.pending_lost - set(self.regs)
+                continue
             if tag in ("alive", "gone"):
                 self.liveliness(tag, key, -1)
                 continue
@@ -326,6 +332,12 @@ class Broker:
             if tag != "register":
                 continue
             self.on_register(key, payload)
+            try:
+                i = self.keys.sender_of(key)
+            except ProtocolError:
+                continue  # (on_register dropped it)
+            if i in self.regs:
+                missing.discard(i)
         self.alive |= set(self.regs) - self.gone
         # A fresh run registers at step -1; after a restart of this server the agents register
         # with the step they are at, and the run resumes at the earliest of them.
