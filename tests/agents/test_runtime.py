@@ -303,3 +303,39 @@ def test_the_server_keeps_its_router_open_until_the_recorder_has_drained(tmp_pat
     finally:
         watcher.close()
         run.close()
+
+
+def test_a_report_sent_after_the_servers_report_wait_still_reaches_the_recording(tmp_path: Path) -> None:
+    # The mechanism behind the 1000-agent runs' missing Reports, with 3 agents: one agent is
+    # late with its closing Report (frozen, like an agent that gets no CPU for seconds on 2
+    # cores shared by 1000 processes), longer than the server waits for Reports (3 s). The
+    # router must stay open for it, and for the recorder, until it has exited.
+    T = 30
+    run, watcher = launch_watched("run", "example1", "--n", "3", "--steps", str(T), "--period",
+                                  "0.05", "--step-timeout", "0.3", "--out", str(tmp_path), "--json",
+                                  run="late")
+    stopped = threading.Event()
+    stop_sub = watcher.session.declare_subscriber(Keys("late").ctl("stop"), lambda _s: stopped.set())
+    try:
+        watcher.wait_step(T - 8, 60)  # (then frozen for ~6 s: less than the Zenoh lease, 10 s)
+        pids = json.loads((tmp_path / "pids.json").read_text())
+        victim, server = pids["agents"]["0"], pids["server"]
+        os.kill(victim, signal.SIGSTOP)
+        try:
+            assert stopped.wait(30), "no stop from the server"
+            # Past the server's wait for Reports: before the fix its router closed here.
+            with pytest.raises(AssertionError):
+                wait_for(lambda: server not in run.children(), 4, "the server to exit")
+        finally:
+            os.kill(victim, signal.SIGCONT)
+        code, out, err = run.wait(timeout=60)
+        summary = json.loads(out)
+        assert summary["agents_reporting"] == 3, err[-2000:]
+        rec = summary["recording"]
+        assert rec["complete"] and rec["senders_unreported"] == [] and rec["missing"] == 0
+        assert rec["router_connected"] is True
+        assert run.leftovers() == []
+    finally:
+        stop_sub.undeclare()
+        watcher.close()
+        run.close()
