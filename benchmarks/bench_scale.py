@@ -6,10 +6,11 @@
 Runs ``deepteams run --n N --steps T --json --no-progress --out RUN_DIR`` as a subprocess and,
 while it runs, samples the proportional set size (``Pss:`` of /proc/<pid>/smaps_rollup: shared
 pages divided among the processes that share them, so the forked agents' copy-on-write pages
-count once in total) of every process in RUN_DIR/pids.json (the supervisor writes it once
-every child is forked): the agents, the cloud server, the recorder and the supervisor. A round
-of samples reads n + 3 small files; rounds are ``--interval`` seconds apart, so the sampling
-costs the run little. Each process's figure is its largest sample.
+count once in total) of every child of the supervisor (/proc/<pid>/task/*/children, from the
+first fork on) and of the supervisor: the cloud server and the recorder are told apart by
+RUN_DIR/pids.json, every other child is an agent. A round of samples reads n + 3 small files;
+rounds are ``--interval`` seconds apart, so the sampling costs the run little. Each process's
+figure is its largest sample.
 
 Prints one JSON object: the run's launch_s, steps_per_s, wall_s and status, the recording
 (complete, written, missing, senders_unreported, the size of every MCAP segment in bytes and
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -42,48 +44,68 @@ def pss_kib(pid: int) -> int | None:
     return None
 
 
-def _pids(out: Path) -> dict | None:
+def _children(pid: int) -> list[int]:
+    """The live children of ``pid`` (/proc/<pid>/task/*/children), as soon as they are forked."""
+    kids: list[int] = []
     try:
-        return json.loads((out / "pids.json").read_text())
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                kids += [int(c) for c in f.read().split()]
+    except OSError:
+        pass
+    return kids
+
+
+def _named(out: Path) -> dict[str, int]:
+    """The server's and the recorder's pids from RUN_DIR/pids.json (written by the supervisor)."""
+    try:
+        named = json.loads((out / "pids.json").read_text())
     except (OSError, ValueError):
-        return None  # not written yet (or being replaced)
+        return {}  # not written yet (or being replaced)
+    return {r: int(named[r]) for r in ("server", "recorder") if r in named}
 
 
 class Sampler:
-    """The largest PSS seen per process, and the team's largest total over one round."""
+    """The largest PSS seen per process, and the agents' largest total over one round.
 
-    def __init__(self) -> None:
-        self.agents: dict[str, int] = {}
-        self.roles: dict[str, int] = {}
+    Every child of the supervisor is sampled; which are the server and the recorder is known
+    for sure only at the end (the recorder is named in pids.json after the agents' forks), so
+    a round's agent total leaves out the pids named so far and :meth:`figures` the final ones."""
+
+    def __init__(self, supervisor: int) -> None:
+        self.supervisor = supervisor
+        self.peak: dict[int, int] = {}
+        self.named: dict[str, int] = {}
         self.team_total_kib = 0
         self.rounds = 0
-        self.full_rounds = 0  # rounds in which every agent answered
+        self.most_alive = 0  # the most agents alive in one round
 
-    def sample(self, pids: dict, n: int) -> None:
-        total = answered = 0
-        for i, pid in pids.get("agents", {}).items():
-            v = pss_kib(int(pid))
+    def sample(self, out: Path) -> None:
+        self.named.update(_named(out))
+        total = alive = 0
+        for pid in [self.supervisor, *_children(self.supervisor)]:
+            v = pss_kib(pid)
             if v is None:
                 continue
-            answered += 1
-            total += v
-            self.agents[i] = max(self.agents.get(i, 0), v)
-        for role in ("server", "recorder", "supervisor"):
-            if role in pids and (v := pss_kib(int(pids[role]))) is not None:
-                self.roles[role] = max(self.roles.get(role, 0), v)
+            self.peak[pid] = max(self.peak.get(pid, 0), v)
+            if pid != self.supervisor and pid not in self.named.values():
+                alive += 1
+                total += v
         self.rounds += 1
-        self.full_rounds += answered == n
+        self.most_alive = max(self.most_alive, alive)
         self.team_total_kib = max(self.team_total_kib, total)
 
-    def figures(self) -> dict:
-        per = sorted(self.agents.values())
+    def figures(self, out: Path) -> dict:
+        self.named.update(_named(out))
+        roles = {**self.named, "supervisor": self.supervisor}
+        per = sorted(v for pid, v in self.peak.items() if pid not in roles.values())
         return {
-            "agents_sampled": len(per), "rounds": self.rounds, "full_rounds": self.full_rounds,
+            "agents_sampled": len(per), "rounds": self.rounds, "most_agents_alive": self.most_alive,
             "agent_pss_kib_mean": round(statistics.fmean(per)) if per else None,
             "agent_pss_kib_median": round(statistics.median(per)) if per else None,
             "agent_pss_kib_max": per[-1] if per else None,
             "agents_pss_mib_total": round(self.team_total_kib / 1024, 1),
-            **{f"{role}_pss_kib": v for role, v in sorted(self.roles.items())},
+            **{f"{role}_pss_kib": self.peak.get(pid) for role, pid in sorted(roles.items())},
         }
 
 
@@ -91,17 +113,15 @@ def run(n: int, steps: int, out: Path, interval: float, timeout: float, extra: l
     exe = Path(sys.executable).with_name("deepteams")
     cmd = [str(exe) if exe.exists() else "deepteams", "run", "--n", str(n), "--steps", str(steps),
            "--json", "--no-progress", "--out", str(out), "--timeout", str(timeout), *extra]
-    (out / "pids.json").unlink(missing_ok=True)
-    sampler = Sampler()
+    (out / "pids.json").unlink(missing_ok=True)  # an earlier run's
     t0 = time.monotonic()
     with tempfile.TemporaryFile() as outf, tempfile.TemporaryFile() as err:
         # Files, not pipes: the summary of a big run exceeds a pipe's buffer, read only at the end.
         proc = subprocess.Popen(cmd, stdout=outf, stderr=err)
+        sampler = Sampler(proc.pid)  # the supervisor: deepteams run itself
         deadline = t0 + timeout + 60.0
         while proc.poll() is None and time.monotonic() < deadline:
-            pids = _pids(out)
-            if pids is not None:
-                sampler.sample(pids, n)
+            sampler.sample(out)
             try:
                 proc.wait(timeout=interval)
             except subprocess.TimeoutExpired:
@@ -132,7 +152,7 @@ def run(n: int, steps: int, out: Path, interval: float, timeout: float, extra: l
             "segments": len(segments), "bytes": size, "mib": round(size / 2**20, 2),
             "bytes_per_agent_step": round(size / max(n * steps, 1)),
         },
-        "memory": sampler.figures(),
+        "memory": sampler.figures(out),
         "run_dir": str(out),
     }
 
