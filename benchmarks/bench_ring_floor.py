@@ -1,13 +1,18 @@
 """The messaging floor of consensus rounds: a bare Zenoh ring of n peer processes.
 
-    .venv/bin/python benchmarks/bench_ring_floor.py [--n 100] [--rounds 400]
+    .venv/bin/python benchmarks/bench_ring_floor.py [--n 100] [--rounds 400] [--queue]
 
-n forked processes, one Zenoh peer session each, wired like ``--mode consensus --topology ring``
-(each listens on its own loopback endpoint and connects to its lower-id neighbours, no
-scouting). Every round each publishes one small value on its own key and waits for the same
-round's value of both neighbours (subscriber callbacks hand the bytes to a queue, as the
-consensus node does). Nothing else happens, so its rounds/s bounds what ``deepteams run --mode
-consensus`` can reach on this machine; benchmarks/bench_consensus.py prints the run against it.
+n forked processes, one Zenoh peer session each, configured exactly like ``--mode consensus
+--topology ring`` without a recorder (``make_config("peer")``, each listens on its own free
+loopback endpoint and connects to its lower-id neighbours, no scouting; plain publishers with
+blocking congestion control, liveliness tokens with history). Every round each publishes one
+small value on its own key and waits for the same round's value of both neighbours. Samples
+reach the main thread as in the consensus node (consensus/mailbox.py: callbacks on Zenoh's
+receiving thread append the bytes, one wakeup per round); ``--queue`` instead uses zenoh's
+default callbacks (a Python thread per subscriber) and one queue wakeup per message, as
+the node did before. Nothing else happens (no encoding, no control), so its rounds/s bounds
+what ``deepteams run --mode consensus`` can reach on this machine; benchmarks/bench_consensus.py
+prints the run against it. Also printed: the CPU time per round of a peer process, all threads.
 """
 
 from __future__ import annotations
@@ -22,43 +27,73 @@ import time
 import zenoh
 
 from deepteams.common.bus import free_endpoints, make_config
+from deepteams.consensus.mailbox import RoundMailbox
 
 WARMUP = 20
 
 
-def _peer(i: int, n: int, endpoints: list[str], rounds: int, w: int) -> None:
+def _count(got: dict[int, int], payload: bytes) -> None:
+    r = struct.unpack("<qd", payload)[0]
+    got[r] = got.get(r, 0) + 1
+
+
+def _peer(i: int, n: int, endpoints: list[str], rounds: int, w: int, use_queue: bool) -> None:
     nbrs = sorted({(i - 1) % n, (i + 1) % n} - {i})
     conf = make_config("peer", listen=[endpoints[i]], connect=[endpoints[j] for j in nbrs if j < i])
     with zenoh.open(conf) as s:
         q: queue.SimpleQueue = queue.SimpleQueue()
-        subs = [s.declare_subscriber(f"ring/{j}", lambda smp: q.put(smp.payload.to_bytes())) for j in nbrs]
-        seen: set[str] = set()
-        live = s.liveliness().declare_subscriber(
-            "ringalive/*", lambda smp: q.put(str(smp.key_expr).encode()), history=True)
+        box = RoundMailbox()
+        if use_queue:
+            subs = [s.declare_subscriber(f"ring/{j}", lambda smp: q.put(smp.payload.to_bytes()))
+                    for j in nbrs]
+        else:
+            subs = [box.subscribe(s, f"ring/{j}", j) for j in nbrs]
+        live = box.liveliness(s, "ringalive/*")
         token = s.liveliness().declare_token(f"ringalive/{i}")
         want = {f"ringalive/{j}" for j in nbrs}
+        seen: set[str] = set()
         pub = s.declare_publisher(f"ring/{i}", congestion_control=zenoh.CongestionControl.BLOCK)
         got: dict[int, int] = {}
+        deadline = time.monotonic() + 120
         while not want <= seen:  # the neighbours' tokens: their subscriptions reached us too
-            item = q.get()
-            if item.startswith(b"ringalive/"):
-                seen.add(item.decode())
-            else:
-                r = struct.unpack("<qd", item)[0]
-                got[r] = got.get(r, 0) + 1
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"ring peer {i}: neighbours never appeared")
+            if box.arm(-1):
+                box.wait(0.25)
+            while box.items:  # a neighbour may have started round 0 already
+                tag, item = box.items.popleft()
+                if type(tag) is int:
+                    _count(got, item)
+                elif tag == "alive":
+                    seen.add(item)
         t0 = 0.0
+        cpu0 = 0
+        deadline = time.monotonic() + 600  # a lost message fails the benchmark, not hangs it
         for r in range(rounds):
             if r == WARMUP:
-                t0 = time.perf_counter()
+                t0, cpu0 = time.perf_counter(), time.process_time_ns()
             pub.put(struct.pack("<qd", r, 0.5))
-            while got.get(r, 0) < len(nbrs):
-                item = q.get()
-                if not item.startswith(b"ringalive/"):
-                    k = struct.unpack("<qd", item)[0]
-                    got[k] = got.get(k, 0) + 1
-            del got[r]
+            if use_queue:
+                while got.get(r, 0) < len(nbrs):
+                    _count(got, q.get())
+            else:
+                items = box.items
+                while True:
+                    while items:
+                        tag, payload = items.popleft()
+                        if type(tag) is int:
+                            _count(got, payload)
+                    missing = len(nbrs) - got.get(r, 0)
+                    if missing <= 0:
+                        break
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"ring peer {i}: round {r} never completed")
+                    if box.arm(missing):
+                        box.wait(0.25)
+            got.pop(r, None)
         rate = (rounds - WARMUP) / (time.perf_counter() - t0)
-        os.write(w, (json.dumps(rate) + "\n").encode())
+        cpu_us = (time.process_time_ns() - cpu0) / 1e3 / (rounds - WARMUP)
+        os.write(w, (json.dumps([rate, cpu_us]) + "\n").encode())
         time.sleep(0.5)  # neighbours may still wait for our last round
         token.undeclare()
         live.undeclare()
@@ -66,8 +101,9 @@ def _peer(i: int, n: int, endpoints: list[str], rounds: int, w: int) -> None:
             sub.undeclare()
 
 
-def ring(n: int = 100, rounds: int = 400) -> float:
-    """Rounds per second of the bare ring (the median over its processes)."""
+def ring_stats(n: int = 100, rounds: int = 400, use_queue: bool = False) -> dict[str, float]:
+    """Rounds per second of the bare ring and CPU microseconds per round of a peer process
+    (all its threads), both the median over the processes."""
     endpoints = free_endpoints(n)
     r, w = os.pipe()
     kids = []
@@ -77,27 +113,37 @@ def ring(n: int = 100, rounds: int = 400) -> float:
             code = 0
             try:
                 os.close(r)
-                _peer(i, n, endpoints, rounds, w)
+                _peer(i, n, endpoints, rounds, w, use_queue)
             except BaseException:
                 code = 1
             os._exit(code)
         kids.append(pid)
     os.close(w)
     with os.fdopen(r) as f:
-        rates = [float(line) for line in f]
+        rows = [json.loads(line) for line in f]
     for pid in kids:
         os.waitpid(pid, 0)
-    if len(rates) != n:
-        raise RuntimeError(f"only {len(rates)} of {n} ring peers finished")
-    return sorted(rates)[n // 2]
+    if len(rows) != n:
+        raise RuntimeError(f"only {len(rows)} of {n} ring peers finished")
+    return {"rounds_per_s": sorted(a for a, _ in rows)[n // 2],
+            "cpu_us_per_round": sorted(b for _, b in rows)[n // 2]}
+
+
+def ring(n: int = 100, rounds: int = 400, use_queue: bool = False) -> float:
+    """Rounds per second of the bare ring (the median over its processes)."""
+    return ring_stats(n, rounds, use_queue)["rounds_per_s"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=400)
+    ap.add_argument("--queue", action="store_true",
+                    help="zenoh's default callbacks and a queue wakeup per message (the old floor)")
     args = ap.parse_args()
-    print(f"bare Zenoh ring of {args.n} peer processes: {ring(args.n, args.rounds):.1f} rounds/s")
+    st = ring_stats(args.n, args.rounds, args.queue)
+    print(f"bare Zenoh ring of {args.n} peer processes: {st['rounds_per_s']:.1f} rounds/s, "
+          f"{st['cpu_us_per_round']:.0f} us CPU per round and process")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Mailbox, Outbox, make_config, publisher_cache, send_report
+from deepteams.common.bus import Outbox, make_config, publisher_cache, send_report
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
@@ -42,6 +42,7 @@ from deepteams.common.security import peer_access_control, secure_config, tls_en
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode
 from deepteams.consensus.iterate import chebyshev_omegas
+from deepteams.consensus.mailbox import RoundMailbox
 from deepteams.consensus.protocol import Topology
 
 __all__ = ["NodeOptions", "run_node"]
@@ -97,9 +98,11 @@ class Node:
         self.nbrs = self.topo.neighbors(self.i)
         self.w_ii = float(self.topo.W[self.i, self.i])
         self.w_ij = [float(self.topo.W[self.i, j]) for j in self.nbrs]
-        self.inbox = Mailbox()
-        # Round keys carry R messages a step: their caches keep as many steps as the others'.
-        cache = publisher_cache()
+        self.inbox = RoundMailbox()
+        # The publishers' caches serve a restarted recorder only: without one (no extra
+        # endpoint to connect to) plain publishers do, at less cost per put. Round keys carry
+        # R messages a step: their caches keep as many steps as the others'.
+        cache = publisher_cache() if opts.extra_connect else 0
         self.out = Outbox(session, self.i, cache=cache * max(1, int(self.topo.rounds)) if cache else 0)
         if opts.out is not None:  # a restart continues the counts (and sequence numbers) per key
             self.out.persist(opts.out / "agents" / f"{self.i}.out.json", restore=opts.resume, run=opts.run)
@@ -109,7 +112,7 @@ class Node:
         self.gone: set[int] = set()
         self.late = 0
         self.dropped = 0
-        self.subs = [self.inbox.subscribe(session, self.keys.round(j), f"r{j}") for j in self.nbrs]
+        self.subs = [self.inbox.subscribe(session, self.keys.round(j), j) for j in self.nbrs]
         self.subs.append(self.inbox.liveliness(session, self.keys.all_alive))
         self.present: set[int] = set()
         self.sent: dict[tuple[int, int], list[tuple[float, ...]]] = {}  # this and the last step's rounds
@@ -124,10 +127,12 @@ class Node:
                     self.i, step, self.out.next_seq(self.keys.round(self.i)), time.time_ns(), round=r, z=z))
 
     def _handle(self, item) -> None:
-        tag, key, payload = item
-        if tag == "wake":
+        tag, payload = item
+        if type(tag) is int:  # a round message of neighbour tag
+            self._round(tag, payload)
             return
         if tag in ("alive", "gone"):
+            key = payload
             try:
                 j = self.keys.sender_of(key)
             except ProtocolError:
@@ -139,8 +144,8 @@ class Node:
                     self._resend()
             elif j in self.nbrs:
                 self.gone.add(j)
-            return
-        j = int(tag[1:])
+
+    def _round(self, j: int, payload: bytes) -> None:
         try:
             msg = decode(payload, None, expect=Round, sender=j)
         except ProtocolError:
@@ -277,19 +282,26 @@ class Node:
         for key in [key for key in self.buffer if 0 <= key[0] < step]:  # repeats of past steps
             del self.buffer[key]
         key = self.keys.round(self.i)
-        out, nbrs, buffer, last = self.out, self.nbrs, self.buffer, self.last
+        out, nbrs, buffer, last, sent = self.out, self.nbrs, self.buffer, self.last, self.sent
         w_ii, w_ij = self.w_ii, self.w_ij
         timeout = self.opts.round_timeout
         omegas = [float(o) for o in omegas]
+        degree, me = len(nbrs), self.i
+        inbox, handle = self.inbox, self._handle
+        items = inbox.items
         for r in range(R):
-            self.sent[(step, r)] = [z]
-            out.put(key, Round(self.i, step, out.next_seq(key), time.time_ns(), round=r, z=z))
+            sent[(step, r)] = [z]
+            out.put(key, Round(me, step, out.next_seq(key), time.time_ns(), round=r, z=z))
             deadline = None
             while True:
+                while items:  # what has arrived (buffered by sender: only neighbours')
+                    handle(items.popleft())
+                if self.stop:
+                    raise _Stopped
                 got = buffer.get((step, r))
                 # Also a neighbour whose process died: restarted, it resumes this round, and
                 # waiting for it (up to the round timeout) keeps the estimates exact.
-                missing = len(nbrs) if got is None else sum(1 for j in nbrs if j not in got)
+                missing = degree if got is None else degree - len(got)
                 if not missing:
                     break
                 now = time.monotonic()
@@ -299,7 +311,8 @@ class Node:
                 if remaining <= 0:
                     self.late += missing
                     break
-                self.pump(min(remaining, 0.25), missing)
+                if inbox.arm(missing):  # else something arrived meanwhile: handle it first
+                    inbox.wait(min(remaining, 0.25))
             got = buffer.pop((step, r), None) or {}
             mixed = [w_ii * a for a in z]
             for j, w in zip(nbrs, w_ij, strict=True):
