@@ -13,7 +13,6 @@ runs, so its ``wall_per_step_s`` is each twin's CPU time per step (its wall time
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import csv
 import json
@@ -64,7 +63,6 @@ class StudyOptions:
     progress: bool = True
     overrides: tuple[str, ...] = ()
     workers: int | None = None  # processes of the in-process grid (default: one per core)
-    zenoh_jobs: int = 1  # real runs at the same time
 
 
 ZENOH_TIMEOUT = 1800.0  # s, one real run
@@ -215,8 +213,8 @@ def run_study(opts: StudyOptions) -> list[dict]:
 
     The grid runs in worker processes (one per core) in the background of the real runs: they
     get only the CPU the real runs leave idle (their launches, their rounds' message waits), and
-    a fair share once the real runs are done. Real runs go one at a time (``zenoh_jobs``: that
-    many at once), each a fork of a launcher that has loaded ``deepteams run`` once."""
+    a fair share once the real runs are done. Real runs go one at a time, each a fork of a
+    launcher that has loaded ``deepteams run`` once."""
     sc = opts.scenario
     opts.out.mkdir(parents=True, exist_ok=True)
     grid = [(t, w, a, K) for t in opts.topologies for w in opts.weights for a in opts.accels
@@ -294,23 +292,14 @@ def run_study(opts: StudyOptions) -> list[dict]:
 
 def _real_runs(opts: StudyOptions, plan: list[tuple[str, int]], weights: str, accel,
                done) -> list[dict]:
-    """The summaries of the real runs of ``plan``, in its order; the longest start first."""
-    order = sorted(range(len(plan)), key=lambda i: -plan[i][1])
-    out: list[dict | None] = [None] * len(plan)
+    """The summaries of the real runs of ``plan``, in its order, one at a time (their rounds cost
+    about 0.5 ms CPU per agent and round: two runs at once would share the same cores)."""
     launcher = _launcher() if plan else None
-
-    def one(i: int) -> None:
-        out[i] = _zenoh_point(launcher, opts, plan[i][0], weights, accel, plan[i][1])
-        done(out[i])
-
-    if opts.zenoh_jobs <= 1:
-        for i in order:
-            one(i)
-    else:
-        with concurrent.futures.ThreadPoolExecutor(opts.zenoh_jobs) as ex:
-            for f in [ex.submit(one, i) for i in order]:
-                f.result()
-    return out  # type: ignore[return-value]
+    out = []
+    for topo, K in plan:
+        out.append(_zenoh_point(launcher, opts, topo, weights, accel, K))
+        done(out[-1])
+    return out
 
 
 def _plots(rows: list[dict], out: Path, name: str) -> None:
