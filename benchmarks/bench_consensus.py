@@ -7,7 +7,9 @@ Alternates benchmarks/bench_ring_floor.py's bare Zenoh ring of n peer processes 
 per round with both neighbours) with ``deepteams run example1-constrained --mode consensus
 --topology ring --rounds K`` over the same n, and prints each run's launch time (first process
 started until every agent registered), its rounds per second (steps/s x K: the control work of
-a step counts against its rounds) and the ratio to the floor measured just before it.
+a step counts against its rounds) and the ratio to the floor measured just before it; also the
+CPU time per round of a floor peer against a consensus peer's (all threads; on a machine whose
+cores are all busy the rounds/s ratio follows it, and it is less noisy when others share it).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_ring_floor import ring  # noqa: E402
+from bench_ring_floor import ring_stats  # noqa: E402
 
 
 def consensus(n: int, K: int, steps: int, record: bool) -> dict:
@@ -44,18 +46,24 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--record", action="store_true", help="keep the recorder on (default off)")
     args = ap.parse_args()
-    ratios = []
+    ratios, cpu_ratios = [], []
     for rep in range(args.repeat):
-        floor = ring(args.n, 400)
+        st = ring_stats(args.n, 400)
+        floor = st["rounds_per_s"]
         s = consensus(args.n, args.rounds, args.steps, args.record)
         rps = s["steps_per_s"] * args.rounds
         ratios.append(rps / floor)
         cpu = s["cpu_per_agent_step_us"]
-        print(f"[{rep}] ring floor {floor:.1f} rounds/s; consensus n={args.n} K={args.rounds}: "
-              f"launch {s['launch_s']:.2f} s, {s['steps_per_s']:.2f} steps/s = {rps:.1f} rounds/s, "
-              f"ratio {rps / floor:.2f}; CPU per agent-step us: solve {cpu['solve']:.0f}, "
-              f"messaging {cpu['messaging']:.0f}, overhead {cpu['overhead']:.0f}", flush=True)
-    print(f"ratio to the ring floor: min {min(ratios):.2f}, max {max(ratios):.2f} (goal >= 0.7)")
+        per_round = sum(cpu.values()) / args.rounds
+        cpu_ratios.append(st["cpu_us_per_round"] / per_round)
+        print(f"[{rep}] ring floor {floor:.1f} rounds/s, {st['cpu_us_per_round']:.0f} us CPU per round "
+              f"and process; consensus n={args.n} K={args.rounds}: launch {s['launch_s']:.2f} s, "
+              f"{s['steps_per_s']:.2f} steps/s = {rps:.1f} rounds/s, ratio {rps / floor:.2f}; CPU per "
+              f"agent-step us: solve {cpu['solve']:.0f}, messaging {cpu['messaging']:.0f}, overhead "
+              f"{cpu['overhead']:.0f} (all threads, launch included: {per_round:.0f} per round)", flush=True)
+    print(f"ratio to the ring floor: min {min(ratios):.2f}, max {max(ratios):.2f} (goal >= 0.7); "
+          f"floor CPU per round / consensus CPU per round: min {min(cpu_ratios):.2f}, "
+          f"max {max(cpu_ratios):.2f}")
 
 
 if __name__ == "__main__":

@@ -1,16 +1,15 @@
 """The messaging floor of consensus rounds: a bare Zenoh ring of n peer processes.
 
-    .venv/bin/python benchmarks/bench_ring_floor.py [--n 100] [--rounds 400] [--queue]
+    .venv/bin/python benchmarks/bench_ring_floor.py [--n 100] [--rounds 400] [--mailbox]
 
 n forked processes, one Zenoh peer session each, configured exactly like ``--mode consensus
 --topology ring`` without a recorder (``make_config("peer")``, each listens on its own free
 loopback endpoint and connects to its lower-id neighbours, no scouting; plain publishers with
 blocking congestion control, liveliness tokens with history). Every round each publishes one
 small value on its own key and waits for the same round's value of both neighbours. Samples
-reach the main thread as in the consensus node (consensus/mailbox.py: callbacks on Zenoh's
-receiving thread append the bytes, one wakeup per round); ``--queue`` instead uses zenoh's
-default callbacks (a Python thread per subscriber) and one queue wakeup per message, as
-the node did before. Nothing else happens (no encoding, no control), so its rounds/s bounds
+reach the main thread through zenoh's default callbacks and one queue wakeup per message;
+``--mailbox`` hands them over as the consensus node does (consensus/mailbox.py: one wakeup per
+round). Nothing else happens (no encoding, no control), so its rounds/s bounds
 what ``deepteams run --mode consensus`` can reach on this machine; benchmarks/bench_consensus.py
 prints the run against it. Also printed: the CPU time per round of a peer process, all threads.
 """
@@ -101,7 +100,7 @@ def _peer(i: int, n: int, endpoints: list[str], rounds: int, w: int, use_queue: 
             sub.undeclare()
 
 
-def ring_stats(n: int = 100, rounds: int = 400, use_queue: bool = False) -> dict[str, float]:
+def ring_stats(n: int = 100, rounds: int = 400, use_queue: bool = True) -> dict[str, float]:
     """Rounds per second of the bare ring and CPU microseconds per round of a peer process
     (all its threads), both the median over the processes."""
     endpoints = free_endpoints(n)
@@ -129,7 +128,7 @@ def ring_stats(n: int = 100, rounds: int = 400, use_queue: bool = False) -> dict
             "cpu_us_per_round": sorted(b for _, b in rows)[n // 2]}
 
 
-def ring(n: int = 100, rounds: int = 400, use_queue: bool = False) -> float:
+def ring(n: int = 100, rounds: int = 400, use_queue: bool = True) -> float:
     """Rounds per second of the bare ring (the median over its processes)."""
     return ring_stats(n, rounds, use_queue)["rounds_per_s"]
 
@@ -138,10 +137,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=400)
-    ap.add_argument("--queue", action="store_true",
-                    help="zenoh's default callbacks and a queue wakeup per message (the old floor)")
+    ap.add_argument("--mailbox", action="store_true",
+                    help="hand samples over as the consensus node does (one wakeup per round)")
     args = ap.parse_args()
-    st = ring_stats(args.n, args.rounds, args.queue)
+    st = ring_stats(args.n, args.rounds, use_queue=not args.mailbox)
     print(f"bare Zenoh ring of {args.n} peer processes: {st['rounds_per_s']:.1f} rounds/s, "
           f"{st['cpu_us_per_round']:.0f} us CPU per round and process")
 

@@ -1,12 +1,17 @@
-"""The consensus node's inbox: one wakeup per round, callbacks on Zenoh's receiving thread.
+"""The consensus node's inbox: one wakeup per round.
 
-A round message is the only traffic of a consensus step, so its path is kept short. The round
-subscriptions' callbacks run directly on the Zenoh thread that received the sample (a
-``zenoh.handlers.Callback`` with ``indirect=False``), not on a Python thread per subscriber
-that Zenoh hands each sample to: one thread switch and one GIL hand-over less per message.
-They only take the bytes, append ``(j, payload)`` to a deque and signal the main thread once
+Subscriber callbacks only take the bytes, append ``(j, payload)`` to a deque (``j``: the
+neighbour, an int, so the main thread needs no tag to parse) and signal the main thread once
 the messages it waits for have all arrived (:meth:`RoundMailbox.arm`). Liveliness changes and
-:meth:`RoundMailbox.wake` (a signal handler) are rare: they signal at once.
+:meth:`RoundMailbox.wake` (a signal handler) are rare: they signal at once, without the lock,
+so a signal arriving while the main thread holds it in :meth:`RoundMailbox.arm` cannot
+deadlock.
+
+The callbacks run on zenoh-python's default Python thread per subscriber. With them on
+Zenoh's receiving thread instead (``zenoh.handlers.Callback(..., indirect=False)``) the n = 100
+ring ran slower (24-38 rounds/s against 43-52 in the same period, at the same CPU per round),
+probably because that thread then waits for the GIL while the main thread holds it, and
+every sample behind it waits too.
 
 Items are ``(j, payload)`` for a round message of neighbour ``j``, and ``("alive", key)``,
 ``("gone", key)`` or ``("wake", "")`` otherwise.
@@ -46,7 +51,7 @@ class RoundMailbox:
             if done:
                 fire(None)
 
-        return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+        return session.declare_subscriber(key, on_sample)
 
     def _push(self, item) -> None:
         # No lock: deque.append and SimpleQueue.put are atomic and reentrant, so a signal
