@@ -5,6 +5,12 @@ any Zenoh session exists (a fork starts an agent in milliseconds; a fresh interp
 ~0.4 s). Children die with the supervisor (PR_SET_PDEATHSIG); on SIGINT/SIGTERM, or when any
 child fails, every child is stopped, and none is left behind.
 
+The end of a recorded broadcast run: the cloud server, whose router every client goes through,
+says b"E" once the run is over and holds the router open (broker/server.py ``Broker.hold``);
+when every agent has exited (each after its closing Report), the recorder is stopped and drains,
+and only then the server. Closing the router earlier lost the Reports of agents still without
+CPU (n = 1000 on 2 cores) and what was on its way to the recorder: the recording was incomplete.
+
 ``secure`` (``deepteams run --secure [--certs DIR]``): every endpoint is ``tls/`` with mutual
 TLS, each process holds its own role's certificate (made into RUN_DIR/certs when no DIR is
 given), the server's router enforces default-deny access control per role, and in consensus

@@ -480,11 +480,12 @@ class Broker:
     def hold(self, timeout: float) -> None:
         """Keep this router open after the run until SIGINT/SIGTERM, at most ``timeout`` s.
 
-        The recorder is a client of this router like every agent: what is still queued for it
-        when the router closes never reaches it. It may lag the run by seconds (1000 agents'
-        closing Reports arrive at once, and it writes each sample twice and derives more), so
-        ``deepteams run`` stops it first and this server after it (agents/supervisor.py). Late
-        Reports still count; nothing is published."""
+        The agents and the recorder are clients of this router: an agent's closing Report sent
+        after :meth:`wait_reports` gave up (1000 agent processes on 2 cores: some get no CPU
+        for seconds), or what is still queued for the recorder (it lags the run by seconds),
+        never reaches the recording once the router has closed. So ``deepteams run`` waits for
+        every agent to exit, stops the recorder, and then this server (agents/supervisor.py).
+        Late Reports still count here; nothing is published."""
         deadline = time.monotonic() + timeout
         while True:
             try:
