@@ -440,8 +440,10 @@ def run_node(opts: NodeOptions) -> int:
                 if ckpt is not None:  # before anyone sees step k: a restart resumes at k
                     ckpt.append(k, max_slack, plant.x, u_prev, Xhat_prev)
                 out.put(keys.state(i), State(i, k, out.next_seq(keys.state(i)), time.time_ns(),
-                                             x=tuple(plant.x), contrib=tuple(contrib),
-                                             u_prev=tuple(u_prev), slack=max_slack,
+                                             # plain floats: the encoder's fast path
+                                             x=tuple(plant.x.tolist()), contrib=tuple(contrib.tolist()),
+                                             u_prev=tuple(np.asarray(u_prev, dtype=float).tolist()),
+                                             slack=max_slack,
                                              solve_ns=last_solve))
                 Xhat = node.rounds(k, contrib, topo.rounds, omegas).reshape(m, d)
                 Xhat_prev = Xhat
