@@ -693,9 +693,11 @@ def serve(opts: BrokerOptions) -> int:
         })
         if broker.params is not None:
             summary["params"] = broker.st.describe_public(np.array(broker.params.public))
-    _write(opts.out, summary)
-    if opts.outputs and opts.out is not None:
-        _write_outputs(opts, broker, summary, t_open)
+        # Written before the session closes: a router with thousands of declarations may take
+        # minutes to close (common.bus.open_session bounds the wait), and nothing is lost then.
+        _write(opts.out, summary)
+        if opts.outputs and opts.out is not None:
+            _write_outputs(opts, broker, summary, t_open)
     return code
 
 

@@ -162,10 +162,29 @@ def open_session(conf: zenoh.Config, what: str) -> Iterator[zenoh.Session]:
     try:
         yield session
     finally:
-        try:
-            session.close()
-        except zenoh.ZError as exc:
+        failed: list[BaseException] = []
+
+        def close() -> None:
+            try:
+                session.close()
+            except zenoh.ZError as exc:
+                failed.append(exc)
+
+        # The close in a thread, waited for CLOSE_WAIT_S at most: a router with 10^4 grouped
+        # agents' declarations was seen taking minutes to close (the process exits anyway).
+        closer = threading.Thread(target=close, name="zenoh-close", daemon=True)
+        closer.start()
+        closer.join(CLOSE_WAIT_S)
+        if closer.is_alive():
+            print(f"deepteams: {what}: the Zenoh session did not close within {CLOSE_WAIT_S:g} s; "
+                  "going on without waiting", file=sys.stderr)
+        for exc in failed:
             print(f"deepteams: {what}: closing the Zenoh session: {exc}", file=sys.stderr)
+
+
+CLOSE_WAIT_S = 15.0
+"""How long :func:`open_session` waits for a session's close (zenoh's own close gives up after
+10 s with an error; a larger router was seen not returning for minutes)."""
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
