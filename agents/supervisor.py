@@ -249,7 +249,7 @@ def supervise(opts: RunOptions) -> dict:
                 break
             if ended and set(children.pids.values()) == {"broker"}:
                 break  # every agent is gone: the recorder drains, then the server closes (below)
-            ready, _, _ = select.select([r_fd], [], [], 0.1)
+            ready, _, _ = select.select([r_fd], [], [], 0.02 if ended else 0.1)  # (the last exits)
             if ready:
                 chunk = os.read(r_fd, 4096)
                 ended = ended or b"E" in chunk
