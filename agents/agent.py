@@ -53,6 +53,13 @@ class AgentOptions:
 
 REPORT_LINGER_S = 0.3
 
+AGENT_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+"""Zenoh's runtimes in an agent process (``ZENOH_RUNTIME``, unless it is set already): receiving,
+accepting and network tasks handed over to one application worker thread. An agent receives
+one deep state and sends one state per step; with zenoh's default runtimes (10 threads on 2
+cores) each step woke several of them. Measured, one client against a router, 2000 steps: the
+process's CPU per step 150 -> 115 us, its Zenoh threads' 70 -> 48 us."""
+
 
 class _Done(Exception):
     """The run is over for this agent (finished, stopped or interrupted)."""
@@ -347,6 +354,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
         return _finish_resumed(opts_list)
     cpu0 = time.process_time_ns()
     code = 0
+    os.environ.setdefault("ZENOH_RUNTIME", AGENT_RUNTIME)  # read when the first session opens
     conf = make_config("client", connect=first.connect)
     if first.certs is not None:  # one session, one identity: a single agent (the group refuses it)
         apply_tls(conf, first.certs, agent_role(first.agent))
