@@ -15,7 +15,7 @@ import queue
 import socket
 import sys
 import threading
-from collections import defaultdict, deque
+from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +27,7 @@ import zenoh.ext
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
-           "Outbox", "Inbox", "send_report", "Mailbox", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
+           "Outbox", "Inbox", "send_report", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
            "CachingPublisher", "lost_with_killed", "open_session", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV",
            "lease_ms"]
 
@@ -419,60 +419,3 @@ def send_report(out: Outbox, key: str, sender: int, step: int) -> None:
     per_key[key] = per_key.get(key, 0) + 1
     out.put(key, Report(sender, step, seq, time.time_ns(), published=out.messages + 1,
                         bytes=out.bytes, last_seq=seq, per_key=json.dumps(per_key)))
-
-
-class Mailbox:
-    """The node's inbox with one wakeup per round: callbacks append to a deque and signal the
-    main thread only when the messages it waits for have all arrived (liveliness changes and
-    ``wake`` signal at once). ``arm(k)``: wake me after k more round messages, unless some are
-    already queued (then False: drain first)."""
-
-    def __init__(self) -> None:
-        self.items: deque = deque()
-        self.signal: queue.SimpleQueue = queue.SimpleQueue()
-        self.lock = threading.Lock()
-        self.need = 0
-
-    def _push(self, item, counts: bool) -> None:
-        with self.lock:
-            self.items.append(item)
-            if counts:
-                self.need -= 1
-                fire = self.need == 0
-            else:
-                fire = True
-        if fire:
-            self.signal.put(None)
-
-    def subscribe(self, session: zenoh.Session, key: str, tag: str):
-        push = self._push
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            push((tag, None, sample.payload.to_bytes()), True)
-
-        return session.declare_subscriber(key, on_sample)
-
-    def liveliness(self, session: zenoh.Session, key: str):
-        push = self._push
-
-        def on_token(sample: zenoh.Sample) -> None:
-            alive = sample.kind == zenoh.SampleKind.PUT
-            push(("alive" if alive else "gone", str(sample.key_expr), b""), False)
-
-        return session.liveliness().declare_subscriber(key, on_token, history=True)
-
-    def wake(self) -> None:
-        self._push(("wake", "", b""), False)
-
-    def arm(self, k: int) -> bool:
-        with self.lock:
-            if self.items:
-                return False
-            self.need = k
-            return True
-
-    def wait(self, timeout: float) -> None:
-        try:
-            self.signal.get(timeout=timeout)
-        except queue.Empty:
-            pass
