@@ -87,7 +87,9 @@ def main() -> None:
         floors.append(fanout(args.n, 200))
     s = json.loads(stdout)
     cpu = s["cpu_per_agent_step_us"]
-    others_s = sum(roles.values()) / args.steps  # server, recorder, supervisor: CPU s per step
+    # The server's and recorder's CPU per step (the supervisor's is mostly after the run: it
+    # reads the recording back for the summary, so it is printed but not counted per step).
+    others_s = sum(v for k, v in roles.items() if k != "supervisor") / args.steps
     per_step_cpu_s = sum(cpu.values()) * 1e-6 * args.n + others_s
     cores = os.cpu_count() or 1
     floor_s = per_step_cpu_s / cores
@@ -102,7 +104,7 @@ def main() -> None:
           f" overhead {cpu['overhead']:.0f} us")
     print("  CPU per step of the other processes: " + ", ".join(
         f"{role} {cpu_s / args.steps * 1e3:.2f} ms" for role, cpu_s in sorted(roles.items()))
-        + f"  (= {others_s * 1e6 / args.n:.0f} us per agent step)")
+        + f"  (server and recorder: {others_s * 1e6 / args.n:.0f} us per agent step)")
     print(f"  all CPU per agent step: {per_step_cpu_s * 1e6 / args.n:.0f} us")
     print(f"  measured step / CPU floor over {cores} cores: {step_s / floor_s:.2f}"
           f"  (floor {floor_s * 1e3:.1f} ms)")
