@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report
+from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report, use_lean_runtime
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
@@ -52,13 +52,6 @@ class AgentOptions:
 
 
 REPORT_LINGER_S = 0.3
-
-AGENT_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
-"""Zenoh's runtimes in an agent process (``ZENOH_RUNTIME``, unless it is set already): receiving,
-accepting and network tasks handed over to one application worker thread. An agent receives
-one deep state and sends one state per step; with zenoh's default runtimes (10 threads on 2
-cores) each step woke several of them. Measured, one client against a router, 2000 steps: the
-process's CPU per step 150 -> 115 us, its Zenoh threads' 70 -> 48 us."""
 
 
 class _Done(Exception):
@@ -354,7 +347,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
         return _finish_resumed(opts_list)
     cpu0 = time.process_time_ns()
     code = 0
-    os.environ.setdefault("ZENOH_RUNTIME", AGENT_RUNTIME)  # read when the first session opens
+    use_lean_runtime()  # Zenoh's threads: one worker (common.bus.LEAN_RUNTIME)
     conf = make_config("client", connect=first.connect)
     if first.certs is not None:  # one session, one identity: a single agent (the group refuses it)
         apply_tls(conf, first.certs, agent_role(first.agent))

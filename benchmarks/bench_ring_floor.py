@@ -25,7 +25,7 @@ import time
 
 import zenoh
 
-from deepteams.common.bus import free_endpoints, make_config
+from deepteams.common.bus import free_endpoints, make_config, use_lean_runtime
 from deepteams.consensus.mailbox import RoundMailbox
 
 WARMUP = 20
@@ -39,6 +39,7 @@ def _count(got: dict[int, int], payload: bytes) -> None:
 def _peer(i: int, n: int, endpoints: list[str], rounds: int, w: int, use_queue: bool) -> None:
     nbrs = sorted({(i - 1) % n, (i + 1) % n} - {i})
     conf = make_config("peer", listen=[endpoints[i]], connect=[endpoints[j] for j in nbrs if j < i])
+    use_lean_runtime()  # the consensus peers' Zenoh runtime (ZENOH_RUNTIME="()": zenoh's default)
     with zenoh.open(conf) as s:
         q: queue.SimpleQueue = queue.SimpleQueue()
         box = RoundMailbox()

@@ -19,7 +19,7 @@ import time
 
 import zenoh
 
-from deepteams.common.bus import free_endpoint, make_config
+from deepteams.common.bus import free_endpoint, make_config, use_lean_runtime
 
 
 def fanout(n: int, steps: int) -> float:
@@ -46,6 +46,7 @@ def fanout(n: int, steps: int) -> float:
     for i in range(n):
         pid = os.fork()
         if pid == 0:
+            use_lean_runtime()  # the agents' Zenoh runtime (ZENOH_RUNTIME="()": zenoh's default)
             with zenoh.open(make_config("client", connect=[endpoint])) as s:
                 sub = s.declare_subscriber("bench/down")
                 pub = s.declare_publisher(f"bench/up/{i}")

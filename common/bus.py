@@ -29,7 +29,7 @@ from deepteams.common.wire import Message, Report, encode
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
            "Outbox", "Inbox", "send_report", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
            "CachingPublisher", "lost_with_killed", "open_session", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV",
-           "lease_ms"]
+           "lease_ms", "LEAN_RUNTIME", "use_lean_runtime"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -104,6 +104,21 @@ def lease_ms() -> int:
         return max(int(os.environ.get(LEASE_ENV, "") or LEASE_MS), 500)
     except ValueError:
         return LEASE_MS
+
+
+LEAN_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+"""Zenoh's runtimes for a process that sends and receives a few small messages per step (an
+agent, a consensus peer): receiving, accepting and network tasks handed over to one
+application worker thread, instead of zenoh's default of about 10 threads (on 2 cores), each
+step waking several of them. Measured, one client against a router, 2000 steps: the process's
+CPU per step 150 -> 115 us, its Zenoh threads' 70 -> 48 us; consensus n = 100 ring, K = 20:
+52-57 -> 62-70 rounds/s (benchmarks/bench_consensus.py, alternated)."""
+
+
+def use_lean_runtime() -> None:
+    """:data:`LEAN_RUNTIME` as ``ZENOH_RUNTIME`` unless that is set: call it after ``fork()``
+    and before the process's first session (zenoh reads it when its runtime starts)."""
+    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
 
 
 def make_config(mode: str, *, listen: list[str] | None = None,
