@@ -31,17 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
-
-def pss_kib(pid: int) -> int | None:
-    """The process's PSS in KiB (None once it is gone)."""
-    try:
-        with open(f"/proc/{pid}/smaps_rollup") as f:
-            for line in f:
-                if line.startswith("Pss:"):
-                    return int(line.split()[1])
-    except OSError:
-        return None
-    return None
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_sessions import pss_kib  # noqa: E402  (the process's PSS in KiB, None once gone)
 
 
 def _children(pid: int) -> list[int]:

@@ -458,8 +458,9 @@ class Broker:
     def wait_reports(self, timeout: float) -> None:
         """The closing Reports of the agents that took part (bounded by ``timeout``)."""
         deadline = time.monotonic() + timeout
-        expected = set(self.regs) - self.gone - set(self.removed)
-        while not expected <= set(self.reports):
+        # The Reports still due, kept per message (not recomputed from the team each time).
+        missing = set(self.regs) - self.gone - set(self.removed) - set(self.reports)
+        while missing:
             try:
                 item = self.next_item(deadline)
             except _Stopped:  # its own closing stop comes back too
@@ -471,11 +472,17 @@ class Broker:
             tag, key, payload = item
             if tag == "report":
                 self.on_report(key, payload)
+                try:
+                    i = self.keys.sender_of(key)
+                except ProtocolError:
+                    continue  # (on_report dropped it)
+                if i in self.reports:
+                    missing.discard(i)
             elif tag == "register":  # a restarted agent (predicted mode: the run goes on)
                 self.on_register(key, payload)
             elif tag == "gone":
                 self.liveliness(tag, key, self.sc.T)
-                expected = set(self.regs) - self.gone - set(self.removed)
+                missing = set(self.regs) - self.gone - set(self.removed) - set(self.reports)
 
     def hold(self, timeout: float) -> None:
         """Keep this router open after the run until SIGINT/SIGTERM, at most ``timeout`` s.
