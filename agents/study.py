@@ -19,6 +19,7 @@ import json
 import multiprocessing
 import os
 import resource
+import runpy
 import sys
 import tempfile
 import time
@@ -131,11 +132,14 @@ def _cli(argv: list[str], d: str) -> None:
         f = os.open(Path(d, name), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.dup2(f, fd)
         os.close(f)
-    from deepteams.agents import cli
-
     code = 1
+    sys.argv = ["deepteams", *argv]
     try:
-        code = cli.main(argv)
+        # The command itself, as ``python -m deepteams.agents.cli ARGV`` would run it (the CLI
+        # is the study's user, not a module it builds on: importing it here would be a cycle).
+        runpy.run_module("deepteams.agents.cli", run_name="__main__", alter_sys=True)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     finally:
         sys.stdout.flush()
         sys.stderr.flush()

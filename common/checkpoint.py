@@ -59,7 +59,7 @@ class Checkpoint:
         X[:] = np.asarray(X_prev, dtype=np.float64).reshape(-1)
         if not np.isfinite(X).all():
             X[:] = np.nan_to_num(X)
-        os.write(self._fd, rec)  # one record, written from the buffer (no copy)
+        os.write(self._fd, rec.data)  # one record, written from the buffer (no copy)
 
     def close(self) -> None:
         if self._fd is not None:
