@@ -5,8 +5,10 @@
 One router process broadcasts a tick; n client processes (forked, one Zenoh session each) answer
 with a 100-byte message; the router waits for all n answers before the next tick. This is the
 communication pattern of ``deepteams run --mode broadcast`` with nothing else in it, so its
-steps/s bounds what the full run can reach on this machine. Printed beside it, for the same n, the
-pure-Python floor of the same loop run in one process (queue hand-offs only) as the baseline.
+steps/s bounds what the full run can reach on this machine. The clients use the agents' Zenoh
+runtime (common.bus.LEAN_RUNTIME; ``ZENOH_RUNTIME='()'``: zenoh's default). Printed beside
+it, for the same n, the pure-Python floor of the same loop run in one process (queue hand-offs
+only) as the baseline.
 """
 
 from __future__ import annotations

@@ -222,9 +222,10 @@ class LocalRHC:
             plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only).
 
-        First the exact fast path (common/rhc.py): the unconstrained minimizer, computed as one
-        row of :meth:`RecedingHorizon.unconstrained_rows` (the in-process simulator computes
-        all agents' rows at once, to the same bits); piqp only when a bound would be violated.
+        First the exact fast path (common/rhc.py): the unconstrained minimizer, the product of
+        one row of :meth:`RecedingHorizon.unconstrained_rows` (the in-process simulator computes
+        all agents' rows at once, to the same bits), checked against the boxes; then the
+        active-set path; piqp only when neither holds.
         """
         h = self.rhc.horizon(k)
         if h <= 0:
@@ -250,7 +251,6 @@ class LocalRHC:
         # A bound binds: the active-set path, on this row alone.
         V, Y, ok = self.rhc.box_rows(h, dx[None, :], dr[None, :], V, *sides)
         if ok[0]:
-            rhc = self.rhc
             rhc.last_slack, rhc.last_plan = 0.0, Y[0].reshape(h, -1)
             rhc.last_actions = V[0].reshape(h, -1)
             return V[0, :self.d_u].copy()
