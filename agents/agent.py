@@ -148,7 +148,7 @@ class Agent:
             if j < 0:
                 continue
             mb = self.st.member(self.i, self.sc.phase_index(j))
-            key = self.keys.state(self.i)
+            key = self.state_key
             self.out.put(key, State(
                 self.i, j, self.out.next_seq(key), time.time_ns(), x=tuple(self.x[j]),
                 contrib=tuple(self.st.contribution(mb, self.x[j]).reshape(-1)),

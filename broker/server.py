@@ -331,12 +331,8 @@ class Broker:
                 continue
             if tag != "register":
                 continue
-            self.on_register(key, payload)
-            try:
-                i = self.keys.sender_of(key)
-            except ProtocolError:
-                continue  # (on_register dropped it)
-            if i in self.regs:
+            i = self.on_register(key, payload)
+            if i is not None and i in self.regs:
                 missing.discard(i)
         self.alive |= set(self.regs) - self.gone
         # A fresh run registers at step -1; after a restart of this server the agents register
@@ -373,7 +369,8 @@ class Broker:
                        step)
         return self.params
 
-    def on_register(self, key: str, payload: bytes) -> None:
+    def on_register(self, key: str, payload: bytes) -> int | None:
+        """A registration; the sender's id, or None when it was dropped as malformed."""
         try:
             i = self.keys.sender_of(key)
             reg = decode(payload, self.shapes, expect=Register, sender=i)
@@ -387,15 +384,15 @@ class Broker:
                 raise ProtocolError(f"registration: agent {i} was removed from the team (lost)")
         except ProtocolError as exc:
             self.drop(exc)
-            return
+            return None
         prev = self.regs.get(i)
         if prev is not None and reg.epoch < prev.epoch:
-            return  # a stale retry of an earlier phase
+            return i  # a stale retry of an earlier phase
         if prev is not None and reg.epoch == prev.epoch:
             if _without_pid(reg) != _without_pid(prev):  # once per phase: the first one stands
                 self.drop(ProtocolError(f"registration: a second, different one of agent {i} "
                                         f"for phase {reg.epoch}"))
-                return
+                return i
             if reg.pid != prev.pid:  # the same agent in a new process: it was restarted
                 self.regs[i] = reg
                 self.event("rejoined", i, f"agent {i} rejoined (pid {reg.pid}, was {prev.pid})",
@@ -404,13 +401,14 @@ class Broker:
             self.regs[i] = reg
             if prev is None:
                 self.event("joined", i, f"agent {i} registered (pid {reg.pid})")
-                return
+                return i
         # (Register.epoch is the agent's attack phase; the Params' is that of its step.)
         if self.params is not None and reg.epoch == self.sc.phase_index(max(self.params.step, 0)):
             # It missed the broadcast: repeat it (a new sequence number on the same key), and the
             # last aggregate, which a restarted agent may be waiting for.
             self.repeat_due = True
             self.repeat()
+        return i
 
     def repeat(self) -> None:
         """The repeat a re-registration asked for, at most every REPEAT_MIN_S: one repeat serves
@@ -444,7 +442,8 @@ class Broker:
                 self.u[st.step - 1, i] = st.u_prev
         return st
 
-    def on_report(self, key: str, payload: bytes) -> None:
+    def on_report(self, key: str, payload: bytes) -> int | None:
+        """A closing Report; the sender's id, or None when it was dropped as malformed."""
         try:
             i = self.keys.sender_of(key)
             rep = decode(payload, None, expect=Report, sender=i)
@@ -452,8 +451,9 @@ class Broker:
                 raise ProtocolError(f"agent id {i} outside 0..{self.sc.n - 1}")
         except ProtocolError as exc:
             self.drop(exc)
-            return
+            return None
         self.reports.setdefault(i, rep)
+        return i
 
     def wait_reports(self, timeout: float) -> None:
         """The closing Reports of the agents that took part (bounded by ``timeout``)."""
@@ -471,12 +471,8 @@ class Broker:
                 return
             tag, key, payload = item
             if tag == "report":
-                self.on_report(key, payload)
-                try:
-                    i = self.keys.sender_of(key)
-                except ProtocolError:
-                    continue  # (on_report dropped it)
-                if i in self.reports:
+                i = self.on_report(key, payload)
+                if i is not None:
                     missing.discard(i)
             elif tag == "register":  # a restarted agent (predicted mode: the run goes on)
                 self.on_register(key, payload)

@@ -32,7 +32,14 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Outbox, make_config, publisher_cache, send_report, use_lean_runtime
+from deepteams.common.bus import (
+    Outbox,
+    make_config,
+    open_session,
+    publisher_cache,
+    send_report,
+    use_lean_runtime,
+)
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
@@ -358,7 +365,7 @@ def run_node(opts: NodeOptions) -> int:
     registered_at = None
     cpu0 = time.process_time_ns()
     use_lean_runtime()  # Zenoh's threads: one worker (common.bus.LEAN_RUNTIME)
-    with zenoh.open(conf) as session:
+    with open_session(conf, f"consensus peer {opts.agent}") as session:
         node = Node(opts, session)
 
         def on_signal(signum, _frame) -> None:
