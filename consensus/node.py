@@ -8,11 +8,9 @@ neighbour late by more than ``round_timeout`` is replaced by its last value, and
 counted. The rounds run on the agent's contribution c_i x_i' (m d_x numbers), so after K rounds
 it holds an estimate of the team's aggregate X (common/structures), whatever the structure.
 Registration (the public parameters) is exact: every agent floods its registration (c_i,
-gamma_i, r_i) along the graph. In each of ``diameter`` rounds a node forwards the entries it
-learnt in the previous round (first its own), as Round messages of the registration step on its
-round key (z = [chunks, chunk, id, c, gamma, r, id, ...], at most FLOOD_FLOATS numbers each), so
-after ``diameter`` rounds every node knows all n registrations and computes the public
-parameters as the cloud server does (``TeamStructure.public`` in agent order): the same bits.
+gamma_i, r_i) along the graph in ``diameter`` rounds (deepteams.consensus.flood), so every node
+knows all n registrations and computes the public parameters as the cloud server does
+(``TeamStructure.public`` in agent order): the same bits.
 
 With ``certs`` (``deepteams run --mode consensus --secure``) every link is ``tls/`` with mutual
 TLS as ``agent-<i>``, and the peer's own access control (default deny) admits neighbour j only
@@ -48,6 +46,7 @@ from deepteams.common.scenario import Scenario
 from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode
+from deepteams.consensus.flood import run_flood
 from deepteams.consensus.iterate import chebyshev_omegas
 from deepteams.consensus.mailbox import RoundMailbox
 from deepteams.consensus.protocol import Topology
@@ -55,7 +54,6 @@ from deepteams.consensus.protocol import Topology
 __all__ = ["NodeOptions", "run_node"]
 
 REGISTRATION = -1  # the step tag of the registration rounds
-FLOOD_FLOATS = 16384  # numbers per registration flood message (far below the wire's caps)
 
 
 @dataclass
@@ -195,89 +193,14 @@ class Node:
                 raise TimeoutError(f"agent {self.i}: neighbours {missing} never appeared")
             self.pump(0.05)
 
-    def _forget(self, step: int) -> None:
+    def forget(self, step: int) -> None:
         for key in [key for key in self.sent if key[0] != step and (key[0] < 0 or key[0] < step - 1)]:
             del self.sent[key]
 
     def flood(self, step: int, mine: tuple[float, ...], R: int, n: int, width: int,
               check=None) -> dict[int, tuple[float, ...]]:
-        """R flooding rounds from this agent's entry ``mine`` (``width`` numbers): every agent's.
-
-        Round r sends the entries learnt in round r - 1 (round 0: its own), in chunks; after
-        the graph's diameter of rounds every node knows all n. ``check(a, entry)`` raises
-        ProtocolError for an entry to refuse. Entries that reach us late still count; a
-        registration still incomplete ``round_timeout`` after the last round fails the run.
-        """
-        known: dict[int, tuple[float, ...]] = {self.i: tuple(mine)}
-        new = [self.i]
-        self._forget(step)
-        per = max(1, (FLOOD_FLOATS - 2) // (width + 1))
-        key = self.keys.round(self.i)
-
-        def merge(got: dict[int, dict[int, tuple[float, ...]]]) -> list[int]:
-            learnt = []
-            for j in sorted(got):
-                for z in (got[j][c] for c in sorted(got[j])):
-                    body = z[2:]
-                    if len(body) % (width + 1):
-                        self.dropped += 1
-                        continue
-                    for s in range(0, len(body), width + 1):
-                        a, entry = body[s], body[s + 1:s + 1 + width]
-                        if a != int(a) or not 0 <= a < n:
-                            self.dropped += 1
-                            continue
-                        a = int(a)
-                        if a in known:
-                            continue
-                        if check is not None:
-                            try:
-                                check(a, entry)
-                            except ProtocolError:
-                                self.dropped += 1
-                                continue
-                        known[a] = entry
-                        learnt.append(a)
-            return learnt
-
-        for r in range(R):
-            groups = [new[s:s + per] for s in range(0, len(new), per)] or [[]]
-            zs = []
-            for c, group in enumerate(groups):
-                z = [float(len(groups)), float(c)]
-                for a in group:
-                    z.append(float(a))
-                    z.extend(known[a])
-                zs.append(tuple(z))
-            self.sent[(step, r)] = zs
-            for z in zs:
-                self.out.put(key, Round(self.i, step, self.out.next_seq(key), time.time_ns(), round=r, z=z))
-            deadline = time.monotonic() + self.opts.round_timeout
-            while True:
-                got = self.flood_buf.get((step, r), {})
-                waiting = [j for j in self.nbrs
-                           if j not in got or len(got[j]) < int(next(iter(got[j].values()))[0])]
-                if not waiting:
-                    break
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    self.late += len(waiting)
-                    break
-                self.pump(min(remaining, 0.25), len(waiting))
-            new = sorted(merge(self.flood_buf.pop((step, r), {})))
-        deadline = time.monotonic() + self.opts.round_timeout
-        while len(known) < n:  # late messages of any round of this registration
-            for key_ in [k for k in self.flood_buf if k[0] == step]:
-                merge(self.flood_buf.pop(key_))
-            if len(known) >= n:
-                break
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                missing = sorted(set(range(n)) - set(known))
-                raise TimeoutError(f"agent {self.i}: registration incomplete, {len(missing)} agents "
-                                   f"unknown (first {missing[:5]})")
-            self.pump(min(remaining, 0.25), 1)
-        return known
+        """The registration flood (deepteams.consensus.flood) on this node's graph and timeout."""
+        return run_flood(self, step, mine, R, n, width, self.opts.round_timeout, self.topo.adj, check)
 
     def rounds(self, step: int, z0: np.ndarray, R: int, omegas: np.ndarray) -> np.ndarray:
         """R synchronous rounds from z0 (m,): plain Python floats, one wakeup per round."""
@@ -285,7 +208,7 @@ class Node:
         size = len(z)
         # Keep this step's rounds and the previous step's: a neighbour restarted from its last
         # report may resume one step behind.
-        self._forget(step)
+        self.forget(step)
         for key in [key for key in self.buffer if 0 <= key[0] < step]:  # repeats of past steps
             del self.buffer[key]
         key = self.keys.round(self.i)
