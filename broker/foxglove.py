@@ -249,7 +249,8 @@ def _sphere(position: dict[str, float], diameter: float, rgba: Color) -> dict[st
 def _line(kind: int, points: Sequence[dict[str, float]], rgba: Color, width_px: float) -> dict[str, Any]:
     return {
         "type": kind,
-        "pose": copy.deepcopy(_IDENTITY_POSE),
+        "pose": {"position": dict(_IDENTITY_POSE["position"]),  # fresh dicts, no deepcopy: a
+                 "orientation": dict(_IDENTITY_POSE["orientation"])},  # scene has one per line
         "thickness": float(width_px),
         "scale_invariant": True,
         "points": list(points),
@@ -347,7 +348,11 @@ def scene_update(
     if bad:
         raise LogError(f"attacked agents {sorted(bad)[:5]} are not in 0..{n - 1}")
     time = timestamp(timestamp_ns)
-    points = [_point3(f"agents[{i}]", p) for i, p in enumerate(pos)]
+    finite = np.isfinite(pos).all(axis=1)
+    if not finite.all():  # the first agent that is not, by name
+        _point3(f"agents[{int(np.argmin(finite))}]", pos[int(np.argmin(finite))])
+    # One conversion for all agents (per-agent checks were a fifth of a 100-agent scene's time).
+    points = [{"x": v[0], "y": v[1], "z": v[2] if len(v) == 3 else 0.0} for v in pos.tolist()]
     hit = {operator.index(i) for i in attacked}
     # A flat scene: markers and trails just above the agents' spheres, so none hides them.
     lift = style.agent_diameter if pos.shape[1] == 2 else 0.0

@@ -134,8 +134,10 @@ def test_scene_update_refuses_bad_input() -> None:
         foxglove.scene_update(0, "w", np.zeros((3, 2)), [0, 0], [0, 0], attacked={3})
     with pytest.raises(LogError, match=r"edges\[1\]"):
         foxglove.scene_update(0, "w", np.zeros((3, 2)), [0, 0], [0, 0], edges=[(0, 1), (2, 5)])
-    with pytest.raises(LogError, match="not finite"):
+    with pytest.raises(LogError, match=r"agents\[0\] = \[0.0, nan\] is not finite"):
         foxglove.scene_update(0, "w", [[0, np.nan]], [0, 0], [0, 0])
+    with pytest.raises(LogError, match=r"agents\[2\] = .* is not finite"):  # the first bad one
+        foxglove.scene_update(0, "w", [[0, 1], [2, 3], [np.inf, 0], [np.nan, 0]], [0, 0], [0, 0])
 
 
 def test_log_message_levels() -> None:
