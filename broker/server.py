@@ -16,20 +16,17 @@ for a phase the run has not reached, is dropped. In a secure run (``certs``: mut
 router's access control of deepteams.common.security) only agent i's certificate may put on
 agent i's keys, so these checks bind each registration to an identity.
 
-Permanent loss (``deepteams run --on-loss continue``): the supervisor lists the agents it will
-not restart again in RUN_DIR/lost.json (:func:`write_lost`); the server reads it whenever it
-waits (at least every 0.25 s) and removes such an agent from the earliest step it has not
-broadcast yet. That step starts a new phase (common/structures: team_phases): new Params with
-the next epoch, n = the agents present and the public parameters of their registrations; from
-then on the aggregate is theirs, (1/n) over them. Its decisions go to RUN_DIR/removed.json
-(agent -> step), which a restarted server reads back, so a removal survives a server restart.
-Epochs count the phase starts, attack boundaries and removal steps together (one epoch per
-distinct step); agents take the Params of their own attack phase (that of the Params' step).
+Permanent loss (``deepteams run --on-loss continue``; the files: deepteams.broker.losses): the
+server reads RUN_DIR/lost.json whenever it waits (at least every 0.25 s) and removes an agent
+lost for good from the earliest step it has not broadcast yet. That step starts a new phase
+(common/structures: team_phases): new Params with the next epoch, n = the agents present and the
+public parameters of their registrations; from then on the aggregate is theirs, (1/n) over them.
+Its decisions go to RUN_DIR/removed.json first, so a removal survives a server restart. Epochs
+count the phase starts, attack boundaries and removal steps together (one epoch per distinct
+step); agents take the Params of their own attack phase (that of the Params' step).
 
 ``--out DIR`` of ``deepteams broker`` (``outputs``) also writes DIR/summary.json and
-DIR/trajectory.npz (x, u, xbar as ``deepteams run`` writes them), rebuilt from what the server
-received: x_t from each step's State, u_t from the next State's ``u_prev`` (u_T = 0, as the
-cost has it), so a run launched by hand across machines has the outputs of ``deepteams run``.
+DIR/trajectory.npz from what the server received (deepteams.broker.outputs).
 """
 
 from __future__ import annotations
@@ -44,14 +41,24 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from deepteams.broker.losses import (
+    LOST_FILE,
+    REMOVED_FILE,
+    LostWatch,
+    read_lost,
+    read_removed,
+    removal,
+    write_lost,
+    write_removed,
+)
+from deepteams.broker.outputs import write_outputs
 from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.certs import SERVER
-from deepteams.common.errors import ConfigError, ProtocolError, RunError
-from deepteams.common.results import save_trajectory
+from deepteams.common.errors import ProtocolError, RunError
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import GlobalSolver, TeamStructure, structure_of
-from deepteams.common.structures.core import TeamPhase, epoch_at, present_mask, team_phases
+from deepteams.common.structures.core import TeamPhase, epoch_at, team_phases
 from deepteams.common.wire import (
     CLOUD,
     Control,
@@ -66,48 +73,12 @@ from deepteams.common.wire import (
     rows,
 )
 
+# The loss files' names and functions are re-exported: the supervisor and the fault log import
+# them from here.
 __all__ = ["BrokerOptions", "serve", "LOST_FILE", "REMOVED_FILE", "write_lost", "read_lost", "read_removed"]
-
-LOST_FILE = "lost.json"
-"""RUN_DIR/lost.json: ``{"agents": [i, ...]}``, the agents lost for good (the supervisor's)."""
-
-REMOVED_FILE = "removed.json"
-"""RUN_DIR/removed.json: ``{"i": step}``, the step agent i left the team from (the server's)."""
 
 LOSS_POLL_S = 0.25
 REPEAT_MIN_S = 0.5  # at most one repeat of the last broadcast per this many seconds
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj))
-    tmp.replace(path)
-
-
-def write_lost(out: Path, agents: set[int]) -> None:
-    """Tell the cloud server that these agents are lost for good (atomic rewrite)."""
-    _write_json(Path(out) / LOST_FILE, {"agents": sorted(agents)})
-
-
-def read_lost(out: Path | None) -> set[int]:
-    f = None if out is None else Path(out) / LOST_FILE
-    if f is None or not f.exists():
-        return set()
-    try:
-        return {int(i) for i in json.loads(f.read_text())["agents"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        return set()
-
-
-def read_removed(out: Path | None) -> dict[int, int]:
-    """The server's removals so far: agent -> the first step it is not in the team."""
-    f = None if out is None else Path(out) / REMOVED_FILE
-    if f is None or not f.exists():
-        return {}
-    try:
-        return {int(i): int(k) for i, k in json.loads(f.read_text()).items()}
-    except (OSError, ValueError, AttributeError, TypeError):
-        return {}
 
 
 @dataclass
@@ -179,7 +150,7 @@ class Broker:
         self.phases: list[TeamPhase] = team_phases(sc, self.removed)
         self.present = tuple(i for i in range(sc.n) if i not in self.removed)  # the team now
         self.pending_lost: set[int] = set()  # declared lost during registration: removed at k0
-        self.lost_seen: tuple[int, int] | None = None  # (mtime, size) of lost.json read last
+        self.lost = LostWatch(opts.out)
         self.next_poll = 0.0
         n, T = sc.n, sc.T
         self.x = np.full((T, n, sc.d_x), np.nan)  # what the states said, for --out
@@ -253,55 +224,30 @@ class Broker:
             self.event("left", i, f"agent {i} left (liveliness token gone)", step)
 
     # -- permanent loss
-    def lost_news(self) -> set[int]:
-        """Agents the supervisor declared lost that this server has not removed yet."""
-        f = None if self.opts.out is None else Path(self.opts.out) / LOST_FILE
-        try:
-            stat = f.stat() if f is not None else None
-        except OSError:
-            stat = None
-        if stat is None:
-            return set()
-        seen = (stat.st_mtime_ns, stat.st_size)
-        if seen == self.lost_seen:
-            return set()
-        self.lost_seen = seen
-        return read_lost(self.opts.out) - set(self.removed)
-
     def remove(self, agents: set[int], k: int) -> bool:
         """Remove ``agents`` from step k on (the earliest step not broadcast): a new phase."""
-        agents = {i for i in agents if 0 <= i < self.sc.n and i not in self.removed}
-        if not agents:
+        new = removal(self.sc, self.st, self.removed, self.present, agents, k)
+        if not new:
             return False
-        left = tuple(i for i in self.present if i not in agents)
-        try:
-            self.st.check_team(self.sc.phase_index(max(k, 0)), left)
-            for ph in team_phases(self.sc, {**self.removed, **dict.fromkeys(agents, k)}):
-                if ph.start >= k:  # the attack phases still to come, with the agents left
-                    self.st.check_team(ph.phase, ph.present)
-        except ConfigError as exc:
-            raise RunError(f"agent(s) {sorted(agents)} lost for good, and the team cannot go on "
-                           f"without them: {exc}") from exc
-        for i in sorted(agents):
-            self.removed[i] = max(k, 0)
+        self.removed.update(new)
         self.phases = team_phases(self.sc, self.removed)
-        self.present = left
+        self.present = tuple(i for i in self.present if i not in new)
         if self.opts.out is not None:  # first on disk: a restarted server keeps the decision
-            _write_json(Path(self.opts.out) / REMOVED_FILE, {str(i): s for i, s in self.removed.items()})
-        for i in sorted(agents):
+            write_removed(self.opts.out, self.removed)
+        for i, step in new.items():
             self.event("removed", i, f"agent {i} lost for good: removed from the team from step "
-                       f"{max(k, 0)}, n = {len(left)} (epoch {epoch_at(self.phases, max(k, 0)).epoch})",
-                       max(k, 0))
+                       f"{step}, n = {len(self.present)} (epoch {epoch_at(self.phases, step).epoch})",
+                       step)
         return True
 
     def check_lost(self) -> bool:
         """Poll RUN_DIR/lost.json; True when agents were removed from the current step."""
-        news = self.lost_news()
+        news = self.lost.news(self.removed)
         return self.remove(news, self.k) if news else False
 
     def note_lost(self) -> bool:
         """Registration: agents declared lost are not waited for (removed at the first step)."""
-        news = self.lost_news()
+        news = self.lost.news(self.removed)
         self.pending_lost |= news
         return bool(news)
 
@@ -700,41 +646,9 @@ def serve(opts: BrokerOptions) -> int:
         # minutes to close (common.bus.open_session bounds the wait), and nothing is lost then.
         _write(opts.out, summary)
         if opts.outputs and opts.out is not None:
-            _write_outputs(opts, broker, summary, t_open)
+            write_outputs(opts.out, opts.scenario, broker.st, summary, run=opts.run,
+                          predicted=opts.predicted, endpoint=(opts.connect or opts.listen or [""])[0],
+                          secure=opts.certs is not None, x=broker.x, u=broker.u, removed=broker.removed,
+                          reports=broker.reports, max_slack=broker.max_slack, t_open=t_open)
     return code
 
-
-def _write_outputs(opts: BrokerOptions, broker: Broker, served: dict, t_open: float) -> dict:
-    """DIR/summary.json and DIR/trajectory.npz from what the server received (deepteams broker)."""
-    sc, st = opts.scenario, broker.st
-    x, u = broker.x, broker.u
-    losses = broker.removed  # the agents present at each step count (permanent losses)
-    complete = bool(np.isfinite(x[present_mask(sc, losses)]).all())
-    stepping = served.get("stepping_s")
-    reported = broker.reports.values()
-    summary = {
-        "scenario": sc.name, "run": opts.run, "mode": "predicted" if opts.predicted else "broadcast",
-        "status": served["status"], "interrupted": served["status"] == "interrupted",
-        "n": sc.n, "T": sc.T,
-        "cost": st.losses_cost(x, u, losses) if complete else None,
-        "max_violation": st.losses_violation(x, u, losses) if complete else None,
-        "max_slack": broker.max_slack, "removed": {str(i): k for i, k in sorted(losses.items())},
-        "wall_s": time.time() - t_open,
-        "steps_per_s": (sc.T / stepping) if stepping else None,
-        "launch_s": (served["registered_at"] - t_open) if "registered_at" in served else None,
-        "messages": served.get("messages", 0) + sum(r.published for r in reported),
-        "bytes": served.get("bytes", 0) + sum(r.bytes for r in reported),
-        "stragglers": served.get("stragglers", 0), "dropped": served.get("dropped", 0),
-        "agents_reporting": len(broker.reports), "states_complete": complete,
-        "endpoint": (opts.connect or opts.listen or [""])[0], "secure": opts.certs is not None,
-        "run_dir": str(opts.out), "source": "deepteams broker (what the server received)",
-    }
-    if "error" in served:
-        summary["error"] = served["error"]
-    out = Path(opts.out)
-    save_trajectory(out / "trajectory.npz", x, u, st.losses_deep_series(x, losses), sc.s,
-                    sc.attacked_agents, summary)
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    tmp.replace(out / "summary.json")
-    return summary
