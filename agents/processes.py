@@ -30,7 +30,7 @@ from deepteams.common.security import tls_endpoint
 __all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segment_path", "fork_recorder",
            "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
            "secure_certs", "local_endpoint", "consensus_endpoints", "ids_of", "first_id", "agent_pids",
-           "SERVER_HOLD_S"]
+           "SERVER_HOLD_S", "server_hold_s", "recorder_finish_s", "recorder_kill_s"]
 
 MODES = ("broadcast", "consensus", "predicted")
 
@@ -142,14 +142,35 @@ class Children:
 
 
 RECORDER_FINISH_S = 10.0
+RECORDER_FINISH_PER_AGENT_S = 0.005
+"""The recorder's drain after its SIGTERM: at most RECORDER_FINISH_S plus this per agent (it
+ends as soon as everything reported is in, so the bound only matters for a recorder behind).
+n = 4000 in groups of 500 on 2 cores: its backlog took 18 s to drain; with a fixed 10 s it was
+killed 5 s later and the run had no recording report."""
 
-SERVER_HOLD_S = RECORDER_FINISH_S + 20.0
-"""How long after the run's ``--timeout`` the cloud server may still hold its router open for
-the recorder (broker/server.py ``Broker.hold``). The supervisor waits for the agents to exit
-(bounded by that timeout), stops the recorder (which drains for at most RECORDER_FINISH_S, and
-is killed 5 s later), then the server; the bound only ends a server whose supervisor cannot
-(its parent-death signal does that too). At n = 1000 on 2 busy cores the agents' exits took
-more than 30 s after the last step."""
+
+def recorder_finish_s(n: int) -> float:
+    """How long the recorder of an n-agent run may drain after its SIGTERM."""
+    return RECORDER_FINISH_S + RECORDER_FINISH_PER_AGENT_S * n
+
+
+def recorder_kill_s(n: int) -> float:
+    """When stop_recorder gives up on it: its drain, then writing the file's end and its report."""
+    return recorder_finish_s(n) + 5.0 + 0.001 * n
+
+
+SERVER_HOLD_S = 15.0
+"""How long after the run's ``--timeout`` and the recorder's stop (:func:`recorder_kill_s`) the
+cloud server may still hold its router open for the recorder (broker/server.py ``Broker.hold``;
+:func:`server_hold_s`). The supervisor waits for the agents to exit (bounded by that timeout),
+stops the recorder (which drains for at most :func:`recorder_finish_s`), then the server; the
+bound only ends a server whose supervisor cannot (its parent-death signal does that too). At
+n = 1000 on 2 busy cores the agents' exits took more than 30 s after the last step."""
+
+
+def server_hold_s(n: int) -> float:
+    """The cloud server's hold after the run's ``--timeout`` for an n-agent run."""
+    return recorder_kill_s(n) + SERVER_HOLD_S
 
 
 def segment_path(out: Path, segment: int, suffix: str) -> Path:
@@ -182,7 +203,7 @@ def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: 
         params={"mode": opts.mode, "method": opts.method, "global_solver": opts.global_solver, "run": run,
                 **({"edges": [list(e) for e in edges], "rounds": rounds} if edges else {})},
         ready_fd=ready_w, report_path=segment_path(out, segment, ".json"),
-        mode="client" if connect else "peer", finish_timeout=RECORDER_FINISH_S, overwrite=True,
+        mode="client" if connect else "peer", finish_timeout=recorder_finish_s(sc.n), overwrite=True,
         foxglove_port=opts.foxglove,
     )
     security = None
@@ -227,15 +248,16 @@ def recover_segment(path: Path) -> dict:
     return {"file": str(path), "recovered": True, "messages": getattr(report, "messages", None)}
 
 
-def stop_recorder(recorder: list[int]) -> None:
+def stop_recorder(recorder: list[int], n: int) -> None:
     """SIGTERM once every agent is gone (in broadcast mode while the cloud server still holds
-    the router it receives through open): it drains the tail, then finishes the file."""
+    the router it receives through open): it drains the tail, then finishes the file (an
+    n-agent run's recorder is killed after :func:`recorder_kill_s`)."""
     for pid in recorder[-1:]:  # the earlier ones (restarted) are gone
         try:
             os.kill(pid, signal.SIGTERM)
         except ProcessLookupError:
             continue
-        deadline = time.monotonic() + RECORDER_FINISH_S + 5.0
+        deadline = time.monotonic() + recorder_kill_s(n)
         while time.monotonic() < deadline:
             got, _ = os.waitpid(pid, os.WNOHANG)
             if got:

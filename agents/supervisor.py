@@ -44,7 +44,6 @@ from deepteams.agents.faults import Faults, Nemesis, parse_nemesis
 from deepteams.agents.group import groups, run_group
 from deepteams.agents.processes import (
     MODES,
-    SERVER_HOLD_S,
     Children,
     RunOptions,
     agent_pids,
@@ -61,6 +60,7 @@ from deepteams.agents.processes import (
     recover_segment,
     secure_certs,
     segment_path,
+    server_hold_s,
     stop_recorder,
     wait_ready,
 )
@@ -186,7 +186,7 @@ def supervise(opts: RunOptions) -> dict:
                                         method=opts.method, global_solver=opts.global_solver,
                                         # the recorder receives through this router: it stays
                                         # open until the recorder has finished (below)
-                                        hold_s=(opts.timeout + SERVER_HOLD_S
+                                        hold_s=(opts.timeout + server_hold_s(sc.n)
                                                 if opts.record and not predicted else 0.0))
             children.add(fork_child(lambda: serve(broker_opts), [r_fd]), "broker")
             faults.started("server", next(iter(children.pids)))
@@ -329,11 +329,11 @@ def supervise(opts: RunOptions) -> dict:
             nemesis.release()
         if ended:  # the recorder first, while the server holds the router its tail comes through
             children.stop_all(keep=("broker",))
-            stop_recorder(recorder)
+            stop_recorder(recorder, sc.n)
             children.stop_all()
         else:  # a failure or a stop mid-run: the server's stop and Report go to the recorder too
             children.stop_all()
-            stop_recorder(recorder)
+            stop_recorder(recorder, sc.n)
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
         os.close(r_fd)
