@@ -4,14 +4,19 @@
 
 Forks the cloud server and ceil(n / K) group processes (agents/group.py, broadcast mode), and
 prints the wall time from the first fork to the last exit, beside the time of ``deepteams solve``
-for the same scenario in this run (the baseline), and the largest |run - solve| of x and u.
+for the same scenario in this run (the baseline), and the largest |run - solve| of x and u; then
+the stepping phase's time (the server's ``stepping_s``), its stragglers, and the CPU time of all
+the run's processes (less noisy than wall time on a shared machine).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import resource
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -33,12 +38,17 @@ def main() -> None:
     solve_s = time.perf_counter() - t
     with tempfile.TemporaryDirectory() as out:
         res = run_grouped_team(sc, args.per_process, out)
+        served = Path(out) / "broker.json"
+        broker = json.loads(served.read_text()) if served.exists() else {}
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     err = max(float(np.nanmax(np.abs(res["x"] - ref.x))), float(np.nanmax(np.abs(res["u"] - ref.u))))
     ok = res["server_code"] == 0 and set(res["group_codes"]) == {0} and np.isfinite(res["x"]).all()
     print(f"n={args.n} K={args.per_process} T={args.steps}: grouped run {res['wall_s']:.1f} s "
           f"({len(res['group_codes'])} processes, {'ok' if ok else 'FAILED'}), solve {solve_s:.2f} s "
           f"(ratio {res['wall_s'] / solve_s:.0f}x); max |run - solve| = {err:.3g} (goal: <= 1e-9 "
           f"in <= 120 s)")
+    print(f"  stepping {broker.get('stepping_s', float('nan')):.1f} s, stragglers "
+          f"{broker.get('stragglers', '?')}, CPU of all processes {ru.ru_utime + ru.ru_stime:.1f} s")
     if not ok:
         print(f"  exit codes: server {res['server_code']}, groups {res['group_codes']}")
 
