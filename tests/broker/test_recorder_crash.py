@@ -56,7 +56,12 @@ def test_a_recorder_kill_loses_nothing_and_faults_are_log_lines(tmp_path: Path) 
     assert rec["missing"] == 0 and rec["complete"], rec
     report = json.loads((tmp_path / "recording.1.json").read_text())
     # The restarted recorder counted the whole run, got the caches' copies again and dropped them.
-    assert report["complete"] and report["earlier"]["segments"] == [str(tmp_path / "run.mcap")]
+    # Its own count cannot tell a state that died with the killed agent (still in its send queue
+    # at the SIGKILL: it never left the process) from one lost on the way; the summary can, from
+    # the counts file (``lost_with_killed_senders``), and such states are all it may lack.
+    assert report["earlier"]["segments"] == [str(tmp_path / "run.mcap")]
+    assert report["senders_unreported"] == []
+    assert report["totals"]["missing"] == rec["lost_with_killed_senders"] <= 1, (report["totals"], rec)
     assert report["totals"]["duplicates"] > 0 and report["totals"]["conflicts"] == 0
     assert not list(tmp_path.glob("*.wal"))  # the journals are gone once the file is finished
     res = analyze(tmp_path)
