@@ -102,9 +102,13 @@ def main() -> None:
           f" ratio {cmd_s / sim_s:.1f}x)")
     print(f"  CPU per agent step: solve {cpu['solve']:.0f} us, messaging {cpu['messaging']:.0f} us,"
           f" overhead {cpu['overhead']:.0f} us")
-    print("  CPU per step of the other processes: " + ", ".join(
-        f"{role} {cpu_s / args.steps * 1e3:.2f} ms" for role, cpu_s in sorted(roles.items()))
-        + f"  (server and recorder: {others_s * 1e6 / args.n:.0f} us per agent step)")
+    # Whole-life CPU over the steps: the supervisor's is its forking and the summary, not the
+    # stepping (sampled during the steps it is under 1 % of a core), so it is shown apart.
+    print("  CPU per step of the other processes (their whole run / steps): " + ", ".join(
+        f"{role} {cpu_s / args.steps * 1e3:.2f} ms" for role, cpu_s in sorted(roles.items())
+        if role != "supervisor")
+        + f"  (server and recorder: {others_s * 1e6 / args.n:.0f} us per agent step); supervisor "
+          f"{roles.get('supervisor', 0.0):.2f} s in all (launch and summary, not per step)")
     print(f"  all CPU per agent step: {per_step_cpu_s * 1e6 / args.n:.0f} us")
     print(f"  measured step / CPU floor over {cores} cores: {step_s / floor_s:.2f}"
           f"  (floor {floor_s * 1e3:.1f} ms)")
