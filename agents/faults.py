@@ -9,7 +9,7 @@ the recorder, which writes each entry into the recording as a ``foxglove.Log`` e
 
 Permanent loss: an agent that dies with its restarts used up is, with ``--on-loss continue``,
 an ``agent crash`` entry with action ``removed``: :meth:`Faults.lost` tells the cloud server
-(RUN_DIR/lost.json, broker/server.py) and the entry is closed (``recovered_after_s``,
+(RUN_DIR/lost.json, broker/losses.py) and the entry is closed (``recovered_after_s``,
 ``removed_from_step``) once the server has removed it from the team (RUN_DIR/removed.json).
 With ``--on-loss fail`` the entry's action is ``run failed`` and the run fails.
 
