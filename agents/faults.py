@@ -44,6 +44,7 @@ import numpy as np
 
 from deepteams.broker.server import read_removed, write_lost
 from deepteams.common.errors import ConfigError
+from deepteams.common.files import replace_text
 
 __all__ = ["Faults", "NemesisEvent", "parse_nemesis", "Nemesis"]
 
@@ -71,11 +72,11 @@ class Faults:
             self.write()
 
     def write(self) -> None:
-        _write_json(self.out / "pids.json", self.pids)
+        replace_text(self.out / "pids.json", json.dumps(self.pids))
 
     def save(self) -> None:
         """``RUN_DIR/faults.json``: the entries so far (called at every change)."""
-        _write_json(self.out / "faults.json", self.entries)
+        replace_text(self.out / "faults.json", json.dumps(self.entries))
 
     def may_restart(self, agent: int) -> bool:
         return self.restarted.get(agent, 0) < self.restarts
@@ -265,10 +266,6 @@ class Nemesis:
         self.resume_at.clear()
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj))
-    tmp.replace(path)
 
 
 def _signal(pid: int, sig: int) -> None:

@@ -15,6 +15,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from deepteams.common.errors import ConfigError, RunError
+from deepteams.common.files import replace_text
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure
 from deepteams.common.structures.core import team_phases
@@ -29,15 +30,9 @@ REMOVED_FILE = "removed.json"
 """RUN_DIR/removed.json: ``{"i": step}``, the step agent i left the team from (the server's)."""
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj))
-    tmp.replace(path)
-
-
 def write_lost(out: Path, agents: set[int]) -> None:
     """Tell the cloud server that these agents are lost for good (atomic rewrite)."""
-    _write_json(Path(out) / LOST_FILE, {"agents": sorted(agents)})
+    replace_text(Path(out) / LOST_FILE, json.dumps({"agents": sorted(agents)}))
 
 
 def read_lost(out: Path | None) -> set[int]:
@@ -63,7 +58,7 @@ def read_removed(out: Path | None) -> dict[int, int]:
 
 def write_removed(out: Path, removed: dict[int, int]) -> None:
     """The server's removals so far, on disk before they take effect (atomic rewrite)."""
-    _write_json(Path(out) / REMOVED_FILE, {str(i): s for i, s in removed.items()})
+    replace_text(Path(out) / REMOVED_FILE, json.dumps({str(i): s for i, s in removed.items()}))
 
 
 class LostWatch:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepteams.common.files import replace_text
 from deepteams.common.results import save_trajectory
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure
@@ -54,7 +55,5 @@ def write_outputs(out: Path, sc: Scenario, st: TeamStructure, served: dict, *, r
     out = Path(out)
     save_trajectory(out / "trajectory.npz", x, u, st.losses_deep_series(x, removed), sc.s,
                     sc.attacked_agents, summary)
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    tmp.replace(out / "summary.json")
+    replace_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary

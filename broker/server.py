@@ -55,6 +55,7 @@ from deepteams.broker.outputs import write_outputs
 from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.certs import SERVER
 from deepteams.common.errors import ProtocolError, RunError
+from deepteams.common.files import replace_text
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import GlobalSolver, TeamStructure, structure_of
@@ -550,9 +551,7 @@ def _write(out: Path | None, summary: dict) -> None:
     if out is None:
         return
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "broker.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    tmp.replace(out / "broker.json")
+    replace_text(out / "broker.json", json.dumps(summary, indent=1))
 
 
 def server_config(opts: BrokerOptions) -> zenoh.Config:

@@ -65,6 +65,7 @@ from deepteams.broker.recording.recorder import (
 )
 from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.errors import ConfigError
+from deepteams.common.files import replace_text
 from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
 __all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "history_selector"]
@@ -223,9 +224,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
     if opts.report_path is not None:
         path = Path(opts.report_path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(report, indent=1))
-        tmp.replace(path)
+        replace_text(path, json.dumps(report, indent=1))
     return 0
 
 

@@ -32,6 +32,7 @@ from deepteams.broker.recording.layout import (
     TF_TOPIC,
     WORLD_FRAME,
 )
+from deepteams.common.files import replace_text
 from deepteams.common.scenario import Scenario
 
 __all__ = ["viewer_layout", "layout_path", "write_layout", "LAYOUT_NAME"]
@@ -149,8 +150,4 @@ def viewer_layout(sc: Scenario | None, *, consensus: bool = False) -> dict[str, 
 
 def write_layout(path: str | Path, layout: dict[str, Any]) -> Path:
     """Write ``layout`` as JSON (atomically: a temporary file, then renamed)."""
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(layout, indent=1) + "\n")
-    tmp.replace(p)
-    return p
+    return replace_text(path, json.dumps(layout, indent=1) + "\n")
