@@ -362,7 +362,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
             # makes the router recompute its routes (O(its key expressions) each), so 10^4
             # grouped agents declaring their state publishers at step 0 and their Report
             # publishers at the stop made those two moments quadratic in n.
-            for key in (a.keys.register(a.i), a.state_key, keys.report(a.i)):
+            for key in (keys.register(a.i), a.state_key, keys.report(a.i)):
                 a.out.publisher(key)
         tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]
         for a in agents:
