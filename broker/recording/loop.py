@@ -22,11 +22,13 @@ Ready / finish protocol (how a supervisor drives it)
     recover`` rewrites such a file.
 
 Restarts lose nothing
-    The subscription is Zenoh's advanced subscriber with history: on declaration it asks every
-    publisher's cache (``deepteams.common.bus.Outbox``: Zenoh advanced publishers keeping the
-    last :data:`~deepteams.common.bus.PUBLISHER_CACHE` samples per key) for what it holds
-    (the query :func:`history_selector`), so a recorder started after its predecessor was
-    killed receives what was published while none was running. Before handling any sample it
+    The subscription is a plain subscriber for the live samples and, once it is declared, one
+    history query (:func:`history_selector`) of every publisher's cache
+    (``deepteams.common.bus.Outbox``: Zenoh advanced publishers keeping the last
+    :data:`~deepteams.common.bus.PUBLISHER_CACHE` samples per key); live samples arriving while
+    it is out are held until its replies are in (:class:`_History`, which says why this is not
+    Zenoh's advanced subscriber). So a recorder started after its predecessor was killed
+    receives what was published while none was running. Before handling any sample it
     takes in the earlier segments (:meth:`.recorder.Recorder.seed`: the recovered file of the
     killed one), so the copies it gets again are dropped as duplicates (:mod:`.dedup`) and its
     report counts the whole run.
@@ -66,7 +68,7 @@ from deepteams.broker.recording.recorder import (
 from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.errors import ConfigError
 from deepteams.common.files import replace_text
-from deepteams.common.security import Security, plain_endpoint, tls_endpoint
+from deepteams.common.security import Security, cache_query, plain_endpoint, tls_endpoint
 
 __all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "history_selector"]
 
@@ -80,11 +82,71 @@ def history_samples(opts: RecorderOptions) -> int:
     return HISTORY_SAMPLES * max(1, int(rounds or 1))
 
 
-def history_selector(root: str) -> str:
-    """The query the recorder's advanced subscriber sends for its history (zenoh 1.10): the last
-    :data:`HISTORY_SAMPLES` of each key of the run, answered on the publication keys
-    (``_anyke``). For access-control rules and tests; the subscriber builds it itself."""
-    return f"{root}/**/@adv/**?_max={HISTORY_SAMPLES};_anyke"
+def history_selector(root: str, samples: int = HISTORY_SAMPLES) -> str:
+    """The recorder's history query: the last ``samples`` of each key of the run from every
+    publisher's cache (zenoh 1.10's advanced publishers answer on ``<key>/@adv/...``), the
+    replies on the publication keys (``_anyke``). For access-control rules and tests too."""
+    return f"{cache_query(root)}?_max={samples};_anyke"
+
+
+HISTORY_TIMEOUT_S = 10.0
+"""How long the history query waits for the caches' replies (a hung publisher never answers);
+live samples are held back until it is done."""
+
+
+def _item(sample: zenoh.Sample) -> tuple:
+    """An inbox item of a received sample (``cached``: it came from a caching publisher)."""
+    return ("sample", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(),
+            sample.source_info is not None)
+
+
+class _History:
+    """The recorder's subscription as two parts: a plain subscriber for the live samples and one
+    query of every publisher's cache, the history first.
+
+    Why not Zenoh's advanced subscriber (zenoh-ext 1.10), which does both: it delivers a sample
+    without a sequence number (a plain publisher's: the run's without caches, replay, attacks)
+    only if its timestamp is later than the last one delivered from the same timestamp source,
+    and every sample through a router carries the router's timestamp. Samples of different
+    publishers forwarded by different router threads arrive out of timestamp order, and those
+    were dropped: 13 to 21 of 1353 messages of a 40-agent run with caches off. A recorder must keep
+    every sample, so the history query is its own and the live samples are what Zenoh delivers.
+
+    ``deliver(item)`` queues an item; live samples that arrive while the query is out are held
+    and delivered after its replies (the order the advanced subscriber gave: history, then live).
+    """
+
+    def __init__(self, deliver: Callable[[tuple], None]) -> None:
+        self._deliver = deliver
+        self._lock = threading.Lock()
+        self._held: list[tuple] | None = []
+
+    def live(self, item: tuple) -> None:
+        with self._lock:
+            if self._held is not None:
+                self._held.append(item)
+                return
+        self._deliver(item)
+
+    def query(self, session: zenoh.Session, selector: str) -> None:
+        """Send the history query; live samples are held until its last reply or its timeout."""
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None and reply.ok.kind == zenoh.SampleKind.PUT:
+                self._deliver(_item(reply.ok))
+
+        try:
+            session.get(selector, zenoh.handlers.Callback(on_reply, self.release),
+                        target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                        timeout=HISTORY_TIMEOUT_S)
+        except zenoh.ZError:  # e.g. denied by access control: no history, the live samples still
+            self.release()
+
+    def release(self) -> None:
+        """Deliver what is held and stop holding (idempotent)."""
+        with self._lock:
+            held, self._held = self._held, None
+            for item in held or ():
+                self._deliver(item)  # under the lock: a live sample arriving now waits its turn
 
 
 FAULTS_POLL_S = 0.2
@@ -149,11 +211,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             on_ready: Callable[[Recorder], None] | None) -> int:
     journal: Journal | None = None
 
-    def on_sample(sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        item = ("sample", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(),
-                sample.source_info is not None)
+    def deliver(item: tuple) -> None:
         if journal is None:
             inbox.put(item)
             return
@@ -163,6 +221,12 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             except OSError:  # e.g. a full disk: the sample is still recorded, just not journaled
                 journal.failed += 1
             inbox.put(item)
+
+    history = _History(deliver)
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            history.live(_item(sample))
 
     def on_token(sample: zenoh.Sample) -> None:
         inbox.put(("alive", time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, False))
@@ -187,13 +251,12 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             return 1
         with session_cm as session:
             keys = rec.keys
-            subs = [zenoh.ext.declare_advanced_subscriber(
-                        session, keys.all, on_sample,
-                        history=zenoh.ext.HistoryConfig(max_samples=history_samples(opts))),
+            subs = [session.declare_subscriber(keys.all, on_sample),
                     session.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)]
             # A query answered by the router after the declarations: they are in place.
             for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
                 pass
+            history.query(session, history_selector(keys.root, history_samples(opts)))
             _ready(opts)
             if on_ready is not None:
                 on_ready(rec)
@@ -204,6 +267,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 drain["router_connected"] = bool(session.info.routers_zid())
             for sub in subs:
                 sub.undeclare()
+        history.release()  # a history query still out: what it held back is recorded all the same
         while True:  # whatever the callbacks queued before the undeclarations
             try:
                 _handle(rec, inbox.get_nowait())
