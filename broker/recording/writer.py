@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+import orjson
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
@@ -124,24 +125,33 @@ def _nonfinite_path(value: Any, path: str = "$") -> str | None:
     return None
 
 
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+
+
 def _encode(topic: str, message: Mapping[str, Any]) -> bytes:
-    """Compact JSON; floats are written with ``repr`` and so read back bit for bit."""
+    """Compact JSON; floats in their shortest round-trip form, so they read back bit for bit.
+
+    orjson, not the standard ``json``: a 100-agent scene update is 400 KB of JSON, and the
+    standard encoder took 12.5 ms for it, orjson 0.7 ms (the recorder encodes one per step).
+    orjson writes NaN and infinity as ``null``: an output holding ``null`` is searched for them.
+    """
     if not isinstance(message, Mapping):
         raise LogError(f"{topic}: a message must be a dict, not {type(message).__name__}")
     try:
-        text = json.dumps(message, allow_nan=False, separators=(",", ":"), default=_json_default)
-    except ValueError as e:
-        where = _nonfinite_path(message) or "a value"
-        raise LogError(
-            f"{topic}: {where} is not finite; JSON has no NaN or infinity. Replace it by a "
-            "finite value or None before logging"
-        ) from e
-    except TypeError as e:
+        data = orjson.dumps(message, default=_json_default, option=_ORJSON_OPTIONS)
+    except TypeError as e:  # orjson.JSONEncodeError is one
         raise LogError(
             f"{topic}: {e}; log dicts with str keys of str, int, float, bool, None, lists "
             "and numpy arrays"
         ) from e
-    return text.encode()
+    if b"null" in data:
+        where = _nonfinite_path(message)
+        if where is not None:
+            raise LogError(
+                f"{topic}: {where} is not finite; JSON has no NaN or infinity. Replace it by a "
+                "finite value or None before logging"
+            )
+    return data
 
 
 def _check_schema(schema_name: str, json_schema: Mapping[str, Any]) -> None:
