@@ -5,7 +5,8 @@ Topics start with ``/`` (never a Zenoh key, never replayed); their names and sch
 per agent at its latest state, the scenario's attacked agents in red, the deep state and the
 target s as rings, and the paths so far: a trail per agent for at most :data:`TRAIL_AGENTS`
 of them (:func:`trail_agents`; the attacked ones red and dashed) and the deep state's, the
-team's center of mass, blue and dotted), ``/deepteams/tf`` (``foxglove.FrameTransform``: the
+team's center of mass, blue and dotted; each of at most :data:`TRAIL_POINTS` points),
+``/deepteams/tf`` (``foxglove.FrameTransform``: the
 ``world`` frame, once at the start), ``/deepteams/log`` (``foxglove.Log``),
 ``/deepteams/plot/deep_state``, ``/deepteams/plot/team_cost`` (needs the scenario),
 ``/deepteams/plot/solve`` (slack and solve times) and ``/deepteams/plot/consensus`` (consensus
@@ -42,10 +43,16 @@ from deepteams.common.scenario import Scenario
 from deepteams.common.wire import CLOUD, SUPERVISOR, Deep, Event, Round, State
 
 __all__ = ["Derived", "derived_schemas", "event_line", "fault_line", "position", "trail_agents",
-           "scene_style", "TRAIL_AGENTS"]
+           "scene_style", "TRAIL_AGENTS", "TRAIL_POINTS", "trail_steps"]
 
 TRAIL_AGENTS = 30
 """At most this many agents get a trail (the paper's figures show 30); every agent a sphere."""
+
+TRAIL_POINTS = 256
+"""A trail has at most this many points (:func:`trail_steps`): the full path up to that many
+steps, the last half of them and a thinned earlier part beyond. Every scene update carries
+every trail (a viewer that seeks shows the last update only), so without a bound a step's scene
+grew with the steps so far: 400 KB of JSON at step 300 of a 100-agent run."""
 
 _EVENT_LEVELS = {"straggled": foxglove.LogLevel.WARNING, "attack": foxglove.LogLevel.WARNING,
                  "left": foxglove.LogLevel.WARNING, "infeasible": foxglove.LogLevel.ERROR,
@@ -116,9 +123,30 @@ def scene_style(sc: Scenario | None) -> foxglove.SceneStyle:
     return style
 
 
+def trail_steps(steps: Mapping[int, Any], limit: int = TRAIL_POINTS) -> list[int]:
+    """The steps (keys of ``steps``, >= 0) a trail draws, in order: all of them up to ``limit``;
+    beyond, every one of the last ``limit // 2`` steps and, before them, the multiples of the
+    smallest power of 2 that keeps the others within ``limit - limit // 2``. O(limit) per call:
+    a scene update no longer grows with the length of the run, and a step's points stay put
+    while the run goes on (the stride only doubles now and then).
+
+    >>> trail_steps(dict.fromkeys(range(10)), limit=8)
+    [0, 2, 4, 6, 7, 8, 9]
+    """
+    if len(steps) <= limit:
+        return sorted(steps)
+    last = max(steps)
+    recent = last - limit // 2 + 1
+    stride = 1
+    while -(-recent // stride) > limit - limit // 2:
+        stride *= 2
+    return [k for k in (*range(0, recent, stride), *range(recent, last + 1)) if k in steps]
+
+
 def _path(by_step: Mapping[int, np.ndarray], dim: int) -> np.ndarray:
-    """The positions of a path in step order, those of the scene's dimension only."""
-    rows = [by_step[k] for k in sorted(by_step) if by_step[k].size == dim]
+    """The positions of a path that its trail draws (:func:`trail_steps`) in step order, those
+    of the scene's dimension only."""
+    rows = [by_step[k] for k in trail_steps(by_step) if by_step[k].size == dim]
     return np.array(rows) if rows else np.zeros((0, dim))
 
 

@@ -11,7 +11,14 @@ import pytest
 from broker_procs import NODE_DIR, simulated_samples
 
 from deepteams.broker import foxglove
-from deepteams.broker.recording.channels import TRAIL_AGENTS, Derived, derived_schemas, trail_agents
+from deepteams.broker.recording.channels import (
+    TRAIL_AGENTS,
+    TRAIL_POINTS,
+    Derived,
+    derived_schemas,
+    trail_agents,
+    trail_steps,
+)
 from deepteams.broker.recording.layout import (
     PLOT_CONSENSUS_TOPIC,
     PLOT_SOLVE_TOPIC,
@@ -127,6 +134,33 @@ def test_states_of_other_dimensions_are_drawn(d: int) -> None:
     trail = by_id["trail/1"]["lines"][0]["points"]
     assert [(q["x"], q["y"]) for q in trail] == [(10.0 + k, 0.0 if d == 1 else 11.0 + k) for k in range(3)]
     assert {q["z"] for q in trail} == ({lift} if d != 3 else {12.0, 13.0, 14.0})
+
+
+def test_a_long_run_keeps_its_scenes_bounded() -> None:
+    """Trails of a 2000-step run: at most TRAIL_POINTS points each, its first and last steps
+    and all of its last TRAIL_POINTS // 2 at full resolution; a step, once thinned out, is
+    never drawn again; the scene's size levels off instead of growing with the run."""
+    der = Derived(None)
+    sizes, drawn_before = {}, set(range(10**6))
+    for k in range(2000):
+        der.on_state(State(0, k, k + 1, 10 + k, x=(float(k), float(k % 7))))
+        made = der.on_deep(Deep(CLOUD, k, k + 1, 20 + k, xbar=(0.5, 0.5), s=(1.0, 1.0), live=1))
+        scene = next(m for t, m in made if t == SCENE_TOPIC)
+        if k == 0:
+            continue  # one point: no line yet
+        trail = {e["id"]: e for e in scene["entities"]}["trail/0"]["lines"][0]["points"]
+        steps = [int(q["x"]) for q in trail]
+        assert len(steps) == k + 1 if k < TRAIL_POINTS else len(steps) <= TRAIL_POINTS
+        assert steps[0] == 0 and steps[-1] == k and steps == sorted(steps)
+        assert all(q["y"] == float(j % 7) for q, j in zip(trail, steps, strict=True))
+        recent = steps[-TRAIL_POINTS // 2:]
+        assert recent == list(range(k - len(recent) + 1, k + 1))
+        assert set(steps[:-1]) <= drawn_before  # nothing comes back once dropped
+        drawn_before = set(steps)
+        if k in (300, 1000, 1999):
+            sizes[k] = len(json.dumps(scene))
+    assert sizes[1999] < 1.2 * sizes[300], sizes
+    assert trail_steps(dict.fromkeys(range(TRAIL_POINTS))) == list(range(TRAIL_POINTS))
 
 
 def test_runs_without_broadcasts_plot_the_slack_of_every_step(tmp_path: Path) -> None:
