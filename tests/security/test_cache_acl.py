@@ -57,6 +57,8 @@ def test_only_the_recorder_reads_the_caches_and_nobody_caches_anothers_keys(cert
             forger.send(f"cput {state1} forged")  # a cache on agent 1's key, by agent 3
             other.send(f"cput {ROOT}/agent/2/state own")
             want = {f"HREPLY {state1} s{k}" for k in range(3)} | {f"HREPLY {ROOT}/agent/2/state own"}
+            if not acl:  # undefended, the forger's cache answers too (its queryable may come later)
+                want.add(f"HREPLY {state1} forged")
             for _ in range(20):  # bounded: the router may learn of the queryables a bit later
                 recorder.send(f"hget {HISTORY}")
                 if want <= set(recorder.lines):
