@@ -20,7 +20,16 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report, use_lean_runtime
+from deepteams.common.bus import (
+    Inbox,
+    Outbox,
+    make_config,
+    open_session,
+    publisher_cache,
+    send_report,
+    use_lean_runtime,
+)
+from deepteams.common.cache import ProcessCache
 from deepteams.common.certs import agent_role
 from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
@@ -61,7 +70,8 @@ class _Done(Exception):
 class Agent:
     """Agent i's state between messages: on params, on deep state, step."""
 
-    def __init__(self, opts: AgentOptions, session: zenoh.Session) -> None:
+    def __init__(self, opts: AgentOptions, session: zenoh.Session,
+                 shared: ProcessCache | None = None) -> None:
         sc, i = opts.scenario, opts.agent
         self.opts, self.sc, self.i = opts, sc, i
         self.st = opts.structure if opts.structure is not None else structure_of(sc)
@@ -87,7 +97,7 @@ class Agent:
         self.max_slack = 0.0
         self.dropped = 0
         self.solve_ns = self.msg_ns = self.last_solve_ns = 0
-        self.out = Outbox(session, i)
+        self.out = Outbox(session, i, shared=shared)  # shared: a group's one cache
         if opts.out is not None:  # a restart continues the counts (and sequence numbers) per key
             self.out.persist(opts.out / "agents" / f"{i}.out.json", restore=opts.resume, run=opts.run)
         self.X_prev = np.zeros((self.st.m, sc.d_x))  # the aggregate of the last step acted on
@@ -352,7 +362,10 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
     if first.certs is not None:  # one session, one identity: a single agent (the group refuses it)
         apply_tls(conf, first.certs, agent_role(first.agent))
     with open_session(conf, f"agent {first.agent}") as session:
-        agents = [Agent(o, session) for o in opts_list]
+        # A group keeps its agents' samples in one cache behind one queryable (common/cache.py).
+        shared = ProcessCache(session, keys.root, publisher_cache()) \
+            if len(opts_list) > 1 and publisher_cache() > 0 else None
+        agents = [Agent(o, session, shared) for o in opts_list]
         live = list(agents)  # not yet done, in agent order
         subs = [inbox.subscribe(session, keys.params, "params"),
                 inbox.subscribe(session, keys.deep, "deep"),

@@ -24,6 +24,7 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
+from deepteams.common.cache import CACHED, ProcessCache
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
@@ -73,7 +74,8 @@ Deep, Register, Report; consensus Rounds a few per step), and a run steps at mos
 second at n = 100 (slower at n = 1000), so that gap is ~15 samples per key; 64 keeps four
 times that, at ~64 x 200 B per key of memory. The new recorder's subscription asks every
 publisher for its cache (Zenoh's advanced pub/sub: a queryable under ``<key>/@adv/pub/...``)
-and drops what it already has (broker/recording: duplicates by key, seq and stamp).
+and drops what it already has (broker/recording: duplicates by key, seq and stamp). A group of
+agents in one process keeps them in one :class:`~deepteams.common.cache.ProcessCache` instead.
 """
 
 CACHE_ENV = "DEEPTEAMS_PUBLISHER_CACHE"
@@ -265,7 +267,9 @@ class Outbox:
     Each key's publisher is a Zenoh advanced publisher that keeps its last ``cache`` samples
     (default :func:`publisher_cache`) for a recorder that subscribes later (after a crash) and
     numbers them (sample-miss detection without heartbeats: no extra traffic); ``cache`` 0
-    declares plain publishers.
+    declares plain publishers. With ``shared`` (a group process's one
+    :class:`~deepteams.common.cache.ProcessCache`) the publishers are plain and the samples
+    are kept there instead.
 
     :meth:`persist` keeps the counts in a small file, rewritten after every put, from which a
     restarted process continues them: its closing Report then counts the whole run's messages,
@@ -287,6 +291,7 @@ class Outbox:
     _counts_len: int = 1024
     _counts_run: str = ""
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
+    shared: ProcessCache | None = None  # the process's one cache (a group): plain publishers then
     _quoted: dict[str, str] = field(default_factory=dict)  # key -> its JSON string
     _counts_head: str | None = None  # the counts file's constant part (made at the first put)
 
@@ -326,7 +331,7 @@ class Outbox:
     def publisher(self, key: str) -> zenoh.Publisher | CachingPublisher:
         pub = self._publishers.get(key)
         if pub is None:
-            if self.cache > 0:
+            if self.cache > 0 and self.shared is None:
                 pub = CachingPublisher(self.session, key, self.cache)
             else:
                 pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -335,7 +340,11 @@ class Outbox:
 
     def put(self, key: str, msg: Message) -> int:
         payload = encode(msg)
-        self.publisher(key).put(payload)
+        if self.shared is None:
+            self.publisher(key).put(payload)
+        else:
+            self.publisher(key).put(payload, attachment=CACHED)
+            self.shared.add(key, payload)
         self.messages += 1
         self.bytes += len(payload)
         entry = self.per_key[key]

@@ -14,9 +14,10 @@ What a duplicate is
 
     - in the recorder: of a message of an earlier segment (the recorder seeds its
       :class:`Seen` with them: the recovered file of the recorder it replaces), or of a sample
-      it received in this segment from a caching publisher (a sample with Zenoh source info:
-      one published after the recorder subscribed and before the caches answered its history
-      query comes both live and as a reply);
+      it received in this segment from a caching publisher (a reply to the history query, or
+      a live sample with Zenoh source info or the process cache's attachment,
+      ``deepteams.common.cache``: one published after the recorder subscribed and before the
+      caches answered its history query comes both live and as a reply);
     - in :func:`deepteams.broker.replay.iter_raw` (hence ``deepteams replay`` and
       ``deepteams analyze``): of a message of an earlier segment.
 

@@ -66,6 +66,7 @@ from deepteams.broker.recording.recorder import (
     open_recording,
 )
 from deepteams.common.bus import PUBLISHER_CACHE, make_config
+from deepteams.common.cache import CACHED
 from deepteams.common.errors import ConfigError
 from deepteams.common.files import replace_text
 from deepteams.common.security import Security, cache_query, plain_endpoint, tls_endpoint
@@ -94,10 +95,14 @@ HISTORY_TIMEOUT_S = 10.0
 live samples are held back until it is done."""
 
 
-def _item(sample: zenoh.Sample) -> tuple:
-    """An inbox item of a received sample (``cached``: it came from a caching publisher)."""
-    return ("sample", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(),
-            sample.source_info is not None)
+def _item(sample: zenoh.Sample, cached: bool = False) -> tuple:
+    """An inbox item of a received sample; ``cached``: its publisher may send it again (a reply
+    to the history query; a live sample with source info, from an advanced publisher, or with
+    the attachment :data:`~deepteams.common.cache.CACHED`, from a group's process cache)."""
+    if not cached:
+        att = sample.attachment
+        cached = sample.source_info is not None or (att is not None and att.to_bytes() == CACHED)
+    return ("sample", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(), cached)
 
 
 class _History:
@@ -132,12 +137,12 @@ class _History:
         """Send the history query; live samples are held until its last reply or its timeout."""
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None and reply.ok.kind == zenoh.SampleKind.PUT:
-                self._deliver(_item(reply.ok))
+                self._deliver(_item(reply.ok, cached=True))
 
         try:
             session.get(selector, zenoh.handlers.Callback(on_reply, self.release),
                         target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                        timeout=HISTORY_TIMEOUT_S)
+                        accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
         except zenoh.ZError:  # e.g. denied by access control: no history, the live samples still
             self.release()
 

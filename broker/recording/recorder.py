@@ -284,8 +284,8 @@ class Recorder:
     def on_sample(self, t_ns: int, key: str, payload: bytes, cached: bool = False) -> None:
         """One received sample; never raises for anything the sample contains.
 
-        ``cached``: it comes from a caching publisher (it carries Zenoh source info), which may
-        send it again. A duplicate (:mod:`.dedup`) is counted on its channel and dropped.
+        ``cached``: it comes from a caching publisher (an advanced publisher's source info, a
+        process cache's attachment, or a reply to the history query), which may send it again. A duplicate (:mod:`.dedup`) is counted on its channel and dropped.
         """
         ch = self.channels[key]
         if not self.seen.first(key, payload, add=cached):

@@ -27,9 +27,9 @@ N, T = 8, 30
 NEMESIS = "kill-agent=3@5,kill-recorder@10"
 
 
-def _run(out: Path, **env: str) -> dict:
-    cmd = [*CLI, "run", "example1-constrained", "--n", str(N), "--steps", str(T), "--period", "0.05",
-           "--out", str(out), "--nemesis", NEMESIS, "--json", "--no-progress"]
+def _run(out: Path, *extra: str, n: int = N, nemesis: str = NEMESIS, **env: str) -> dict:
+    cmd = [*CLI, "run", "example1-constrained", "--n", str(n), "--steps", str(T), "--period", "0.05",
+           "--out", str(out), "--nemesis", nemesis, "--json", "--no-progress", *extra]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, **env})
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads(p.stdout)
@@ -86,3 +86,27 @@ def _raw(path: Path):
     from deepteams.broker.replay import iter_raw
 
     return (s for s in iter_raw(path) if s.payload is not None)
+
+
+@pytest.mark.parametrize("caches", [True, False], ids=["process-cache", "no-cache"])
+def test_a_grouped_run_loses_nothing_to_a_recorder_kill(tmp_path: Path, caches: bool) -> None:
+    """Groups keep their agents' samples in one process cache (common/cache.py) instead of an
+    advanced publisher per key: a restarted recorder gets them all the same, and drops the
+    copies it already has; without caches the same kill loses messages."""
+    env = {} if caches else {CACHE_ENV: "0", JOURNAL_ENV: "0"}
+    summary = _run(tmp_path, "--agents-per-process", "10", n=40,
+                   nemesis="kill-agent=13@5,kill-recorder@10", **env)
+    assert summary["status"] == "finished"
+    rec = summary["recording"]
+    assert rec["segments"] == [str(tmp_path / "run.mcap"), str(tmp_path / "run.1.mcap")]
+    report = json.loads((tmp_path / "recording.1.json").read_text())
+    if not caches:
+        assert rec["missing"] > 0 and not rec["complete"]
+        return
+    assert rec["missing"] == 0 and rec["complete"], rec
+    # At most the last state of each agent of the killed group died in its send queue.
+    assert report["totals"]["missing"] == rec["lost_with_killed_senders"] <= 10, (report["totals"], rec)
+    assert report["totals"]["duplicates"] > 0 and report["totals"]["conflicts"] == 0
+    res = analyze(tmp_path)
+    assert res["missing"] == 0 and res["states_missing"] == 0 and res["complete"]
+    assert res["consistency"]["violations"] == 0, res["consistency"]

@@ -1,0 +1,72 @@
+"""One cache for every key a process publishes: what a group of agents keeps for a restarted recorder.
+
+A process of one agent publishes on a few keys, each through a Zenoh advanced publisher with its
+own cache (deepteams.common.bus.CachingPublisher): each is a publisher and a queryable the
+router has to match against everything it holds, so a group process of K agents declared 3K
+queryables and 10^4 grouped agents made the router's work at launch quadratic in n (a
+10^4-agent, K = 500 run: 57 s with those caches, 26 s with none; benchmarks/bench_group.py).
+A group process instead publishes on plain publishers and keeps the last samples of all its
+keys here, behind one queryable, answering the recorder's history query
+(deepteams.broker.recording.loop.history_selector) like the advanced publishers' caches do:
+the last ``_max`` samples of each key, replied on the publication keys.
+
+The recorder drops a cached sample it already has (broker/recording/dedup.py) only if it knows
+the sample may come again: the live samples of such a publisher carry the attachment
+:data:`CACHED` (an advanced publisher's carry Zenoh source info instead), and every reply to a
+history query is taken as cached.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+
+import zenoh
+
+__all__ = ["CACHED", "ProcessCache", "cache_key"]
+
+CACHED = b"c"
+"""Attachment of a live sample whose publisher keeps it in a :class:`ProcessCache`."""
+
+
+def cache_key(root: str, zid: str) -> str:
+    """The queryable's key: under ``<root>/@adv/``, so the recorder's ``<root>/**/@adv/**`` meets it."""
+    return f"{root}/@adv/process/{zid}"
+
+
+class ProcessCache:
+    """The last ``samples`` payloads per key (:meth:`add`), served to history queries.
+
+    Memory: ``samples`` payloads per key (about 100-600 bytes each). The replies are sent from
+    Zenoh's thread that delivers the query; :meth:`add` runs on the publishing thread.
+    """
+
+    def __init__(self, session: zenoh.Session, root: str, samples: int) -> None:
+        self.samples = samples
+        self._kept: dict[str, deque[bytes]] = {}
+        self._lock = threading.Lock()
+        self._queryable = session.declare_queryable(cache_key(root, str(session.info.zid)), self._answer)
+
+    def add(self, key: str, payload: bytes) -> None:
+        kept = self._kept.get(key)
+        if kept is None:
+            with self._lock:  # a new key: not while a query copies the dict
+                kept = self._kept[key] = deque(maxlen=self.samples)
+        kept.append(payload)  # atomic, as is the copy a query takes (one C call each)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        try:
+            most = int(query.parameters.get("_max") or self.samples)
+        except ValueError:
+            most = self.samples
+        with self._lock:
+            held = [(key, list(kept)[-most:] if most > 0 else []) for key, kept in self._kept.items()]
+        for key, payloads in held:
+            for payload in payloads:
+                try:
+                    query.reply(key, payload, attachment=CACHED)
+                except zenoh.ZError:  # the querier went away: nothing left to answer
+                    return
+
+    def undeclare(self) -> None:
+        self._queryable.undeclare()
