@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from deepteams.broker import foxglove
+from deepteams.broker.recording import writer
 from deepteams.broker.recording.channels import Derived, derived_schemas, event_line, fault_line
 from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import (
@@ -39,7 +40,7 @@ from deepteams.broker.recording.layout import (
 )
 from deepteams.broker.recording.live import LiveView
 from deepteams.broker.recording.panels import LAYOUT_NAME, layout_path, viewer_layout, write_layout
-from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, LogWriter
+from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, ChannelLimitError, LogWriter
 from deepteams.common.errors import ConfigError, LogError, ProtocolError
 from deepteams.common.scenario import Scenario, load_text
 from deepteams.common.wire import VERSION, Deep, Event, Keys, Message, Report, Round, Shapes, State, decode
@@ -184,6 +185,16 @@ def open_recording(opts: RecorderOptions) -> Recorder:
     return rec
 
 
+_RESERVED = 64  # channels kept for the derived ones (about 10) when keys have used the rest
+
+MIRROR_AGENTS = 2000
+"""Up to this many agents every key of the run also gets its JSON channel (the message as JSON
+for a viewer) and every liveliness token its channel; beyond, only the raw channels (which
+replay, analysis and ``deepteams log`` read) and the derived scene and plots. Seven channels an
+agent would pass an MCAP file's 65535 (:data:`.writer.MAX_CHANNELS`) at 9363 agents; a file of
+10^4 agents has about 30000 raw channels."""
+
+
 @dataclass
 class _Channel:
     written: int = 0
@@ -211,6 +222,9 @@ class Recorder:
         self.published: dict[str, int] = {}
         self.senders: set[int] = set()
         self.malformed = 0
+        self.over_channel_limit = 0  # samples not written: the file had no channel left
+        # Each key's JSON mirror and each token's channel only up to MIRROR_AGENTS agents.
+        self.mirror = sc is None or sc.n <= MIRROR_AGENTS
         self.bad_reports = 0
         self.liveliness = 0
         self.derived_written = 0
@@ -249,8 +263,16 @@ class Recorder:
             view.log(TF_TOPIC, *self._derived_schemas[TF_TOPIC], self._frame, self.started_ns)
 
     # -- writing
-    def _ensure(self, topic: str, name: str, schema: Mapping[str, Any]) -> None:
+    def _ensure(self, topic: str, name: str, schema: Mapping[str, Any], *, of_key: bool = False) -> None:
+        """The channel ``topic``; ``of_key``: a run key's (raw, JSON or token) channel, refused
+        (ChannelLimitError) once only :data:`_RESERVED` channels are left, so the derived
+        channels (the log saying so among them) always have theirs."""
         if topic not in self._topics:
+            if of_key and self.log.channel_count >= writer.MAX_CHANNELS - _RESERVED:
+                raise ChannelLimitError(
+                    f"{topic}: this file already has {self.log.channel_count} channels, the most "
+                    f"an MCAP file can hold (its channel ids are 16-bit) less {_RESERVED} kept for "
+                    "the derived channels")
             self.log.channel(topic, name, schema)
             self._topics.add(topic)
             self._schemas[topic] = (name, schema)
@@ -285,7 +307,8 @@ class Recorder:
         """One received sample; never raises for anything the sample contains.
 
         ``cached``: it comes from a caching publisher (an advanced publisher's source info, a
-        process cache's attachment, or a reply to the history query), which may send it again. A duplicate (:mod:`.dedup`) is counted on its channel and dropped.
+        process cache's attachment, or a reply to the history query), which may send it again.
+        A duplicate (:mod:`.dedup`) is counted on its channel and dropped.
         """
         ch = self.channels[key]
         if not self.seen.first(key, payload, add=cached):
@@ -301,16 +324,25 @@ class Recorder:
             return
         stamp = msg.stamp_ns if 0 <= msg.stamp_ns < _UINT64 else t_ns
         seq = msg.seq if 0 <= msg.seq < _UINT32 else 0
-        js = wire_json(msg)
+        js = wire_json(msg) if self.mirror else None
         try:
-            if key not in self._topics:
-                self._ensure(key, schema_name(type(msg)), wire_schema(type(msg)))
-            self.log.write(key, js, log_time_ns=t_ns, publish_time_ns=stamp, sequence=seq)
+            if js is not None:
+                if key not in self._topics:
+                    self._ensure(key, schema_name(type(msg)), wire_schema(type(msg)), of_key=True)
+                self.log.write(key, js, log_time_ns=t_ns, publish_time_ns=stamp, sequence=seq)
+            self._write_raw(t_ns, key, payload, stamp, seq)
+        except ChannelLimitError as exc:  # not in the file: not written, and said so; still
+            ch.written -= 1              # counted against its sender's Report and drawn
+            ch.bytes -= len(payload)
+            self._over_limit(t_ns, str(exc))
+            self.senders.add(msg.sender)
+            self._derive(t_ns, key, msg)
+            return
         except LogError as exc:  # e.g. another message type on a key already seen
             self._malformed(t_ns, key, payload, str(exc))
             return
-        self._write_raw(t_ns, key, payload, stamp, seq)
-        self._serve(key, js, t_ns)
+        if js is not None:
+            self._serve(key, js, t_ns)
         ch.seqs.add(msg.seq)
         self.senders.add(msg.sender)
         self._derive(t_ns, key, msg)
@@ -382,11 +414,20 @@ class Recorder:
             logged += 1
         return logged
 
+    def _over_limit(self, t_ns: int, why: str) -> None:
+        self.over_channel_limit += 1
+        if self.over_channel_limit == 1:
+            self._log_line(t_ns, t_ns, foxglove.LogLevel.ERROR, "recorder", f"not recorded: {why}")
+
     def _malformed(self, t_ns: int, key: str, payload: bytes, why: str) -> None:
         ch = self.channels[key]
         ch.malformed += 1
         self.malformed += 1
-        self._write_raw(t_ns, key, payload, t_ns, 0)
+        try:
+            self._write_raw(t_ns, key, payload, t_ns, 0)
+        except ChannelLimitError as exc:
+            self._over_limit(t_ns, str(exc))
+            return
         if self.malformed <= _MAX_MALFORMED_LOGS:
             self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
                            f"malformed sample on {key} ({len(payload)} bytes): {why}")
@@ -394,7 +435,7 @@ class Recorder:
     def _write_raw(self, t_ns: int, key: str, payload: bytes, publish_ns: int, seq: int) -> None:
         """The exact payload on ``raw/<key>`` (same times and sequence as its JSON)."""
         topic = raw_topic(key)
-        self._ensure(topic, RAW_SCHEMA_NAME, RAW_SCHEMA)
+        self._ensure(topic, RAW_SCHEMA_NAME, RAW_SCHEMA, of_key=True)
         data = {"encoding": "msgpack", "data": base64.b64encode(payload).decode("ascii")}
         self.log.write(topic, data, log_time_ns=t_ns, publish_time_ns=publish_ns, sequence=seq)
 
@@ -441,9 +482,11 @@ class Recorder:
 
     def on_liveliness(self, t_ns: int, key: str, alive: bool) -> None:
         self.liveliness += 1
+        if not self.mirror:
+            return  # counted; a channel per agent's token only where keys are mirrored
         self._live_seq[key] += 1
         try:
-            self._ensure(key, LIVELINESS_SCHEMA_NAME, LIVELINESS_SCHEMA)
+            self._ensure(key, LIVELINESS_SCHEMA_NAME, LIVELINESS_SCHEMA, of_key=True)
             message = {"key": key, "alive": alive}
             self.log.write(key, message, log_time_ns=t_ns, sequence=self._live_seq[key] % _UINT32)
             self._serve(key, message, t_ns)
@@ -498,7 +541,9 @@ class Recorder:
             "complete": totals["missing"] == 0 and not unreported,
             "totals": {**totals, "channels": len(per_channel), "liveliness": self.liveliness,
                        "derived": self.derived_written, "derived_errors": self.derived_errors,
-                       "bad_reports": self.bad_reports, "mcap_messages": self.log.messages_written},
+                       "bad_reports": self.bad_reports, "mcap_messages": self.log.messages_written,
+                       "over_channel_limit": self.over_channel_limit},
+            "mirrored": self.mirror,
             "senders_reported": sorted(self.reports),
             "senders_unreported": unreported,
             # ``written`` counts the earlier segments' messages too (those it continues)

@@ -100,6 +100,14 @@ def compression() -> CompressionType:
 # JSON
 
 
+MAX_CHANNELS = 65535
+"""Channels one file can hold: MCAP's channel ids are 16-bit."""
+
+
+class ChannelLimitError(LogError):
+    """A new channel in a file that has :data:`MAX_CHANNELS` already."""
+
+
 def _json_default(value: Any) -> Any:
     if isinstance(value, np.ndarray | np.generic):
         return value.tolist()
@@ -352,6 +360,11 @@ class LogWriter:
         if self._finished:
             raise LogError(f"{self.path}: the log is finished; open a new LogWriter")
 
+    @property
+    def channel_count(self) -> int:
+        """Channels registered so far (at most :data:`MAX_CHANNELS`)."""
+        return len(self._channels)
+
     def _flush(self) -> None:
         self._writer.flush()
         self._last_flush = time.monotonic()
@@ -374,6 +387,10 @@ class LogWriter:
                 schema_name, SchemaEncoding.JSONSchema, schema_data
             )
             self._schemas[key] = schema_id
+        if len(self._channels) >= MAX_CHANNELS:
+            raise ChannelLimitError(
+                f"{topic}: this file already has {len(self._channels)} channels, the most an MCAP "
+                "file can hold (its channel ids are 16-bit)")
         channel_id = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id, metadata)
         self._channels[topic] = _ChannelInfo(channel_id, schema_name, schema_data)
         return channel_id

@@ -32,7 +32,8 @@ with zenoh.open(make_config("router", listen=[ep])) as router, \
 
     def on_sample(s):
         att = s.attachment
-        live.append([str(s.key_expr), decode(s.payload.to_bytes()).seq, att is not None and att.to_bytes() == CACHED])
+        marked = att is not None and att.to_bytes() == CACHED
+        live.append([str(s.key_expr), decode(s.payload.to_bytes()).seq, marked])
         if len(live) == 10:
             got_live.set()
 
@@ -51,8 +52,9 @@ with zenoh.open(make_config("router", listen=[ep])) as router, \
                if r.ok is not None]
     whole = [r.ok is not None for r in rec.get(history_selector(root, 99), target=zenoh.QueryTarget.ALL,
                                                consolidation=zenoh.ConsolidationMode.NONE, timeout=10.0)]
+    pubs = [p for o in outs for p in o._publishers.values()]
     print(json.dumps({"live": live, "replies": replies, "whole": len(whole),
-                      "advanced": sum(type(p).__name__ == "CachingPublisher" for o in outs for p in o._publishers.values())}))
+                      "advanced": sum(type(p).__name__ == "CachingPublisher" for p in pubs)}))
 """
 
 
