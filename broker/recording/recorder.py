@@ -219,7 +219,8 @@ class Recorder:
         self.shapes = Shapes(sc.d_x, sc.d_u) if sc is not None else None
         self.channels: dict[str, _Channel] = defaultdict(_Channel)
         self.reports: dict[int, dict[str, int]] = {}
-        self.published: dict[str, int] = {}
+        self.published: dict[str, int] = {}  # key -> messages on it, summed over the Reports
+        self._listed: dict[str, int] = defaultdict(int)  # key -> how many Reports count it
         self.senders: set[int] = set()
         self.malformed = 0
         self.over_channel_limit = 0  # samples not written: the file had no channel left
@@ -473,12 +474,19 @@ class Recorder:
         except ValueError:
             self.bad_reports += 1
             return
+        # The sums over all Reports, kept up to date with this one's counts (a repeated Report
+        # replaces its sender's earlier one): O(its keys), not O(all Reports) per Report, which
+        # made the 10^4 closing Reports of a grouped run take the recorder minutes.
+        published, listed = self.published, self._listed
+        for k, v in self.reports.get(msg.sender, {}).items():
+            published[k] -= v
+            listed[k] -= 1
+            if not listed[k]:  # no Report counts this key any more
+                del published[k], listed[k]
+        for k, v in per_key.items():
+            published[k] = published.get(k, 0) + v
+            listed[k] += 1
         self.reports[msg.sender] = per_key
-        published: dict[str, int] = defaultdict(int)
-        for counts in self.reports.values():
-            for k, v in counts.items():
-                published[k] += v
-        self.published = dict(published)
 
     def on_liveliness(self, t_ns: int, key: str, alive: bool) -> None:
         self.liveliness += 1

@@ -8,6 +8,7 @@ mcap reader (replay's iter_raw).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from broker_procs import simulated_samples
@@ -76,3 +77,26 @@ def test_a_file_out_of_channels_records_the_rest_and_says_so(tmp_path: Path, mon
     lines = [m.message["message"] for m in read_messages(out, topics=[LOG_TOPIC])]
     (said,) = [s for s in lines if s.startswith("not recorded:")]
     assert "16-bit" in said
+
+
+def test_a_later_report_replaces_its_senders_counts(tmp_path: Path) -> None:
+    """The published counts are kept up to date Report by Report (10^4 closing Reports were
+    quadratic): a sender's second Report replaces its first; the sums equal a recount."""
+    from deepteams.common.wire import Report, encode
+
+    sc = load("example1-constrained", overrides={"team.n": 3, "team.T": 2})
+    rec = open_recording(RecorderOptions("big", [], tmp_path / "again.mcap", scenario_text=sc.source,
+                                         scenario_name=sc.name, overrides={"team.n": 3, "team.T": 2}))
+    keys = Keys("big")
+    sent = [(0, {keys.state(0): 2, keys.register(0): 1}), (1, {keys.state(1): 2, keys.register(1): 0}),
+            (0, {keys.state(0): 5}), (1, {keys.state(1): 2, keys.register(1): 0})]
+    for t, (sender, per_key) in enumerate(sent):
+        rec.on_sample(rec.started_ns + 1 + t, keys.report(sender),
+                      encode(Report(sender, -1, t + 1, 1 + t, per_key=json.dumps(per_key))))
+    want: dict[str, int] = {}
+    for per_key in (sent[2][1], sent[3][1]):  # the last Report of each sender
+        for k, v in per_key.items():
+            want[k] = want.get(k, 0) + v
+    assert rec.published == want and keys.register(0) not in rec.published
+    assert rec.published[keys.register(1)] == 0  # counted by a Report, as zero
+    rec.finish(drain="test")
