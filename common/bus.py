@@ -24,7 +24,7 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from deepteams.common.cache import CACHED, ProcessCache
+from deepteams.common.cache import CACHED, ProcessCache, SessionPut
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
@@ -285,7 +285,7 @@ class Outbox:
     bytes: int = 0
     per_key: dict[str, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0, -1]))
     cache: int = field(default_factory=publisher_cache)
-    _publishers: dict[str, zenoh.Publisher | CachingPublisher] = field(default_factory=dict)
+    _publishers: dict[str, zenoh.Publisher | CachingPublisher | SessionPut] = field(default_factory=dict)
     _seq: dict[str, int] = field(default_factory=dict)
     _counts_fd: int | None = None
     _counts_len: int = 1024
@@ -328,10 +328,12 @@ class Outbox:
         self._seq[key] = seq
         return seq
 
-    def publisher(self, key: str) -> zenoh.Publisher | CachingPublisher:
+    def publisher(self, key: str) -> zenoh.Publisher | CachingPublisher | SessionPut:
         pub = self._publishers.get(key)
         if pub is None:
-            if self.cache > 0 and self.shared is None:
+            if self.shared is not None:
+                pub = SessionPut(self.session, key)
+            elif self.cache > 0:
                 pub = CachingPublisher(self.session, key, self.cache)
             else:
                 pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)

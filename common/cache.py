@@ -23,7 +23,7 @@ from collections import deque
 
 import zenoh
 
-__all__ = ["CACHED", "ProcessCache", "cache_key"]
+__all__ = ["CACHED", "ProcessCache", "SessionPut", "cache_key"]
 
 CACHED = b"c"
 """Attachment of a live sample whose publisher keeps it in a :class:`ProcessCache`."""
@@ -70,3 +70,21 @@ class ProcessCache:
 
     def undeclare(self) -> None:
         self._queryable.undeclare()
+
+
+class SessionPut:
+    """Puts on ``key`` straight from the session, with no publisher declared: what a group's
+    agents publish through (the :class:`~deepteams.common.bus.Outbox` interface: ``put``,
+    ``key_expr``, ``undeclare``). A declared publisher makes its session register an interest
+    in the key's subscribers with the router, which matches every later declaration (each
+    agent's token, each queryable) against all of them: 3 per agent, 30000 at 10^4 agents."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._session, self.key_expr = session, zenoh.KeyExpr(key)
+
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        self._session.put(self.key_expr, payload, congestion_control=zenoh.CongestionControl.BLOCK,
+                          attachment=attachment)
+
+    def undeclare(self) -> None:
+        pass  # nothing was declared
