@@ -188,7 +188,7 @@ def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: 
     ``peers`` (consensus mode): the agents' endpoints, which a restarted recorder (segment > 0)
     connects to itself: the peers connected to the first one and do not reconnect."""
     from deepteams.broker.recording.loop import record
-    from deepteams.broker.recording.recorder import RecorderOptions
+    from deepteams.broker.recording.opening import RecorderOptions
 
     ready_r, ready_w = os.pipe()
     if opts.foxglove is not None:

@@ -30,7 +30,7 @@ def _recording(path: Path) -> Path:
 
 def cmd_record(args: argparse.Namespace) -> int:
     from deepteams.broker.recording.loop import record
-    from deepteams.broker.recording.recorder import RecorderOptions
+    from deepteams.broker.recording.opening import RecorderOptions
 
     text, name, overrides = "", "scenario", {}
     if args.scenario:

@@ -8,7 +8,9 @@ The recorder
     ``channels`` (the derived Foxglove scene, frame, log and plot channels), ``panels`` (the
     viewer layout shipped beside every recording), ``live`` (the live view on the Foxglove
     WebSocket protocol, reachable with either subprotocol name), ``recorder`` (the bookkeeping:
-    decode, write, count, derive; no Zenoh), ``loop`` (the process: subscriptions, ready byte, drain, finish).
+    decode, write, count, derive; no Zenoh), ``opening`` (what a recording is opened with: the
+    options, their checks, the run's metadata, the new file), ``loop`` (the process:
+    subscriptions, ready byte, drain, finish).
 
 Nothing is imported here: reading a log needs neither Zenoh nor the recorder.
 """

@@ -1,6 +1,6 @@
 """The live view: the recorder's JSON channels served to Foxglove-compatible viewers while a run goes.
 
-With ``foxglove_port`` (:class:`.recorder.RecorderOptions`) the same JSON and derived channels
+With ``foxglove_port`` (:class:`.opening.RecorderOptions`) the same JSON and derived channels
 are also served on the Foxglove WebSocket protocol (``foxglove-sdk``) on 127.0.0.1.
 
 Both subprotocol names

@@ -58,13 +58,8 @@ import zenoh
 
 from deepteams.broker.recording.journal import Journal, journal_path
 from deepteams.broker.recording.live import LiveView
-from deepteams.broker.recording.recorder import (
-    Recorder,
-    RecorderOptions,
-    check_options,
-    faults_path,
-    open_recording,
-)
+from deepteams.broker.recording.opening import RecorderOptions, check_options, faults_path, open_recording
+from deepteams.broker.recording.recorder import Recorder
 from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.cache import CACHED
 from deepteams.common.errors import ConfigError

@@ -14,7 +14,7 @@ from matplotlib.figure import Figure
 from deepteams.agents.plotting import plot_swarm
 from deepteams.broker.analysis import ARRAYS, analyze, scalars, trajectory_from_log
 from deepteams.broker.recording.layout import META_RUN
-from deepteams.broker.recording.recorder import RecorderOptions, open_recording
+from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.broker.recording.writer import LogWriter
 from deepteams.common.cost import max_violation, team_cost
 from deepteams.common.errors import LogError

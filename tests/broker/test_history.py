@@ -9,7 +9,7 @@ import pytest
 from broker_procs import simulated_samples
 
 from deepteams.broker.analysis import analyze
-from deepteams.broker.recording.recorder import RecorderOptions, open_recording
+from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.common.scenario import load
 from deepteams.common.wire import Keys
 

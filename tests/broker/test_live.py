@@ -27,7 +27,7 @@ from deepteams.broker.recording.layout import (
     TF_TOPIC,
 )
 from deepteams.broker.recording.live import OLD_SUBPROTOCOL, SDK_SUBPROTOCOL, LiveView, rename_request
-from deepteams.broker.recording.recorder import RecorderOptions, open_recording
+from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.common.scenario import load
 from deepteams.common.wire import Keys
 

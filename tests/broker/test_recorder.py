@@ -32,8 +32,8 @@ from deepteams.broker.recording.layout import (
     wire_schema,
 )
 from deepteams.broker.recording.loop import record
+from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
-from deepteams.broker.recording.recorder import RecorderOptions, open_recording
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, LogWriter, decode_raw
 from deepteams.broker.replay import iter_raw
 from deepteams.common.bus import free_endpoint, make_config

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from deepteams.broker.analysis import analyze
+from deepteams.broker.recording.opening import JOURNAL_ENV
 from deepteams.broker.recording.reader import read_messages
-from deepteams.broker.recording.recorder import JOURNAL_ENV
 from deepteams.common.bus import CACHE_ENV
 
 pytestmark = pytest.mark.processes

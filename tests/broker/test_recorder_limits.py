@@ -15,8 +15,9 @@ from broker_procs import simulated_samples
 
 from deepteams.broker.recording import writer
 from deepteams.broker.recording.layout import LOG_TOPIC, RAW_PREFIX
+from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.broker.recording.reader import read_messages
-from deepteams.broker.recording.recorder import MIRROR_AGENTS, RecorderOptions, open_recording
+from deepteams.broker.recording.recorder import MIRROR_AGENTS
 from deepteams.broker.replay import iter_raw
 from deepteams.common.scenario import load
 from deepteams.common.wire import Keys
