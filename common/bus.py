@@ -238,8 +238,8 @@ class CachingPublisher:
             # no heartbeats: nothing is sent besides the samples.
             sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
 
-    def put(self, payload: bytes) -> None:
-        self._adv.put(payload)
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        self._adv.put(payload, attachment=attachment)
 
     @property
     def key_expr(self) -> zenoh.KeyExpr:

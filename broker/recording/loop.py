@@ -1,6 +1,6 @@
 """The recorder as a process: Zenoh subscriptions, the ready byte, the loop and the drain.
 
-:func:`record` opens the recording (:func:`.recorder.open_recording`), feeds the
+:func:`record` opens the recording (:func:`.opening.open_recording`), feeds the
 :class:`.recorder.Recorder` what Zenoh delivers and finishes the file.
 
 Ready / finish protocol (how a supervisor drives it)
