@@ -372,9 +372,9 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
                 inbox.subscribe(session, keys.ctl("stop"), "stop")]
         for a in agents:
             # Every publisher this agent will use, declared before it registers: a declaration
-            # makes the router recompute its routes (O(its key expressions) each), so 10^4
-            # grouped agents declaring their state publishers at step 0 and their Report
-            # publishers at the stop made those two moments quadratic in n.
+            # makes the router recompute its routes (O(its key expressions) each), so agents
+            # declaring their state publishers at step 0 and their Report publishers at the
+            # stop made those two moments slow. (A group declares none: common/cache.py.)
             for key in (keys.register(a.i), a.state_key, keys.report(a.i)):
                 a.out.publisher(key)
         tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]

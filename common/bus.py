@@ -268,8 +268,9 @@ class Outbox:
     (default :func:`publisher_cache`) for a recorder that subscribes later (after a crash) and
     numbers them (sample-miss detection without heartbeats: no extra traffic); ``cache`` 0
     declares plain publishers. With ``shared`` (a group process's one
-    :class:`~deepteams.common.cache.ProcessCache`) the publishers are plain and the samples
-    are kept there instead.
+    :class:`~deepteams.common.cache.ProcessCache`) nothing is declared: the puts go straight
+    from the session (:class:`~deepteams.common.cache.SessionPut`) and the samples are kept
+    in ``shared``.
 
     :meth:`persist` keeps the counts in a small file, rewritten after every put, from which a
     restarted process continues them: its closing Report then counts the whole run's messages,
@@ -291,7 +292,7 @@ class Outbox:
     _counts_len: int = 1024
     _counts_run: str = ""
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
-    shared: ProcessCache | None = None  # the process's one cache (a group): plain publishers then
+    shared: ProcessCache | None = None  # the process's one cache (a group): session puts then
     _quoted: dict[str, str] = field(default_factory=dict)  # key -> its JSON string
     _counts_head: str | None = None  # the counts file's constant part (made at the first put)
 

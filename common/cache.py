@@ -3,10 +3,11 @@
 A process of one agent publishes on a few keys, each through a Zenoh advanced publisher with its
 own cache (deepteams.common.bus.CachingPublisher): each is a publisher and a queryable the
 router has to match against everything it holds, so a group process of K agents declared 3K
-queryables and 10^4 grouped agents made the router's work at launch quadratic in n (a
-10^4-agent, K = 500 run: 57 s with those caches, 26 s with none; benchmarks/bench_group.py).
-A group process instead publishes on plain publishers and keeps the last samples of all its
-keys here, behind one queryable, answering the recorder's history query
+queryables and 10^4 grouped agents made the router's work at launch quadratic in n. A group
+process instead puts straight from its session (:class:`SessionPut`: no publisher, hence no
+interest declared either) and keeps the last samples of all its keys here, behind one
+queryable (a 10^4-agent, K = 500 run, benchmarks/bench_group.py: 22-24 s against 43-247 s
+with a cache and a publisher per key), answering the recorder's history query
 (deepteams.broker.recording.loop.history_selector) like the advanced publishers' caches do:
 the last ``_max`` samples of each key, replied on the publication keys.
 
