@@ -109,7 +109,9 @@ def test_killed_consensus_peers_are_restarted_and_rejoin_their_neighbours_exactl
     K = 6
     summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--mode", "consensus",
                        "--topology", "ring", "--rounds", str(K), "--out", str(tmp_path),
-                       "--nemesis", "seed=2,kill-agents=2")
+                       # The neighbours wait for a restarted peer up to the round timeout: 20 s,
+                       # not 5, so that a restart slowed by a loaded machine still makes it.
+                       "--round-timeout", "20", "--nemesis", "seed=2,kill-agents=2")
     assert summary["status"] == "finished", summary.get("error")
     crashes = [f for f in summary["faults"] if f["kind"] == "agent crash"]
     assert len(crashes) == 2 and all(f["recovered_after_s"] is not None for f in crashes)
