@@ -59,6 +59,25 @@ def _recording_line(rec: dict | None) -> str:
             f"against the senders' reports{'' if rec['complete'] else ', INCOMPLETE'})")
 
 
+STEP_TIMEOUT_S = 5.0
+STEP_TIMEOUT_S_PER_AGENT = 0.002
+REGISTER_TIMEOUT_S = 60.0
+REGISTER_TIMEOUT_S_PER_AGENT = 0.01
+
+
+def run_step_timeout(given: float | None, n: int) -> float:
+    """``deepteams run``'s step timeout: ``--step-timeout`` if given, else 5 s or 2 ms per agent,
+    whichever is more (a step of 10^4 grouped agents takes 2-3 s on 2 cores; a fixed 5 s made
+    stragglers of a slow machine's steps, and a run with stragglers is no longer exact)."""
+    return given if given is not None else max(STEP_TIMEOUT_S, STEP_TIMEOUT_S_PER_AGENT * n)
+
+
+def run_register_timeout(n: int) -> float:
+    """How long ``deepteams run``'s server waits for every agent to register: 60 s or 10 ms per
+    agent, whichever is more (10^4 grouped agents were seen registering in 8-60 s here)."""
+    return max(REGISTER_TIMEOUT_S, REGISTER_TIMEOUT_S_PER_AGENT * n)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from deepteams.agents.supervisor import RunOptions, supervise
 
@@ -74,7 +93,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     summary = supervise(RunOptions(
         scenario=sc, mode=args.mode, method=args.method, out=args.out, run=args.run,
-        listen=args.listen, step_timeout=args.step_timeout, period=args.period,
+        listen=args.listen, step_timeout=run_step_timeout(args.step_timeout, sc.n),
+        register_timeout=run_register_timeout(sc.n), period=args.period,
         progress=not args.no_progress and not args.json, timeout=args.timeout,
         consensus=consensus, record=not args.no_record, foxglove=args.foxglove,
         secure=args.secure, certs=args.certs, restarts=args.restarts, nemesis=args.nemesis,
@@ -218,9 +238,9 @@ def add_all(sub) -> None:
                                  "(default: a fresh one)")
     p.add_argument("--listen", metavar="ENDPOINT",
                    help="the cloud server's Zenoh endpoint (default: a free loopback TCP port)")
-    p.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
+    p.add_argument("--step-timeout", type=float, default=None, metavar="S",
                    help="seconds the server waits for a step's states before using stragglers' "
-                        "last values (default 5)")
+                        "last values (default 5, or 2 ms per agent if more)")
     p.add_argument("--period", type=float, default=0.0, metavar="S",
                    help="real-time pacing: seconds per control step (default 0: lockstep, as "
                         "fast as possible)")
