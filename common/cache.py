@@ -6,8 +6,9 @@ router has to match against everything it holds, so a group process of K agents 
 queryables and 10^4 grouped agents made the router's work at launch quadratic in n. A group
 process instead puts straight from its session (:class:`SessionPut`: no publisher, hence no
 interest declared either) and keeps the last samples of all its keys here, behind one
-queryable (a 10^4-agent, K = 500 run, benchmarks/bench_group.py: 22-24 s against 43-247 s
-with a cache and a publisher per key), answering the recorder's history query
+queryable (a 10^4-agent, K = 500 run, benchmarks/bench_group.py: 22-24 s, against 42.6 s
+with a declared publisher per key and 57-247 s with an advanced publisher and its cache per
+key), answering the recorder's history query
 (deepteams.broker.recording.loop.history_selector) like the advanced publishers' caches do:
 the last ``_max`` samples of each key, replied on the publication keys.
 
@@ -88,4 +89,4 @@ class SessionPut:
                           attachment=attachment)
 
     def undeclare(self) -> None:
-        pass  # nothing was declared
+        """A no-op, for the Outbox's interface: nothing was declared."""

@@ -126,9 +126,10 @@ def scene_style(sc: Scenario | None) -> foxglove.SceneStyle:
 def trail_steps(steps: Mapping[int, Any], limit: int = TRAIL_POINTS) -> list[int]:
     """The steps (keys of ``steps``, >= 0) a trail draws, in order: all of them up to ``limit``;
     beyond, every one of the last ``limit // 2`` steps and, before them, the multiples of the
-    smallest power of 2 that keeps the others within ``limit - limit // 2``. O(limit) per call:
-    a scene update no longer grows with the length of the run, and a step's points stay put
-    while the run goes on (the stride only doubles now and then).
+    smallest power of 2 that keeps the others within ``limit - limit // 2``. O(limit) lookups
+    and one pass over the keys for the last step (``max``, at C speed; states may arrive out of
+    order): a scene update no longer grows with the length of the run, and a step's points stay
+    put while the run goes on (the stride only doubles now and then).
 
     >>> trail_steps(dict.fromkeys(range(10)), limit=8)
     [0, 2, 4, 6, 7, 8, 9]

@@ -16,15 +16,16 @@ import pytest
 from sessions import Node
 
 from deepteams.agents.cli import main
+from deepteams.broker.recording.loop import history_selector
 from deepteams.common.bus import free_endpoints
-from deepteams.common.security import cache_query, router_access_control, tls_endpoint
+from deepteams.common.security import router_access_control, tls_endpoint
 
 pytestmark = pytest.mark.processes
 
 RUN = "sec2"
 ROOT = f"deepteams/{RUN}"
 N = 4
-HISTORY = f"{cache_query(ROOT)}?_max=64;_anyke"  # as zenoh's advanced subscriber asks
+HISTORY = history_selector(ROOT)  # the recorder's own history query
 
 
 @pytest.fixture(scope="module")
