@@ -342,7 +342,10 @@ class Outbox:
         return pub
 
     def put(self, key: str, msg: Message) -> int:
-        payload = encode(msg)
+        return self.put_payload(key, encode(msg), msg.seq)
+
+    def put_payload(self, key: str, payload: bytes, seq: int) -> int:
+        """:meth:`put` of a message already encoded, ``seq`` its sequence number."""
         if self.shared is None:
             self.publisher(key).put(payload)
         else:
@@ -353,7 +356,7 @@ class Outbox:
         entry = self.per_key[key]
         entry[0] += 1
         entry[1] += len(payload)
-        entry[2] = msg.seq
+        entry[2] = seq
         if self._counts_fd is not None:  # counted once handed to Zenoh
             saved = self._counts_json().encode()
             self._counts_len = max(self._counts_len, len(saved))  # pad over any longer earlier one

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import msgpack
 import numpy as np
@@ -26,7 +26,7 @@ from deepteams.common.errors import ProtocolError
 __all__ = [
     "VERSION", "MAX_PAYLOAD", "CLOUD", "SUPERVISOR", "Shapes", "Message", "Register", "Params",
     "State", "Deep", "Control", "Event", "Round", "Report", "encode", "decode", "Keys",
-    "MESSAGE_TYPES", "rows",
+    "MESSAGE_TYPES", "rows", "encode_round", "decode_round",
 ]
 
 VERSION = 2  # 2: one m-row aggregate for every team structure (deepteams.common.structures)
@@ -325,6 +325,38 @@ def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message
         raise ProtocolError(f"sender {header[0]} does not match the key's sender {sender}")
     return cls(*header, **values)
 
+
+
+def encode_round(sender: int, step: int, seq: int, stamp_ns: int, round: int,
+                 z: tuple[float, ...]) -> bytes:
+    """``encode(Round(sender, step, seq, stamp_ns, round=round, z=z))`` in one packer call,
+    byte for byte, for ``z`` a tuple of Python floats (what the consensus rounds hold)."""
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack((Round.TAG, VERSION, sender, step, seq, stamp_ns, round, z))
+
+
+def decode_round(payload: bytes, sender: int) -> tuple[int, int, tuple[float, ...]]:
+    """(step, round, z) of a Round from ``sender``, as ``decode(payload, expect=Round,
+    sender=sender)`` validates it: what :func:`encode_round` writes passes one test here,
+    anything else goes through :func:`decode` (which accepts or rejects it)."""
+    if len(payload) <= MAX_PAYLOAD:
+        try:
+            raw = msgpack.unpackb(payload, raw=False, use_list=True, max_bin_len=0, max_ext_len=0,
+                                  max_map_len=0, max_str_len=0, max_array_len=1 << 16)
+        except Exception:  # noqa: BLE001 - decode says what is wrong
+            raw = None
+        if type(raw) is list and len(raw) == 8:
+            tag, version, who, step, seq, stamp, r, z = raw
+            if (type(tag) is int and tag == Round.TAG and type(version) is int and version == VERSION
+                    and type(who) is int and who == sender and type(step) is int
+                    and type(seq) is int and type(stamp) is int and type(r) is int
+                    and type(z) is list and all(type(a) is float for a in z)
+                    and all(map(math.isfinite, z))):
+                return step, r, tuple(z)
+    msg = cast(Round, decode(payload, None, expect=Round, sender=sender))
+    return msg.step, msg.round, msg.z
 
 def rows(values: tuple[float, ...], count: int, d: int, name: str) -> np.ndarray:
     """A decoded stack of ``count`` vectors of length d as an array (count, d); ProtocolError if not."""

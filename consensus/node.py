@@ -45,7 +45,7 @@ from deepteams.common.rhc import HorizonTemplate
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
-from deepteams.common.wire import Keys, Register, Round, State, decode
+from deepteams.common.wire import Keys, Register, Round, State, decode_round, encode_round
 from deepteams.consensus.flood import run_flood
 from deepteams.consensus.iterate import chebyshev_omegas
 from deepteams.consensus.mailbox import RoundMailbox
@@ -152,21 +152,20 @@ class Node:
 
     def _round(self, j: int, payload: bytes) -> None:
         try:
-            msg = decode(payload, None, expect=Round, sender=j)
+            step, r, z = decode_round(payload, j)
         except ProtocolError:
             self.dropped += 1
             return
-        if msg.step < 0:  # a registration flood message: [chunks, chunk, entries...]
-            z = msg.z
+        if step < 0:  # a registration flood message: [chunks, chunk, entries...]
             if len(z) < 2 or not 1 <= z[0] == int(z[0]) or not 0 <= z[1] == int(z[1]) < z[0]:
                 self.dropped += 1
                 return
-            self.flood_buf.setdefault((msg.step, msg.round), {}).setdefault(j, {})[int(z[1])] = z
+            self.flood_buf.setdefault((step, r), {}).setdefault(j, {})[int(z[1])] = z
             return
-        got = self.buffer.get((msg.step, msg.round))
+        got = self.buffer.get((step, r))
         if got is None:
-            got = self.buffer[(msg.step, msg.round)] = {}
-        got[j] = msg.z
+            got = self.buffer[(step, r)] = {}
+        got[j] = z
 
     def drain(self) -> None:
         items = self.inbox.items
@@ -221,7 +220,8 @@ class Node:
         items = inbox.items
         for r in range(R):
             sent[(step, r)] = [z]
-            out.put(key, Round(me, step, out.next_seq(key), time.time_ns(), round=r, z=z))
+            seq = out.next_seq(key)
+            out.put_payload(key, encode_round(me, step, seq, time.time_ns(), r, z), seq)
             deadline = None
             while True:
                 while items:  # what has arrived (buffered by sender: only neighbours')
