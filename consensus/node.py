@@ -216,7 +216,7 @@ class Node:
         timeout = self.opts.round_timeout
         omegas = [float(o) for o in omegas]
         degree, me = len(nbrs), self.i
-        inbox, handle = self.inbox, self._handle
+        inbox, handle, on_round = self.inbox, self._handle, self._round
         items = inbox.items
         for r in range(R):
             sent[(step, r)] = [z]
@@ -225,7 +225,11 @@ class Node:
             deadline = None
             while True:
                 while items:  # what has arrived (buffered by sender: only neighbours')
-                    handle(items.popleft())
+                    item = items.popleft()
+                    if type(item[0]) is int:  # a neighbour's round: _handle's common case
+                        on_round(*item)
+                    else:
+                        handle(item)
                 if self.stop:
                     raise _Stopped
                 got = buffer.get((step, r))
