@@ -260,6 +260,11 @@ class CachingPublisher:
         self._adv.undeclare()
 
 
+_SLOT = b"%20d, %20d, %20d"  # one key's messages, bytes and last sequence in the counts file
+_SLOT_LEN = len(_SLOT % (0, 0, 0))
+_PAGE = 4096
+
+
 @dataclass
 class Outbox:
     """Publishes encoded messages and counts messages, bytes and the last sequence per key.
@@ -272,8 +277,11 @@ class Outbox:
     from the session (:class:`~deepteams.common.cache.SessionPut`) and the samples are kept
     in ``shared``.
 
-    :meth:`persist` keeps the counts in a small file, rewritten after every put, from which a
-    restarted process continues them: its closing Report then counts the whole run's messages,
+    :meth:`persist` keeps the counts in a small JSON file from which a restarted process
+    continues them: each key's [messages, bytes, last sequence] has a fixed-width place in it,
+    rewritten by one small ``pwrite`` per put (within one page: a kill cannot tear it; the
+    whole file is written only when a key is new), and the totals are their sums. The
+    restarted process's closing Report then counts the whole run's messages,
     the killed process's too. A message counts once Zenoh took it; one still in Zenoh's send
     queue when a SIGKILL came never left the process: the file keeps each killed process's
     last sequence number per key (``killed_last``), so that :func:`lost_with_killed` can tell
@@ -289,12 +297,11 @@ class Outbox:
     _publishers: dict[str, zenoh.Publisher | CachingPublisher | SessionPut] = field(default_factory=dict)
     _seq: dict[str, int] = field(default_factory=dict)
     _counts_fd: int | None = None
-    _counts_len: int = 1024
+    _counts_len: int = 0  # the counts file's length: a rewrite pads over all of it
     _counts_run: str = ""
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
     shared: ProcessCache | None = None  # the process's one cache (a group): session puts then
-    _quoted: dict[str, str] = field(default_factory=dict)  # key -> its JSON string
-    _counts_head: str | None = None  # the counts file's constant part (made at the first put)
+    _slots: dict[str, int] = field(default_factory=dict)  # key -> offset of its counts in the file
 
     def persist(self, path: Path, *, restore: bool, run: str) -> None:
         """Keep the counts in ``path``; ``restore``: continue those a killed process of the same
@@ -308,7 +315,6 @@ class Outbox:
                 saved = {}
             if saved.get("run") != run:
                 saved = {}
-            self.messages, self.bytes = int(saved.get("messages", 0)), int(saved.get("bytes", 0))
             self.killed_last = {k: [int(s) for s in v] for k, v in saved.get("killed_last", {}).items()}
             for key, (count, size, last) in saved.get("per_key", {}).items():
                 self.per_key[key] = [int(count), int(size), int(last)]
@@ -316,7 +322,11 @@ class Outbox:
                 # The killed process's last message on this key may still have been in Zenoh's
                 # send queue: if the recording lacks it, it was lost with the process.
                 self.killed_last.setdefault(key, []).append(int(last))
+            self.messages = sum(count for count, _, _ in self.per_key.values())
+            self.bytes = sum(size for _, size, _ in self.per_key.values())
         self._counts_fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        self._counts_len = os.fstat(self._counts_fd).st_size  # written over, never truncated
+        self._write_counts()
 
     def close(self) -> None:
         if self._counts_fd is not None:
@@ -358,26 +368,31 @@ class Outbox:
         entry[1] += len(payload)
         entry[2] = seq
         if self._counts_fd is not None:  # counted once handed to Zenoh
-            saved = self._counts_json().encode()
-            self._counts_len = max(self._counts_len, len(saved))  # pad over any longer earlier one
-            os.pwrite(self._counts_fd, saved.ljust(self._counts_len), 0)  # a kill cannot tear it
+            at = self._slots.get(key)
+            if at is None:
+                self._write_counts()
+            else:
+                os.pwrite(self._counts_fd, _SLOT % (entry[0], entry[1], entry[2]), at)
         return len(payload)
 
-    def _counts_json(self) -> str:
-        """The counts file's JSON object (what ``json.dumps`` of the counts gives), formatted
-        directly: the run id, the keys and ``killed_last`` are quoted once, not per put."""
-        quoted = self._quoted
-        parts = []
-        for key, (count, size, last) in self.per_key.items():
-            q = quoted.get(key)
-            if q is None:
-                q = quoted[key] = json.dumps(key)
-            parts.append(f"{q}: [{count}, {size}, {last}]")
-        if self._counts_head is None:
-            self._counts_head = f'{{"run": {json.dumps(self._counts_run)}, "killed_last": ' \
-                                f'{json.dumps(self.killed_last)}, '
-        return f'{self._counts_head}"messages": {self.messages}, "bytes": {self.bytes}, ' \
-               f'"per_key": {{{", ".join(parts)}}}}}'
+    def _write_counts(self) -> None:
+        """The whole counts file: the run, ``killed_last`` and a fixed-width place per key, none
+        across a page boundary (there one pwrite could be torn by a kill)."""
+        text = bytearray(b'{"run": %s, "killed_last": %s, "per_key": {'
+                         % (json.dumps(self._counts_run).encode(), json.dumps(self.killed_last).encode()))
+        for n, (key, (count, size, last)) in enumerate(self.per_key.items()):
+            head = b'%s%s: [' % (b", " if n else b"", json.dumps(key).encode())
+            at = len(text) + len(head)
+            if at // _PAGE != (at + _SLOT_LEN - 1) // _PAGE:  # spaces move it to the next page
+                text += b" " * (_PAGE - at % _PAGE)
+                at = len(text) + len(head)
+            text += head
+            self._slots[key] = at
+            text += _SLOT % (count, size, last) + b"]"
+        text += b"}}"
+        padded = bytes(text.ljust(self._counts_len))  # spaces over anything longer written before
+        self._counts_len = len(padded)
+        os.pwrite(self._counts_fd, padded, 0)
 
     def published_per_key(self) -> dict[str, int]:
         return {k: v[0] for k, v in self.per_key.items()}
