@@ -21,6 +21,7 @@ from typing import Any, ClassVar, cast
 import msgpack
 import numpy as np
 
+from deepteams.common import wirefast
 from deepteams.common.errors import ProtocolError
 
 __all__ = [
@@ -185,25 +186,20 @@ def _vec(v: Any) -> list[float]:
 
 
 def encode(msg: Message) -> bytes:
-    """msgpack bytes of ``msg``."""
-    body = []
-    for name, kind in msg.KINDS.items():
-        value = getattr(msg, name)
-        if kind in ("x", "u", "z", "rows", "floats"):
-            value = _vec(value)
-        elif kind == "float":
-            value = float(value)
-        elif kind == "int":
-            value = int(value)
-        body.append(value)
+    """msgpack bytes of ``msg``: ``[tag, version, sender, step, seq, stamp_ns, *fields]``,
+    vectors as lists of floats, "float" fields as floats and "int" fields as ints."""
+    cls = type(msg)
+    fields_of = _ENCODERS.get(cls)
+    if fields_of is None:  # the type's fields in one expression (common/wirefast.py)
+        fields_of = _ENCODERS[cls] = wirefast.encoder(cls, _vec, cls.TAG, VERSION)
     packer = getattr(_PACKERS, "packer", None)
     if packer is None:  # one per thread (a Packer is not thread-safe); packb builds one per call
         packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
-    return packer.pack(
-        [msg.TAG, VERSION, int(msg.sender), int(msg.step), int(msg.seq), int(msg.stamp_ns), *body])
+    return packer.pack(fields_of(msg))
 
 
 _PACKERS = threading.local()
+_ENCODERS: dict[type, Any] = {}
 
 
 def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
@@ -246,6 +242,8 @@ def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
 
 
 _SPECS: dict[tuple[type, Shapes | None], tuple[tuple[str, str, int], ...]] = {}
+_FAST: dict[tuple[type, Shapes | None], Any] = {}
+_UNSET = object()
 
 
 def _spec(cls: type[Message], shapes: Shapes | None) -> tuple[tuple[str, str, int], ...]:
@@ -293,6 +291,14 @@ def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message
         raise ProtocolError(f"protocol version {version!r} not supported (this is {VERSION})")
     if expect is not None and cls is not expect:
         raise ProtocolError(f"expected a {expect.__name__} message here, got {cls.__name__}")
+    fast = _FAST.get((cls, shapes), _UNSET)
+    if fast is _UNSET:
+        fast = _FAST[(cls, shapes)] = wirefast.decoder(cls, _spec(cls, shapes))
+    msg = fast(raw) if fast is not None else None
+    if msg is not None:  # what encode writes, in one test (common/wirefast.py)
+        if sender is not None and msg.sender != sender:
+            raise ProtocolError(f"sender {msg.sender} does not match the key's sender {sender}")
+        return msg
     header = raw[2:6]
     if not (type(header[0]) is int and type(header[1]) is int and type(header[2]) is int
             and type(header[3]) is int):
