@@ -260,6 +260,7 @@ class CachingPublisher:
         self._adv.undeclare()
 
 
+Payload = bytes  # Outbox's methods cannot name the type: it has a field called bytes
 _SLOT = b"%20d, %20d, %20d"  # one key's messages, bytes and last sequence in the counts file
 _SLOT_LEN = len(_SLOT % (0, 0, 0))
 _PAGE = 4096
@@ -354,7 +355,7 @@ class Outbox:
     def put(self, key: str, msg: Message) -> int:
         return self.put_payload(key, encode(msg), msg.seq)
 
-    def put_payload(self, key: str, payload: bytes, seq: int) -> int:
+    def put_payload(self, key: str, payload: Payload, seq: int) -> int:
         """:meth:`put` of a message already encoded, ``seq`` its sequence number."""
         if self.shared is None:
             self.publisher(key).put(payload)
@@ -378,6 +379,9 @@ class Outbox:
     def _write_counts(self) -> None:
         """The whole counts file: the run, ``killed_last`` and a fixed-width place per key, none
         across a page boundary (there one pwrite could be torn by a kill)."""
+        fd = self._counts_fd
+        if fd is None:
+            return
         text = bytearray(b'{"run": %s, "killed_last": %s, "per_key": {'
                          % (json.dumps(self._counts_run).encode(), json.dumps(self.killed_last).encode()))
         for n, (key, (count, size, last)) in enumerate(self.per_key.items()):
@@ -392,7 +396,7 @@ class Outbox:
         text += b"}}"
         padded = bytes(text.ljust(self._counts_len))  # spaces over anything longer written before
         self._counts_len = len(padded)
-        os.pwrite(self._counts_fd, padded, 0)
+        os.pwrite(fd, padded, 0)
 
     def published_per_key(self) -> dict[str, int]:
         return {k: v[0] for k, v in self.per_key.items()}
