@@ -280,8 +280,8 @@ class Outbox:
 
     :meth:`persist` keeps the counts in a small JSON file from which a restarted process
     continues them: each key's [messages, bytes, last sequence] has a fixed-width place in it,
-    rewritten by one small ``pwrite`` per put (within one page: a kill cannot tear it; the
-    whole file is written only when a key is new), and the totals are their sums. The
+    rewritten by one small ``pwrite`` per put (within one page: a kill cannot tear it; when a
+    key is new, a whole new file replaces it), and the totals are their sums. The
     restarted process's closing Report then counts the whole run's messages,
     the killed process's too. A message counts once Zenoh took it; one still in Zenoh's send
     queue when a SIGKILL came never left the process: the file keeps each killed process's
@@ -298,7 +298,7 @@ class Outbox:
     _publishers: dict[str, zenoh.Publisher | CachingPublisher | SessionPut] = field(default_factory=dict)
     _seq: dict[str, int] = field(default_factory=dict)
     _counts_fd: int | None = None
-    _counts_len: int = 0  # the counts file's length: a rewrite pads over all of it
+    _counts_path: Path | None = None
     _counts_run: str = ""
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
     shared: ProcessCache | None = None  # the process's one cache (a group): session puts then
@@ -325,8 +325,7 @@ class Outbox:
                 self.killed_last.setdefault(key, []).append(int(last))
             self.messages = sum(count for count, _, _ in self.per_key.values())
             self.bytes = sum(size for _, size, _ in self.per_key.values())
-        self._counts_fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        self._counts_len = os.fstat(self._counts_fd).st_size  # written over, never truncated
+        self._counts_path = path
         self._write_counts()
 
     def close(self) -> None:
@@ -378,9 +377,11 @@ class Outbox:
 
     def _write_counts(self) -> None:
         """The whole counts file: the run, ``killed_last`` and a fixed-width place per key, none
-        across a page boundary (there one pwrite could be torn by a kill)."""
-        fd = self._counts_fd
-        if fd is None:
+        across a page boundary (there one pwrite could be torn by a kill). Written beside it
+        and renamed over it (a file of several pages could be torn too), then kept open for
+        the puts' pwrites."""
+        path = self._counts_path
+        if path is None:
             return
         text = bytearray(b'{"run": %s, "killed_last": %s, "per_key": {'
                          % (json.dumps(self._counts_run).encode(), json.dumps(self.killed_last).encode()))
@@ -394,9 +395,17 @@ class Outbox:
             self._slots[key] = at
             text += _SLOT % (count, size, last) + b"]"
         text += b"}}"
-        padded = bytes(text.ljust(self._counts_len))  # spaces over anything longer written before
-        self._counts_len = len(padded)
-        os.pwrite(fd, padded, 0)
+        tmp = path.with_name(path.name + ".tmp")
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            os.write(fd, text)
+            os.replace(tmp, path)
+        except BaseException:
+            os.close(fd)
+            raise
+        if self._counts_fd is not None:
+            os.close(self._counts_fd)
+        self._counts_fd = fd
 
     def published_per_key(self) -> dict[str, int]:
         return {k: v[0] for k, v in self.per_key.items()}

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import zenoh
 
-from deepteams.common.bus import _PAGE, _SLOT_LEN, Outbox, free_endpoint, make_config
+from deepteams.common.bus import _PAGE, _SLOT, _SLOT_LEN, Outbox, free_endpoint, make_config
 from deepteams.common.wire import Event, encode
 
 
@@ -63,22 +63,28 @@ def test_no_keys_place_crosses_a_page(tmp_path) -> None:
         out = Outbox(s, 0, cache=0)
         out.persist(path, restore=False, run="r")
         keys = [f"deepteams/r/agent/0/{'k' * (7 * i % 61)}{i}" for i in range(150)]
-        for key in keys:
+        for key in keys + keys:  # the second time through, each put patches its key's place
             out.put(key, _event(out.next_seq(key)))
-        assert path.stat().st_size > 3 * _PAGE  # the test crosses pages
-        starts = sorted(out._slots.values())
-        assert all(a // _PAGE == (a + _SLOT_LEN - 1) // _PAGE for a in starts)
-        assert _read(path)["per_key"] == {k: [1, len(encode(_event(1))), 1] for k in keys}
+        raw = path.read_bytes()
+        assert len(raw) > 3 * _PAGE  # the test crosses pages
+        size = len(encode(_event(1)))
+        for key, at in out._slots.items():
+            assert at // _PAGE == (at + _SLOT_LEN - 1) // _PAGE
+            assert raw[at:at + _SLOT_LEN] == _SLOT % (2, 2 * size, 2)
+            assert raw[:at].endswith(json.dumps(key).encode() + b": [")
+        assert _read(path)["per_key"] == {k: [2, 2 * size, 2] for k in keys}
         out.close()
 
 
 def _putter(path: Path, keys: list[str], ready_w: int) -> None:
     with _session() as s:
-        out = Outbox(s, 3, cache=0)
-        out.persist(path, restore=True, run="r")
         os.write(ready_w, b"r")
+        out = Outbox(s, 3, cache=0)
+        out.persist(path, restore=True, run="r")  # a kill may land here: a whole rewrite
         for n in range(10**7):
-            key = keys[n % len(keys)]
+            # every 50th put on a key not used yet (a whole rewrite), the others on the first 40
+            fresh = len(out.per_key)
+            key = keys[fresh] if n % 50 == 0 and fresh < len(keys) else keys[n % min(40, fresh or 1)]
             out.put(key, _event(out.next_seq(key)))
 
 
@@ -86,10 +92,10 @@ def test_a_killed_putter_leaves_valid_consistent_counts(tmp_path) -> None:
     """Real processes killed at arbitrary moments while they put: every file they leave parses,
     and each key's count, bytes and last sequence agree."""
     path = tmp_path / "3.out.json"
-    keys = [f"deepteams/r/agent/3/key{i}" for i in range(40)]  # a file over a page
+    keys = [f"deepteams/r/agent/3/key{i:03d}" for i in range(400)]  # files of several pages
     sizes = [0]  # sizes[c]: the bytes of a key's first c messages
     previous = 0
-    for kill in range(12):
+    for kill in range(16):
         r, w = os.pipe()
         pid = os.fork()
         if pid == 0:
@@ -102,9 +108,11 @@ def test_a_killed_putter_leaves_valid_consistent_counts(tmp_path) -> None:
         os.close(w)
         assert os.read(r, 1) == b"r"  # bounded: the child writes it or dies (EOF)
         os.close(r)
-        time.sleep(0.02 + 0.013 * kill)  # kill at varied moments mid-puts
+        time.sleep(0.002 + 0.009 * kill)  # kill at varied moments: in persist, mid-puts
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
+        if not path.exists():  # killed before its first file
+            continue
         per_key = _read(path)["per_key"]
         assert set(per_key) <= set(keys)
         for count, nbytes, last in per_key.values():
@@ -114,4 +122,4 @@ def test_a_killed_putter_leaves_valid_consistent_counts(tmp_path) -> None:
         total = sum(c for c, _, _ in per_key.values())
         assert total >= previous  # a restart continued the counts
         previous = total
-    assert previous > 0
+    assert previous > 0 and path.stat().st_size > 2 * _PAGE
