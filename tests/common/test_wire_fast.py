@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -19,12 +20,14 @@ from deepteams.common.errors import ProtocolError
 from deepteams.common.wire import MESSAGE_TYPES, VERSION, Shapes, decode, encode
 
 SH = Shapes(d_x=2, d_u=3, m=2, d_z=2)
+# vectors longer than wirefast.UNROLL, d_z unchecked
+WIDE = Shapes(d_x=11, d_u=1, m=1, d_z=0)
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 ints = st.integers(-2**63, 2**63 - 1)
 LENGTHS = {"x": SH.d_x, "u": SH.d_u, "z": SH.d_z, "rows": SH.m * SH.d_x}
 
 
-def _value(kind: str):
+def _value(kind: str, lengths: dict[str, int]):
     if kind == "int":
         return ints
     if kind == "float":
@@ -33,17 +36,19 @@ def _value(kind: str):
         return st.text(max_size=20)
     if kind == "floats":
         return st.lists(finite, max_size=6).map(tuple)
-    n = LENGTHS[kind]
-    return st.lists(finite, min_size=n, max_size=n).map(tuple)
+    n = lengths[kind]
+    return st.lists(finite, min_size=max(n, 0), max_size=n if n >= 0 else 12).map(tuple)
 
 
-def _message(cls):
+def _message(cls, lengths=LENGTHS):
     header = dict(sender=st.integers(-2, 10**6), step=st.integers(-3, 10**6),
                   seq=st.integers(0, 2**62), stamp_ns=st.integers(0, 2**63 - 1))
-    return st.builds(cls, **header, **{name: _value(kind) for name, kind in cls.KINDS.items()})
+    return st.builds(cls, **header, **{name: _value(kind, lengths) for name, kind in cls.KINDS.items()})
 
 
 messages = st.one_of(*(_message(cls) for cls in MESSAGE_TYPES.values()))
+wide_messages = st.one_of(*(_message(cls, {"x": 11, "u": 1, "z": -1, "rows": 11})
+                            for cls in MESSAGE_TYPES.values()))
 
 
 def _reference_bytes(msg) -> bytes:
@@ -84,6 +89,14 @@ def test_encode_writes_the_protocols_array_and_decode_returns_the_message(msg) -
         assert _general(payload, shapes, type(msg), msg.sender) == msg
 
 
+@given(wide_messages)
+@settings(max_examples=200, deadline=None)
+def test_long_vectors_and_unchecked_lengths_decode_as_the_general_codec(msg) -> None:
+    payload = encode(msg)
+    assert payload == _reference_bytes(msg)
+    assert decode(payload, WIDE, expect=type(msg)) == msg == _general(payload, WIDE, type(msg), None)
+
+
 anything = st.one_of(ints, st.integers(2**63, 2**64 - 1), st.floats(), st.booleans(), st.none(),
                      st.text(max_size=3), st.lists(st.one_of(st.floats(), ints, st.booleans()), max_size=4))
 nonfinite = st.sampled_from([math.nan, math.inf, -math.inf])
@@ -91,7 +104,8 @@ nonfinite = st.sampled_from([math.nan, math.inf, -math.inf])
 
 @st.composite
 def hostile(draw):
-    msg = draw(messages)
+    wide = draw(st.booleans())
+    msg = draw(wide_messages if wide else messages)
     raw = msgpack.unpackb(encode(msg))
     for at in draw(st.lists(st.integers(2, len(raw) - 1), max_size=2, unique=True)):
         old = raw[at]
@@ -110,7 +124,7 @@ def hostile(draw):
     elif shape == "extra":
         raw = raw + draw(st.lists(anything, min_size=1, max_size=2))
     sender = draw(st.sampled_from([msg.sender, msg.sender + 1, None]))
-    shapes = draw(st.sampled_from([SH, None]))
+    shapes = WIDE if wide else draw(st.sampled_from([SH, None]))
     return msgpack.packb(raw, use_bin_type=True), shapes, type(msg), sender
 
 
@@ -162,3 +176,37 @@ def test_each_field_replaced_by_each_bad_value_answers_as_the_general_codec(cls)
                     (cls.__name__, at, value)
                 cases += 1
     assert cases > 40
+
+
+def _encode_field_by_field(msg) -> bytes:
+    """The encoder before the generated one (its loop over the fields), for inputs that need
+    converting: numpy vectors and integers, ints in float fields."""
+    body = []
+    for name, kind in msg.KINDS.items():
+        value = getattr(msg, name)
+        if kind in ("x", "u", "z", "rows", "floats"):
+            value = np.asarray(value, dtype=float).reshape(-1).tolist()
+        elif kind == "float":
+            value = float(value)
+        elif kind == "int":
+            value = int(value)
+        body.append(value)
+    return msgpack.packb([msg.TAG, VERSION, int(msg.sender), int(msg.step), int(msg.seq),
+                          int(msg.stamp_ns), *body], use_bin_type=True)
+
+
+@pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()))
+def test_encode_converts_numpy_and_ints_as_the_field_loop_did(cls) -> None:
+    sample = {"int": np.int64(7), "float": 3, "str": "s", "floats": np.array([0.25, 1.0])}
+    msg = cls(np.int64(1), np.int32(2), 3, np.uint64(4),
+              **{name: sample[kind] if kind in sample else np.arange(LENGTHS[kind], dtype=np.float32)
+                 for name, kind in cls.KINDS.items()})
+    assert encode(msg) == _encode_field_by_field(msg)
+    back = decode(encode(msg), SH, expect=cls)
+    assert back.sender == 1 and type(back.sender) is int
+
+
+def test_rows_without_a_row_count_have_no_fast_decoder() -> None:
+    """m = 0 with d_x set: rows of any number of d_x, which only the general path checks."""
+    spec = wire._spec(wire.State, Shapes(d_x=3, d_u=1, m=0))
+    assert ("contrib", "slow", -1) in spec and wire.wirefast.decoder(wire.State, spec) is None
