@@ -64,22 +64,36 @@ def new_run_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(2)
 
 
-def die_with_parent() -> None:
+def _load_prctl() -> Callable[..., int] | None:
     try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
     except OSError:  # not Linux: the supervisor's own cleanup still applies
-        pass
+        return None
+
+
+# Loaded once, before any fork: loading it in each child cost ~0.6 ms of CPU there (1000
+# agents: 0.6 s of a launch that is CPU-bound).
+_PRCTL = _load_prctl()
+
+
+def die_with_parent(parent: int) -> None:
+    """SIGTERM this process when ``parent`` (the pid that forked it) dies, and exit now if it
+    died already: before the request, its death sends nothing."""
+    if _PRCTL is not None:
+        _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:
+        os._exit(1)
 
 
 def fork_child(target: Callable[[], int], close_fds: list[int]) -> int:
+    parent = os.getpid()
     pid = os.fork()
     if pid == 0:  # child: never return into the parent's stack
         code = 1
         try:
             signal.signal(signal.SIGINT, signal.SIG_DFL)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            die_with_parent()
+            die_with_parent(parent)
             for fd in close_fds:
                 with contextlib.suppress(OSError):  # closed in the parent since (a restart)
                     os.close(fd)
