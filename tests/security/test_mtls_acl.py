@@ -122,8 +122,12 @@ def test_agent_3_cannot_speak_for_agent_4(certs, acl: bool) -> None:
                 attacker.send(f"token {ROOT}/alive/3")  # ... then its own, on the same link
                 for node in (server, recorder):
                     assert node.expect(lambda s: s == f"ALIVE {ROOT}/alive/3", STEP_S), node.lines
-                recorder.send(f"lget {ROOT}/alive/*")  # the recorder's start-up query
-                listed = {s.split()[1] for s in recorder.lines if s.startswith("LREPLY ")}
+                listed: set[str] = set()
+                for _ in range(3):  # a loaded machine's query once ended before any reply came
+                    recorder.send(f"lget {ROOT}/alive/*")  # the recorder's start-up query
+                    listed = {s.split()[1] for s in recorder.lines if s.startswith("LREPLY ")}
+                    if f"{ROOT}/alive/3" in listed:
+                        break
                 assert f"{ROOT}/alive/3" in listed, recorder.lines
                 _sentinel(attacker, [server, recorder], attack, f"{ROOT}/agent/3/state")
                 # The agent-5 process must see the server's params but not the forgeries.
