@@ -26,9 +26,9 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _orphan(defended: bool) -> tuple[int, bool]:
+def _orphan(defended: bool, wait_s: float) -> tuple[int, bool]:
     """A middle process forks a sleeping child and is then SIGKILLed; returns the child's pid
-    and whether it was still alive 5 s later."""
+    and whether it was still alive after ``wait_s`` (at most)."""
     r, w = os.pipe()
     middle = os.fork()
     if middle == 0:
@@ -55,14 +55,14 @@ def _orphan(defended: bool) -> tuple[int, bool]:
         child = int(f.readline())
     os.kill(middle, signal.SIGKILL)
     os.waitpid(middle, 0)
-    deadline = time.monotonic() + 5.0
+    deadline = time.monotonic() + wait_s
     while _alive(child) and time.monotonic() < deadline:
         time.sleep(0.05)
     return child, _alive(child)
 
 
 def test_a_plain_forks_child_outlives_its_killed_parent() -> None:
-    child, alive = _orphan(defended=False)
+    child, alive = _orphan(defended=False, wait_s=1.0)
     try:
         assert alive  # the harm: an orphan that keeps running
     finally:
@@ -71,7 +71,7 @@ def test_a_plain_forks_child_outlives_its_killed_parent() -> None:
 
 
 def test_fork_childs_child_dies_with_its_killed_parent() -> None:
-    child, alive = _orphan(defended=True)
+    child, alive = _orphan(defended=True, wait_s=5.0)
     if alive:
         os.kill(child, signal.SIGKILL)
     assert not alive
