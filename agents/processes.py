@@ -22,7 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deepteams.common.bus import free_endpoint, free_endpoints, lost_with_killed
+from deepteams.common.bus import free_endpoint, free_endpoints
+from deepteams.common.counts import lost_with_killed
 from deepteams.common.errors import ConfigError, RunError
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import tls_endpoint

@@ -25,11 +25,12 @@ import zenoh
 import zenoh.ext
 
 from deepteams.common.cache import CACHED, ProcessCache, SessionPut
+from deepteams.common.counts import CountsFile, read_counts
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
            "Outbox", "Inbox", "send_report", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
-           "CachingPublisher", "lost_with_killed", "open_session", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV",
+           "CachingPublisher", "open_session", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV",
            "lease_ms", "LEAN_RUNTIME", "use_lean_runtime"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -261,9 +262,6 @@ class CachingPublisher:
 
 
 Payload = bytes  # Outbox's methods cannot name the type: it has a field called bytes
-_SLOT = b"%20d, %20d, %20d"  # one key's messages, bytes and last sequence in the counts file
-_SLOT_LEN = len(_SLOT % (0, 0, 0))
-_PAGE = 4096
 
 
 @dataclass
@@ -278,15 +276,10 @@ class Outbox:
     from the session (:class:`~deepteams.common.cache.SessionPut`) and the samples are kept
     in ``shared``.
 
-    :meth:`persist` keeps the counts in a small JSON file from which a restarted process
-    continues them: each key's [messages, bytes, last sequence] has a fixed-width place in it,
-    rewritten by one small ``pwrite`` per put (within one page: a kill cannot tear it; when a
-    key is new, a whole new file replaces it), and the totals are their sums. The
-    restarted process's closing Report then counts the whole run's messages,
-    the killed process's too. A message counts once Zenoh took it; one still in Zenoh's send
-    queue when a SIGKILL came never left the process: the file keeps each killed process's
-    last sequence number per key (``killed_last``), so that :func:`lost_with_killed` can tell
-    such a message from one lost on the way (a restarted agent publishes its state again).
+    :meth:`persist` keeps the counts in a small file (:mod:`deepteams.common.counts`), updated
+    after every put, from which a restarted process continues them: its closing Report then
+    counts the whole run's messages, the killed process's too. A message counts once Zenoh took
+    it; the file keeps each killed process's last sequence number per key (``killed_last``).
     """
 
     session: zenoh.Session
@@ -297,25 +290,15 @@ class Outbox:
     cache: int = field(default_factory=publisher_cache)
     _publishers: dict[str, zenoh.Publisher | CachingPublisher | SessionPut] = field(default_factory=dict)
     _seq: dict[str, int] = field(default_factory=dict)
-    _counts_fd: int | None = None
-    _counts_path: Path | None = None
-    _counts_run: str = ""
+    _counts: CountsFile | None = None
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
     shared: ProcessCache | None = None  # the process's one cache (a group): session puts then
-    _slots: dict[str, int] = field(default_factory=dict)  # key -> offset of its counts in the file
 
     def persist(self, path: Path, *, restore: bool, run: str) -> None:
         """Keep the counts in ``path``; ``restore``: continue those a killed process of the same
         run left there."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._counts_run = run
         if restore:
-            try:
-                saved = json.loads(path.read_bytes().strip() or b"{}")
-            except (OSError, ValueError):
-                saved = {}
-            if saved.get("run") != run:
-                saved = {}
+            saved = read_counts(path, run)
             self.killed_last = {k: [int(s) for s in v] for k, v in saved.get("killed_last", {}).items()}
             for key, (count, size, last) in saved.get("per_key", {}).items():
                 self.per_key[key] = [int(count), int(size), int(last)]
@@ -325,13 +308,12 @@ class Outbox:
                 self.killed_last.setdefault(key, []).append(int(last))
             self.messages = sum(count for count, _, _ in self.per_key.values())
             self.bytes = sum(size for _, size, _ in self.per_key.values())
-        self._counts_path = path
-        self._write_counts()
+        self._counts = CountsFile(path, run, self.killed_last)
+        self._counts.rewrite(self.per_key)
 
     def close(self) -> None:
-        if self._counts_fd is not None:
-            os.close(self._counts_fd)
-            self._counts_fd = None
+        if self._counts is not None:
+            self._counts.close()
 
     def next_seq(self, key: str) -> int:
         """Sequence numbers count per key from 1, so a reader can spot gaps per channel."""
@@ -367,45 +349,9 @@ class Outbox:
         entry[0] += 1
         entry[1] += len(payload)
         entry[2] = seq
-        if self._counts_fd is not None:  # counted once handed to Zenoh
-            at = self._slots.get(key)
-            if at is None:
-                self._write_counts()
-            else:
-                os.pwrite(self._counts_fd, _SLOT % (entry[0], entry[1], entry[2]), at)
+        if self._counts is not None:  # counted once handed to Zenoh
+            self._counts.update(key, entry, self.per_key)
         return len(payload)
-
-    def _write_counts(self) -> None:
-        """The whole counts file: the run, ``killed_last`` and a fixed-width place per key, none
-        across a page boundary (there one pwrite could be torn by a kill). Written beside it
-        and renamed over it (a file of several pages could be torn too), then kept open for
-        the puts' pwrites."""
-        path = self._counts_path
-        if path is None:
-            return
-        text = bytearray(b'{"run": %s, "killed_last": %s, "per_key": {'
-                         % (json.dumps(self._counts_run).encode(), json.dumps(self.killed_last).encode()))
-        for n, (key, (count, size, last)) in enumerate(self.per_key.items()):
-            head = b'%s%s: [' % (b", " if n else b"", json.dumps(key).encode())
-            at = len(text) + len(head)
-            if at // _PAGE != (at + _SLOT_LEN - 1) // _PAGE:  # spaces move it to the next page
-                text += b" " * (_PAGE - at % _PAGE)
-                at = len(text) + len(head)
-            text += head
-            self._slots[key] = at
-            text += _SLOT % (count, size, last) + b"]"
-        text += b"}}"
-        tmp = path.with_name(path.name + ".tmp")
-        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            os.write(fd, text)
-            os.replace(tmp, path)
-        except BaseException:
-            os.close(fd)
-            raise
-        if self._counts_fd is not None:
-            os.close(self._counts_fd)
-        self._counts_fd = fd
 
     def published_per_key(self) -> dict[str, int]:
         return {k: v[0] for k, v in self.per_key.items()}
@@ -414,21 +360,6 @@ class Outbox:
         return {"messages": self.messages, "bytes": self.bytes,
                 "per_key": {k: {"messages": v[0], "bytes": v[1], "last_seq": v[2]}
                             for k, v in self.per_key.items()}}
-
-
-def lost_with_killed(out: Path, recorded: dict[str, set[int]]) -> int:
-    """Messages that were the last of a killed process on their key and are not in the
-    recording (``recorded``: key -> the sequence numbers recorded), from the counts files
-    (``*.out.json``) under ``out``: they never left their process."""
-    lost = 0
-    for f in sorted(Path(out).rglob("*.out.json")):
-        try:
-            saved = json.loads(f.read_bytes().strip() or b"{}")
-        except (OSError, ValueError):
-            continue
-        for key, seqs in saved.get("killed_last", {}).items():
-            lost += sum(1 for s in set(seqs) if s not in recorded.get(key, set()))
-    return lost
 
 
 class Inbox:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import zenoh
 
-from deepteams.common.bus import _PAGE, _SLOT, _SLOT_LEN, Outbox, free_endpoint, make_config
+from deepteams.common.bus import Outbox, free_endpoint, make_config
+from deepteams.common.counts import PAGE, SLOT, SLOT_LEN
 from deepteams.common.wire import Event, encode
 
 
@@ -66,11 +67,11 @@ def test_no_keys_place_crosses_a_page(tmp_path) -> None:
         for key in keys + keys:  # the second time through, each put patches its key's place
             out.put(key, _event(out.next_seq(key)))
         raw = path.read_bytes()
-        assert len(raw) > 3 * _PAGE  # the test crosses pages
+        assert len(raw) > 3 * PAGE  # the test crosses pages
         size = len(encode(_event(1)))
-        for key, at in out._slots.items():
-            assert at // _PAGE == (at + _SLOT_LEN - 1) // _PAGE
-            assert raw[at:at + _SLOT_LEN] == _SLOT % (2, 2 * size, 2)
+        for key, at in out._counts.slots.items():
+            assert at // PAGE == (at + SLOT_LEN - 1) // PAGE
+            assert raw[at:at + SLOT_LEN] == SLOT % (2, 2 * size, 2)
             assert raw[:at].endswith(json.dumps(key).encode() + b": [")
         assert _read(path)["per_key"] == {k: [2, 2 * size, 2] for k in keys}
         out.close()
@@ -122,4 +123,4 @@ def test_a_killed_putter_leaves_valid_consistent_counts(tmp_path) -> None:
         total = sum(c for c, _, _ in per_key.values())
         assert total >= previous  # a restart continued the counts
         previous = total
-    assert previous > 0 and path.stat().st_size > 2 * _PAGE
+    assert previous > 0 and path.stat().st_size > 2 * PAGE
