@@ -299,21 +299,24 @@ class Outbox:
         run left there."""
         if restore:
             saved = read_counts(path, run)
-            self.killed_last = {k: [int(s) for s in v] for k, v in saved.get("killed_last", {}).items()}
+            self.killed_last = saved.get("killed_last", {})
             for key, (count, size, last) in saved.get("per_key", {}).items():
-                self.per_key[key] = [int(count), int(size), int(last)]
-                self._seq[key] = max(self._seq.get(key, 0), int(last), int(count))
+                self.per_key[key] = [count, size, last]
+                self._seq[key] = max(self._seq.get(key, 0), last, count)
                 # The killed process's last message on this key may still have been in Zenoh's
                 # send queue: if the recording lacks it, it was lost with the process.
-                self.killed_last.setdefault(key, []).append(int(last))
+                self.killed_last.setdefault(key, []).append(last)
             self.messages = sum(count for count, _, _ in self.per_key.values())
             self.bytes = sum(size for _, size, _ in self.per_key.values())
+        self.close()  # a file persisted before
         self._counts = CountsFile(path, run, self.killed_last)
         self._counts.rewrite(self.per_key)
 
     def close(self) -> None:
+        """Close the counts file; later puts are counted in memory only."""
         if self._counts is not None:
             self._counts.close()
+            self._counts = None
 
     def next_seq(self, key: str) -> int:
         """Sequence numbers count per key from 1, so a reader can spot gaps per channel."""

@@ -25,13 +25,20 @@ SLOT_LEN = len(SLOT % (0, 0, 0))
 PAGE = 4096
 
 
-def read_counts(path: Path, run: str) -> dict:
-    """What a process of ``run`` left in ``path`` ({} if nothing readable, or another run's)."""
+def read_counts(path: Path, run: str | None) -> dict:
+    """What a process of ``run`` (None: of any run) left in ``path``: ``killed_last`` and
+    ``per_key`` as written, ints, or {} where the file is unreadable, another run's or not of
+    this form (a restarted process then counts from zero, as without a file)."""
     try:
         saved = json.loads(path.read_bytes().strip() or b"{}")
-    except (OSError, ValueError):
+        if not isinstance(saved, dict) or (run is not None and saved.get("run") != run):
+            return {}
+        killed = {str(k): [int(s) for s in v] for k, v in saved.get("killed_last", {}).items()}
+        per_key = {str(k): [int(c), int(b), int(last)]
+                   for k, (c, b, last) in saved.get("per_key", {}).items()}
+    except (OSError, ValueError, TypeError, AttributeError):
         return {}
-    return saved if isinstance(saved, dict) and saved.get("run") == run else {}
+    return {"run": saved.get("run"), "killed_last": killed, "per_key": per_key}
 
 
 class CountsFile:
@@ -89,10 +96,6 @@ def lost_with_killed(out: Path, recorded: dict[str, set[int]]) -> int:
     (``*.out.json``) under ``out``: they never left their process."""
     lost = 0
     for f in sorted(Path(out).rglob("*.out.json")):
-        try:
-            saved = json.loads(f.read_bytes().strip() or b"{}")
-        except (OSError, ValueError):
-            continue
-        for key, seqs in saved.get("killed_last", {}).items():
+        for key, seqs in read_counts(f, None).get("killed_last", {}).items():
             lost += sum(1 for s in set(seqs) if s not in recorded.get(key, set()))
     return lost

@@ -1,7 +1,7 @@
 """A supervisor killed with SIGKILL leaves no agents behind: fork_child's children ask the kernel
 for a SIGTERM when their parent dies (PR_SET_PDEATHSIG), and exit at once if it died before they
-asked (here it is killed right after the fork: without that check the child lived on); a plain
-fork's children keep running."""
+asked (here the request waits until it has died: without that check the child lives on); a
+plain fork's children keep running."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import time
 
 import pytest
 
+from deepteams.agents import processes
 from deepteams.agents.processes import fork_child
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
@@ -40,7 +41,19 @@ def _orphan(defended: bool, wait_s: float) -> tuple[int, bool]:
                 return 0
 
             if defended:
+                # The child asks for the signal only once this middle process is dead (the race
+                # made certain): it reads a pipe whose other end only the middle holds.
+                gate_r, gate_w = os.pipe()
+                real = processes._PRCTL
+
+                def late_prctl(*args):
+                    os.close(gate_w)
+                    os.read(gate_r, 1)  # EOF: the middle has died
+                    return real(*args)
+
+                processes._PRCTL = late_prctl
                 child = fork_child(sleeper, [w])
+                os.close(gate_r)
             else:
                 child = os.fork()
                 if child == 0:

@@ -124,3 +124,28 @@ def test_a_killed_putter_leaves_valid_consistent_counts(tmp_path) -> None:
         assert total >= previous  # a restart continued the counts
         previous = total
     assert previous > 0 and path.stat().st_size > 2 * PAGE
+
+
+def test_a_damaged_or_foreign_file_is_read_as_none(tmp_path) -> None:
+    """Restore and lost_with_killed take nothing from a file not of this form (and do not die)."""
+    from deepteams.common.counts import lost_with_killed, read_counts
+
+    path = tmp_path / "agents" / "1.out.json"
+    path.parent.mkdir()
+    for text in ("[]", '{"run": "r", "per_key": {"k": [1, 2]}}', '{"run": "r", "killed_last": 3}',
+                 '{"run": "r", "per_key": {"k": ["a", 2, 3]}}', "{", ""):
+        path.write_text(text)
+        assert read_counts(path, "r") == {}
+        assert lost_with_killed(tmp_path, {}) == 0
+    path.write_text('{"run": "r", "killed_last": {"k": [4]}, "per_key": {"k": [5, 50, 5]}}')
+    assert read_counts(path, "r")["per_key"] == {"k": [5, 50, 5]}
+    assert read_counts(path, "other run") == {}
+    assert lost_with_killed(tmp_path, {"k": {1, 2}}) == 1 and lost_with_killed(tmp_path, {"k": {4}}) == 0
+    with _session() as s:
+        out = Outbox(s, 1, cache=0)
+        out.persist(path, restore=True, run="r")
+        assert (out.messages, out.bytes, out.next_seq("k")) == (5, 50, 6)
+        out.persist(path, restore=False, run="r")  # persisted twice: the first file is closed
+        out.close()
+        out.put("k", _event(7))  # after close: counted, not written
+        assert out.per_key["k"][0] == 6 and _read(path)["per_key"] == {"k": [5, 50, 5]}

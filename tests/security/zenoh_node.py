@@ -101,7 +101,7 @@ def main() -> int:
             elif cmd == "token":
                 keep.append(session.liveliness().declare_token(rest))
             elif cmd == "lget":  # a liveliness query, as the recorder makes at start
-                for reply in session.liveliness().get(rest, timeout=5.0):
+                for reply in session.liveliness().get(rest, timeout=3.0):  # acked within STEP_S
                     if reply.ok is not None:
                         emit(f"LREPLY {reply.ok.key_expr}")
             elif cmd == "lsub":
