@@ -56,14 +56,14 @@ def main() -> None:
         s = consensus(args.n, args.rounds, args.steps, args.record)
         after = ring_stats(args.n, args.floor_rounds)
         floor = (before["rounds_per_s"] + after["rounds_per_s"]) / 2
-        st = {"cpu_us_per_round": (before["cpu_us_per_round"] + after["cpu_us_per_round"]) / 2}
+        floor_cpu = (before["cpu_us_per_round"] + after["cpu_us_per_round"]) / 2
         rps = s["steps_per_s"] * args.rounds
         ratios.append(rps / floor)
         cpu = s["cpu_per_agent_step_us"]
         per_round = sum(cpu.values()) / args.rounds
-        cpu_ratios.append(st["cpu_us_per_round"] / per_round)
+        cpu_ratios.append(floor_cpu / per_round)
         print(f"[{rep}] ring floor {before['rounds_per_s']:.1f} / {after['rounds_per_s']:.1f} rounds/s "
-              f"(before / after), {st['cpu_us_per_round']:.0f} us CPU per round "
+              f"(before / after), {floor_cpu:.0f} us CPU per round "
               f"and process; consensus n={args.n} K={args.rounds}: launch {s['launch_s']:.2f} s, "
               f"{s['steps_per_s']:.2f} steps/s = {rps:.1f} rounds/s, ratio {rps / floor:.2f}; CPU per "
               f"agent-step us: solve {cpu['solve']:.0f}, messaging {cpu['messaging']:.0f}, overhead "

@@ -192,14 +192,19 @@ def encode(msg: Message) -> bytes:
     fields_of = _ENCODERS.get(cls)
     if fields_of is None:  # the type's fields in one expression (common/wirefast.py)
         fields_of = _ENCODERS[cls] = wirefast.encoder(cls, _vec, cls.TAG, VERSION)
-    packer = getattr(_PACKERS, "packer", None)
-    if packer is None:  # one per thread (a Packer is not thread-safe); packb builds one per call
-        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
-    return packer.pack(fields_of(msg))
+    return _packer().pack(fields_of(msg))
 
 
 _PACKERS = threading.local()
 _ENCODERS: dict[type, Any] = {}
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's Packer (one is not thread-safe; packb would build one per call)."""
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    return packer
 
 
 def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
@@ -332,15 +337,11 @@ def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message
     return cls(*header, **values)
 
 
-
 def encode_round(sender: int, step: int, seq: int, stamp_ns: int, round: int,
                  z: tuple[float, ...]) -> bytes:
     """``encode(Round(sender, step, seq, stamp_ns, round=round, z=z))`` in one packer call,
     byte for byte, for ``z`` a tuple of Python floats (what the consensus rounds hold)."""
-    packer = getattr(_PACKERS, "packer", None)
-    if packer is None:
-        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
-    return packer.pack((Round.TAG, VERSION, sender, step, seq, stamp_ns, round, z))
+    return _packer().pack((Round.TAG, VERSION, sender, step, seq, stamp_ns, round, z))
 
 
 def decode_round(payload: bytes, sender: int) -> tuple[int, int, tuple[float, ...]]:
@@ -363,6 +364,7 @@ def decode_round(payload: bytes, sender: int) -> tuple[int, int, tuple[float, ..
                 return step, r, tuple(z)
     msg = cast(Round, decode(payload, None, expect=Round, sender=sender))
     return msg.step, msg.round, msg.z
+
 
 def rows(values: tuple[float, ...], count: int, d: int, name: str) -> np.ndarray:
     """A decoded stack of ``count`` vectors of length d as an array (count, d); ProtocolError if not."""
