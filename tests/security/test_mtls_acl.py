@@ -137,6 +137,8 @@ def test_agent_3_cannot_speak_for_agent_4(certs, acl: bool) -> None:
                                        0.25):
                         break
                 assert victim.got(f"{ROOT}/cloud/params")
+                if not acl:  # undefended, the forged stop reaches the victim: wait for it (bounded)
+                    victim.expect(lambda s: s == f"GOT {ROOT}/ctl/stop final", STEP_S)
             forged = {k: [n.got(k, "final") for n in (server, recorder)] for k in attack}
             forged_victim = [victim.got(f"{ROOT}/cloud/params", "final"),
                              victim.got(f"{ROOT}/ctl/stop", "final")]
