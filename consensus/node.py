@@ -12,6 +12,14 @@ gamma_i, r_i) along the graph in ``diameter`` rounds (deepteams.consensus.flood)
 knows all n registrations and computes the public parameters as the cloud server does
 (``TeamStructure.public`` in agent order): the same bits.
 
+A restarted peer (``resume``) rejoins exactly: it connects to every neighbour, repeats its rounds
+of the step before the one it resumes at (deepteams.consensus.journal: a neighbour may still be
+in that step) and asks its neighbours to repeat theirs of this and the last step (a Round of
+round :data:`REJOIN`, answered at most :data:`REJOIN_ANSWERS` times per neighbour and step).
+The request does not depend on the order in which a neighbour learns of the old process's end
+and the new one's token (liveliness), which is not fixed: neighbours also repeat their rounds
+when they see the token of a neighbour come back after it was gone.
+
 With ``certs`` (``deepteams run --mode consensus --secure``) every link is ``tls/`` with mutual
 TLS as ``agent-<i>``, and the peer's own access control (default deny) admits neighbour j only
 on ``agent/<j>/**`` of this run and forwards to it only agent i's keys; a recorder (a peer every
@@ -48,12 +56,15 @@ from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode_round, encode_round
 from deepteams.consensus.flood import run_flood
 from deepteams.consensus.iterate import chebyshev_omegas
+from deepteams.consensus.journal import RoundJournal
 from deepteams.consensus.mailbox import RoundMailbox
 from deepteams.consensus.protocol import Topology
 
 __all__ = ["NodeOptions", "run_node"]
 
 REGISTRATION = -1  # the step tag of the registration rounds
+REJOIN = -1  # the round tag of a restarted peer's request: repeat your rounds of this and the last step
+REJOIN_ANSWERS = 3  # requests answered per neighbour and step (a restart or two; not a flood)
 
 
 @dataclass
@@ -117,6 +128,8 @@ class Node:
         self.gone: set[int] = set()
         self.late = 0
         self.dropped = 0
+        self.step = REGISTRATION  # the step of the rounds in progress (rounds(), flood())
+        self.answered: dict[int, tuple[int, int]] = {}  # neighbour -> (step, rejoin requests answered)
         self.subs = [self.inbox.subscribe(session, self.keys.round(j), j) for j in self.nbrs]
         self.subs.append(self.inbox.liveliness(session, self.keys.all_alive))
         self.present: set[int] = set()
@@ -156,6 +169,12 @@ class Node:
         except ProtocolError:
             self.dropped += 1
             return
+        if r < 0:
+            if r == REJOIN and not z:
+                self._answer(j)
+            else:
+                self.dropped += 1
+            return
         if step < 0:  # a registration flood message: [chunks, chunk, entries...]
             if len(z) < 2 or not 1 <= z[0] == int(z[0]) or not 0 <= z[1] == int(z[1]) < z[0]:
                 self.dropped += 1
@@ -166,6 +185,27 @@ class Node:
         if got is None:
             got = self.buffer[(step, r)] = {}
         got[j] = z
+
+    def _answer(self, j: int) -> None:
+        """Neighbour j was restarted and asks for our rounds of this and the last step."""
+        step, count = self.answered.get(j, (self.step, 0))
+        if step != self.step:
+            count = 0
+        if count >= REJOIN_ANSWERS:
+            self.dropped += 1
+            return
+        self.answered[j] = (self.step, count + 1)
+        self._resend()
+
+    def rejoin(self, step: int, previous: list[tuple[float, ...]] | None) -> None:
+        """A restart resuming at ``step``: repeat our rounds of the step before (``previous``,
+        from the journal) and ask the neighbours for theirs."""
+        if previous is not None:
+            for r, z in enumerate(previous):
+                self.sent[(step - 1, r)] = [z]
+            self._resend()
+        key = self.keys.round(self.i)
+        self.out.put(key, Round(self.i, step, self.out.next_seq(key), time.time_ns(), round=REJOIN, z=()))
 
     def drain(self) -> None:
         items = self.inbox.items
@@ -199,6 +239,7 @@ class Node:
     def flood(self, step: int, mine: tuple[float, ...], R: int, n: int, width: int,
               check=None) -> dict[int, tuple[float, ...]]:
         """The registration flood (deepteams.consensus.flood) on this node's graph and timeout."""
+        self.step = step
         return run_flood(self, step, mine, R, n, width, self.opts.round_timeout, self.topo.adj, check)
 
     def rounds(self, step: int, z0: np.ndarray, R: int, omegas: np.ndarray) -> np.ndarray:
@@ -208,6 +249,7 @@ class Node:
         # Keep this step's rounds and the previous step's: a neighbour restarted from its last
         # report may resume one step behind.
         self.forget(step)
+        self.step = step
         for key in [key for key in self.buffer if 0 <= key[0] < step]:  # repeats of past steps
             del self.buffer[key]
         key = self.keys.round(self.i)
@@ -283,6 +325,8 @@ def run_node(opts: NodeOptions) -> int:
     est = np.full((sc.T, sc.d_x), np.nan)
     X[0] = plant.x
     ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, m) if opts.out is not None else None
+    journal = RoundJournal(opts.out / "agents" / f"{i}.rounds", topo.rounds, m * d) \
+        if opts.out is not None else None
     resume = ckpt.read() if opts.resume and ckpt is not None else None
     conf = node_config(opts)
     status, code = "starting", 0
@@ -361,6 +405,7 @@ def run_node(opts: NodeOptions) -> int:
                 plant.x, u_prev, max_slack, steps = resume.x.copy(), resume.u_prev.copy(), resume.slack, k0
                 Xhat_prev = resume.Xs.get(k0 - 1, Xhat_prev)
                 ctrl, member = resumed(sc.phase_index(k0))
+                node.rejoin(k0, journal.rounds_of(k0 - 1) if journal is not None else None)
             else:
                 ctrl, member = register(0, -1)
             registered_at = time.time()
@@ -381,6 +426,8 @@ def run_node(opts: NodeOptions) -> int:
                                              slack=max_slack,
                                              solve_ns=last_solve))
                 Xhat = node.rounds(k, contrib, topo.rounds, omegas).reshape(m, d)
+                if journal is not None:  # what a restart repeats to a neighbour still in step k
+                    journal.append(k, [node.sent[(k, r)][0] for r in range(topo.rounds)])
                 Xhat_prev = Xhat
                 msg_ns += time.thread_time_ns() - t
                 est[k] = st.deep_state(Xhat)
@@ -411,6 +458,8 @@ def run_node(opts: NodeOptions) -> int:
         late, dropped = node.late, node.dropped
     if ckpt is not None:
         ckpt.close()
+    if journal is not None:
+        journal.close()
     out.close()
     cpu = time.process_time_ns() - cpu0
     if opts.out is not None:

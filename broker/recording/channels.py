@@ -241,8 +241,8 @@ class Derived:
     def on_round(self, r: Round) -> list[tuple[str, dict[str, Any]]]:
         """Consensus error after each complete round of a control step."""
         sc = self.sc
-        if sc is None or r.step < 0:
-            return []  # registration rounds average other quantities
+        if sc is None or r.step < 0 or r.round < 0:
+            return []  # registration rounds average other quantities; round < 0: a rejoin request
         got = self.rounds.setdefault((r.step, r.round), {})
         got[r.sender] = np.asarray(r.z, dtype=float)
         if len(got) < sc.n:

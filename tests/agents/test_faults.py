@@ -102,21 +102,33 @@ def test_a_stop_message_mid_run_is_stopped_and_exits_nonzero(tmp_path: Path) -> 
         run.close()
 
 
-def test_killed_consensus_peers_are_restarted_and_rejoin_their_neighbours_exactly(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("steps", "kills", "nemesis", "record"), [
+    (T, 2, "seed=2,kill-agents=2", True),
+    # Six of eight, no recorder (the fastest restarts): neighbours killed a step apart, each
+    # restart needing the rounds the other's killed process had sent (consensus/journal.py);
+    # before it, 2 of 2 runs of these seeds here had 30-33 late rounds, and 6 of 25 seeds.
+    (40, 4, "seed=23,kill-agents=6", False),
+    (40, 4, "seed=6,kill-agents=6", False),
+])
+def test_killed_consensus_peers_are_restarted_and_rejoin_their_neighbours_exactly(
+        steps: int, kills: int, nemesis: str, record: bool, tmp_path: Path) -> None:
     from deepteams.common.simulate import simulate_informed
     from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
 
     K = 6
-    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--mode", "consensus",
-                       "--topology", "ring", "--rounds", str(K), "--out", str(tmp_path),
+    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(steps),
+                       "--mode", "consensus", "--topology", "ring", "--rounds", str(K),
+                       "--out", str(tmp_path),
                        # The neighbours wait for a restarted peer up to the round timeout: 20 s,
                        # not 5, so that a restart slowed by a loaded machine still makes it.
-                       "--round-timeout", "20", "--nemesis", "seed=2,kill-agents=2")
+                       "--round-timeout", "20", "--nemesis", nemesis, *([] if record else ["--no-record"]))
     assert summary["status"] == "finished", summary.get("error")
     crashes = [f for f in summary["faults"] if f["kind"] == "agent crash"]
-    assert len(crashes) == 2 and all(f["recovered_after_s"] is not None for f in crashes)
+    killed = [e for e in summary["nemesis"] if e["action"] == "kill"]  # (some may find it done)
+    assert len(crashes) == len(killed) >= kills
+    assert all(f["recovered_after_s"] is not None for f in crashes)
     assert summary["stragglers"] == 0  # the neighbours waited for the restart and repeated their rounds
-    sc = load("example1-constrained", overrides={"team.n": N, "team.T": T})
+    sc = load("example1-constrained", overrides={"team.n": N, "team.T": steps})
     topo = build_topology(ConsensusConfig(topology="ring", rounds=K), N, sc.x0, sc.seed)
     twin = simulate_informed(sc, ConsensusEstimator(topo, None))
     with np.load(tmp_path / "trajectory.npz") as f:
