@@ -463,6 +463,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
 
 
 FINISH_CONNECT_MS = 2000  # a restart after the last step: how long to try to send the Report
+RESTORED_LINGER_S = 1.0  # ... and, with a restored cache, how much longer to serve it
 
 
 def _reported_last_step(o: AgentOptions) -> bool:
@@ -496,9 +497,15 @@ def _finish_resumed(opts_list: list[AgentOptions]) -> int:
     try:
         with open_session(conf, f"agent {first.agent}") as session:
             agents = finish(session)
+            # The token too: back, it makes a recorder ask for what the killed process had
+            # published that no recorder got (its restored cache: common/sentlog.py).
+            tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]
             for a in agents:
                 send_report(a.out, keys.report(a.i), a.i, a.k)
-            time.sleep(REPORT_LINGER_S)
+            restored = any(a.out.restored is not None for a in agents)
+            time.sleep(REPORT_LINGER_S + (RESTORED_LINGER_S if restored else 0.0))
+            for t in tokens:
+                t.undeclare()
             counters = [a.out.counters() for a in agents]
     except Exception:  # noqa: BLE001 - zenoh raises its own error type: the server is gone
         agents = finish(None)

@@ -26,6 +26,7 @@ import zenoh.ext
 
 from deepteams.common.cache import CACHED, ProcessCache, SessionPut
 from deepteams.common.counts import CountsFile, read_counts
+from deepteams.common.sentlog import RestoredCache, SentLog, read_sent
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
@@ -293,6 +294,8 @@ class Outbox:
     _counts: CountsFile | None = None
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
     shared: ProcessCache | None = None  # the process's one cache (a group): session puts then
+    _sent: SentLog | None = None  # every put, for a restart's cache (common/sentlog.py)
+    restored: RestoredCache | None = None  # a killed predecessor's last samples, served
 
     def persist(self, path: Path, *, restore: bool, run: str) -> None:
         """Keep the counts in ``path``; ``restore``: continue those a killed process of the same
@@ -311,12 +314,23 @@ class Outbox:
         self.close()  # a file persisted before
         self._counts = CountsFile(path, run, self.killed_last)
         self._counts.rewrite(self.per_key)
+        if self.cache > 0 and self.shared is None:  # per-key caches: kept on disk for a restart
+            sent = path.with_name(path.name.removesuffix(".out.json") + ".sent")
+            kept = read_sent(sent, self.cache) if restore else {}
+            if kept and self.restored is None:
+                self.restored = RestoredCache(self.session, kept)
+            elif not restore:
+                sent.unlink(missing_ok=True)  # another run's, or a fresh start's
+            self._sent = SentLog(sent)
 
     def close(self) -> None:
         """Close the counts file; later puts are counted in memory only."""
         if self._counts is not None:
             self._counts.close()
             self._counts = None
+        if self._sent is not None:
+            self._sent.close()
+            self._sent = None
 
     def next_seq(self, key: str) -> int:
         """Sequence numbers count per key from 1, so a reader can spot gaps per channel."""
@@ -354,6 +368,8 @@ class Outbox:
         entry[2] = seq
         if self._counts is not None:  # counted once handed to Zenoh
             self._counts.update(key, entry, self.per_key)
+        if self._sent is not None:
+            self._sent.append(key, payload)
         return len(payload)
 
     def published_per_key(self) -> dict[str, int]:

@@ -43,6 +43,7 @@ Faults on the log channel
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -141,6 +142,18 @@ class _History:
         except zenoh.ZError:  # e.g. denied by access control: no history, the live samples still
             self.release()
 
+    def requery(self, session: zenoh.Session, selector: str) -> None:
+        """Another query of caches, live samples not held: a restarted process's (its restored
+        cache, deepteams.common.sentlog) when its token is back."""
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None and reply.ok.kind == zenoh.SampleKind.PUT:
+                self._deliver(_item(reply.ok, cached=True))
+
+        with contextlib.suppress(zenoh.ZError):  # denied, or the session closing: nothing to add
+            session.get(selector, on_reply, target=zenoh.QueryTarget.ALL,
+                        consolidation=zenoh.ConsolidationMode.NONE,
+                        accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
+
     def release(self) -> None:
         """Deliver what is held and stop holding (idempotent)."""
         with self._lock:
@@ -228,8 +241,17 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
         if sample.kind == zenoh.SampleKind.PUT:
             history.live(_item(sample))
 
+    gone: set[str] = set()
+    back: queue.SimpleQueue = queue.SimpleQueue()  # tokens back after they were gone: restarts
+
     def on_token(sample: zenoh.Sample) -> None:
-        inbox.put(("alive", time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, False))
+        key, alive = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+        if not alive:
+            gone.add(key)
+        elif key in gone:
+            gone.discard(key)
+            back.put(key)
+        inbox.put(("alive", time.time_ns(), key, alive, False))
 
     rec = open_recording(opts)
     finished = False
@@ -262,7 +284,17 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 on_ready(rec)
             rec.seed()  # the earlier segments, while the samples queue up
             watch = _FaultWatch(faults_path(opts))
-            drain = _loop(rec, inbox, stop, signals, opts, watch, journal)
+
+            def requery() -> None:
+                """A restarted process's predecessor may have published what no recorder got,
+                and its restart serves that from disk (deepteams.common.sentlog): ask it."""
+                while not back.empty():
+                    who = back.get().rsplit("/", 1)[1]
+                    if who.isdigit():
+                        history.requery(session, f"{keys.root}/agent/{who}/**/@adv/**"
+                                                 f"?_max={history_samples(opts)};_anyke")
+
+            drain = _loop(rec, inbox, stop, signals, opts, watch, journal, requery)
             if opts.mode == "client":  # False: the router closed first, and what it still held is lost
                 drain["router_connected"] = bool(session.info.routers_zid())
             for sub in subs:
@@ -352,8 +384,8 @@ DRAIN_CHECK_S = 0.05  # while draining a backlog: how often to check whether it 
 
 def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signals: dict,
           opts: RecorderOptions, watch: _FaultWatch | None = None,
-          journal: Journal | None = None) -> dict[str, Any]:
-    """Record until stopped, then drain: see the module docstring."""
+          journal: Journal | None = None, tick: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Record until stopped, then drain: see the module docstring. ``tick`` runs every turn."""
     last_rx = time.monotonic()
     t_stop: float | None = None
     t_done: float | None = None  # since when every sender's Report is in and complete
@@ -367,6 +399,8 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
         now = time.monotonic()
         if watch is not None:
             watch.poll(rec, now)
+        if tick is not None:
+            tick()
         if item is not None and _handle(rec, item):
             last_rx = now
         elif rec.log.messages_written != flushed:

@@ -170,6 +170,26 @@ def test_a_killed_server_is_restarted_and_resumes_where_the_agents_are(tmp_path:
     assert any(e["kind"] == "resumed" and e["step"] >= 11 for e in events)
 
 
+def test_what_an_agent_published_while_no_recorder_listened_survives_its_kill(tmp_path: Path) -> None:
+    """The recorder down for 10-18 steps and an agent killed in that window or just after (this
+    seed kills agent 6 at step 55-59, the recorder at 40): before the agents kept what they
+    published on disk (common/sentlog.py), this run missed 17-20 of that agent's states in 5 of
+    9 runs here (7 of 7 under load; the window's width varies with the machine's load)."""
+    n, steps = 20, 60
+    summary = run_json("run", "example1-constrained", "--n", str(n), "--steps", str(steps),
+                       "--out", str(tmp_path),
+                       "--nemesis", "seed=6,kill-agents=5,kill-server@20,kill-recorder@40")
+    assert summary["status"] == "finished", summary.get("error")
+    assert any(f["kind"] == "recorder crash" for f in summary["faults"])
+    assert summary["recording"]["missing"] == 0, summary["recording"]
+    res = analyze(tmp_path)
+    assert res["states_missing"] == 0 and res["missing"] == 0
+    assert res["consistency"]["violations"] == 0, res["consistency"]["first"]
+    ref = simulate(load("example1-constrained", overrides={"team.n": n, "team.T": steps}))
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
+
+
 def test_a_killed_recorder_is_restarted_into_a_new_segment_and_every_loss_is_counted(tmp_path: Path) -> None:
     summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--period", "0.05",
                        "--out", str(tmp_path), "--nemesis", "kill-recorder@10")
