@@ -116,9 +116,10 @@ def supervise(opts: RunOptions) -> dict:
     run = opts.run or new_run_id()
     out = Path(opts.out) if opts.out else Path("logs") / run
     out.mkdir(parents=True, exist_ok=True)
-    for pattern in ("*.npz", "*.ckpt", "*.npy"):
+    for pattern in ("*.npz", "*.ckpt", "*.npy", "*.rounds", "*.sent"):  # an earlier run's
         for old in (out / "agents").glob(pattern) if (out / "agents").exists() else []:
             old.unlink()
+    (out / "server.sent").unlink(missing_ok=True)
     (out / "broker.json").unlink(missing_ok=True)
     secure = opts.secure or opts.certs is not None
     t_certs = time.monotonic()

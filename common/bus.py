@@ -317,14 +317,15 @@ class Outbox:
         if self.cache > 0 and self.shared is None:  # per-key caches: kept on disk for a restart
             sent = path.with_name(path.name.removesuffix(".out.json") + ".sent")
             kept = read_sent(sent, self.cache) if restore else {}
-            if kept and self.restored is None:
+            if kept and self.restored is None and self.session is not None:
                 self.restored = RestoredCache(self.session, kept)
             elif not restore:
                 sent.unlink(missing_ok=True)  # another run's, or a fresh start's
             self._sent = SentLog(sent)
 
     def close(self) -> None:
-        """Close the counts file; later puts are counted in memory only."""
+        """Close the counts file and the sent log; later puts are counted in memory only (the
+        restored cache, if any, lives as long as the session)."""
         if self._counts is not None:
             self._counts.close()
             self._counts = None

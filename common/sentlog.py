@@ -5,12 +5,15 @@ for a restarted recorder's history query. A process killed while the recorder is
 before its successor's query reached it) took those samples with it, and what it published
 meanwhile was in no recording (measured: a 20-agent run with five agent kills and a recorder
 kill lost 2-20 states of one agent in 4 of 8 runs under load). So a process that keeps a
-cache also appends each published payload to ``RUN_DIR/agents/<i>.sent`` (``server.sent``)
-as ``[u32 record length][u16 key length][key][payload]``, one ``write`` per put, and its
-restart serves the last samples per key of its predecessors (:func:`read_sent`) from one
-queryable per key under ``<key>/@adv/restored`` (:class:`RestoredCache`), which the recorder's
-history query reaches like the advanced publishers' caches (replies on the key itself, which
-the access control already allows the process). A record cut by a kill is ignored.
+per-key cache (not a group of ``--agents-per-process``) also appends each published payload
+to ``RUN_DIR/agents/<i>.sent`` (``server.sent``) as ``[u32 record length][u16 key
+length][key][payload]``, one ``write`` per put, and its restart serves the last samples per
+key of its predecessors (:func:`read_sent`) from one queryable per key under
+``<key>/@adv/restored`` (:class:`RestoredCache`), which the recorder's history queries reach
+like the advanced publishers' caches (replies on the key itself, which the access control
+already allows the process): the one a new recorder sends, and the one it sends for a
+restarted agent's keys when its token appears (broker/recording/loop.py). A record cut by a
+kill is ignored; a log that cannot be written (a full disk) stops, and the puts go on.
 
 >>> import tempfile, pathlib
 >>> p = pathlib.Path(tempfile.mkdtemp()) / "0.sent"
@@ -26,6 +29,7 @@ the access control already allows the process). A record cut by a kill is ignore
 
 from __future__ import annotations
 
+import contextlib
 import os
 import struct
 from collections import deque
@@ -50,19 +54,27 @@ class SentLog:
         self.path = Path(path)
         self._fd: int | None = None
         self._keys: dict[str, bytes] = {}
+        self.failed: str | None = None  # why the log stopped (a full disk, say): puts go on
 
     def append(self, key: str, payload: bytes) -> None:
+        if self.failed is not None:
+            return
         k = self._keys.get(key)
         if k is None:
             k = self._keys[key] = key.encode()
-        if self._fd is None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        os.write(self._fd, _HEAD.pack(2 + len(k) + len(payload), len(k)) + k + payload)
+        try:
+            if self._fd is None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            os.write(self._fd, _HEAD.pack(2 + len(k) + len(payload), len(k)) + k + payload)
+        except OSError as exc:  # no single put may kill the process: the log is what is lost
+            self.failed = f"{self.path}: {exc}"
+            self.close()
 
     def close(self) -> None:
         if self._fd is not None:
-            os.close(self._fd)
+            with contextlib.suppress(OSError):
+                os.close(self._fd)
             self._fd = None
 
 
@@ -96,9 +108,14 @@ class RestoredCache:
     queryable per key; replies on the key, as an advanced publisher's cache gives them."""
 
     def __init__(self, session: zenoh.Session, samples: dict[str, deque[bytes]]) -> None:
-        self._samples = {k: list(v) for k, v in samples.items()}
-        self._queryables = [session.declare_queryable(restored_key(k), self._answerer(k))
-                            for k in self._samples]
+        self._samples: dict[str, list[bytes]] = {}
+        self._queryables = []
+        for key, payloads in samples.items():  # a key Zenoh refuses (a damaged file): skipped
+            try:
+                self._queryables.append(session.declare_queryable(restored_key(key), self._answerer(key)))
+            except (zenoh.ZError, ValueError):
+                continue
+            self._samples[key] = list(payloads)
 
     def _answerer(self, key: str):
         def answer(query: zenoh.Query) -> None:

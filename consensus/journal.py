@@ -29,8 +29,11 @@ __all__ = ["RoundJournal"]
 
 
 class RoundJournal:
-    def __init__(self, path: Path, rounds: int, size: int) -> None:
+    def __init__(self, path: Path, rounds: int, size: int, *, fresh: bool = False) -> None:
+        """``fresh``: a first start, whose file (if any) is an earlier run's: removed."""
         self.path, self.rounds, self.size = Path(path), rounds, size
+        if fresh:
+            self.path.unlink(missing_ok=True)
         self.width = 1 + rounds * size
         self._fd: int | None = None
         self._rec = np.zeros(self.width)  # reused: no allocation per step

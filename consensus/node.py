@@ -325,8 +325,8 @@ def run_node(opts: NodeOptions) -> int:
     est = np.full((sc.T, sc.d_x), np.nan)
     X[0] = plant.x
     ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, m) if opts.out is not None else None
-    journal = RoundJournal(opts.out / "agents" / f"{i}.rounds", topo.rounds, m * d) \
-        if opts.out is not None else None
+    journal = RoundJournal(opts.out / "agents" / f"{i}.rounds", topo.rounds, m * d,
+                           fresh=not opts.resume) if opts.out is not None else None
     resume = ckpt.read() if opts.resume and ckpt is not None else None
     conf = node_config(opts)
     status, code = "starting", 0

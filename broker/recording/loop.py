@@ -31,7 +31,10 @@ Restarts lose nothing
     receives what was published while none was running. Before handling any sample it
     takes in the earlier segments (:meth:`.recorder.Recorder.seed`: the recovered file of the
     killed one), so the copies it gets again are dropped as duplicates (:mod:`.dedup`) and its
-    report counts the whole run.
+    report counts the whole run. An agent killed while no recorder listened took its cache with
+    it; its restart serves what it had published from disk (deepteams.common.sentlog), and the
+    recorder asks for it with one more query of that agent's keys when its token appears
+    (an agent already heard from, at most once a second).
 
 Faults on the log channel
     With a fault log (``RUN_DIR/faults.json`` beside the output, kept by the supervisor) the
@@ -241,16 +244,18 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
         if sample.kind == zenoh.SampleKind.PUT:
             history.live(_item(sample))
 
-    gone: set[str] = set()
-    back: queue.SimpleQueue = queue.SimpleQueue()  # tokens back after they were gone: restarts
+    alive_now: set[str] = set()
+    listening = threading.Event()  # set once the first history query is out
+    back: queue.SimpleQueue = queue.SimpleQueue()  # tokens that appeared since: (re)starts
 
     def on_token(sample: zenoh.Sample) -> None:
         key, alive = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
         if not alive:
-            gone.add(key)
-        elif key in gone:
-            gone.discard(key)
-            back.put(key)
+            alive_now.discard(key)
+        elif key not in alive_now:
+            alive_now.add(key)
+            if listening.is_set():
+                back.put(key)
         inbox.put(("alive", time.time_ns(), key, alive, False))
 
     rec = open_recording(opts)
@@ -278,6 +283,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             # A query answered by the router after the declarations: they are in place.
             for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
                 pass
+            listening.set()  # a token appearing from now on may be a restart the query misses
             history.query(session, history_selector(keys.root, history_samples(opts)))
             _ready(opts)
             if on_ready is not None:
@@ -285,12 +291,20 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             rec.seed()  # the earlier segments, while the samples queue up
             watch = _FaultWatch(faults_path(opts))
 
+            asked: dict[int, float] = {}
+
             def requery() -> None:
-                """A restarted process's predecessor may have published what no recorder got,
-                and its restart serves that from disk (deepteams.common.sentlog): ask it."""
+                """A restarted agent's predecessor may have published what no recorder got
+                (killed while none listened), and its restart serves that from disk
+                (deepteams.common.sentlog): ask it, once its token appears, if it is an agent
+                already heard from (a first start has nothing to serve), at most once a second."""
                 while not back.empty():
                     who = back.get().rsplit("/", 1)[1]
-                    if who.isdigit():
+                    if not (who.isascii() and who.isdigit()) or int(who) not in rec.senders:
+                        continue
+                    now = time.monotonic()
+                    if now - asked.get(int(who), -1.0) >= 1.0:
+                        asked[int(who)] = now
                         history.requery(session, f"{keys.root}/agent/{who}/**/@adv/**"
                                                  f"?_max={history_samples(opts)};_anyke")
 

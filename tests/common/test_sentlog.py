@@ -100,3 +100,24 @@ def test_the_log_keeps_every_record_whole_and_drops_a_cut_one(tmp_path: Path) ->
     path.write_bytes(b"\xff" * 64)  # not this format: nothing
     assert read_sent(path, keep=4) == {}
     assert read_sent(tmp_path / "absent.sent", keep=4) == {}
+
+
+def test_a_restart_without_a_session_still_reads_its_counts_and_serves_nothing(tmp_path: Path) -> None:
+    """A restart after the last step whose server is gone writes its result without a session
+    (agents/agent.py: _finish_resumed): the sent log must not need one."""
+    from deepteams.common.bus import Outbox
+
+    SentLog(tmp_path / "3.sent").append("deepteams/s1/agent/3/state", b"x")
+    out = Outbox(None, 3, cache=4)  # type: ignore[arg-type]
+    out.persist(tmp_path / "3.out.json", restore=True, run="s1")
+    assert out.restored is None
+    out.close()
+
+
+def test_a_log_that_cannot_be_written_stops_and_the_puts_go_on(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("not a folder")
+    log = SentLog(tmp_path / "file" / "0.sent")  # its folder is a file: every write fails
+    log.append("k", b"a")
+    log.append("k", b"b")
+    assert log.failed is not None and "0.sent" in log.failed
+    log.close()
