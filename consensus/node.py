@@ -223,9 +223,10 @@ class Node:
             self.inbox.wait(timeout)
         self.drain()
 
-    def wait_for_neighbours(self) -> None:
-        """Every neighbour's token seen: its subscription to our key has reached us too."""
-        deadline = time.monotonic() + self.opts.start_timeout
+    def wait_for_neighbours(self, timeout: float | None = None) -> None:
+        """Every neighbour's token seen: its subscription to our key has reached us too.
+        TimeoutError after ``timeout`` (default: the start timeout)."""
+        deadline = time.monotonic() + (self.opts.start_timeout if timeout is None else timeout)
         while not set(self.nbrs) <= self.present:
             if time.monotonic() > deadline:
                 missing = sorted(set(self.nbrs) - self.present)
@@ -383,8 +384,19 @@ def run_node(opts: NodeOptions) -> int:
             return st.law(public, mb, method=opts.method), mb
 
         try:
-            node.wait_for_neighbours()
-            if opts.extra_connect:  # a recorder: wait until it subscribes to what we publish
+            # Restarted in the last step: its neighbours may have finished and gone. Its last
+            # action counts 0 (u_T = 0, no horizon left), its state is in the checkpoint, so
+            # with no neighbour back within a round timeout it is done (it used to wait for
+            # them for the start timeout, fail, and fail the run after its restarts).
+            last = resume is not None and resume.step == sc.T - 1
+            alone = False
+            try:
+                node.wait_for_neighbours(opts.round_timeout if last else None)
+            except TimeoutError:
+                if not last:
+                    raise
+                alone = True
+            if opts.extra_connect and not alone:  # a recorder: wait until it subscribes to what we publish
                 pub = out.publisher(keys.register(i))
                 deadline = time.monotonic() + opts.start_timeout
                 while not pub.matching_status.matching:
@@ -405,7 +417,10 @@ def run_node(opts: NodeOptions) -> int:
                 plant.x, u_prev, max_slack, steps = resume.x.copy(), resume.u_prev.copy(), resume.slack, k0
                 Xhat_prev = resume.Xs.get(k0 - 1, Xhat_prev)
                 ctrl, member = resumed(sc.phase_index(k0))
-                node.rejoin(k0, journal.rounds_of(k0 - 1) if journal is not None else None)
+                if alone:
+                    k0 = steps = sc.T
+                else:
+                    node.rejoin(k0, journal.rounds_of(k0 - 1) if journal is not None else None)
             else:
                 ctrl, member = register(0, -1)
             registered_at = time.time()

@@ -206,3 +206,44 @@ def test_a_killed_recorder_is_restarted_into_a_new_segment_and_every_loss_is_cou
     assert res["consistency"]["by_kind"]["plant"] == res["consistency"]["by_kind"]["aggregate"] == 0
     assert res["consistency"]["by_kind"]["duplicate"] == 0
     assert (res["states_missing"] > 0) <= (rec["missing"] > 0)
+
+
+RESTART_AFTER_THE_END = r"""
+import json, sys, time
+from pathlib import Path
+from deepteams.common.bus import free_endpoints
+from deepteams.common.scenario import load
+from deepteams.consensus.node import NodeOptions, run_node
+from deepteams.consensus.protocol import ConsensusConfig, build_topology
+
+out, run, n, T = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+sc = load("example1-constrained", overrides={"team.n": n, "team.T": T})
+topo = build_topology(ConsensusConfig(topology="ring", rounds=6), n, sc.x0, sc.seed)
+t0 = time.monotonic()
+code = run_node(NodeOptions(sc, 3, run, free_endpoints(n), topo, out=out, resume=True,
+                            round_timeout=2.0, start_timeout=30.0))
+print(json.dumps({"code": code, "wall": time.monotonic() - t0}))
+"""
+
+
+def test_a_consensus_peer_restarted_after_the_last_step_finishes_without_its_departed_neighbours(
+        tmp_path: Path) -> None:
+    """Killed after its last step (its neighbours finished and gone): before, the restart waited
+    for them for the start timeout, failed, overwrote its result with steps 0, and after its
+    restarts failed the run (seen with a nemesis kill that fired at the run's end)."""
+    import subprocess
+    import sys
+
+    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", "20", "--mode", "consensus",
+                       "--topology", "ring", "--rounds", "6", "--no-record", "--out", str(tmp_path))
+    with np.load(tmp_path / "agents" / "3.npz") as z:
+        x_before = z["x"].copy()
+    proc = subprocess.run([sys.executable, "-c", RESTART_AFTER_THE_END, str(tmp_path), summary["run"],
+                           str(N), "20"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["code"] == 0 and got["wall"] < 20.0, got  # a round timeout, not the start timeout
+    with np.load(tmp_path / "agents" / "3.npz") as z:
+        meta = json.loads(str(z["meta"]))
+        assert meta["status"] == "finished" and meta["steps"] == 20
+        np.testing.assert_array_equal(z["x"], x_before)
