@@ -69,6 +69,7 @@ from deepteams.common.cache import CACHED
 from deepteams.common.errors import ConfigError
 from deepteams.common.files import replace_text
 from deepteams.common.security import Security, cache_query, plain_endpoint, tls_endpoint
+from deepteams.common.sentlog import read_sent
 
 __all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "history_selector"]
 
@@ -319,6 +320,8 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 _handle(rec, inbox.get_nowait())
             except queue.Empty:
                 break
+        if rec.senders - set(rec.reports) or not rec.complete():
+            drain["from_sent_logs"] = from_sent_logs(rec, Path(opts.out).parent)
         watch.poll(rec, force=True)
         report = rec.finish(**drain)
         finished = True
@@ -336,6 +339,28 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
         path.parent.mkdir(parents=True, exist_ok=True)
         replace_text(path, json.dumps(report, indent=1))
     return 0
+
+
+def from_sent_logs(rec: Recorder, run_dir: Path) -> int:
+    """What the run's processes published and this recorder never got, from their sent logs
+    (``RUN_DIR/agents/<i>.sent``, ``server.sent``: deepteams.common.sentlog); the number taken.
+
+    For a recording still incomplete at its end: consensus peers exit right after their Reports,
+    so a recorder restarted late in a short run found no one left to answer its history query
+    (seen: n = 20, 60 steps, the recorder killed at step 30 and back after the last step; 3 of
+    4 runs recorded half the run and no Report). Copies of what it has are dropped (dedup).
+    """
+    taken = 0
+    root = rec.keys.root + "/"
+    for path in [*sorted((run_dir / "agents").glob("*.sent")), run_dir / "server.sent"]:
+        for key, payloads in read_sent(path, keep=1 << 30).items():
+            if not key.startswith(root):
+                continue
+            for payload in payloads:
+                if not rec.seen.contains(key, payload):
+                    rec.on_sample(time.time_ns(), key, payload, True)
+                    taken += 1
+    return taken
 
 
 class _FaultWatch:

@@ -247,3 +247,18 @@ def test_a_consensus_peer_restarted_after_the_last_step_finishes_without_its_dep
         meta = json.loads(str(z["meta"]))
         assert meta["status"] == "finished" and meta["steps"] == 20
         np.testing.assert_array_equal(z["x"], x_before)
+
+
+def test_a_consensus_recorder_restarted_late_in_a_short_run_still_records_all_of_it(tmp_path: Path) -> None:
+    """The recorder killed at step 30 of 60 is back only after the peers have finished and left
+    (they exit right after their Reports): nobody answers its history query. Before the recorder
+    took what they published from their sent logs at its end, 3 of 4 such runs here recorded half
+    the run and no Report; the others had the kills at steps 56-60 slow the run down enough."""
+    summary = run_json("run", "example1-constrained", "--n", "20", "--mode", "consensus",
+                       "--topology", "ring", "--rounds", "10", "--steps", "60", "--out", str(tmp_path),
+                       "--nemesis", "seed=4,kill-agents=3,kill-recorder@30")
+    assert summary["status"] == "finished", summary.get("error")
+    rec = summary["recording"]
+    assert rec["missing"] == 0 and rec["unreported"] == 0 and rec["published"] == rec["written"] > 0, rec
+    res = analyze(tmp_path)
+    assert res["states_missing"] == 0 and res["consistency"]["violations"] == 0, res["consistency"]["first"]
