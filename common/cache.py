@@ -25,10 +25,18 @@ from collections import deque
 
 import zenoh
 
-__all__ = ["CACHED", "ProcessCache", "SessionPut", "cache_key"]
+__all__ = ["CACHED", "ProcessCache", "SessionPut", "cache_key", "history_max"]
 
 CACHED = b"c"
 """Attachment of a live sample whose publisher keeps it in a :class:`ProcessCache`."""
+
+
+def history_max(query: zenoh.Query, default: int) -> int:
+    """The samples per key a history query asks for (its ``_max``), ``default`` without one."""
+    try:
+        return int(query.parameters.get("_max") or default)
+    except ValueError:
+        return default
 
 
 def cache_key(root: str, zid: str) -> str:
@@ -57,10 +65,7 @@ class ProcessCache:
         kept.append(payload)  # atomic, as is the copy a query takes (one C call each)
 
     def _answer(self, query: zenoh.Query) -> None:
-        try:
-            most = int(query.parameters.get("_max") or self.samples)
-        except ValueError:
-            most = self.samples
+        most = history_max(query, self.samples)
         with self._lock:
             held = [(key, list(kept)[-most:] if most > 0 else []) for key, kept in self._kept.items()]
         for key, payloads in held:

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import zenoh
 
+from deepteams.common.cache import history_max
+
 __all__ = ["SentLog", "RestoredCache", "read_sent", "restored_key"]
 
 _HEAD = struct.Struct("<IH")  # record length (after these 4 bytes), key length
@@ -119,18 +121,11 @@ class RestoredCache:
 
     def _answerer(self, key: str):
         def answer(query: zenoh.Query) -> None:
-            try:
-                most = int(query.parameters.get("_max") or len(self._samples[key]))
-            except ValueError:
-                most = len(self._samples[key])
-            for payload in self._samples[key][-most:] if most > 0 else []:
+            payloads = self._samples[key]
+            most = history_max(query, len(payloads))
+            for payload in payloads[-most:] if most > 0 else []:
                 try:
                     query.reply(key, payload)
                 except zenoh.ZError:  # the querier went away
                     return
         return answer
-
-    def undeclare(self) -> None:
-        for q in self._queryables:
-            q.undeclare()
-        self._queryables = []

@@ -133,30 +133,27 @@ class _History:
                 return
         self._deliver(item)
 
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None and reply.ok.kind == zenoh.SampleKind.PUT:
+            self._deliver(_item(reply.ok, cached=True))
+
+    def _get(self, session: zenoh.Session, selector: str, handler: Any) -> None:
+        session.get(selector, handler, target=zenoh.QueryTarget.ALL,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
+
     def query(self, session: zenoh.Session, selector: str) -> None:
         """Send the history query; live samples are held until its last reply or its timeout."""
-        def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None and reply.ok.kind == zenoh.SampleKind.PUT:
-                self._deliver(_item(reply.ok, cached=True))
-
         try:
-            session.get(selector, zenoh.handlers.Callback(on_reply, self.release),
-                        target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                        accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
+            self._get(session, selector, zenoh.handlers.Callback(self._on_reply, self.release))
         except zenoh.ZError:  # e.g. denied by access control: no history, the live samples still
             self.release()
 
     def requery(self, session: zenoh.Session, selector: str) -> None:
         """Another query of caches, live samples not held: a restarted process's (its restored
-        cache, deepteams.common.sentlog) when its token is back."""
-        def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None and reply.ok.kind == zenoh.SampleKind.PUT:
-                self._deliver(_item(reply.ok, cached=True))
-
+        cache, deepteams.common.sentlog) when its token appears."""
         with contextlib.suppress(zenoh.ZError):  # denied, or the session closing: nothing to add
-            session.get(selector, on_reply, target=zenoh.QueryTarget.ALL,
-                        consolidation=zenoh.ConsolidationMode.NONE,
-                        accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
+            self._get(session, selector, self._on_reply)
 
     def release(self) -> None:
         """Deliver what is held and stop holding (idempotent)."""
