@@ -24,6 +24,7 @@ from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.results import save_trajectory
 from deepteams.common.structures import TeamStructure
 from deepteams.common.structures.core import present_mask, team_phases
+from deepteams.version import __version__
 
 __all__ = ["summarize", "hung_faults"]
 
@@ -115,7 +116,8 @@ def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, s
         err = np.linalg.norm(xhat - xbar[:, None, :], axis=2)
     deep_error = float(np.nanmax(err)) if np.isfinite(err).any() else None
     summary = {
-        "scenario": sc.name, "run": run, "mode": opts.mode, "method": opts.method,
+        "scenario": sc.name, "version": __version__, "run": run, "mode": opts.mode,
+        "method": opts.method,
         "global_solver": broker.get("global_solver", "agents"),
         "status": status, "interrupted": status == "interrupted", "n": sc.n, "T": sc.T,
         "cost": structure.losses_cost(x, u, losses) if complete else None,
