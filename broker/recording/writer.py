@@ -51,6 +51,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from deepteams.common.errors import LogError
+from deepteams.version import __version__, provenance
 
 __all__ = [
     "CHUNK_SIZE",
@@ -83,8 +84,10 @@ RAW_SCHEMA: dict[str, Any] = {
     "required": ["encoding", "data"],
 }
 
-# The header's library field names the writer as files have always named it (readers may match it).
-_LIBRARY = f"deepteams.broker.mcaplog; {LIBRARY_IDENTIFIER}"
+# The header's library field: this writer, the version that wrote the file, and mcap's own.
+_LIBRARY = f"deepteams.broker.recording.writer {__version__}; {LIBRARY_IDENTIFIER}"
+# The run's metadata record also says which code wrote it: "version" and, if known, "commit".
+_RUN_RECORD = "deepteams.run"
 _UINT32 = 2**32
 _UINT64 = 2**64
 
@@ -311,7 +314,11 @@ class LogWriter:
                 self._flush()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        """Adds a named record of string pairs (run configuration, versions) and flushes."""
+        """Adds a named record of string pairs (run configuration, versions) and flushes; the
+        run's record (``deepteams.run``) gets this code's ``version`` and ``commit`` unless it
+        has its own (a recovered file keeps its writer's)."""
+        if name == _RUN_RECORD:
+            data = {**provenance(), **data}
         bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
         if bad:
             raise LogError(f"metadata {name!r}: keys and values must be str; fix {bad[:3]}")
