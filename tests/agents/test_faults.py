@@ -34,11 +34,16 @@ def test_killed_agents_are_restarted_and_the_run_is_the_fault_free_one(name: str
     assert summary["status"] == "finished", summary.get("error")
     killed = {e["agent"]: e["pid"] for e in summary["nemesis"] if e["action"] == "kill"}
     assert len(killed) == 3
+    kill_step = {e["agent"]: e["step"] for e in summary["nemesis"] if e["action"] == "kill"}
     crashes = [f for f in summary["faults"] if f["kind"] == "agent crash"]
     assert sorted(f["who"] for f in crashes) == sorted(f"agent {i}" for i in killed)
     for f in crashes:
         assert f["action"] == "restarted" and f["exit_code"] == -signal.SIGKILL
-        assert f["detected_after_s"] >= 0 and f["recovered_after_s"] is not None
+        # Timed from the nemesis's own kill (not unknown), found at a report no later than it,
+        # and closed: the restarted agent reported again.
+        agent = int(f["who"].removeprefix("agent "))
+        assert f["detected_after_s"] is not None and f["step"] <= kill_step[agent], (f, kill_step)
+        assert f["recovered_after_s"] is not None
     # pids.json holds the restarted processes, not the killed ones.
     pids = json.loads((tmp_path / "pids.json").read_text())
     assert set(pids["agents"]) == {str(i) for i in range(N)} and "server" in pids and "recorder" in pids
@@ -150,7 +155,10 @@ def test_a_hung_agent_is_stepped_over_and_rejoins_at_the_current_step(tmp_path: 
         # It acted on every broadcast it had missed (queued while stopped) or, where one was
         # lost, stepped its plant without actuation (lagged): either way a whole trajectory.
         assert meta["status"] == "finished" and meta["steps"] == 60 and np.isfinite(z["x"]).all()
-        assert meta["lagged"] >= 0
+        # The steps counted lagged are exactly those it went through without actuation (u = 0;
+        # every real action of this scenario is nonzero, and u_T = 0 is not a lag).
+        unactuated = int((np.abs(z["u"][:-1]).max(axis=1) == 0.0).sum())
+        assert meta["lagged"] == unactuated - meta["qp_failures"], meta
 
 
 def test_a_killed_server_is_restarted_and_resumes_where_the_agents_are(tmp_path: Path) -> None:
@@ -209,7 +217,7 @@ def test_a_killed_recorder_is_restarted_into_a_new_segment_and_every_loss_is_cou
 
 
 RESTART_AFTER_THE_END = r"""
-import json, sys, time
+import json, sys
 from pathlib import Path
 from deepteams.common.bus import free_endpoints
 from deepteams.common.scenario import load
@@ -219,10 +227,9 @@ from deepteams.consensus.protocol import ConsensusConfig, build_topology
 out, run, n, T = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 sc = load("example1-constrained", overrides={"team.n": n, "team.T": T})
 topo = build_topology(ConsensusConfig(topology="ring", rounds=6), n, sc.x0, sc.seed)
-t0 = time.monotonic()
 code = run_node(NodeOptions(sc, 3, run, free_endpoints(n), topo, out=out, resume=True,
                             round_timeout=2.0, start_timeout=30.0))
-print(json.dumps({"code": code, "wall": time.monotonic() - t0}))
+print(json.dumps({"code": code}))
 """
 
 
@@ -242,7 +249,9 @@ def test_a_consensus_peer_restarted_after_the_last_step_finishes_without_its_dep
                            str(N), "20"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert got["code"] == 0 and got["wall"] < 20.0, got  # a round timeout, not the start timeout
+    # Done after a round timeout with nobody back: waiting out the start timeout instead ends
+    # in "failed: neighbours ... never appeared" and exit code 1 (the path this run must not take).
+    assert got["code"] == 0, got
     with np.load(tmp_path / "agents" / "3.npz") as z:
         meta = json.loads(str(z["meta"]))
         assert meta["status"] == "finished" and meta["steps"] == 20

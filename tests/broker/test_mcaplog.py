@@ -353,10 +353,8 @@ def test_a_write_after_the_flush_interval_puts_everything_on_disk(tmp_path: Path
     # Any flush so far happened before this instant; once the clock has passed it by the
     # interval (checked, not guessed), the next write must flush all 11 messages.
     written_at = time.monotonic()
-    wait = written_at + 0.05 - time.monotonic()
-    if wait > 0:
-        time.sleep(wait)
-    assert time.monotonic() - written_at >= 0.05
+    while time.monotonic() < written_at + 0.05:  # the monotonic clock passes it: bounded
+        time.sleep(0.01)
     log.write("/state", state(10), log_time_ns=1_010, sequence=10)
     # The writer is still open: no footer yet (and without any flush, not even the header).
     on_disk = [m.sequence for m in read_messages(path)] if path.stat().st_size else []

@@ -125,6 +125,7 @@ def test_replay_of_some_topics_as_fast_as_possible(recorded_run: RecordedRun, pr
     assert set(counts) == {f"deepteams/{recorded_run.run}/cloud/{c}" for c in ("params", "deep", "report")}
     assert payloads(copy) == cloud
     # Only the cloud's keys came, so its Report (which counts the stop too) is never satisfied:
-    # the drain ends at the finish timeout, having waited at least that long.
+    # the drain ends at the finish timeout (the reason the recorder gives; a second signal or
+    # a complete recording would give another).
     rep = json.loads(report.read_text())
-    assert rep["drain"] == "timeout" and rep["drain_s"] >= 0.5 and not rep["complete"]
+    assert rep["drain"] == "timeout" and not rep["complete"], rep

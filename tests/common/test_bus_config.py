@@ -167,23 +167,48 @@ def test_a_client_started_before_its_router_connects_once_the_router_listens() -
 
 
 GIVE_UP = r"""
-import sys, time, zenoh
+import sys, zenoh
 from deepteams.common.bus import make_config
-t0 = time.monotonic()
 try:
     zenoh.open(make_config("client", connect=[sys.argv[1]], connect_timeout_ms=int(sys.argv[2])))
 except zenoh.ZError:
-    print(time.monotonic() - t0, flush=True)
     sys.exit(0)
 sys.exit(1)
 """
 
 
+def _attempts_until_it_gives_up(timeout_ms: int) -> int:
+    """How many TCP connections a client with ``connect_timeout_ms`` makes to a stand-in that
+    resets each one (no router ever answers) before ``zenoh.open`` fails."""
+    endpoint = free_endpoint()
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    stand_in = socket.create_server((host, int(port)))
+    stand_in.settimeout(0.1)
+    proc = subprocess.Popen([sys.executable, "-c", GIVE_UP, endpoint, str(timeout_ms)],
+                            stderr=subprocess.PIPE, text=True)
+    attempts = 0
+    try:
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                conn, _ = stand_in.accept()
+            except TimeoutError:
+                continue
+            attempts += 1
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            conn.close()
+        code = proc.wait(timeout=20)
+    finally:
+        stand_in.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == 0, proc.stderr.read()[-2000:]  # it gave up with zenoh's error, not hung
+    return attempts
+
+
 def test_a_client_with_no_router_gives_up_after_its_timeout() -> None:
-    endpoint = free_endpoint()  # nothing listens there
-    proc = subprocess.run([sys.executable, "-c", GIVE_UP, endpoint, "400"], capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    waited = float(proc.stdout)
-    assert waited >= 0.4  # it retried (one refused try on loopback takes about a millisecond)
-    assert waited < 20
+    # Retries every 50 ms at first (period_init_ms): within 400 ms it tries again; with a
+    # timeout of 0 it tries once (zenoh's client default) and gives up.
+    assert _attempts_until_it_gives_up(400) >= 2
+    assert _attempts_until_it_gives_up(0) == 1

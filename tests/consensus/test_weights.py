@@ -62,7 +62,7 @@ def test_designs_are_consensus_matrices(name: str, graph: str) -> None:
     adj = GRAPHS[graph]
     W = weights.design(name, adj)
     assert_consensus_matrix(W, adj)
-    assert weights.check_doubly_stochastic(W, adj) is not None
+    np.testing.assert_array_equal(weights.check_doubly_stochastic(W, adj), W)  # W, unchanged
 
 
 @pytest.mark.parametrize("graph", sorted(GRAPHS))
