@@ -16,27 +16,14 @@ from deepteams.common.errors import ConfigError, DeepTeamsError
 __all__ = ["main", "build_parser"]
 
 
-def _scenario_help() -> str:
-    return ("a scenario TOML file or a built-in name (example1, example1-attacked, "
-            "example1-constrained, example1-constrained-attacked, attack-timevarying, attack-dos, "
-            "attack-leader, leader-follower, cohesive, structural)")
-
-
-def _overrides(args: argparse.Namespace) -> dict:
-    out = {}
-    if getattr(args, "n", None) is not None:
-        out["team.n"] = args.n
-    if getattr(args, "steps", None) is not None:
-        out["team.T"] = args.steps
-    return out
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
+    from deepteams.agents.scenario_tools import load_args
     from deepteams.common.results import save_trajectory
-    from deepteams.common.scenario import load
     from deepteams.common.simulate import simulate
 
-    sc = load(args.scenario, overrides=_overrides(args))
+    sc = load_args(args)
     res = simulate(sc, args.method)
     summary = res.summary(sc)
     if args.out:
@@ -55,17 +42,20 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from deepteams.common.results import Trajectory, load_trajectory
 
     src = args.source
-    if src.endswith(".npz"):
+    if os.path.isdir(src) and os.path.isfile(os.path.join(src, "trajectory.npz")):
+        traj = load_trajectory(os.path.join(src, "trajectory.npz"))  # a run directory
+    elif src.endswith(".npz"):
         traj = load_trajectory(src)
-    elif src.endswith(".mcap"):
+    elif src.endswith(".mcap") or os.path.isdir(src):  # a recording, or a run's segments
         from deepteams.broker.analysis import trajectory_from_log
 
         traj = trajectory_from_log(src)
     else:
-        from deepteams.common.scenario import load
+        from deepteams.agents.scenario_tools import load_args
         from deepteams.common.simulate import simulate
 
-        sc = load(src, overrides=_overrides(args))
+        args.scenario = src
+        sc = load_args(args)
         res = simulate(sc, args.method)
         traj = Trajectory(x=res.x, u=res.u, xbar=res.xbar, s=sc.s,
                           attacked=__import__("numpy").array(sc.attacked_agents, dtype=int),
@@ -75,12 +65,18 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def scenario_help(default: str | None = None) -> str:
+    from deepteams.agents.scenario_tools import scenario_help as text  # numpy: after main's BLAS
+
+    return text(default)
+
+
 def _add_solve(sub) -> None:
     p = sub.add_parser(
         "solve", help="run a scenario in one process (the in-process simulator)",
         description="Run every agent of a scenario in this process and report the team cost.",
     )
-    p.add_argument("scenario", help=_scenario_help())
+    p.add_argument("scenario", help=scenario_help())
     p.add_argument("--method", choices=("decomposed", "paper", "centralized"), default="decomposed",
                    help="decomposed: exact gauge (default); paper: Theorem 1 / Problems 3-4 as "
                         "printed; centralized: joint LQ or joint RHC over all agents")
@@ -99,7 +95,9 @@ def _add_plot(sub) -> None:
         description="Figures 3/4 style: 30 robot paths, the center of mass (blue dotted), the "
                     "attacked robot (red dashed) and the target.",
     )
-    p.add_argument("source", help="SCENARIO (simulated with --method), FILE.npz or FILE.mcap")
+    p.add_argument("source", metavar="SOURCE",
+                   help="SCENARIO (simulated with --method), FILE.npz, FILE.mcap, or RUN_DIR (its "
+                        "trajectory.npz, else its recording)")
     p.add_argument("--out", required=True, metavar="FIG.png", help="output PNG file")
     p.add_argument("--method", choices=("decomposed", "paper", "centralized"), default="decomposed",
                    help="method used when SOURCE is a scenario")
@@ -109,13 +107,81 @@ def _add_plot(sub) -> None:
     p.set_defaults(func=cmd_plot)
 
 
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from deepteams.agents.scenario_tools import builtin_text, builtins
+
+    if args.action == "show":
+        sys.stdout.write(builtin_text(args.name))
+        return 0
+    rows = builtins()
+    if args.json:
+        print(json.dumps([{"name": name, "description": text} for name, text in rows]))
+        return 0
+    width = max(len(name) for name, _ in rows) + 2
+    for name, text in rows:
+        print(f"{name:<{width}}{text}")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from deepteams.agents.scenario_tools import load_args, problems
+
+    overrides, origins = {}, {}
+    for flag, key in (("n", "team.n"), ("steps", "team.T")):
+        if getattr(args, flag) is not None:
+            overrides[key], origins[key] = getattr(args, flag), f"--{flag} {getattr(args, flag)}"
+    found = problems(args.scenario, overrides, origins)
+    sc = None if found else load_args(args)
+    if args.json:
+        print(json.dumps({"scenario": args.scenario, "valid": not found,
+                          "problems": [{"field": e.field, "problem": e.problem} for e in found],
+                          **({"name": sc.name, "n": sc.n, "T": sc.T} if sc is not None else {})}))
+    elif found:
+        for e in found:
+            print(f"{args.scenario}: {e}", file=sys.stderr)
+    else:
+        print(f"{args.scenario}: valid ({sc.name}, n={sc.n}, T={sc.T}, d_x={sc.d_x}, d_u={sc.d_u}, "
+              f"{'constrained' if sc.constrained else 'unconstrained'})")
+    return 2 if found else 0
+
+
+def _add_scenarios(sub) -> None:
+    p = sub.add_parser(
+        "scenarios", help="the built-in scenarios: list them, or show one's TOML to start your own",
+        description="List the built-in scenarios (name and what each is), or print one's TOML: "
+                    "'deepteams scenarios show example1-constrained > mine.toml' starts a custom "
+                    "scenario ('deepteams validate mine.toml' checks it).",
+    )
+    actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    ls = actions.add_parser("list", help="name and one line per built-in scenario")
+    ls.add_argument("--json", action="store_true",
+                    help="print one JSON array of {name, description}")
+    show = actions.add_parser("show", help="print a built-in scenario's TOML file")
+    show.add_argument("name", help="a built-in name (see 'deepteams scenarios list')")
+    p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser(
+        "validate", help="check a scenario file and report every problem at once",
+        description="Load a scenario as every command does and print each problem on its own line "
+                    "(field: what is wrong; 'did you mean' for a misspelt key). Exit 0 when it is "
+                    "valid, 2 otherwise.",
+    )
+    p.add_argument("scenario", metavar="FILE", help=scenario_help())
+    p.add_argument("--n", type=int, help="validate with this number of agents")
+    p.add_argument("--steps", type=int, help="validate with this horizon T")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (scenario, valid, problems [{field, problem}], and "
+                        "name, n, T when valid)")
+    p.set_defaults(func=cmd_validate)
+
+
 def _add_certs(sub) -> None:
     from deepteams.common.certs import add_subcommand
 
     add_subcommand(sub)
 
 
-_REGISTRARS: list[Callable] = [_add_solve, _add_plot, _add_certs]
+_REGISTRARS: list[Callable] = [_add_solve, _add_plot, _add_scenarios, _add_certs]
 
 
 def register(fn: Callable) -> Callable:
@@ -131,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(Arabneydi & Aghdam, CDC 2021): in one process, or one process per agent "
                     "over Zenoh, recorded to MCAP.",
     )
+    from deepteams import __version__
+
+    parser.add_argument("--version", action="version", version=f"deepteams {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for fn in _REGISTRARS:
         fn(sub)

@@ -7,7 +7,9 @@ import json
 import sys
 from pathlib import Path
 
-__all__ = ["add_all"]
+from deepteams.agents.scenario_tools import scenario_help
+
+__all__ = ["add_all", "run_options"]
 
 DEFAULT_SCENARIO = "example1-constrained"
 GLOBAL_SOLVERS = ("server", "agents")
@@ -21,14 +23,9 @@ def _global_solver_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _load(args: argparse.Namespace):
-    from deepteams.common.scenario import load
+    from deepteams.agents.scenario_tools import load_args
 
-    overrides = {}
-    if getattr(args, "n", None) is not None:
-        overrides["team.n"] = args.n
-    if getattr(args, "steps", None) is not None:
-        overrides["team.T"] = args.steps
-    return load(args.scenario, overrides=overrides)
+    return load_args(args)
 
 
 def _human(summary: dict) -> str:
@@ -78,20 +75,22 @@ def run_register_timeout(n: int) -> float:
     return max(REGISTER_TIMEOUT_S, REGISTER_TIMEOUT_S_PER_AGENT * n)
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from deepteams.agents.supervisor import RunOptions, supervise
+def run_options(args: argparse.Namespace, sc):
+    """The :class:`RunOptions` of ``deepteams run``'s parsed arguments (also the Python API's
+    ``deepteams.run``, which fills the same namespace from its keywords)."""
+    from deepteams.agents.supervisor import RunOptions
 
-    sc = _load(args)
     consensus = None
+    accel = None if args.accel == "none" else args.accel
     if args.mode == "consensus":
         from deepteams.consensus.protocol import ConsensusConfig
 
         consensus = ConsensusConfig(
-            topology=args.topology, weights=args.weights, accel=args.accel, rounds=args.rounds,
+            topology=args.topology, weights=args.weights, accel=accel, rounds=args.rounds,
             tol=args.tol, max_rounds=args.max_rounds, radius=args.radius, k=args.knn,
             p=args.p, edges=args.edges, round_timeout=args.round_timeout,
         )
-    summary = supervise(RunOptions(
+    return RunOptions(
         scenario=sc, mode=args.mode, method=args.method, out=args.out, run=args.run,
         listen=args.listen, step_timeout=run_step_timeout(args.step_timeout, sc.n),
         register_timeout=run_register_timeout(sc.n), period=args.period,
@@ -100,7 +99,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         secure=args.secure, certs=args.certs, restarts=args.restarts, nemesis=args.nemesis,
         agents_per_process=args.agents_per_process, extra={"on_loss": args.on_loss},
         global_solver=args.global_solver,
-    ))
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from deepteams.agents.supervisor import supervise
+
+    summary = supervise(run_options(args, _load(args)))
     if args.json:
         print(json.dumps(summary))
     else:
@@ -183,7 +188,7 @@ def _certs_arg(p: argparse.ArgumentParser, role: str) -> None:
 
 def _common(p: argparse.ArgumentParser, scenario_required: bool = True) -> None:
     if scenario_required:
-        p.add_argument("scenario", help="a scenario TOML file or a built-in name")
+        p.add_argument("scenario", help=scenario_help())
     p.add_argument("--n", type=int, help="override the number of agents")
     p.add_argument("--steps", type=int, help="override the horizon T")
 
@@ -201,7 +206,7 @@ def add_all(sub) -> None:
                     "everything (also on Ctrl-C or when a process fails).",
     )
     p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
-                   help=f"a scenario TOML file or a built-in name (default {DEFAULT_SCENARIO})")
+                   help=scenario_help(DEFAULT_SCENARIO))
     p.add_argument("--n", type=int, help="override the number of agents")
     p.add_argument("--steps", type=int, help="override the horizon T")
     p.add_argument("--mode", default="broadcast", choices=("broadcast", "consensus", "predicted"),
@@ -222,7 +227,8 @@ def add_all(sub) -> None:
     g.add_argument("--weights", default="metropolis",
                    choices=("metropolis", "max-degree", "best-constant", "fastest"),
                    help="consensus weight design (default metropolis)")
-    g.add_argument("--accel", choices=("chebyshev",), help="Chebyshev acceleration")
+    g.add_argument("--accel", choices=("none", "chebyshev"), default="none",
+                   help="acceleration of the rounds: none (default) or chebyshev")
     g.add_argument("--radius", type=float, help="geometric graph radius")
     g.add_argument("--knn", type=int, metavar="K", help="neighbours per agent of the knn graph")
     g.add_argument("--p", type=float, help="edge probability of the Erdos-Renyi graph")
@@ -267,7 +273,8 @@ def add_all(sub) -> None:
                         "only: consensus and predicted runs fail on a loss and refuse 'continue'")
     g.add_argument("--nemesis", metavar="SPEC",
                    help="inject faults, seeded: 'seed=1,kill-agents=10', 'kill-agent=I@STEP', "
-                        "'pause-agent=I@STEP:SECONDS' (see the README)")
+                        "'pause-agent=I@STEP:SECONDS', 'kill-server@STEP' (broadcast mode), "
+                        "'kill-recorder@STEP'; comma-separated (see docs/faults.md)")
     p.add_argument("--foxglove", type=int, metavar="PORT",
                    help="serve the recorded channels live on the Foxglove WebSocket protocol on "
                         "127.0.0.1:PORT (0: a free port, printed), to watch the swarm move; "
@@ -290,7 +297,7 @@ def add_all(sub) -> None:
                     "point per topology also runs over real Zenoh processes to check it.",
     )
     p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
-                   help=f"a scenario TOML file or a built-in name (default {DEFAULT_SCENARIO})")
+                   help=scenario_help(DEFAULT_SCENARIO))
     p.add_argument("--n", type=int, help="override the number of agents")
     p.add_argument("--steps", type=int, help="override the horizon T")
     p.add_argument("--topologies", nargs="+", default=["ring", "grid", "star", "knn", "geometric"],
