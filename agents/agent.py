@@ -10,7 +10,6 @@ the next ones from its own law (Section 3C, fully decentralized).
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import time
@@ -31,8 +30,10 @@ from deepteams.common.bus import (
 )
 from deepteams.common.cache import ProcessCache
 from deepteams.common.certs import agent_role
-from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
+from deepteams.common.runtime.journal import Journal, JournalView, read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import agent_keys, note_aggregate, note_result, resume_of
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import apply_tls
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
@@ -56,7 +57,7 @@ class AgentOptions:
     progress_fd: int | None = None  # predicted mode: agent 0 reports its steps
     structure: TeamStructure | None = None  # built before fork; else from the scenario
     certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.certs); None: plain TCP
-    resume: bool = False  # a restart: resume from RUN_DIR/agents/<i>.ckpt (common/checkpoint.py)
+    resume: bool = False  # a restart: resume from its journal (RUN_DIR/state, common/runtime)
     rejoin_after: float = 1.0  # silence mid-run (s) after which the agent registers again
 
 
@@ -71,7 +72,10 @@ class Agent:
     """Agent i's state between messages: on params, on deep state, step."""
 
     def __init__(self, opts: AgentOptions, session: zenoh.Session,
-                 shared: ProcessCache | None = None) -> None:
+                 shared: ProcessCache | None = None, journal: Journal | None = None,
+                 resume: JournalView | None = None) -> None:
+        """``journal``: the process's (a group's agents share one); ``resume``: what it held
+        when this process started, for a restart."""
         sc, i = opts.scenario, opts.agent
         self.opts, self.sc, self.i = opts, sc, i
         self.st = opts.structure if opts.structure is not None else structure_of(sc)
@@ -98,25 +102,24 @@ class Agent:
         self.dropped = 0
         self.solve_ns = self.msg_ns = self.last_solve_ns = 0
         self.out = Outbox(session, i, shared=shared)  # shared: a group's one cache
-        if opts.out is not None:  # a restart continues the counts (and sequence numbers) per key
-            self.out.persist(opts.out / "agents" / f"{i}.out.json", restore=opts.resume, run=opts.run)
+        self.journal = journal
+        if journal is not None:  # a restart continues the counts (and sequence numbers) per key
+            self.out.persist(journal, resume=resume, keep=agent_keys(self.keys, i))
         self.X_prev = np.zeros((self.st.m, sc.d_x))  # the aggregate of the last step acted on
-        self.ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, self.st.m) \
-            if opts.out is not None else None
         self.resumed = False
         self.lagged = 0  # steps missed while hung (catch_up)
         self.qp_failures = 0  # steps whose law failed (no actuation instead)
         self.t_published = time.monotonic()  # when this agent last reported its state
         self.last_failure = ""
-        if opts.resume and self.ckpt is not None:
-            self._resume()
+        if opts.resume and resume:
+            self._resume(resume)
         self.state_key = self.keys.state(i)
         self._source = {"params": self.keys.params, "deep": self.keys.deep,
                         "stop": self.keys.ctl("stop")}
 
-    def _resume(self) -> None:
+    def _resume(self, journaled: JournalView) -> None:
         """Back to the last step this agent reported before it was restarted."""
-        r = self.ckpt.read() if self.ckpt is not None else None
+        r = resume_of(journaled, self.keys, self.i, self.shapes, self.st.m)
         if r is None:
             return  # killed before its first report: a fresh start is the same
         for k, x in r.xs.items():
@@ -136,10 +139,11 @@ class Agent:
     # -- publishing
     def publish_state(self) -> None:
         t = time.thread_time_ns()
-        # The record first: a state the team has seen always has one, so a restart never
-        # resumes behind what it published (it would take the broadcast for a lost one).
-        if self.ckpt is not None:
-            self.ckpt.append(self.k, self.max_slack, self.plant.x, self.u_prev, self.X_prev)
+        # Journaled first (with the aggregate it acted on, in the State's write): a state the
+        # team has seen is always on disk, so a restart never resumes behind what it published
+        # (it would take the broadcast for a lost one).
+        if self.journal is not None and self.k > 0:
+            note_aggregate(self.journal, self.i, self.k - 1, self.X_prev)
         key = self.state_key
         self.t_published = time.monotonic()
         x = self.plant.x
@@ -353,8 +357,9 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    if all(_reported_last_step(o) for o in opts_list):
-        return _finish_resumed(opts_list)
+    journal, journaled = _journal(opts_list)
+    if all(_reported_last_step(o, journaled) for o in opts_list):
+        return _finish_resumed(opts_list, journal, journaled)
     cpu0 = time.process_time_ns()
     code = 0
     use_lean_runtime()  # Zenoh's threads: one worker (common.bus.LEAN_RUNTIME)
@@ -365,7 +370,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
         # A group keeps its agents' samples in one cache behind one queryable (common/cache.py).
         shared = ProcessCache(session, keys.root, publisher_cache()) \
             if len(opts_list) > 1 and publisher_cache() > 0 else None
-        agents = [Agent(o, session, shared) for o in opts_list]
+        agents = [Agent(o, session, shared, journal, journaled) for o in opts_list]
         live = list(agents)  # not yet done, in agent order
         subs = [inbox.subscribe(session, keys.params, "params"),
                 inbox.subscribe(session, keys.deep, "deep"),
@@ -454,11 +459,8 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
             counters = [a.out.counters() for a in agents]
     cpu = (time.process_time_ns() - cpu0) // len(agents)  # the process's CPU, shared evenly
     for a, c in zip(agents, counters, strict=True):
+        _write_result(a, a.result(c, cpu))
         a.out.close()
-        if a.ckpt is not None:
-            a.ckpt.close()
-        if a.opts.out is not None:
-            _write_result(a.opts.out, a, a.result(c, cpu))
     return code
 
 
@@ -466,17 +468,28 @@ FINISH_CONNECT_MS = 2000  # a restart after the last step: how long to try to se
 RESTORED_LINGER_S = 1.0  # ... and, with a restored cache, how much longer to serve it
 
 
-def _reported_last_step(o: AgentOptions) -> bool:
-    """A restart whose checkpoint already holds the state of the run's last step."""
-    if not o.resume or o.out is None:
+def _journal(opts_list: list[AgentOptions]) -> tuple[Journal | None, JournalView | None]:
+    """This process's journal (``RUN_DIR/state``: one per process, a group's too) and, for a
+    restart, what its predecessors journaled."""
+    first = opts_list[0]
+    if first.out is None:
+        return None, None
+    path = RunDir(first.out).group([o.agent for o in opts_list])
+    journal = Journal(path, first.run, fresh=not first.resume)
+    return journal, (read_journal(path, first.run) if first.resume else None)
+
+
+def _reported_last_step(o: AgentOptions, journaled: JournalView | None) -> bool:
+    """A restart whose journal already holds the state of the run's last step."""
+    if not o.resume or not journaled:
         return False
     st = o.structure if o.structure is not None else structure_of(o.scenario)
-    sc = o.scenario
-    r = Checkpoint(o.out / "agents" / f"{o.agent}.ckpt", sc.d_x, sc.d_u, st.m).read()
-    return r is not None and r.step == sc.T - 1
+    r = resume_of(journaled, Keys(o.run), o.agent, st.shapes, st.m)
+    return r is not None and r.step == o.scenario.T - 1
 
 
-def _finish_resumed(opts_list: list[AgentOptions]) -> int:
+def _finish_resumed(opts_list: list[AgentOptions], journal: Journal | None,
+                    journaled: JournalView | None) -> int:
     """Killed after reporting the last step's state: its last action is u_T = 0 (no horizon
     left), so only the result file and the closing Report are left to do. The Report goes out
     if the server still listens (it waits for the agents' Reports), else the result is written
@@ -489,7 +502,7 @@ def _finish_resumed(opts_list: list[AgentOptions]) -> int:
     cpu0 = time.process_time_ns()
 
     def finish(session) -> list[Agent]:
-        agents = [Agent(o, session) for o in opts_list]
+        agents = [Agent(o, session, None, journal, journaled) for o in opts_list]
         for a in agents:
             a.steps, a.status = a.sc.T, "finished"  # u[T - 1] stays 0
         return agents
@@ -512,16 +525,12 @@ def _finish_resumed(opts_list: list[AgentOptions]) -> int:
         counters = [a.out.counters() for a in agents]
     cpu = (time.process_time_ns() - cpu0) // len(agents)
     for a, c in zip(agents, counters, strict=True):
+        _write_result(a, a.result(c, cpu))
         a.out.close()
-        if a.ckpt is not None:
-            a.ckpt.close()
-        _write_result(first.out if a.opts.out is None else a.opts.out, a, a.result(c, cpu))
     return 0
 
 
-def _write_result(out: Path, agent: Agent, meta: dict) -> None:
-    d = out / "agents"
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f"{agent.i}.tmp.npz"
-    np.savez(tmp, x=agent.x, u=agent.u, xhat=agent.xhat, meta=np.array(json.dumps(meta)))
-    tmp.replace(d / f"{agent.i}.npz")
+def _write_result(agent: Agent, meta: dict) -> None:
+    """The agent's result, the last fact of its journal (common/runtime/views.py)."""
+    if agent.journal is not None:
+        note_result(agent.journal, agent.i, agent.x, agent.u, agent.xhat, meta)

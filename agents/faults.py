@@ -42,9 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-from deepteams.broker.server import read_removed, write_lost
+from deepteams.broker.losses import read_removed, write_lost
 from deepteams.common.errors import ConfigError
 from deepteams.common.files import replace_text
+from deepteams.common.runtime.journal import Journal
+from deepteams.common.runtime.rundir import RunDir
 
 __all__ = ["Faults", "NemesisEvent", "parse_nemesis", "Nemesis"]
 
@@ -52,8 +54,11 @@ __all__ = ["Faults", "NemesisEvent", "parse_nemesis", "Nemesis"]
 class Faults:
     """The process table and the fault log of one run."""
 
-    def __init__(self, out: Path, restarts: int) -> None:
+    def __init__(self, out: Path, restarts: int, run: str = "") -> None:
         self.out, self.restarts = out, restarts
+        self.dir = RunDir(out)
+        # The supervisor's journal: the fault log and the agents lost for good (facts).
+        self.journal = Journal(self.dir.supervisor, run, fresh=False)
         self.entries: list[dict] = []
         self.pids: dict = {"supervisor": os.getpid(), "agents": {}}
         self.restarted: dict[int, int] = {}  # agent -> restarts so far
@@ -72,11 +77,13 @@ class Faults:
             self.write()
 
     def write(self) -> None:
-        replace_text(self.out / "pids.json", json.dumps(self.pids))
+        replace_text(self.dir.pids, json.dumps(self.pids))
 
     def save(self) -> None:
-        """``RUN_DIR/faults.json``: the entries so far (called at every change)."""
-        replace_text(self.out / "faults.json", json.dumps(self.entries))
+        """The entries so far, the fact ``faults`` of the supervisor's journal (at every change;
+        the recorder logs them, deepteams analyze reads them)."""
+        self.journal.fact("faults", json.dumps(self.entries).encode())
+        self.journal.flush()
 
     def may_restart(self, agent: int) -> bool:
         return self.restarted.get(agent, 0) < self.restarts
@@ -84,9 +91,9 @@ class Faults:
     def agent_died(self, agent: int, code: int, step: int, killed_at: float | None, action: str) -> dict:
         """Record agent ``agent``'s abnormal exit (code) at ``step`` (its last report), found now;
         ``killed_at``: the nemesis's kill time if it did it, else the last sign of life (its
-        checkpoint's last write) bounds the delay from above."""
+        journal's last write) bounds the delay from above."""
         now = time.time()
-        ckpt = self.out / "agents" / f"{agent}.ckpt"
+        ckpt = self.dir.journal_of(agent)
         last_seen = ckpt.stat().st_mtime if ckpt.exists() else None
         since = killed_at if killed_at is not None else last_seen
         entry = {"kind": "agent crash", "who": f"agent {agent}", "step": step,
@@ -106,7 +113,7 @@ class Faults:
         entry = self.agent_died(first, code, step, killed_at, "removed")
         entry["who"] = who
         self.lost_agents |= set(agents)
-        write_lost(self.out, self.lost_agents)
+        write_lost(self.journal, self.lost_agents)
         now = time.time()
         for i in agents:
             self.removal_open[i] = (entry, now)
@@ -156,10 +163,10 @@ class Faults:
             self.save()
 
     def poll(self) -> None:
-        """Close the entries of restarted agents that reported again (their checkpoint grew),
+        """Close the entries of restarted agents that reported again (their journal grew),
         and of lost agents the cloud server has removed from the team."""
         for agent, (entry, t, size) in list(self.open.items()):
-            ckpt = self.out / "agents" / f"{agent}.ckpt"
+            ckpt = self.dir.journal_of(agent)
             if ckpt.exists() and ckpt.stat().st_size > size:
                 entry["recovered_after_s"] = time.time() - t
                 del self.open[agent]

@@ -16,6 +16,7 @@ import time
 
 from deepteams.agents.agent import AgentOptions, run_agents
 from deepteams.common.errors import ConfigError
+from deepteams.common.runtime.views import result_of
 
 __all__ = ["run_group", "groups"]
 
@@ -117,9 +118,8 @@ def run_grouped_team(sc, per_process: int, out, *, run: str = "grouped", method:
     x = np.full((sc.T, sc.n, sc.d_x), np.nan)
     u = np.full((sc.T, sc.n, sc.d_u), np.nan)
     for i in range(sc.n):
-        f = out / "agents" / f"{i}.npz"
-        if f.exists():
-            with np.load(f) as z:
-                x[:, i], u[:, i] = z["x"], z["u"]
+        res = result_of(out, i)
+        if res is not None:
+            x[:, i], u[:, i] = res["x"], res["u"]
     return {"x": x, "u": u, "server_code": codes[server], "group_codes": [codes[p] for p in pids[1:]],
             "wall_s": wall, "fork_s": t_forked - t0}

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
-import json
 import os
 import secrets
 import select
@@ -23,8 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from deepteams.common.bus import free_endpoint, free_endpoints
-from deepteams.common.counts import lost_with_killed
 from deepteams.common.errors import ConfigError, RunError
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import lost_with_killed, report_of
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import tls_endpoint
 
@@ -188,10 +188,9 @@ def server_hold_s(n: int) -> float:
     return recorder_kill_s(n) + SERVER_HOLD_S
 
 
-def segment_path(out: Path, segment: int, suffix: str) -> Path:
-    """RUN_DIR/run.mcap, then run.1.mcap, ... after recorder restarts (likewise recording.json)."""
-    stem = "run" if suffix == ".mcap" else "recording"
-    return out / (f"{stem}{suffix}" if segment == 0 else f"{stem}.{segment}{suffix}")
+def segment_path(out: Path, segment: int) -> Path:
+    """RUN_DIR/run.mcap, then run.1.mcap, ... after recorder restarts."""
+    return RunDir(out).segment(segment)
 
 
 def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: list[str],
@@ -212,12 +211,12 @@ def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: 
         print(f"Foxglove live view: connect to ws://127.0.0.1:{port}", file=sys.stderr)
     peer_links = list(peers or []) if segment > 0 and not connect else []
     rec_opts = RecorderOptions(
-        run=run, connect=connect or peer_links, listen=listen, out=segment_path(out, segment, ".mcap"),
+        run=run, connect=connect or peer_links, listen=listen, out=segment_path(out, segment),
         scenario_text=sc.source,
         scenario_name=sc.name, overrides={"team.n": sc.n, "team.T": sc.T},
         params={"mode": opts.mode, "method": opts.method, "global_solver": opts.global_solver, "run": run,
                 **({"edges": [list(e) for e in edges], "rounds": rounds} if edges else {})},
-        ready_fd=ready_w, report_path=segment_path(out, segment, ".json"),
+        ready_fd=ready_w, state=RunDir(out).recorder, segment=segment,
         mode="client" if connect else "peer", finish_timeout=recorder_finish_s(sc.n), overwrite=True,
         foxglove_port=opts.foxglove,
     )
@@ -286,10 +285,9 @@ def stop_recorder(recorder: list[int], n: int) -> None:
 def recording_totals(out: Path, segments: int = 1) -> dict | None:
     """The recording's totals: the recorder's own report, or, when it was restarted, every
     segment read back against the senders' reports (deepteams.broker.analysis)."""
-    f = segment_path(out, segments - 1, ".json")
-    if not f.exists():
+    rep = report_of(RunDir(out).recorder, f"report/{segments - 1}")
+    if not rep:
         return {"file": str(out / "run.mcap"), "complete": False, "error": "no recorder report"}
-    rep = json.loads(f.read_text())
     t = rep["totals"]
     summary = {"file": str(out / "run.mcap"), "complete": rep["complete"], "written": t["written"],
                "published": t["published"], "missing": t["missing"], "malformed": t["malformed"],
@@ -300,7 +298,7 @@ def recording_totals(out: Path, segments: int = 1) -> dict | None:
         from deepteams.broker.analysis import analyze
 
         res = analyze(out)
-        summary.update(segments=[str(segment_path(out, k, ".mcap")) for k in range(segments)],
+        summary.update(segments=[str(segment_path(out, k)) for k in range(segments)],
                        written=res["messages"], published=sum(res["published"].values()),
                        missing=res["missing"], malformed=res["malformed"])
         summary["lost_with_killed_senders"] = res["lost_with_killed_senders"]  # already apart

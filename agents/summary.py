@@ -1,40 +1,48 @@
 """The end of a supervised run: RUN_DIR/summary.json's measures and RUN_DIR/trajectory.npz.
 
-Built from what the processes left in RUN_DIR (each agent's agents/<i>.npz, the server's
-broker.json and removed.json, a lost agent's checkpoint) once they have all stopped; the
+Built from what the processes left in their journals (RUN_DIR/state: each agent's result, the
+server's report and removals, a lost agent's journaled states) once they have all stopped; the
 supervisor (agents/supervisor.py) adds what only it knows (faults, nemesis, recording, wall
 time) and writes summary.json.
 
 Permanent loss: the summary's cost, violation and deep state count the agents present at each
 step (common/structures: team_phases), ``removed`` maps each lost agent to the step it left
 from, ``phases`` lists every phase (first step, epoch, n), and the lost agent's trajectory is its
-checkpoint's up to its last step in the team (NaN after).
+journaled states up to its last step in the team (NaN after).
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from deepteams.agents.processes import RunOptions
-from deepteams.broker.server import read_removed
-from deepteams.common.checkpoint import Checkpoint
+from deepteams.broker.losses import read_removed
 from deepteams.common.results import save_trajectory
+from deepteams.common.runtime.journal import read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import report_of, result_of, resume_of
 from deepteams.common.structures import TeamStructure
 from deepteams.common.structures.core import present_mask, team_phases
 from deepteams.version import __version__
 
-__all__ = ["summarize", "hung_faults"]
+__all__ = ["summarize", "hung_faults", "server_report"]
 
 
-def _lost_trajectory(structure: TeamStructure, out: Path, i: int, until: int, x: np.ndarray,
-                     u: np.ndarray) -> None:
+def server_report(out: Path) -> dict:
+    """The cloud server's summary ({} if it wrote none; an old run directory's broker.json)."""
+    return report_of(RunDir(out).server, legacy=Path(out) / "broker.json")
+
+
+def _lost_trajectory(structure: TeamStructure, out: Path, run: str, i: int, until: int,
+                     x: np.ndarray, u: np.ndarray) -> None:
     """Agent i's states and actions while it was in the team (steps < ``until``), from its
-    checkpoint; its last action counts 0 (no actuation) if it died before recording it."""
-    sc = structure.sc
-    r = Checkpoint(out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, structure.m).read()
+    journal; its last action counts 0 (no actuation) if it died before recording it."""
+    from deepteams.common.wire import Keys
+
+    view = read_journal(RunDir(out).journal_of(i), run)
+    r = resume_of(view, Keys(run), i, structure.shapes, structure.m) if view else None
     if r is None:
         return
     for k, xk in r.xs.items():
@@ -47,10 +55,7 @@ def _lost_trajectory(structure: TeamStructure, out: Path, i: int, until: int, x:
 
 def hung_faults(out: Path) -> list[dict]:
     """The server's straggler events as faults: an agent that did not report in time."""
-    f = out / "broker.json"
-    if not f.exists():
-        return []
-    events = json.loads(f.read_text()).get("events", [])
+    events = server_report(out).get("events", [])
     return [{"kind": "agent late", "who": f"agent {e['agent']}", "step": e["step"],
              "detected_after_s": None, "recovered_after_s": None, "action": e["text"]}
             for e in events if e["kind"] == "straggled"]
@@ -59,8 +64,8 @@ def hung_faults(out: Path) -> list[dict]:
 def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, status: str,
               failure: str | None, t0: float, t_forked: float, endpoint: str) -> dict:
     """The run's summary from the processes' outputs in ``out``; writes trajectory.npz (its
-    meta: this summary, without what the supervisor adds) and xhat.npy (the deep state each
-    agent acted on, if any)."""
+    meta: this summary, without what the supervisor adds; ``xhat``: the deep state each agent
+    acted on, if any)."""
     sc = structure.sc
     losses = read_removed(out)  # the cloud server's removals: agent -> the step it left from
     x = np.full((sc.T, sc.n, sc.d_x), np.nan)
@@ -74,17 +79,16 @@ def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, s
     xhat = np.full((sc.T, sc.n, sc.d_x), np.nan)
     registered, finished, late = [], [], 0
     for i in range(sc.n):
-        f = out / "agents" / f"{i}.npz"
-        if not f.exists():
+        res = result_of(out, i)
+        if res is None:
             missing.append(i)
             if i in losses:
-                _lost_trajectory(structure, out, i, losses[i], x, u)
+                _lost_trajectory(structure, out, run, i, losses[i], x, u)
             continue
-        with np.load(f) as z:
-            x[:, i], u[:, i] = z["x"], z["u"]
-            if "xhat" in z.files:
-                xhat[:, i] = z["xhat"]
-            meta = json.loads(str(z["meta"]))
+        x[:, i], u[:, i] = res["x"], res["u"]
+        if res["xhat"] is not None:
+            xhat[:, i] = res["xhat"]
+        meta = res["meta"]
         if meta.get("registered_at"):
             registered.append(meta["registered_at"])
         finished.append(meta.get("finished_at", 0.0))
@@ -97,10 +101,8 @@ def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, s
         agent_steps += meta["steps"]
         max_slack = max(max_slack, meta["max_slack"])
         statuses[meta["status"]] = statuses.get(meta["status"], 0) + 1
-    broker = {}
-    bf = out / "broker.json"
-    if bf.exists():
-        broker = json.loads(bf.read_text())
+    broker = server_report(out)
+    if broker:
         messages += broker.get("messages", 0)
         bytes_ += broker.get("bytes", 0)
     present = present_mask(sc, losses)
@@ -146,8 +148,8 @@ def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, s
         summary["error"] = failure
     if "error" in broker:
         summary["error"] = broker["error"]
-    save_trajectory(out / "trajectory.npz", x, u, xbar, sc.s, sc.attacked_agents, summary,
-                    present=present if losses else None)
-    if np.isfinite(xhat).any():
-        np.save(out / "xhat.npy", xhat)
+    save_trajectory(RunDir(out).trajectory, x, u, xbar, sc.s, sc.attacked_agents, summary,
+                    present=present if losses else None, xhat=xhat if np.isfinite(xhat).any() else None)
+    if broker:
+        summary["server"] = broker  # what broker.json held (the cloud server's own summary)
     return summary

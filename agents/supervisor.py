@@ -59,17 +59,20 @@ from deepteams.agents.processes import (
     recording_totals,
     recover_segment,
     secure_certs,
-    segment_path,
     server_hold_s,
     stop_recorder,
     wait_ready,
 )
 from deepteams.agents.summary import hung_faults, summarize
 from deepteams.common.bus import free_endpoint
-from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ConfigError
+from deepteams.common.files import replace_text
+from deepteams.common.runtime.journal import read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import resume_of
 from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
+from deepteams.common.wire import Keys
 
 __all__ = ["RunOptions", "supervise", "new_run_id", "ON_LOSS", "on_loss_policy"]
 
@@ -99,8 +102,6 @@ def on_loss_policy(opts: RunOptions, structure: TeamStructure) -> bool:
 
 def supervise(opts: RunOptions) -> dict:
     """Run the scenario over real processes; return the summary (also written to RUN_DIR)."""
-    from deepteams.agents.agent import AgentOptions, run_agent
-    from deepteams.broker.server import BrokerOptions, serve
     if opts.mode not in MODES:
         raise ConfigError("--mode", f"expected one of {', '.join(MODES)}, found {opts.mode!r}")
     sc = opts.scenario
@@ -115,12 +116,19 @@ def supervise(opts: RunOptions) -> dict:
                           "without --secure (one process holds one identity and one session)")
     run = opts.run or new_run_id()
     out = Path(opts.out) if opts.out else Path("logs") / run
-    out.mkdir(parents=True, exist_ok=True)
-    for pattern in ("*.npz", "*.ckpt", "*.npy", "*.rounds", "*.sent"):  # an earlier run's
-        for old in (out / "agents").glob(pattern) if (out / "agents").exists() else []:
-            old.unlink()
-    (out / "server.sent").unlink(missing_ok=True)
-    (out / "broker.json").unlink(missing_ok=True)
+    run_dir = RunDir(out)
+    run_dir.claim()  # this run owns the directory (ConfigError if another live run has it)
+    try:
+        return _supervise(opts, sc, structure, removable, run, out, run_dir)
+    finally:
+        run_dir.release()
+
+
+def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, run: str, out: Path,
+               run_dir: RunDir) -> dict:
+    from deepteams.agents.agent import AgentOptions, run_agent
+    from deepteams.broker.server import BrokerOptions, serve
+    run_dir.clear_state()  # an earlier run's journals (a new run in an old --out)
     secure = opts.secure or opts.certs is not None
     t_certs = time.monotonic()
     if secure:
@@ -154,7 +162,7 @@ def supervise(opts: RunOptions) -> dict:
     failure = None
     bar = None
     recorder: list[int] = []
-    faults = Faults(out, opts.restarts)
+    faults = Faults(out, opts.restarts, run)
     nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
     launch: dict[int, Callable[[], int]] = {}  # agent -> how to restart it
     launch_server: Callable[[], int] | None = None
@@ -306,7 +314,7 @@ def supervise(opts: RunOptions) -> dict:
                 killed = nemesis.killed_at.pop(-2, None) if nemesis is not None else None
                 segment = len(recorder)
                 detected = time.time()  # before the killed file's recovery, which takes a while
-                faults.recorder_died(killed, recover_segment(segment_path(out, segment - 1, ".mcap")),
+                faults.recorder_died(killed, recover_segment(run_dir.segment(segment - 1)),
                                      detected_at=detected, rolled=roll_recorder)
                 roll_recorder = False
                 recorder.append(launch_recorder(segment=segment))
@@ -353,7 +361,7 @@ def supervise(opts: RunOptions) -> dict:
         summary["certs"], summary["certs_s"] = str(certs), certs_s
     summary["recording"] = recording_totals(out, len(recorder)) if opts.record else None
     summary["wall_s"] = time.time() - t0
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    replace_text(run_dir.summary, json.dumps(summary, indent=1))
     return summary
 
 
@@ -383,7 +391,7 @@ def _lose(structure: TeamStructure, faults: Faults, nemesis: Nemesis | None, out
 
 
 def _last_step(structure: TeamStructure, out: Path, i: int) -> int:
-    """The last step agent i reported (its checkpoint), -1 before its first report."""
-    sc = structure.sc
-    r = Checkpoint(out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, structure.m).read()
+    """The last step agent i reported (its journal), -1 before its first report."""
+    view = read_journal(RunDir(out).journal_of(i))
+    r = resume_of(view, Keys(view.run()), i, structure.shapes, structure.m) if view.run() else None
     return -1 if r is None else r.step

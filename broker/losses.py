@@ -1,9 +1,10 @@
-"""Permanent loss (``deepteams run --on-loss continue``): the run directory's loss files.
+"""Permanent loss (``deepteams run --on-loss continue``): what the supervisor and the server
+say of it, in their journals (``RUN_DIR/state``, deepteams.common.runtime).
 
-The supervisor lists the agents it will not restart again in RUN_DIR/lost.json
+The supervisor lists the agents it will not restart again as the fact ``lost`` of its journal
 (:func:`write_lost`); the cloud server polls it (:class:`LostWatch`) and removes such an agent
 from the earliest step it has not broadcast yet, if the team can go on without it
-(:func:`removal`). Its decisions go to RUN_DIR/removed.json (agent -> step,
+(:func:`removal`). Its decisions are the fact ``removed`` of its own journal (agent -> step,
 :func:`write_removed`), which a restarted server and the supervisor read back
 (:func:`read_removed`), so a removal survives a server restart.
 """
@@ -15,65 +16,66 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from deepteams.common.errors import ConfigError, RunError
-from deepteams.common.files import replace_text
+from deepteams.common.runtime.journal import Journal, read_journal
+from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure
 from deepteams.common.structures.core import team_phases
 
-__all__ = ["LOST_FILE", "REMOVED_FILE", "write_lost", "read_lost", "read_removed", "write_removed",
-           "LostWatch", "removal"]
-
-LOST_FILE = "lost.json"
-"""RUN_DIR/lost.json: ``{"agents": [i, ...]}``, the agents lost for good (the supervisor's)."""
-
-REMOVED_FILE = "removed.json"
-"""RUN_DIR/removed.json: ``{"i": step}``, the step agent i left the team from (the server's)."""
+__all__ = ["write_lost", "read_lost", "read_removed", "write_removed", "LostWatch", "removal"]
 
 
-def write_lost(out: Path, agents: set[int]) -> None:
-    """Tell the cloud server that these agents are lost for good (atomic rewrite)."""
-    replace_text(Path(out) / LOST_FILE, json.dumps({"agents": sorted(agents)}))
+def write_lost(journal: Journal, agents: set[int]) -> None:
+    """Tell the cloud server that these agents are lost for good (the supervisor's journal)."""
+    journal.fact("lost", json.dumps(sorted(agents)).encode())
+    journal.flush()
 
 
 def read_lost(out: Path | None) -> set[int]:
-    f = None if out is None else Path(out) / LOST_FILE
-    if f is None or not f.exists():
+    if out is None:
         return set()
+    got = read_journal(RunDir(out).supervisor).fact_json("lost", [])
     try:
-        return {int(i) for i in json.loads(f.read_text())["agents"]}
-    except (OSError, ValueError, KeyError, TypeError):
+        return {int(i) for i in got}
+    except (ValueError, TypeError):
         return set()
 
 
 def read_removed(out: Path | None) -> dict[int, int]:
-    """The server's removals so far: agent -> the first step it is not in the team."""
-    f = None if out is None else Path(out) / REMOVED_FILE
-    if f is None or not f.exists():
+    """The server's removals so far: agent -> the first step it is not in the team (a run
+    directory of the layout before ``state/``: its ``removed.json``)."""
+    if out is None:
         return {}
+    got = read_journal(RunDir(out).server).fact_json("removed")
+    if got is None and (Path(out) / "removed.json").exists():
+        try:
+            got = json.loads((Path(out) / "removed.json").read_text())
+        except (OSError, ValueError):
+            got = None
     try:
-        return {int(i): int(k) for i, k in json.loads(f.read_text()).items()}
-    except (OSError, ValueError, AttributeError, TypeError):
+        return {int(i): int(k) for i, k in (got or {}).items()}
+    except (ValueError, AttributeError, TypeError):
         return {}
 
 
-def write_removed(out: Path, removed: dict[int, int]) -> None:
-    """The server's removals so far, on disk before they take effect (atomic rewrite)."""
-    replace_text(Path(out) / REMOVED_FILE, json.dumps({str(i): s for i, s in removed.items()}))
+def write_removed(journal: Journal, removed: dict[int, int]) -> None:
+    """The server's removals so far, on disk before they take effect."""
+    journal.fact("removed", json.dumps({str(i): s for i, s in removed.items()}).encode())
+    journal.flush()
 
 
 class LostWatch:
-    """RUN_DIR/lost.json as the server polls it: read again only when its mtime or size changed,
-    since the server looks at it whenever it waits."""
+    """The supervisor's ``lost`` as the server polls it: read again only when the supervisor's
+    journal changed (its mtime or size), since the server looks at it whenever it waits."""
 
     def __init__(self, out: Path | None) -> None:
         self.out = out
-        self.seen: tuple[int, int] | None = None  # (mtime, size) of lost.json read last
+        self.seen: tuple[int, int] | None = None  # (mtime, size) of the journal read last
 
     def news(self, removed: Iterable[int]) -> set[int]:
         """Agents the supervisor declared lost that are not in ``removed`` (the server's) yet."""
-        f = None if self.out is None else Path(self.out) / LOST_FILE
         try:
-            stat = f.stat() if f is not None else None
+            stat = RunDir(self.out).supervisor.stat() if self.out is not None else None
         except OSError:
             stat = None
         if stat is None:

@@ -49,6 +49,7 @@ def write_outputs(out: Path, sc: Scenario, st: TeamStructure, served: dict, *, r
         "agents_reporting": len(reports), "states_complete": complete,
         "endpoint": endpoint, "secure": secure,
         "run_dir": str(out), "source": "deepteams broker (what the server received)",
+        "server": served,
     }
     if "error" in served:
         summary["error"] = served["error"]

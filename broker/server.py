@@ -31,7 +31,6 @@ DIR/trajectory.npz from what the server received (deepteams.broker.outputs).
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import time
@@ -42,20 +41,19 @@ import numpy as np
 import zenoh
 
 from deepteams.broker.losses import (
-    LOST_FILE,
-    REMOVED_FILE,
     LostWatch,
     read_lost,
     read_removed,
     removal,
-    write_lost,
     write_removed,
 )
 from deepteams.broker.outputs import write_outputs
 from deepteams.common.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.certs import SERVER
 from deepteams.common.errors import ProtocolError, RunError
-from deepteams.common.files import replace_text
+from deepteams.common.runtime.journal import Journal, read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import note_report
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import GlobalSolver, TeamStructure, structure_of
@@ -76,7 +74,7 @@ from deepteams.common.wire import (
 
 # The loss files' names and functions are re-exported: the supervisor and the fault log import
 # them from here.
-__all__ = ["BrokerOptions", "serve", "LOST_FILE", "REMOVED_FILE", "write_lost", "read_lost", "read_removed"]
+__all__ = ["BrokerOptions", "serve"]
 
 LOSS_POLL_S = 0.25
 REPEAT_MIN_S = 0.5  # at most one repeat of the last broadcast per this many seconds
@@ -126,8 +124,13 @@ class Broker:
         self.shapes = self.st.shapes
         self.inbox = Inbox()
         self.out = Outbox(session, CLOUD)
-        if opts.out is not None:  # a restarted server continues its counts (same run, same file)
-            self.out.persist(Path(opts.out) / "server.out.json", restore=True, run=opts.run)
+        # Its journal (RUN_DIR/state/server.jnl): a restarted server continues its counts
+        # and its removals from what its predecessors journaled in this run.
+        self.journal = None
+        if opts.out is not None:
+            path = RunDir(opts.out).server
+            self.journal = Journal(path, opts.run, fresh=False)
+            self.out.persist(self.journal, resume=read_journal(path, opts.run))
         self.session = session
         self.regs: dict[int, Register] = {}
         self.alive: set[int] = set()
@@ -234,7 +237,7 @@ class Broker:
         self.phases = team_phases(self.sc, self.removed)
         self.present = tuple(i for i in self.present if i not in new)
         if self.opts.out is not None:  # first on disk: a restarted server keeps the decision
-            write_removed(self.opts.out, self.removed)
+            write_removed(self.journal, self.removed)
         for i, step in new.items():
             self.event("removed", i, f"agent {i} lost for good: removed from the team from step "
                        f"{step}, n = {len(self.present)} (epoch {epoch_at(self.phases, step).epoch})",
@@ -547,11 +550,11 @@ def _without_pid(reg: Register) -> dict:
     return body
 
 
-def _write(out: Path | None, summary: dict) -> None:
-    if out is None:
-        return
-    out.mkdir(parents=True, exist_ok=True)
-    replace_text(out / "broker.json", json.dumps(summary, indent=1))
+def _write(journal: Journal | None, summary: dict) -> None:
+    """The server's summary, the fact ``report`` of its journal (in the run's summary.json as
+    ``server``)."""
+    if journal is not None:
+        note_report(journal, summary)
 
 
 def server_config(opts: BrokerOptions) -> zenoh.Config:
@@ -643,7 +646,7 @@ def serve(opts: BrokerOptions) -> int:
             summary["params"] = broker.st.describe_public(np.array(broker.params.public))
         # Written before the session closes: a router with thousands of declarations may take
         # minutes to close (common.bus.open_session bounds the wait), and nothing is lost then.
-        _write(opts.out, summary)
+        _write(broker.journal, summary)
         if opts.outputs and opts.out is not None:
             write_outputs(opts.out, opts.scenario, broker.st, summary, run=opts.run,
                           predicted=opts.predicted, endpoint=(opts.connect or opts.listen or [""])[0],

@@ -18,15 +18,14 @@ import threading
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import zenoh
 import zenoh.ext
 
 from deepteams.common.cache import CACHED, ProcessCache, SessionPut
-from deepteams.common.counts import CountsFile, read_counts
-from deepteams.common.sentlog import RestoredCache, SentLog, read_sent
+from deepteams.common.runtime.journal import Journal, JournalView
+from deepteams.common.runtime.restored import RestoredCache
 from deepteams.common.wire import Message, Report, encode
 
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
@@ -277,10 +276,9 @@ class Outbox:
     from the session (:class:`~deepteams.common.cache.SessionPut`) and the samples are kept
     in ``shared``.
 
-    :meth:`persist` keeps the counts in a small file (:mod:`deepteams.common.counts`), updated
-    after every put, from which a restarted process continues them: its closing Report then
-    counts the whole run's messages, the killed process's too. A message counts once Zenoh took
-    it; the file keeps each killed process's last sequence number per key (``killed_last``).
+    :meth:`persist` journals every put (:mod:`deepteams.common.runtime.journal`, one write,
+    before the put), from which a restarted process continues its counts and sequence numbers:
+    its closing Report then counts the whole run's messages, the killed process's too.
     """
 
     session: zenoh.Session
@@ -291,47 +289,37 @@ class Outbox:
     cache: int = field(default_factory=publisher_cache)
     _publishers: dict[str, zenoh.Publisher | CachingPublisher | SessionPut] = field(default_factory=dict)
     _seq: dict[str, int] = field(default_factory=dict)
-    _counts: CountsFile | None = None
     killed_last: dict[str, list[int]] = field(default_factory=dict)  # key -> last seq of each killed process
     shared: ProcessCache | None = None  # the process's one cache (a group): session puts then
-    _sent: SentLog | None = None  # every put, for a restart's cache (common/sentlog.py)
+    journal: Journal | None = None  # every put, before it leaves (common/runtime/journal.py)
     restored: RestoredCache | None = None  # a killed predecessor's last samples, served
 
-    def persist(self, path: Path, *, restore: bool, run: str) -> None:
-        """Keep the counts in ``path``; ``restore``: continue those a killed process of the same
-        run left there."""
-        if restore:
-            saved = read_counts(path, run)
-            self.killed_last = saved.get("killed_last", {})
-            for key, (count, size, last) in saved.get("per_key", {}).items():
-                self.per_key[key] = [count, size, last]
-                self._seq[key] = max(self._seq.get(key, 0), last, count)
-                # The killed process's last message on this key may still have been in Zenoh's
-                # send queue: if the recording lacks it, it was lost with the process.
-                self.killed_last.setdefault(key, []).append(last)
-            self.messages = sum(count for count, _, _ in self.per_key.values())
-            self.bytes = sum(size for _, size, _ in self.per_key.values())
-        self.close()  # a file persisted before
-        self._counts = CountsFile(path, run, self.killed_last)
-        self._counts.rewrite(self.per_key)
-        if self.cache > 0 and self.shared is None:  # per-key caches: kept on disk for a restart
-            sent = path.with_name(path.name.removesuffix(".out.json") + ".sent")
-            kept = read_sent(sent, self.cache) if restore else {}
-            if kept and self.restored is None and self.session is not None:
+    def persist(self, journal: Journal, *, resume: JournalView | None = None, keep=None) -> None:
+        """Journal every put in ``journal``; ``resume``: what killed processes of this one
+        journaled, whose counts, sequence numbers and last samples (for a late recorder) go on
+        (``keep``: a predicate on keys, the part of a group's journal that is this agent's)."""
+        self.journal = journal
+        if not resume:
+            return
+        self.killed_last = resume.killed_last(keep)
+        for key, (count, size, last) in resume.per_key(keep).items():
+            self.per_key[key] = [count, size, last]
+            self._seq[key] = max(self._seq.get(key, 0), last, count)
+            # The killed process's last message on this key may still have been in Zenoh's
+            # send queue: if the recording lacks it, it was lost with the process.
+            self.killed_last.setdefault(key, []).append(last)
+        self.messages = sum(count for count, _, _ in self.per_key.values())
+        self.bytes = sum(size for _, size, _ in self.per_key.values())
+        if self.cache > 0 and self.shared is None and self.restored is None and self.session is not None:
+            kept = {k: v for k, v in resume.last_sent(self.cache).items() if keep is None or keep(k)}
+            if kept:
                 self.restored = RestoredCache(self.session, kept)
-            elif not restore:
-                sent.unlink(missing_ok=True)  # another run's, or a fresh start's
-            self._sent = SentLog(sent)
 
     def close(self) -> None:
-        """Close the counts file and the sent log; later puts are counted in memory only (the
-        restored cache, if any, lives as long as the session)."""
-        if self._counts is not None:
-            self._counts.close()
-            self._counts = None
-        if self._sent is not None:
-            self._sent.close()
-            self._sent = None
+        """Write what the journal holds and close it (later puts reopen it)."""
+        if self.journal is not None:
+            self.journal.flush()
+            self.journal.close()
 
     def next_seq(self, key: str) -> int:
         """Sequence numbers count per key from 1, so a reader can spot gaps per channel."""
@@ -356,6 +344,8 @@ class Outbox:
 
     def put_payload(self, key: str, payload: Payload, seq: int) -> int:
         """:meth:`put` of a message already encoded, ``seq`` its sequence number."""
+        if self.journal is not None:  # on disk before anyone can have seen it
+            self.journal.sent(key, seq, payload)
         if self.shared is None:
             self.publisher(key).put(payload)
         else:
@@ -367,10 +357,6 @@ class Outbox:
         entry[0] += 1
         entry[1] += len(payload)
         entry[2] = seq
-        if self._counts is not None:  # counted once handed to Zenoh
-            self._counts.update(key, entry, self.per_key)
-        if self._sent is not None:
-            self._sent.append(key, payload)
         return len(payload)
 
     def published_per_key(self) -> dict[str, int]:

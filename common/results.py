@@ -52,13 +52,16 @@ class Trajectory:
 
 
 def save_trajectory(path: str | Path, x, u, xbar, s, attacked, meta: dict,
-                    present: np.ndarray | None = None) -> Path:
+                    present: np.ndarray | None = None, xhat: np.ndarray | None = None) -> Path:
+    """``xhat`` (T, n, d_x): the deep state each agent acted on (consensus, predicted)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"x": x, "u": u, "xbar": xbar, "s": s, "attacked": np.asarray(attacked, dtype=int),
               "meta": np.array(json.dumps(meta))}
     if present is not None:
         arrays["present"] = np.asarray(present, dtype=bool)
+    if xhat is not None:
+        arrays["xhat"] = np.asarray(xhat, dtype=float)
     np.savez(path, **arrays)
     return path
 

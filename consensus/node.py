@@ -28,7 +28,6 @@ agent connects to) may subscribe to everything (deepteams.common.security.peer_a
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import time
@@ -47,16 +46,24 @@ from deepteams.common.bus import (
     use_lean_runtime,
 )
 from deepteams.common.certs import agent_role
-from deepteams.common.checkpoint import Checkpoint
 from deepteams.common.errors import ProtocolError
 from deepteams.common.rhc import HorizonTemplate
+from deepteams.common.runtime.journal import Journal, JournalView, read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import (
+    note_aggregate,
+    note_public,
+    note_result,
+    public_of,
+    resume_of,
+    rounds_of,
+)
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode_round, encode_round
 from deepteams.consensus.flood import run_flood
 from deepteams.consensus.iterate import chebyshev_omegas
-from deepteams.consensus.journal import RoundJournal
 from deepteams.consensus.mailbox import RoundMailbox
 from deepteams.consensus.protocol import Topology
 
@@ -106,7 +113,8 @@ class _Stopped(Exception):
 
 
 class Node:
-    def __init__(self, opts: NodeOptions, session: zenoh.Session) -> None:
+    def __init__(self, opts: NodeOptions, session: zenoh.Session, journal: Journal | None = None,
+                 resume: JournalView | None = None) -> None:
         self.opts = opts
         self.i = opts.agent
         self.keys = Keys(opts.run)
@@ -120,8 +128,8 @@ class Node:
         # R messages a step: their caches keep as many steps as the others'.
         cache = publisher_cache() if opts.extra_connect else 0
         self.out = Outbox(session, self.i, cache=cache * max(1, int(self.topo.rounds)) if cache else 0)
-        if opts.out is not None:  # a restart continues the counts (and sequence numbers) per key
-            self.out.persist(opts.out / "agents" / f"{self.i}.out.json", restore=opts.resume, run=opts.run)
+        if journal is not None:  # a restart continues the counts (and sequence numbers) per key
+            self.out.persist(journal, resume=resume)
         self.stop = False
         self.buffer: dict[tuple[int, int], dict[int, tuple[float, ...]]] = {}
         self.last: dict[int, tuple[float, ...]] = {}
@@ -325,10 +333,12 @@ def run_node(opts: NodeOptions) -> int:
     U = np.zeros((sc.T, sc.d_u))
     est = np.full((sc.T, sc.d_x), np.nan)
     X[0] = plant.x
-    ckpt = Checkpoint(opts.out / "agents" / f"{i}.ckpt", sc.d_x, sc.d_u, m) if opts.out is not None else None
-    journal = RoundJournal(opts.out / "agents" / f"{i}.rounds", topo.rounds, m * d,
-                           fresh=not opts.resume) if opts.out is not None else None
-    resume = ckpt.read() if opts.resume and ckpt is not None else None
+    # One journal (RUN_DIR/state/agent-<i>.jnl): its States and Rounds, the aggregates it acted
+    # on, its public parameters and its result; a restart resumes from what it holds.
+    path = RunDir(opts.out).agent(i) if opts.out is not None else None
+    journal = Journal(path, opts.run, fresh=not opts.resume) if path is not None else None
+    journaled = read_journal(path, opts.run) if journal is not None and opts.resume else None
+    resume = resume_of(journaled, keys, i, st.shapes, m) if journaled else None
     conf = node_config(opts)
     status, code = "starting", 0
     steps = 0
@@ -338,7 +348,7 @@ def run_node(opts: NodeOptions) -> int:
     cpu0 = time.process_time_ns()
     use_lean_runtime()  # Zenoh's threads: one worker (common.bus.LEAN_RUNTIME)
     with open_session(conf, f"consensus peer {opts.agent}") as session:
-        node = Node(opts, session)
+        node = Node(opts, session, journal, journaled)
 
         def on_signal(signum, _frame) -> None:
             node.stop = True
@@ -371,16 +381,17 @@ def run_node(opts: NodeOptions) -> int:
             public = st.public(np.ascontiguousarray(E[:, :st.m]), np.ascontiguousarray(E[:, st.m]),
                                np.ascontiguousarray(E[:, st.m + 1:]))
             st.check_public(public)
-            if opts.out is not None:  # what a restart of this agent will need
-                (opts.out / "agents").mkdir(parents=True, exist_ok=True)
-                np.save(opts.out / "agents" / f"{i}.public{phase}.npy", public)
+            if journal is not None:  # what a restart of this agent will need
+                note_public(journal, i, phase, public)
             law = st.law(public, mb, method=opts.method,
                          templates=opts.templates if phase == 0 else None)
             return law, mb
 
         def resumed(phase: int) -> tuple[AgentLaw, object]:
             mb = st.member(i, phase)
-            public = np.load(opts.out / "agents" / f"{i}.public{phase}.npy")
+            public = public_of(journaled, i, phase) if journaled else None
+            if public is None:
+                raise TimeoutError(f"agent {i}: its journal holds no public parameters of phase {phase}")
             return st.law(public, mb, method=opts.method), mb
 
         try:
@@ -420,7 +431,7 @@ def run_node(opts: NodeOptions) -> int:
                 if alone:
                     k0 = steps = sc.T
                 else:
-                    node.rejoin(k0, journal.rounds_of(k0 - 1) if journal is not None else None)
+                    node.rejoin(k0, rounds_of(journaled, keys, i, k0 - 1, topo.rounds))
             else:
                 ctrl, member = register(0, -1)
             registered_at = time.time()
@@ -432,8 +443,8 @@ def run_node(opts: NodeOptions) -> int:
                     ctrl, member = register(phase, k)
                 t = time.thread_time_ns()
                 contrib = st.contribution(member, plant.x).reshape(-1)
-                if ckpt is not None:  # before anyone sees step k: a restart resumes at k
-                    ckpt.append(k, max_slack, plant.x, u_prev, Xhat_prev)
+                if journal is not None and k > 0:  # with the State, before anyone sees step k
+                    note_aggregate(journal, i, k - 1, Xhat_prev)
                 out.put(keys.state(i), State(i, k, out.next_seq(keys.state(i)), time.time_ns(),
                                              # plain floats: the encoder's fast path
                                              x=tuple(plant.x.tolist()), contrib=tuple(contrib.tolist()),
@@ -441,8 +452,6 @@ def run_node(opts: NodeOptions) -> int:
                                              slack=max_slack,
                                              solve_ns=last_solve))
                 Xhat = node.rounds(k, contrib, topo.rounds, omegas).reshape(m, d)
-                if journal is not None:  # what a restart repeats to a neighbour still in step k
-                    journal.append(k, [node.sent[(k, r)][0] for r in range(topo.rounds)])
                 Xhat_prev = Xhat
                 msg_ns += time.thread_time_ns() - t
                 est[k] = st.deep_state(Xhat)
@@ -471,21 +480,13 @@ def run_node(opts: NodeOptions) -> int:
             s.undeclare()
         counters = out.counters()
         late, dropped = node.late, node.dropped
-    if ckpt is not None:
-        ckpt.close()
-    if journal is not None:
-        journal.close()
-    out.close()
     cpu = time.process_time_ns() - cpu0
-    if opts.out is not None:
-        d = opts.out / "agents"
-        d.mkdir(parents=True, exist_ok=True)
+    if journal is not None:
         meta = {"agent": i, "steps": steps, "status": status, "max_slack": max_slack,
                 "dropped": dropped, "late": late, "solve_ns": solve_ns, "msg_ns": msg_ns,
                 "cpu_ns": cpu, "registered_at": registered_at, "finished_at": time.time(),
                 "degree": len(topo.neighbors(i)),
                 **counters}
-        tmp = d / f"{i}.tmp.npz"
-        np.savez(tmp, x=X, u=U, xhat=est, meta=np.array(json.dumps(meta)))
-        tmp.replace(d / f"{i}.npz")
+        note_result(journal, i, X, U, est, meta)
+    out.close()
     return code

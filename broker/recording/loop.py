@@ -60,7 +60,6 @@ from typing import Any
 
 import zenoh
 
-from deepteams.broker.recording.journal import Journal, journal_path
 from deepteams.broker.recording.live import LiveView
 from deepteams.broker.recording.opening import RecorderOptions, check_options, faults_path, open_recording
 from deepteams.broker.recording.recorder import Recorder
@@ -68,8 +67,10 @@ from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.cache import CACHED
 from deepteams.common.errors import ConfigError
 from deepteams.common.files import replace_text
+from deepteams.common.runtime.journal import Journal, read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import note_report
 from deepteams.common.security import Security, cache_query, plain_endpoint, tls_endpoint
-from deepteams.common.sentlog import read_sent
 
 __all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "history_selector"]
 
@@ -223,20 +224,7 @@ def record(opts: RecorderOptions, *, stop: threading.Event | None = None,
 def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             inbox: queue.SimpleQueue, signals: dict,
             on_ready: Callable[[Recorder], None] | None) -> int:
-    journal: Journal | None = None
-
-    def deliver(item: tuple) -> None:
-        if journal is None:
-            inbox.put(item)
-            return
-        with journal.lock:  # journaled, then queued: never cleared in between
-            try:
-                journal.append(item[1], item[2], item[3], item[4])
-            except OSError:  # e.g. a full disk: the sample is still recorded, just not journaled
-                journal.failed += 1
-            inbox.put(item)
-
-    history = _History(deliver)
+    history = _History(inbox.put)
 
     def on_sample(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -257,10 +245,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
         inbox.put(("alive", time.time_ns(), key, alive, False))
 
     rec = open_recording(opts)
-    finished = False
     try:
-        if opts.journal:
-            journal = Journal(journal_path(opts.out))
         if opts.foxglove_port is not None:
             rec.live = LiveView(opts.foxglove_port)
         try:
@@ -270,9 +255,6 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                   f"{', '.join(opts.connect) or '-'} up?", file=sys.stderr)
             rec.log.finish()
             rec.log.path.unlink(missing_ok=True)  # nothing recorded: leave no file in the way
-            if journal is not None:
-                journal.close(remove=True)
-                journal = None
             return 1
         with session_cm as session:
             keys = rec.keys
@@ -306,7 +288,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                         history.requery(session, f"{keys.root}/agent/{who}/**/@adv/**"
                                                  f"?_max={history_samples(opts)};_anyke")
 
-            drain = _loop(rec, inbox, stop, signals, opts, watch, journal, requery)
+            drain = _loop(rec, inbox, stop, signals, opts, watch, requery)
             if opts.mode == "client":  # False: the router closed first, and what it still held is lost
                 drain["router_connected"] = bool(session.info.routers_zid())
             for sub in subs:
@@ -318,19 +300,15 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             except queue.Empty:
                 break
         if rec.senders - set(rec.reports) or not rec.complete():
-            drain["from_sent_logs"] = from_sent_logs(rec, Path(opts.out).parent)
+            drain["from_journals"] = from_journals(rec, Path(opts.out).parent)
         watch.poll(rec, force=True)
         report = rec.finish(**drain)
-        finished = True
     finally:
-        if journal is not None:  # finished: the file holds everything, the journals are done
-            journal.close(remove=finished)
-            if finished:
-                for path in rec.earlier:
-                    journal_path(path).unlink(missing_ok=True)
         rec.log.finish()  # a no-op when finished above; else the file still gets its footer
         if rec.live is not None:
             rec.live.stop()
+    if opts.state is not None:  # a supervised run: the report is a fact of the recorder's journal
+        note_report(Journal(opts.state, opts.run, fresh=False), report, f"report/{opts.segment}")
     if opts.report_path is not None:
         path = Path(opts.report_path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -338,25 +316,23 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
     return 0
 
 
-def from_sent_logs(rec: Recorder, run_dir: Path) -> int:
-    """What the run's processes published and this recorder never got, from their sent logs
-    (``RUN_DIR/agents/<i>.sent``, ``server.sent``: deepteams.common.sentlog); the number taken.
+def from_journals(rec: Recorder, run_dir: Path) -> int:
+    """What the run's processes published and this recorder never got, from their journals
+    (``RUN_DIR/state``, deepteams.common.runtime.journal); the number taken.
 
-    For a recording still incomplete at its end: consensus peers exit right after their Reports,
-    so a recorder restarted late in a short run found no one left to answer its history query
-    (seen: n = 20, 60 steps, the recorder killed at step 30 and back after the last step; 3 of
-    4 runs recorded half the run and no Report). Copies of what it has are dropped (dedup).
+    For a recording still incomplete at its end: what a killed recorder had received but not
+    written, and what was published while no recorder listened by a process killed since (its
+    caches died with it), or by consensus peers that exited right after their Reports, before a
+    recorder restarted late could ask them (seen: n = 20, 60 steps, the recorder killed at step
+    30 and back after the last step). Copies of what it has are dropped (dedup).
     """
     taken = 0
     root = rec.keys.root + "/"
-    for path in [*sorted((run_dir / "agents").glob("*.sent")), run_dir / "server.sent"]:
-        for key, payloads in read_sent(path, keep=1 << 30).items():
-            if not key.startswith(root):
-                continue
-            for payload in payloads:
-                if not rec.seen.contains(key, payload):
-                    rec.on_sample(time.time_ns(), key, payload, True)
-                    taken += 1
+    for path in RunDir(run_dir).journals():
+        for r in read_journal(path, rec.keys.run).sent():
+            if r.key.startswith(root) and not rec.seen.contains(r.key, r.body):
+                rec.on_sample(time.time_ns(), r.key, r.body, True)
+                taken += 1
     return taken
 
 
@@ -382,10 +358,13 @@ class _FaultWatch:
         stamp = (st.st_mtime_ns, st.st_size)
         if stamp == self.stamp:
             return
-        try:
-            entries = json.loads(self.path.read_text())
-        except (OSError, ValueError):
-            return  # mid-write cannot happen (it is replaced atomically); unreadable: next time
+        if self.path.suffix == ".jnl":  # the supervisor's journal: its fact "faults"
+            entries = read_journal(self.path).fact_json("faults")
+        else:
+            try:
+                entries = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                return  # mid-write cannot happen (it is replaced atomically); unreadable: next time
         self.stamp = stamp
         if isinstance(entries, list):
             rec.on_faults(time.time_ns(), entries)
@@ -420,7 +399,7 @@ DRAIN_CHECK_S = 0.05  # while draining a backlog: how often to check whether it 
 
 def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signals: dict,
           opts: RecorderOptions, watch: _FaultWatch | None = None,
-          journal: Journal | None = None, tick: Callable[[], None] | None = None) -> dict[str, Any]:
+          tick: Callable[[], None] | None = None) -> dict[str, Any]:
     """Record until stopped, then drain: see the module docstring. ``tick`` runs every turn."""
     last_rx = time.monotonic()
     t_stop: float | None = None
@@ -444,12 +423,6 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
             # nothing (under load the writer flushes every FLUSH_INTERVAL_S by itself).
             rec.log.flush()
             flushed = rec.log.messages_written
-        if item is None and journal is not None and journal.dirty:
-            with journal.lock:  # idle, queue empty, file flushed: the journal holds nothing new
-                if inbox.empty():
-                    rec.log.flush()
-                    flushed = rec.log.messages_written
-                    journal.clear()
         if t_stop is None:
             if not stop.is_set():
                 continue

@@ -9,7 +9,7 @@ MCAP file with the run's metadata and returns the :class:`.recorder.Recorder` wr
 from __future__ import annotations
 
 import json
-import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,17 +19,17 @@ from deepteams.broker.recording.panels import LAYOUT_NAME, layout_path, viewer_l
 from deepteams.broker.recording.recorder import Recorder
 from deepteams.broker.recording.writer import LogWriter
 from deepteams.common.errors import ConfigError, ProtocolError
+from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.scenario import load_text
 from deepteams.common.wire import VERSION, Keys
 
-__all__ = ["RecorderOptions", "open_recording", "check_options", "MODES", "JOURNAL_ENV",
+__all__ = ["RecorderOptions", "open_recording", "check_options", "MODES",
            "earlier_segments", "faults_path"]
 
 MODES = ("client", "peer", "router")
 
-JOURNAL_ENV = "DEEPTEAMS_RECORDER_JOURNAL"
-"""Environment variable: ``0`` turns the recorder's journal off (:mod:`.journal`; for fault
-studies and tests, with ``DEEPTEAMS_PUBLISHER_CACHE=0`` to see what a crash loses without them)."""
+_SEGMENT = re.compile(r"run\.[0-9]+\.mcap")
+
 
 
 @dataclass
@@ -45,11 +45,12 @@ class RecorderOptions:
     ``earlier``: the segments this recording continues (a restarted recorder's predecessors;
     what they hold counts as recorded and is not written again); None: found by name, for an
     ``out`` named ``<stem>.<k>.mcap`` the existing ``<stem>.mcap`` .. ``<stem>.<k-1>.mcap``
-    (:func:`earlier_segments`). ``faults``: a JSON list of fault entries (the supervisor's
-    ``RUN_DIR/faults.json``) whose new or changed entries go on the log channel; None: the
-    ``faults.json`` beside ``out``; ``False``: none. ``journal``: append every sample to
-    ``<out stem>.wal`` before queueing it (:mod:`.journal`), so a SIGKILL loses nothing that
-    was received.
+    (:func:`earlier_segments`). ``faults``: a JSON file of a list of fault entries, or a
+    journal whose fact ``faults`` is one (the supervisor's, ``RUN_DIR/state/supervisor.jnl``),
+    whose new or changed entries go on the log channel; None: the supervisor's journal of the
+    run directory of ``out``; ``False``: none. A SIGKILLed recorder loses what it had not
+    written; its successor gets it from the publishers' caches and, at its end, from the
+    processes' journals (:func:`.loop.from_journals`).
     """
 
     run: str
@@ -68,7 +69,8 @@ class RecorderOptions:
     wait_s: float = 0.0
     overwrite: bool = False
     foxglove_port: int | None = None
-    journal: bool = field(default_factory=lambda: os.environ.get(JOURNAL_ENV, "1").strip() != "0")
+    state: Path | None = None  # a supervised run: the recorder's journal (RUN_DIR/state), its reports
+    segment: int = 0  # ... and which segment of the run's recording this recorder writes
     earlier: list[Path] | None = None
     faults: Path | None | bool = None
 
@@ -87,7 +89,7 @@ def faults_path(opts: RecorderOptions) -> Path | None:
     if opts.faults is False:
         return None
     if opts.faults is None or opts.faults is True:
-        return Path(opts.out).parent / "faults.json"
+        return RunDir(Path(opts.out).parent).supervisor
     return Path(opts.faults)
 
 
@@ -148,7 +150,8 @@ def open_recording(opts: RecorderOptions) -> Recorder:
             log.add_attachment("scenario.toml", "application/toml", opts.scenario_text.encode(), started)
         log.add_attachment(LAYOUT_NAME, "application/json", json.dumps(layout, indent=1).encode(),
                            started)
-        write_layout(layout_path(out), layout)
+        if not _SEGMENT.fullmatch(Path(out).name):  # a later segment's layout is the first's
+            write_layout(layout_path(out), layout)
         rec = Recorder(log, keys, sc, started_ns=started, edges=opts.params.get("edges"),
                        from_states=opts.params.get("mode") in ("consensus", "predicted"))
         rec.start_frame(started)

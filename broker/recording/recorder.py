@@ -102,7 +102,6 @@ class Recorder:
         self.seen = Seen()
         self.earlier: list[Path] = []  # the segments this one continues (see :meth:`seed`)
         self.earlier_messages = 0
-        self.journaled = 0  # samples of the earlier segments' journals written into this one
         self.earlier_errors: list[str] = []
         self._faults: list[str] = []  # the fault entries logged so far, as JSON
         self.live = live
@@ -218,7 +217,6 @@ class Recorder:
         publishers' caches send again are dropped), their Reports as received. A segment that
         cannot be read is listed in the report's ``earlier.errors``.
         """
-        from deepteams.broker.recording.journal import journal_path, read_journal
         from deepteams.broker.replay import iter_raw  # replay reads segments; no Zenoh session
 
         paths = self.earlier if paths is None else paths
@@ -229,12 +227,6 @@ class Recorder:
                         self._seed_one(s.key, s.payload)
             except (LogError, OSError, ConfigError) as exc:
                 self.earlier_errors.append(f"{path}: {exc}")
-        # What a killed recorder had received but not yet written (its journal): into this one.
-        for path in paths:
-            for t_ns, key, payload, cached in read_journal(journal_path(path)):
-                if not self.seen.contains(key, payload):
-                    self.on_sample(t_ns, key, payload, cached)
-                    self.journaled += 1
 
     def _seed_one(self, key: str, payload: bytes) -> None:
         ch = self.channels[key]
@@ -418,7 +410,7 @@ class Recorder:
             "senders_unreported": unreported,
             # ``written`` counts the earlier segments' messages too (those it continues)
             "earlier": {"segments": [str(p) for p in self.earlier], "messages": self.earlier_messages,
-                        "from_journals": self.journaled, "errors": self.earlier_errors},
+                        "errors": self.earlier_errors},
             **extra,
             "channels": per_channel,
         }

@@ -1,0 +1,156 @@
+"""What a restart, a summary or a recorder reads of the journals: views, no files of their own.
+
+An agent's checkpoint is its journaled States (step k, x_k, u_{k-1}, the largest slack so far)
+and the aggregates X_{k-1} it acted on (facts ``X/<i>``, each written with the State it led
+to); a consensus peer's rounds of a step are its journaled Rounds; its learned public
+parameters are facts ``public/<i>/<phase>``; an agent's result is the fact ``result/<i>``.
+An agent's action depends only on (step, state, aggregate, phase) and its noise stream is
+seeded per agent and step, so resuming from the last State reproduces the fault-free run.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deepteams.common.errors import ProtocolError
+from deepteams.common.runtime.journal import Journal, JournalView, read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.wire import Keys, Shapes, State, decode, decode_round
+
+__all__ = ["Resume", "resume_of", "note_aggregate", "rounds_of", "note_public", "public_of",
+           "note_result", "result_of", "lost_with_killed", "agent_keys", "note_report", "report_of"]
+
+
+@dataclass(frozen=True)
+class Resume:
+    """What a restarted agent knows of itself: the last step it reported and its history."""
+
+    step: int
+    slack: float
+    x: np.ndarray  # x_step (d_x,)
+    u_prev: np.ndarray  # u_{step-1} (d_u,)
+    xs: dict[int, np.ndarray]  # every reported x_k
+    us: dict[int, np.ndarray]  # every reported u_k (k < step)
+    Xs: dict[int, np.ndarray]  # every aggregate X_k (m, d_x) the agent acted on (k < step)
+
+
+def agent_keys(keys: Keys, i: int):
+    """A predicate: is a key agent i's (one agent's part of a group's journal)."""
+    prefix = f"{keys.root}/agent/{i}/"
+    return lambda key: key.startswith(prefix)
+
+
+def note_aggregate(journal: Journal, i: int, k: int, X: np.ndarray) -> None:
+    """Agent i acted on X (m, d_x) at step k: journaled with the State of step k + 1."""
+    rec = np.concatenate(([float(k)], np.asarray(X, dtype=np.float64).reshape(-1)))
+    journal.fact(f"X/{i}", rec.tobytes())
+
+
+def resume_of(view: JournalView, keys: Keys, i: int, shapes: Shapes, m: int) -> Resume | None:
+    """Agent i's checkpoint in ``view``; None before its first State."""
+    d_x, d_u = shapes.d_x, shapes.d_u
+    xs: dict[int, np.ndarray] = {}
+    us: dict[int, np.ndarray] = {}
+    last = None
+    for r in view.sent(keys.state(i)):
+        try:
+            s = decode(r.body, shapes, expect=State, sender=i)
+        except ProtocolError:
+            continue
+        xs[s.step] = np.array(s.x, dtype=float)
+        if s.step > 0:
+            us[s.step - 1] = np.array(s.u_prev, dtype=float)
+        last = s
+    if last is None:
+        return None
+    Xs: dict[int, np.ndarray] = {}
+    for body in view.facts(f"X/{i}"):
+        rec = np.frombuffer(body, dtype=np.float64)
+        if rec.size == 1 + m * d_x:
+            Xs[int(rec[0])] = rec[1:].reshape(m, d_x).copy()
+    k = last.step
+    return Resume(step=k, slack=float(last.slack), x=xs[k], u_prev=us.get(k - 1, np.zeros(d_u)),
+                  xs=xs, us=us, Xs=Xs)
+
+
+def rounds_of(view: JournalView, keys: Keys, i: int, step: int,
+              rounds: int) -> list[tuple[float, ...]] | None:
+    """The iterates peer i sent in each round of ``step`` (its last of each), or None unless
+    every round of the step is there."""
+    z: dict[int, tuple[float, ...]] = {}
+    for r in view.sent(keys.round(i)):
+        try:
+            k, rnd, zs = decode_round(r.body, i)
+        except ProtocolError:
+            continue
+        if k == step and 0 <= rnd < rounds:
+            z[rnd] = tuple(zs)
+    return [z[r] for r in range(rounds)] if len(z) == rounds else None
+
+
+def note_public(journal: Journal, i: int, phase: int, public: np.ndarray) -> None:
+    journal.fact(f"public/{i}/{phase}", np.asarray(public, dtype=np.float64).tobytes())
+    journal.flush()
+
+
+def public_of(view: JournalView, i: int, phase: int) -> np.ndarray | None:
+    body = view.fact(f"public/{i}/{phase}")
+    return None if body is None else np.frombuffer(body, dtype=np.float64).copy()
+
+
+def note_result(journal: Journal, i: int, x: np.ndarray, u: np.ndarray, xhat: np.ndarray, meta: dict) -> None:
+    """Agent i's result (its trajectory, the deep state it acted on, its counters), at its end."""
+    buf = io.BytesIO()
+    np.savez(buf, x=x, u=u, xhat=xhat, meta=np.array(json.dumps(meta)))
+    journal.fact(f"result/{i}", buf.getvalue())
+    journal.flush()
+
+
+def result_of(run_dir: Path, i: int) -> dict | None:
+    """Agent i's result: ``x``, ``u``, ``xhat`` and ``meta`` (a dict), or None. Reads a run
+    directory of the layout before ``state/`` (``agents/<i>.npz``) too."""
+    rd = RunDir(run_dir)
+    body = read_journal(rd.journal_of(i)).fact(f"result/{i}")
+    src = io.BytesIO(body) if body is not None else Path(run_dir) / "agents" / f"{i}.npz"
+    if body is None and not src.exists():
+        return None
+    try:
+        with np.load(src) as z:
+            return {"x": z["x"], "u": z["u"], "xhat": z["xhat"] if "xhat" in z.files else None,
+                    "meta": json.loads(str(z["meta"]))}
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def lost_with_killed(run_dir: Path, recorded: dict[str, set[int]]) -> int:
+    """Messages that were the last of a killed process on their key and are not in the
+    recording (``recorded``: key -> the sequence numbers recorded): they never left their
+    process (journaled before the put, killed before Zenoh sent them)."""
+    lost = 0
+    for f in RunDir(run_dir).journals():
+        for key, seqs in read_journal(f).killed_last().items():
+            lost += sum(1 for s in set(seqs) if s not in recorded.get(key, set()))
+    return lost
+
+
+def note_report(journal: Journal, report: dict, name: str = "report") -> None:
+    """A process's closing report (the server's summary, a recorder segment's totals)."""
+    journal.fact(name, json.dumps(report).encode())
+    journal.flush()
+
+
+def report_of(path: Path, name: str = "report", legacy: Path | None = None) -> dict:
+    """The last report ``name`` in the journal ``path`` ({} if none; ``legacy``: the file that
+    held it before ``state/``)."""
+    got = read_journal(path).fact_json(name)
+    if got is None and legacy is not None and legacy.exists():
+        try:
+            got = json.loads(legacy.read_text())
+        except (OSError, ValueError):
+            got = None
+    return got if isinstance(got, dict) else {}
