@@ -23,7 +23,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from deepteams.common.bounds import make_boxes
 from deepteams.common.errors import ConfigError
+from deepteams.common.gauge import make_gauge, public_quantities
 from deepteams.common.scenario import load_text
 
 
@@ -62,12 +64,16 @@ BOX = {"u_min": [-0.2, -0.2], "u_max": [0.2, 0.2], "ubar_min": [-1.0, -1.0], "ub
 
 
 def _accepted(text: str) -> bool:
+    return _loaded(text) is not None
+
+
+def _loaded(text: str):
+    """The scenario, or None when the guard refuses it."""
     try:
-        load_text(text)
+        return load_text(text)
     except ConfigError as exc:
         assert exc.field == "rhc.bounds" and "does not guarantee" in str(exc), str(exc)
-        return False
-    return True
+        return None
 
 
 @pytest.mark.parametrize("lam", [0.1, 0.5, 0.9])
@@ -158,11 +164,20 @@ def cases(draw):
           suppress_health_check=[HealthCheck.too_slow])
 def test_the_guard_accepts_exactly_the_scenarios_whose_worst_case_is_inside(case) -> None:
     alpha, gamma, lam, bounds, box = case
-    accepted = _accepted(_text(alpha, gamma, lam, bounds, box))
+    sc = _loaded(_text(alpha, gamma, lam, bounds, box))
+    accepted = sc is not None
     b = {k: np.array(v) for k, v in box.items()}
     args = (alpha, gamma, lam, bounds)
     xs = (b["x_min"], b["x_max"], b["xbar_min"], b["xbar_max"])
     us = (b["u_min"], b["u_max"], b["ubar_min"], b["ubar_max"])
+    if accepted:  # the boxes the controllers get are the ones checked here
+        mu, alpha_bar, r_bar, kappa_max = public_quantities(sc.alpha, sc.gamma, sc.r)
+        boxes = make_boxes(sc, make_gauge("decomposed", mu, alpha_bar, r_bar), kappa_max)
+        for (loc, glob), sides in (((boxes.local_x, boxes.global_x), xs),
+                                   ((boxes.local_u, boxes.global_u), us)):
+            want_loc, want_glob = _paper_boxes(*args, *sides)
+            np.testing.assert_allclose(np.array(loc), np.array(want_loc), rtol=1e-12, atol=0)
+            np.testing.assert_allclose(np.array(glob), np.array(want_glob), rtol=1e-12, atol=0)
     if accepted:  # sound: nothing the guard lets through can leave Problem 2's constraints
         assert _worst_inside(*args, *xs, slack=1e-9) and _worst_inside(*args, *us, slack=1e-9)
     else:  # and not needlessly strict: what it refuses does leave them
