@@ -124,13 +124,9 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from deepteams.agents.scenario_tools import load_args, problems
+    from deepteams.agents.scenario_tools import flag_overrides, load_args, problems
 
-    overrides, origins = {}, {}
-    for flag, key in (("n", "team.n"), ("steps", "team.T")):
-        if getattr(args, flag) is not None:
-            overrides[key], origins[key] = getattr(args, flag), f"--{flag} {getattr(args, flag)}"
-    found = problems(args.scenario, overrides, origins)
+    found = problems(args.scenario, *flag_overrides(args))
     sc = None if found else load_args(args)
     if args.json:
         print(json.dumps({"scenario": args.scenario, "valid": not found,

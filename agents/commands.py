@@ -129,7 +129,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         radius=args.radius, p=args.p, zenoh=not args.no_zenoh, zenoh_rounds=args.zenoh_rounds,
         progress=not args.no_progress, overrides=tuple(overrides),
     ))
-    print(f"{len(rows)} configurations -> {args.out / 'study.csv'}, {args.out / 'tradeoff.png'}")
+    print(f"{len(rows)} configurations -> {args.out / 'study.csv'}, {args.out / 'tradeoff.png'}, "
+          f"{args.out / 'study.json'}")
     for r in rows:
         if r["source"] == "zenoh":
             print(f"  zenoh check {r['topology']} K={r['rounds']}: cost {r['cost']:.10g}, "

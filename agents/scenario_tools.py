@@ -28,8 +28,8 @@ from typing import Any
 from deepteams.common.errors import ConfigError
 from deepteams.common.scenario import Scenario, builtin_names, from_dict
 
-__all__ = ["builtin_text", "describe", "builtins", "did_you_mean", "explain", "load_args", "load_scenario",
-           "problems", "parse_overrides", "scenario_help"]
+__all__ = ["builtin_text", "describe", "builtins", "did_you_mean", "explain", "flag_overrides",
+           "load_args", "load_scenario", "problems", "parse_overrides", "scenario_help"]
 
 _UNKNOWN = re.compile(r"^unknown key; allowed keys here: (?P<allowed>.*)$")
 _NOT_BUILTIN = re.compile(r"^'(?P<name>.*)' is neither a file nor a built-in scenario;")
@@ -101,7 +101,7 @@ def explain(exc: ConfigError, origins: Mapping[str, str] | None = None) -> Confi
     the flag (or keyword) that set an overridden value, from ``origins`` (dotted key -> how it
     was set, e.g. ``{"team.T": "--steps 10"}``)."""
     field, problem = exc.field, exc.problem
-    m = _UNKNOWN.match(problem)
+    unknown = m = _UNKNOWN.match(problem)
     if m:
         allowed = [a.strip() for a in m.group("allowed").split(",")]
         key = field.rsplit(".", 1)[-1]
@@ -117,7 +117,7 @@ def explain(exc: ConfigError, origins: Mapping[str, str] | None = None) -> Confi
     origins = dict(origins or {})
     if field in origins:
         problem += f" (set by {origins[field]})"
-    elif origins and field not in ("<file>", "<scenario>"):
+    elif origins and not unknown and field not in ("<file>", "<scenario>"):
         problem += " (with " + ", ".join(f"{how}, which sets {key}" for key, how in origins.items()) + ")"
     if (field, problem) == (exc.field, exc.problem):
         return exc
@@ -162,15 +162,20 @@ def parse_overrides(overrides: Mapping[str, Any] | None) -> dict[str, Any]:
     return out
 
 
-def load_args(args: Any) -> Scenario:
-    """The scenario of a command's parsed arguments (``scenario``, ``--n``, ``--steps``), with
-    errors that name the flag that set a value."""
+def flag_overrides(args: Any) -> tuple[dict[str, Any], dict[str, str]]:
+    """A command's ``--n`` and ``--steps`` as overrides, and the flag that set each."""
     overrides, origins = {}, {}
     for flag, key in (("n", "team.n"), ("steps", "team.T")):
         value = getattr(args, flag, None)
         if value is not None:
             overrides[key], origins[key] = value, f"--{flag} {value}"
-    return load_scenario(args.scenario, overrides, origins)
+    return overrides, origins
+
+
+def load_args(args: Any) -> Scenario:
+    """The scenario of a command's parsed arguments (``scenario``, ``--n``, ``--steps``), with
+    errors that name the flag that set a value."""
+    return load_scenario(args.scenario, *flag_overrides(args))
 
 
 def load_scenario(name_or_path: str | Path, overrides: Mapping[str, Any] | None = None,

@@ -1,8 +1,9 @@
 """``deepteams study``: what knowing the deep state costs in messages and loses in performance.
 
 For one scenario, runs a grid of consensus configurations (topology x weights x acceleration x
-rounds per step) plus the broadcast and predicted baselines, and writes ``DIR/study.csv`` and PNG
-plots of the trade-off. Grid points use the in-process twin of the distributed protocol
+rounds per step) plus the broadcast and predicted baselines, and writes ``DIR/study.csv``, PNG
+plots of the trade-off and ``DIR/study.json`` (the version, scenario and options that made
+them). Grid points use the in-process twin of the distributed protocol
 (:func:`simulate_informed` with :class:`ConsensusEstimator`), which the tests show equal to the
 Zenoh protocol to 1e-12 in the estimates. Real Zenoh processes check the grid
 (``source = zenoh`` rows, with their cost's distance to the twin's in ``zenoh_cost_diff``): the
@@ -220,6 +221,7 @@ def run_study(opts: StudyOptions) -> list[dict]:
     a fair share once the real runs are done. Real runs go one at a time, each a fork of a
     launcher that has loaded ``deepteams run`` once."""
     sc = opts.scenario
+    t_start = time.perf_counter()
     opts.out.mkdir(parents=True, exist_ok=True)
     grid = [(t, w, a, K) for t in opts.topologies for w in opts.weights for a in opts.accels
             for K in opts.rounds]
@@ -291,7 +293,23 @@ def run_study(opts: StudyOptions) -> list[dict]:
         writer.writeheader()
         writer.writerows(rows)
     _plots(rows, opts.out, sc.name)
+    _describe(opts, len(rows), time.perf_counter() - t_start)
     return rows
+
+
+def _describe(opts: StudyOptions, rows: int, wall_s: float) -> None:
+    """``study.json`` beside ``study.csv``: which code, scenario and options made it."""
+    from deepteams.version import provenance
+
+    sc = opts.scenario
+    options = {k: v for k, v in vars(opts).items() if k not in ("scenario", "out", "progress")}
+    options["accels"] = [a or "none" for a in opts.accels]
+    (opts.out / "study.json").write_text(json.dumps({
+        **provenance(), "scenario": {"name": sc.name, "arg": opts.scenario_arg, "n": sc.n,
+                                     "T": sc.T, "seed": sc.seed},
+        "options": options, "rows": rows, "wall_s": wall_s,
+        "files": ["study.csv", "tradeoff.png"],
+    }, indent=1, default=list))
 
 
 def _real_runs(opts: StudyOptions, plan: list[tuple[str, int]], weights: str, accel,

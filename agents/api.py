@@ -1,0 +1,346 @@
+"""The Python API: ``deepteams.load``, ``solve``, ``run``, ``read_run`` and ``study``.
+
+What the commands do, for scripts and notebooks, with the same checks and errors (a
+:class:`ConfigError`, also a ``ValueError``, that names the field or keyword)::
+
+    >>> import deepteams
+    >>> sc = deepteams.load("example1-constrained", n=10, steps=20)
+    >>> ref = deepteams.solve(sc)
+    >>> ref.x.shape, ref.max_violation
+    ((20, 10, 2), 0.0)
+
+``run`` starts one OS process per agent over Zenoh, as ``deepteams run`` does (a few seconds at
+n = 10); ``read_run`` reads what a run wrote back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deepteams.agents.scenario_tools import load_scenario, problems
+from deepteams.common.errors import ConfigError, DeepTeamsError
+from deepteams.common.scenario import Scenario
+from deepteams.common.simulate import simulate
+
+__all__ = ["load", "solve", "run", "read_run", "study", "validate", "Scenario", "Solution",
+           "RunSummary", "Run", "StudyResult", "ConfigError", "DeepTeamsError"]
+
+METHODS = ("decomposed", "paper", "centralized")
+
+
+def load(name_or_path: str | os.PathLike[str], *, n: int | None = None, steps: int | None = None,
+         overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """A scenario: a built-in name or a TOML path, with ``n`` agents and ``steps`` steps if
+    given, and ``overrides`` of dotted keys (``{"rhc.H": 5}``).
+
+    >>> import deepteams
+    >>> deepteams.load("example1", n=5, overrides={"rhc.H": 4}).rhc.H
+    4
+    >>> deepteams.load("example1", overrides={"n": 5})    # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    deepteams.common.errors.ConfigError: overrides['n']: ...; did you mean 'team.n'?
+    >>> deepteams.load("example1", overrides={"rhc.h": 5})    # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    deepteams.common.errors.ConfigError: overrides['rhc.h']: ...; did you mean rhc.H? ...
+    """
+    if isinstance(name_or_path, Scenario):
+        raise ConfigError("name_or_path", "this scenario is loaded already; give load() its name "
+                                          "or file")
+    from deepteams.agents.scenario_tools import parse_overrides
+
+    merged = parse_overrides(overrides)
+    origins = {k: f"overrides[{k!r}]" for k in merged}
+    for word, key, value in (("n", "team.n", n), ("steps", "team.T", steps)):
+        if value is None:
+            continue
+        if key in merged:
+            raise ConfigError(word, f"given twice: {word}={value} and overrides[{key!r}]")
+        merged[key], origins[key] = value, f"{word}={value}"
+    return load_scenario(os.fspath(name_or_path), merged, origins)
+
+
+def validate(name_or_path: str | os.PathLike[str], *, n: int | None = None,
+             steps: int | None = None) -> list[ConfigError]:
+    """Every problem of a scenario file at once, as ``deepteams validate`` lists them (empty:
+    the file loads).
+
+    >>> import deepteams
+    >>> deepteams.validate("example1")
+    []
+    """
+    overrides = {k: v for k, v in (("team.n", n), ("team.T", steps)) if v is not None}
+    origins = {k: f"{w}={v}" for (k, v), w in zip(overrides.items(), ("n", "steps"), strict=False)}
+    return problems(os.fspath(name_or_path), overrides, origins)
+
+
+def _scenario(scenario: Scenario | str | os.PathLike[str], n: int | None,
+              steps: int | None) -> Scenario:
+    if isinstance(scenario, Scenario):
+        if n is not None or steps is not None:
+            word = "n" if n is not None else "steps"
+            raise ConfigError(word, "this scenario is loaded already: give n and steps to "
+                                    "deepteams.load, or pass the scenario's name here")
+        return scenario
+    return load(scenario, n=n, steps=steps)
+
+
+@dataclass(frozen=True)
+class Solution:
+    """The in-process solution (``deepteams solve``): ``x`` (T, n, d_x), ``u`` (T, n, d_u),
+    ``xbar`` (T, d_x), the team cost and the largest constraint violation."""
+
+    scenario: Scenario
+    method: str
+    cost: float
+    max_violation: float
+    x: np.ndarray
+    u: np.ndarray
+    xbar: np.ndarray
+    wall_s: float
+
+    def summary(self) -> dict:
+        """``deepteams solve --json``'s object."""
+        return {"scenario": self.scenario.name, "n": self.scenario.n, "T": self.scenario.T,
+                "method": self.method, "cost": self.cost, "max_violation": self.max_violation,
+                "wall_s": self.wall_s}
+
+
+def solve(scenario: Scenario | str | os.PathLike[str], method: str = "decomposed", *,
+          n: int | None = None, steps: int | None = None) -> Solution:
+    """Every agent in this process (the reference simulator); ``method`` is ``decomposed`` (the
+    exact gauge), ``paper`` (Theorem 1 / Problems 3-4 as printed) or ``centralized``.
+
+    >>> import deepteams
+    >>> s = deepteams.solve("example1", n=10, steps=20)
+    >>> round(s.cost, 6) == round(deepteams.solve("example1", "centralized", n=10, steps=20).cost, 6)
+    True
+    """
+    if method not in METHODS:
+        raise ConfigError("method", f"expected one of {', '.join(METHODS)}, found {method!r}")
+    sc = _scenario(scenario, n, steps)
+    res = simulate(sc, method)
+    return Solution(scenario=sc, method=res.method, cost=float(res.cost),
+                    max_violation=float(res.max_violation), x=res.x, u=res.u, xbar=res.xbar,
+                    wall_s=float(res.wall_s))
+
+
+class RunSummary(dict):
+    """A run's summary (``RUN_DIR/summary.json``): a dict whose keys are also attributes
+    (``.status``, ``.cost``, ``.n``, ...); ``.run_dir`` is a Path."""
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            value = self[name]
+        except KeyError:
+            raise AttributeError(f"the run's summary has no field {name!r}; it has "
+                                 f"{', '.join(sorted(self))}") from None
+        return Path(value) if name == "run_dir" and value is not None else value
+
+    def __dir__(self) -> list[str]:
+        return sorted(set(super().__dir__()) | {k for k in self if k.isidentifier()})
+
+
+def _run_parser() -> argparse.ArgumentParser:
+    from deepteams.agents.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices["run"]
+
+
+# Keyword spellings of ``deepteams run``'s negative flags.
+_POSITIVE = {"progress": "no_progress", "record": "no_record"}
+_NOT_OPTIONS = {"scenario", "json", "func", "command", "help"}
+
+
+def run_namespace(scenario: str, mode: str, out: Any, options: Mapping[str, Any],
+                  function: str = "run") -> argparse.Namespace:
+    """``deepteams run``'s parsed arguments with ``options`` (its flags as keywords: ``rounds=5``
+    for ``--rounds 5``); an unknown keyword is a TypeError naming it, a value outside a flag's
+    choices a ConfigError naming the keyword."""
+    parser = _run_parser()
+    actions = {a.dest: a for a in parser._actions if a.dest not in _NOT_OPTIONS}
+    args = parser.parse_args([])
+    args.scenario, args.json, args.no_progress = scenario, False, True
+    for key, value in {"mode": mode, "out": out, **options}.items():
+        dest = _POSITIVE.get(key, key)
+        if dest not in actions:
+            from deepteams.agents.scenario_tools import did_you_mean
+
+            guess = did_you_mean(key, [*actions, *_POSITIVE])
+            raise TypeError(f"{function}() got an unexpected keyword argument {key!r}"
+                            + (f"; did you mean {guess!r}?" if guess else ""))
+        if key in _POSITIVE:
+            value = not value
+        action = actions[dest]
+        if action.choices is not None and value is not None and value not in action.choices:
+            raise ConfigError(key, f"expected one of {', '.join(map(str, action.choices))}, "
+                                   f"found {value!r}")
+        if value is not None and action.type is Path:
+            value = Path(value)
+        setattr(args, dest, value)
+    return args
+
+
+def run(scenario: Scenario | str | os.PathLike[str], *, mode: str = "broadcast",
+        out: str | os.PathLike[str] | None = None, **options: Any) -> RunSummary:
+    """The distributed run (``deepteams run``): the cloud server and one OS process per agent
+    over Zenoh on this machine, recorded to ``RUN_DIR/run.mcap``; returns the summary.
+
+    ``mode`` is broadcast, consensus or predicted; ``out`` the run directory (default
+    ``logs/<run id>``); ``options`` are ``deepteams run``'s flags as keywords (``n``, ``steps``,
+    ``rounds``, ``topology``, ``restarts``, ``nemesis``, ``record``, ``progress``, ...; default
+    ``progress=False``). The process must be the main thread of its program (signals).
+
+    >>> import deepteams, tempfile
+    >>> s = deepteams.run("example1", n=3, steps=4, record=False, out=tempfile.mkdtemp())
+    >>> s.status, s.n, s.T, abs(s.cost - deepteams.solve("example1", n=3, steps=4).cost) < 1e-9
+    ('finished', 3, 4, True)
+    """
+    from deepteams.agents.commands import run_options
+    from deepteams.agents.supervisor import supervise
+
+    n, steps = options.pop("n", None), options.pop("steps", None)
+    sc = _scenario(scenario, n, steps)
+    name = sc.name if isinstance(scenario, Scenario) else os.fspath(scenario)
+    args = run_namespace(name, mode, out, options)
+    return RunSummary(supervise(run_options(args, sc)))
+
+
+@dataclass
+class Run:
+    """What a run wrote, read back: ``summary`` (summary.json), ``x`` (T, n, d_x), ``u``
+    (T, n, d_u), ``xbar`` (T, d_x) from trajectory.npz, and the recording's messages."""
+
+    run_dir: Path
+    summary: dict
+    x: np.ndarray
+    u: np.ndarray
+    xbar: np.ndarray
+
+    def recordings(self) -> list[Path]:
+        """The MCAP segments, in the order they were written (run.mcap, run.1.mcap, ...)."""
+        from deepteams.broker.replay import segments
+
+        return segments(self.run_dir)
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """The first segment's metadata records (``deepteams.run`` has ``version`` and
+        ``commit``)."""
+        from deepteams.broker.recording.reader import read_metadata
+
+        return read_metadata(self.recordings()[0])
+
+    def messages(self, topics: list[str] | None = None) -> Iterator[Any]:
+        """The recorded messages, decoded, segment after segment: each has ``topic``,
+        ``message`` (a dict), ``log_time_ns``, ``publish_time_ns``, ``schema_name`` and
+        ``sequence``. ``topics`` keeps only those MCAP topics."""
+        from deepteams.broker.recording.reader import read_messages
+
+        for segment in self.recordings():
+            yield from read_messages(segment, topics=topics)
+
+
+def read_run(run_dir: str | os.PathLike[str]) -> Run:
+    """A run directory read back (what ``deepteams run --out RUN_DIR`` wrote).
+
+    >>> import deepteams, tempfile
+    >>> d = tempfile.mkdtemp()
+    >>> s = deepteams.run("example1", n=3, steps=4, out=d)
+    >>> r = deepteams.read_run(d)
+    >>> r.summary["cost"] == s.cost, r.x.shape, r.summary["version"] == deepteams.__version__
+    (True, (4, 3, 2), True)
+    >>> sum(1 for _ in r.messages()) > 0
+    True
+    """
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise ConfigError("run_dir", f"{d} is not a directory")
+    f = d / "summary.json"
+    if not f.is_file():
+        raise ConfigError("run_dir", f"{d} holds no summary.json: not a finished run directory")
+    summary = json.loads(f.read_text())
+    from deepteams.common.results import load_trajectory
+
+    traj = load_trajectory(d / "trajectory.npz")
+    return Run(run_dir=d, summary=summary, x=traj.x, u=traj.u, xbar=traj.xbar)
+
+
+class StudyResult(list):
+    """The study's rows (dicts with the columns of ``study.csv``), its folder ``out``, and
+    ``df``, the rows as a pandas DataFrame (pandas is optional)."""
+
+    out: Path
+
+    @property
+    def df(self) -> Any:
+        try:
+            import pandas
+        except ImportError as exc:
+            raise ImportError("StudyResult.df needs pandas (pip install pandas); the rows are "
+                              "this list's dicts") from exc
+        from deepteams.agents.study import COLUMNS
+
+        return pandas.DataFrame(list(self), columns=list(COLUMNS))
+
+
+def study(scenario: Scenario | str | os.PathLike[str], *, out: str | os.PathLike[str] | None = None,
+          n: int | None = None, steps: int | None = None,
+          topologies: tuple[str, ...] = ("ring", "grid", "star", "knn", "geometric"),
+          rounds: tuple[int, ...] = (1, 2, 5, 10, 20, 50), weights: tuple[str, ...] = ("metropolis",),
+          accel: tuple[str, ...] = ("none", "chebyshev"), knn: int = 4, radius: float = 0.6,
+          p: float | None = None, zenoh: bool = True, zenoh_rounds: int | None = None,
+          progress: bool = False, workers: int | None = None) -> StudyResult:
+    """Communication versus consensus (``deepteams study``): the broadcast and predicted
+    baselines, a grid of consensus configurations in process, and real Zenoh runs that check
+    it; writes ``out/study.csv``, ``out/study.json`` and ``out/tradeoff.png`` (default
+    ``out``: ``logs/study-<time>``).
+
+    >>> import deepteams, tempfile
+    >>> rows = deepteams.study("example1", n=6, steps=5, topologies=("ring",), rounds=(1, 5),
+    ...                        zenoh=False, out=tempfile.mkdtemp())
+    >>> [(r["topology"], r["rounds"]) for r in rows][:3]
+    [('broadcast', 0), ('predicted', 0), ('ring', 1)]
+    """
+    from deepteams.agents.study import StudyOptions, run_study
+
+    sc = _scenario(scenario, n, steps)
+    folder = Path(out) if out is not None else Path("logs") / time.strftime("study-%Y%m%d-%H%M%S")
+    for word, values, allowed in (("weights", weights, ("metropolis", "max-degree", "best-constant",
+                                                          "fastest")),
+                                  ("accel", accel, ("none", "chebyshev"))):
+        bad = [v for v in values if v not in allowed]
+        if bad:
+            raise ConfigError(word, f"{bad[0]!r} is not one of {', '.join(allowed)}")
+    if isinstance(scenario, Scenario):  # the real runs load it again: from its own TOML text
+        if zenoh and not sc.source:
+            raise ConfigError("scenario", "has no TOML text for the real runs; give its name or "
+                                          "file, or zenoh=False")
+        folder.mkdir(parents=True, exist_ok=True)
+        scenario_arg = str(folder / "scenario.toml")
+        Path(scenario_arg).write_text(sc.source)
+        overrides = ("--n", str(sc.n), "--steps", str(sc.T))
+    else:
+        scenario_arg = os.fspath(scenario)
+        overrides = tuple(a for flag, v in (("--n", n), ("--steps", steps)) if v is not None
+                          for a in (flag, str(v)))
+    rows = run_study(StudyOptions(
+        scenario=sc, scenario_arg=scenario_arg, out=folder, topologies=tuple(topologies),
+        rounds=tuple(rounds), weights=tuple(weights),
+        accels=tuple(None if a == "none" else a for a in accel), knn=knn, radius=radius, p=p,
+        zenoh=zenoh, zenoh_rounds=zenoh_rounds, progress=progress, overrides=overrides,
+        workers=workers,
+    ))
+    result = StudyResult(rows)
+    result.out = folder
+    return result
