@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from deepteams.common.runtime.views import recording_report
+
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 CLI = [sys.executable, "-m", "deepteams.agents.cli"]
@@ -40,7 +42,7 @@ def run(args: argparse.Namespace, out: Path, record: bool) -> dict:
 def recorded_run(args: argparse.Namespace, out: Path) -> tuple[dict, dict, Path]:
     """``deepteams run`` with its own recorder (the default): summary, recorder report, file."""
     summary = run(args, out, record=True)
-    return summary, json.loads((out / "recording.json").read_text()), out / "run.mcap"
+    return summary, recording_report(out), out / "run.mcap"
 
 
 def main() -> None:

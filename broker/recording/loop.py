@@ -61,7 +61,13 @@ from typing import Any
 import zenoh
 
 from deepteams.broker.recording.live import LiveView
-from deepteams.broker.recording.opening import RecorderOptions, check_options, faults_path, open_recording
+from deepteams.broker.recording.opening import (
+    JOURNAL_ENV,
+    RecorderOptions,
+    check_options,
+    faults_path,
+    open_recording,
+)
 from deepteams.broker.recording.recorder import Recorder
 from deepteams.common.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.cache import CACHED
@@ -299,7 +305,8 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 _handle(rec, inbox.get_nowait())
             except queue.Empty:
                 break
-        if rec.senders - set(rec.reports) or not rec.complete():
+        if (rec.senders - set(rec.reports) or not rec.complete()) \
+                and os.environ.get(JOURNAL_ENV, "1").strip() != "0":
             drain["from_journals"] = from_journals(rec, Path(opts.out).parent)
         watch.poll(rec, force=True)
         report = rec.finish(**drain)

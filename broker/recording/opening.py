@@ -23,10 +23,15 @@ from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.scenario import load_text
 from deepteams.common.wire import VERSION, Keys
 
-__all__ = ["RecorderOptions", "open_recording", "check_options", "MODES",
+__all__ = ["RecorderOptions", "open_recording", "check_options", "MODES", "JOURNAL_ENV",
            "earlier_segments", "faults_path"]
 
 MODES = ("client", "peer", "router")
+
+JOURNAL_ENV = "DEEPTEAMS_RECORDER_JOURNALS"
+"""Environment variable: ``0`` keeps a recorder from taking what it missed from the processes'
+journals at its end (:func:`.loop.from_journals`; for fault studies and tests, with
+``DEEPTEAMS_PUBLISHER_CACHE=0`` to see what a crash loses without them)."""
 
 _SEGMENT = re.compile(r"run\.[0-9]+\.mcap")
 

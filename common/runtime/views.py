@@ -23,7 +23,8 @@ from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.wire import Keys, Shapes, State, decode, decode_round
 
 __all__ = ["Resume", "resume_of", "note_aggregate", "rounds_of", "note_public", "public_of",
-           "note_result", "result_of", "lost_with_killed", "agent_keys", "note_report", "report_of"]
+           "note_result", "result_of", "lost_with_killed", "agent_keys", "note_report", "report_of",
+           "result_npz", "recording_report"]
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,21 @@ def note_result(journal: Journal, i: int, x: np.ndarray, u: np.ndarray, xhat: np
     np.savez(buf, x=x, u=u, xhat=xhat, meta=np.array(json.dumps(meta)))
     journal.fact(f"result/{i}", buf.getvalue())
     journal.flush()
+
+
+def result_npz(run_dir: Path, i: int):
+    """Agent i's result as the ``np.load`` of its npz (``x``, ``u``, ``xhat``, ``meta``), or None."""
+    body = read_journal(RunDir(run_dir).journal_of(i)).fact(f"result/{i}")
+    if body is not None:
+        return np.load(io.BytesIO(body))
+    old = Path(run_dir) / "agents" / f"{i}.npz"
+    return np.load(old) if old.exists() else None
+
+
+def recording_report(run_dir: Path, segment: int = 0) -> dict:
+    """The report of the recorder of segment ``segment`` of a supervised run ({} if none)."""
+    return report_of(RunDir(run_dir).recorder, f"report/{segment}",
+                     legacy=Path(run_dir) / ("recording.json" if segment == 0 else f"recording.{segment}.json"))
 
 
 def result_of(run_dir: Path, i: int) -> dict | None:

@@ -12,8 +12,10 @@ import zenoh
 from test_runtime import launch_watched
 from tests_agents_procs import run_json  # noqa: F401  (see conftest)
 
+from deepteams.agents.summary import server_report
 from deepteams.broker.analysis import analyze
 from deepteams.common.bus import make_config
+from deepteams.common.runtime.views import result_npz
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 from deepteams.common.wire import CLOUD, Control, Keys, encode
@@ -150,7 +152,7 @@ def test_a_hung_agent_is_stepped_over_and_rejoins_at_the_current_step(tmp_path: 
     assert summary["status"] == "finished" and summary["agent_status"] == {"finished": 6}
     late = [f for f in summary["faults"] if f["kind"] == "agent late"]
     assert late and {f["who"] for f in late} == {"agent 2"} and min(f["step"] for f in late) >= 10
-    with np.load(tmp_path / "agents" / "2.npz") as z:
+    with result_npz(tmp_path, 2) as z:
         meta = json.loads(str(z["meta"]))
         # It acted on every broadcast it had missed (queued while stopped) or, where one was
         # lost, stepped its plant without actuation (lagged): either way a whole trajectory.
@@ -174,7 +176,7 @@ def test_a_killed_server_is_restarted_and_resumes_where_the_agents_are(tmp_path:
     with np.load(tmp_path / "trajectory.npz") as f:
         np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
     assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
-    events = json.loads((tmp_path / "broker.json").read_text())["events"]
+    events = server_report(tmp_path)["events"]
     assert any(e["kind"] == "resumed" and e["step"] >= 11 for e in events)
 
 
@@ -243,7 +245,7 @@ def test_a_consensus_peer_restarted_after_the_last_step_finishes_without_its_dep
 
     summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", "20", "--mode", "consensus",
                        "--topology", "ring", "--rounds", "6", "--no-record", "--out", str(tmp_path))
-    with np.load(tmp_path / "agents" / "3.npz") as z:
+    with result_npz(tmp_path, 3) as z:
         x_before = z["x"].copy()
     proc = subprocess.run([sys.executable, "-c", RESTART_AFTER_THE_END, str(tmp_path), summary["run"],
                            str(N), "20"], capture_output=True, text=True, timeout=120)
@@ -252,7 +254,7 @@ def test_a_consensus_peer_restarted_after_the_last_step_finishes_without_its_dep
     # Done after a round timeout with nobody back: waiting out the start timeout instead ends
     # in "failed: neighbours ... never appeared" and exit code 1 (the path this run must not take).
     assert got["code"] == 0, got
-    with np.load(tmp_path / "agents" / "3.npz") as z:
+    with result_npz(tmp_path, 3) as z:
         meta = json.loads(str(z["meta"]))
         assert meta["status"] == "finished" and meta["steps"] == 20
         np.testing.assert_array_equal(z["x"], x_before)

@@ -6,13 +6,13 @@ simulate_structural, decomposed) to 1e-9 in the trajectories.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 from tests_agents_procs import run_json
 
+from deepteams.agents.summary import server_report
 from deepteams.common.features import feature_public
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
@@ -42,5 +42,5 @@ def test_broadcast_reproduces_simulate_features(name: str, tmp_path: Path) -> No
     # The server published the feature aggregates it computed from the registered loadings.
     prob = runtime_problem(sc)
     want = feature_public(prob.features()[0], sc.gamma, sc.r).to_vector()
-    broker = json.loads((tmp_path / "broker.json").read_text())
+    broker = server_report(tmp_path)
     np.testing.assert_allclose(broker["params"]["feat"], want, rtol=0, atol=1e-15)

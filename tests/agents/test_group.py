@@ -10,6 +10,7 @@ import pytest
 
 from deepteams.agents.group import groups
 from deepteams.common.errors import ConfigError
+from deepteams.common.runtime.views import result_npz
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 
@@ -48,7 +49,7 @@ def test_a_router_and_grouped_agents_reproduce_solve(tmp_path: Path, name: str, 
     np.testing.assert_allclose(res["x"], ref.x, rtol=0, atol=tol)
     np.testing.assert_allclose(res["u"], ref.u, rtol=0, atol=tol)
     for i in range(n):  # every agent its own result, keys and counters
-        with np.load(tmp_path / "agents" / f"{i}.npz") as f:
+        with result_npz(tmp_path, i) as f:
             meta = json.loads(str(f["meta"]))
         assert meta["agent"] == i and meta["status"] == "finished" and meta["steps"] == sc.T
         keys = set(meta["per_key"])

@@ -17,7 +17,11 @@ import numpy as np
 import pytest
 from tests_agents_procs import Launched, run_json
 
+from deepteams.agents.summary import server_report
 from deepteams.broker.analysis import analyze
+from deepteams.common.runtime.journal import read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import result_npz
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 from deepteams.common.structures import structure_of
@@ -70,10 +74,11 @@ def test_a_lost_agent_is_removed_as_a_new_phase_and_the_run_equals_the_reference
     (fault,) = summary["faults"]
     assert fault["kind"] == "agent crash" and fault["who"] == f"agent {LOST}" and fault["action"] == "removed"
     assert fault["removed_from_step"] == k and fault["recovered_after_s"] is not None
-    assert json.loads((tmp_path / "faults.json").read_text()) == summary["faults"]
+    journaled = read_journal(RunDir(tmp_path).supervisor).fact_json("faults")
+    assert journaled == summary["faults"]
     for i in range(N):  # the agents left acted on the Params of the new phase
         if i != LOST:
-            with np.load(tmp_path / "agents" / f"{i}.npz") as z:
+            with result_npz(tmp_path, i) as z:
                 meta = json.loads(str(z["meta"]))
             assert (meta["epoch"], meta["team_n"]) == (1, N - 1)
     # The history check finds nothing wrong: the lost agent's later states are absent, not missing.
@@ -92,7 +97,7 @@ def test_the_removal_survives_a_restart_of_the_cloud_server(tmp_path: Path) -> N
     assert kinds == [("agent crash", "restarted"), ("agent crash", "removed"), ("server crash", "restarted")]
     k = _check_exact(summary, tmp_path)
     assert k < 15  # removed before the server's restart, which resumed with n = N - 1
-    events = json.loads((tmp_path / "broker.json").read_text())["events"]
+    events = server_report(tmp_path)["events"]
     assert any(e["kind"] == "resumed" for e in events)
 
 

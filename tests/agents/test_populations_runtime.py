@@ -6,13 +6,13 @@ decomposed) to 1e-9 in the trajectories, for the LQ and the receding-horizon ver
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 from tests_agents_procs import Launched, run_json
 
+from deepteams.agents.summary import server_report
 from deepteams.common.populations import parse_populations, population_public
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
@@ -42,7 +42,7 @@ def test_broadcast_reproduces_simulate_populations(name: str, tmp_path: Path) ->
     # The server published the population parameters it computed from the registrations.
     model = parse_populations(sc)
     want = population_public(model, model.alpha, model.gamma, sc.r).to_vector()
-    broker = json.loads((tmp_path / "broker.json").read_text())
+    broker = server_report(tmp_path)
     assert broker["params"]["pop"] == want.tolist()
     if sc.constraints is not None:
         assert np.abs(ref.u).max() == pytest.approx(sc.constraints.u_max.max())  # a box is active

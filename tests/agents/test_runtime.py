@@ -22,7 +22,9 @@ import zenoh
 from oracles import joint_lq_open_loop, metropolis, ring_adjacency
 from tests_agents_procs import Launched, run_json, wait_for  # noqa: F401  (see conftest)
 
+from deepteams.agents.summary import server_report
 from deepteams.common.bus import free_endpoint, make_config
+from deepteams.common.runtime.views import recording_report
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 from deepteams.common.wire import CLOUD, Keys, decode
@@ -78,7 +80,7 @@ def launch_watched(*args: str, run: str) -> tuple[Launched, DeepWatcher]:
 
 def channel_counts(run_dir: Path) -> dict[str, int]:
     """Messages written per key by the run's recorder (it checks them against every Report)."""
-    rep = json.loads((run_dir / "recording.json").read_text())
+    rep = recording_report(run_dir)
     assert rep["complete"] and rep["totals"]["missing"] == 0
     return {k: c["written"] for k, c in rep["channels"].items()}
 
@@ -240,7 +242,7 @@ def test_time_varying_attack_reregisters_and_matches_the_simulator(tmp_path: Pat
         np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
         np.testing.assert_allclose(f["xbar"], ref.xbar, rtol=0, atol=1e-9)
     assert summary["max_violation"] == 0.0
-    events = json.loads((tmp_path / "broker.json").read_text())["events"]
+    events = server_report(tmp_path)["events"]
     switches = [e["step"] for e in events if e["kind"] == "reregistered"]
     assert switches == [29, 60]  # 0-based steps of t = 30 and t = 61
 
@@ -263,7 +265,7 @@ def test_time_varying_attack_in_consensus_mode(tmp_path: Path) -> None:
     # with W the Metropolis weights of a ring of 6, each phase with its own factors.
     W = metropolis(ring_adjacency(n))
     np.testing.assert_allclose(topo.W, W, rtol=0, atol=1e-15)
-    xhat = np.load(tmp_path / "xhat.npy")
+    xhat = np.load(tmp_path / "trajectory.npz")["xhat"]
     WK = np.linalg.matrix_power(W, K)
     for k in range(T):
         alpha = sc.for_phase(sc.phase_index(k)).alpha

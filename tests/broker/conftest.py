@@ -33,6 +33,7 @@ from broker_procs import (  # noqa: E402
 )
 
 from deepteams.common.bus import free_endpoint  # noqa: E402
+from deepteams.common.runtime.views import result_npz
 from deepteams.common.scenario import load  # noqa: E402
 
 
@@ -70,7 +71,7 @@ def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> RecordedRun:
     x = np.full((sc.T, sc.n, sc.d_x), np.nan)
     u = np.zeros((sc.T, sc.n, sc.d_u))
     for i in range(N):
-        with np.load(d / "agents" / f"{i}.npz") as z:
+        with result_npz(d, i) as z:
             x[:, i], u[:, i] = z["x"], z["u"]
     return RecordedRun(d, mcap, json.loads(report.read_text()), run, sc, x, u, out)
 

@@ -19,6 +19,7 @@ from deepteams.broker.recording.writer import LogWriter
 from deepteams.common.cost import max_violation, team_cost
 from deepteams.common.errors import LogError
 from deepteams.common.gauge import deep
+from deepteams.common.runtime.views import recording_report
 from deepteams.common.scenario import load
 from deepteams.common.wire import Keys
 
@@ -74,7 +75,7 @@ def test_analysis_equals_the_summary_of_deepteams_run(procs: Procs, tmp_path: Pa
     mcap = tmp_path / "run.mcap"
     assert summary["recording"]["complete"] and summary["recording"]["missing"] == 0
     assert summary["recording"]["written"] == summary["messages"]
-    assert json.loads((tmp_path / "recording.json").read_text())["complete"]
+    assert recording_report(tmp_path)["complete"]
 
     res = analyze(mcap)
     assert res["complete"] and res["run"] == run and (res["n"], res["T"]) == (summary["n"], summary["T"])

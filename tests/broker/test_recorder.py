@@ -10,11 +10,11 @@ from collections import defaultdict
 from pathlib import Path
 
 import msgpack
-import numpy as np
 import pytest
 import zenoh
 from broker_procs import CLI, LOGCLI, NODE_DIR, Procs, RecordedRun, new_run_id, simulated_samples, validate
 
+from deepteams.agents.summary import server_report
 from deepteams.broker import foxglove
 from deepteams.broker.recording.layout import (
     LOG_TOPIC,
@@ -39,6 +39,7 @@ from deepteams.broker.replay import iter_raw
 from deepteams.common.bus import free_endpoint, make_config
 from deepteams.common.cost import team_cost
 from deepteams.common.errors import ConfigError, ProtocolError
+from deepteams.common.runtime.views import result_npz
 from deepteams.common.scenario import load
 from deepteams.common.wire import (
     CLOUD,
@@ -152,9 +153,9 @@ def test_every_published_message_is_written(recorded_run: RecordedRun) -> None:
     assert "0 missing" in recorded_run.recorder_out
     # Independently of the Reports: the senders' own counters, from their result files.
     own: dict[str, int] = {}
-    metas = [json.loads((recorded_run.dir / "broker.json").read_text())]
+    metas = [server_report(recorded_run.dir)]
     for i in range(n):
-        with np.load(recorded_run.dir / "agents" / f"{i}.npz") as z:
+        with result_npz(recorded_run.dir, i) as z:
             metas.append(json.loads(str(z["meta"])))
     for meta in metas:
         for key, c in meta["per_key"].items():

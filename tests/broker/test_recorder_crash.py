@@ -1,7 +1,8 @@
 """A killed recorder loses nothing: real runs (deepteams run with the nemesis), real MCAP files.
 
-Without the publishers' caches and the recorder's journal (both turned off through their
-environment variables) the same kill loses messages: the loss the mechanism removes is real.
+Without the publishers' caches and the recorder's reading of the processes' journals (both
+turned off through their environment variables) the same kill loses messages: the loss the
+mechanism removes is real.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from deepteams.broker.analysis import analyze
 from deepteams.broker.recording.opening import JOURNAL_ENV
 from deepteams.broker.recording.reader import read_messages
 from deepteams.common.bus import CACHE_ENV
+from deepteams.common.runtime.views import recording_report
 
 pytestmark = pytest.mark.processes
 
@@ -54,21 +56,24 @@ def test_a_recorder_kill_loses_nothing_and_faults_are_log_lines(tmp_path: Path) 
     rec = summary["recording"]
     assert rec["segments"] == [str(tmp_path / "run.mcap"), str(tmp_path / "run.1.mcap")]
     assert rec["missing"] == 0 and rec["complete"], rec
-    report = json.loads((tmp_path / "recording.1.json").read_text())
+    report = recording_report(tmp_path, 1)
     # The restarted recorder counted the whole run, got the caches' copies again and dropped them.
     # Its own count cannot tell a state that died with the killed agent (still in its send queue
     # at the SIGKILL: it never left the process) from one lost on the way; the summary can, from
-    # the counts file (``lost_with_killed_senders``), and such states are all it may lack.
+    # the journals (``lost_with_killed_senders``), and such states are all it may lack.
     assert report["earlier"]["segments"] == [str(tmp_path / "run.mcap")]
     assert report["senders_unreported"] == []
     assert report["totals"]["missing"] == rec["lost_with_killed_senders"] <= 1, (report["totals"], rec)
     assert report["totals"]["duplicates"] > 0 and report["totals"]["conflicts"] == 0
-    assert not list(tmp_path.glob("*.wal"))  # the journals are gone once the file is finished
+    # The run directory's top holds what the user opens; state/ one journal per process.
+    assert {p.name for p in tmp_path.iterdir()} == {"summary.json", "trajectory.npz", "run.mcap",
+                                                     "run.1.mcap", "layout.json", "pids.json", "state"}
+    assert len(list((tmp_path / "state").iterdir())) == N + 3
     res = analyze(tmp_path)
     assert res["missing"] == 0 and res["states_missing"] == 0 and res["complete"]
     assert res["consistency"]["violations"] == 0, res["consistency"]
     assert res["duplicates"] == 0 and res["messages"] == rec["written"]
-    # Both faults, from RUN_DIR/faults.json, are lines of the new segment's log channel.
+    # Both faults, from the supervisor's journal, are lines of the new segment's log channel.
     lines = _log_lines(tmp_path / "run.1.mcap")
     assert any(s.startswith("[fault] agent crash of agent 3") for s in lines), lines
     assert any(s.startswith("[fault] recorder crash of recorder") for s in lines), lines
@@ -99,7 +104,7 @@ def test_a_grouped_run_loses_nothing_to_a_recorder_kill(tmp_path: Path, caches: 
     assert summary["status"] == "finished"
     rec = summary["recording"]
     assert rec["segments"] == [str(tmp_path / "run.mcap"), str(tmp_path / "run.1.mcap")]
-    report = json.loads((tmp_path / "recording.1.json").read_text())
+    report = recording_report(tmp_path, 1)
     if not caches:
         assert rec["missing"] > 0 and not rec["complete"]
         return

@@ -20,6 +20,7 @@ import pytest
 
 from deepteams.broker.analysis import analyze
 from deepteams.common.bus import CACHE_ENV
+from deepteams.common.runtime.views import recording_report
 
 pytestmark = pytest.mark.processes
 
@@ -36,7 +37,7 @@ def test_a_run_of_plain_publishers_is_recorded_complete(tmp_path: Path) -> None:
     assert summary["status"] == "finished"
     rec = summary["recording"]
     assert rec["missing"] == 0 and rec["complete"], rec
-    report = json.loads((tmp_path / "recording.json").read_text())
+    report = recording_report(tmp_path)
     assert report["drain"] == "complete" and report["totals"]["duplicates"] == 0, report["drain"]
     res = analyze(tmp_path)
     assert res["missing"] == 0 and res["states_missing"] == 0 and res["complete"]

@@ -17,7 +17,9 @@ from oracles import (
 )
 from tests_agents_procs import Launched, run_json, wait_for
 
+from deepteams.agents.summary import server_report
 from deepteams.common.gauge import deep
+from deepteams.common.runtime.views import recording_report
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate, simulate_informed
 from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
@@ -35,13 +37,13 @@ def test_consensus_rounds_over_zenoh_equal_the_matrix_iteration(tmp_path: Path, 
         args += ["--accel", accel]
     summary = run_json(*args)
     assert summary["status"] == "finished" and summary["mode"] == "consensus"
-    assert not (tmp_path / "broker.json").exists()  # no cloud server in the loop
+    assert not server_report(tmp_path)  # no cloud server in the loop
     sc = load(name, overrides={"team.n": n, "team.T": T})
     cfg = ConsensusConfig(topology=topology, rounds=K, accel=accel)
     topo = build_topology(cfg, n, sc.x0, seed=sc.seed)
     with np.load(tmp_path / "trajectory.npz") as f:
         x = f["x"]
-    xhat = np.load(tmp_path / "xhat.npy")
+    xhat = np.load(tmp_path / "trajectory.npz")["xhat"]
     # The references are built here, not by the consensus module: the graph (a ring, or the
     # 2 x 4 lattice), its Metropolis weights, and the rounds as an explicit matrix power or as
     # the Chebyshev polynomial of W on its eigen-decomposition.
@@ -56,7 +58,7 @@ def test_consensus_rounds_over_zenoh_equal_the_matrix_iteration(tmp_path: Path, 
     np.testing.assert_allclose(x, sim.x, rtol=0, atol=1e-9)
     assert summary["cost"] == pytest.approx(sim.cost, rel=1e-9)
     # Per agent and step K round messages and its state; one registration and one report each.
-    rep = json.loads((tmp_path / "recording.json").read_text())
+    rep = recording_report(tmp_path)
     assert rep["complete"] and rep["totals"]["missing"] == 0
     written = {key: c["written"] for key, c in rep["channels"].items()}
     run = summary["run"]
@@ -109,7 +111,7 @@ def test_predicted_mode_reproduces_broadcast_when_unconstrained_and_noiseless(tm
     # No communication after registration: per agent T states (for the log) and one report;
     # the cloud answers the registrations once (parameters and the registered deep state) and
     # reports once. Registrations are retried with back-off when unanswered: at least one each.
-    rep = json.loads((tmp_path / "recording.json").read_text())
+    rep = recording_report(tmp_path)
     assert rep["complete"] and rep["totals"]["missing"] == 0
     written = {key: c["written"] for key, c in rep["channels"].items()}
     root = f"deepteams/{summary['run']}"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import threading
 from pathlib import Path
 
@@ -12,6 +11,9 @@ import zenoh
 from tests_agents_procs import run_json, wait_for
 
 from deepteams.common.bus import free_endpoints
+from deepteams.common.runtime.journal import read_journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import public_of, recording_report
 from deepteams.common.scenario import load
 from deepteams.common.structures import structure_of
 from deepteams.common.wire import Keys
@@ -33,11 +35,12 @@ def test_flooded_registration_gives_the_exact_public_parameters(tmp_path: Path, 
     st = structure_of(sc)
     want = st.public_of_members([st.member(i, 0) for i in range(n)])
     for i in range(n):
-        np.testing.assert_array_equal(np.load(tmp_path / "agents" / f"{i}.public0.npy"), want)
+        journaled = public_of(read_journal(RunDir(tmp_path).agent(i)), i, 0)
+        np.testing.assert_array_equal(journaled, want)
     # Registration takes the graph's diameter of rounds, not hundreds.
     topo = build_topology(ConsensusConfig(topology=topology, rounds=K), n, sc.x0, seed=sc.seed)
     assert topo.registration_rounds == topo.diameter
-    rep = json.loads((tmp_path / "recording.json").read_text())
+    rep = recording_report(tmp_path)
     written = {key: c["written"] for key, c in rep["channels"].items()}
     for i in range(n):
         assert written[f"deepteams/{summary['run']}/agent/{i}/round"] == T * K + topo.diameter

@@ -11,9 +11,10 @@ import pytest
 import zenoh
 
 from deepteams.common.bus import free_endpoints
+from deepteams.common.runtime.journal import Journal, read_journal
+from deepteams.common.runtime.views import rounds_of
 from deepteams.common.scenario import load
 from deepteams.common.wire import Keys, Round, encode
-from deepteams.consensus.journal import RoundJournal
 from deepteams.consensus.node import REJOIN, REJOIN_ANSWERS, Node, NodeOptions, node_config
 from deepteams.consensus.protocol import ConsensusConfig, build_topology
 
@@ -51,13 +52,13 @@ def _scenario(tmp_path: Path, journal: bool, timeout: float) -> dict:
     keys = Keys("rejoin")
     z0 = {0: np.array([1.0, 2.0]), 1: np.array([5.0, -3.0])}
     z1 = {0: np.array([0.5, 0.5]), 1: np.array([-1.0, 4.0])}
-    log = RoundJournal(tmp_path / "1.rounds", K, 2)
+    log = tmp_path / "agent-1.jnl"
     with zenoh.open(node_config(_options(endpoints, 0, timeout))) as s0:
         old = _options(endpoints, 1, 0.2)
         with zenoh.open(node_config(old)) as s1:  # connects to peer 0's listening session
-            n1 = Node(old, s1)
+            n1 = Node(old, s1, Journal(log, "rejoin"))
             n1.rounds(0, z0[1], K, np.ones(K))  # peer 0 has no subscription yet: all late
-            log.append(0, [n1.sent[(0, r)][0] for r in range(K)])
+            n1.out.close()
         n0 = Node(_options(endpoints, 0, timeout), s0)
         token0 = s0.liveliness().declare_token(keys.alive(0))
         new = _options(endpoints, 1, timeout, resume=True)
@@ -71,7 +72,7 @@ def _scenario(tmp_path: Path, journal: bool, timeout: float) -> dict:
 
             def peer1() -> list[np.ndarray]:
                 n1b.wait_for_neighbours()
-                n1b.rejoin(1, log.rounds_of(0) if journal else None)
+                n1b.rejoin(1, rounds_of(read_journal(log, "rejoin"), keys, 1, 0, K) if journal else None)
                 return [n1b.rounds(1, z1[1], K, np.ones(K))]
 
             (t0, r0), (t1, r1) = _run(peer0), _run(peer1)
@@ -80,11 +81,10 @@ def _scenario(tmp_path: Path, journal: bool, timeout: float) -> dict:
             assert not t0.is_alive() and not t1.is_alive()
             token1.undeclare()
         token0.undeclare()
-    log.close()
     assert not isinstance(r0[0], BaseException), r0
     assert not isinstance(r1[0], BaseException), r1
     return {"late0": n0.late, "late1": n1b.late, "peer0": r0[0], "peer1": r1[0],
-            "journal": log.rounds_of(0), "w": (n0.w_ii, n0.w_ij[0])}
+            "journal": rounds_of(read_journal(log, "rejoin"), keys, 1, 0, K), "w": (n0.w_ii, n0.w_ij[0])}
 
 
 def test_without_the_journal_a_neighbour_still_in_the_last_step_waits_out_its_timeout(tmp_path: Path) -> None:

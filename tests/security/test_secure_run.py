@@ -35,8 +35,10 @@ from sessions import FAIL_CONNECT_MS, Node
 from tests_agents_procs import Launched, wait_for
 
 from deepteams.agents.cli import main
+from deepteams.agents.summary import server_report
 from deepteams.common.bus import free_endpoint
 from deepteams.common.errors import ProtocolError
+from deepteams.common.runtime.views import recording_report
 from deepteams.common.scenario import load
 from deepteams.common.security import tls_endpoint
 from deepteams.common.simulate import simulate
@@ -188,10 +190,10 @@ def test_attacks_on_a_secure_run_have_no_effect(tmp_path, certs, reference) -> N
     assert summary["cost"] == reference.cost
     # Its own registration key reached the server, whose checks dropped the lies: phase 99
     # every round (the different phase-0 one too, or ignored as stale once phase 1 began).
-    reasons = json.loads((got["out"] / "broker.json").read_text())["drop_reasons"]
+    reasons = server_report(got["out"])["drop_reasons"]
     assert reasons.get("registration for phase 99", 0) >= ROUNDS, reasons
     # Nothing forged reached the recorder (it subscribes to everything the router forwards).
-    rep = json.loads((got["out"] / "recording.json").read_text())
+    rep = recording_report(got["out"])
     written = {key: c["written"] for key, c in rep["channels"].items()}
     assert rep["complete"] and rep["totals"]["missing"] == 0
     assert written[keys.ctl("stop")] == 1

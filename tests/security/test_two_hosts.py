@@ -28,6 +28,7 @@ import pytest
 from tests_agents_procs import session_members
 
 from deepteams.agents.cli import main
+from deepteams.common.runtime.views import result_npz
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 
@@ -156,6 +157,6 @@ def test_server_and_agents_on_two_hosts_over_mutual_tls(tmp_path, hosts) -> None
             assert np.array_equal(z[name], getattr(ref, name)), name
     # Each agent's own record, on its own host, agrees too.
     for i in range(N):
-        with np.load((out_a if i in ON_A else out_b) / "agents" / f"{i}.npz") as z:
+        with result_npz((out_a if i in ON_A else out_b), i) as z:
             assert np.array_equal(z["x"], ref.x[:, i]) and np.array_equal(z["u"], ref.u[:, i]), i
             assert json.loads(str(z["meta"]))["status"] == "finished"
