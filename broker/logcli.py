@@ -15,9 +15,16 @@ from deepteams.common.errors import ConfigError
 __all__ = ["add_log_commands"]
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
 def _existing(path: Path) -> Path:
+    """An MCAP file (ConfigError, exit 2, for a missing file or one that is not MCAP)."""
     if not path.is_file():
         raise ConfigError(str(path), "no such file")
+    with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ConfigError(str(path), "not an MCAP file (it does not start with the MCAP magic)")
     return path
 
 
@@ -222,7 +229,8 @@ def add_log_commands(sub) -> None:
                     "constraint violation (exactly as the run's summary computes them), the "
                     "deep-state error, and messages and bytes per step per channel.",
     )
-    p.add_argument("file", type=Path, metavar="FILE.mcap", help="a recording")
+    p.add_argument("file", type=Path, metavar="FILE.mcap|RUN_DIR",
+                   help="a recording, or a run directory (every .mcap segment in it)")
     p.add_argument("--json", action="store_true",
                    help="print exactly one JSON object (cost, max_violation, deep_state_error, "
                         "traffic, events, ...; no arrays)")
