@@ -1,0 +1,120 @@
+"""Scenario tooling and the CLI's consistency: ``scenarios list|show``, ``validate``, "did you
+mean", overrides named by their flag, the built-ins in ``--help`` (real subprocesses)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deepteams.agents.cli import build_parser
+from deepteams.common.scenario import builtin_names
+
+EXE = [sys.executable, "-m", "deepteams.agents.cli"]
+
+
+def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([*EXE, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_scenarios_list_names_every_builtin_with_one_line() -> None:
+    p = run("scenarios", "list")
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert [line.split()[0] for line in lines] == builtin_names()
+    assert all(len(line.split(maxsplit=1)) == 2 for line in lines)  # a name and a description
+    listed = json.loads(run("scenarios", "list", "--json").stdout)
+    assert [r["name"] for r in listed] == builtin_names()
+    assert dict((r["name"], r["description"]) for r in listed)["example1-constrained"] \
+        == "Example 1, constrained case (Figure 4)"
+
+
+def test_a_shown_builtin_is_a_file_that_costs_what_the_builtin_does(tmp_path: Path) -> None:
+    mine = tmp_path / "f.toml"
+    p = run("scenarios", "show", "example1-constrained")
+    assert p.returncode == 0, p.stderr
+    mine.write_text(p.stdout)
+    costs = []
+    for source in (str(mine), "example1-constrained"):
+        s = run("solve", source, "--json")
+        assert s.returncode == 0, s.stderr
+        costs.append(json.loads(s.stdout)["cost"])
+    assert costs[0] == costs[1]
+    p = run("scenarios", "show", "exampel1")
+    assert p.returncode == 2 and "did you mean example1?" in p.stderr
+
+
+def test_a_misspelt_key_is_answered_with_did_you_mean(tmp_path: Path) -> None:
+    f = tmp_path / "h.toml"
+    text = run("scenarios", "show", "example1-constrained").stdout
+    f.write_text(re.sub(r"^H = 10$", "h = 10", text, flags=re.M))
+    for command in ("solve", "validate"):
+        p = run(command, str(f))
+        assert p.returncode == 2
+        assert "rhc.h: unknown key; did you mean H?" in p.stderr, p.stderr
+    f.write_text(run("scenarios", "show", "example1").stdout.replace("[cost]", "[costs]"))
+    p = run("solve", str(f))
+    assert p.returncode == 2 and "costs: unknown key; did you mean cost?" in p.stderr, p.stderr
+
+
+def test_validate_reports_every_problem_at_once(tmp_path: Path) -> None:
+    text = run("scenarios", "show", "example1-constrained").stdout
+    bad = re.sub(r"^H = 10$", "H = 0\nlamda = 0.3", text.replace("seed = 0", "seed = 0\ncolor = 'red'"),
+                 flags=re.M)
+    f = tmp_path / "bad.toml"
+    f.write_text(bad)
+    p = run("validate", str(f))
+    assert p.returncode == 2
+    fields = [line.split(": ")[1] for line in p.stderr.splitlines()]
+    assert fields == ["color", "rhc.lamda", "rhc.H"], p.stderr
+    got = json.loads(run("validate", str(f), "--json").stdout)
+    assert got["valid"] is False and [e["field"] for e in got["problems"]] == fields
+    ok = tmp_path / "ok.toml"
+    ok.write_text(text)
+    p = run("validate", str(ok), "--n", "5")
+    assert p.returncode == 0 and "valid (example1-constrained, n=5, T=100" in p.stdout, p.stderr
+
+
+def test_an_override_is_named_by_the_flag_that_set_it() -> None:
+    p = run("solve", "attack-dos", "--steps", "10")
+    assert p.returncode == 2
+    assert p.stderr.startswith("deepteams solve: attacks[0].start: ")
+    assert "(with --steps 10, which sets team.T)" in p.stderr
+    p = run("solve", "example1", "--n", "0")
+    assert p.returncode == 2 and "team.n: " in p.stderr and "(set by --n 0)" in p.stderr
+
+
+def _help(sub, command: str) -> str:
+    """A command's help on one line (argparse wraps after hyphens: rejoined)."""
+    return re.sub(r"-\s+", "-", " ".join(sub.choices[command].format_help().split()))
+
+
+def test_help_lists_the_installed_builtins_and_every_nemesis_item() -> None:
+    parser = build_parser()
+    sub = next(a for a in parser._actions if hasattr(a, "choices") and isinstance(a.choices, dict))
+    for command in ("solve", "run", "study", "broker", "agent", "validate"):
+        assert all(name in _help(sub, command) for name in builtin_names()), command
+    run_help = _help(sub, "run")
+    for item in ("kill-agents=", "kill-agent=", "pause-agent=", "kill-server@", "kill-recorder@"):
+        assert item in run_help, item
+
+
+def test_one_meaning_per_flag_accel_takes_none_in_run_and_study() -> None:
+    parser = build_parser()
+    assert parser.parse_args(["run", "--mode", "consensus", "--accel", "none"]).accel == "none"
+    assert parser.parse_args(["run"]).accel == "none"
+    assert parser.parse_args(["study", "--out", "x", "--accel", "none"]).accel == ["none"]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["run", "--accel", "nesterov"])
+
+
+def test_analyze_refuses_a_file_that_is_not_mcap_with_exit_2(tmp_path: Path) -> None:
+    f = tmp_path / "notes.mcap"
+    f.write_text("not a recording\n")
+    p = run("analyze", str(f))
+    assert p.returncode == 2
+    assert "not an MCAP file" in p.stderr and "Traceback" not in p.stderr
