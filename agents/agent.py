@@ -171,7 +171,9 @@ class Agent:
 
     def register(self) -> None:
         key, mb = self.keys.register(self.i), self.member
-        running = self.phase > 0 or self.status == "running"
+        # A restart resumed at step k registers at k even before any Params came (its server
+        # may be restarting too): at -1 it would send a restarted server back to step 0.
+        running = self.phase > 0 or self.status == "running" or self.resumed
         self.out.put(key, Register(
             self.i, self.k if running else -1, self.out.next_seq(key), time.time_ns(),
             alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r), pid=os.getpid(),

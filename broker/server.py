@@ -288,7 +288,10 @@ class Broker:
         # A fresh run registers at step -1; after a restart of this server the agents register
         # with the step they are at, and the run resumes at the earliest of them.
         lost = self.pending_lost | read_lost(self.opts.out)
-        self.k0 = max(min((self.regs[i].step for i in self.present if i not in lost), default=0), 0)
+        # An agent at -1 (not yet resumed, or killed before its first state) is not where the
+        # team is: the earliest step of those that are says it.
+        steps = [self.regs[i].step for i in self.present if i not in lost]
+        self.k0 = min((k for k in steps if k >= 0), default=0)
         if self.k0 > 0:
             self.event("resumed", -1, f"cloud server restarted: resuming at step {self.k0}", self.k0)
         self.remove(lost - set(self.removed), self.k0)  # lost before the first step of this server

@@ -1,0 +1,64 @@
+"""Two faults in one step (issue: an agent and the server killed at the same step sent the
+restarted server back to step 0: the restarted agent, which had no Params yet, registered at
+step -1, and the server resumed at the earliest registration; it then re-stepped 0..k with the
+agents' current states, each step a timeout long, and the history check found ``duplicate``
+violations). A small matrix of same-step faults, broadcast and consensus: each run equals its
+fault-free reference, its history check is clean, no agent is late, and the run directory holds
+the five kinds at its top and one journal per process under ``state/``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from tests_agents_procs import run_json
+
+from deepteams.broker.analysis import analyze
+from deepteams.common.scenario import load
+from deepteams.common.simulate import simulate
+
+pytestmark = pytest.mark.processes
+
+N, T = 6, 30
+TOP = {"summary.json", "trajectory.npz", "layout.json", "pids.json", "state"}
+
+
+def _check(summary: dict, out: Path, ref_x: np.ndarray) -> None:
+    assert summary["status"] == "finished", summary.get("error")
+    late = [f for f in summary["faults"] if f["kind"] == "agent late"]
+    assert late == [], late[:3]  # the harm: every re-stepped step a timeout long, every agent late
+    with np.load(out / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref_x, rtol=0, atol=1e-9)
+    res = analyze(out)
+    assert res["consistency"]["violations"] == 0, res["consistency"]
+    assert res["missing"] == 0 and res["states_missing"] == 0
+    top = {p.name for p in out.iterdir()}
+    assert top >= TOP and all(n in TOP or (n.startswith("run.") and n.endswith(".mcap")) for n in top), top
+    assert 0 < len(list((out / "state").iterdir())) <= N + 3
+
+
+@pytest.mark.parametrize("nemesis", [
+    "kill-agent=2@10,kill-server@10",
+    "kill-agent=2@10,kill-recorder@10",
+    "kill-server@10,kill-recorder@10",
+    "kill-agent=1@10,kill-agent=4@10,kill-server@10",
+])
+def test_same_step_faults_in_broadcast_are_exact_and_clean(nemesis: str, tmp_path: Path) -> None:
+    summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T),
+                       "--out", str(tmp_path), "--step-timeout", "2", "--nemesis", nemesis)
+    ref = simulate(load("example1-constrained", overrides={"team.n": N, "team.T": T}))
+    _check(summary, tmp_path, ref.x)
+    assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
+
+
+def test_same_step_faults_in_consensus_equal_the_fault_free_run(tmp_path: Path) -> None:
+    common = ["run", "example1-constrained", "--n", str(N), "--steps", str(T), "--mode", "consensus",
+              "--topology", "ring", "--rounds", "4"]
+    clean = run_json(*common, "--out", str(tmp_path / "clean"))
+    with np.load(tmp_path / "clean" / "trajectory.npz") as f:
+        ref_x = f["x"].copy()
+    summary = run_json(*common, "--out", str(tmp_path / "faults"),
+                       "--nemesis", "kill-agent=1@10,kill-agent=2@10,kill-recorder@10")
+    _check(summary, tmp_path / "faults", ref_x)
+    assert summary["cost"] == pytest.approx(clean["cost"], rel=1e-9)
