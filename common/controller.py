@@ -38,6 +38,7 @@ class Public:
     alpha_bar: float
     r_bar: np.ndarray  # (d_x,)
     kappa_max: float  # max_i |alpha_i / (gamma_i mu)|: scales the global box (bounds.kappa_star)
+    caps: np.ndarray | None = None  # the tight split's deep caps (bounds.team_caps), else None
 
 
 def make_gauge_for(public: Public, method: str) -> Gauge:
@@ -49,7 +50,7 @@ def boxes_for(scenario: Scenario, gauge: Gauge, public: Public) -> Boxes | None:
     if scenario.constraints is None:
         return None
     kmax = public.kappa_max if gauge.method == "decomposed" else public.kappa_max * public.mu
-    return make_boxes(scenario, gauge, kmax)
+    return make_boxes(scenario, gauge, kmax, public.caps)
 
 
 class GlobalPolicy:
@@ -219,8 +220,11 @@ class LocalRHC:
         return StepBounds(v_lo=ulo_t - kv, v_hi=uhi_t - kv, y_lo=xlo_t - ky, y_hi=xhi_t - ky)
 
     def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
-            plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+            plan: tuple[np.ndarray, np.ndarray] | None = None,
+            given: StepBounds | None = None) -> np.ndarray:
         """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only).
+        ``given``: this solve's local boxes instead of B_i - kappa_i (plan) (a coordination
+        round, common/rounds.py).
 
         First the exact fast path (common/rhc.py): the unconstrained minimizer, the product of
         one row of :meth:`RecedingHorizon.unconstrained_rows` (the in-process simulator computes
@@ -235,14 +239,17 @@ class LocalRHC:
         # The minimizer [v*; y*] of one row (RecedingHorizon.unconstrained_rows' product) and
         # its check against the boxes stacked the same way: the same comparisons, fewer calls.
         VY = rows_times(np.concatenate((dx, dr))[None, :], tpl.W)[0]
-        lo, hi = self._stacked_sides(h, tpl, plan)
+        if given is None:
+            lo, hi = self._stacked_sides(h, tpl, plan)
+        else:
+            lo, hi = np.concatenate((given.v_lo, given.y_lo)), np.concatenate((given.v_hi, given.y_hi))
         if (lo <= VY).all() and (hi >= VY).all():
             STATS.fast[rhc.kind] += 1
             nv = tpl.v_lo.size
             rhc.last_slack, rhc.last_plan = 0.0, VY[nv:].reshape(h, -1)
             rhc.last_actions = VY[:nv].reshape(h, -1)
             return VY[:self.d_u].copy()
-        bounds = self.step_bounds(k, plan)
+        bounds = self.step_bounds(k, plan) if given is None else given
         if bounds is None:
             sides = (tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi)
         else:
@@ -319,6 +326,9 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         self._tiles: dict[int, tuple[np.ndarray, ...]] = {}
         self.last_slack = 0.0
         self.last_fast = 0  # agents answered by the fast path at the last step
+        self.keep_plans = False  # True: keep every agent's local plan (coordination rounds)
+        self.last_V: np.ndarray | None = None  # (n, h d_u) dv_0..dv_{h-1} of the last step
+        self.last_Y: np.ndarray | None = None  # (n, h d_x) dy_1..dy_h
 
     def local(self, i: int) -> LocalRHC:
         if i not in self.locals:
@@ -342,27 +352,40 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         return ulo_t - kv, uhi_t - kv, xlo_t - ky, xhi_t - ky
 
     def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
-            plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.act of agent i, to the last bit."""
+            plan: tuple[np.ndarray, np.ndarray] | None = None,
+            given: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
+        """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.act of agent i, to the last bit.
+
+        ``given``: (v_lo, v_hi, y_lo, y_hi), each (n, h d), this solve's local boxes instead of
+        B_i - kappa_i (plan) (a coordination round, common/rounds.py)."""
         h = self.rhc.horizon(k)
         self.last_slack = 0.0
         if h <= 0:
             self.last_fast = 0
+            self.last_V = self.last_Y = None
             return np.zeros((self.n, self.d_u))
-        sides = self._sides(h, plan)
-        V, _, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides)
+        sides = self._sides(h, plan) if given is None else given
+        V, Y, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides)
         dv = V[:, :self.d_u].copy()
         bind = np.flatnonzero(~ok)
         if bind.size:  # the active-set path for the rows where a bound binds (LocalRHC.act's)
             sub = [side[bind] if np.ndim(side) == 2 else side for side in sides]
-            Vb, _, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub)
+            Vb, Yb, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub)
             dv[bind[okb]] = Vb[okb, :self.d_u]
             ok[bind[okb]] = True
+            if self.keep_plans:
+                V[bind[okb]], Y[bind[okb]] = Vb[okb], Yb[okb]
         self.last_fast = int(ok.sum())
         for i in np.flatnonzero(~ok):
             loc = self.local(int(i))
-            dv[i] = loc.act(k, dx[i], dr[i], plan)
+            mine = None if given is None else StepBounds(*(side[i] for side in given))
+            dv[i] = loc.act(k, dx[i], dr[i], plan, mine)
             self.last_slack = max(self.last_slack, loc.last_slack)
+            if self.keep_plans:
+                assert loc.rhc.last_actions is not None and loc.rhc.last_plan is not None
+                V[i], Y[i] = loc.rhc.last_actions.reshape(-1), loc.rhc.last_plan.reshape(-1)
+        if self.keep_plans:
+            self.last_V, self.last_Y = V, Y
         return dv
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepteams.common.bounds import ANNOUNCED, OwnBox
+from deepteams.common.bounds import ANNOUNCED, TIGHT, OwnBox
 from deepteams.common.errors import ConfigError
 from deepteams.common.populations import PopulationModel, PopulationPublic, population_public
 from deepteams.common.rhc import FAR, StepBounds
@@ -72,6 +72,9 @@ def public_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
     c = sc.constraints
     if c is None:
         raise ConfigError("constraints", "the receding-horizon version needs a [constraints] table")
+    if sc.rhc.bounds == TIGHT:
+        raise ConfigError("rhc.bounds", 'tight is for the base model; with [[populations]] use "announced" '
+                                        "(the default there)")
     if sc.rhc.bounds == ANNOUNCED:
         return _announced_boxes(sc, public)
     lam = sc.rhc.lam

@@ -52,7 +52,11 @@ __all__ = [
     "deep_state_reference_to_standard",
 ]
 
-BOUND_CONSTRUCTIONS = ("theorem2", "theorem3", "announced")
+BOUND_CONSTRUCTIONS = ("theorem2", "theorem3", "announced", "tight")
+# Without rhc.bounds: the least conservative construction whose guarantee holds, tried in this
+# order (docs/split.md, "The default"); sub-populations have the announced split as their best.
+DEFAULT_ORDER = ("tight", "announced", "theorem2", "theorem3")
+DEFAULT_LAMBDA = 0.1  # lambda when neither rhc.bounds nor rhc.lambda is given
 
 _TOP_KEYS = {"name", "seed", "team", "dynamics", "cost", "agents", "constraints", "rhc", "attacks"}
 # Tables of the generalizations of Section 4: parsed into typed records (common/tables.py).
@@ -65,7 +69,7 @@ _SECTION_KEYS = {
     "constraints": {
         "x_min", "x_max", "u_min", "u_max", "xbar_min", "xbar_max", "ubar_min", "ubar_max",
     },
-    "rhc": {"H", "lambda", "bounds", "penalty"},
+    "rhc": {"H", "lambda", "bounds", "penalty", "rounds"},
 }
 
 
@@ -82,22 +86,20 @@ class Constraints:
     ubar_min: np.ndarray
     ubar_max: np.ndarray
 
-    @property
-    def has_state_constraints(self) -> bool:
-        return bool(
-            np.isfinite(self.x_min).any() or np.isfinite(self.x_max).any()
-            or np.isfinite(self.xbar_min).any() or np.isfinite(self.xbar_max).any()
-        )
-
 
 @dataclass(frozen=True)
 class RHCSettings:
-    """Receding-horizon settings: horizon H, split lambda of Theorems 2/3, bound construction."""
+    """Receding-horizon settings: horizon H, split lambda of Theorems 2/3, bound construction.
+
+    ``bounds`` is the construction in force (the file's, or the one chosen for it when the file
+    has none: ``bounds_chosen``, docs/split.md "The default")."""
 
     H: int = 10
     lam: float = 0.5
     bounds: str = "theorem2"
     penalty: float = 1e4  # exact-penalty weight of the soft state constraints
+    bounds_chosen: bool = False  # True: the file had no rhc.bounds, ``bounds`` was chosen at load
+    rounds: int = 0  # coordination rounds per step (announced/tight, common/rounds.py)
 
 
 @dataclass(frozen=True)
@@ -403,12 +405,18 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
 
     rhc_raw = data.get("rhc", {})
     H = _int(rhc_raw.get("H", 10), "rhc.H", 1)
-    lam = _float(rhc_raw.get("lambda", 0.5), "rhc.lambda")
+    chosen = "bounds" not in rhc_raw
+    lam = _float(rhc_raw.get("lambda", DEFAULT_LAMBDA if chosen else 0.5), "rhc.lambda")
     if not 0.0 < lam < 1.0:
         raise ConfigError("rhc.lambda", f"expected a number in (0, 1), found {lam}")
-    bounds = rhc_raw.get("bounds", "theorem2")
+    bounds = rhc_raw.get("bounds", DEFAULT_ORDER[0])
+    if chosen and data.get("populations"):
+        bounds = "announced"  # the sub-populations' own split (common/population_boxes.py)
     if bounds not in BOUND_CONSTRUCTIONS:
         raise ConfigError("rhc.bounds", f"expected one of {', '.join(BOUND_CONSTRUCTIONS)}")
+    rounds = _int(rhc_raw.get("rounds", 0), "rhc.rounds", 0)
+    if rounds and bounds not in ("announced", "tight"):
+        raise ConfigError("rhc.rounds", 'coordination rounds need bounds = "tight" or "announced"')
     penalty = _float(rhc_raw.get("penalty", 1e4), "rhc.penalty")
     if penalty <= 0:
         raise ConfigError("rhc.penalty", "must be > 0")
@@ -416,17 +424,40 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
     scenario = Scenario(
         name=name, seed=seed, n=n, T=T, A=A, B=B, noise_std=noise_std, Q=Q, R=R, Qbar=Qbar,
         Rbar=Rbar, s=s, qbar=qbar, alpha=alpha, gamma=gamma, x0=x0, r=r, constraints=constraints,
-        rhc=RHCSettings(H=H, lam=lam, bounds=bounds, penalty=penalty), attacks=attacks,
+        rhc=RHCSettings(H=H, lam=lam, bounds=bounds, penalty=penalty, bounds_chosen=chosen,
+                        rounds=rounds),
+        attacks=attacks,
         local_reference=local_reference, Qbar_input=Qbar_in, source=source,
         tables=parse_tables(data, n, T, d_x, d_u, A), phases=tuple(phases),
     )
     if constraints is not None:
+        if chosen and not data.get("populations"):
+            return _choose_bounds(scenario)
         # Deferred import: bounds depends on this module's dataclasses.
         from deepteams.common.bounds import check_guarantee
 
         for p in range(len(phases)):
             check_guarantee(scenario.for_phase(p), method="decomposed")
     return scenario
+
+
+def _choose_bounds(scenario: Scenario) -> Scenario:
+    """The first construction of DEFAULT_ORDER whose guarantee holds in every phase (the file
+    has no rhc.bounds); the last one's error when none does."""
+    from deepteams.common.bounds import check_guarantee
+
+    error: ConfigError | None = None
+    for bounds in DEFAULT_ORDER:
+        candidate = scenario.replace(rhc=dataclasses.replace(scenario.rhc, bounds=bounds))
+        try:
+            for p in range(len(candidate.phase_starts)):
+                check_guarantee(candidate.for_phase(p), method="decomposed")
+        except ConfigError as exc:
+            error = exc
+            continue
+        return candidate
+    assert error is not None
+    raise error
 
 
 def _check_initial_states(x0: np.ndarray, alpha: np.ndarray, c: Constraints) -> None:

@@ -1,6 +1,7 @@
 """The base model of the paper: one deep state xbar = (1/n) sum_i alpha_i x_i (m = 1).
 
-Public parameters: [mu, alphabar, kappa_max, rbar (d_x)] (common/gauge.py, public_quantities).
+Public parameters: [mu, alphabar, kappa_max, rbar (d_x)] (common/gauge.py, public_quantities),
+then with ``rhc.bounds = "tight"`` the deep caps (2 (d_x + d_u), common/bounds.py, team_caps).
 The in-process simulator is vectorized over the agents where the law is linear; the agents'
 laws (common/controller.py, AgentController) compute the same numbers row by row, so broadcast
 runs reproduce ``deepteams solve`` to the last bit.
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.common.bounds import check_guarantee
+from deepteams.common.bounds import TIGHT, check_guarantee, team_caps
 from deepteams.common.centralized import CentralizedRHC, JointLQ
 from deepteams.common.controller import (
     AgentController,
@@ -34,6 +35,7 @@ from deepteams.common.parse import require_psd
 from deepteams.common.qp import QPSettings
 from deepteams.common.results import Result
 from deepteams.common.rhc import HorizonTemplate
+from deepteams.common.rounds import local_sides, next_boxes
 from deepteams.common.scenario import Phase, Scenario, deep_state_reference_to_standard
 from deepteams.common.structures.core import Member, TeamStructure, team_phases
 
@@ -45,7 +47,8 @@ METHODS = ("decomposed", "paper", "centralized")
 def public_of(sc: Scenario) -> Public:
     """The public parameters of the scenario's own factors (what the server would compute)."""
     mu, alpha_bar, r_bar, kappa_max = public_quantities(sc.alpha, sc.gamma, sc.r)
-    return Public(n=sc.n, mu=mu, alpha_bar=alpha_bar, r_bar=r_bar, kappa_max=kappa_max)
+    return Public(n=sc.n, mu=mu, alpha_bar=alpha_bar, r_bar=r_bar, kappa_max=kappa_max,
+                  caps=team_caps(sc, sc.alpha, sc.gamma))
 
 
 def team_scenario(scp: Scenario, present: tuple[int, ...]) -> Scenario:
@@ -91,7 +94,8 @@ def _window(team: Scenario, sc: Scenario, a: int, b: int) -> Scenario:
 
 
 def _public_vector(p: Public) -> np.ndarray:
-    return np.concatenate([[p.mu, p.alpha_bar, p.kappa_max], p.r_bar])
+    caps = [] if p.caps is None else [p.caps]
+    return np.concatenate([[p.mu, p.alpha_bar, p.kappa_max], p.r_bar, *caps])
 
 
 class BaseLaw:
@@ -138,8 +142,14 @@ class BaseStructure(TeamStructure):
         return ("alpha",)
 
     @property
+    def _caps_size(self) -> int:
+        """Length of the tight split's caps in the public vector (0 for other constructions)."""
+        sc = self.sc
+        return 2 * (sc.d_x + sc.d_u) if sc.constraints is not None and sc.rhc.bounds == TIGHT else 0
+
+    @property
     def public_size(self) -> int:
-        return 3 + self.sc.d_x
+        return 3 + self.sc.d_x + self._caps_size
 
     def member(self, i: int, phase: int = 0) -> Member:
         scp = self.sc.for_phase(phase)
@@ -149,11 +159,14 @@ class BaseStructure(TeamStructure):
 
     def public(self, C: np.ndarray, gamma: np.ndarray, r: np.ndarray) -> np.ndarray:
         mu, alpha_bar, r_bar, kappa_max = public_quantities(C[:, 0], gamma, r)
-        return np.concatenate([[mu, alpha_bar, kappa_max], r_bar])
+        caps = team_caps(self.sc, C[:, 0], gamma)
+        return np.concatenate([[mu, alpha_bar, kappa_max], r_bar, *([] if caps is None else [caps])])
 
     def _public(self, v: np.ndarray, n: int | None = None) -> Public:
+        d_x = self.sc.d_x
+        caps = np.array(v[3 + d_x:]) if self._caps_size else None
         return Public(n=self.sc.n if n is None else n, mu=float(v[0]), alpha_bar=float(v[1]),
-                      r_bar=np.array(v[3:]), kappa_max=float(v[2]))
+                      r_bar=np.array(v[3:3 + d_x]), kappa_max=float(v[2]), caps=caps)
 
     def check_public(self, public: np.ndarray) -> None:
         super().check_public(public)
@@ -354,14 +367,23 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
     own = None
     if boxes is not None and boxes.announced:
         own = boxes.own_u.of(kappa)  # every agent's own action box (elementwise: LocalRHC's)
+    rounds = sc.rhc.rounds if own is not None else 0
+    if rounds and team is None:
+        raise ConfigError("rhc.rounds", "coordination rounds run in the vectorized simulator only")
+    if team is not None:
+        team.keep_plans = rounds > 0
     for k in range(first, end):
         xbar[k] = deep(x[k], sc.alpha)
         vbar = glob.act(k, xbar[k])
         dx = x[k] - kappa[:, None] * xbar[k][None, :]
         plan = glob.plan if own is not None else None
+        box_u = own
         if team is not None:
             dv = team.act(k, dx, dr, plan)
             max_slack = max(max_slack, team.last_slack)
+            if rounds and plan is not None and team.last_V is not None:
+                dv, box_u, slack = _coordinate(sc, team, k, dx, dr, plan, kappa, gauge.deep_gain, rounds)
+                max_slack = max(max_slack, slack)
         elif locals_ is not None:
             dv = np.stack([loc.act(k, dx[i], dr[i], plan) for i, loc in enumerate(locals_)])
             max_slack = max(max_slack, max(loc.last_slack for loc in locals_))
@@ -369,8 +391,34 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
             dv = local.act(k, dx, dr)
         max_slack = max(max_slack, glob.last_slack)
         u[k] = dv + kappa[:, None] * vbar[None, :]
-        if own is not None:  # LocalRHC.project, for all agents at once (same arithmetic)
-            u[k] = np.minimum(np.maximum(u[k], own[0]), own[1])
+        if box_u is not None:  # LocalRHC.project, for all agents at once (same arithmetic)
+            u[k] = np.minimum(np.maximum(u[k], box_u[0]), box_u[1])
         if k < T - 1:
             x[k + 1] = _step(sc, x[k], u[k], w[k])
     return max_slack
+
+
+def _coordinate(sc: Scenario, team: LocalTeam, k: int, dx: np.ndarray, dr: np.ndarray,
+                plan: tuple[np.ndarray, np.ndarray], kappa: np.ndarray, deep_gain: float,
+                rounds: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float]:
+    """``rounds`` coordination rounds of step k after the first local solves (common/rounds.py):
+    (dv (n, d_u), every agent's action box of step k (n, d_u) x 2, the largest slack)."""
+    c = sc.constraints
+    assert c is not None and team.last_V is not None and team.last_Y is not None
+    h = team.rhc.horizon(k)
+    vplan, yplan = plan[0].reshape(-1), plan[1].reshape(-1)
+    tile = [np.tile(side, h) for side in (c.u_min, c.u_max, c.ubar_min, c.ubar_max,
+                                          c.x_min, c.x_max, c.xbar_min, c.xbar_max)]
+    slack = 0.0
+    dv = np.empty(0)
+    bv: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))
+    for _ in range(rounds):
+        Zv = team.last_V + kappa[:, None] * vplan[None, :]
+        Zy = team.last_Y + kappa[:, None] * yplan[None, :]
+        bv = next_boxes(sc.alpha, kappa, Zv, *tile[:4], deep_gain)
+        by = next_boxes(sc.alpha, kappa, Zy, *tile[4:], deep_gain)
+        sv, sy = local_sides(kappa, bv, vplan, False), local_sides(kappa, by, yplan, True)
+        dv = team.act(k, dx, dr, plan, (sv[0], sv[1], sy[0], sy[1]))
+        slack = max(slack, team.last_slack)
+    d_u = sc.d_u
+    return dv, (bv[0][:, :d_u], bv[1][:, :d_u]), slack
