@@ -76,12 +76,18 @@ def test_state_bounds_bind_in_the_random_scenarios() -> None:
     assert touched >= 5
 
 
-def test_announced_is_exact_row_by_row() -> None:
+@pytest.mark.parametrize("bounds", ["announced", "tight"])
+def test_announced_is_exact_row_by_row(bounds: str) -> None:
     """The agents' law (AgentController, what every process runs) gives the simulator's
     actions to the last bit: broadcast runs reproduce ``deepteams solve``."""
     tables = random_tables(np.random.default_rng(11), n=5, T=10, H=4, constrained="theorem3",
                            recursively_feasible=True)
-    sc = from_dict(announced(tables, 0.1))
+    if bounds == "tight":  # deep boxes that bind: the public caps matter (tests/common/test_tight.py)
+        c = tables["constraints"]
+        for var, f in (("x", 0.5), ("u", 0.3)):
+            c[f"{var}bar_min"] = [f * v for v in c[f"{var}_min"]]
+            c[f"{var}bar_max"] = [f * v for v in c[f"{var}_max"]]
+    sc = from_dict({**tables, "rhc": {**tables["rhc"], "bounds": bounds, "lambda": 0.1}})
     ref = simulate(sc, "decomposed")
     public = public_of(sc)
     ctrls = [AgentController(sc, public, "decomposed", float(sc.alpha[i]), float(sc.gamma[i]),

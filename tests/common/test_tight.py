@@ -13,8 +13,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from deepteams.common.bounds import check_guarantee, deep_caps, team_caps
-from deepteams.common.controller import AgentController
-from deepteams.common.gauge import deep
 from deepteams.common.generate import random_tables
 from deepteams.common.rounds import next_boxes
 from deepteams.common.scenario import from_dict, load
@@ -161,20 +159,6 @@ def test_the_default_meets_every_constraint_of_problem2(theorem, seed, n, lam, d
     res = simulate(sc, "decomposed")
     assert res.max_slack <= 1e-7
     assert res.max_violation <= 1e-9
-
-
-def test_the_tight_split_is_exact_row_by_row() -> None:
-    """Each agent's own controller (public caps, its own kappa_i) gives the simulator's actions to
-    the last bit: a broadcast run reproduces ``deepteams solve``."""
-    sc = from_dict(_tables("theorem3", 11, n=5, deep_box=(0.5, 0.3)))
-    ref = simulate(sc, "decomposed")
-    public = public_of(sc)
-    ctrls = [AgentController(sc, public, "decomposed", float(sc.alpha[i]), float(sc.gamma[i]),
-                             sc.r[i], agent=i) for i in range(sc.n)]
-    for k in range(sc.T):
-        xbar = deep(ref.x[k], sc.alpha)
-        u = np.stack([c.act(k, ref.x[k, i], xbar) for i, c in enumerate(ctrls)])
-        assert np.array_equal(u, ref.u[k]), k
 
 
 # ----------------------------------------------------------------------------- rounds
