@@ -26,6 +26,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     sc = load_args(args)
     res = simulate(sc, args.method)
     summary = res.summary(sc)
+    summary["bounds_used"] = sc.rhc.bounds if sc.constrained else None  # docs/split.md
     if args.out:
         save_trajectory(args.out, res.x, res.u, res.xbar, sc.s, sc.attacked_agents, summary)
     if args.json:

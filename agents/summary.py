@@ -124,6 +124,7 @@ def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, s
         "status": status, "interrupted": status == "interrupted", "n": sc.n, "T": sc.T,
         "cost": structure.losses_cost(x, u, losses) if complete else None,
         "max_violation": structure.losses_violation(x, u, losses) if complete else None,
+        "bounds_used": sc.rhc.bounds if sc.constrained else None,  # docs/split.md
         "max_slack": max_slack,
         "wall_s": None,
         "steps_per_s": (sc.T / stepping) if stepping else None,
