@@ -163,6 +163,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
     bar = None
     recorder: list[int] = []
     faults = Faults(out, opts.restarts, run)
+    faults.journal.flush()  # its start record: the pid a second run in this directory is told
     nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
     launch: dict[int, Callable[[], int]] = {}  # agent -> how to restart it
     launch_server: Callable[[], int] | None = None

@@ -108,11 +108,16 @@ class RunDir:
             self._lock_fd = None
 
     def _holder(self) -> str:
-        try:
-            pids = json.loads(self.pids.read_text())
-            return str(pids.get("supervisor", "unknown"))
-        except (OSError, ValueError, AttributeError):
-            return "unknown"
+        """The pid of the run that holds the directory: its journal's start record says it."""
+        from deepteams.common.runtime.journal import START, read_journal
+
+        records = read_journal(self.supervisor).records
+        if records and records[0].kind == START:
+            try:
+                return str(int(json.loads(records[0].body)["pid"]))
+            except (ValueError, KeyError, TypeError):
+                pass
+        return "unknown"
 
     def clear_state(self) -> None:
         """A fresh run in this directory: an earlier run's journals go (the lock stays)."""

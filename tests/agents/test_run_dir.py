@@ -1,0 +1,73 @@
+"""A run owns its run directory: a second run in it is refused at once (exit 2, naming the
+directory and the holder's pid) and the first finishes complete; a dead run's lock is taken over.
+
+Before (the same commands on the code without the lock): both runs said ``finished``,
+``complete: true``, while the MCAP was corrupt and the checkpoints interleaved both runs' records.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from tests_agents_procs import Launched, run_json, wait_for
+
+from deepteams.broker.analysis import analyze
+
+pytestmark = pytest.mark.processes
+
+SLOW = ["run", "example1-constrained", "--n", "4", "--steps", "400", "--period", "0.02", "--no-progress"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_a_second_run_in_the_same_directory_is_refused_and_the_first_is_intact(tmp_path: Path) -> None:
+    first = Launched(*SLOW, "--out", str(tmp_path), "--json")
+    try:
+        wait_for(lambda: (tmp_path / "pids.json").exists(), 60, "the first run's pids.json")
+        second = Launched(*SLOW, "--out", str(tmp_path), "--json")
+        try:
+            code, _, err = second.wait(60)
+        finally:
+            second.close()
+        assert code == 2, err
+        assert str(tmp_path) in err and f"pid {first.proc.pid}" in err, err
+        assert first.proc.poll() is None  # still running: nothing of it was touched
+        code, out, err = first.wait(240)
+        assert code == 0, err[-2000:]
+    finally:
+        first.close()
+    summary = json.loads(out)
+    assert summary["status"] == "finished" and summary["recording"]["complete"], summary.get("recording")
+    res = analyze(tmp_path)
+    assert res["complete"] and res["consistency"]["violations"] == 0
+    # Once it is over, the directory is free again.
+    again = run_json("run", "example1-constrained", "--n", "4", "--steps", "10", "--out", str(tmp_path))
+    assert again["status"] == "finished" and again["run"] != summary["run"]
+
+
+def test_a_dead_runs_lock_is_taken_over(tmp_path: Path) -> None:
+    dead = Launched(*SLOW, "--out", str(tmp_path))
+    try:
+        wait_for(lambda: (tmp_path / "pids.json").exists(), 60, "the run's pids.json")
+        os.kill(dead.proc.pid, signal.SIGKILL)  # the supervisor dies; its children follow it
+        dead.proc.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while dead.children() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert dead.children() == []
+    finally:
+        dead.close()
+    assert not _alive(dead.proc.pid)
+    summary = run_json("run", "example1-constrained", "--n", "4", "--steps", "10", "--out", str(tmp_path))
+    assert summary["status"] == "finished" and summary["recording"]["complete"]
