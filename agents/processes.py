@@ -27,6 +27,7 @@ from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import lost_with_killed, report_of
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import tls_endpoint
+from deepteams.common.wire import message_id
 
 __all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segment_path", "fork_recorder",
            "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
@@ -320,8 +321,6 @@ def recording_totals(out: Path, segments: int = 1) -> dict | None:
 
 def _recorded_seqs(out: Path) -> dict[str, set[int]]:
     """Key -> the sequence numbers in the recording (every segment)."""
-    import msgpack
-
     from deepteams.broker.replay import iter_raw
 
     seqs: dict[str, set[int]] = defaultdict(set)
@@ -329,7 +328,9 @@ def _recorded_seqs(out: Path) -> dict[str, set[int]]:
         if s.payload is None:
             continue
         with contextlib.suppress(Exception):  # a malformed sample is counted elsewhere
-            seqs[s.key].add(int(msgpack.unpackb(s.payload)[4]))
+            mid = message_id(s.payload)
+            if mid is not None:
+                seqs[s.key].add(mid[0])
     return seqs
 
 

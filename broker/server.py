@@ -101,7 +101,6 @@ class BrokerOptions:
     global_solver: str = "server"  # "server": solve the global problem once per step; "agents": they do
 
 
-REPORT_KEYS = "agent/*/report"
 
 
 class _Stop(Exception):
@@ -168,7 +167,7 @@ class Broker:
             self.inbox.subscribe(session, self.keys.ctl("stop"), "stop"),
         ]
         if opts.outputs or not opts.predicted:
-            self.subs.append(self.inbox.subscribe(session, f"{self.keys.root}/{REPORT_KEYS}",
+            self.subs.append(self.inbox.subscribe(session, self.keys.all_reports,
                                                   "report"))
 
     # -- helpers

@@ -41,7 +41,9 @@ def history_max(query: zenoh.Query, default: int) -> int:
 
 def cache_key(root: str, zid: str) -> str:
     """The queryable's key: under ``<root>/@adv/``, so the recorder's ``<root>/**/@adv/**`` meets it."""
-    return f"{root}/@adv/process/{zid}"
+    from deepteams.common.wire import Keys
+
+    return Keys.of_root(root).process_cache(zid)
 
 
 class ProcessCache:

@@ -64,7 +64,7 @@ from deepteams.common.errors import ConfigError
 
 __all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
            "recorder_access_control", "apply_access_control", "secure_config", "tls_endpoint",
-           "check_certs", "role_of_agent", "plain_endpoint", "Security", "ALL_MESSAGES", "cache_query"]
+           "check_certs", "role_of_agent", "plain_endpoint", "Security", "ALL_MESSAGES"]
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -177,33 +177,30 @@ class _Acl:
                 "subjects": self.subjects, "policies": self.policies}
 
 
-def cache_query(root: str) -> str:
-    """The key expression of the recorder's history query (every cache of the run)."""
-    return f"{root}/**/@adv/**"
-
-
-def _cache_rules(acl: _Acl, root: str, senders: dict[str, list[str]], recorder: bool,
+def _cache_rules(acl: _Acl, K: Any, senders: dict[str, list[str]], recorder: bool,
                  *, queried: Iterable[str] | None = None) -> None:
     """The publishers' caches (see the module docstring): ``senders`` maps a subject to the
     key expressions it publishes on; each may declare their cache queryables and reply on them,
     and receives the recorder's query; the recorder (when ``recorder``) may query and receives
     the declarations and replies of ``queried`` (default: the whole run)."""
     for cn, keys in senders.items():
-        acl.allow(cn, "ingress", ["declare_queryable"], [f"{k}/@adv/**" for k in keys])
-        acl.allow(cn, "ingress", ["reply"], [*keys, *(f"{k}/@adv/**" for k in keys)])
+        acl.allow(cn, "ingress", ["declare_queryable"], [K.adv(k) for k in keys])
+        acl.allow(cn, "ingress", ["reply"], [*keys, *(K.adv(k) for k in keys)])
     if senders:
-        acl.allow(list(senders), "egress", ["query"], [cache_query(root)])
+        acl.allow(list(senders), "egress", ["query"], [K.history])
     if recorder:
-        answers = list(queried) if queried is not None else [f"{root}/**"]
-        acl.allow(RECORDER, "ingress", ["query"], [cache_query(root)])
-        acl.allow(RECORDER, "egress", ["declare_queryable"], [f"{k}/@adv/**" for k in answers])
-        acl.allow(RECORDER, "egress", ["reply"], [*answers, *(f"{k}/@adv/**" for k in answers)])
+        answers = list(queried) if queried is not None else [K.all]
+        acl.allow(RECORDER, "ingress", ["query"], [K.history])
+        acl.allow(RECORDER, "egress", ["declare_queryable"], [K.adv(k) for k in answers])
+        acl.allow(RECORDER, "egress", ["reply"], [*answers, *(K.adv(k) for k in answers)])
 
 
-def _root(run: str) -> str:
+def _keys(run: str) -> Any:
+    """The run's :class:`~deepteams.common.wire.Keys` (validates the run id: no wildcards or
+    slashes): every pattern of the rules below is one of its builders."""
     from deepteams.common.wire import Keys
 
-    return Keys(run).root  # validates the run id (no wildcards or slashes)
+    return Keys(run)
 
 
 def router_access_control(run: str, n: int, *, recorder: bool = True,
@@ -225,39 +222,39 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ConfigError("--n", f"expected a number of agents >= 1, found {n!r}")
-    root = _root(run)
+    K = _keys(run)
     acl = _Acl()
-    cloud_in = [f"{root}/cloud/**", f"{root}/ctl/**"]
+    cloud_in = [K.tree("cloud"), K.tree("ctl")]
     agents = [agent_role(i) for i in range(n)]
     for i, cn in enumerate(agents):
-        acl.allow(cn, "ingress", ["put"], [f"{root}/agent/{i}/**"])
-        acl.allow(cn, "ingress", ["liveliness_token"], [f"{root}/alive/{i}"])
+        acl.allow(cn, "ingress", ["put"], [K.agent_tree(i)])
+        acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(i)])
     acl.allow(agents, "ingress", ["declare_subscriber"], cloud_in)
     acl.allow(agents, "egress", ["put"], cloud_in)
     # The subscriptions to the agents' keys (the server's, the recorder's) must reach them:
     # a client's publisher sends only while it knows a matching subscriber (write-side
     # filtering), so without these declarations only its first put would leave.
-    acl.allow(agents, "egress", ["declare_subscriber"], [f"{root}/**"])
+    acl.allow(agents, "egress", ["declare_subscriber"], [K.all])
     if server_remote:
-        acl.allow(SERVER, "ingress", ["put"], [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"])
-        acl.allow(SERVER, "ingress", ["declare_subscriber"], [f"{root}/agent/**"])
+        acl.allow(SERVER, "ingress", ["put"], K.server_trees)
+        acl.allow(SERVER, "ingress", ["declare_subscriber"], [K.agent_tree()])
         acl.allow(SERVER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-                  [f"{root}/alive/**"])
-        acl.allow(SERVER, "egress", ["put"], [f"{root}/agent/**"])
-        acl.allow(SERVER, "egress", ["liveliness_token"], [f"{root}/alive/**"])
+                  [K.tree("alive")])
+        acl.allow(SERVER, "egress", ["put"], [K.agent_tree()])
+        acl.allow(SERVER, "egress", ["liveliness_token"], [K.tree("alive")])
         acl.allow(SERVER, "egress", ["declare_subscriber"],
-                  [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"])
+                  K.server_trees)
     if recorder:
-        everything = [f"{root}/**"]
+        everything = [K.all]
         acl.allow(RECORDER, "ingress", ["declare_subscriber"], everything)
         acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-                  [f"{root}/alive/**"])
+                  [K.tree("alive")])
         acl.allow(RECORDER, "egress", ["put"], everything)
-        acl.allow(RECORDER, "egress", ["liveliness_token"], [f"{root}/alive/**"])
-    senders = {cn: [f"{root}/agent/{i}/**"] for i, cn in enumerate(agents)}
+        acl.allow(RECORDER, "egress", ["liveliness_token"], [K.tree("alive")])
+    senders = {cn: [K.agent_tree(i)] for i, cn in enumerate(agents)}
     if server_remote:
-        senders[SERVER] = [f"{root}/cloud/**", f"{root}/ctl/**", f"{root}/event/**"]
-    _cache_rules(acl, root, senders, recorder)
+        senders[SERVER] = K.server_trees
+    _cache_rules(acl, K, senders, recorder)
     return acl.block()
 
 
@@ -269,27 +266,27 @@ def peer_access_control(run: str, i: int, neighbours: Iterable[int], *,
     to ``agent/<i>/**`` (peer ``i``'s rounds) and liveliness; peer ``i`` forwards to it only its
     own keys. The recorder may subscribe to everything and receives peer ``i``'s keys.
     """
-    root = _root(run)
+    K = _keys(run)
     acl = _Acl()
-    mine = [f"{root}/agent/{i}/**"]
+    mine = [K.agent_tree(i)]
     for j in sorted(set(int(j) for j in neighbours) - {int(i)}):
         cn = agent_role(j)
-        acl.allow(cn, "ingress", ["put"], [f"{root}/agent/{j}/**"])
-        acl.allow(cn, "ingress", ["liveliness_token"], [f"{root}/alive/{j}"])
+        acl.allow(cn, "ingress", ["put"], [K.agent_tree(j)])
+        acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(j)])
         acl.allow(cn, "ingress", ["declare_subscriber"], mine)
         acl.allow(cn, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-                  [f"{root}/alive/**"])
+                  [K.tree("alive")])
         acl.allow(cn, "egress", ["put"], mine)
-        acl.allow(cn, "egress", ["liveliness_token"], [f"{root}/alive/{i}"])
-        acl.allow(cn, "egress", ["declare_subscriber"], [f"{root}/agent/{j}/**"])
+        acl.allow(cn, "egress", ["liveliness_token"], [K.alive(i)])
+        acl.allow(cn, "egress", ["declare_subscriber"], [K.agent_tree(j)])
     if recorder:
-        acl.allow(RECORDER, "ingress", ["declare_subscriber"], [f"{root}/**"])
+        acl.allow(RECORDER, "ingress", ["declare_subscriber"], [K.all])
         acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-                  [f"{root}/alive/**"])
+                  [K.tree("alive")])
         acl.allow(RECORDER, "egress", ["put"], mine)
-        acl.allow(RECORDER, "egress", ["liveliness_token"], [f"{root}/alive/{i}"])
+        acl.allow(RECORDER, "egress", ["liveliness_token"], [K.alive(i)])
     # Peer i's own caches (its session is local here): only the recorder queries them.
-    _cache_rules(acl, root, {}, recorder, queried=mine)
+    _cache_rules(acl, K, {}, recorder, queried=mine)
     return acl.block()
 
 
@@ -302,17 +299,17 @@ def recorder_access_control(run: str, n: int) -> dict[str, Any]:
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ConfigError("--n", f"expected a number of agents >= 1, found {n!r}")
-    root = _root(run)
+    K = _keys(run)
     acl = _Acl()
     agents = [agent_role(j) for j in range(n)]
     for j, cn in enumerate(agents):
-        acl.allow(cn, "ingress", ["put"], [f"{root}/agent/{j}/**"])
-        acl.allow(cn, "ingress", ["liveliness_token"], [f"{root}/alive/{j}"])
-    acl.allow(agents, "egress", ["declare_subscriber"], [f"{root}/**"])
+        acl.allow(cn, "ingress", ["put"], [K.agent_tree(j)])
+        acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(j)])
+    acl.allow(agents, "egress", ["declare_subscriber"], [K.all])
     acl.allow(agents, "egress", ["declare_liveliness_subscriber", "liveliness_query"],
-              [f"{root}/alive/**"])
+              [K.tree("alive")])
     # The recorder's own session is local here: its query goes out to each agent's caches.
-    _cache_rules(acl, root, {cn: [f"{root}/agent/{j}/**"] for j, cn in enumerate(agents)}, False)
+    _cache_rules(acl, K, {cn: [K.agent_tree(j)] for j, cn in enumerate(agents)}, False)
     return acl.block()
 
 

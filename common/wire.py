@@ -344,6 +344,26 @@ def encode_round(sender: int, step: int, seq: int, stamp_ns: int, round: int,
     return _packer().pack((Round.TAG, VERSION, sender, step, seq, stamp_ns, round, z))
 
 
+def message_id(payload: bytes) -> tuple[int, int] | None:
+    """``(seq, stamp_ns)`` from a message's header, or None if it has no readable one.
+
+    Reads the msgpack array ``[tag, version, sender, step, seq, stamp_ns, ...]`` with this
+    module's limits; it does not validate the rest (:func:`decode` does).
+    """
+    try:
+        raw = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
+                              max_bin_len=0, max_ext_len=0, max_map_len=0,
+                              max_str_len=1 << 14, max_array_len=1 << 16)
+    except Exception:  # noqa: BLE001 - msgpack raises many types on hostile input
+        return None
+    if not isinstance(raw, list) or len(raw) < 6:
+        return None
+    seq, stamp = raw[4], raw[5]
+    if type(seq) is not int or type(stamp) is not int:  # bool is not a number here
+        return None
+    return seq, stamp
+
+
 def decode_round(payload: bytes, sender: int) -> tuple[int, int, tuple[float, ...]]:
     """(step, round, z) of a Round from ``sender``, as ``decode(payload, expect=Round,
     sender=sender)`` validates it: what :func:`encode_round` writes passes one test here,
@@ -386,6 +406,14 @@ class Keys:
             raise ProtocolError(f"run id {self.run!r} must be a non-empty word without / * $ # ?")
         object.__setattr__(self, "root", f"deepteams/{self.run}")
 
+    @classmethod
+    def of_root(cls, root: str) -> Keys:
+        """The keys of the run whose root is ``root`` (``deepteams/<run>``)."""
+        prefix = "deepteams/"
+        if not root.startswith(prefix):
+            raise ProtocolError(f"{root!r} is not a run's root (deepteams/<run>)")
+        return cls(root[len(prefix):])
+
     def register(self, i: int) -> str:
         return f"{self.root}/agent/{i}/register"
 
@@ -416,10 +444,6 @@ class Keys:
         return f"{self.root}/alive/{i}"
 
     @property
-    def cloud_all(self) -> str:
-        return f"{self.root}/cloud/*"
-
-    @property
     def all(self) -> str:
         return f"{self.root}/**"
 
@@ -434,6 +458,50 @@ class Keys:
     @property
     def all_alive(self) -> str:
         return f"{self.root}/alive/*"
+
+    @property
+    def all_reports(self) -> str:
+        return f"{self.root}/agent/*/report"
+
+    # -- key expressions of whole subtrees (subscriptions and the access control's rules)
+    def agent_tree(self, i: int | str | None = None) -> str:
+        """Everything agent i publishes (``None``: every agent's)."""
+        return f"{self.root}/agent/**" if i is None else f"{self.root}/agent/{i}/**"
+
+    def agent_prefix(self, i: int) -> str:
+        """The prefix of agent i's keys."""
+        return f"{self.root}/agent/{i}/"
+
+    def tree(self, part: str) -> str:
+        """``cloud``, ``ctl``, ``event`` or ``alive``: the subtree under ``<root>/<part>``."""
+        if part not in ("cloud", "ctl", "event", "alive"):
+            raise ValueError(f"no subtree {part!r} in a run's keys")
+        return f"{self.root}/{part}/**"
+
+    @property
+    def server_trees(self) -> list[str]:
+        """What the cloud server publishes on: its own keys, the controls and the events."""
+        return [self.tree("cloud"), self.tree("ctl"), self.tree("event")]
+
+    # -- caches of late joiners (Zenoh's advanced pub/sub: queryables under ``@adv``)
+    @property
+    def history(self) -> str:
+        """The recorder's history query: every cache of the run."""
+        return f"{self.root}/**/@adv/**"
+
+    @staticmethod
+    def adv(key: str) -> str:
+        """The cache queryables of the publishers on ``key`` (a key or a subtree)."""
+        return f"{key}/@adv/**"
+
+    @staticmethod
+    def restored(key: str) -> str:
+        """The queryable of a restarted process's journaled samples of ``key``."""
+        return f"{key}/@adv/restored"
+
+    def process_cache(self, zid: str) -> str:
+        """A group process's one cache queryable, where :attr:`history` meets it."""
+        return f"{self.root}/@adv/process/{zid}"
 
     def sender_of(self, key: str) -> int:
         """The sender id a key belongs to; ProtocolError for keys outside this run."""

@@ -33,29 +33,9 @@ What a duplicate is
 
 from __future__ import annotations
 
-import msgpack
+from deepteams.common.wire import message_id
 
 __all__ = ["message_id", "Seen"]
-
-
-def message_id(payload: bytes) -> tuple[int, int] | None:
-    """``(seq, stamp_ns)`` from a wire message's header, or None if it has no readable one.
-
-    Reads the msgpack array ``[tag, version, sender, step, seq, stamp_ns, ...]`` with the wire
-    module's limits; it does not validate the rest (``deepteams.common.wire.decode`` does).
-    """
-    try:
-        raw = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
-                              max_bin_len=0, max_ext_len=0, max_map_len=0,
-                              max_str_len=1 << 14, max_array_len=1 << 16)
-    except Exception:  # noqa: BLE001 - msgpack raises many types on hostile input
-        return None
-    if not isinstance(raw, list) or len(raw) < 6:
-        return None
-    seq, stamp = raw[4], raw[5]
-    if type(seq) is not int or type(stamp) is not int:  # bool is not a number here
-        return None
-    return seq, stamp
 
 
 class Seen:

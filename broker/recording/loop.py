@@ -76,7 +76,8 @@ from deepteams.common.files import replace_text
 from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import note_report
-from deepteams.common.security import Security, cache_query, plain_endpoint, tls_endpoint
+from deepteams.common.security import Security, plain_endpoint, tls_endpoint
+from deepteams.common.wire import Keys
 
 __all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "history_selector"]
 
@@ -94,7 +95,7 @@ def history_selector(root: str, samples: int = HISTORY_SAMPLES) -> str:
     """The recorder's history query: the last ``samples`` of each key of the run from every
     publisher's cache (zenoh 1.10's advanced publishers answer on ``<key>/@adv/...``), the
     replies on the publication keys (``_anyke``). For access-control rules and tests too."""
-    return f"{cache_query(root)}?_max={samples};_anyke"
+    return f"{Keys.of_root(root).history}?_max={samples};_anyke"
 
 
 HISTORY_TIMEOUT_S = 10.0
@@ -291,7 +292,7 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                     now = time.monotonic()
                     if now - asked.get(int(who), -1.0) >= 1.0:
                         asked[int(who)] = now
-                        history.requery(session, f"{keys.root}/agent/{who}/**/@adv/**"
+                        history.requery(session, f"{keys.adv(keys.agent_tree(who))}"
                                                  f"?_max={history_samples(opts)};_anyke")
 
             drain = _loop(rec, inbox, stop, signals, opts, watch, requery)

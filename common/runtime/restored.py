@@ -16,13 +16,14 @@ from collections import deque
 import zenoh
 
 from deepteams.common.cache import history_max
+from deepteams.common.wire import Keys
 
 __all__ = ["RestoredCache", "restored_key"]
 
 
 def restored_key(key: str) -> str:
     """The queryable of ``key``'s restored samples, where ``<root>/**/@adv/**`` meets it."""
-    return f"{key}/@adv/restored"
+    return Keys.restored(key)
 
 
 class RestoredCache:

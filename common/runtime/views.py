@@ -42,7 +42,7 @@ class Resume:
 
 def agent_keys(keys: Keys, i: int):
     """A predicate: is a key agent i's (one agent's part of a group's journal)."""
-    prefix = f"{keys.root}/agent/{i}/"
+    prefix = keys.agent_prefix(i)
     return lambda key: key.startswith(prefix)
 
 
@@ -123,8 +123,8 @@ def result_npz(run_dir: Path, i: int):
 
 def recording_report(run_dir: Path, segment: int = 0) -> dict:
     """The report of the recorder of segment ``segment`` of a supervised run ({} if none)."""
-    return report_of(RunDir(run_dir).recorder, f"report/{segment}",
-                     legacy=Path(run_dir) / ("recording.json" if segment == 0 else f"recording.{segment}.json"))
+    old = "recording.json" if segment == 0 else f"recording.{segment}.json"
+    return report_of(RunDir(run_dir).recorder, f"report/{segment}", legacy=Path(run_dir) / old)
 
 
 def result_of(run_dir: Path, i: int) -> dict | None:
