@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from deepteams.common.centralized import CentralizedRHC, Group
 from deepteams.common.errors import ConfigError, DimensionError
 from deepteams.common.noise import team_noise
 from deepteams.common.population_boxes import (
@@ -46,7 +47,7 @@ from deepteams.common.scenario import Scenario
 
 __all__ = ["PopulationBoxes", "population_boxes", "public_boxes", "deep_shares", "check_announced",
            "PopulationGlobal", "PopulationLQ", "PopulationRHC", "PopulationAgentController",
-           "JointPopulationLQ", "simulate_populations"]
+           "JointPopulationLQ", "centralized_rhc", "simulate_populations"]
 
 
 class PopulationGlobal:
@@ -257,6 +258,14 @@ class PopulationAgentController:
         return dv + self.kappa * mine
 
 
+def centralized_rhc(sc: Scenario, model: PopulationModel,
+                    settings: QPSettings = QPSettings(eps_abs=1e-9, eps_rel=1e-9)) -> CentralizedRHC:
+    """The oracle of the constrained case: Problem 2 over the joint state, each agent with its
+    population's (A_s, B_s, Q_s, R_s), no gauge and no split (common/centralized.py)."""
+    groups = tuple(Group(p.members, p.A, p.B, p.Q, p.R) for p in model.pops)
+    return CentralizedRHC(sc, settings, groups=groups, alpha=model.alpha, gamma=model.gamma)
+
+
 class JointPopulationLQ:
     """The oracle: one Riccati recursion over the joint state (n d_x), no gauge."""
 
@@ -285,16 +294,15 @@ class JointPopulationLQ:
 
 def simulate_populations(sc: Scenario, method: str = "decomposed",
                          settings: QPSettings = QPSettings()) -> Result:
-    """Run a scenario with ``[[populations]]``: decomposed (LQ or RHC) or centralized (joint LQ)."""
+    """Run a scenario with ``[[populations]]``: decomposed (LQ or RHC) or centralized (joint LQ,
+    or with constraints the joint RHC of :func:`centralized_rhc`)."""
     if method not in METHODS:
         raise ConfigError("method", f"expected {' or '.join(METHODS)} with populations, found {method!r}")
     t0 = time.perf_counter()
     model = parse_populations(sc)
     n, T = sc.n, sc.T
     if method == "centralized":
-        if sc.constraints is not None:
-            raise ConfigError("method", "the centralized oracle of [[populations]] is for Problem 1 only")
-        ctrl: Any = JointPopulationLQ(sc, model)
+        ctrl: Any = JointPopulationLQ(sc, model) if sc.constraints is None else centralized_rhc(sc, model)
     else:
         ctrl = PopulationLQ(sc, model) if sc.constraints is None else PopulationRHC(sc, model, settings)
     x = np.empty((T, n, sc.d_x))

@@ -394,3 +394,36 @@ def test_every_qp_of_the_centralized_rhc_satisfies_kkt(seed: int, sparse_qps: li
     moved = GenericQP(**{**q.__dict__, "c": q.c + 1e-4 * np.abs(q.c).max() * noise})
     res = generic_kkt(moved)
     assert max(res["stationarity"], res["complementarity"]) > 1e-6, res
+
+
+@pytest.mark.parametrize("S", [2, 3])
+def test_every_qp_of_the_population_centralized_rhc_satisfies_kkt(
+        S: int, sparse_qps: list[GenericQP]) -> None:
+    """The oracle of sub-populations (groups with their own A, B, Q, R; deep action rows on the
+    sum of the groups' deep actions): the same check on each joint QP it solves."""
+    from deepteams.common.population_laws import simulate_populations
+
+    sc = load("leader-follower-constrained", overrides={"team.n": 6, "team.T": 8})
+    if S == 3:  # a third population and a deep action box that binds (hard rows, not bounds)
+        tables = random_tables(np.random.default_rng(5), n=6, T=8, H=4, constrained="theorem3",
+                               recursively_feasible=True)
+        tables["constraints"]["ubar_min"] = [0.005 * v for v in tables["constraints"]["u_min"]]
+        tables["constraints"]["ubar_max"] = [0.005 * v for v in tables["constraints"]["u_max"]]
+        tables["populations"] = [{"name": "a", "agents": 2},
+                                 {"name": "b", "agents": 2, "A": [[0.5, 0.0], [0.0, 0.8]]},
+                                 {"name": "c", "Q": [[2.0, 0.0], [0.0, 1.0]]}]
+        tables["rhc"]["bounds"] = "announced"
+        sc = from_dict(tables)
+    res = simulate_populations(sc, "centralized")
+    assert res.max_violation <= 1e-9
+    if S == 3:
+        ubar = np.einsum("i,tid->td", sc.alpha, res.u[:-1]) / sc.n
+        assert np.isclose(np.abs(ubar).max(), sc.constraints.ubar_max.max(), rtol=1e-6)
+    assert len(sparse_qps) == sc.T - 1
+    active = 0
+    for q in sparse_qps:
+        r = generic_kkt(q)
+        assert r["primal"] <= 1e-7, r
+        assert r["stationarity"] <= STATIONARY and r["complementarity"] <= COMPLEMENTARY, r
+        active += r["active"] > 0
+    assert active > 0
