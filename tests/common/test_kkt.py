@@ -376,18 +376,23 @@ def generic_kkt(q: GenericQP) -> dict[str, float]:
     return {"primal": primal, **multipliers(grad, q.A, G, gap, 1.0 + np.abs(G @ z))}
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_every_qp_of_the_centralized_rhc_satisfies_kkt(seed: int, sparse_qps: list[GenericQP]) -> None:
-    sc = random_scenario(seed, n=4, T=8, H=4, constrained="theorem2", recursively_feasible=True)
-    simulate(sc, "centralized")
-    assert len(sparse_qps) == sc.T - 1  # one joint QP per step with a horizon left
+def assert_joint_kkt(record: list[GenericQP]) -> None:
+    """Every recorded joint QP meets its KKT conditions, and some have active constraints."""
     active = 0
-    for q in sparse_qps:
+    for q in record:
         res = generic_kkt(q)
         assert res["primal"] <= 1e-7, res
         assert res["stationarity"] <= STATIONARY and res["complementarity"] <= COMPLEMENTARY, res
         active += res["active"] > 0
     assert active > 0  # constrained optima, not only unconstrained ones
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_every_qp_of_the_centralized_rhc_satisfies_kkt(seed: int, sparse_qps: list[GenericQP]) -> None:
+    sc = random_scenario(seed, n=4, T=8, H=4, constrained="theorem2", recursively_feasible=True)
+    simulate(sc, "centralized")
+    assert len(sparse_qps) == sc.T - 1  # one joint QP per step with a horizon left
+    assert_joint_kkt(sparse_qps)
     # The check can tell: the same point is not optimal for slightly different linear terms.
     q = sparse_qps[0]
     noise = np.random.default_rng(seed).standard_normal(q.c.size)
@@ -420,10 +425,4 @@ def test_every_qp_of_the_population_centralized_rhc_satisfies_kkt(
         ubar = np.einsum("i,tid->td", sc.alpha, res.u[:-1]) / sc.n
         assert np.isclose(np.abs(ubar).max(), sc.constraints.ubar_max.max(), rtol=1e-6)
     assert len(sparse_qps) == sc.T - 1
-    active = 0
-    for q in sparse_qps:
-        r = generic_kkt(q)
-        assert r["primal"] <= 1e-7, r
-        assert r["stationarity"] <= STATIONARY and r["complementarity"] <= COMPLEMENTARY, r
-        active += r["active"] > 0
-    assert active > 0
+    assert_joint_kkt(sparse_qps)
