@@ -31,7 +31,7 @@ from deepteams.common.errors import ConfigError, DeepTeamsError
 from deepteams.common.scenario import Scenario
 from deepteams.common.simulate import simulate
 
-__all__ = ["load", "solve", "run", "read_run", "study", "validate", "Scenario", "Solution",
+__all__ = ["load", "solve", "run", "read_run", "study", "validate", "plot", "Scenario", "Solution",
            "RunSummary", "Run", "StudyResult", "ConfigError", "DeepTeamsError"]
 
 METHODS = ("decomposed", "paper", "centralized")
@@ -274,6 +274,39 @@ def read_run(run_dir: str | os.PathLike[str]) -> Run:
 
     traj = load_trajectory(d / "trajectory.npz")
     return Run(run_dir=d, summary=summary, x=traj.x, u=traj.u, xbar=traj.xbar)
+
+
+def plot(source: Solution | Run | Scenario | str | os.PathLike[str], out: str | os.PathLike[str], *,
+         shown: int = 30, title: str | None = None) -> Path:
+    """The paper's Figures 3/4 (``deepteams plot``): ``shown`` robot paths, the center of mass
+    (blue dotted), the attacked robots (red dashed) and the target, as a PNG at ``out``.
+    ``source``: a :class:`Solution`, a :class:`Run` or a run directory, or a scenario (solved
+    here).
+
+    >>> import deepteams, tempfile, os
+    >>> f = deepteams.plot(deepteams.solve("example1-attacked", n=20, steps=30),
+    ...                    os.path.join(tempfile.mkdtemp(), "fig3.png"))
+    >>> f.read_bytes()[1:4]
+    b'PNG'
+    """
+    from deepteams.agents.plotting import plot_swarm
+    from deepteams.common.results import Trajectory, load_trajectory
+
+    if isinstance(source, Run):
+        source = source.run_dir
+    if isinstance(source, (Scenario, str)) and not (isinstance(source, str) and Path(source).is_dir()):
+        source = solve(source)
+    if isinstance(source, Solution):
+        sc = source.scenario
+        traj = Trajectory(x=source.x, u=source.u, xbar=source.xbar, s=sc.s,
+                          attacked=np.array(sc.attacked_agents, dtype=int),
+                          meta={**source.summary(), "method": source.method})
+    else:
+        d = Path(source)
+        if not (d / "trajectory.npz").is_file():
+            raise ConfigError("source", f"{d} holds no trajectory.npz: not a run directory")
+        traj = load_trajectory(d / "trajectory.npz")
+    return plot_swarm(traj, out, shown=shown, title=title)
 
 
 class StudyResult(list):

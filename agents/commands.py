@@ -154,7 +154,7 @@ def cmd_broker(args: argparse.Namespace) -> int:
     sc = _load(args)
     return serve(BrokerOptions(
         scenario=sc, run=args.run, listen=[_default_endpoint(args.listen, args.certs)],
-        connect=args.connect or [], step_timeout=args.step_timeout,
+        connect=args.connect or [], step_timeout=run_step_timeout(args.step_timeout, sc.n),
         register_timeout=args.register_timeout, period=args.period, out=args.out,
         certs=args.certs, outputs=args.out is not None, method=args.method,
         global_solver=args.global_solver,
@@ -339,8 +339,9 @@ def add_all(sub) -> None:
                         "machines)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="connect to an external Zenoh router instead of being one")
-    p.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
-                   help="straggler timeout per step (default 5)")
+    p.add_argument("--step-timeout", type=float, default=None, metavar="S",
+                   help="seconds the server waits for a step's states before using stragglers' "
+                        "last values (default 5, or 2 ms per agent if more, as in 'run')")
     p.add_argument("--register-timeout", type=float, default=120.0, metavar="S",
                    help="how long to wait for all n registrations (default 120)")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",

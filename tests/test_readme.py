@@ -94,6 +94,7 @@ def test_the_readme_python_example_runs_as_a_script(tmp_path: Path) -> None:
     assert p.returncode == 0, p.stderr[-3000:]
     assert (tmp_path / "logs" / "api-demo" / "summary.json").is_file()
     assert (tmp_path / "logs" / "api-study" / "study.json").is_file()
+    assert (tmp_path / "fig.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def _pages() -> list[Path]:
@@ -111,11 +112,13 @@ def test_every_link_of_the_readme_and_docs_is_there_and_inside_the_repository() 
         assert "../shared" not in text, page.name  # a file outside the repository
 
 
-def test_docs_cli_is_what_the_parsers_say() -> None:
-    from deepteams.agents.clidoc import render
+def test_docs_cli_and_api_are_what_the_parsers_and_docstrings_say() -> None:
+    from deepteams.agents.clidoc import render, render_api
 
     assert (ROOT / "docs" / "cli.md").read_text() == render(), \
         "regenerate: python -m deepteams.agents.clidoc > docs/cli.md"
+    assert (ROOT / "docs" / "api.md").read_text() == render_api(), \
+        "regenerate: python -m deepteams.agents.clidoc api > docs/api.md"
 
 
 def test_license_and_citation_agree_with_the_package() -> None:

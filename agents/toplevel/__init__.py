@@ -18,7 +18,7 @@ from typing import Any
 
 from deepteams.version import __version__
 
-__all__ = ["__version__", "load", "solve", "run", "read_run", "study", "validate", "ConfigError",
+__all__ = ["__version__", "load", "solve", "run", "read_run", "study", "validate", "plot", "ConfigError",
            "DeepTeamsError", "Scenario", "Solution", "RunSummary", "Run", "StudyResult"]
 
 _API = set(__all__) - {"__version__"}

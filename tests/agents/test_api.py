@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import deepteams
+import deepteams.version
 from deepteams.common.errors import ConfigError
 
 # The issue's script, as a user writes it: every name it uses is the API's.
@@ -70,8 +71,11 @@ def test_the_issue_script_runs_from_a_process_that_is_not_a_terminal(tmp_path: P
     assert header.library.startswith(f"deepteams.broker.recording.writer {deepteams.__version__};")
     from deepteams.version import commit
 
-    if commit() is not None:  # a checkout: the commit the run came from
-        assert meta["deepteams.run"]["commit"] == commit()
+    if commit() is not None:  # a checkout: the commit the run came from (HEAD then, or before)
+        sha = meta["deepteams.run"]["commit"]
+        root = Path(deepteams.version.__file__).resolve().parents[2]
+        assert subprocess.run(["git", "-C", str(root), "merge-base", "--is-ancestor", sha, "HEAD"],
+                              capture_output=True, timeout=30).returncode == 0, sha
     # The figure of a run directory (plot used to refuse one: "Is a directory").
     fig = tmp_path / "fig.png"
     p = subprocess.run([sys.executable, "-m", "deepteams.agents.cli", "plot", str(run_dir),
