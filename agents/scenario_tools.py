@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import json
 import re
 import tomllib
 from collections.abc import Iterable, Mapping
@@ -29,7 +30,7 @@ from deepteams.common.errors import ConfigError
 from deepteams.common.scenario import Scenario, builtin_names, from_dict
 
 __all__ = ["builtin_text", "describe", "builtins", "did_you_mean", "explain", "flag_overrides",
-           "load_args", "load_scenario", "problems", "parse_overrides", "scenario_help"]
+           "load_args", "load_scenario", "problems", "parse_overrides", "scenario_help", "to_toml"]
 
 _UNKNOWN = re.compile(r"^unknown key; allowed keys here: (?P<allowed>.*)$")
 _NOT_BUILTIN = re.compile(r"^'(?P<name>.*)' is neither a file nor a built-in scenario;")
@@ -178,17 +179,90 @@ def load_args(args: Any) -> Scenario:
     return load_scenario(args.scenario, *flag_overrides(args))
 
 
+# What every process of a run applies to the scenario's text itself (the recorder, a restart).
+_RUNTIME_OVERRIDES = {"team.n", "team.T"}
+
+
 def load_scenario(name_or_path: str | Path, overrides: Mapping[str, Any] | None = None,
                   origins: Mapping[str, str] | None = None) -> Scenario:
-    """:func:`deepteams.common.scenario.load` with :func:`explain`'s errors."""
+    """:func:`deepteams.common.scenario.load` with :func:`explain`'s errors. With overrides
+    other than n and T, the scenario's ``source`` is its TOML with them applied, so that what
+    is recorded and loaded again (the recorder, ``analyze``) is the scenario that ran."""
     from deepteams.common.scenario import load
 
     overrides = parse_overrides(overrides)
     origins = {k: v for k, v in (origins or {}).items() if k in overrides}
     try:
-        return load(name_or_path, overrides=overrides)
+        sc = load(name_or_path, overrides=overrides)
     except ConfigError as exc:
         raise explain(exc, origins) from exc
+    if set(overrides) - _RUNTIME_OVERRIDES:
+        data = tomllib.loads(sc.source)
+        for dotted, value in overrides.items():
+            if dotted not in _RUNTIME_OVERRIDES:
+                table, key = dotted.split(".")
+                data.setdefault(table, {})[key] = value
+        sc = sc.replace(source=f"# {sc.name}, with overrides "
+                        + ", ".join(f"{k} = {v!r}" for k, v in overrides.items()
+                                    if k not in _RUNTIME_OVERRIDES) + "\n" + to_toml(data))
+    return sc
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if v != v:
+            return "nan"
+        if v in (float("inf"), float("-inf")):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # a TOML basic string
+    if isinstance(v, Mapping):
+        return "{ " + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if hasattr(v, "tolist"):  # numpy scalars and arrays
+        return _value(v.tolist())
+    raise ConfigError("overrides", f"cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def _key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def to_toml(data: Mapping[str, Any], prefix: str = "") -> str:
+    """Parsed TOML tables written back as TOML (no comments): ``tomllib.loads`` of the text
+    gives ``data`` again.
+
+    >>> print(to_toml({"name": "x", "team": {"n": 3}, "attacks": [{"kind": "dos", "agents": [0]}]}))
+    name = "x"
+    <BLANKLINE>
+    [team]
+    n = 3
+    <BLANKLINE>
+    [[attacks]]
+    kind = "dos"
+    agents = [0]
+    <BLANKLINE>
+    """
+    def is_tables(v: Any) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+    lines = [f"{_key(k)} = {_value(v)}" for k, v in data.items()
+             if not isinstance(v, Mapping) and not is_tables(v)]
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for k, v in data.items():
+        name = f"{prefix}{_key(k)}"
+        if isinstance(v, Mapping):
+            out += f"\n[{name}]\n" + to_toml(v, f"{name}.").lstrip("\n")
+        elif is_tables(v):
+            for item in v:
+                out += f"\n[[{name}]]\n" + to_toml(item, f"{name}.").lstrip("\n")
+    return out
 
 
 # ----------------------------------------------------------------------------- validation

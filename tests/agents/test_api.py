@@ -170,3 +170,17 @@ def test_top_level_names_and_a_light_import() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONWARNINGS": "ignore"}).stdout.split()
     assert out == ["False", deepteams.__version__]
+
+
+@pytest.mark.processes
+def test_a_run_with_overrides_records_the_scenario_that_ran(tmp_path: Path) -> None:
+    """The recorder loads the scenario again from its text: the overrides must be in it."""
+    sc = deepteams.load("example1-constrained", n=6, steps=8, overrides={"cost.s": [1.0, 0.5]})
+    s = deepteams.run(sc, out=tmp_path)
+    assert s.status == "finished" and abs(s.cost - deepteams.solve(sc).cost) <= 1e-9
+    p = subprocess.run([sys.executable, "-m", "deepteams.agents.cli", "analyze", str(tmp_path),
+                        "--json"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["cost"] == pytest.approx(s.cost, rel=1e-12)
+    base = deepteams.solve("example1-constrained", n=6, steps=8).cost
+    assert abs(base - s.cost) > 1.0  # another target: another scenario (analyze computed 139.6)

@@ -118,3 +118,18 @@ def test_analyze_refuses_a_file_that_is_not_mcap_with_exit_2(tmp_path: Path) -> 
     p = run("analyze", str(f))
     assert p.returncode == 2
     assert "not an MCAP file" in p.stderr and "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("name", builtin_names())
+def test_to_toml_writes_back_what_was_read(name: str) -> None:
+    import tomllib
+
+    from deepteams.agents.scenario_tools import to_toml
+    from deepteams.common.scenario import load, load_text
+    from deepteams.common.simulate import simulate
+
+    sc = load(name, overrides={"team.n": 10})
+    data = tomllib.loads(sc.source)
+    assert tomllib.loads(to_toml(data)) == data
+    again = load_text(to_toml(data), name=name, overrides={"team.n": 10})
+    assert simulate(again).cost == simulate(sc).cost
