@@ -29,9 +29,14 @@ def test_wheel_has_only_the_deepteams_namespace(tmp_path: Path) -> None:
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
                     str(target), str(wheel)], check=True, capture_output=True, timeout=300)
     code = ("import deepteams.common.scenario as s, deepteams.agents.cli as c; "
-            "print(s.__file__); print(len(s.builtin_names()))")
+            "print(s.__file__); print(len(s.builtin_names())); import deepteams; "
+            "print(deepteams.__version__, deepteams.load('example1', n=3).n); "
+            "c.main(['scenarios', 'show', 'example1-constrained'])")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                          text=True, env={"PYTHONPATH": str(target), "PATH": ""}, check=True)
-    path, count = out.stdout.split()
+    path, count, version_n, *toml = out.stdout.splitlines()
     assert path.startswith(str(target)) and int(count) >= 4
+    version, n = version_n.split()
+    assert n == "3" and version != "0+unknown"  # the wheel's own metadata
+    assert 'name = "example1-constrained"' in toml  # the built-ins, for who installed it
     assert not (target / "common").exists() and not (target / "agents").exists()
