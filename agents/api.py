@@ -79,9 +79,10 @@ def validate(name_or_path: str | os.PathLike[str], *, n: int | None = None,
     >>> deepteams.validate("example1")
     []
     """
-    overrides = {k: v for k, v in (("team.n", n), ("team.T", steps)) if v is not None}
-    origins = {k: f"{w}={v}" for (k, v), w in zip(overrides.items(), ("n", "steps"), strict=False)}
-    return problems(os.fspath(name_or_path), overrides, origins)
+    given = [(key, word, v) for key, word, v in (("team.n", "n", n), ("team.T", "steps", steps))
+             if v is not None]
+    return problems(os.fspath(name_or_path), {key: v for key, _, v in given},
+                    {key: f"{word}={v}" for key, word, v in given})
 
 
 def _scenario(scenario: Scenario | str | os.PathLike[str], n: int | None,

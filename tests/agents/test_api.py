@@ -108,6 +108,9 @@ def test_load_names_what_is_wrong() -> None:
         deepteams.load("example1", nn=5)  # type: ignore[call-arg]
     with pytest.raises(ConfigError, match="did you mean example1-constrained"):
         deepteams.load("example1-constraned")
+    assert deepteams.validate("example1-constrained") == []
+    (problem,) = deepteams.validate("attack-dos", steps=10)
+    assert problem.field == "attacks[0].start" and "(with steps=10, which sets team.T)" in str(problem)
 
 
 def test_run_keywords_are_the_flags_and_a_wrong_one_is_named(tmp_path: Path) -> None:
