@@ -48,7 +48,15 @@ from deepteams.common.files import replace_text
 from deepteams.common.runtime.journal import Journal
 from deepteams.common.runtime.rundir import RunDir
 
-__all__ = ["Faults", "NemesisEvent", "parse_nemesis", "Nemesis"]
+__all__ = ["Faults", "NemesisEvent", "parse_nemesis", "Nemesis", "SERVER", "RECORDER", "TARGETS"]
+
+SERVER, RECORDER = -1, -2
+"""The nemesis's targets that are not agents (and their keys in :attr:`Faults.restarted`); the
+nemesis log names them by these numbers (``"agent": -1``). Not wire senders: on the wire -2
+is the supervisor (deepteams.common.wire.SUPERVISOR)."""
+
+TARGETS = {SERVER: "server", RECORDER: "recorder"}
+"""Target -> the name of its process in the pid table :meth:`Nemesis.tick` is given."""
 
 
 class Faults:
@@ -126,7 +134,7 @@ class Faults:
                  "detected_after_s": (now - killed_at) if killed_at is not None else None,
                  "recovered_after_s": None, "action": "restarted", "exit_code": code}
         self.entries.append(entry)
-        self.restarted[-1] = self.restarted.get(-1, 0) + 1
+        self.restarted[SERVER] = self.restarted.get(SERVER, 0) + 1
         self.server_open = (entry, now)
         self.save()
 
@@ -143,7 +151,7 @@ class Faults:
                              "action": "new segment after the server's restart" if rolled else "restarted",
                              "segment": recovered})
         if not rolled:
-            self.restarted[-2] = self.restarted.get(-2, 0) + 1
+            self.restarted[RECORDER] = self.restarted.get(RECORDER, 0) + 1
         self.recorder_open = (self.entries[-1], now)
         self.save()
 
@@ -205,7 +213,8 @@ def parse_nemesis(spec: str, n: int, T: int) -> list[NemesisEvent]:
                 step = int(name.partition("@")[2])
                 if not 0 <= step < T:
                     raise ConfigError("--nemesis", f"{item}: step {step} is not in 0..{T - 1}")
-                events.append(NemesisEvent(step, "kill", -1 if name.startswith("kill-server") else -2))
+                target = SERVER if name.startswith("kill-server") else RECORDER
+                events.append(NemesisEvent(step, "kill", target))
             elif name in ("kill-agent", "pause-agent"):
                 who, _, when = arg.partition("@")
                 step_s, _, secs = when.partition(":")
@@ -254,7 +263,7 @@ class Nemesis:
                 del self.resume_at[pid]
         while self.events and self.events[0].step <= step:
             e = self.events.pop(0)
-            pid = pids.get({-1: "server", -2: "recorder"}.get(e.target, str(e.target)))
+            pid = pids.get(TARGETS.get(e.target, str(e.target)))
             if pid is None:
                 continue
             if e.action == "kill":

@@ -28,7 +28,6 @@ explicit ``--on-loss continue`` is refused at the start.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import json
@@ -40,6 +39,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from deepteams.agents.fault_kinds import Supervised, on_exit, recorder_exited
 from deepteams.agents.faults import Faults, Nemesis, parse_nemesis
 from deepteams.agents.group import groups, run_group
 from deepteams.agents.processes import (
@@ -49,15 +49,12 @@ from deepteams.agents.processes import (
     agent_pids,
     consensus_endpoints,
     exited,
-    first_id,
     fork_child,
     fork_consensus,
     fork_recorder,
-    ids_of,
     local_endpoint,
     new_run_id,
     recording_totals,
-    recover_segment,
     secure_certs,
     server_hold_s,
     stop_recorder,
@@ -67,12 +64,9 @@ from deepteams.agents.summary import hung_faults, summarize
 from deepteams.common.bus import free_endpoint
 from deepteams.common.errors import ConfigError
 from deepteams.common.files import replace_text
-from deepteams.common.runtime.journal import read_journal
 from deepteams.common.runtime.rundir import RunDir
-from deepteams.common.runtime.views import resume_of
 from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
-from deepteams.common.wire import Keys
 
 __all__ = ["RunOptions", "supervise", "new_run_id", "ON_LOSS", "on_loss_policy"]
 
@@ -165,11 +159,13 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
     faults = Faults(out, opts.restarts, run)
     faults.journal.flush()  # its start record: the pid a second run in this directory is told
     nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
-    launch: dict[int, Callable[[], int]] = {}  # agent -> how to restart it
+    # The run's processes and how to restart them; their exits go to the fault kinds'
+    # handlers (agents/fault_kinds.py).
+    sup = Supervised(structure, out, faults, nemesis, children, removable, consensus=opts.mode == "consensus",
+                     recorder=recorder)
+    launch, launch_group = sup.launch, sup.launch_group  # agent / "agents a-b" -> its restart
     launch_server: Callable[[], int] | None = None
     launch_recorder: Callable[..., int] | None = None
-    launch_group: dict[str, Callable[[], int]] = {}  # "agents a-b" -> how to restart that group
-    roll_recorder = False  # the recorder is being rolled after a server restart (not a crash)
     ended = False  # the server said b"E": the run is over, it holds its router for the recorder
     try:
         if opts.mode == "consensus":
@@ -183,8 +179,8 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                     fork_recorder, sc, run, opts, out, [], rec_endpoint, [r_fd, w_fd],
                     edges=topology.edges(), rounds=topology.rounds, certs=certs, peers=peer_endpoints)
                 recorder.append(launch_recorder())
-            launch = fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                                     rec_endpoint, structure, certs, endpoints=peer_endpoints)
+            launch.update(fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
+                                         rec_endpoint, structure, certs, endpoints=peer_endpoints))
             endpoint = "peer-to-peer"
         else:
             predicted = opts.mode == "predicted"
@@ -231,6 +227,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                 if not predicted:  # predicted mode has no server to rejoin after registration
                     launch[i] = (lambda a=a_opts: fork_child(
                         lambda: run_agent(dataclasses.replace(a, resume=True, progress_fd=None)), [r_fd]))
+        sup.launch_server, sup.launch_recorder = launch_server, launch_recorder
         if launch_server is None:  # else kept open: a restarted server reports its steps on it
             os.close(w_fd)
             w_fd = -1
@@ -263,64 +260,13 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                 if got:
                     faults.progressed()
             for name, code in children.reap():
-                if code in (0,) or failure is not None:
-                    continue
-                if name == "broker" and launch_server is not None and faults.may_restart(-1):
-                    killed = nemesis.killed_at.pop(-1, None) if nemesis is not None else None
-                    faults.server_died(code, killed)
-                    pid = launch_server()
-                    children.add(pid, name)
-                    faults.started("server", pid)
-                    if recorder and launch_recorder is not None:
-                        # Messages in flight through the killed router never reached the
-                        # recorder: roll it into a new segment (the crash path below), whose
-                        # subscription asks every publisher's cache for what it missed.
-                        roll_recorder = True
-                        with contextlib.suppress(ProcessLookupError):
-                            os.kill(recorder[-1], signal.SIGKILL)
-                    continue
-                if name in launch_group and faults.may_restart(first_id(name)):
-                    first = first_id(name)
-                    killed = None
-                    if nemesis is not None:
-                        killed = min((nemesis.killed_at.pop(j) for j in ids_of(name)
-                                      if j in nemesis.killed_at), default=None)
-                    faults.agent_died(first, code, _last_step(structure, out, first), killed, "restarted")
-                    faults.entries[-1]["who"] = name
-                    faults.save()
-                    pid = launch_group[name]()
-                    children.add(pid, name)
-                    for j in ids_of(name):
-                        faults.started("agent", pid, j, write=False)
-                    faults.write()
-                    continue
-                i = int(name.split()[1]) if name.startswith("agent ") else None
-                server_up = opts.mode == "consensus" or "broker" in children.pids.values()
-                if i is not None and i in launch and faults.may_restart(i) and server_up:
-                    killed = nemesis.killed_at.pop(i, None) if nemesis is not None else None
-                    faults.agent_died(i, code, _last_step(structure, out, i), killed, "restarted")
-                    pid = launch[i]()
-                    children.add(pid, name)
-                    faults.started("agent", pid, i)
-                elif name.startswith("agent") and not faults.may_restart(first_id(name)):
-                    # Its restarts are used up: a permanent loss.
-                    failure = _lose(structure, faults, nemesis, out, name, code, removable)
-                else:
-                    failure = f"{name} exited with code {code}"
+                if code != 0 and failure is None:
+                    failure = on_exit(sup, name, code)
             if failure:
                 break
             faults.poll()
-            if recorder and launch_recorder is not None and exited(recorder[-1]) \
-                    and faults.may_restart(-2):
-                killed = nemesis.killed_at.pop(-2, None) if nemesis is not None else None
-                segment = len(recorder)
-                detected = time.time()  # before the killed file's recovery, which takes a while
-                faults.recorder_died(killed, recover_segment(run_dir.segment(segment - 1)),
-                                     detected_at=detected, rolled=roll_recorder)
-                roll_recorder = False
-                recorder.append(launch_recorder(segment=segment))
-                faults.recorder_ready()  # it has subscribed: nothing published from now on is missed
-                faults.started("recorder", recorder[-1])
+            if recorder and exited(recorder[-1]):
+                recorder_exited(sup, run_dir)
             if nemesis is not None:
                 targets = dict(agent_pids(children))
                 for p, nm in children.pids.items():
@@ -364,35 +310,3 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
     summary["wall_s"] = time.time() - t0
     replace_text(run_dir.summary, json.dumps(summary, indent=1))
     return summary
-
-
-def _lose(structure: TeamStructure, faults: Faults, nemesis: Nemesis | None, out: Path, name: str,
-          code: int, removable: bool) -> str | None:
-    """Agent process ``name`` died for good: remove its agents from the team (None) or fail the
-    run (the failure's text), recording the fault either way."""
-    ids = ids_of(name)
-    killed = min((t for j in ids if nemesis is not None and (t := nemesis.killed_at.pop(j, None))),
-                 default=None)
-    step = _last_step(structure, out, ids[0])
-    failure = f"{name} exited with code {code}"
-    if removable:
-        left = tuple(i for i in range(structure.n) if i not in faults.lost_agents | set(ids))
-        try:
-            for p in range(len(structure.sc.phase_starts)):
-                structure.check_team(p, left)
-        except ConfigError as exc:
-            failure += f"; it is lost for good and the team cannot go on without it: {exc}"
-        else:
-            faults.lost(ids, code, step, killed, name)
-            return None
-    faults.agent_died(ids[0], code, step, killed, "run failed")
-    faults.entries[-1]["who"] = name
-    faults.save()
-    return failure
-
-
-def _last_step(structure: TeamStructure, out: Path, i: int) -> int:
-    """The last step agent i reported (its journal), -1 before its first report."""
-    view = read_journal(RunDir(out).journal_of(i))
-    r = resume_of(view, Keys(view.run()), i, structure.shapes, structure.m) if view.run() else None
-    return -1 if r is None else r.step
