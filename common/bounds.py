@@ -80,6 +80,7 @@ class Boxes:
     global_u: tuple[np.ndarray, np.ndarray]
     own_x: OwnBox | None = None
     own_u: OwnBox | None = None
+    priced: bool = False  # the tight split in the exact gauge: the local problems get the price
 
     @property
     def announced(self) -> bool:
@@ -257,7 +258,8 @@ def make_boxes(scenario, gauge: Gauge, kappa_max: float, caps: np.ndarray | None
                                 kappa_max, lam, "x", cx)
         ou, gu, lu = _announced(c.u_min, c.u_max, c.ubar_min, c.ubar_max, gauge.deep_gain,
                                 kappa_max, lam, "u", cu)
-        return Boxes(local_x=lx, local_u=lu, global_x=gx, global_u=gu, own_x=ox, own_u=ou)
+        return Boxes(local_x=lx, local_u=lu, global_x=gx, global_u=gu, own_x=ox, own_u=ou,
+                     priced=scenario.rhc.bounds == TIGHT and gauge.method == "decomposed")
     if scenario.rhc.bounds == "theorem2":
         lx, gx = _theorem2(c.x_min, c.x_max, c.xbar_min, c.xbar_max, gauge.alpha_bar, lam)
         lu, gu = _theorem2(c.u_min, c.u_max, c.ubar_min, c.ubar_max, gauge.alpha_bar, lam)

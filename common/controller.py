@@ -19,7 +19,15 @@ from deepteams.common.bounds import Boxes, make_boxes
 from deepteams.common.errors import ProtocolError
 from deepteams.common.gauge import Gauge, make_gauge
 from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import FAR, STATS, HorizonTemplate, RecedingHorizon, StepBounds, rows_times
+from deepteams.common.rhc import (
+    FAR,
+    STATS,
+    HorizonTemplate,
+    RecedingHorizon,
+    StepBounds,
+    price_shift,
+    rows_times,
+)
 from deepteams.common.riccati import correction_operator, corrections, riccati
 from deepteams.common.scenario import Scenario
 
@@ -91,6 +99,21 @@ class GlobalPolicy:
             return self.rhc.act(k, xbar, self.q)
         return self.gains.theta[k] @ xbar + self.gains.L[k] @ self.g[k + 1]
 
+    def price(self, k: int, xbar: np.ndarray) -> np.ndarray | None:
+        """The gradient (h d_u,) of the global QP's objective at its last plan, from the deep
+        state xbar it was solved from: the tight split's price of the deep state (docs/split.md,
+        "The price"). Zero where the plan is the unconstrained optimum; None without a plan.
+
+        Every agent computes it from the same plan and xbar (solved or taken from the server),
+        so all agents and the simulator see the same bits."""
+        h = self.horizon(k)
+        if h <= 0 or self.rhc is None or self.rhc.last_actions is None:
+            return None
+        tpl = self.rhc.template(h)
+        v = self.rhc.last_actions.reshape(-1)
+        nv = v.size
+        return tpl.P[:nv, :nv] @ v + (tpl.c_y0 @ xbar - tpl.GammaT @ self.q[k + 1:k + 1 + h].reshape(-1))
+
     def horizon(self, k: int) -> int:
         """The number of global actions the RHC plans at step k (0: LQ, or none left)."""
         return min(self.rhc.H, self.T - 1 - k) if self.rhc is not None and k < self.T - 1 else 0
@@ -149,7 +172,8 @@ class LocalRHC:
     """
 
     def __init__(self, scenario: Scenario, boxes: Boxes, templates: dict[int, HorizonTemplate],
-                 settings: QPSettings = QPSettings(), agent: int = 0, kappa: float = 0.0) -> None:
+                 settings: QPSettings = QPSettings(), agent: int = 0, kappa: float = 0.0,
+                 price_weight: float = 0.0) -> None:
         sc = scenario
         self.T = sc.T
         self.Q = sc.Q
@@ -162,6 +186,7 @@ class LocalRHC:
         self._dr_key = b""
         self._q = np.zeros((sc.T, sc.d_x))
         self.kappa = float(kappa)
+        self.price_weight = float(price_weight) if boxes.priced else 0.0  # alpha_i / gamma_i
         self.own_u: tuple[np.ndarray, np.ndarray] | None = None
         self.own_x: tuple[np.ndarray, np.ndarray] | None = None
         if boxes.own_u is not None and boxes.own_x is not None:
@@ -221,10 +246,11 @@ class LocalRHC:
 
     def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
             plan: tuple[np.ndarray, np.ndarray] | None = None,
-            given: StepBounds | None = None) -> np.ndarray:
+            given: StepBounds | None = None, price: np.ndarray | None = None) -> np.ndarray:
         """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only).
         ``given``: this solve's local boxes instead of B_i - kappa_i (plan) (a coordination
-        round, common/rounds.py).
+        round, common/rounds.py). ``price``: :meth:`GlobalPolicy.price` (tight split), added
+        to the objective as alpha_i / gamma_i times price' dv.
 
         First the exact fast path (common/rhc.py): the unconstrained minimizer, the product of
         one row of :meth:`RecedingHorizon.unconstrained_rows` (the in-process simulator computes
@@ -239,6 +265,10 @@ class LocalRHC:
         # The minimizer [v*; y*] of one row (RecedingHorizon.unconstrained_rows' product) and
         # its check against the boxes stacked the same way: the same comparisons, fewer calls.
         VY = rows_times(np.concatenate((dx, dr))[None, :], tpl.W)[0]
+        mine = None  # this agent's linear term
+        if price is not None and self.price_weight != 0.0:
+            VY = VY + self.price_weight * price_shift(tpl, price)
+            mine = self.price_weight * price
         if given is None:
             lo, hi = self._stacked_sides(h, tpl, plan)
         else:
@@ -256,7 +286,8 @@ class LocalRHC:
             sides = (bounds.v_lo, bounds.v_hi, bounds.y_lo, bounds.y_hi)
         V = VY[None, :tpl.v_lo.size]
         # A bound binds: the active-set path, on this row alone.
-        V, Y, ok = self.rhc.box_rows(h, dx[None, :], dr[None, :], V, *sides)
+        V, Y, ok = self.rhc.box_rows(h, dx[None, :], dr[None, :], V, *sides,
+                                     price=None if mine is None else mine[None, :])
         if ok[0]:
             rhc.last_slack, rhc.last_plan = 0.0, Y[0].reshape(h, -1)
             rhc.last_actions = V[0].reshape(h, -1)
@@ -265,9 +296,9 @@ class LocalRHC:
         if key != self._dr_key:  # the linear terms of a constant reference, built once
             self._q = np.tile(self.Q @ dr, (self.T, 1))
             self._dr_key = key
-        if bounds is None:
+        if bounds is None and mine is None:
             return self.rhc.act(k, dx, self._q, try_fast=False)
-        return self.rhc.act(k, dx, self._q, bounds, try_fast=False)
+        return self.rhc.act(k, dx, self._q, bounds, try_fast=False, price=mine)
 
     def project(self, u: np.ndarray) -> np.ndarray:
         """u on the agent's own action box (announced split; the identity otherwise)."""
@@ -277,10 +308,11 @@ class LocalRHC:
 
 
 def local_rhc_factory(scenario: Scenario, boxes: Boxes, settings: QPSettings = QPSettings(),
-                      kappa: np.ndarray | None = None):
+                      kappa: np.ndarray | None = None, price_weights: np.ndarray | None = None):
     """A function agent -> LocalRHC sharing one set of horizon templates.
 
-    ``kappa`` (n,): the agents' kappa_i, needed by the announced split (own boxes).
+    ``kappa`` (n,): the agents' kappa_i, needed by the announced split (own boxes);
+    ``price_weights`` (n,): alpha_i / gamma_i, the weights of the tight split's price.
     """
     templates: dict[int, HorizonTemplate] = {}
     if boxes.announced and kappa is None:
@@ -288,7 +320,8 @@ def local_rhc_factory(scenario: Scenario, boxes: Boxes, settings: QPSettings = Q
 
     def make(agent: int) -> LocalRHC:
         k = 0.0 if kappa is None else float(kappa[agent])
-        return LocalRHC(scenario, boxes, templates, settings, agent, kappa=k)
+        w = 0.0 if price_weights is None else float(price_weights[agent])
+        return LocalRHC(scenario, boxes, templates, settings, agent, kappa=k, price_weight=w)
 
     make.templates = templates  # type: ignore[attr-defined]  # the shared dict, for LocalTeam
     return make
@@ -306,9 +339,10 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
     """
 
     def __init__(self, scenario: Scenario, boxes: Boxes, kappa: np.ndarray,
-                 settings: QPSettings = QPSettings()) -> None:
+                 settings: QPSettings = QPSettings(), price_weights: np.ndarray | None = None) -> None:
         sc = scenario
-        self.make = local_rhc_factory(sc, boxes, settings, kappa=kappa)
+        self.make = local_rhc_factory(sc, boxes, settings, kappa=kappa, price_weights=price_weights)
+        self.price_weights = price_weights if boxes.priced else None
         self.locals: dict[int, LocalRHC] = {}
         self.d_u = sc.d_u
         self.n = kappa.size
@@ -353,11 +387,13 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
 
     def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
             plan: tuple[np.ndarray, np.ndarray] | None = None,
-            given: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
+            given: tuple[np.ndarray, ...] | None = None,
+            price: np.ndarray | None = None) -> np.ndarray:
         """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.act of agent i, to the last bit.
 
         ``given``: (v_lo, v_hi, y_lo, y_hi), each (n, h d), this solve's local boxes instead of
-        B_i - kappa_i (plan) (a coordination round, common/rounds.py)."""
+        B_i - kappa_i (plan) (a coordination round, common/rounds.py). ``price``: the tight
+        split's price (:meth:`GlobalPolicy.price`)."""
         h = self.rhc.horizon(k)
         self.last_slack = 0.0
         if h <= 0:
@@ -365,12 +401,17 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
             self.last_V = self.last_Y = None
             return np.zeros((self.n, self.d_u))
         sides = self._sides(h, plan) if given is None else given
-        V, Y, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides)
+        w = self.price_weights if price is not None else None
+        offset = None
+        if w is not None and price is not None:
+            offset = w[:, None] * price_shift(self.rhc.template(h), price)[None, :]
+        V, Y, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides, offset=offset)
         dv = V[:, :self.d_u].copy()
         bind = np.flatnonzero(~ok)
         if bind.size:  # the active-set path for the rows where a bound binds (LocalRHC.act's)
             sub = [side[bind] if np.ndim(side) == 2 else side for side in sides]
-            Vb, Yb, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub)
+            p = None if w is None or price is None else w[bind, None] * price[None, :]
+            Vb, Yb, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub, price=p)
             dv[bind[okb]] = Vb[okb, :self.d_u]
             ok[bind[okb]] = True
             if self.keep_plans:
@@ -379,7 +420,7 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         for i in np.flatnonzero(~ok):
             loc = self.local(int(i))
             mine = None if given is None else StepBounds(*(side[i] for side in given))
-            dv[i] = loc.act(k, dx[i], dr[i], plan, mine)
+            dv[i] = loc.act(k, dx[i], dr[i], plan, mine, price)
             self.last_slack = max(self.last_slack, loc.last_slack)
             if self.keep_plans:
                 assert loc.rhc.last_actions is not None and loc.rhc.last_plan is not None
@@ -405,7 +446,8 @@ class AgentController:
             self.local: LocalLQ | LocalRHC = LocalLQ(scenario)
         else:
             self.local = LocalRHC(scenario, boxes, templates if templates is not None else {},
-                                  settings, agent, kappa=self.kappa)
+                                  settings, agent, kappa=self.kappa,
+                                  price_weight=float(alpha) / float(gamma))
         self.last_global = np.zeros(scenario.d_u)
 
     @property
@@ -424,6 +466,7 @@ class AgentController:
         if isinstance(self.local, LocalLQ):
             dv = self.local.act(k, dx[None, :], self.dr[None, :])[0]
         else:
-            dv = self.local.act(k, dx, self.dr, self.glob.plan)
+            price = self.glob.price(k, xbar) if self.local.price_weight != 0.0 else None
+            dv = self.local.act(k, dx, self.dr, self.glob.plan, price=price)
             return self.local.project(dv + self.kappa * vbar)
         return dv + self.kappa * vbar

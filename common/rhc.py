@@ -65,7 +65,7 @@ import numpy as np
 from deepteams.common.qp import DenseQP, QPSettings
 
 __all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon", "StepBounds", "FAR", "STATS",
-           "FastPathStats", "rows_times", "inside_rows"]
+           "FastPathStats", "rows_times", "inside_rows", "price_shift"]
 
 # A state row of the template that one agent does not need (its side is infinite) gets this
 # bound instead: piqp drops a row of G for good once its bound is infinite.
@@ -121,6 +121,16 @@ def rows_times(Z: np.ndarray, W: np.ndarray) -> np.ndarray:
 
 _ACCUMULATE_MAX = 1 << 16
 """Largest m p q for which :func:`rows_times` builds the (m, p, q) products at once (512 KiB)."""
+
+
+def price_shift(tpl: HorizonTemplate, price: np.ndarray) -> np.ndarray:
+    """[K p; Gamma K p] (h (d_u + d_x),): how a linear term p moves the minimizer [v*; y*].
+
+    v* = K c is linear in c, so adding w p to c adds w times this to [v*; y*]; one product
+    for all agents, scaled elementwise per agent (the same bits alone or in a batch).
+    """
+    Kp = tpl.K @ price
+    return np.concatenate((Kp, tpl.Gamma @ Kp))
 
 
 def inside_rows(V: np.ndarray, Y: np.ndarray, v_lo, v_hi, y_lo, y_hi) -> np.ndarray:
@@ -255,16 +265,21 @@ class HorizonQP:
         return self._qp
 
     def solve(self, y0: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None, *,
-              try_fast: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
+              try_fast: bool = True, price: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, float]:
         """(v (h, d_u), planned y_1..y_h (h, d_x), largest slack) for y0 (d_x,), q (h, d_x).
 
         ``bounds``: this solve's boxes per step instead of the template's. ``try_fast``: first
         try the unconstrained minimizer (module docstring); False when the caller already did.
+        ``price`` (h d_u,): a linear term added to the objective's, c'v (the tight split's
+        price of the deep state, docs/split.md).
         """
         tpl = self.tpl
         nv = tpl.v_lo.size
         d_u = nv // tpl.h
         c_v = tpl.c_y0 @ y0 - tpl.GammaT @ q.reshape(-1)
+        if price is not None:
+            c_v = c_v + price
         free = tpl.Phi @ y0
         if bounds is None:
             v_lo, v_hi, y_lo, y_hi = tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi
@@ -331,7 +346,7 @@ class RecedingHorizon:
         return min(self.H, self.T - 1 - k)
 
     def act(self, k: int, y: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None, *,
-            try_fast: bool = True) -> np.ndarray:
+            try_fast: bool = True, price: np.ndarray | None = None) -> np.ndarray:
         h = self.horizon(k)
         d_u = self.B.shape[1]
         if h <= 0:
@@ -339,10 +354,11 @@ class RecedingHorizon:
             return np.zeros(d_u)  # u_T = 0
         if h not in self._qps:
             self._qps[h] = HorizonQP(self.template(h), self.settings, f"{self.what} (h={h})")
-        if bounds is None:
+        if bounds is None and price is None:
             v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h], try_fast=try_fast)
         else:
-            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h], bounds, try_fast=try_fast)
+            v, plan, slack = self._qps[h].solve(y, q[k + 1:k + 1 + h], bounds, try_fast=try_fast,
+                                                price=price)
         self.last_slack, self.last_plan, self.last_actions = slack, plan, v.copy()
         return v[0].copy()
 
@@ -355,7 +371,8 @@ class RecedingHorizon:
         return mats
 
     def unconstrained_rows(self, h: int, y0: np.ndarray, ref: np.ndarray, v_lo, v_hi, y_lo,
-                           y_hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                           y_hi, offset: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The fast path of m QPs of horizon h >= 1 with constant references q_tau = Q ref.
 
         y0, ref: (m, d_x). Box sides: (h d_u,) / (h d_x,) for all rows, or (m, ...) per row (the
@@ -363,22 +380,28 @@ class RecedingHorizon:
         (m,)): the unconstrained minimizers, their plans, and whether each lies in its boxes,
         in which case it is that QP's optimum (module docstring). Row i does not depend on the
         other rows, to the last bit (:func:`rows_times`). Rows with ok are counted as fast.
+        ``offset`` (m, h (d_u + d_x)): added to the minimizers [v*; y*] (row i: w_i times
+        :func:`price_shift`, the tight split's price) before the check.
         """
         tpl = self.template(h)
         nv = tpl.v_lo.size
         VY = rows_times(np.concatenate([y0, ref], axis=1), tpl.W)
+        if offset is not None:
+            VY = VY + offset
         V, Y = VY[:, :nv], VY[:, nv:]
         ok = inside_rows(V, Y, v_lo, v_hi, y_lo, y_hi)
         STATS.fast[self.kind] += int(ok.sum())
         return V, Y, ok
 
     def box_rows(self, h: int, y0: np.ndarray, ref: np.ndarray, V0: np.ndarray, v_lo, v_hi,
-                 y_lo, y_hi, max_iter: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 y_lo, y_hi, max_iter: int = 8, price: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The active-set path (module docstring) for m rows of :meth:`unconstrained_rows`.
 
         ``V0`` (m, h d_u): their unconstrained minimizers (the first guess of the active set).
         Returns (V, Y, ok) as unconstrained_rows does: where ok, V is the QP's optimum (zero
         slack) and Y its plan; other rows need piqp. Row i does not depend on the other rows.
+        ``price`` (m, h d_u): linear terms added to the rows' (the tight split's price).
         """
         tpl = self.template(h)
         m, nv = V0.shape
@@ -386,6 +409,8 @@ class RecedingHorizon:
         lo_all = np.ndim(v_lo) == 2  # per-row sides (else one side for all rows: broadcast)
         hi_all = np.ndim(v_hi) == 2
         C = rows_times(np.concatenate([y0, ref], axis=1), tpl.Wc)
+        if price is not None:
+            C = C + price
         V = np.zeros((m, nv))
         done = np.zeros(m, dtype=bool)
         s_lo, s_hi = v_lo > V0, v_hi < V0

@@ -360,9 +360,9 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
     if boxes is None:
         local = LocalLQ(sc)
     elif vectorized:
-        team = LocalTeam(sc, boxes, kappa, settings)
+        team = LocalTeam(sc, boxes, kappa, settings, price_weights=sc.alpha / sc.gamma)
     else:
-        make = local_rhc_factory(sc, boxes, settings, kappa=kappa)
+        make = local_rhc_factory(sc, boxes, settings, kappa=kappa, price_weights=sc.alpha / sc.gamma)
         locals_ = [make(i) for i in range(n)]
     own = None
     if boxes is not None and boxes.announced:
@@ -377,15 +377,17 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
         vbar = glob.act(k, xbar[k])
         dx = x[k] - kappa[:, None] * xbar[k][None, :]
         plan = glob.plan if own is not None else None
+        price = glob.price(k, xbar[k]) if boxes is not None and boxes.priced else None
         box_u = own
         if team is not None:
-            dv = team.act(k, dx, dr, plan)
+            dv = team.act(k, dx, dr, plan, price=price)
             max_slack = max(max_slack, team.last_slack)
             if rounds and plan is not None and team.last_V is not None:
-                dv, box_u, slack = _coordinate(sc, team, k, dx, dr, plan, kappa, gauge.deep_gain, rounds)
+                dv, box_u, slack = _coordinate(sc, team, k, dx, dr, plan, kappa, gauge.deep_gain, rounds,
+                                               price)
                 max_slack = max(max_slack, slack)
         elif locals_ is not None:
-            dv = np.stack([loc.act(k, dx[i], dr[i], plan) for i, loc in enumerate(locals_)])
+            dv = np.stack([loc.act(k, dx[i], dr[i], plan, price=price) for i, loc in enumerate(locals_)])
             max_slack = max(max_slack, max(loc.last_slack for loc in locals_))
         else:
             dv = local.act(k, dx, dr)
@@ -400,7 +402,8 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
 
 def _coordinate(sc: Scenario, team: LocalTeam, k: int, dx: np.ndarray, dr: np.ndarray,
                 plan: tuple[np.ndarray, np.ndarray], kappa: np.ndarray, deep_gain: float,
-                rounds: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float]:
+                rounds: int, price: np.ndarray | None = None
+                ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float]:
     """``rounds`` coordination rounds of step k after the first local solves (common/rounds.py):
     (dv (n, d_u), every agent's action box of step k (n, d_u) x 2, the largest slack)."""
     c = sc.constraints
@@ -418,7 +421,7 @@ def _coordinate(sc: Scenario, team: LocalTeam, k: int, dx: np.ndarray, dr: np.nd
         bv = next_boxes(sc.alpha, kappa, Zv, *tile[:4], deep_gain)
         by = next_boxes(sc.alpha, kappa, Zy, *tile[4:], deep_gain)
         sv, sy = local_sides(kappa, bv, vplan, False), local_sides(kappa, by, yplan, True)
-        dv = team.act(k, dx, dr, plan, (sv[0], sv[1], sy[0], sy[1]))
+        dv = team.act(k, dx, dr, plan, (sv[0], sv[1], sy[0], sy[1]), price)
         slack = max(slack, team.last_slack)
     d_u = sc.d_u
     return dv, (bv[0][:, :d_u], bv[1][:, :d_u]), slack

@@ -55,6 +55,7 @@ class Solved:
     slack: float
     what: str
     fast: bool = False  # answered by the exact fast path (common/rhc.py), not by piqp
+    price: np.ndarray | None = None  # (h d_u,) linear term on v (the tight split's price)
 
 
 def _free(side: np.ndarray) -> np.ndarray:
@@ -94,26 +95,31 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
         # a state side at +-rhc.FAR stands for no bound.
         v_box = (bounds[0].v_lo.copy(), bounds[0].v_hi.copy()) if bounds else o.v_box
         y_box = (_free(bounds[0].y_lo), _free(bounds[0].y_hi)) if bounds else o.y_box
+        price = kw.get("price")
         record.append(Solved(o.A, o.B, o.Q, o.R, v_box, y_box, o.penalty, y0.copy(), q.copy(),
-                             v.copy(), y.copy(), slack, o.what))
+                             v.copy(), y.copy(), slack, o.what,
+                             price=None if price is None else price.copy()))
         return v, y, slack
 
-    def keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi):
+    def keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi, prices=None):
         for i in np.flatnonzero(ok):
             q = np.tile(self.Q @ ref[i], (h, 1))
             record.append(Solved(self.A, self.B, self.Q, self.R, (_row(v_lo, i), _row(v_hi, i)),
                                  (_free(_row(y_lo, i)), _free(_row(y_hi, i))), self.penalty,
                                  y0[i].copy(), q, V[i].reshape(h, -1).copy(),
-                                 Y[i].reshape(h, -1).copy(), 0.0, self.what, fast=True))
+                                 Y[i].reshape(h, -1).copy(), 0.0, self.what, fast=True,
+                                 price=None if prices is None else prices[i].copy()))
 
-    def spy_rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi):
-        V, Y, ok = rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi)
-        keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi)
+    def spy_rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi, offset=None):
+        V, Y, ok = rows(self, h, y0, ref, v_lo, v_hi, y_lo, y_hi, offset=offset)
+        # An offset of the minimizers is -P_v^{-1} p for the linear term p: p from the model.
+        prices = None if offset is None else -offset[:, :V.shape[1]] @ _hessian(self, h).T
+        keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi, prices)
         return V, Y, ok
 
     def spy_box_rows(self, h, y0, ref, V0, v_lo, v_hi, y_lo, y_hi, **kw):
         V, Y, ok = box_rows(self, h, y0, ref, V0, v_lo, v_hi, y_lo, y_hi, **kw)
-        keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi)
+        keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi, kw.get("price"))
         return V, Y, ok
 
     monkeypatch.setattr(rhc.RecedingHorizon, "act", spy_act)
@@ -121,6 +127,17 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
     monkeypatch.setattr(rhc.RecedingHorizon, "unconstrained_rows", spy_rows)
     monkeypatch.setattr(rhc.RecedingHorizon, "box_rows", spy_box_rows)
     return record
+
+
+def _hessian(o, h: int) -> np.ndarray:
+    """Gamma' (I (x) Q) Gamma + I (x) R over v_0..v_{h-1}, from the model (A, B, Q, R) alone."""
+    d_x, d_u = o.B.shape
+    Gam = np.zeros((h * d_x, h * d_u))
+    for tau in range(h):
+        for j in range(tau + 1):
+            Gam[tau * d_x:(tau + 1) * d_x, j * d_u:(j + 1) * d_u] = (
+                np.linalg.matrix_power(o.A, tau - j) @ o.B)
+    return Gam.T @ np.kron(np.eye(h), o.Q) @ Gam + np.kron(np.eye(h), o.R)
 
 
 def _per_step(side: np.ndarray, h: int, d: int) -> np.ndarray:
@@ -151,7 +168,7 @@ def kkt_residuals(s: Solved) -> dict[str, float]:
     )
     # Gradient of the objective over w = (v, y, sigma).
     grad = np.concatenate([
-        (s.v @ s.R.T).reshape(-1),
+        (s.v @ s.R.T).reshape(-1) + (0.0 if s.price is None else s.price),
         (s.y @ s.Q.T).reshape(-1) - s.q.reshape(-1),
         np.full(ns, s.penalty),
     ])
@@ -243,7 +260,8 @@ def test_every_qp_of_example1_constrained_satisfies_kkt(name: str, solved_qps: l
 
 
 @pytest.mark.parametrize("seed", range(4))
-@pytest.mark.parametrize("bounds", ["theorem2", "theorem3", "announced/theorem2", "announced/theorem3"])
+@pytest.mark.parametrize("bounds", ["theorem2", "theorem3", "announced/theorem2", "announced/theorem3",
+                                    "tight/theorem2", "tight/theorem3"])
 def test_every_qp_of_random_constrained_runs_satisfies_kkt(seed: int, bounds: str,
                                                            solved_qps: list[Solved]) -> None:
     """State and action boxes, heterogeneous factors, random dynamics (announced: the local
@@ -253,10 +271,16 @@ def test_every_qp_of_random_constrained_runs_satisfies_kkt(seed: int, bounds: st
                            recursively_feasible=True)
     if split:
         tables["rhc"] = {**tables["rhc"], "bounds": split, "lambda": 0.1}
+    if split == "tight":  # deep state boxes that bind: the price is not zero
+        c = tables["constraints"]
+        c["xbar_min"], c["xbar_max"] = [0.5 * v for v in c["x_min"]], [0.5 * v for v in c["x_max"]]
+        tables["cost"]["Qbar"] = (20.0 * np.eye(2)).tolist()  # a far target: the deep box binds
     sc = from_dict(tables, name=f"random-{seed}")
     simulate(sc, "decomposed")
     assert len(solved_qps) == (sc.n + 1) * (sc.T - 1)
     check_all(solved_qps)
+    if split == "tight":
+        assert any(s.price is not None and np.abs(s.price).max() > 1e-6 for s in solved_qps)
 
 
 def test_kkt_holds_when_the_state_box_is_infeasible(solved_qps: list[Solved]) -> None:
