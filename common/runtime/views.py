@@ -113,12 +113,16 @@ def note_result(journal: Journal, i: int, x: np.ndarray, u: np.ndarray, xhat: np
 
 
 def result_npz(run_dir: Path, i: int):
-    """Agent i's result as the ``np.load`` of its npz (``x``, ``u``, ``xhat``, ``meta``), or None."""
+    """Agent i's result as the ``np.load`` of its npz (``x``, ``u``, ``xhat``, ``meta``), or None
+    (also None for a result that cannot be read)."""
     body = read_journal(RunDir(run_dir).journal_of(i)).fact(f"result/{i}")
-    if body is not None:
-        return np.load(io.BytesIO(body))
-    old = Path(run_dir) / "agents" / f"{i}.npz"
-    return np.load(old) if old.exists() else None
+    old = Path(run_dir) / "agents" / f"{i}.npz"  # a run directory of the layout before state/
+    try:
+        if body is not None:
+            return np.load(io.BytesIO(body))
+        return np.load(old) if old.exists() else None
+    except (OSError, ValueError):
+        return None
 
 
 def recording_report(run_dir: Path, segment: int = 0) -> dict:
@@ -130,13 +134,11 @@ def recording_report(run_dir: Path, segment: int = 0) -> dict:
 def result_of(run_dir: Path, i: int) -> dict | None:
     """Agent i's result: ``x``, ``u``, ``xhat`` and ``meta`` (a dict), or None. Reads a run
     directory of the layout before ``state/`` (``agents/<i>.npz``) too."""
-    rd = RunDir(run_dir)
-    body = read_journal(rd.journal_of(i)).fact(f"result/{i}")
-    src = io.BytesIO(body) if body is not None else Path(run_dir) / "agents" / f"{i}.npz"
-    if body is None and not src.exists():
+    z = result_npz(run_dir, i)
+    if z is None:
         return None
     try:
-        with np.load(src) as z:
+        with z:
             return {"x": z["x"], "u": z["u"], "xhat": z["xhat"] if "xhat" in z.files else None,
                     "meta": json.loads(str(z["meta"]))}
     except (OSError, ValueError, KeyError):

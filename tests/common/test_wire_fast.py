@@ -1,4 +1,4 @@
-"""wire's generated fast paths (common/wirefast.py) against the general codec.
+"""wire's generated fast paths (common/wire/fast.py) against the general codec.
 
 encode must write the bytes of the protocol's array built field by field here, and decode with
 the fast path must give, on valid and on hostile input, exactly what decode without it gives:
@@ -15,9 +15,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deepteams.common import wire
 from deepteams.common.errors import ProtocolError
-from deepteams.common.wire import MESSAGE_TYPES, VERSION, Shapes, decode, encode
+from deepteams.common.wire import MESSAGE_TYPES, VERSION, Shapes, State, decode, encode
+from deepteams.common.wire import codec as wire
+from deepteams.common.wire import fast as wirefast
 
 SH = Shapes(d_x=2, d_u=3, m=2, d_z=2)
 # vectors longer than wirefast.UNROLL, d_z unchecked
@@ -138,7 +139,7 @@ def test_decode_with_the_fast_path_answers_as_the_general_codec(case) -> None:
 @pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()))
 def test_the_fast_decoder_takes_what_encode_writes(cls) -> None:
     """Else the tests above would pass with a fast path that never answers."""
-    fast = wire.wirefast.decoder(cls, wire._spec(cls, SH))
+    fast = wirefast.decoder(cls, wire._spec(cls, SH))
     assert fast is not None
     sample = {"int": 7, "float": 0.5, "str": "s", "floats": (0.25, 0.75)}
     msg = cls(1, 2, 3, 4, **{name: sample.get(kind) or tuple(0.5 * k for k in range(LENGTHS[kind]))
@@ -208,5 +209,5 @@ def test_encode_converts_numpy_and_ints_as_the_field_loop_did(cls) -> None:
 
 def test_rows_without_a_row_count_have_no_fast_decoder() -> None:
     """m = 0 with d_x set: rows of any number of d_x, which only the general path checks."""
-    spec = wire._spec(wire.State, Shapes(d_x=3, d_u=1, m=0))
-    assert ("contrib", "slow", -1) in spec and wire.wirefast.decoder(wire.State, spec) is None
+    spec = wire._spec(State, Shapes(d_x=3, d_u=1, m=0))
+    assert ("contrib", "slow", -1) in spec and wirefast.decoder(State, spec) is None

@@ -1,0 +1,146 @@
+"""The Zenoh key expressions of a run: the only place a key is spelled."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from deepteams.common.errors import ProtocolError
+from deepteams.common.wire.messages import CLOUD, SUPERVISOR
+
+__all__ = ["Keys"]
+
+@dataclass(frozen=True)
+class Keys:
+    """Zenoh key expressions of one run: everything lives under ``deepteams/<run>/``."""
+
+    run: str
+    root: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not self.run or any(c in self.run for c in "/*$#?") or self.run != self.run.strip():
+            raise ProtocolError(f"run id {self.run!r} must be a non-empty word without / * $ # ?")
+        object.__setattr__(self, "root", f"deepteams/{self.run}")
+
+    @classmethod
+    def of_root(cls, root: str) -> Keys:
+        """The keys of the run whose root is ``root`` (``deepteams/<run>``)."""
+        prefix = "deepteams/"
+        if not root.startswith(prefix):
+            raise ProtocolError(f"{root!r} is not a run's root (deepteams/<run>)")
+        return cls(root[len(prefix):])
+
+    def register(self, i: int) -> str:
+        return f"{self.root}/agent/{i}/register"
+
+    def state(self, i: int) -> str:
+        return f"{self.root}/agent/{i}/state"
+
+    def round(self, i: int) -> str:
+        return f"{self.root}/agent/{i}/round"
+
+    def report(self, i: int) -> str:
+        return f"{self.root}/cloud/report" if i == CLOUD else f"{self.root}/agent/{i}/report"
+
+    def event(self, sender: int) -> str:
+        return f"{self.root}/event/{_who(sender)}"
+
+    @property
+    def params(self) -> str:
+        return f"{self.root}/cloud/params"
+
+    @property
+    def deep(self) -> str:
+        return f"{self.root}/cloud/deep"
+
+    def ctl(self, command: str) -> str:
+        return f"{self.root}/ctl/{command}"
+
+    def alive(self, i: int | str) -> str:
+        return f"{self.root}/alive/{i}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+    @property
+    def all_registers(self) -> str:
+        return f"{self.root}/agent/*/register"
+
+    @property
+    def all_states(self) -> str:
+        return f"{self.root}/agent/*/state"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.root}/alive/*"
+
+    @property
+    def all_reports(self) -> str:
+        return f"{self.root}/agent/*/report"
+
+    # -- key expressions of whole subtrees (subscriptions and the access control's rules)
+    def agent_tree(self, i: int | str | None = None) -> str:
+        """Everything agent i publishes (``None``: every agent's)."""
+        return f"{self.root}/agent/**" if i is None else f"{self.root}/agent/{i}/**"
+
+    def agent_prefix(self, i: int) -> str:
+        """The prefix of agent i's keys."""
+        return f"{self.root}/agent/{i}/"
+
+    def tree(self, part: str) -> str:
+        """``cloud``, ``ctl``, ``event`` or ``alive``: the subtree under ``<root>/<part>``."""
+        if part not in ("cloud", "ctl", "event", "alive"):
+            raise ValueError(f"no subtree {part!r} in a run's keys")
+        return f"{self.root}/{part}/**"
+
+    @property
+    def server_trees(self) -> list[str]:
+        """What the cloud server publishes on: its own keys, the controls and the events."""
+        return [self.tree("cloud"), self.tree("ctl"), self.tree("event")]
+
+    # -- caches of late joiners (Zenoh's advanced pub/sub: queryables under ``@adv``)
+    @property
+    def history(self) -> str:
+        """The recorder's history query: every cache of the run."""
+        return f"{self.root}/**/@adv/**"
+
+    @staticmethod
+    def adv(key: str) -> str:
+        """The cache queryables of the publishers on ``key`` (a key or a subtree)."""
+        return f"{key}/@adv/**"
+
+    @staticmethod
+    def restored(key: str) -> str:
+        """The queryable of a restarted process's journaled samples of ``key``."""
+        return f"{key}/@adv/restored"
+
+    def process_cache(self, zid: str) -> str:
+        """A group process's one cache queryable, where :attr:`history` meets it."""
+        return f"{self.root}/@adv/process/{zid}"
+
+    def sender_of(self, key: str) -> int:
+        """The sender id a key belongs to; ProtocolError for keys outside this run."""
+        prefix = self.root + "/"
+        if not key.startswith(prefix):
+            raise ProtocolError(f"key {key!r} is not under {self.root}")
+        parts = key[len(prefix):].split("/")
+        if parts[0] in ("agent", "alive") and len(parts) >= 2:
+            try:
+                return int(parts[1])
+            except ValueError as exc:
+                raise ProtocolError(f"key {key!r}: agent id {parts[1]!r} is not an integer") from exc
+        if parts[0] == "cloud":
+            return CLOUD
+        if parts[0] == "ctl":
+            return SUPERVISOR
+        if parts[0] == "event" and len(parts) == 2:
+            if parts[1].isdigit():
+                return int(parts[1])
+            named = {"cloud": CLOUD, "supervisor": SUPERVISOR}
+            if parts[1] in named:
+                return named[parts[1]]
+        raise ProtocolError(f"key {key!r} is not a deepteams key")
+
+
+def _who(sender: int) -> str:
+    return {CLOUD: "cloud", SUPERVISOR: "supervisor"}.get(sender, str(sender))
