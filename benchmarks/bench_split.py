@@ -1,5 +1,6 @@
-"""Per-agent time per step, announced split vs the paper's split, as a ratio measured in one run;
-with ``--costs``, the README's table of costs instead.
+"""Per-agent time per step of the default construction (no rhc.bounds: the tight split with its
+price, docs/split.md) and of the announced split against the paper's split, as ratios measured in
+one run; with ``--costs``, the table of costs instead.
 
     .venv/bin/python benchmarks/bench_split.py [--scenario example1-constrained] [--rounds 7]
     .venv/bin/python benchmarks/bench_split.py --costs [--seeds 20]
@@ -8,9 +9,9 @@ What one agent process computes per step (common/controller.py, AgentController.
 global QP, its own local QP (with the announced split: the per-step boxes from the global plan
 and the projection on its own box), and the combination. Each construction replays its own
 closed-loop trajectory (from ``deepteams solve``) for agents 0, n/2 and n-1; the rounds alternate
-step by step between the two constructions so that both see the same load on a shared machine;
-times are the CPU time of the calling thread. The figure is the median over rounds of (time of
-all steps, announced) / (time of all steps, paper split).
+step by step between the constructions so that all see the same load on a shared machine;
+times are the CPU time of the calling thread. The figures are the medians over rounds of (time of
+all steps, construction) / (time of all steps, reference).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from deepteams.common.bounds import check_guarantee  # noqa: E402
 from deepteams.common.controller import AgentController  # noqa: E402
 from deepteams.common.errors import ConfigError  # noqa: E402
 from deepteams.common.generate import random_tables  # noqa: E402
-from deepteams.common.scenario import builtin_names, from_dict, load  # noqa: E402
+from deepteams.common.scenario import builtin_names, from_dict, load, load_text  # noqa: E402
 from deepteams.common.simulate import public_of, simulate  # noqa: E402
 
 
@@ -54,7 +55,8 @@ def one_round(runs: dict, agents: list[int], first: str) -> dict[str, float]:
     for name, (_, x, xbar) in runs.items():
         for c, i in zip(ctrls[name], agents, strict=True):
             c.act(0, x[0, i], xbar[0])
-    order = (first, next(k for k in runs if k != first))
+    names = list(runs)
+    order = names[names.index(first):] + names[:names.index(first)]
     spent = dict.fromkeys(runs, 0.0)
     T = next(iter(runs.values()))[0].T
     for k in range(T):
@@ -146,18 +148,21 @@ def main() -> None:
     base = load(args.scenario)
     paper = load(args.scenario, overrides={"rhc.bounds": _paper_split(base), "rhc.lambda": 0.5})
     new = load(args.scenario, overrides={"rhc.bounds": "announced"})
+    default = load_text(_without_bounds(base.source), name=args.scenario)
     runs = {}
-    for name, sc in (("paper", paper), ("announced", new)):
+    for name, sc in (("paper", paper), ("announced", new), ("default", default)):
         res = simulate(sc, "decomposed")
         runs[name] = (sc, res.x, res.xbar)
     n = base.n
     agents = sorted({0, n // 2, n - 1})
-    ratios, per = [], {"paper": [], "announced": []}
+    per: dict[str, list[float]] = {name: [] for name in runs}
+    ratios: dict[str, list[float]] = {"announced / paper": [], "default / announced": []}
     for r in range(args.rounds):
-        spent = one_round(runs, agents, "paper" if r % 2 == 0 else "announced")
+        spent = one_round(runs, agents, list(runs)[r % len(runs)])
         for name in per:
             per[name].append(spent[name] / (len(agents) * base.T))
-        ratios.append(spent["announced"] / spent["paper"])
+        ratios["announced / paper"].append(spent["announced"] / spent["paper"])
+        ratios["default / announced"].append(spent["default"] / spent["announced"])
     us = {k: 1e6 * float(np.median(v)) for k, v in per.items()}
     print(f"{args.scenario}: n = {n}, T = {base.T}, H = {base.rhc.H}, agents {agents}, "
           f"{args.rounds} rounds (CPU time of the calling thread)")
@@ -165,8 +170,17 @@ def main() -> None:
           f"{us['paper']:.1f} us")
     print(f"  per-agent time per step, announced (lambda {new.rhc.lam:g}): "
           f"{us['announced']:.1f} us")
-    print(f"  ratio announced / paper: median {float(np.median(ratios)):.3f} "
-          f"(rounds {min(ratios):.3f} .. {max(ratios):.3f})")
+    print(f"  per-agent time per step, default ({default.rhc.bounds}, lambda {default.rhc.lam:g}): "
+          f"{us['default']:.1f} us")
+    for key, vals in ratios.items():
+        print(f"  ratio {key}: median {float(np.median(vals)):.3f} "
+              f"(rounds {min(vals):.3f} .. {max(vals):.3f})")
+
+
+def _without_bounds(text: str) -> str:
+    """The scenario's TOML without its rhc.bounds and rhc.lambda lines: the default construction."""
+    return "\n".join(line for line in text.splitlines()
+                     if not line.strip().startswith(("bounds =", "lambda =")))
 
 
 if __name__ == "__main__":

@@ -107,12 +107,12 @@ class GlobalPolicy:
         Every agent computes it from the same plan and xbar (solved or taken from the server),
         so all agents and the simulator see the same bits."""
         h = self.horizon(k)
-        if h <= 0 or self.rhc is None or self.rhc.last_actions is None:
+        rhc = self.rhc
+        if h <= 0 or rhc is None or rhc.last_actions is None or rhc.last_plan is None:
             return None
-        tpl = self.rhc.template(h)
-        v = self.rhc.last_actions.reshape(-1)
-        nv = v.size
-        return tpl.P[:nv, :nv] @ v + (tpl.c_y0 @ xbar - tpl.GammaT @ self.q[k + 1:k + 1 + h].reshape(-1))
+        tpl = rhc.template(h)
+        v = rhc.last_actions.reshape(-1)
+        return rhc.hessian(h) @ v + (tpl.c_y0 @ xbar - tpl.GammaT @ self.q[k + 1:k + 1 + h].reshape(-1))
 
     def horizon(self, k: int) -> int:
         """The number of global actions the RHC plans at step k (0: LQ, or none left)."""

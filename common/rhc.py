@@ -362,6 +362,10 @@ class RecedingHorizon:
         self.last_slack, self.last_plan, self.last_actions = slack, plan, v.copy()
         return v[0].copy()
 
+    def hessian(self, h: int) -> np.ndarray:
+        """P_v (h d_u, h d_u), contiguous: the Hessian of the QP of horizon h over v (made once)."""
+        return self._box_matrices(h)[0]
+
     def _box_matrices(self, h: int) -> tuple[np.ndarray, np.ndarray]:
         """(P_v (nv, nv) contiguous, I_nv) of horizon h, made once."""
         mats = self._box.get(h)

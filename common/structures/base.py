@@ -33,9 +33,9 @@ from deepteams.common.gauge import deep, public_quantities
 from deepteams.common.noise import team_noise
 from deepteams.common.parse import require_psd
 from deepteams.common.qp import QPSettings
-from deepteams.common.results import Result
 from deepteams.common.rhc import HorizonTemplate
 from deepteams.common.rounds import local_sides, next_boxes
+from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Phase, Scenario, deep_state_reference_to_standard
 from deepteams.common.structures.core import Member, TeamStructure, team_phases
 
@@ -247,6 +247,9 @@ class BaseStructure(TeamStructure):
 
     def check_runtime(self, mode: str, method: str) -> None:
         super().check_runtime(mode, method)
+        if self.sc.constraints is not None and self.sc.rhc.rounds:
+            raise ConfigError("rhc.rounds", "coordination rounds run in the in-process simulator only "
+                                            "(deepteams solve); use rounds = 0 for a distributed run")
 
     def templates(self, method: str) -> dict:
         """The local QP matrices of every horizon length, shared by all agents (built before fork)."""
