@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import (
+from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
+from deepteams.common.runtime.bus import (
     Inbox,
     Outbox,
     make_config,
@@ -28,14 +29,13 @@ from deepteams.common.bus import (
     send_report,
     use_lean_runtime,
 )
-from deepteams.common.cache import ProcessCache
-from deepteams.common.certs import agent_role
-from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
+from deepteams.common.runtime.cache import ProcessCache
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import agent_keys, note_aggregate, note_result, resume_of
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import apply_tls
+from deepteams.common.security.certs import agent_role
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import CLOUD, Control, Deep, Keys, Params, Register, State, decode, rows
 
@@ -56,7 +56,7 @@ class AgentOptions:
     templates: dict | None = None  # shared QP templates, built before fork
     progress_fd: int | None = None  # predicted mode: agent 0 reports its steps
     structure: TeamStructure | None = None  # built before fork; else from the scenario
-    certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.certs); None: plain TCP
+    certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.security.certs); None: plain TCP
     resume: bool = False  # a restart: resume from its journal (RUN_DIR/state, common/runtime)
     rejoin_after: float = 1.0  # silence mid-run (s) after which the agent registers again
 
@@ -369,7 +369,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
     if first.certs is not None:  # one session, one identity: a single agent (the group refuses it)
         apply_tls(conf, first.certs, agent_role(first.agent))
     with open_session(conf, f"agent {first.agent}") as session:
-        # A group keeps its agents' samples in one cache behind one queryable (common/cache.py).
+        # A group keeps its agents' samples in one cache behind one queryable (common/runtime/cache.py).
         shared = ProcessCache(session, keys.root, publisher_cache()) \
             if len(opts_list) > 1 and publisher_cache() > 0 else None
         agents = [Agent(o, session, shared, journal, journaled) for o in opts_list]
@@ -381,7 +381,7 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
             # Every publisher this agent will use, declared before it registers: a declaration
             # makes the router recompute its routes (O(its key expressions) each), so agents
             # declaring their state publishers at step 0 and their Report publishers at the
-            # stop made those two moments slow. (A group declares none: common/cache.py.)
+            # stop made those two moments slow. (A group declares none: common/runtime/cache.py.)
             for key in (keys.register(a.i), a.state_key, keys.report(a.i)):
                 a.out.publisher(key)
         tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]

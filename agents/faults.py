@@ -44,7 +44,7 @@ import numpy as np
 
 from deepteams.broker.losses import read_removed, write_lost
 from deepteams.common.errors import ConfigError
-from deepteams.common.files import replace_text
+from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.journal import Journal
 from deepteams.common.runtime.rundir import RunDir
 

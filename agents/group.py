@@ -63,7 +63,7 @@ def run_grouped_team(sc, per_process: int, out, *, run: str = "grouped", method:
     import numpy as np
 
     from deepteams.broker.server import BrokerOptions, serve
-    from deepteams.common.bus import free_endpoint
+    from deepteams.common.runtime.bus import free_endpoint
     from deepteams.common.structures import structure_of
 
     out = Path(out)

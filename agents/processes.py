@@ -21,8 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deepteams.common.bus import free_endpoint, free_endpoints
 from deepteams.common.errors import ConfigError, RunError
+from deepteams.common.runtime.bus import free_endpoint, free_endpoints
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import lost_with_killed, report_of
 from deepteams.common.scenario import Scenario
@@ -223,8 +223,8 @@ def fork_recorder(sc: Scenario, run: str, opts: RunOptions, out: Path, connect: 
     )
     security = None
     if certs is not None:  # a client of the server's router, or (consensus) a peer of every agent
-        from deepteams.common.certs import RECORDER
         from deepteams.common.security import Security, recorder_access_control
+        from deepteams.common.security.certs import RECORDER
 
         security = Security(certs, RECORDER, None if connect else recorder_access_control(run, sc.n))
     pid = fork_child(lambda: record(rec_opts, security=security), [*close, ready_r])
@@ -376,8 +376,8 @@ def wait_ready(fd: int, children: Children, timeout: float) -> None:
 
 def secure_certs(opts: RunOptions, out: Path, n: int, endpoint: str) -> Path:
     """The run's certificates: ``opts.certs`` checked, else RUN_DIR/certs (made if absent)."""
-    from deepteams.common.certs import RECORDER, SERVER, agent_role, generate
     from deepteams.common.security import check_certs
+    from deepteams.common.security.certs import RECORDER, SERVER, agent_role, generate
 
     roles = [SERVER, RECORDER, *(agent_role(i) for i in range(n))]
     if opts.certs is not None:
@@ -387,7 +387,7 @@ def secure_certs(opts: RunOptions, out: Path, n: int, endpoint: str) -> Path:
         for role in roles:
             check_certs(opts.certs, role)
         return Path(opts.certs)
-    certs = out / "certs"
+    certs = RunDir(out).certs
     if certs.is_dir() and any(certs.iterdir()):
         for role in roles:  # a RUN_DIR used before: its certificates, if complete
             check_certs(certs, role)

@@ -19,8 +19,8 @@ import numpy as np
 
 from deepteams.agents.processes import RunOptions
 from deepteams.broker.losses import read_removed
-from deepteams.common.results import save_trajectory
 from deepteams.common.runtime.journal import read_journal
+from deepteams.common.runtime.results import save_trajectory
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import report_of, result_of, resume_of
 from deepteams.common.structures import TeamStructure

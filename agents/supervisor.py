@@ -61,9 +61,9 @@ from deepteams.agents.processes import (
     wait_ready,
 )
 from deepteams.agents.summary import hung_faults, summarize
-from deepteams.common.bus import free_endpoint
 from deepteams.common.errors import ConfigError
-from deepteams.common.files import replace_text
+from deepteams.common.runtime.bus import free_endpoint
+from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of

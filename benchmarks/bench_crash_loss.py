@@ -30,7 +30,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from deepteams.broker.recording.reader import read_messages  # noqa: E402
 from deepteams.broker.recording.writer import FLUSH_INTERVAL_S, LogWriter  # noqa: E402
-from deepteams.common.bus import free_endpoint  # noqa: E402
+from deepteams.common.runtime.bus import free_endpoint  # noqa: E402
 
 CLI = [sys.executable, "-m", "deepteams.agents.cli"]
 LOGCLI = [sys.executable, "-m", "deepteams.broker.logcli"]
@@ -50,7 +50,7 @@ while time.monotonic() < deadline:
 """
 ROUTER = """
 import signal, sys, threading, zenoh
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 stop = threading.Event()
 for sig in (signal.SIGINT, signal.SIGTERM):
     signal.signal(sig, lambda *_: stop.set())

@@ -28,13 +28,13 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from deepteams.broker.replay import iter_raw  # noqa: E402
-from deepteams.common.bus import free_endpoint  # noqa: E402
+from deepteams.common.runtime.bus import free_endpoint  # noqa: E402
 
 CLI = [sys.executable, "-m", "deepteams.agents.cli"]
 LOGCLI = [sys.executable, "-m", "deepteams.broker.logcli"]
 ROUTER = """
 import signal, sys, threading, zenoh
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 stop = threading.Event()
 for sig in (signal.SIGINT, signal.SIGTERM):
     signal.signal(sig, lambda *_: stop.set())

@@ -25,7 +25,7 @@ import time
 
 import zenoh
 
-from deepteams.common.bus import free_endpoints, make_config, use_lean_runtime
+from deepteams.common.runtime.bus import free_endpoints, make_config, use_lean_runtime
 from deepteams.consensus.mailbox import RoundMailbox
 
 WARMUP = 20

@@ -28,7 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import zenoh  # noqa: E402
 
-from deepteams.common.bus import free_endpoint, make_config  # noqa: E402
+from deepteams.common.runtime.bus import free_endpoint, make_config  # noqa: E402
 from deepteams.common.wire import Keys, decode  # noqa: E402
 
 CLI = [sys.executable, "-m", "deepteams.agents.cli"]

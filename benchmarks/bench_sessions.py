@@ -37,7 +37,7 @@ import time
 
 import zenoh
 
-from deepteams.common.bus import free_endpoint, make_config
+from deepteams.common.runtime.bus import free_endpoint, make_config
 
 
 def _raw_config(mode: str, listen: list[str], connect: list[str]) -> zenoh.Config:

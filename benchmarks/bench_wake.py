@@ -37,7 +37,7 @@ def main() -> None:
 
     from deepteams.agents.agent import Agent, AgentOptions, _Done
     from deepteams.broker.replay import iter_raw
-    from deepteams.common.bus import make_config
+    from deepteams.common.runtime.bus import make_config
     from deepteams.common.scenario import load
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -21,7 +21,7 @@ import time
 
 import zenoh
 
-from deepteams.common.bus import free_endpoint, make_config, use_lean_runtime
+from deepteams.common.runtime.bus import free_endpoint, make_config, use_lean_runtime
 
 
 def fanout(n: int, steps: int) -> float:

@@ -36,7 +36,7 @@ from deepteams.broker.replay import iter_raw, segments
 from deepteams.common.errors import LogError, ProtocolError
 from deepteams.common.gauge import deep
 from deepteams.common.noise import agent_noise
-from deepteams.common.results import Trajectory
+from deepteams.common.runtime.results import Trajectory
 from deepteams.common.runtime.views import lost_with_killed
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure, structure_of

@@ -65,8 +65,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     security = None
     if args.certs is not None:
-        from deepteams.common.certs import RECORDER
         from deepteams.common.security import Security
+        from deepteams.common.security.certs import RECORDER
 
         security = Security(args.certs, RECORDER)
     code = record(opts, on_ready=ready, security=security)
@@ -135,7 +135,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     res = analyze(_recording(args.file))
     if args.out:
         from deepteams.broker.analysis import trajectory_from_log
-        from deepteams.common.results import save_trajectory
+        from deepteams.common.runtime.results import save_trajectory
 
         traj = trajectory_from_log(args.file)
         save_trajectory(args.out, traj.x, traj.u, traj.xbar, traj.s, traj.attacked, traj.meta)
@@ -158,7 +158,7 @@ def add_log_commands(sub) -> None:
     """Add ``record``, ``replay``, ``analyze`` and ``log recover`` (once) to ``sub``."""
     if "record" in sub.choices:
         return
-    from deepteams.common.bus import DEFAULT_ENDPOINT
+    from deepteams.common.runtime.bus import DEFAULT_ENDPOINT
 
     p = sub.add_parser(
         "record", help="record every message of a run to an MCAP file (Foxglove-readable)",

@@ -32,8 +32,8 @@ from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import LIVELINESS_SCHEMA_NAME, raw_key
 from deepteams.broker.recording.reader import is_finished, read_messages
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, decode_raw
-from deepteams.common.bus import DEFAULT_ENDPOINT, make_config
 from deepteams.common.errors import ConfigError, LogError
+from deepteams.common.runtime.bus import DEFAULT_ENDPOINT, make_config
 from deepteams.common.security import Security, plain_endpoint, tls_endpoint
 
 __all__ = ["RawSample", "iter_raw", "replay", "segments"]

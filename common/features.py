@@ -51,8 +51,8 @@ from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
 from deepteams.common.graphs import laplacian
 from deepteams.common.graphs import weighted as graph_adjacency
 from deepteams.common.parse import require_psd
-from deepteams.common.results import Result
 from deepteams.common.riccati import Gains, corrections
+from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Scenario
 from deepteams.common.team_problem import (
     TeamProblem,

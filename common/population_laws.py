@@ -40,9 +40,9 @@ from deepteams.common.populations import (
     population_violation,
 )
 from deepteams.common.qp import QPSettings
-from deepteams.common.results import Result
 from deepteams.common.rhc import HorizonTemplate, RecedingHorizon
 from deepteams.common.riccati import correction_operator, corrections, riccati
+from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Scenario
 
 __all__ = ["PopulationBoxes", "population_boxes", "public_boxes", "deep_shares", "check_announced",

@@ -15,7 +15,7 @@ import numpy as np
 
 from deepteams.common.parse import check_memory
 from deepteams.common.qp import QPSettings
-from deepteams.common.results import Result
+from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import structure_of
 from deepteams.common.structures.base import METHODS, public_of

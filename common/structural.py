@@ -31,7 +31,7 @@ import numpy as np
 from deepteams.common.errors import ConfigError
 from deepteams.common.features import feature_terms, problem_from_scenario, refuse_unsupported, simulate_team
 from deepteams.common.graphs import weighted
-from deepteams.common.results import Result
+from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Scenario
 from deepteams.common.tables import OPERATORS
 from deepteams.common.team_problem import TeamProblem, Term, dominant

@@ -25,8 +25,8 @@ from typing import Protocol
 
 import numpy as np
 
-from deepteams.common.bus import Outbox
 from deepteams.common.errors import ProtocolError
+from deepteams.common.runtime.bus import Outbox
 from deepteams.common.wire import Keys, Round
 
 __all__ = ["FLOOD_FLOATS", "FloodPeer", "hops", "run_flood"]

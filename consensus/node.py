@@ -37,7 +37,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from deepteams.common.bus import (
+from deepteams.common.errors import ProtocolError
+from deepteams.common.rhc import HorizonTemplate
+from deepteams.common.runtime.bus import (
     Outbox,
     make_config,
     open_session,
@@ -45,9 +47,6 @@ from deepteams.common.bus import (
     send_report,
     use_lean_runtime,
 )
-from deepteams.common.certs import agent_role
-from deepteams.common.errors import ProtocolError
-from deepteams.common.rhc import HorizonTemplate
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import (
@@ -60,6 +59,7 @@ from deepteams.common.runtime.views import (
 )
 from deepteams.common.scenario import Scenario
 from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
+from deepteams.common.security.certs import agent_role
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
 from deepteams.common.wire import Keys, Register, Round, State, decode_round, encode_round
 from deepteams.consensus.flood import run_flood

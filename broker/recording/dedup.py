@@ -1,7 +1,7 @@
 """Duplicates: the same message recorded twice, dropped once and counted.
 
 Why there are any
-    Every publisher keeps its last samples per key (``deepteams.common.bus.PUBLISHER_CACHE``)
+    Every publisher keeps its last samples per key (``deepteams.common.runtime.bus.PUBLISHER_CACHE``)
     and the recorder's subscription asks for them when it starts, so a recorder restarted
     after a crash gets what it missed while it was down, and again what its predecessor had
     already written. Those second copies are duplicates.
@@ -16,7 +16,7 @@ What a duplicate is
       :class:`Seen` with them: the recovered file of the recorder it replaces), or of a sample
       it received in this segment from a caching publisher (a reply to the history query, or
       a live sample with Zenoh source info or the process cache's attachment,
-      ``deepteams.common.cache``: one published after the recorder subscribed and before the
+      ``deepteams.common.runtime.cache``: one published after the recorder subscribed and before the
       caches answered its history query comes both live and as a reply);
     - in :func:`deepteams.broker.replay.iter_raw` (hence ``deepteams replay`` and
       ``deepteams analyze``): of a message of an earlier segment.

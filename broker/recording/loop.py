@@ -24,8 +24,8 @@ Ready / finish protocol (how a supervisor drives it)
 Restarts lose nothing
     The subscription is a plain subscriber for the live samples and, once it is declared, one
     history query (:func:`history_selector`) of every publisher's cache
-    (``deepteams.common.bus.Outbox``: Zenoh advanced publishers keeping the last
-    :data:`~deepteams.common.bus.PUBLISHER_CACHE` samples per key); live samples arriving while
+    (``deepteams.common.runtime.bus.Outbox``: Zenoh advanced publishers keeping the last
+    :data:`~deepteams.common.runtime.bus.PUBLISHER_CACHE` samples per key); live samples arriving while
     it is out are held until its replies are in (:class:`_History`, which says why this is not
     Zenoh's advanced subscriber). So a recorder started after its predecessor was killed
     receives what was published while none was running. Before handling any sample it
@@ -69,10 +69,10 @@ from deepteams.broker.recording.opening import (
     open_recording,
 )
 from deepteams.broker.recording.recorder import Recorder
-from deepteams.common.bus import PUBLISHER_CACHE, make_config
-from deepteams.common.cache import CACHED
 from deepteams.common.errors import ConfigError
-from deepteams.common.files import replace_text
+from deepteams.common.runtime.bus import PUBLISHER_CACHE, make_config
+from deepteams.common.runtime.cache import CACHED
+from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import note_report
@@ -106,7 +106,7 @@ live samples are held back until it is done."""
 def _item(sample: zenoh.Sample, cached: bool = False) -> tuple:
     """An inbox item of a received sample; ``cached``: its publisher may send it again (a reply
     to the history query; a live sample with source info, from an advanced publisher, or with
-    the attachment :data:`~deepteams.common.cache.CACHED`, from a group's process cache)."""
+    the attachment :data:`~deepteams.common.runtime.cache.CACHED`, from a group's process cache)."""
     if not cached:
         att = sample.attachment
         cached = sample.source_info is not None or (att is not None and att.to_bytes() == CACHED)

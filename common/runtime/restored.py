@@ -1,7 +1,7 @@
 """A killed predecessor's last samples, served to a restarted recorder's history queries.
 
 Every publisher keeps its last samples per key in memory (an advanced publisher's cache, or a
-group's :class:`~deepteams.common.cache.ProcessCache`) for a restarted recorder. A process
+group's :class:`~deepteams.common.runtime.cache.ProcessCache`) for a restarted recorder. A process
 killed while the recorder was down took them with it, so a restart serves the last samples
 per key its predecessors journaled (:meth:`~deepteams.common.runtime.journal.JournalView.last_sent`)
 from one queryable per key under ``<key>/@adv/restored``, which the recorder's history queries
@@ -15,7 +15,7 @@ from collections import deque
 
 import zenoh
 
-from deepteams.common.cache import history_max
+from deepteams.common.runtime.cache import history_max
 from deepteams.common.wire import Keys
 
 __all__ = ["RestoredCache", "restored_key"]

@@ -46,6 +46,7 @@ class RunDir:
         self.server = self.state / "server.jnl"
         self.recorder = self.state / "recorder.jnl"
         self.supervisor = self.state / "supervisor.jnl"
+        self.certs = self.root / "certs"  # a --secure run's own CA and certificates (when made)
         self._lock_fd: int | None = None
 
     def segment(self, k: int) -> Path:

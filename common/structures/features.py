@@ -21,7 +21,7 @@ from deepteams.common.features import (
     true_cost,
 )
 from deepteams.common.qp import QPSettings
-from deepteams.common.results import Result
+from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Scenario
 from deepteams.common.structural import runtime_problem, team_problem
 from deepteams.common.structures.core import Member, TeamStructure

@@ -24,7 +24,7 @@ from deepteams.common.populations import (
     runtime_model,
 )
 from deepteams.common.qp import QPSettings
-from deepteams.common.results import Result
+from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures.core import Member, TeamStructure
 

@@ -14,7 +14,7 @@ from tests_agents_procs import run_json  # noqa: F401  (see conftest)
 
 from deepteams.agents.summary import server_report
 from deepteams.broker.analysis import analyze
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 from deepteams.common.runtime.views import result_npz
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
@@ -221,7 +221,7 @@ def test_a_killed_recorder_is_restarted_into_a_new_segment_and_every_loss_is_cou
 RESTART_AFTER_THE_END = r"""
 import json, sys
 from pathlib import Path
-from deepteams.common.bus import free_endpoints
+from deepteams.common.runtime.bus import free_endpoints
 from deepteams.common.scenario import load
 from deepteams.consensus.node import NodeOptions, run_node
 from deepteams.consensus.protocol import ConsensusConfig, build_topology

@@ -20,7 +20,7 @@ SCRIPT = r"""
 import json, sys
 import numpy as np, zenoh
 from deepteams.agents.agent import Agent, AgentOptions
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 from deepteams.common.scenario import load
 from deepteams.common.structures import structure_of
 from deepteams.common.wire import CLOUD, Deep, Params

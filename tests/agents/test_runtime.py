@@ -23,7 +23,7 @@ from oracles import joint_lq_open_loop, metropolis, ring_adjacency
 from tests_agents_procs import Launched, run_json, wait_for  # noqa: F401  (see conftest)
 
 from deepteams.agents.summary import server_report
-from deepteams.common.bus import free_endpoint, make_config
+from deepteams.common.runtime.bus import free_endpoint, make_config
 from deepteams.common.runtime.views import recording_report
 from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
@@ -174,7 +174,7 @@ def test_without_restarts_a_crashed_agent_fails_the_run_and_leaves_nothing_behin
 # bound of its own; prints "attacking" after its first full round of puts.
 HOSTILE = r"""
 import sys, time, select, zenoh, msgpack
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 from deepteams.common.wire import State, encode
 endpoint, run = sys.argv[1], sys.argv[2]
 with zenoh.open(make_config("client", connect=[endpoint])) as s:

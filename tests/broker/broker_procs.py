@@ -31,7 +31,7 @@ N, STEPS = 6, 30
 SIZE = ["--n", str(N), "--steps", str(STEPS)]
 ROUTER = """
 import signal, sys, threading, zenoh
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 stop = threading.Event()
 for sig in (signal.SIGINT, signal.SIGTERM):
     signal.signal(sig, lambda *_: stop.set())

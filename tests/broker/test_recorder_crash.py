@@ -19,7 +19,7 @@ import pytest
 from deepteams.broker.analysis import analyze
 from deepteams.broker.recording.opening import JOURNAL_ENV
 from deepteams.broker.recording.reader import read_messages
-from deepteams.common.bus import CACHE_ENV
+from deepteams.common.runtime.bus import CACHE_ENV
 from deepteams.common.runtime.views import recording_report
 
 pytestmark = pytest.mark.processes
@@ -95,7 +95,7 @@ def _raw(path: Path):
 
 @pytest.mark.parametrize("caches", [True, False], ids=["process-cache", "no-cache"])
 def test_a_grouped_run_loses_nothing_to_a_recorder_kill(tmp_path: Path, caches: bool) -> None:
-    """Groups keep their agents' samples in one process cache (common/cache.py) instead of an
+    """Groups keep their agents' samples in one process cache (common/runtime/cache.py) instead of an
     advanced publisher per key: a restarted recorder gets them all the same, and drops the
     copies it already has; without caches the same kill loses messages."""
     env = {} if caches else {CACHE_ENV: "0", JOURNAL_ENV: "0"}

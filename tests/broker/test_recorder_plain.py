@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from deepteams.broker.analysis import analyze
-from deepteams.common.bus import CACHE_ENV
+from deepteams.common.runtime.bus import CACHE_ENV
 from deepteams.common.runtime.views import recording_report
 
 pytestmark = pytest.mark.processes

@@ -16,8 +16,8 @@ from deepteams.broker.recording.layout import wire_json
 from deepteams.broker.recording.reader import read_messages
 from deepteams.broker.recording.writer import LogWriter
 from deepteams.broker.replay import iter_raw, replay
-from deepteams.common.bus import free_endpoint
 from deepteams.common.errors import ConfigError, LogError
+from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.wire import decode
 
 processes = pytest.mark.processes

@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from deepteams.common.bus import CONNECT_TIMEOUT_MS, free_endpoint, make_config
+from deepteams.common.runtime.bus import CONNECT_TIMEOUT_MS, free_endpoint, make_config
 
 pytestmark = pytest.mark.processes
 
@@ -47,7 +47,7 @@ def test_config_values_for_every_mode() -> None:
 
 MANY = r"""
 import contextlib, sys, zenoh
-from deepteams.common.bus import free_endpoint, make_config
+from deepteams.common.runtime.bus import free_endpoint, make_config
 n = int(sys.argv[1])
 endpoint = free_endpoint()
 ok = 0
@@ -76,7 +76,7 @@ def test_one_router_accepts_more_than_351_clients() -> None:
 
 CLIENT = r"""
 import sys, zenoh
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 with zenoh.open(make_config("client", connect=[sys.argv[1]])) as s:
     token = s.liveliness().declare_token("test/bus/client")
     print("open", flush=True)
@@ -85,7 +85,7 @@ with zenoh.open(make_config("client", connect=[sys.argv[1]])) as s:
 
 ROUTER = r"""
 import queue, sys, zenoh
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 seen = queue.SimpleQueue()
 with zenoh.open(make_config("router", listen=[sys.argv[1]])) as s:
     sub = s.liveliness().declare_subscriber("test/bus/*", lambda smp: seen.put(str(smp.key_expr)),
@@ -168,7 +168,7 @@ def test_a_client_started_before_its_router_connects_once_the_router_listens() -
 
 GIVE_UP = r"""
 import sys, zenoh
-from deepteams.common.bus import make_config
+from deepteams.common.runtime.bus import make_config
 try:
     zenoh.open(make_config("client", connect=[sys.argv[1]], connect_timeout_ms=int(sys.argv[2])))
 except zenoh.ZError:

@@ -17,8 +17,8 @@ pytestmark = pytest.mark.processes
 SCRIPT = r"""
 import json, sys, threading, zenoh
 from deepteams.broker.recording.loop import history_selector
-from deepteams.common.bus import Outbox, free_endpoint, make_config
-from deepteams.common.cache import CACHED, ProcessCache
+from deepteams.common.runtime.bus import Outbox, free_endpoint, make_config
+from deepteams.common.runtime.cache import CACHED, ProcessCache
 from deepteams.common.wire import State, decode
 
 ep = free_endpoint()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from deepteams.common.bus import Outbox, free_endpoint, make_config
+from deepteams.common.runtime.bus import Outbox, free_endpoint, make_config
 from deepteams.common.runtime.journal import FACT, SENT, START, Journal, read_journal
 from deepteams.common.runtime.views import note_aggregate, resume_of
 from deepteams.common.wire import Event, Keys, Shapes, State, encode

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from deepteams.common.bus import Outbox
+from deepteams.common.runtime.bus import Outbox
 from deepteams.common.runtime.journal import Journal, read_journal
 
 pytestmark = pytest.mark.processes
@@ -25,7 +25,7 @@ SCRIPT = r"""
 import json, sys, zenoh
 from pathlib import Path
 from deepteams.broker.recording.loop import history_selector
-from deepteams.common.bus import Outbox, free_endpoint, make_config
+from deepteams.common.runtime.bus import Outbox, free_endpoint, make_config
 from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.wire import State, decode
 

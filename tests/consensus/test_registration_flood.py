@@ -10,7 +10,7 @@ import pytest
 import zenoh
 from tests_agents_procs import run_json, wait_for
 
-from deepteams.common.bus import free_endpoints
+from deepteams.common.runtime.bus import free_endpoints
 from deepteams.common.runtime.journal import read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import public_of, recording_report

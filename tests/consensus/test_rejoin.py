@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from deepteams.common.bus import free_endpoints
+from deepteams.common.runtime.bus import free_endpoints
 from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.runtime.views import rounds_of
 from deepteams.common.scenario import load

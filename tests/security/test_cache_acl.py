@@ -17,7 +17,7 @@ from sessions import Node
 
 from deepteams.agents.cli import main
 from deepteams.broker.recording.loop import history_selector
-from deepteams.common.bus import free_endpoints
+from deepteams.common.runtime.bus import free_endpoints
 from deepteams.common.security import router_access_control, tls_endpoint
 
 pytestmark = pytest.mark.processes

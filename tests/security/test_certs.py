@@ -1,4 +1,4 @@
-"""``deepteams certs`` and the configuration blocks of common/security.py, read back as written."""
+"""``deepteams certs`` and the configuration blocks of common/security/acl.py, read back as written."""
 
 from __future__ import annotations
 

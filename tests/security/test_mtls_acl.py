@@ -18,7 +18,7 @@ import pytest
 from sessions import FAIL_CONNECT_MS, STEP_S, Node
 
 from deepteams.agents.cli import main
-from deepteams.common.bus import free_endpoints
+from deepteams.common.runtime.bus import free_endpoints
 from deepteams.common.security import peer_access_control, router_access_control, tls_endpoint
 
 pytestmark = pytest.mark.processes

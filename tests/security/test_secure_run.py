@@ -36,8 +36,8 @@ from tests_agents_procs import Launched, wait_for
 
 from deepteams.agents.cli import main
 from deepteams.agents.summary import server_report
-from deepteams.common.bus import free_endpoint
 from deepteams.common.errors import ProtocolError
+from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.runtime.views import recording_report
 from deepteams.common.scenario import load
 from deepteams.common.security import tls_endpoint

@@ -27,7 +27,7 @@ def main() -> int:
     spec = json.loads(sys.argv[1])
     import zenoh
 
-    from deepteams.common.bus import CachingPublisher, make_config
+    from deepteams.common.runtime.bus import CachingPublisher, make_config
     from deepteams.common.security import apply_access_control, apply_tls
 
     lock = threading.Lock()

@@ -12,7 +12,7 @@ Two pieces, both plain dicts (JSON-able) so they can be inspected, logged and te
   and receives (``egress``).
 
 :func:`apply_tls` and :func:`apply_access_control` insert them into a ``zenoh.Config`` (or a dict
-of the same shape) built by :func:`deepteams.common.bus.make_config`; :func:`secure_config` does
+of the same shape) built by :func:`deepteams.common.runtime.bus.make_config`; :func:`secure_config` does
 both. Endpoints must be ``tls/HOST:PORT``; :func:`tls_endpoint` converts a ``tcp/`` one.
 
 Facts of the Zenoh ACL that shape the rules (measured with the eclipse-zenoh wheel):
@@ -32,7 +32,7 @@ Facts of the Zenoh ACL that shape the rules (measured with the eclipse-zenoh whe
 - only TLS (or QUIC) links carry a certificate common name; a subject with
   ``cert_common_names`` never matches a TCP link, so a plain TCP client gets nothing through.
 
-- the publishers' caches (``deepteams.common.bus.Outbox``: Zenoh advanced publishers) are
+- the publishers' caches (``deepteams.common.runtime.bus.Outbox``: Zenoh advanced publishers) are
   queryables on ``<key>/@adv/pub/<zid>/<eid>/...``; a recorder's history query is a ``query``
   on ``deepteams/<run>/**/@adv/**`` (parameters ``_max=N;_anyke``) and its answers are
   ``reply`` messages on the publication keys. ``**`` never matches a chunk starting with ``@``,
@@ -59,8 +59,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deepteams.common.certs import RECORDER, SERVER, agent_role, cert_path, key_path
 from deepteams.common.errors import ConfigError
+from deepteams.common.security.certs import RECORDER, SERVER, agent_role, cert_path, key_path
 
 __all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
            "recorder_access_control", "apply_access_control", "secure_config", "tls_endpoint",

@@ -23,7 +23,7 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from deepteams.common.cache import CACHED, ProcessCache, SessionPut
+from deepteams.common.runtime.cache import CACHED, ProcessCache, SessionPut
 from deepteams.common.runtime.journal import Journal, JournalView
 from deepteams.common.runtime.restored import RestoredCache
 from deepteams.common.wire import Message, Report, encode
@@ -76,7 +76,7 @@ second at n = 100 (slower at n = 1000), so that gap is ~15 samples per key; 64 k
 times that, at ~64 x 200 B per key of memory. The new recorder's subscription asks every
 publisher for its cache (Zenoh's advanced pub/sub: a queryable under ``<key>/@adv/pub/...``)
 and drops what it already has (broker/recording: duplicates by key, seq and stamp). A group of
-agents in one process keeps them in one :class:`~deepteams.common.cache.ProcessCache` instead.
+agents in one process keeps them in one :class:`~deepteams.common.runtime.cache.ProcessCache` instead.
 """
 
 CACHE_ENV = "DEEPTEAMS_PUBLISHER_CACHE"
@@ -272,8 +272,8 @@ class Outbox:
     (default :func:`publisher_cache`) for a recorder that subscribes later (after a crash) and
     numbers them (sample-miss detection without heartbeats: no extra traffic); ``cache`` 0
     declares plain publishers. With ``shared`` (a group process's one
-    :class:`~deepteams.common.cache.ProcessCache`) nothing is declared: the puts go straight
-    from the session (:class:`~deepteams.common.cache.SessionPut`) and the samples are kept
+    :class:`~deepteams.common.runtime.cache.ProcessCache`) nothing is declared: the puts go straight
+    from the session (:class:`~deepteams.common.runtime.cache.SessionPut`) and the samples are kept
     in ``shared``.
 
     :meth:`persist` journals every put (:mod:`deepteams.common.runtime.journal`, one write,

@@ -1,7 +1,7 @@
 """One cache for every key a process publishes: what a group of agents keeps for a restarted recorder.
 
 A process of one agent publishes on a few keys, each through a Zenoh advanced publisher with its
-own cache (deepteams.common.bus.CachingPublisher): each is a publisher and a queryable the
+own cache (deepteams.common.runtime.bus.CachingPublisher): each is a publisher and a queryable the
 router has to match against everything it holds, so a group process of K agents declared 3K
 queryables and 10^4 grouped agents made the router's work at launch quadratic in n. A group
 process instead puts straight from its session (:class:`SessionPut`: no publisher, hence no
@@ -83,7 +83,7 @@ class ProcessCache:
 
 class SessionPut:
     """Puts on ``key`` straight from the session, with no publisher declared: what a group's
-    agents publish through (the :class:`~deepteams.common.bus.Outbox` interface: ``put``,
+    agents publish through (the :class:`~deepteams.common.runtime.bus.Outbox` interface: ``put``,
     ``key_expr``, ``undeclare``). A declared publisher makes its session register an interest
     in the key's subscribers with the router, which matches every later declaration (each
     agent's token, each queryable) against all of them: 3 per agent, 30000 at 10^4 agents."""
