@@ -271,7 +271,7 @@ def read_run(run_dir: str | os.PathLike[str]) -> Run:
     if not f.is_file():
         raise ConfigError("run_dir", f"{d} holds no summary.json: not a finished run directory")
     summary = json.loads(f.read_text())
-    from deepteams.common.results import load_trajectory
+    from deepteams.common.runtime.results import load_trajectory
 
     traj = load_trajectory(d / "trajectory.npz")
     return Run(run_dir=d, summary=summary, x=traj.x, u=traj.u, xbar=traj.xbar)
@@ -291,7 +291,7 @@ def plot(source: Solution | Run | Scenario | str | os.PathLike[str], out: str | 
     b'PNG'
     """
     from deepteams.agents.plotting import plot_swarm
-    from deepteams.common.results import Trajectory, load_trajectory
+    from deepteams.common.runtime.results import Trajectory, load_trajectory
 
     if isinstance(source, Run):
         source = source.run_dir

@@ -20,7 +20,7 @@ __all__ = ["main", "build_parser"]
 
 def cmd_solve(args: argparse.Namespace) -> int:
     from deepteams.agents.scenario_tools import load_args
-    from deepteams.common.results import save_trajectory
+    from deepteams.common.runtime.results import save_trajectory
     from deepteams.common.simulate import simulate
 
     sc = load_args(args)
@@ -40,7 +40,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from deepteams.agents.plotting import plot_swarm
-    from deepteams.common.results import Trajectory, load_trajectory
+    from deepteams.common.runtime.results import Trajectory, load_trajectory
 
     src = args.source
     if os.path.isdir(src) and os.path.isfile(os.path.join(src, "trajectory.npz")):
@@ -173,7 +173,7 @@ def _add_scenarios(sub) -> None:
 
 
 def _add_certs(sub) -> None:
-    from deepteams.common.certs import add_subcommand
+    from deepteams.common.security.certs import add_subcommand
 
     add_subcommand(sub)
 

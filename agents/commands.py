@@ -140,7 +140,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def _default_endpoint(given: str | None, certs: Path | None) -> str:
     """The given endpoint, else the default one (``tls/`` with certificates)."""
-    from deepteams.common.bus import DEFAULT_ENDPOINT
+    from deepteams.common.runtime.bus import DEFAULT_ENDPOINT
     from deepteams.common.security import tls_endpoint
 
     if given is not None:
@@ -196,7 +196,7 @@ def _common(p: argparse.ArgumentParser, scenario_required: bool = True) -> None:
 
 def add_all(sub) -> None:
     from deepteams.broker.logcli import add_log_commands
-    from deepteams.common.bus import DEFAULT_ENDPOINT
+    from deepteams.common.runtime.bus import DEFAULT_ENDPOINT
 
     add_log_commands(sub)
 
