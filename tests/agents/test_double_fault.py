@@ -24,10 +24,12 @@ N, T = 6, 30
 TOP = {"summary.json", "trajectory.npz", "layout.json", "pids.json", "state"}
 
 
-def _check(summary: dict, out: Path, ref_x: np.ndarray) -> None:
+def _check(summary: dict, out: Path, ref_x: np.ndarray, killed_agents: int) -> None:
     assert summary["status"] == "finished", summary.get("error")
+    # The harm: every re-stepped step a timeout long, every agent late at each (52 and more of
+    # them). A killed agent may be late once or twice while it restarts under load.
     late = [f for f in summary["faults"] if f["kind"] == "agent late"]
-    assert late == [], late[:3]  # the harm: every re-stepped step a timeout long, every agent late
+    assert len(late) <= 2 * killed_agents, late[:3]
     with np.load(out / "trajectory.npz") as f:
         np.testing.assert_allclose(f["x"], ref_x, rtol=0, atol=1e-9)
     res = analyze(out)
@@ -48,8 +50,11 @@ def test_same_step_faults_in_broadcast_are_exact_and_clean(nemesis: str, tmp_pat
     summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T),
                        "--out", str(tmp_path), "--step-timeout", "2", "--nemesis", nemesis)
     ref = simulate(load("example1-constrained", overrides={"team.n": N, "team.T": T}))
-    _check(summary, tmp_path, ref.x)
+    _check(summary, tmp_path, ref.x, nemesis.count("kill-agent"))
     assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
+    if "kill-server" in nemesis:  # the new server resumed where the team was, not at step 0
+        events = summary["server"]["events"]
+        assert any(e["kind"] == "resumed" and e["step"] >= 9 for e in events), events
 
 
 def test_same_step_faults_in_consensus_equal_the_fault_free_run(tmp_path: Path) -> None:
@@ -60,5 +65,5 @@ def test_same_step_faults_in_consensus_equal_the_fault_free_run(tmp_path: Path) 
         ref_x = f["x"].copy()
     summary = run_json(*common, "--out", str(tmp_path / "faults"),
                        "--nemesis", "kill-agent=1@10,kill-agent=2@10,kill-recorder@10")
-    _check(summary, tmp_path / "faults", ref_x)
+    _check(summary, tmp_path / "faults", ref_x, 2)
     assert summary["cost"] == pytest.approx(clean["cost"], rel=1e-9)

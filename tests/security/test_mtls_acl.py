@@ -253,8 +253,11 @@ def test_consensus_peer_admits_neighbour_only_on_its_own_keys(certs, acl: bool) 
                 if nbr.wait_new(lambda s: s.startswith(f"GOT {ROOT}/agent/2/round "), 0.25):
                     break
             assert nbr.got(f"{ROOT}/agent/2/round")
-            forged = me.got(f"{ROOT}/agent/5/round", "final")
-            fake_token = me.expect(lambda s: s == f"ALIVE {ROOT}/alive/5", 0) is not None
+            # Defended: nothing forged by now (the sentinel's order). Undefended: the forged
+            # final arrives, given a bounded wait under load (it once lagged the sentinel).
+            wait = 0 if acl else STEP_S
+            forged = me.expect(lambda s: s == f"GOT {ROOT}/agent/5/round final", wait) is not None
+            fake_token = me.expect(lambda s: s == f"ALIVE {ROOT}/alive/5", wait) is not None
     assert forged == (not acl) and fake_token == (not acl), me.lines
 
 
