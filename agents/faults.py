@@ -4,13 +4,14 @@
 ``{"supervisor": pid, "server": pid, "recorder": pid, "agents": {"0": pid, ...}}`` (no
 ``server`` in consensus mode). Every detected fault becomes one entry of the summary's
 ``faults`` list: ``{"kind", "who", "step", "detected_after_s", "recovered_after_s", "action"}``;
-``RUN_DIR/faults.json`` holds that list as it grows (rewritten atomically at every change), for
-the recorder, which writes each entry into the recording as a ``foxglove.Log`` event.
+the supervisor's journal (``RUN_DIR/state/supervisor.jnl``, the fact ``faults``) holds that list
+as it grows (appended at every change), for the recorder, which writes each entry into the
+recording as a ``foxglove.Log`` event, and for ``deepteams analyze``.
 
 Permanent loss: an agent that dies with its restarts used up is, with ``--on-loss continue``,
 an ``agent crash`` entry with action ``removed``: :meth:`Faults.lost` tells the cloud server
-(RUN_DIR/lost.json, broker/losses.py) and the entry is closed (``recovered_after_s``,
-``removed_from_step``) once the server has removed it from the team (RUN_DIR/removed.json).
+(the supervisor's fact ``lost``, broker/losses.py) and the entry is closed (``recovered_after_s``,
+``removed_from_step``) once the server has removed it from the team (its fact ``removed``).
 With ``--on-loss fail`` the entry's action is ``run failed`` and the run fails.
 
 The nemesis injects faults for users' own fault studies, seeded and by step (the run's

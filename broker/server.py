@@ -16,12 +16,14 @@ for a phase the run has not reached, is dropped. In a secure run (``certs``: mut
 router's access control of deepteams.common.security) only agent i's certificate may put on
 agent i's keys, so these checks bind each registration to an identity.
 
-Permanent loss (``deepteams run --on-loss continue``; the files: deepteams.broker.losses): the
-server reads RUN_DIR/lost.json whenever it waits (at least every 0.25 s) and removes an agent
+Permanent loss (``deepteams run --on-loss continue``; deepteams.broker.losses): the server
+reads the supervisor's ``lost`` (its journal, RUN_DIR/state) whenever it waits (at least every
+0.25 s) and removes an agent
 lost for good from the earliest step it has not broadcast yet. That step starts a new phase
 (common/structures: team_phases): new Params with the next epoch, n = the agents present and the
 public parameters of their registrations; from then on the aggregate is theirs, (1/n) over them.
-Its decisions go to RUN_DIR/removed.json first, so a removal survives a server restart. Epochs
+Its decisions go to its own journal first (the fact ``removed``), so a removal survives a
+server restart. Epochs
 count the phase starts, attack boundaries and removal steps together (one epoch per distinct
 step); agents take the Params of their own attack phase (that of the Params' step).
 
@@ -244,7 +246,7 @@ class Broker:
         return True
 
     def check_lost(self) -> bool:
-        """Poll RUN_DIR/lost.json; True when agents were removed from the current step."""
+        """Poll the supervisor's ``lost``; True when agents were removed from the current step."""
         news = self.lost.news(self.removed)
         return self.remove(news, self.k) if news else False
 

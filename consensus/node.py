@@ -91,7 +91,7 @@ class NodeOptions:
     progress_fd: int | None = None
     structure: TeamStructure | None = None  # built before fork; else from the scenario
     certs: Path | None = None  # mutual TLS as agent-<i> and this peer's access control
-    resume: bool = False  # a restart: resume from RUN_DIR/agents/<i>.ckpt at its last step
+    resume: bool = False  # a restart: resume from its journal (RUN_DIR/state) at its last step
 
 
 def node_config(opts: NodeOptions) -> zenoh.Config:

@@ -152,7 +152,7 @@ def _path(by_step: Mapping[int, np.ndarray], dim: int) -> np.ndarray:
 
 
 def fault_line(entry: Mapping[str, Any], *, update: bool = False) -> tuple[foxglove.LogLevel, str, str]:
-    """A fault entry of ``RUN_DIR/faults.json`` as a ``/deepteams/log`` line: level, who, text.
+    """A fault entry of the supervisor's fault log as a ``/deepteams/log`` line: level, who, text.
 
     WARNING for a fault the run recovered from or is recovering from (``recovered_after_s``
     still null), ERROR when its action is not a restart (the agent was removed, the run failed).

@@ -15,7 +15,8 @@ Ready / finish protocol (how a supervisor drives it)
        keeps receiving until every sender whose Report it has seen is complete (written >=
        the Report's ``per_key``) and nothing arrived for ``quiet_s``, or ``finish_timeout``
        passed since the signal; a second signal cuts the wait short. It then finishes the
-       MCAP file (summary, footer, fsync), writes ``report_path`` and exits 0. Wait for it
+       MCAP file (summary, footer, fsync), writes its report (``report_path``, or in a
+       supervised run the fact ``report/<segment>`` of its journal) and exits 0. Wait for it
        for ``finish_timeout`` plus a few seconds.
     SIGKILL leaves every complete chunk readable: chunks close every 0.2 s under load and after
     50 ms without traffic, so a crash loses at most the last 0.2 s received; ``deepteams log
@@ -32,12 +33,14 @@ Restarts lose nothing
     takes in the earlier segments (:meth:`.recorder.Recorder.seed`: the recovered file of the
     killed one), so the copies it gets again are dropped as duplicates (:mod:`.dedup`) and its
     report counts the whole run. An agent killed while no recorder listened took its cache with
-    it; its restart serves what it had published from disk (deepteams.common.sentlog), and the
+    it; its restart serves what it had journaled (deepteams.common.runtime.restored), and the
     recorder asks for it with one more query of that agent's keys when its token appears
-    (an agent already heard from, at most once a second).
+    (an agent already heard from, at most once a second). A recording still incomplete at its
+    end takes what it lacks from the processes' journals (:func:`from_journals`): what a
+    killed recorder had received but not written, what no one was left to serve.
 
 Faults on the log channel
-    With a fault log (``RUN_DIR/faults.json`` beside the output, kept by the supervisor) the
+    With a fault log (the supervisor's journal, ``RUN_DIR/state/supervisor.jnl``) the
     loop checks its modification time every :data:`FAULTS_POLL_S` and writes every new or
     changed entry as a ``foxglove.Log`` line (:meth:`.recorder.Recorder.on_faults`).
     If Zenoh cannot be opened (router down and ``wait_s`` = 0) it exits 1 without writing

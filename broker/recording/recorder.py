@@ -250,7 +250,7 @@ class Recorder:
             self._on_report(msg)
 
     def on_faults(self, t_ns: int, entries: list) -> int:
-        """Log each fault entry (``RUN_DIR/faults.json``) that is new or changed since the last
+        """Log each fault entry (the supervisor's fault log) that is new or changed since the last
         call as a ``foxglove.Log`` line; returns how many were logged."""
         logged = 0
         for i, entry in enumerate(entries):

@@ -18,7 +18,8 @@ the in-process simulators and the summary never ask which kind they have:
 * whole team: :meth:`TeamStructure.simulate`, :meth:`cost`, :meth:`violation`,
   :meth:`deep_series`.
 
-Adding a kind is one module with a subclass and one line in :data:`KINDS`.
+Adding a kind is one module with a subclass and one line in :data:`KINDS`, plus what the
+scenario file says of it: its table in common/tables.py and its ``kind`` in common/scenario.py.
 """
 
 from __future__ import annotations

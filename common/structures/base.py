@@ -93,11 +93,6 @@ def _window(team: Scenario, sc: Scenario, a: int, b: int) -> Scenario:
     return team.replace(T=b - a, s=sc.s[a:b], qbar=sc.qbar[a:b])
 
 
-def _public_vector(p: Public) -> np.ndarray:
-    caps = [] if p.caps is None else [p.caps]
-    return np.concatenate([[p.mu, p.alpha_bar, p.kappa_max], p.r_bar, *caps])
-
-
 class BaseLaw:
     """:class:`AgentController` on the aggregate X = [xbar] (1, d_x)."""
 
@@ -275,9 +270,6 @@ class BaseStructure(TeamStructure):
 
     def deep_series(self, x: np.ndarray) -> np.ndarray:
         return np.stack([deep(x[k], scp.alpha) for a, b, scp in self.sc.segments() for k in range(a, b)])
-
-    def stage_costs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return step_costs(self.sc, x, u)
 
 
 def _step(sc: Scenario, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
