@@ -135,15 +135,128 @@ def cost_table(seeds: int) -> None:
               f"({p.max():+.1f} %) | {a.mean():+.1f} % ({a.max():+.1f} %) |")
 
 
+# ----------------------------------------------------------------------------- the gap table
+
+
+def _value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v + '"'
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    if isinstance(v, float | np.floating):
+        return repr(float(v)) if np.isfinite(v) else ("inf" if v > 0 else "-inf")
+    if isinstance(v, list | tuple | np.ndarray):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(type(v))
+
+
+def to_toml(tables: dict) -> str:
+    """Scenario tables (as from_dict takes them) as TOML text, for ``deepteams solve FILE``."""
+    top = [f"{k} = {_value(v)}" for k, v in tables.items() if not isinstance(v, dict | list)]
+    out = top + [""]
+    for key, v in tables.items():
+        if isinstance(v, dict):
+            out += [f"[{key}]"] + [f"{k} = {_value(x)}" for k, x in v.items()] + [""]
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            for row in v:
+                out += [f"[[{key}]]"] + [f"{k} = {_value(x)}" for k, x in row.items()] + [""]
+    return "\n".join(out)
+
+
+def _deep_binding(tables: dict) -> dict:
+    """Deep state box at half the agent box, deep action box at 0.3, Qbar = 20 I (a far target)."""
+    c = tables["constraints"]
+    for var, f in (("x", 0.5), ("u", 0.3)):
+        c[f"{var}bar_min"] = [f * v for v in c[f"{var}_min"]]
+        c[f"{var}bar_max"] = [f * v for v in c[f"{var}_max"]]
+    tables["cost"]["Qbar"] = (20.0 * np.eye(len(tables["cost"]["Q"]))).tolist()
+    return tables
+
+
+def _three_populations(seed: int, theorem: str) -> dict:
+    """A random scenario in three sub-populations (own A = a Q_o, B = I, Q, R), n = 9."""
+    rng = np.random.default_rng(seed)
+    t = random_tables(rng, n=9, T=20, H=5, constrained=theorem, recursively_feasible=True)
+    d = len(t["dynamics"]["A"])
+    pops = []
+    for s in range(3):
+        q, _ = np.linalg.qr(rng.standard_normal((d, d)))
+        M, N = rng.standard_normal((d, d)), rng.standard_normal((d, d))
+        pops.append({"name": f"p{s}", **({"agents": 3} if s < 2 else {}),
+                     "A": (rng.uniform(0.4, 0.9) * q).tolist(), "B": np.eye(d).tolist(),
+                     "Q": (M @ M.T / d + 0.2 * np.eye(d)).tolist(),
+                     "R": (N @ N.T / d + 0.5 * np.eye(d)).tolist()})
+    t["populations"] = pops
+    return t
+
+
+def gap_scenarios(seeds: int):
+    """(name, TOML text without rhc.bounds) of the gap table: what `deepteams solve` loads."""
+    for name in builtin_names():
+        sc = load(name)
+        if sc.constraints is not None:
+            yield name, _without_bounds(sc.source)
+    for theorem in ("theorem2", "theorem3"):
+        for seed in range(seeds):
+            t = random_tables(np.random.default_rng(seed), n=10, T=20, H=5, constrained=theorem,
+                              recursively_feasible=True)
+            del t["rhc"]["bounds"]  # the paper's lambda = 0.5 stays in the file
+            yield f"{theorem}-{seed}", to_toml(t)
+        for seed in range(seeds):
+            t = _deep_binding(random_tables(np.random.default_rng(seed), n=10, T=20, H=5,
+                                            constrained=theorem, recursively_feasible=True))
+            del t["rhc"]
+            yield f"{theorem}-deep-{seed}", to_toml(t)
+        for seed in range(seeds):
+            t = _three_populations(seed, theorem)
+            del t["rhc"]["bounds"]
+            yield f"{theorem}-3pop-{seed}", to_toml(t)
+
+
+def gap_table(seeds: int, rounds: tuple[int, ...], write: str | None) -> None:
+    """decomposed (default construction) / centralized RHC per scenario, with violations."""
+    from pathlib import Path
+
+    print("| scenario | bounds_used (lambda) | decomposed / centralized | violation (dec., cen.) | "
+          + " | ".join(f"{r} rounds" for r in rounds) + " |")
+    print("|---|---|---|---|" + "---|" * len(rounds))
+    for name, text in gap_scenarios(seeds):
+        if write:
+            Path(write).mkdir(parents=True, exist_ok=True)
+            (Path(write) / f"{name}.toml").write_text(text)
+        sc = load_text(text, name=name)
+        dec, cen = simulate(sc), simulate(sc, "centralized")
+        more = []
+        for r in rounds:
+            if sc.rhc.bounds not in ("announced", "tight") or sc.kind != "base":
+                more.append("—")
+                continue
+            res = simulate(load_text(text + f"\n[rhc]\nrounds = {r}\n" if "[rhc]" not in text
+                                     else text.replace("[rhc]", f"[rhc]\nrounds = {r}"), name=name))
+            more.append(f"{res.cost / cen.cost:.4f}")
+        print(f"| {name} | {sc.rhc.bounds} ({sc.rhc.lam:g}) | {dec.cost / cen.cost:.4f} "
+              f"| {dec.max_violation:.1g}, {cen.max_violation:.1g} | " + " | ".join(more) + " |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenario", default="example1-constrained")
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--costs", action="store_true", help="print the README's cost table instead")
     ap.add_argument("--seeds", type=int, default=20, help="random scenarios per theorem (--costs)")
+    ap.add_argument("--gaps", action="store_true",
+                    help="the gap table of the default construction against the centralized RHC")
+    ap.add_argument("--write", metavar="DIR", help="with --gaps: write each scenario as DIR/NAME.toml")
     args = ap.parse_args()
     if args.costs:
         cost_table(args.seeds)
+        return
+    if args.gaps:
+        gap_table(min(args.seeds, 4), (1, 3), args.write)
         return
     base = load(args.scenario)
     paper = load(args.scenario, overrides={"rhc.bounds": _paper_split(base), "rhc.lambda": 0.5})

@@ -39,6 +39,7 @@ class PopulationBoxes:
     global_u: tuple[np.ndarray, np.ndarray]  # (S' d_u,)
     own_x: tuple[OwnBox, ...] | None = None  # (S,)
     own_u: tuple[OwnBox, ...] | None = None
+    priced: bool = False  # the tight split: the local problems get the global plan's price
 
     @property
     def announced(self) -> bool:
@@ -72,11 +73,8 @@ def public_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
     c = sc.constraints
     if c is None:
         raise ConfigError("constraints", "the receding-horizon version needs a [constraints] table")
-    if sc.rhc.bounds == TIGHT:
-        raise ConfigError("rhc.bounds", 'tight is for the base model; with [[populations]] use "announced" '
-                                        "(the default there)")
-    if sc.rhc.bounds == ANNOUNCED:
-        return _announced_boxes(sc, public)
+    if sc.rhc.bounds in (ANNOUNCED, TIGHT):
+        return _announced_boxes(sc, public, tight=sc.rhc.bounds == TIGHT)
     lam = sc.rhc.lam
     act = public.active
     pi = np.array([1.0 / public.kappa_abs[s] for s in act])
@@ -136,8 +134,13 @@ def deep_shares(public: PopulationPublic) -> np.ndarray:
     return w
 
 
-def _announced_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
+def _announced_boxes(sc: Scenario, public: PopulationPublic, tight: bool = False) -> PopulationBoxes:
     """The announced split for sub-populations (docs/split.md, "Sub-populations"), public data only.
+
+    ``tight``: the global box of xbar_s sized for kappa = 1 (the alpha-weighted mean of the
+    kappa_i of N_s) instead of kappa_abs_s, and the price (docs/split.md, "Tight boxes for
+    sub-populations"); the own boxes are the announced ones. Lemma 2' then holds for the agents
+    with |kappa_i| <= 1 only, and is checked for them.
 
     Own box of agent i in N_s: B_i = [lo, hi] n kappa_i w_s [lobar, hibar]. Global box of xbar_s:
     G_s = (1 - lambda) ([-m / kappa_abs_s, m / kappa_abs_s] n w_s [lobar, hibar]), m = min(hi, -lo).
@@ -162,11 +165,13 @@ def _announced_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
                     for s in range(public.S))
         m = np.minimum(hi, -lo)
         g_lo, g_hi = [], []
+        carry = np.ones(public.S) if tight else kabs
         for s in act:
-            g_lo.append(_mul(1.0 - lam, np.maximum(_mul(1.0 / kabs[s], -m), own[s].deep_lo)))
-            g_hi.append(_mul(1.0 - lam, np.minimum(_mul(1.0 / kabs[s], m), own[s].deep_hi)))
+            g_lo.append(_mul(1.0 - lam, np.maximum(_mul(1.0 / carry[s], -m), own[s].deep_lo)))
+            g_hi.append(_mul(1.0 - lam, np.minimum(_mul(1.0 / carry[s], m), own[s].deep_hi)))
         for slot, s in enumerate(act):  # Lemma 2' at both ends of the population's kappa range
-            for kap in (public.kappa_min[s], public.kappa_max[s]):
+            ends = (public.kappa_min[s], public.kappa_max[s])
+            for kap in (np.clip(ends, -1.0, 1.0) if tight else ends):
                 b_lo, b_hi = own[s].of(kap)
                 k_lo, k_hi = _interval(np.asarray(kap), g_lo[slot], g_hi[slot])
                 tol = 1e-12 * np.maximum(1.0, np.abs(np.where(np.isfinite(b_hi), b_hi, 0.0)))
@@ -179,7 +184,7 @@ def _announced_boxes(sc: Scenario, public: PopulationPublic) -> PopulationBoxes:
         pattern = (np.where(np.isfinite(p_lo), p_lo, n_lo), np.where(np.isfinite(p_hi), p_hi, n_hi))
         out[var] = (pattern, (np.concatenate(g_lo), np.concatenate(g_hi)), own)
     return PopulationBoxes(local_x=out["x"][0], local_u=out["u"][0], global_x=out["x"][1],
-                           global_u=out["u"][1], own_x=out["x"][2], own_u=out["u"][2])
+                           global_u=out["u"][1], own_x=out["x"][2], own_u=out["u"][2], priced=tight)
 
 
 def check_announced(sc: Scenario, model: PopulationModel, boxes: PopulationBoxes) -> None:

@@ -88,6 +88,18 @@ class PopulationGlobal:
             return self.rhc.act(k, X, self.qg)
         return self.gains.theta[k] @ X + self.gains.L[k] @ self.g[k + 1]
 
+    def price(self, k: int, X: np.ndarray, slot: int, d_u: int) -> np.ndarray | None:
+        """Block ``slot`` (population s's deep action) of the gradient of the global QP at its
+        last plan, (h d_u,): the tight split's price for the agents of s (docs/split.md)."""
+        rhc = self.rhc
+        h = min(rhc.H, self.T - 1 - k) if rhc is not None else 0
+        if rhc is None or h <= 0 or slot < 0 or rhc.last_actions is None:
+            return None
+        tpl = rhc.template(h)
+        g = rhc.hessian(h) @ rhc.last_actions.reshape(-1) + (
+            tpl.c_y0 @ X - tpl.GammaT @ self.qg[k + 1:k + 1 + h].reshape(-1))
+        return np.ascontiguousarray(g.reshape(h, -1, d_u)[:, slot, :].reshape(-1))
+
 
 def _local_lq(p: Population, T: int) -> tuple[np.ndarray, np.ndarray]:
     """(theta_k, M_k = L_k G_{k+1}) of the local LQ of population p: dv = theta dx + M dr."""
@@ -154,8 +166,8 @@ class PopulationRHC(_Split):
         self.glob = PopulationGlobal(sc, model.pops, self.public, bx, settings)
         self.local: list[RecedingHorizon] = [None] * sc.n  # type: ignore[list-item]
         self.own: list[OwnSteps | None] = [None] * sc.n
+        self.slots = slots = {int(s): j for j, s in enumerate(model.active)}
         self.q_local = np.empty((sc.n, sc.d_x))
-        slots = {int(s): j for j, s in enumerate(model.active)}
         for s, p in enumerate(model.pops):
             templates: dict[int, HorizonTemplate] = {}
             for i in p.members:
@@ -177,6 +189,10 @@ class PopulationRHC(_Split):
         X, dx = self.split(x)
         vbar = self.glob.act(k, X)
         actions, plan = self.glob.plan
+        m = self.model
+        prices = {}
+        if self.boxes.priced:
+            prices = {s: self.glob.price(k, X, j, sc.d_u) for s, j in self.slots.items()}
         dv = np.empty((sc.n, sc.d_u))
         for i, loc in enumerate(self.local):
             q = np.broadcast_to(self.q_local[i], (sc.T, sc.d_x))
@@ -184,7 +200,9 @@ class PopulationRHC(_Split):
             if own is None:
                 dv[i] = loc.act(k, dx[i], q)
             else:
-                dv[i] = loc.act(k, dx[i], q, own.bounds(loc.horizon(k), actions, plan))
+                g = prices.get(int(m.of[i]))
+                dv[i] = loc.act(k, dx[i], q, own.bounds(loc.horizon(k), actions, plan),
+                                price=None if g is None else (m.alpha[i] / m.gamma[i]) * g)
         self.last_slack = max([self.glob.last_slack] + [loc.last_slack for loc in self.local])
         u = self.combine(dv, vbar)
         if self.boxes.announced:
@@ -230,6 +248,8 @@ class PopulationAgentController:
             self.q_local = np.broadcast_to(p.Q @ self.dr, (sc.T, sc.d_x))
         self.own = (OwnSteps(boxes, s, self.kappa, self.slot, sc.d_u, sc.d_x)
                     if boxes is not None and boxes.announced else None)
+        self.priced = boxes is not None and boxes.priced
+        self.price_weight = float(alpha) / float(gamma)  # alpha_i / gamma_i
         self.last_slack = 0.0
         self.last_global = np.zeros(sc.d_u)
         self.last_vbar = np.zeros(self.active.size * sc.d_u)  # every population's global action
@@ -249,7 +269,9 @@ class PopulationAgentController:
             self.last_slack = max(self.glob.last_slack, self.rhc.last_slack)
         else:  # the announced split: the rest of the own box, given the global plan
             actions, plan = self.glob.plan
-            dv = self.rhc.act(k, dx, self.q_local, self.own.bounds(self.rhc.horizon(k), actions, plan))
+            g = self.glob.price(k, X[self.active].reshape(-1), self.slot, self.d_u) if self.priced else None
+            dv = self.rhc.act(k, dx, self.q_local, self.own.bounds(self.rhc.horizon(k), actions, plan),
+                              price=None if g is None else self.price_weight * g)
             self.last_slack = max(self.glob.last_slack, self.rhc.last_slack)
         mine = vbar.reshape(self.active.size, -1)[self.slot] if self.slot >= 0 else np.zeros(self.d_u)
         self.last_global = mine

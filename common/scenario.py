@@ -411,7 +411,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
         raise ConfigError("rhc.lambda", f"expected a number in (0, 1), found {lam}")
     bounds = rhc_raw.get("bounds", DEFAULT_ORDER[0])
     if chosen and data.get("populations"):
-        bounds = "announced"  # the sub-populations' own split (common/population_boxes.py)
+        bounds = "tight"  # the sub-populations' own boxes, with the price (common/population_boxes.py)
     if bounds not in BOUND_CONSTRUCTIONS:
         raise ConfigError("rhc.bounds", f"expected one of {', '.join(BOUND_CONSTRUCTIONS)}")
     rounds = _int(rhc_raw.get("rounds", 0), "rhc.rounds", 0)

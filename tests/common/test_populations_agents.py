@@ -65,8 +65,8 @@ def _random(seed: int, S: int, **kw: Any) -> Scenario:
     return from_dict(tables)
 
 
-def _announced(sc: Scenario) -> Scenario:
-    return sc.replace(rhc=dataclasses.replace(sc.rhc, bounds="announced", lam=0.1))
+def _announced(sc: Scenario, bounds: str = "announced") -> Scenario:
+    return sc.replace(rhc=dataclasses.replace(sc.rhc, bounds=bounds, lam=0.1))
 
 
 def _per_agent(sc: Scenario):
@@ -109,6 +109,11 @@ CASES = {
     "S=3 announced theorem3": lambda: _announced(_random(3002, 3, n=7, T=8, H=4,
                                                          constrained="theorem3",
                                                          recursively_feasible=True)),
+    # The tight split (the price of the global plan in every local problem).
+    "S=3 tight theorem3": lambda: _announced(_random(3002, 3, n=7, T=8, H=4, constrained="theorem3",
+                                                     recursively_feasible=True), "tight"),
+    "leader-follower-constrained tight": lambda: load(
+        "leader-follower-constrained", overrides={"team.n": 7, "rhc.bounds": "tight"}),
 }
 
 

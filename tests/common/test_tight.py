@@ -56,14 +56,14 @@ def test_an_explicit_bounds_value_is_kept(bounds: str) -> None:
     assert (sc.rhc.bounds, sc.rhc.bounds_chosen, sc.rhc.lam) == (bounds, False, 0.5)
 
 
-def test_sub_populations_default_to_their_announced_split() -> None:
+def test_sub_populations_default_to_their_tight_split() -> None:
     sc = load("leader-follower-constrained", overrides={"team.n": 5})
-    assert sc.rhc.bounds == "announced"
-    text_default = load("leader-follower-constrained").source.replace('bounds = "announced"\n', "")
+    assert sc.rhc.bounds == "announced"  # as the file says
     from deepteams.common.scenario import load_text
 
-    sc = load_text(text_default, overrides={"team.n": 5})
-    assert (sc.rhc.bounds, sc.rhc.bounds_chosen) == ("announced", True)
+    text = load("leader-follower-constrained").source.replace('bounds = "announced"\n', "")
+    sc = load_text(text, overrides={"team.n": 5})
+    assert (sc.rhc.bounds, sc.rhc.bounds_chosen) == ("tight", True)
 
 
 # ----------------------------------------------------------------------------- the caps
@@ -201,6 +201,55 @@ def test_rounds_close_part_of_the_gap_where_the_deep_box_binds() -> None:
         assert res.max_violation <= 1e-9 and res.max_slack <= 1e-7
         costs.append(res.cost)
     assert costs[1] < costs[0]
+
+
+# ----------------------------------------------------------------------------- sub-populations
+
+
+def _populated(theorem: str, seed: int, S: int, n: int, **rhc: Any) -> dict[str, Any]:
+    """``_tables`` split into S sub-populations with their own stable (A, I) and Q, R."""
+    t = _tables(theorem, seed, n=n)
+    rng = np.random.default_rng(seed + 7)
+    d = len(t["dynamics"]["A"])
+    t["populations"] = []
+    for s in range(S):
+        q, _ = np.linalg.qr(rng.standard_normal((d, d)))
+        M = rng.standard_normal((d, d))
+        t["populations"].append({"name": f"p{s}", "A": (rng.uniform(0.4, 0.9) * q).tolist(),
+                                 "B": np.eye(d).tolist(), "Q": (M @ M.T / d + 0.2 * np.eye(d)).tolist(),
+                                 **({"agents": n // S} if s < S - 1 else {})})
+    t["rhc"] = {"H": 4, **rhc}
+    return t
+
+
+@pytest.mark.parametrize("theorem", ["theorem2", "theorem3"])
+@given(seed=st.integers(0, 2**31 - 1), S=st.integers(1, 3), n=st.integers(3, 7),
+       lam=st.floats(0.02, 0.9))
+@settings(max_examples=80, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+def test_the_sub_populations_default_meets_every_constraint(theorem, seed, S, n, lam) -> None:
+    from deepteams.common.population_laws import simulate_populations
+
+    sc = from_dict(_populated(theorem, seed, S, n, **{"lambda": lam}))
+    assert sc.rhc.bounds == "tight"
+    res = simulate_populations(sc)
+    assert res.max_slack <= 1e-7
+    assert res.max_violation <= 1e-9
+
+
+def test_three_populations_within_five_percent_of_their_centralized_rhc() -> None:
+    """Measured: the announced split is +14.8 % and +2.4 % over the oracle on these two
+    scenarios (the paper's lambda = 0.5); the default (tight, with the price) is within 0.1 %."""
+    from deepteams.common.population_laws import simulate_populations
+
+    for theorem, seed in (("theorem2", 1), ("theorem3", 3)):
+        tables = _populated(theorem, seed, 3, 9, **{"lambda": 0.5})
+        tables["team"]["T"] = 20
+        tables["cost"]["s"] = (np.array(tables["cost"]["s"])[np.arange(20) % 10]).tolist()
+        sc = from_dict(tables)
+        new, cen = simulate_populations(sc), simulate_populations(sc, "centralized")
+        assert new.max_violation <= 1e-9 and cen.max_violation <= 1e-9
+        assert new.cost <= 1.05 * cen.cost, (theorem, seed, new.cost / cen.cost)
 
 
 # ----------------------------------------------------------------------------- the gaps
