@@ -8,7 +8,6 @@ described in :mod:`.layout`, the derived channels in :mod:`.channels`, the live 
 
 from __future__ import annotations
 
-import base64
 import json
 import time
 from collections import defaultdict
@@ -36,7 +35,13 @@ from deepteams.broker.recording.layout import (
     wire_schema,
 )
 from deepteams.broker.recording.live import LiveView
-from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, ChannelLimitError, LogWriter
+from deepteams.broker.recording.writer import (
+    RAW_SCHEMA,
+    RAW_SCHEMA_NAME,
+    ChannelLimitError,
+    LogWriter,
+    raw_message,
+)
 from deepteams.common.errors import ConfigError, LogError, ProtocolError
 from deepteams.common.scenario import Scenario
 from deepteams.common.wire import Deep, Event, Keys, Message, Report, Round, Shapes, State, decode
@@ -291,8 +296,8 @@ class Recorder:
         """The exact payload on ``raw/<key>`` (same times and sequence as its JSON)."""
         topic = raw_topic(key)
         self._ensure(topic, RAW_SCHEMA_NAME, RAW_SCHEMA, of_key=True)
-        data = {"encoding": "msgpack", "data": base64.b64encode(payload).decode("ascii")}
-        self.log.write(topic, data, log_time_ns=t_ns, publish_time_ns=publish_ns, sequence=seq)
+        self.log.write(topic, raw_message(payload), log_time_ns=t_ns, publish_time_ns=publish_ns,
+                       sequence=seq)
 
     def _derive(self, t_ns: int, key: str, msg: Message) -> None:
         try:

@@ -14,9 +14,10 @@ Durability (chunk size and flushing)
     else none.
 
 Raw payloads
-    ``write(..., raw=payload)`` also stores the original msgpack bytes, on a parallel channel
-    ``<topic>/raw`` (``RAW_SUFFIX``) with the same log time, publish time and sequence, as a JSON
-    object ``{"encoding": "msgpack", "data": "<base64>"}`` under schema ``deepteams.RawPayload``
+    The recorder stores each sample's original msgpack bytes on a parallel channel ``raw/<key>``
+    (deepteams.broker.recording.layout) with the same log time, publish time and sequence as its
+    typed message, as a JSON object ``{"encoding": "msgpack", "data": "<base64>"}``
+    (:func:`raw_message`) under schema ``deepteams.RawPayload``
     (``contentEncoding: base64``, which Foxglove decodes to bytes). Rejected alternatives:
     a ``raw_b64`` field inside the typed message pollutes the official ``foxglove.*`` messages;
     a channel with message encoding ``msgpack`` is smaller, but Foxglove has no msgpack decoder
@@ -56,11 +57,11 @@ from deepteams.version import __version__, provenance
 __all__ = [
     "CHUNK_SIZE",
     "FLUSH_INTERVAL_S",
-    "RAW_SUFFIX",
     "RAW_SCHEMA_NAME",
     "RAW_SCHEMA",
     "LogWriter",
     "decode_raw",
+    "raw_message",
     "compression",
 ]
 
@@ -70,7 +71,6 @@ CHUNK_SIZE = 64 * 1024
 FLUSH_INTERVAL_S = 0.2
 """Longest time, seconds, a written message waits in memory before reaching the OS."""
 
-RAW_SUFFIX = "/raw"
 RAW_SCHEMA_NAME = "deepteams.RawPayload"
 RAW_SCHEMA: dict[str, Any] = {
     "title": RAW_SCHEMA_NAME,
@@ -283,9 +283,8 @@ class LogWriter:
         log_time_ns: int,
         publish_time_ns: int | None = None,
         sequence: int = 0,
-        raw: bytes | None = None,
     ) -> None:
-        """Appends one message; ``raw`` (the original msgpack payload) goes to ``topic/raw``.
+        """Appends one message on a registered channel.
 
         ``publish_time_ns`` defaults to ``log_time_ns``; ``sequence`` is an MCAP uint32.
         """
@@ -296,17 +295,13 @@ class LogWriter:
         if not isinstance(sequence, int | np.integer) or not 0 <= sequence < _UINT32:
             raise LogError(f"{topic}: sequence {sequence!r} must be an integer in 0 .. 2**32-1")
         data = _encode(topic, message)
-        raw_data = None if raw is None else _encode(topic + RAW_SUFFIX, _raw_message(raw))
         with self._lock:
             self._check_open()
             info = self._channels.get(topic)
             if info is None:
                 raise LogError(f"{topic}: no such channel; call channel({topic!r}, ...) first")
-            raw_id = None if raw_data is None else self._raw_channel(topic)
             self._writer.add_message(info.id, log_time, data, publish_time, int(sequence))
-            if raw_id is not None and raw_data is not None:
-                self._writer.add_message(raw_id, log_time, raw_data, publish_time, int(sequence))
-            self.messages_written += 1 + (raw_data is not None)
+            self.messages_written += 1
             if (
                 self._flush_interval is not None
                 and time.monotonic() - self._last_flush >= self._flush_interval
@@ -402,17 +397,9 @@ class LogWriter:
         self._channels[topic] = _ChannelInfo(channel_id, schema_name, schema_data)
         return channel_id
 
-    def _raw_channel(self, topic: str) -> int:
-        raw_topic = topic + RAW_SUFFIX
-        info = self._channels.get(raw_topic)
-        if info is not None and info.schema_name == RAW_SCHEMA_NAME:
-            return info.id
-        data = json.dumps(RAW_SCHEMA, separators=(",", ":")).encode()
-        meta = {"raw_of": topic, "payload_encoding": "msgpack"}
-        return self._register(raw_topic, RAW_SCHEMA_NAME, data, meta)
 
-
-def _raw_message(raw: bytes) -> dict[str, str]:
+def raw_message(raw: bytes) -> dict[str, str]:
+    """The JSON form of a raw payload (schema ``deepteams.RawPayload``; :func:`decode_raw`)."""
     if not isinstance(raw, bytes | bytearray | memoryview):
         raise LogError(f"raw must be the payload bytes, not {type(raw).__name__}")
     return {"encoding": "msgpack", "data": base64.b64encode(raw).decode("ascii")}

@@ -19,7 +19,7 @@ import pytest
 from deepteams.broker import foxglove
 from deepteams.broker.recording.reader import read_messages
 from deepteams.broker.recording.recover import recover
-from deepteams.broker.recording.writer import LogWriter
+from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, LogWriter, raw_message
 from deepteams.common.errors import DimensionError, LogError
 
 NODE_DIR = Path(__file__).resolve().parents[1] / "node"
@@ -223,6 +223,7 @@ def write_run(path: Path, *, steps: int = 20, chunk_size: int = 64 * 1024) -> in
         log.channel("/scene3d", foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE))
         log.channel("/log", foxglove.LOG, foxglove.json_schema(foxglove.LOG))
         log.channel("/agents", "deepteams.test.AgentState", AGENT_SCHEMA)
+        log.channel("raw/agents", RAW_SCHEMA_NAME, RAW_SCHEMA)
         log.add_metadata("run", {"scenario": "conformance"})
         for k in range(steps):
             t = 1_700_000_000_000_000_000 + k * 50_000_000
@@ -250,7 +251,8 @@ def write_run(path: Path, *, steps: int = 20, chunk_size: int = 64 * 1024) -> in
             log.write("/log", foxglove.log_message(t, level, "broker", f"step {k}"), log_time_ns=t)
             for i in range(6):
                 message = {"agent": i, "x": x[i], "attacked": i in attacked}
-                log.write("/agents", message, log_time_ns=t, sequence=i, raw=bytes([0x90 + i]))
+                log.write("/agents", message, log_time_ns=t, sequence=i)
+                log.write("raw/agents", raw_message(bytes([0x90 + i])), log_time_ns=t, sequence=i)
         return log.messages_written
 
 
@@ -268,7 +270,7 @@ def test_a_deepteams_log_passes_foxglove_conformance(node: str, tmp_path: Path) 
     assert report["errors"] == [] and rc == 0
     assert report["reader"] == "indexed" and report["finished"]
     assert report["messages"] == written == report["validated"]
-    assert report["channels"] == 6  # /tf, /scene, /scene3d, /log, /agents, /agents/raw
+    assert report["channels"] == 6  # /tf, /scene, /scene3d, /log, /agents, raw/agents
 
 
 def test_truncated_and_recovered_logs_pass(node: str, tmp_path: Path) -> None:

@@ -23,7 +23,7 @@ from mcap.reader import make_reader
 from deepteams.agents.cli import main
 from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
 from deepteams.broker.recording.recover import recover
-from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, RAW_SUFFIX, LogWriter, decode_raw
+from deepteams.broker.recording.writer import RAW_SCHEMA, RAW_SCHEMA_NAME, LogWriter, decode_raw, raw_message
 from deepteams.common.errors import LogError
 
 STATE_SCHEMA: dict[str, Any] = {
@@ -158,12 +158,14 @@ def test_metadata_and_attachments_round_trip(tmp_path: Path) -> None:
 def test_raw_payload_is_kept_on_a_parallel_channel(tmp_path: Path) -> None:
     path = tmp_path / "raw.mcap"
     payloads = [bytes([0x82, 0xA1, 0x78, k, 0xC4, 0x02, 0x00, 0xFF]) for k in range(5)]
-    with LogWriter(path) as log:
+    with LogWriter(path) as log:  # as the recorder writes them: raw/<key> beside the typed channel
         log.channel("/state", "deepteams.test.State", STATE_SCHEMA)
+        log.channel("raw/state", RAW_SCHEMA_NAME, RAW_SCHEMA)
         for k, raw in enumerate(payloads):
-            log.write("/state", state(k), log_time_ns=k, publish_time_ns=k + 1, sequence=k, raw=raw)
+            log.write("/state", state(k), log_time_ns=k, publish_time_ns=k + 1, sequence=k)
+            log.write("raw/state", raw_message(raw), log_time_ns=k, publish_time_ns=k + 1, sequence=k)
     typed = list(read_messages(path, topics=["/state"]))
-    raws = list(read_messages(path, topics=["/state" + RAW_SUFFIX]))
+    raws = list(read_messages(path, topics=["raw/state"]))
     assert [m.schema_name for m in raws] == [RAW_SCHEMA_NAME] * 5
     assert [decode_raw(m.message) for m in raws] == payloads
     assert [(m.log_time_ns, m.publish_time_ns, m.sequence) for m in raws] == [
