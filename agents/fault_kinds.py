@@ -137,7 +137,7 @@ def _group_exited(s: Supervised, name: str, code: int) -> str | None:
 
 def _agent_exited(s: Supervised, name: str, code: int) -> str | None:
     i = first_id(name)
-    server_up = s.consensus or "broker" in s.children.pids.values()
+    server_up = s.consensus or "server" in s.children.pids.values()
     if i in s.launch and s.faults.may_restart(i) and server_up:
         s.faults.agent_died(i, code, last_step(s.structure, s.out, i), s.killed_at(i), "restarted")
         pid = s.launch[i]()
@@ -150,7 +150,7 @@ def _agent_exited(s: Supervised, name: str, code: int) -> str | None:
 
 
 KINDS: tuple[Kind, ...] = (
-    Kind("server", lambda s, name: name == "broker", _server_exited),
+    Kind("server", lambda s, name: name == "server", _server_exited),
     Kind("group", lambda s, name: name.startswith("agents "), _group_exited),
     Kind("agent", lambda s, name: name.startswith("agent "), _agent_exited),
 )

@@ -194,7 +194,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                                         # open until the recorder has finished (below)
                                         hold_s=(opts.timeout + server_hold_s(sc.n)
                                                 if opts.record and not predicted else 0.0))
-            children.add(fork_child(lambda: serve(broker_opts), [r_fd]), "broker")
+            children.add(fork_child(lambda: serve(broker_opts), [r_fd]), "server")
             faults.started("server", next(iter(children.pids)))
             if not predicted:  # a new server resumes from the agents' registrations and states
                 launch_server = functools.partial(fork_child, lambda: serve(broker_opts), [r_fd])
@@ -247,7 +247,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
         while children.pids:
             if interrupted["flag"]:
                 break
-            if ended and set(children.pids.values()) == {"broker"}:
+            if ended and set(children.pids.values()) == {"server"}:
                 break  # every agent is gone: the recorder drains, then the server closes (below)
             ready, _, _ = select.select([r_fd], [], [], 0.02 if ended else 0.1)  # (the last exits)
             if ready:
@@ -270,7 +270,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
             if nemesis is not None:
                 targets = dict(agent_pids(children))
                 for p, nm in children.pids.items():
-                    if nm == "broker":
+                    if nm == "server":
                         targets["server"] = p
                 if recorder:
                     targets["recorder"] = recorder[-1]
@@ -284,7 +284,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
         if nemesis is not None:
             nemesis.release()
         if ended:  # the recorder first, while the server holds the router its tail comes through
-            children.stop_all(keep=("broker",))
+            children.stop_all(keep=("server",))
             stop_recorder(recorder, sc.n)
             children.stop_all()
         else:  # a failure or a stop mid-run: the server's stop and Report go to the recorder too
