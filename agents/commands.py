@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -110,7 +111,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(_human(summary))
-    return {"finished": 0, "interrupted": 130}.get(summary["status"], 1)  # stopped, failed: 1
+    if summary["status"] == "interrupted":  # 128 + the signal: SIGINT 130, SIGTERM 143, SIGHUP 129
+        return 128 + int(getattr(signal.Signals, summary.get("signal") or "SIGINT", signal.SIGINT))
+    return 0 if summary["status"] == "finished" else 1  # stopped, failed: 1
 
 
 def cmd_study(args: argparse.Namespace) -> int:

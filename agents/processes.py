@@ -95,6 +95,9 @@ def fork_child(target: Callable[[], int], close_fds: list[int]) -> int:
         try:
             signal.signal(signal.SIGINT, signal.SIG_DFL)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            # A closed terminal hangs up the whole process group: the supervisor ends the run
+            # in order (a SIGTERM each, the recorder last), so its children do not die of it.
+            signal.signal(signal.SIGHUP, signal.SIG_IGN)
             die_with_parent(parent)
             for fd in close_fds:
                 with contextlib.suppress(OSError):  # closed in the parent since (a restart)

@@ -138,13 +138,15 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
     t0 = time.time()
     t0m = time.monotonic()
     children = Children()
-    interrupted = {"flag": False}
+    interrupted: dict = {"flag": False, "signal": None}
 
     def on_signal(signum, _frame) -> None:
+        # SIGINT (Ctrl-C), SIGTERM, SIGHUP (the terminal or ssh session closed): the run ends
+        # as after Ctrl-C, its summary written, its recording closed; exit 128 + the signal.
         interrupted["flag"] = True
+        interrupted["signal"] = interrupted["signal"] or signal.Signals(signum).name
 
-    old_int = signal.signal(signal.SIGINT, on_signal)
-    old_term = signal.signal(signal.SIGTERM, on_signal)
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     topology = None
     if opts.mode == "consensus":
         from deepteams.consensus.protocol import build_topology
@@ -290,13 +292,15 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
         else:  # a failure or a stop mid-run: the server's stop and Report go to the recorder too
             children.stop_all()
             stop_recorder(recorder, sc.n)
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
         os.close(r_fd)
         if w_fd >= 0:
             os.close(w_fd)
     status = "interrupted" if interrupted["flag"] else ("failed" if failure else "finished")
     summary = summarize(structure, out, run, opts, status, failure, t0, t_forked, endpoint)
+    if interrupted["flag"]:
+        summary["signal"] = interrupted["signal"]
     if summary["status"] == "finished" and any(s.startswith("stopped") for s in summary["agent_status"]):
         summary["status"] = "stopped"  # a stop message ended the run early: never "finished"
     faults.poll()
