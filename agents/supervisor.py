@@ -61,12 +61,13 @@ from deepteams.agents.processes import (
     wait_ready,
 )
 from deepteams.agents.summary import hung_faults, summarize
-from deepteams.common.errors import ConfigError
+from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
+from deepteams.common.wire import Keys
 
 __all__ = ["RunOptions", "supervise", "new_run_id", "ON_LOSS", "on_loss_policy"]
 
@@ -109,6 +110,10 @@ def supervise(opts: RunOptions) -> dict:
         raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode "
                           "without --secure (one process holds one identity and one session)")
     run = opts.run or new_run_id()
+    try:  # before anything is created: the id names a folder and every key of the run
+        Keys(run)
+    except ProtocolError as exc:
+        raise ConfigError("--run", str(exc)) from None
     out = Path(opts.out) if opts.out else Path("logs") / run
     run_dir = RunDir(out)
     run_dir.claim()  # this run owns the directory (ConfigError if another live run has it)

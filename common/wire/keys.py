@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 from deepteams.common.errors import ProtocolError
 from deepteams.common.wire.messages import CLOUD, SUPERVISOR
 
 __all__ = ["Keys"]
+
+_RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 @dataclass(frozen=True)
 class Keys:
@@ -17,8 +20,9 @@ class Keys:
     root: str = field(init=False)
 
     def __post_init__(self) -> None:
-        if not self.run or any(c in self.run for c in "/*$#?") or self.run != self.run.strip():
-            raise ProtocolError(f"run id {self.run!r} must be a non-empty word without / * $ # ?")
+        if not isinstance(self.run, str) or not _RUN_ID.fullmatch(self.run):
+            raise ProtocolError(f"run id {self.run!r}: expected 1 to 128 letters, digits, '.', '_' or '-', "
+                                "starting with a letter or digit (it is a Zenoh key chunk and a folder name)")
         object.__setattr__(self, "root", f"deepteams/{self.run}")
 
     @classmethod

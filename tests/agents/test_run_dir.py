@@ -71,3 +71,21 @@ def test_a_dead_runs_lock_is_taken_over(tmp_path: Path) -> None:
     assert not _alive(dead.proc.pid)
     summary = run_json("run", "example1-constrained", "--n", "4", "--steps", "10", "--out", str(tmp_path))
     assert summary["status"] == "finished" and summary["recording"]["complete"]
+
+
+@pytest.mark.parametrize("run_id", ["..", "../escape", "a/b", "*", "**", "x" * 300, "-x"])
+def test_a_run_id_that_is_not_one_word_is_refused_before_anything_is_created(run_id: str,
+                                                                              tmp_path: Path) -> None:
+    """Before: ``..`` wrote the run into the current directory, ``../escape`` outside logs/,
+    ``a/b`` nested folders, ``*`` failed after the fork with folders left, 300 characters died
+    with an ENAMETOOLONG traceback."""
+    cwd = tmp_path / "here"
+    cwd.mkdir()
+    launched = Launched("run", "example1", "--n", "2", "--steps", "3", "--run", run_id, "--no-progress",
+                        cwd=cwd)
+    try:
+        code, _, err = launched.wait(60)
+    finally:
+        launched.close()
+    assert code == 2 and "--run" in err and "Traceback" not in err, err
+    assert [p.name for p in tmp_path.rglob("*")] == ["here"]  # nothing made, here or above

@@ -32,9 +32,9 @@ def session_members(sid: int) -> list[int]:
 class Launched:
     """A ``deepteams`` command in its own session; ``close()`` kills whatever is left."""
 
-    def __init__(self, *args: str, env: dict | None = None) -> None:
+    def __init__(self, *args: str, env: dict | None = None, cwd: Path | None = None) -> None:
         self.proc = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, start_new_session=True,
+                                     text=True, start_new_session=True, cwd=cwd,
                                      env={**os.environ, **(env or {})})
         self.sid = self.proc.pid
 
