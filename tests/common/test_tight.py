@@ -275,3 +275,16 @@ def test_the_default_is_within_the_issues_targets_of_centralized() -> None:
             new, cen = simulate(sc), simulate(sc, "centralized")
             assert new.max_violation <= 1e-9
             assert new.cost <= 1.01 * cen.cost, (theorem, seed, new.cost / cen.cost)
+
+
+def test_rounds_are_refused_where_they_do_not_run() -> None:
+    from deepteams.common.errors import ConfigError
+    from deepteams.common.scenario import load_text
+
+    with pytest.raises(ConfigError, match="rhc.rounds"):
+        from_dict(_tables("theorem2", 1, bounds="theorem2", rounds=1))
+    with pytest.raises(ConfigError, match="rhc.rounds"):
+        load_text(load("leader-follower-constrained").source.replace("[rhc]", "[rhc]\nrounds = 1"))
+    sc = from_dict(_tables("theorem2", 1, rounds=1))
+    with pytest.raises(ConfigError, match="rhc.rounds"):
+        structure_of(sc).check_runtime("broadcast", "decomposed")
