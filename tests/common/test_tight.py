@@ -288,3 +288,22 @@ def test_rounds_are_refused_where_they_do_not_run() -> None:
     sc = from_dict(_tables("theorem2", 1, rounds=1))
     with pytest.raises(ConfigError, match="rhc.rounds"):
         structure_of(sc).check_runtime("broadcast", "decomposed")
+
+
+@pytest.mark.parametrize("theorem", ["theorem2", "theorem3"])
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 6), lam=st.floats(0.02, 0.9))
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+def test_the_default_keeps_the_action_boxes_for_any_dynamics(theorem, seed, n, lam) -> None:
+    """Random (often unstable) plants without state boxes, deep action box at 0.3 of the agents':
+    every action box is nonempty whatever the plan and the price, and the projection on the own
+    box makes Problem 2's action constraints exact."""
+    t = random_tables(np.random.default_rng(seed), n=n, T=8, H=4, lam=lam, constrained=theorem)
+    c = t["constraints"]
+    for key in ("x_min", "x_max", "xbar_min", "xbar_max"):
+        c.pop(key)
+    c["ubar_min"], c["ubar_max"] = [0.3 * v for v in c["u_min"]], [0.3 * v for v in c["u_max"]]
+    del t["rhc"]["bounds"]
+    res = simulate(from_dict(t))
+    assert res.max_slack == 0.0
+    assert res.max_violation <= 1e-15
