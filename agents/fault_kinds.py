@@ -157,18 +157,27 @@ KINDS: tuple[Kind, ...] = (
 
 
 def on_exit(s: Supervised, name: str, code: int) -> str | None:
-    """Child ``name`` exited with ``code`` != 0: its kind's handler (a failure's text, or None)."""
+    """Child ``name`` exited with ``code`` != 0: its kind's handler (a failure's text, or None).
+    A run directory that can no longer be written ends the run, naming the path and the cause:
+    a restart would fail the same way."""
+    broken = RunDir(s.out).unwritable()
+    if broken is not None:
+        return f"{name} exited with code {code}; the run cannot go on: {broken}"
     for kind in KINDS:
         if kind.owns(s, name):
             return kind.exited(s, name, code)
     return f"{name} exited with code {code}"
 
 
-def recorder_exited(s: Supervised, run_dir: RunDir) -> None:
+def recorder_exited(s: Supervised, run_dir: RunDir) -> str | None:
     """The recorder of the last segment exited (killed, or rolled after a server restart): its
-    file recovered, a new recorder into the next segment."""
+    file recovered, a new recorder into the next segment. A failure's text when the run cannot
+    go on (its directory can no longer be written)."""
     if s.launch_recorder is None or not s.faults.may_restart(RECORDER):
-        return
+        return None
+    broken = run_dir.unwritable()
+    if broken is not None:
+        return f"the recorder exited; the run cannot go on: {broken}"
     killed = s.killed_at(RECORDER)
     segment = len(s.recorder)
     detected = time.time()  # before the killed file's recovery, which takes a while
@@ -178,3 +187,4 @@ def recorder_exited(s: Supervised, run_dir: RunDir) -> None:
     s.recorder.append(s.launch_recorder(segment=segment))
     s.faults.recorder_ready()  # it has subscribed: nothing published from now on is missed
     s.faults.started("recorder", s.recorder[-1])
+    return None

@@ -66,6 +66,7 @@ class Faults:
     def __init__(self, out: Path, restarts: int, run: str = "") -> None:
         self.out, self.restarts = out, restarts
         self.dir = RunDir(out)
+        self.io_error: str | None = None  # why the run directory could not be written
         # The supervisor's journal: the fault log and the agents lost for good (facts).
         self.journal = Journal(self.dir.supervisor, run, fresh=False)
         self.entries: list[dict] = []
@@ -86,13 +87,18 @@ class Faults:
             self.write()
 
     def write(self) -> None:
-        replace_text(self.dir.pids, json.dumps(self.pids))
+        try:
+            replace_text(self.dir.pids, json.dumps(self.pids))
+        except OSError as exc:  # a full disk: the run ends (the supervisor checks io_error)
+            self.io_error = f"{self.dir.pids}: {exc.strerror or exc}"
 
     def save(self) -> None:
         """The entries so far, the fact ``faults`` of the supervisor's journal (at every change;
         the recorder logs them, deepteams analyze reads them)."""
         self.journal.fact("faults", json.dumps(self.entries).encode())
         self.journal.flush()
+        if self.journal.failed is not None:
+            self.io_error = self.journal.failed
 
     def may_restart(self, agent: int) -> bool:
         return self.restarted.get(agent, 0) < self.restarts

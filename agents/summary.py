@@ -149,8 +149,11 @@ def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, s
         summary["error"] = failure
     if "error" in broker:
         summary["error"] = broker["error"]
-    save_trajectory(RunDir(out).trajectory, x, u, xbar, sc.s, sc.attacked_agents, summary,
-                    present=present if losses else None, xhat=xhat if np.isfinite(xhat).any() else None)
+    try:
+        save_trajectory(RunDir(out).trajectory, x, u, xbar, sc.s, sc.attacked_agents, summary,
+                        present=present if losses else None, xhat=xhat if np.isfinite(xhat).any() else None)
+    except OSError as exc:  # a full disk, the folder gone: the summary still says what happened
+        summary["trajectory_error"] = f"{RunDir(out).trajectory}: {exc.strerror or exc}"
     if broker:
         summary["server"] = broker  # what broker.json held (the cloud server's own summary)
     return summary

@@ -269,11 +269,15 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
             for name, code in children.reap():
                 if code != 0 and failure is None:
                     failure = on_exit(sup, name, code)
+            if failure is None and faults.io_error is not None:
+                failure = f"the run cannot go on: {faults.io_error}"
             if failure:
                 break
             faults.poll()
             if recorder and exited(recorder[-1]):
-                recorder_exited(sup, run_dir)
+                failure = recorder_exited(sup, run_dir)
+                if failure:
+                    break
             if nemesis is not None:
                 targets = dict(agent_pids(children))
                 for p, nm in children.pids.items():
@@ -317,5 +321,8 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
         summary["certs"], summary["certs_s"] = str(certs), certs_s
     summary["recording"] = recording_totals(out, len(recorder)) if opts.record else None
     summary["wall_s"] = time.time() - t0
-    replace_text(run_dir.summary, json.dumps(summary, indent=1))
+    try:
+        replace_text(run_dir.summary, json.dumps(summary, indent=1))
+    except OSError as exc:  # a full disk, the folder gone: the summary is still returned (--json)
+        print(f"deepteams run: cannot write {run_dir.summary}: {exc.strerror or exc}", file=sys.stderr)
     return summary

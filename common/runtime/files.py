@@ -12,6 +12,10 @@ def replace_text(path: str | Path, text: str) -> Path:
     it, so a reader (or a crash) sees the old file or the new one, never half of one."""
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(p)
+    try:
+        tmp.write_text(text)
+        tmp.replace(p)
+    except OSError:  # a full disk: no half-written .tmp left behind
+        tmp.unlink(missing_ok=True)
+        raise
     return p

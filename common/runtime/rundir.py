@@ -88,6 +88,19 @@ class RunDir:
         old = (self.root / "agents").is_dir() or (self.root / "faults.json").exists()
         return old and not self.state.is_dir()
 
+    def unwritable(self, reserve: int = 256 * 1024) -> str | None:
+        """Why a run cannot go on writing here (the folder gone or read-only, less than
+        ``reserve`` bytes free), naming the path; None when it can."""
+        try:
+            st = os.statvfs(self.root)
+        except OSError as exc:
+            return f"{self.root}: {exc.strerror or exc}"
+        if not os.access(self.root, os.W_OK) or not os.access(self.state, os.W_OK):
+            return f"{self.root}: not writable"
+        if st.f_bavail * st.f_frsize < reserve:
+            return f"{self.root}: no space left on device ({st.f_bavail * st.f_frsize} bytes free)"
+        return None
+
     # -- ownership
     def claim(self) -> None:
         """Own the directory for this run (an exclusive lock on the supervisor's journal, kept
