@@ -33,10 +33,11 @@ from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
 from deepteams.broker.replay import iter_raw, segments
-from deepteams.common.errors import LogError, ProtocolError
+from deepteams.common.errors import ConfigError, LogError, ProtocolError
 from deepteams.common.gauge import deep
 from deepteams.common.noise import agent_noise
 from deepteams.common.runtime.results import Trajectory
+from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import lost_with_killed
 from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure, structure_of
@@ -114,7 +115,13 @@ def analyze(path: str | Path) -> dict[str, Any]:
     in total and per step (``*_per_step``, shape (T,); traffic outside steps 0..T-1 apart).
     """
     path = Path(path)
-    files = segments(path)
+    try:
+        files = segments(path)
+    except ConfigError as exc:  # no recording: say at least how the run ended, if it did
+        ended = RunDir(path).ended() if path.is_dir() else None
+        if ended is None:
+            raise
+        raise ConfigError(exc.field, f"{exc.problem}; the run: {ended}") from None
     meta = read_metadata(files[0])
     keys = Keys(_run_id(meta, files[0]))
     sc = scenario_from_metadata(meta)
@@ -205,6 +212,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
         "lost_with_killed_senders": lost_killed,
         "recorder_complete": None if recorder is None else recorder.get("complete"),
         "events": events, "traffic": traffic,
+        "run_ended": RunDir(path).ended() if path.is_dir() else None,
         "x": x, "u": u, "xbar": xbar, "xbar_broadcast": xbar_b,
     }
 

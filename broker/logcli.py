@@ -110,6 +110,8 @@ def _human(res: dict) -> str:
         f"  {res['messages']} messages, {res['bytes']} bytes, {res['malformed']} malformed, "
         f"{res['missing']} missing against the senders' reports",
     ]
+    if res.get("run_ended"):
+        lines.append(f"  run: {res['run_ended']}")
     groups: dict[str, list[int]] = {}
     for key, t in res["traffic"].items():
         parts = key.split("/")

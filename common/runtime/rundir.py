@@ -133,6 +133,26 @@ class RunDir:
                 pass
         return "unknown"
 
+    def ended(self) -> str | None:
+        """How the run of this directory ended, as the files say: None with a summary (it says
+        it); else whether its supervisor is still running (it holds the directory) or vanished
+        without a summary (killed with SIGKILL, or a crash). For ``deepteams analyze``."""
+        if self.summary.exists() or not self.supervisor.exists():
+            return None
+        holder = self._holder()
+        try:
+            fd = os.open(self.supervisor, os.O_RDONLY)
+        except OSError:
+            return None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return f"still running (supervisor pid {holder})"
+        finally:
+            os.close(fd)
+        return (f"the supervisor (pid {holder}) vanished without a summary: killed (SIGKILL) or "
+                "crashed; the recording and the journals hold what the run did")
+
     def clear_state(self) -> None:
         """A fresh run in this directory: an earlier run's journals go (the lock stays)."""
         for f in self.journals():

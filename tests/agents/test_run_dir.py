@@ -17,6 +17,7 @@ import pytest
 from tests_agents_procs import Launched, run_json, wait_for
 
 from deepteams.broker.analysis import analyze
+from deepteams.common.runtime.rundir import RunDir
 
 pytestmark = pytest.mark.processes
 
@@ -43,6 +44,7 @@ def test_a_second_run_in_the_same_directory_is_refused_and_the_first_is_intact(t
         assert code == 2, err
         assert str(tmp_path) in err and f"pid {first.proc.pid}" in err, err
         assert first.proc.poll() is None  # still running: nothing of it was touched
+        assert RunDir(tmp_path).ended() == f"still running (supervisor pid {first.proc.pid})"
         code, out, err = first.wait(240)
         assert code == 0, err[-2000:]
     finally:
@@ -59,7 +61,7 @@ def test_a_second_run_in_the_same_directory_is_refused_and_the_first_is_intact(t
 def test_a_dead_runs_lock_is_taken_over(tmp_path: Path) -> None:
     dead = Launched(*SLOW, "--out", str(tmp_path))
     try:
-        wait_for(lambda: (tmp_path / "pids.json").exists(), 60, "the run's pids.json")
+        wait_for(lambda: (tmp_path / "state" / "agent-0.jnl").exists(), 60, "the run's first state")
         os.kill(dead.proc.pid, signal.SIGKILL)  # the supervisor dies; its children follow it
         dead.proc.wait(timeout=30)
         deadline = time.monotonic() + 30
@@ -69,8 +71,12 @@ def test_a_dead_runs_lock_is_taken_over(tmp_path: Path) -> None:
     finally:
         dead.close()
     assert not _alive(dead.proc.pid)
+    # deepteams analyze says why the run ended (before: nothing did).
+    ended = analyze(tmp_path)["run_ended"]
+    assert ended is not None and "vanished" in ended and str(dead.proc.pid) in ended, ended
     summary = run_json("run", "example1-constrained", "--n", "4", "--steps", "10", "--out", str(tmp_path))
     assert summary["status"] == "finished" and summary["recording"]["complete"]
+    assert analyze(tmp_path)["run_ended"] is None  # its summary says how it ended
 
 
 @pytest.mark.parametrize("run_id", ["..", "../escape", "a/b", "*", "**", "x" * 300, "-x"])
