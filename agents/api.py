@@ -201,12 +201,16 @@ def run(scenario: Scenario | str | os.PathLike[str], *, mode: str = "broadcast",
     ``mode`` is broadcast, consensus or predicted; ``out`` the run directory (default
     ``logs/<run id>``); ``options`` are ``deepteams run``'s flags as keywords (``n``, ``steps``,
     ``rounds``, ``topology``, ``restarts``, ``nemesis``, ``record``, ``progress``, ...; default
-    ``progress=False``). The process must be the main thread of its program (signals).
+    ``progress=False``). Call it from the main thread of a process that has not opened a Zenoh
+    session itself: the run forks its processes from this one (a Jupyter kernel is such a
+    process).
 
-    >>> import deepteams, tempfile
-    >>> s = deepteams.run("example1", n=3, steps=4, record=False, out=tempfile.mkdtemp())
-    >>> s.status, s.n, s.T, abs(s.cost - deepteams.solve("example1", n=3, steps=4).cost) < 1e-9
-    ('finished', 3, 4, True)
+    Example (the tests run it in a fresh process)::
+
+        import deepteams, tempfile
+        s = deepteams.run("example1", n=3, steps=4, record=False, out=tempfile.mkdtemp())
+        assert (s.status, s.n, s.T) == ("finished", 3, 4)
+        assert abs(s.cost - deepteams.solve("example1", n=3, steps=4).cost) < 1e-9
     """
     from deepteams.agents.commands import run_options
     from deepteams.agents.supervisor import supervise
@@ -255,14 +259,18 @@ class Run:
 def read_run(run_dir: str | os.PathLike[str]) -> Run:
     """A run directory read back (what ``deepteams run --out RUN_DIR`` wrote).
 
-    >>> import deepteams, tempfile
-    >>> d = tempfile.mkdtemp()
-    >>> s = deepteams.run("example1", n=3, steps=4, out=d)
-    >>> r = deepteams.read_run(d)
-    >>> r.summary["cost"] == s.cost, r.x.shape, r.summary["version"] == deepteams.__version__
-    (True, (4, 3, 2), True)
-    >>> sum(1 for _ in r.messages()) > 0
-    True
+    Example (the tests run it in a fresh process)::
+
+        import deepteams, tempfile
+        d = tempfile.mkdtemp()
+        s = deepteams.run("example1", n=3, steps=4, out=d)
+        r = deepteams.read_run(d)
+        assert r.summary["cost"] == s.cost and r.x.shape == (4, 3, 2)
+        assert r.summary["version"] == deepteams.__version__
+        assert r.metadata()["deepteams.run"]["version"] == deepteams.__version__
+        states = [m.message for m in r.messages()  # the decoded channels (raw/... the bytes)
+                  if m.topic.startswith("deepteams/") and m.topic.endswith("/state")]
+        assert len(states) == 3 * 4 and (states[0]["type"], len(states[0]["x"])) == ("State", 2)
     """
     d = Path(run_dir)
     if not d.is_dir():

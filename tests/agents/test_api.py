@@ -177,13 +177,39 @@ def test_top_level_names_and_a_light_import() -> None:
 
 @pytest.mark.processes
 def test_a_run_with_overrides_records_the_scenario_that_ran(tmp_path: Path) -> None:
-    """The recorder loads the scenario again from its text: the overrides must be in it."""
-    sc = deepteams.load("example1-constrained", n=6, steps=8, overrides={"cost.s": [1.0, 0.5]})
-    s = deepteams.run(sc, out=tmp_path)
-    assert s.status == "finished" and abs(s.cost - deepteams.solve(sc).cost) <= 1e-9
+    """The recorder loads the scenario again from its text: the overrides must be in it. (The run
+    in a fresh process, as every run of these tests: see the test below.)"""
+    code = ("import deepteams, json, sys\n"
+            "sc = deepteams.load('example1-constrained', n=6, steps=8, overrides={'cost.s': [1.0, 0.5]})\n"
+            "s = deepteams.run(sc, out=sys.argv[1])\n"
+            "print(json.dumps([s.status, s.cost, deepteams.solve(sc).cost]))\n")
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True,
+                       timeout=300, stdin=subprocess.DEVNULL, start_new_session=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    status, cost, ref = json.loads(p.stdout)
+    assert status == "finished" and abs(cost - ref) <= 1e-9
+    s = deepteams.read_run(tmp_path).summary
+    assert s["cost"] == cost
     p = subprocess.run([sys.executable, "-m", "deepteams.agents.cli", "analyze", str(tmp_path),
                         "--json"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
-    assert json.loads(p.stdout)["cost"] == pytest.approx(s.cost, rel=1e-12)
+    assert json.loads(p.stdout)["cost"] == pytest.approx(cost, rel=1e-12)
     base = deepteams.solve("example1-constrained", n=6, steps=8).cost
-    assert abs(base - s.cost) > 1.0  # another target: another scenario (analyze computed 139.6)
+    assert abs(base - cost) > 1.0  # another target: another scenario (analyze computed 139.6)
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize("name", ["run", "read_run"])
+def test_the_docstring_examples_of_run_and_read_run(name: str, tmp_path: Path) -> None:
+    """Not doctests: a run forks its processes, which a test process that has opened Zenoh
+    sessions itself must not do; each runs in a fresh process here."""
+    import inspect
+    import textwrap
+
+    from deepteams.agents import api
+
+    doc = inspect.getdoc(getattr(api, name))
+    code = textwrap.dedent(doc.split("Example (the tests run it in a fresh process)::\n", 1)[1])
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=300, stdin=subprocess.DEVNULL, start_new_session=True)
+    assert p.returncode == 0, p.stderr[-3000:]
