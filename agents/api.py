@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from deepteams.agents.scenario_tools import load_scenario, problems
-from deepteams.common.errors import ConfigError, DeepTeamsError
+from deepteams.common.errors import ConfigError, DeepTeamsError, RunError
 from deepteams.common.scenario import Scenario
 from deepteams.common.simulate import simulate
 
@@ -201,9 +202,9 @@ def run(scenario: Scenario | str | os.PathLike[str], *, mode: str = "broadcast",
     ``mode`` is broadcast, consensus or predicted; ``out`` the run directory (default
     ``logs/<run id>``); ``options`` are ``deepteams run``'s flags as keywords (``n``, ``steps``,
     ``rounds``, ``topology``, ``restarts``, ``nemesis``, ``record``, ``progress``, ...; default
-    ``progress=False``). Call it from the main thread of a process that has not opened a Zenoh
-    session itself: the run forks its processes from this one (a Jupyter kernel is such a
-    process).
+    ``progress=False``). The run forks its processes from this one (a Jupyter kernel works);
+    from a process whose Zenoh runtime is already running (it opened a session itself), where
+    a fork would hang, the run is supervised from a fresh process instead (about a second more).
 
     Example (the tests run it in a fresh process)::
 
@@ -219,7 +220,81 @@ def run(scenario: Scenario | str | os.PathLike[str], *, mode: str = "broadcast",
     sc = _scenario(scenario, n, steps)
     name = sc.name if isinstance(scenario, Scenario) else os.fspath(scenario)
     args = run_namespace(name, mode, out, options)
-    return RunSummary(supervise(run_options(args, sc)))
+    opts = run_options(args, sc)
+    if not zenoh_runtime_started():
+        return RunSummary(supervise(opts))
+    return RunSummary(_supervise_in_a_fresh_process(opts))
+
+
+# Zenoh's runtime threads (named by zenoh): once one runs, a forked child's session hangs.
+_ZENOH_THREADS = re.compile(r"^(acc|app|net|rx|tx)-\d+$")
+
+
+def zenoh_runtime_started() -> bool:
+    """Whether this process runs Zenoh's runtime threads (it opened a session; they outlive
+    it), read from /proc (False where there is none)."""
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return False
+    for t in tasks:
+        try:
+            name = Path(f"/proc/self/task/{t}/comm").read_text().strip()
+        except OSError:
+            continue
+        if _ZENOH_THREADS.match(name):
+            return True
+    return False
+
+
+def _supervise_child(job: str) -> None:
+    """In the fresh process: the pickled options in ``job``, the pickled outcome back there."""
+    import pickle
+
+    from deepteams.agents.supervisor import supervise
+
+    with open(job, "rb") as f:
+        opts = pickle.load(f)
+    try:
+        outcome = ("summary", supervise(opts))
+    except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is
+        outcome = ("error", exc)
+    with open(job + ".out", "wb") as f:
+        pickle.dump(outcome, f)
+
+
+def _supervise_in_a_fresh_process(opts: Any) -> dict:
+    """``supervise(opts)`` in a new interpreter (no inherited Zenoh runtime, and this program's
+    ``__main__`` not imported again); Ctrl-C here is passed on, and the child's summary
+    (``interrupted``) returned."""
+    import pickle
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="deepteams-run-") as d:
+        job = os.path.join(d, "job.pickle")
+        with open(job, "wb") as f:
+            pickle.dump(opts, f)
+        code = f"from deepteams.agents.api import _supervise_child; _supervise_child({job!r})"
+        blas = {v: "1" for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+        child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                                 env={**blas, **os.environ})  # as the command: one BLAS thread
+        while True:
+            try:
+                child.wait()
+                break
+            except KeyboardInterrupt:
+                child.send_signal(signal.SIGINT)  # it stops every process and summarizes
+        try:
+            with open(job + ".out", "rb") as f:
+                kind, value = pickle.load(f)
+        except (OSError, EOFError, pickle.UnpicklingError):
+            raise RunError(f"the supervising process died (exit code {child.returncode})") from None
+    if kind == "error":
+        raise value
+    return value
 
 
 @dataclass

@@ -213,3 +213,29 @@ def test_the_docstring_examples_of_run_and_read_run(name: str, tmp_path: Path) -
     p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                        timeout=300, stdin=subprocess.DEVNULL, start_new_session=True)
     assert p.returncode == 0, p.stderr[-3000:]
+
+
+@pytest.mark.processes
+def test_a_run_from_a_process_that_opened_zenoh_itself(tmp_path: Path) -> None:
+    """A fork of a process whose Zenoh runtime runs hangs (the server never listened: 60 s);
+    the run is then supervised from a fresh interpreter, and its errors still reach the caller."""
+    code = ("import json, sys, zenoh, deepteams\n"
+            "from deepteams.agents.api import zenoh_runtime_started\n"
+            "before = zenoh_runtime_started()\n"
+            "zenoh.open(zenoh.Config()).close()\n"
+            "s = deepteams.run('example1', n=3, steps=4, out=sys.argv[1])\n"
+            "try:\n"
+            "    deepteams.run('example1', n=3, steps=4, agents_per_process=0, out=sys.argv[1] + '-c')\n"
+            "    err = None\n"
+            "except deepteams.ConfigError as exc:\n"
+            "    err = exc.field\n"
+            "print(json.dumps([before, zenoh_runtime_started(), s.status, s.cost,\n"
+            "                  deepteams.solve('example1', n=3, steps=4).cost, err]))\n")
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path / "run")], capture_output=True,
+                       text=True, timeout=300, stdin=subprocess.DEVNULL, start_new_session=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    before, after, status, cost, ref, err = json.loads(p.stdout)
+    assert (before, after, status) == (False, True, "finished")
+    assert abs(cost - ref) <= 1e-9
+    assert err == "--agents-per-process"  # found by supervise, in the child
+    assert deepteams.read_run(tmp_path / "run").summary["version"] == deepteams.__version__
