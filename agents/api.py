@@ -255,10 +255,16 @@ def _supervise_child(job: str) -> None:
 
     with open(job, "rb") as f:
         opts = pickle.load(f)
+    outcome: tuple
     try:
         outcome = ("summary", supervise(opts))
-    except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is
-        outcome = ("error", exc)
+    except ConfigError as exc:  # its two-argument __init__ does not unpickle: sent as its parts
+        outcome = ("config", exc.field, exc.problem)
+    except BaseException as exc:  # noqa: BLE001 - handed to the caller as it is, if it can be
+        try:
+            outcome = ("error", pickle.loads(pickle.dumps(exc)))
+        except Exception:  # noqa: BLE001
+            outcome = ("error", RunError(f"{type(exc).__name__}: {exc}"))
     with open(job + ".out", "wb") as f:
         pickle.dump(outcome, f)
 
@@ -289,12 +295,14 @@ def _supervise_in_a_fresh_process(opts: Any) -> dict:
                 child.send_signal(signal.SIGINT)  # it stops every process and summarizes
         try:
             with open(job + ".out", "rb") as f:
-                kind, value = pickle.load(f)
+                kind, *value = pickle.load(f)
         except (OSError, EOFError, pickle.UnpicklingError):
             raise RunError(f"the supervising process died (exit code {child.returncode})") from None
+    if kind == "config":
+        raise ConfigError(*value)
     if kind == "error":
-        raise value
-    return value
+        raise value[0]
+    return value[0]
 
 
 @dataclass
