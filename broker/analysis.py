@@ -104,6 +104,17 @@ def _sizes(sc: Scenario | None,
     return n, T, len(states[0].x), len(states[0].u_prev), alpha
 
 
+def _json_meta(meta: dict, record: str, field: str, default: Any) -> Any:
+    """A JSON field of a metadata record; a damaged one is a LogError naming it."""
+    text = meta.get(record, {}).get(field)
+    if not text:
+        return default
+    try:
+        return json.loads(text)
+    except ValueError as e:
+        raise LogError(f"metadata {record}.{field} is not JSON ({e}): the file is damaged") from e
+
+
 def analyze(path: str | Path) -> dict[str, Any]:
     """Rebuild the run recorded at ``path``.
 
@@ -196,8 +207,8 @@ def analyze(path: str | Path) -> dict[str, Any]:
     for t in traffic.values():
         t["messages_per_step"] = t["messages_per_step"].tolist()
         t["bytes_per_step"] = t["bytes_per_step"].tolist()
-    recorder = json.loads(meta[META_REPORT]["report"]) if META_REPORT in meta else None
-    params = json.loads(meta.get(META_RUN, {}).get("params", "{}") or "{}")
+    recorder = _json_meta(meta, META_REPORT, "report", None)
+    params = _json_meta(meta, META_RUN, "params", {})
     return {
         "file": str(path), "run": keys.run, "scenario": sc.name if sc is not None else None,
         "params": params, "n": n, "T": T, "d_x": d_x, "d_u": d_u,

@@ -30,7 +30,7 @@ from mcap.reader import make_reader
 
 from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import LIVELINESS_SCHEMA_NAME, raw_key
-from deepteams.broker.recording.reader import is_finished, read_messages
+from deepteams.broker.recording.reader import is_finished, read_messages, reading
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, decode_raw
 from deepteams.common.errors import ConfigError, LogError
 from deepteams.common.runtime.bus import DEFAULT_ENDPOINT, make_config
@@ -104,6 +104,11 @@ def segments(path: str | Path) -> list[Path]:
 
 
 def _iter_file(path: Path, pattern: str | None) -> Iterator[RawSample]:
+    with reading(path):  # a damaged file: a LogError naming it, never mcap's own traceback
+        yield from _samples(path, pattern)
+
+
+def _samples(path: Path, pattern: str | None) -> Iterator[RawSample]:
     for m in read_messages(path, topics=_wanted_topics(path)):
         key = raw_key(m.topic) if m.schema_name == RAW_SCHEMA_NAME else None
         if key is not None:

@@ -12,6 +12,7 @@ Crashed writers
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -49,6 +50,7 @@ __all__ = [
     "read_attachments",
     "ScanStats",
     "scan_records",
+    "reading",
 ]
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
@@ -65,7 +67,10 @@ def _zstd_error() -> tuple[type[BaseException], ...]:
 
 # Anything that can go wrong while decoding one complete record means it is corrupt.
 # (lz4 reports bad frames as RuntimeError; CRC and UTF-8 failures are ValueErrors.)
-_CORRUPT_RECORD = (McapError, struct.error, ValueError, RuntimeError, *_zstd_error())
+# What mcap's reader raises on a damaged file (lengths past the end, bad UTF-8, ids that were
+# never declared, integers too large): every one becomes a LogError naming the file.
+_CORRUPT_RECORD = (McapError, struct.error, ValueError, RuntimeError, KeyError, IndexError, EOFError,
+                   OverflowError, OSError, *_zstd_error())
 
 
 def _reject_constant(name: str) -> Any:
@@ -161,7 +166,7 @@ def read_messages(
         except LogError:
             raise
         except _CORRUPT_RECORD as e:
-            raise LogError(f"{path}: {e}; try recover({str(path)!r})") from e
+            raise _damaged(path, e) from e
 
 
 def _read_unfinished(f: BinaryIO, wanted: set[str] | None) -> Iterator[LoggedMessage]:
@@ -176,7 +181,8 @@ def _read_unfinished(f: BinaryIO, wanted: set[str] | None) -> Iterator[LoggedMes
         elif isinstance(record, Message):
             channel = channels.get(record.channel_id)
             if channel is None:
-                raise LogError(f"message on unknown channel {record.channel_id}; run recover()")
+                raise LogError(f"message on unknown channel {record.channel_id}; the file is damaged: "
+                               "try deepteams log recover FILE")
             if wanted is None or channel.topic in wanted:
                 schema = schemas.get(channel.schema_id)
                 out.append(_logged(channel.topic, schema, channel, record))
@@ -184,9 +190,25 @@ def _read_unfinished(f: BinaryIO, wanted: set[str] | None) -> Iterator[LoggedMes
     yield from out
 
 
+def _damaged(path: str | os.PathLike[str], e: BaseException) -> LogError:
+    """What a damaged file's reader says: the error and the command that rewrites what is left."""
+    return LogError(f"{path}: damaged ({type(e).__name__}: {e}); try deepteams log recover {path}")
+
+
+@contextlib.contextmanager
+def reading(path: str | os.PathLike[str]) -> Iterator[None]:
+    """Any error of a damaged file as a LogError naming it (never a traceback of mcap's)."""
+    try:
+        yield
+    except LogError:
+        raise
+    except _CORRUPT_RECORD as e:
+        raise _damaged(path, e) from e
+
+
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
     """Metadata records by name; of records sharing a name the last one wins."""
-    with open(path, "rb") as f:
+    with open(path, "rb") as f, reading(path):
         if _has_footer(f):
             f.seek(0)
             records: Iterable[Any] = make_reader(f).iter_metadata()
@@ -197,7 +219,7 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
 
 def read_attachments(path: str | os.PathLike[str]) -> list[LoggedAttachment]:
     """Every attachment, in file order."""
-    with open(path, "rb") as f:
+    with open(path, "rb") as f, reading(path):
         if _has_footer(f):
             f.seek(0)
             records: Iterable[Any] = make_reader(f).iter_attachments()
