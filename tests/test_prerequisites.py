@@ -29,3 +29,12 @@ def test_deselecting_what_needs_node_runs_the_rest() -> None:
     )
     assert p.returncode == 0, (p.stdout + p.stderr)[-2000:]
     assert "1 passed" in p.stdout
+
+
+def test_ci_run_is_valid_bash_and_installs_what_the_check_names() -> None:
+    script = ROOT / ".ci" / "run"
+    assert subprocess.run(["bash", "-n", str(script)], capture_output=True, timeout=60).returncode == 0
+    text = script.read_text()
+    for package in ("nodejs", "npm", "iproute2"):
+        assert package in text
+    assert text.rstrip().endswith(".venv/bin/pytest")  # then the README's test command
