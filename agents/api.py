@@ -1,4 +1,5 @@
-"""The Python API: ``deepteams.load``, ``solve``, ``run``, ``read_run`` and ``study``.
+"""The Python API: ``deepteams.load``, ``validate``, ``solve``, ``run``, ``read_run``, ``plot`` and
+``study``.
 
 What the commands do, for scripts and notebooks, with the same checks and errors (a
 :class:`ConfigError`, also a ``ValueError``, that names the field or keyword)::
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.agents.scenario_tools import load_scenario, problems
+from deepteams.agents.scenario_tools import load_scenario, parse_overrides, problems
 from deepteams.common.errors import ConfigError, DeepTeamsError, RunError
 from deepteams.common.scenario import Scenario
 from deepteams.common.simulate import simulate
@@ -58,8 +59,6 @@ def load(name_or_path: str | os.PathLike[str], *, n: int | None = None, steps: i
     if isinstance(name_or_path, Scenario):
         raise ConfigError("name_or_path", "this scenario is loaded already; give load() its name "
                                           "or file")
-    from deepteams.agents.scenario_tools import parse_overrides
-
     merged = parse_overrides(overrides)
     origins = {k: f"overrides[{k!r}]" for k in merged}
     for word, key, value in (("n", "team.n", n), ("steps", "team.T", steps)):
