@@ -218,9 +218,27 @@ def _one_blas_thread() -> None:
         os.environ.setdefault(var, "1")
 
 
+def _unknown_command(parser: argparse.ArgumentParser, argv: Sequence[str]) -> str | None:
+    """'unknown command X; did you mean Y?' for a misspelt command, else None."""
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    word = next((w for w in argv if not w.startswith("-")), None)
+    if word is None or word in sub.choices or argv[0].startswith("-"):
+        return None
+    from deepteams.agents.scenario_tools import did_you_mean
+
+    guess = did_you_mean(word, sub.choices)
+    return (f"deepteams: unknown command {word!r}" + (f"; did you mean {guess}?" if guess else "")
+            + f" Commands: {', '.join(sub.choices)}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     _one_blas_thread()
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    unknown = _unknown_command(parser, argv)
+    if unknown is not None:
+        print(unknown, file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

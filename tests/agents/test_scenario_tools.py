@@ -133,3 +133,11 @@ def test_to_toml_writes_back_what_was_read(name: str) -> None:
     assert tomllib.loads(to_toml(data)) == data
     again = load_text(to_toml(data), name=name, overrides={"team.n": 10})
     assert simulate(again).cost == simulate(sc).cost
+
+
+def test_a_misspelt_command_is_answered_with_did_you_mean() -> None:
+    p = run("slove", "example1")
+    assert p.returncode == 2
+    assert p.stderr.startswith("deepteams: unknown command 'slove'; did you mean solve?")
+    p = run("scenario", "list")
+    assert p.returncode == 2 and "did you mean scenarios?" in p.stderr
