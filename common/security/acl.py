@@ -75,12 +75,54 @@ def role_of_agent(i: int) -> str:
 
 
 def check_certs(certs_dir: str | Path, role: str) -> None:
-    """ConfigError naming ``--certs`` unless the CA and the role's certificate and key are there."""
+    """ConfigError naming ``--certs`` unless the CA and the role's certificate and key are there
+    and fit: the certificate is ``role``'s (its common name), valid now, issued by this CA, and
+    the key is its own. Checked before connecting: Zenoh would only say "Unable to connect",
+    and a certificate of another identity would connect and have every publication denied."""
     d = Path(certs_dir)
     for p in (cert_path(d, "ca"), cert_path(d, role), key_path(d, role)):
         if not p.is_file():
             raise ConfigError("--certs", f"{p} is missing (make the certificates with "
                                          f"'deepteams certs {d} --n N')")
+    import datetime as dt
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.x509.oid import NameOID
+
+    def load(path: Path) -> x509.Certificate:
+        try:
+            return x509.load_pem_x509_certificate(path.read_bytes())
+        except (OSError, ValueError) as exc:
+            raise ConfigError("--certs", f"{path} is not a PEM certificate ({exc})") from None
+
+    ca, cert = load(cert_path(d, "ca")), load(cert_path(d, role))
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    cn = str(names[0].value) if names else ""
+    where = cert_path(d, role)
+    if cn != role:
+        raise ConfigError("--certs", f"{where} is the certificate of {cn or 'no one'!r}, expected {role!r}")
+    now = dt.datetime.now(dt.UTC)
+    for what, c, path in (("the CA's", ca, cert_path(d, "ca")), (f"{role}'s", cert, where)):
+        if now < c.not_valid_before_utc:
+            raise ConfigError("--certs", f"{path}: {what} certificate is not valid before "
+                                         f"{c.not_valid_before_utc:%Y-%m-%d %H:%M} UTC "
+                                         "(check this host's clock)")
+        if now > c.not_valid_after_utc:
+            raise ConfigError("--certs", f"{path}: {what} certificate expired on "
+                                         f"{c.not_valid_after_utc:%Y-%m-%d %H:%M} UTC; make new ones")
+    try:
+        cert.verify_directly_issued_by(ca)
+    except Exception as exc:  # noqa: BLE001 - cryptography's InvalidSignature, ValueError, TypeError
+        raise ConfigError("--certs", f"{where} was not issued by the CA {cert_path(d, 'ca')} "
+                                     f"({type(exc).__name__}): certificates of another run?") from None
+    try:
+        key = serialization.load_pem_private_key(key_path(d, role).read_bytes(), password=None)
+    except (OSError, ValueError, TypeError) as exc:
+        raise ConfigError("--certs", f"{key_path(d, role)} is not a PEM private key ({exc})") from None
+    pem = serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+    if key.public_key().public_bytes(*pem) != cert.public_key().public_bytes(*pem):
+        raise ConfigError("--certs", f"{key_path(d, role)} is not the key of {where}")
 
 
 def tls_config(certs_dir: str | Path, role: str, *, mtls: bool = True,

@@ -125,6 +125,7 @@ def test_agent_3_cannot_speak_for_agent_4(certs, acl: bool) -> None:
                 listed: set[str] = set()
                 for _ in range(3):  # a loaded machine's query once ended before any reply came
                     recorder.send(f"lget {ROOT}/alive/*")  # the recorder's start-up query
+                    recorder.wait_new(lambda s: s == f"LREPLY {ROOT}/alive/3", STEP_S)  # bounded
                     listed = {s.split()[1] for s in recorder.lines if s.startswith("LREPLY ")}
                     if f"{ROOT}/alive/3" in listed:
                         break
