@@ -73,9 +73,20 @@ def last_step(structure: TeamStructure, out: Path, i: int) -> int:
     return -1 if r is None else r.step
 
 
+def _failed(s: Supervised, name: str, code: int, kind: str, step: int | None, killed: float | None) -> str:
+    """The run fails with this process (no restart left, or none possible in this mode): its
+    fault entry (action ``run failed``) and the failure's text."""
+    now = time.time()
+    s.faults.entries.append({"kind": kind, "who": name, "step": step,
+                             "detected_after_s": (now - killed) if killed is not None else None,
+                             "recovered_after_s": None, "action": "run failed", "exit_code": code})
+    s.faults.save()
+    return f"{name} exited with code {code}"
+
+
 def _server_exited(s: Supervised, name: str, code: int) -> str | None:
     if s.launch_server is None or not s.faults.may_restart(SERVER):
-        return f"{name} exited with code {code}"
+        return _failed(s, name, code, "server crash", None, s.killed_at(SERVER))
     s.faults.server_died(code, s.killed_at(SERVER))
     pid = s.launch_server()
     s.children.add(pid, name)
@@ -122,7 +133,8 @@ def _group_exited(s: Supervised, name: str, code: int) -> str | None:
     if not s.faults.may_restart(first):  # its restarts are used up: a permanent loss
         return _lose(s, name, code)
     if name not in s.launch_group:  # predicted mode: no server to rejoin after registration
-        return f"{name} exited with code {code}"
+        return _failed(s, name, code, "agent crash", last_step(s.structure, s.out, first),
+                       s.killed_at(*ids_of(name)))
     ids = ids_of(name)
     s.faults.agent_died(first, code, last_step(s.structure, s.out, first), s.killed_at(*ids), "restarted")
     s.faults.entries[-1]["who"] = name
@@ -146,7 +158,8 @@ def _agent_exited(s: Supervised, name: str, code: int) -> str | None:
         return None
     if not s.faults.may_restart(i):  # its restarts are used up: a permanent loss
         return _lose(s, name, code)
-    return f"{name} exited with code {code}"
+    # Predicted mode (nothing to rejoin), or no server up to take a restarted agent back.
+    return _failed(s, name, code, "agent crash", last_step(s.structure, s.out, i), s.killed_at(i))
 
 
 KINDS: tuple[Kind, ...] = (
