@@ -5,7 +5,8 @@ problem for dv_i and the global problem for vbar, apply u_i = dv_i + kappa_i vba
 announced split (docs/split.md) the global problem is solved first and its plan sets the local
 boxes of this step: B_i - kappa_i (vbar_tau, ybar_tau) per step of the horizon; the action is
 then u_i projected on B_i (it moves by at most the QP tolerance). The same
-objects serve the in-process simulator (all agents at once, vectorized where the law is linear)
+objects serve the in-process simulator (all agents at once, vectorized where the law is linear:
+common/local_team.py)
 and the agent processes (one row each), so both compute the same numbers.
 """
 
@@ -33,7 +34,7 @@ from deepteams.common.scenario import Scenario
 
 __all__ = [
     "Public", "GlobalPolicy", "LocalLQ", "LocalRHC", "AgentController", "make_gauge_for",
-    "local_rhc_factory", "boxes_for", "LocalTeam",
+    "local_rhc_factory", "boxes_for",
 ]
 
 
@@ -325,109 +326,6 @@ def local_rhc_factory(scenario: Scenario, boxes: Boxes, settings: QPSettings = Q
 
     make.templates = templates  # type: ignore[attr-defined]  # the shared dict, for LocalTeam
     return make
-
-
-class LocalTeam:
-    """All agents' local problems at once (the in-process simulator), with the arithmetic of
-    :meth:`LocalRHC.act` row by row.
-
-    Per step: every agent's unconstrained minimizer in one pass (:meth:`RecedingHorizon.\
-unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elementwise as
-    :meth:`LocalRHC.step_bounds` builds them, and piqp only for the agents whose minimizer
-    leaves a box: those call their own :class:`LocalRHC` (made at first need), which repeats
-    the same check on its row and solves. So every agent's dv is the one its process computes.
-    """
-
-    def __init__(self, scenario: Scenario, boxes: Boxes, kappa: np.ndarray,
-                 settings: QPSettings = QPSettings(), price_weights: np.ndarray | None = None) -> None:
-        sc = scenario
-        self.make = local_rhc_factory(sc, boxes, settings, kappa=kappa, price_weights=price_weights)
-        self.price_weights = price_weights if boxes.priced else None
-        self.locals: dict[int, LocalRHC] = {}
-        self.d_u = sc.d_u
-        self.n = kappa.size
-        self.kappa = kappa
-        self.rhc = RecedingHorizon(
-            sc.A, sc.B, sc.Q, sc.R, T=sc.T, H=sc.rhc.H, v_box=boxes.local_u, y_box=boxes.local_x,
-            penalty=sc.rhc.penalty, settings=settings, templates=self.make.templates,
-            what="local RHC of the team",
-        )
-        self.own_u: tuple[np.ndarray, np.ndarray] | None = None
-        self.own_x: tuple[np.ndarray, np.ndarray] | None = None
-        if boxes.own_u is not None and boxes.own_x is not None:  # OwnBox.of is elementwise
-            self.own_u = boxes.own_u.of(kappa)
-            self.own_x = boxes.own_x.of(kappa)
-        self._tiles: dict[int, tuple[np.ndarray, ...]] = {}
-        self.last_slack = 0.0
-        self.last_fast = 0  # agents answered by the fast path at the last step
-        self.keep_plans = False  # True: keep every agent's local plan (coordination rounds)
-        self.last_V: np.ndarray | None = None  # (n, h d_u) dv_0..dv_{h-1} of the last step
-        self.last_Y: np.ndarray | None = None  # (n, h d_x) dy_1..dy_h
-
-    def local(self, i: int) -> LocalRHC:
-        if i not in self.locals:
-            self.locals[i] = self.make(i)
-        return self.locals[i]
-
-    def _sides(self, h: int, plan: tuple[np.ndarray, np.ndarray] | None):
-        if self.own_u is None or self.own_x is None:
-            tpl = self.rhc.template(h)
-            return tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi
-        if h not in self._tiles:  # as LocalRHC.step_bounds, one row per agent
-            (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
-            self._tiles[h] = (np.tile(ulo, (1, h)), np.tile(uhi, (1, h)),
-                              np.tile(np.maximum(xlo, -FAR), (1, h)),
-                              np.tile(np.minimum(xhi, FAR), (1, h)))
-        ulo_t, uhi_t, xlo_t, xhi_t = self._tiles[h]
-        if plan is None:
-            return ulo_t, uhi_t, xlo_t, xhi_t
-        kv = self.kappa[:, None] * plan[0].reshape(-1)[None, :]
-        ky = self.kappa[:, None] * plan[1].reshape(-1)[None, :]
-        return ulo_t - kv, uhi_t - kv, xlo_t - ky, xhi_t - ky
-
-    def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
-            plan: tuple[np.ndarray, np.ndarray] | None = None,
-            given: tuple[np.ndarray, ...] | None = None,
-            price: np.ndarray | None = None) -> np.ndarray:
-        """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.act of agent i, to the last bit.
-
-        ``given``: (v_lo, v_hi, y_lo, y_hi), each (n, h d), this solve's local boxes instead of
-        B_i - kappa_i (plan) (a coordination round, common/rounds.py). ``price``: the tight
-        split's price (:meth:`GlobalPolicy.price`)."""
-        h = self.rhc.horizon(k)
-        self.last_slack = 0.0
-        if h <= 0:
-            self.last_fast = 0
-            self.last_V = self.last_Y = None
-            return np.zeros((self.n, self.d_u))
-        sides = self._sides(h, plan) if given is None else given
-        w = self.price_weights if price is not None else None
-        offset = None
-        if w is not None and price is not None:
-            offset = w[:, None] * price_shift(self.rhc.template(h), price)[None, :]
-        V, Y, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides, offset=offset)
-        dv = V[:, :self.d_u].copy()
-        bind = np.flatnonzero(~ok)
-        if bind.size:  # the active-set path for the rows where a bound binds (LocalRHC.act's)
-            sub = [side[bind] if np.ndim(side) == 2 else side for side in sides]
-            p = None if w is None or price is None else w[bind, None] * price[None, :]
-            Vb, Yb, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub, price=p)
-            dv[bind[okb]] = Vb[okb, :self.d_u]
-            ok[bind[okb]] = True
-            if self.keep_plans:
-                V[bind[okb]], Y[bind[okb]] = Vb[okb], Yb[okb]
-        self.last_fast = int(ok.sum())
-        for i in np.flatnonzero(~ok):
-            loc = self.local(int(i))
-            mine = None if given is None else StepBounds(*(side[i] for side in given))
-            dv[i] = loc.act(k, dx[i], dr[i], plan, mine, price)
-            self.last_slack = max(self.last_slack, loc.last_slack)
-            if self.keep_plans:
-                assert loc.rhc.last_actions is not None and loc.rhc.last_plan is not None
-                V[i], Y[i] = loc.rhc.last_actions.reshape(-1), loc.rhc.last_plan.reshape(-1)
-        if self.keep_plans:
-            self.last_V, self.last_Y = V, Y
-        return dv
 
 
 class AgentController:

@@ -21,7 +21,6 @@ from deepteams.common.controller import (
     AgentController,
     GlobalPolicy,
     LocalLQ,
-    LocalTeam,
     Public,
     boxes_for,
     local_rhc_factory,
@@ -30,6 +29,7 @@ from deepteams.common.controller import (
 from deepteams.common.cost import max_violation, step_costs, team_cost
 from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.gauge import deep, public_quantities
+from deepteams.common.local_team import LocalTeam
 from deepteams.common.noise import team_noise
 from deepteams.common.parse import require_psd
 from deepteams.common.qp import QPSettings
