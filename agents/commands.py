@@ -354,8 +354,9 @@ def add_all(sub) -> None:
     p.add_argument("--period", type=float, default=0.0, metavar="S",
                    help="real-time pacing in seconds per step (default 0)")
     p.add_argument("--out", type=Path, metavar="DIR",
-                   help="write DIR/broker.json, and DIR/summary.json and DIR/trajectory.npz (x, u, "
-                        "xbar as 'deepteams run' writes them) from the states the server received")
+                   help="write DIR/summary.json (the server's own summary under 'server') and "
+                        "DIR/trajectory.npz (x, u, xbar as 'deepteams run' writes them) from the "
+                        "states the server received; its journal goes to DIR/state")
     _certs_arg(p, "server.pem/server.key; as a router it enforces access control per role")
     p.set_defaults(func=cmd_broker)
 
