@@ -40,8 +40,9 @@ from deepteams.common.populations import (
     population_violation,
 )
 from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import HorizonTemplate, RecedingHorizon
+from deepteams.common.rhc import FAR, HorizonTemplate, RecedingHorizon, StepBounds
 from deepteams.common.riccati import correction_operator, corrections, riccati
+from deepteams.common.rounds import next_boxes
 from deepteams.common.runtime.results import Result
 from deepteams.common.scenario import Scenario
 
@@ -203,12 +204,53 @@ class PopulationRHC(_Split):
                 g = prices.get(int(m.of[i]))
                 dv[i] = loc.act(k, dx[i], q, own.bounds(loc.horizon(k), actions, plan),
                                 price=None if g is None else (m.alpha[i] / m.gamma[i]) * g)
+        box_u = None
+        h = self.local[0].horizon(k)
+        if sc.rhc.rounds and self.boxes.announced and actions is not None and plan is not None and h > 0:
+            dv, box_u = self._coordinate(k, dx, actions, plan, prices, h)
         self.last_slack = max([self.glob.last_slack] + [loc.last_slack for loc in self.local])
         u = self.combine(dv, vbar)
-        if self.boxes.announced:
+        if box_u is not None:  # the last round's action boxes (Lemma R)
+            u = np.minimum(np.maximum(u, box_u[0]), box_u[1])
+        elif self.boxes.announced:
             for i, own in enumerate(self.own):
                 u[i] = own.project(u[i])  # type: ignore[union-attr]
         return u
+
+    def _coordinate(self, k: int, dx: np.ndarray, actions: np.ndarray, plan: np.ndarray,
+                    prices: dict, h: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """``rhc.rounds`` coordination rounds (common/rounds.py) over all agents: the deep gain
+        of the sums is the number of active populations (each population's is 1)."""
+        sc, m = self.sc, self.model
+        c = sc.constraints
+        assert c is not None
+        d_u, d_x = sc.d_u, sc.d_x
+        # Each agent's share of the global plan: its population's block (0 without deep state).
+        kv, ky = np.zeros((sc.n, h * d_u)), np.zeros((sc.n, h * d_x))
+        for s, j in self.slots.items():
+            i = m.pops[s].members
+            kv[i] = actions[:h, j * d_u:(j + 1) * d_u].reshape(-1)[None, :]
+            ky[i] = plan[:h, j * d_x:(j + 1) * d_x].reshape(-1)[None, :]
+        kap = m.kappa[:, None]
+        tile = [np.tile(side, h) for side in (c.u_min, c.u_max, c.ubar_min, c.ubar_max,
+                                              c.x_min, c.x_max, c.xbar_min, c.xbar_max)]
+        gain = float(len(self.slots))
+        dv = np.empty((sc.n, d_u))
+        bv: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))
+        for _ in range(sc.rhc.rounds):
+            Zv = np.stack([loc.last_actions.reshape(-1) for loc in self.local]) + kap * kv  # type: ignore[union-attr]
+            Zy = np.stack([loc.last_plan.reshape(-1) for loc in self.local]) + kap * ky  # type: ignore[union-attr]
+            bv = next_boxes(m.alpha, m.kappa, Zv, *tile[:4], gain)
+            by = next_boxes(m.alpha, m.kappa, Zy, *tile[4:], gain)
+            for i, loc in enumerate(self.local):
+                g = prices.get(int(m.of[i]))
+                given = StepBounds(v_lo=bv[0][i] - kap[i] * kv[i], v_hi=bv[1][i] - kap[i] * kv[i],
+                                   y_lo=np.maximum(by[0][i] - kap[i] * ky[i], -FAR),
+                                   y_hi=np.minimum(by[1][i] - kap[i] * ky[i], FAR))
+                q = np.broadcast_to(self.q_local[i], (sc.T, d_x))
+                dv[i] = loc.act(k, dx[i], q, given,
+                                price=None if g is None else (m.alpha[i] / m.gamma[i]) * g)
+        return dv, (bv[0][:, :d_u], bv[1][:, :d_u])
 
 
 class PopulationAgentController:

@@ -417,8 +417,6 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
     rounds = _int(rhc_raw.get("rounds", 0), "rhc.rounds", 0)
     if rounds and bounds not in ("announced", "tight"):
         raise ConfigError("rhc.rounds", 'coordination rounds need bounds = "tight" or "announced"')
-    if rounds and data.get("populations"):
-        raise ConfigError("rhc.rounds", "coordination rounds are for the base model, not [[populations]]")
     penalty = _float(rhc_raw.get("penalty", 1e4), "rhc.penalty")
     if penalty <= 0:
         raise ConfigError("rhc.penalty", "must be > 0")

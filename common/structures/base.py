@@ -242,9 +242,6 @@ class BaseStructure(TeamStructure):
 
     def check_runtime(self, mode: str, method: str) -> None:
         super().check_runtime(mode, method)
-        if self.sc.constraints is not None and self.sc.rhc.rounds:
-            raise ConfigError("rhc.rounds", "coordination rounds run in the in-process simulator only "
-                                            "(deepteams solve); use rounds = 0 for a distributed run")
 
     def templates(self, method: str) -> dict:
         """The local QP matrices of every horizon length, shared by all agents (built before fork)."""

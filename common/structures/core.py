@@ -221,6 +221,9 @@ class TeamStructure(ABC):
         if method not in self.methods:
             raise ConfigError("--method", f"{self.kind} has the {' and '.join(self.methods)} "
                                           f"controller only, found {method!r}")
+        if self.sc.constraints is not None and self.sc.rhc.rounds:
+            raise ConfigError("rhc.rounds", "coordination rounds run in the in-process simulator only "
+                                            "(deepteams solve); use rounds = 0 for a distributed run")
         if mode == "predicted" and len(self.sc.phase_starts) > 1:
             raise ConfigError("--mode", "predicted mode cannot learn factors that change mid-run "
                               "(time-varying attacks): use broadcast or consensus")

@@ -228,9 +228,10 @@ def _populated(theorem: str, seed: int, S: int, n: int, **rhc: Any) -> dict[str,
 @settings(max_examples=80, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 def test_the_sub_populations_default_meets_every_constraint(theorem, seed, S, n, lam) -> None:
+    """As for the base model, with 0-2 coordination rounds over all agents of all populations."""
     from deepteams.common.population_laws import simulate_populations
 
-    sc = from_dict(_populated(theorem, seed, S, n, **{"lambda": lam}))
+    sc = from_dict(_populated(theorem, seed, S, n, rounds=seed % 3, **{"lambda": lam}))
     assert sc.rhc.bounds == "tight"
     res = simulate_populations(sc)
     assert res.max_slack <= 1e-7
@@ -278,16 +279,16 @@ def test_the_default_is_within_the_issues_targets_of_centralized() -> None:
 
 
 def test_rounds_are_refused_where_they_do_not_run() -> None:
+    """With the paper's splits (no own boxes to share), and by the distributed runtime."""
     from deepteams.common.errors import ConfigError
     from deepteams.common.scenario import load_text
 
     with pytest.raises(ConfigError, match="rhc.rounds"):
         from_dict(_tables("theorem2", 1, bounds="theorem2", rounds=1))
-    with pytest.raises(ConfigError, match="rhc.rounds"):
-        load_text(load("leader-follower-constrained").source.replace("[rhc]", "[rhc]\nrounds = 1"))
-    sc = from_dict(_tables("theorem2", 1, rounds=1))
-    with pytest.raises(ConfigError, match="rhc.rounds"):
-        structure_of(sc).check_runtime("broadcast", "decomposed")
+    for sc in (from_dict(_tables("theorem2", 1, rounds=1)),
+               load_text(load("leader-follower-constrained").source.replace("[rhc]", "[rhc]\nrounds = 1"))):
+        with pytest.raises(ConfigError, match="rhc.rounds"):  # the runtime does not run rounds
+            structure_of(sc).check_runtime("broadcast", "decomposed")
 
 
 @pytest.mark.parametrize("theorem", ["theorem2", "theorem3"])
