@@ -11,6 +11,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
+from deepteams.agents.argtypes import count
 from deepteams.common.errors import ConfigError, DeepTeamsError
 
 __all__ = ["main", "build_parser"]
@@ -102,7 +103,7 @@ def _add_plot(sub) -> None:
     p.add_argument("--out", required=True, metavar="FIG.png", help="output PNG file")
     p.add_argument("--method", choices=("decomposed", "paper", "centralized"), default="decomposed",
                    help="method used when SOURCE is a scenario")
-    p.add_argument("--shown", type=int, default=30, help="number of robots drawn (default 30)")
+    p.add_argument("--shown", type=count(1), default=30, help="number of robots drawn (default 30)")
     p.add_argument("--n", type=int, help="override the number of agents (scenario source)")
     p.add_argument("--steps", type=int, help="override the horizon T (scenario source)")
     p.set_defaults(func=cmd_plot)

@@ -8,6 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
+from deepteams.agents.argtypes import count, port, positive, probability, seconds, seconds_or_zero
 from deepteams.agents.scenario_tools import scenario_help
 
 __all__ = ["add_all", "run_options"]
@@ -223,21 +224,21 @@ def add_all(sub) -> None:
                             "erdos-renyi", "edges"),
                    help="communication graph (default ring); geometric/knn use the initial "
                         "positions")
-    g.add_argument("--rounds", type=int, metavar="K", help="consensus rounds per control step")
-    g.add_argument("--tol", type=float, metavar="EPS",
+    g.add_argument("--rounds", type=count(1), metavar="K", help="consensus rounds per control step")
+    g.add_argument("--tol", type=positive, metavar="EPS",
                    help="instead of --rounds: rounds predicted for this relative error")
-    g.add_argument("--max-rounds", type=int, default=10_000, metavar="K",
+    g.add_argument("--max-rounds", type=count(1), default=10_000, metavar="K",
                    help="cap on the rounds chosen from --tol (default 10000)")
     g.add_argument("--weights", default="metropolis",
                    choices=("metropolis", "max-degree", "best-constant", "fastest"),
                    help="consensus weight design (default metropolis)")
     g.add_argument("--accel", choices=("none", "chebyshev"), default="none",
                    help="acceleration of the rounds: none (default) or chebyshev")
-    g.add_argument("--radius", type=float, help="geometric graph radius")
-    g.add_argument("--knn", type=int, metavar="K", help="neighbours per agent of the knn graph")
-    g.add_argument("--p", type=float, help="edge probability of the Erdos-Renyi graph")
+    g.add_argument("--radius", type=positive, help="geometric graph radius")
+    g.add_argument("--knn", type=count(1), metavar="K", help="neighbours per agent of the knn graph")
+    g.add_argument("--p", type=probability, help="edge probability of the Erdos-Renyi graph")
     g.add_argument("--edges", metavar="FILE", help="edge list file ('i j' per line, 0-based)")
-    g.add_argument("--round-timeout", type=float, default=5.0, metavar="S",
+    g.add_argument("--round-timeout", type=seconds, default=5.0, metavar="S",
                    help="seconds to wait for a neighbour's round before using its last value")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="gauge of the local/global problems (default: the exact one)")
@@ -248,13 +249,13 @@ def add_all(sub) -> None:
                                  "(default: a fresh one)")
     p.add_argument("--listen", metavar="ENDPOINT",
                    help="the cloud server's Zenoh endpoint (default: a free loopback TCP port)")
-    p.add_argument("--step-timeout", type=float, default=None, metavar="S",
+    p.add_argument("--step-timeout", type=seconds, default=None, metavar="S",
                    help="seconds the server waits for a step's states before using stragglers' "
                         "last values (default 5, or 2 ms per agent if more)")
-    p.add_argument("--period", type=float, default=0.0, metavar="S",
+    p.add_argument("--period", type=seconds_or_zero, default=0.0, metavar="S",
                    help="real-time pacing: seconds per control step (default 0: lockstep, as "
                         "fast as possible)")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
+    p.add_argument("--timeout", type=seconds, default=600.0, metavar="S",
                    help="give up the whole run after this many seconds (default 600)")
     p.add_argument("--json", action="store_true",
                    help="print exactly one JSON object (cost, max_violation, n, T, mode, wall_s, "
@@ -262,12 +263,12 @@ def add_all(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--no-record", action="store_true",
                    help="do not record the traffic to RUN_DIR/run.mcap")
-    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+    p.add_argument("--agents-per-process", type=count(1), default=1, metavar="K",
                    help="scale studies: K agents share one process and one Zenoh session, each "
                         "with its own keys, messages, controller and plant (default 1: one process "
                         "per agent; broadcast and predicted modes)")
     g = p.add_argument_group("faults")
-    g.add_argument("--restarts", type=int, default=3, metavar="N",
+    g.add_argument("--restarts", type=count(0), default=3, metavar="N",
                    help="restart a crashed agent up to N times (broadcast and consensus modes); it "
                         "resumes from its last reported step and the run stays exact (default 3)")
     g.add_argument("--on-loss", choices=("continue", "fail"), default=None,
@@ -279,7 +280,7 @@ def add_all(sub) -> None:
                    help="inject faults, seeded: 'seed=1,kill-agents=10', 'kill-agent=I@STEP', "
                         "'pause-agent=I@STEP:SECONDS', 'kill-server@STEP' (broadcast mode), "
                         "'kill-recorder@STEP'; comma-separated (see docs/faults.md)")
-    p.add_argument("--foxglove", type=int, metavar="PORT",
+    p.add_argument("--foxglove", type=port, metavar="PORT",
                    help="serve the recorded channels live on the Foxglove WebSocket protocol on "
                         "127.0.0.1:PORT (0: a free port, printed), to watch the swarm move; "
                         "combine with --period to slow the run down to watching speed")
@@ -307,18 +308,18 @@ def add_all(sub) -> None:
     p.add_argument("--topologies", nargs="+", default=["ring", "grid", "star", "knn", "geometric"],
                    help="topologies of the grid (default: ring grid star knn geometric; "
                         "complete is available but its n^2 Zenoh links are slow to set up)")
-    p.add_argument("--rounds", nargs="+", type=int, default=[1, 2, 5, 10, 20, 50],
+    p.add_argument("--rounds", nargs="+", type=count(1), default=[1, 2, 5, 10, 20, 50],
                    help="rounds per step of the grid (default 1 2 5 10 20 50)")
     p.add_argument("--weights", nargs="+", default=["metropolis"],
                    choices=("metropolis", "max-degree", "best-constant", "fastest"),
                    help="weight designs of the grid (default metropolis)")
     p.add_argument("--accel", nargs="+", default=["none", "chebyshev"],
                    choices=("none", "chebyshev"), help="accelerations (default: none chebyshev)")
-    p.add_argument("--knn", type=int, default=4, help="k of the knn topology (default 4)")
-    p.add_argument("--radius", type=float, default=0.6,
+    p.add_argument("--knn", type=count(1), default=4, help="k of the knn topology (default 4)")
+    p.add_argument("--radius", type=positive, default=0.6,
                    help="radius of the geometric topology (default 0.6)")
-    p.add_argument("--p", type=float, help="edge probability of erdos-renyi")
-    p.add_argument("--zenoh-rounds", type=int,
+    p.add_argument("--p", type=probability, help="edge probability of erdos-renyi")
+    p.add_argument("--zenoh-rounds", type=count(1),
                    help="one K for the real-process check of every topology (default: every K of "
                         "the grid on the first topology, the smallest K > 1 on the others)")
     p.add_argument("--no-zenoh", action="store_true",
@@ -342,16 +343,16 @@ def add_all(sub) -> None:
                         "machines)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="connect to an external Zenoh router instead of being one")
-    p.add_argument("--step-timeout", type=float, default=None, metavar="S",
+    p.add_argument("--step-timeout", type=seconds, default=None, metavar="S",
                    help="seconds the server waits for a step's states before using stragglers' "
                         "last values (default 5, or 2 ms per agent if more, as in 'run')")
-    p.add_argument("--register-timeout", type=float, default=120.0, metavar="S",
+    p.add_argument("--register-timeout", type=seconds, default=120.0, metavar="S",
                    help="how long to wait for all n registrations (default 120)")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="the agents' gauge: the global solution is sent for this method only "
                         "(agents of another method solve the global problem themselves)")
     _global_solver_arg(p)
-    p.add_argument("--period", type=float, default=0.0, metavar="S",
+    p.add_argument("--period", type=seconds_or_zero, default=0.0, metavar="S",
                    help="real-time pacing in seconds per step (default 0)")
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="write DIR/summary.json (the server's own summary under 'server') and "
@@ -366,7 +367,7 @@ def add_all(sub) -> None:
                     "solve the local and global problems, apply u_i, publish x_i.",
     )
     _common(p)
-    p.add_argument("--id", type=int, required=True, help="this agent's id, 0..n-1")
+    p.add_argument("--id", type=count(0), required=True, help="this agent's id, 0..n-1")
     p.add_argument("--run", required=True, help="run id shared with the broker")
     p.add_argument("--connect", metavar="ENDPOINT",
                    help=f"the broker's Zenoh endpoint, tcp/HOST:PORT or with --certs tls/HOST:PORT "

@@ -10,6 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
+from deepteams.agents.argtypes import port, positive, seconds, seconds_or_zero
 from deepteams.common.errors import ConfigError
 
 __all__ = ["add_log_commands"]
@@ -181,11 +182,11 @@ def add_log_commands(sub) -> None:
                    help="Zenoh mode of the recorder (default client)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="endpoints to listen on (peer or router mode)")
-    p.add_argument("--wait", type=float, default=0.0, metavar="S",
+    p.add_argument("--wait", type=seconds_or_zero, default=0.0, metavar="S",
                    help="keep trying to reach the router for S seconds (default 0: fail at once)")
-    p.add_argument("--quiet", type=float, default=0.5, metavar="S",
+    p.add_argument("--quiet", type=seconds_or_zero, default=0.5, metavar="S",
                    help="on stop, wait until nothing arrived for S seconds (default 0.5)")
-    p.add_argument("--finish-timeout", type=float, default=10.0, metavar="S",
+    p.add_argument("--finish-timeout", type=seconds, default=10.0, metavar="S",
                    help="on stop, wait at most S seconds for the senders' last messages (default 10)")
     p.add_argument("--report", type=Path, metavar="FILE.json",
                    help="also write the closing report (written vs published per channel) here")
@@ -193,7 +194,7 @@ def add_log_commands(sub) -> None:
     p.add_argument("--certs", type=Path, metavar="DIR",
                    help="mutual TLS as 'recorder' with the certificates of 'deepteams certs' in DIR "
                         "(DIR/ca.pem, recorder.pem, recorder.key); endpoints must be tls/HOST:PORT")
-    p.add_argument("--foxglove", type=int, metavar="PORT",
+    p.add_argument("--foxglove", type=port, metavar="PORT",
                    help="also serve the channels live to Foxglove on ws://127.0.0.1:PORT (0: any free "
                         "port, printed when recording starts)")
     p.set_defaults(func=cmd_record)
@@ -205,7 +206,7 @@ def add_log_commands(sub) -> None:
     )
     p.add_argument("file", type=Path, metavar="FILE.mcap|RUN_DIR",
                    help="a recording, or a run directory (every .mcap segment in it)")
-    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+    p.add_argument("--speed", type=positive, default=1.0, metavar="X",
                    help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     p.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
     p.add_argument("--topics", metavar="PATTERN",
@@ -214,7 +215,7 @@ def add_log_commands(sub) -> None:
                    help="router endpoint to publish to (repeatable); without it the replay is a "
                         f"router listening on --listen (default {DEFAULT_ENDPOINT})")
     p.add_argument("--listen", metavar="ENDPOINT", help="endpoint to listen on without --connect")
-    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+    p.add_argument("--delay", type=seconds_or_zero, default=0.0, metavar="S",
                    help="wait S seconds before the first message (let subscribers connect)")
     p.add_argument("--no-liveliness", action="store_true",
                    help="do not replay the recorded liveliness tokens")

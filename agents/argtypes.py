@@ -1,0 +1,88 @@
+"""Numeric command-line values, checked when parsed: the flag named, exit 2, before anything
+starts (argparse prints ``argument --step-timeout: expected seconds > 0, found 0``).
+
+>>> seconds("2.5"), seconds_or_zero("0"), count(1)("3"), port("0")
+(2.5, 0.0, 3, 0)
+>>> seconds("nan")
+Traceback (most recent call last):
+...
+argparse.ArgumentTypeError: expected a finite number of seconds > 0, found 'nan'
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+__all__ = ["seconds", "seconds_or_zero", "positive", "probability", "count", "port"]
+
+
+def _number(text: str, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
+    return value
+
+
+def seconds(text: str) -> float:
+    """A duration > 0 (a timeout: 0 would step over every agent)."""
+    what = "a finite number of seconds > 0"
+    value = _number(text, what)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
+    return value
+
+
+def seconds_or_zero(text: str) -> float:
+    """A duration >= 0 (a pacing or a delay: 0 is none)."""
+    what = "a finite number of seconds >= 0"
+    value = _number(text, what)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
+    return value
+
+
+def positive(text: str) -> float:
+    what = "a finite number > 0"
+    value = _number(text, what)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
+    return value
+
+
+def probability(text: str) -> float:
+    what = "a probability in (0, 1]"
+    value = _number(text, what)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
+    return value
+
+
+def count(minimum: int) -> Callable[[str], int]:
+    """An integer >= ``minimum``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, found {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, found {text!r}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def port(text: str) -> int:
+    """A TCP port, 0 for a free one."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port in 0..65535 (0: a free one), found {text!r}")
+    return value

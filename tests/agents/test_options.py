@@ -1,0 +1,48 @@
+"""Every numeric option of every command is checked when parsed: exit 2 naming the flag, before
+anything starts (``--n`` and ``--steps`` by the scenario's own check, which names the flag too:
+tests/agents/test_scenario_tools.py). Before: ``--step-timeout 0`` gave a wrong result with
+exit 0 (20 stragglers, max |run - solve| 0.0197), ``--step-timeout nan`` killed the broker with a bare ValueError,
+``--round-timeout -1`` failed the consensus agents' registration, ``--foxglove -1`` waited 30 s,
+and ``--period -1``, ``--restarts -1``, ``--timeout nan`` were taken silently."""
+
+from __future__ import annotations
+
+import pytest
+
+from deepteams.agents.cli import main
+
+RUN = ["run", "example1", "--n", "2", "--steps", "3"]
+BAD = [
+    (RUN, "--step-timeout", "0"), (RUN, "--step-timeout", "-1"), (RUN, "--step-timeout", "nan"),
+    (RUN, "--round-timeout", "-1"), (RUN, "--foxglove", "-1"), (RUN, "--foxglove", "70000"),
+    (RUN, "--period", "-1"), (RUN, "--period", "nan"), (RUN, "--restarts", "-1"),
+    (RUN, "--timeout", "nan"), (RUN, "--timeout", "inf"), (RUN, "--agents-per-process", "0"),
+    (RUN, "--rounds", "0"), (RUN, "--tol", "-1e-3"), (RUN, "--p", "1.5"), (RUN, "--knn", "0"),
+    (RUN, "--radius", "0"),
+    (["study", "example1"], "--rounds", "0"),
+    (["broker", "example1", "--run", "r"], "--step-timeout", "nan"),
+    (["broker", "example1", "--run", "r"], "--register-timeout", "0"),
+    (["agent", "example1", "--run", "r"], "--id", "-1"),
+    (["replay", "f.mcap"], "--speed", "0"), (["replay", "f.mcap"], "--delay", "-1"),
+    (["record", "--run", "r", "--out", "f.mcap"], "--finish-timeout", "0"),
+    (["plot", "example1", "--out", "f.png"], "--shown", "0"),
+]
+
+
+@pytest.mark.parametrize(("command", "flag", "value"), BAD, ids=[f"{c[0]} {f} {v}" for c, f, v in BAD])
+def test_a_value_out_of_range_exits_2_naming_the_flag(command, flag, value, capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main([*command, flag, value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}" in err and "expected" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize(("flag", "value", "want"), [
+    ("--period", "0", 0.0), ("--restarts", "0", 0), ("--foxglove", "0", 0), ("--step-timeout", "0.5", 0.5),
+])
+def test_the_edge_of_each_range_is_accepted(flag, value, want) -> None:
+    from deepteams.agents.cli import build_parser
+
+    args = build_parser().parse_args([*RUN, flag, value])
+    assert getattr(args, flag.lstrip("-").replace("-", "_")) == want
