@@ -1,9 +1,11 @@
 """Every numeric option of every command is checked when parsed: exit 2 naming the flag, before
 anything starts (``--n`` and ``--steps`` by the scenario's own check, which names the flag too:
-tests/agents/test_scenario_tools.py). Before: ``--step-timeout 0`` gave a wrong result with
-exit 0 (20 stragglers, max |run - solve| 0.0197), ``--step-timeout nan`` killed the broker with a bare ValueError,
-``--round-timeout -1`` failed the consensus agents' registration, ``--foxglove -1`` waited 30 s,
-and ``--period -1``, ``--restarts -1``, ``--timeout nan`` were taken silently."""
+tests/agents/test_scenario_tools.py).
+
+Before: ``--step-timeout 0`` gave a wrong result with exit 0 (20 stragglers, max |run - solve|
+0.0197), ``--step-timeout nan`` killed the broker with a bare ValueError, ``--round-timeout -1``
+failed the consensus agents' registration, ``--foxglove -1`` waited 30 s, and ``--period -1``,
+``--restarts -1``, ``--timeout nan`` were taken silently."""
 
 from __future__ import annotations
 
