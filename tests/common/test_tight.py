@@ -308,3 +308,18 @@ def test_the_default_keeps_the_action_boxes_for_any_dynamics(theorem, seed, n, l
     res = simulate(from_dict(t))
     assert res.max_slack == 0.0
     assert res.max_violation <= 1e-15
+
+
+@pytest.mark.parametrize("theorem", ["theorem2", "theorem3"])
+def test_with_loose_boxes_the_default_is_the_lq_optimum(theorem: str) -> None:
+    """No box binds and H = T - 1: the price is zero to rounding and the tight split is the
+    unconstrained decomposition, the LQ optimum of Theorem 1 (Remark after Theorem 3)."""
+    t = _tables(theorem, 4, n=5)
+    t["rhc"]["H"] = t["team"]["T"] - 1
+    t["constraints"] = {k: [1e3 * np.sign(v) for v in side] for k, side in t["constraints"].items()}
+    sc = from_dict(t)
+    assert sc.rhc.bounds == "tight"
+    rhc = simulate(sc)
+    lq = simulate(sc.replace(constraints=None))
+    assert rhc.cost == pytest.approx(lq.cost, rel=1e-9)
+    np.testing.assert_allclose(rhc.u, lq.u, atol=1e-7)
