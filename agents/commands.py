@@ -135,8 +135,12 @@ def cmd_study(args: argparse.Namespace) -> int:
     ))
     print(f"{len(rows)} configurations -> {args.out / 'study.csv'}, {args.out / 'tradeoff.png'}, "
           f"{args.out / 'study.json'}")
+    failed = [r for r in rows if r.get("error")]
+    if failed:  # the study went on without them: which could not run, and why (the error column)
+        print(f"  {len(failed)} could not run, e.g. {failed[0]['topology']} K={failed[0]['rounds']}: "
+              f"{failed[0]['error']}")
     for r in rows:
-        if r["source"] == "zenoh":
+        if r["source"] == "zenoh" and not r.get("error"):
             print(f"  zenoh check {r['topology']} K={r['rounds']}: cost {r['cost']:.10g}, "
                   f"|zenoh - in-process| = {r['zenoh_cost_diff']:.2e}")
     return 0

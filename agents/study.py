@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepteams.common.errors import DeepTeamsError
 from deepteams.common.graphs import degrees
 from deepteams.common.scenario import Scenario
 from deepteams.common.simulate import simulate, simulate_informed
@@ -42,10 +43,12 @@ COLUMNS = (
     "source", "topology", "weights", "accel", "rounds", "cost", "gap_pct", "deep_error",
     "deep_error_mean", "theory_error", "messages_per_agent_step", "received_per_agent_step",
     "bytes_per_agent_step", "wall_per_step_s", "max_violation", "slem", "zenoh_cost_diff",
-    "zenoh_launch_s", "zenoh_stepping_s", "zenoh_wall_s", "zenoh_cpu_s",
+    "zenoh_launch_s", "zenoh_stepping_s", "zenoh_wall_s", "zenoh_cpu_s", "error",
 )
 # The last four: where a real run's time went (its launch to registered, its steps, the whole
-# run with the interpreter's start, and the CPU seconds of all its processes).
+# run with the interpreter's start, and the CPU seconds of all its processes). ``error``: why a
+# configuration could not run (a disconnected graph at this n, a failed real run); its other
+# cells are empty and the study goes on with the others.
 
 
 @dataclass
@@ -89,7 +92,16 @@ def _row(source, topo_name, weights, accel, K, res, ref_cost, topo, sc, wall_per
         "wall_per_step_s": wall_per_step, "max_violation": res.max_violation,
         "slem": topo.rho if topo is not None else "", "zenoh_cost_diff": "",
         "zenoh_launch_s": "", "zenoh_stepping_s": "", "zenoh_wall_s": "", "zenoh_cpu_s": "",
+        "error": "",
     }
+
+
+def _failed_row(source: str, topo_name: str, weights: str, accel, K: int, why: str) -> dict:
+    """A configuration that could not run: its reason, every measure empty."""
+    row = dict.fromkeys(COLUMNS, "")
+    row.update(source=source, topology=topo_name, weights=weights, accel=accel or "none", rounds=K,
+               error=why)
+    return row
 
 
 def _config(opts: StudyOptions, topo: str, weights: str, accel, K: int) -> ConsensusConfig:
@@ -200,9 +212,12 @@ def _grid_row(point: tuple[str, str, str | None, int]) -> dict:
     free core), so that it stays a measure of the twin while real runs share the cores."""
     opts, sc = _WORKER["opts"], _WORKER["opts"].scenario
     topo_name, weights, accel, K = point
-    topo = build_topology(_config(opts, topo_name, weights, accel, K), sc.n, sc.x0, sc.seed)
-    cpu = time.process_time()
-    res = simulate_informed(sc, ConsensusEstimator(topo, accel))
+    try:
+        topo = build_topology(_config(opts, topo_name, weights, accel, K), sc.n, sc.x0, sc.seed)
+        cpu = time.process_time()
+        res = simulate_informed(sc, ConsensusEstimator(topo, accel))
+    except DeepTeamsError as exc:  # e.g. "graph is disconnected" at this n: the row says why
+        return _failed_row("in-process", topo_name, weights, accel, K, str(exc))
     return _row("in-process", topo_name, weights, accel, K, res, _WORKER["ref_cost"], topo, sc,
                 (time.process_time() - cpu) / sc.T, _WORKER["spread"])
 
@@ -248,9 +263,15 @@ def run_study(opts: StudyOptions) -> list[dict]:
                        file=sys.stderr)
             bar.update()
 
-        def done(_row: dict) -> None:
+        def done(row: dict) -> None:
             if bar is not None:
                 bar.update()
+            if row.get("source") == "in-process":  # a grid row: on disk as soon as it is done
+                partial.write(row)
+
+        partial = _PartialCsv(opts.out / "study.csv")
+        for row in rows:
+            partial.write(row)
 
         pending = [pool.apply_async(_grid_row, (point,), callback=done) for point in grid]
         pending_extra = [pool.apply_async(_grid_row, (point,)) for point in extra]
@@ -258,7 +279,7 @@ def run_study(opts: StudyOptions) -> list[dict]:
         pred = simulate_informed(sc, "predicted")
         rows.append(_row("in-process", "predicted", "", None, 0, pred, ref.cost, None, sc,
                          pred.wall_s / sc.T, 0.0))
-        done({})
+        done(rows[-1])
         real = _real_runs(opts, plan, weights, accel, done)
         for worker in multiprocessing.active_children():  # on a shared machine idle CPU may
             _set_idle(worker.pid, False)  # never come: once the real runs are done, a fair share
@@ -270,9 +291,14 @@ def run_study(opts: StudyOptions) -> list[dict]:
         pool.terminate()
         if bar is not None:
             bar.close()
+        partial.close()
     rows += grid_rows
     for (topo_name, K), s in zip(plan, real, strict=True):
         twin = twins[(topo_name, weights, accel, K)]
+        if "error" in s or twin["error"]:
+            why = s.get("error") or twin["error"]
+            rows.append(_failed_row("zenoh", topo_name, weights, accel, K, why))
+            continue
         row = dict(twin)
         row.update({
             "source": "zenoh", "cost": s["cost"],
@@ -288,13 +314,39 @@ def run_study(opts: StudyOptions) -> list[dict]:
             "zenoh_wall_s": s["study_wall_s"], "zenoh_cpu_s": s["study_cpu_s"],
         })
         rows.append(row)
-    with open(opts.out / "study.csv", "w", newline="") as f:
+    tmp = opts.out / "study.csv.tmp"  # the whole table in its order, over the rows as they came
+    with open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    _plots(rows, opts.out, sc.name)
+    tmp.replace(opts.out / "study.csv")
+    _plots([r for r in rows if not r["error"]], opts.out, sc.name)
     _describe(opts, len(rows), time.perf_counter() - t_start)
     return rows
+
+
+class _PartialCsv:
+    """study.csv while the study runs: each row appended (and flushed) as it finishes, so a
+    study cut short keeps what it measured; the finished study rewrites it in order."""
+
+    def __init__(self, path: Path) -> None:
+        import threading
+
+        self._lock = threading.Lock()  # the pool's result thread writes the grid's rows
+        self._file = open(path, "w", newline="")  # noqa: SIM115 - closed in run_study's finally
+        self._writer = csv.DictWriter(self._file, fieldnames=COLUMNS)
+        self._writer.writeheader()
+        self._file.flush()
+
+    def write(self, row: dict) -> None:
+        with self._lock:
+            if not self._file.closed:
+                self._writer.writerow(row)
+                self._file.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            self._file.close()
 
 
 def _describe(opts: StudyOptions, rows: int, wall_s: float) -> None:
@@ -319,7 +371,10 @@ def _real_runs(opts: StudyOptions, plan: list[tuple[str, int]], weights: str, ac
     launcher = _launcher() if plan else None
     out = []
     for topo, K in plan:
-        out.append(_zenoh_point(launcher, opts, topo, weights, accel, K))
+        try:
+            out.append(_zenoh_point(launcher, opts, topo, weights, accel, K))
+        except (RuntimeError, OSError, ValueError) as exc:  # one failed run: its row says why
+            out.append({"error": str(exc)})
         done(out[-1])
     return out
 

@@ -67,3 +67,48 @@ def test_the_grid_is_the_same_in_one_or_many_workers(tmp_path: Path) -> None:
         return [{k: v for k, v in r.items() if k not in timing} for r in rows]
 
     assert grid(1) == grid(2)
+
+
+def test_a_configuration_that_cannot_run_is_a_row_with_its_reason_and_the_study_goes_on(tmp_path) -> None:
+    """Before: at n = 20 the default geometric graph is disconnected, and the study died after
+    50 of its 62 rows with "graph is disconnected: 3 components", leaving its folder empty."""
+    out = tmp_path / "s"
+    p = subprocess.run([sys.executable, "-m", "deepteams.agents.cli", "study", "example1-constrained",
+                        "--n", "20", "--steps", "10", "--rounds", "1", "5", "--no-zenoh", "--no-progress",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = list(csv.DictReader((out / "study.csv").read_text().splitlines()))
+    failed = [r for r in rows if r["error"]]
+    assert {r["topology"] for r in failed} == {"geometric"} and len(failed) == 4  # K = 1, 5; two accels
+    assert all("disconnected" in r["error"] and r["cost"] == "" for r in failed)
+    others = [r for r in rows if not r["error"]]
+    assert len(others) == len(rows) - 4 and all(np.isfinite(float(r["cost"])) for r in others)
+    assert "4 could not run" in p.stdout and (out / "tradeoff.png").exists()
+
+
+def test_a_study_cut_short_keeps_the_rows_it_had_measured(tmp_path) -> None:
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "s"
+    proc = subprocess.Popen([sys.executable, "-m", "deepteams.agents.cli", "study", "example1-constrained",
+                             "--n", "60", "--steps", "60", "--no-zenoh", "--no-progress",
+                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:  # bounded: a few grid rows
+            if (out / "study.csv").exists() and len((out / "study.csv").read_text().splitlines()) >= 6:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the study ended before it could be cut short"
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+    rows = list(csv.DictReader((out / "study.csv").read_text().splitlines()))
+    assert len(rows) >= 5 and all(set(r) == set(COLUMNS) for r in rows)
+    assert all(r["error"] or np.isfinite(float(r["cost"])) for r in rows)
