@@ -274,7 +274,8 @@ def add_all(sub) -> None:
     g = p.add_argument_group("faults")
     g.add_argument("--restarts", type=count(0), default=3, metavar="N",
                    help="restart a crashed agent up to N times (broadcast and consensus modes); it "
-                        "resumes from its last reported step and the run stays exact (default 3)")
+                        "resumes from its last reported step and the run stays exact; the cloud "
+                        "server and the recorder get N restarts each too (default 3)")
     g.add_argument("--on-loss", choices=("continue", "fail"), default=None,
                    help="an agent that dies with its restarts used up: 'continue' (default) removes "
                         "it from the team as a new phase (n, mu, alphabar and the bounds of the "
