@@ -232,7 +232,7 @@ def gap_table(seeds: int, rounds: tuple[int, ...], write: str | None) -> None:
         dec, cen = simulate(sc), simulate(sc, "centralized")
         more = []
         for r in rounds:
-            if sc.rhc.bounds not in ("announced", "tight") or sc.kind != "base":
+            if sc.rhc.bounds not in ("announced", "tight"):
                 more.append("—")
                 continue
             res = simulate(load_text(text + f"\n[rhc]\nrounds = {r}\n" if "[rhc]" not in text

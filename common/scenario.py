@@ -56,7 +56,7 @@ BOUND_CONSTRUCTIONS = ("theorem2", "theorem3", "announced", "tight")
 # Without rhc.bounds: the least conservative construction whose guarantee holds, tried in this
 # order (docs/split.md, "The default"); sub-populations have the announced split as their best.
 DEFAULT_ORDER = ("tight", "announced", "theorem2", "theorem3")
-DEFAULT_LAMBDA = 0.1  # lambda when neither rhc.bounds nor rhc.lambda is given
+DEFAULT_LAMBDA = 0.3  # lambda when neither rhc.bounds nor rhc.lambda is given (docs/split.md)
 
 _TOP_KEYS = {"name", "seed", "team", "dynamics", "cost", "agents", "constraints", "rhc", "attacks"}
 # Tables of the generalizations of Section 4: parsed into typed records (common/tables.py).

@@ -43,9 +43,9 @@ def _tables(theorem: str, seed: int, n: int = 6, deep_box: tuple[float, float] |
 # ----------------------------------------------------------------------------- the default
 
 
-def test_no_bounds_line_gets_the_tight_split_and_lambda_0_1() -> None:
+def test_no_bounds_line_gets_the_tight_split_and_lambda_0_3() -> None:
     sc = from_dict(_tables("theorem2", 1))
-    assert (sc.rhc.bounds, sc.rhc.bounds_chosen, sc.rhc.lam) == ("tight", True, 0.1)
+    assert (sc.rhc.bounds, sc.rhc.bounds_chosen, sc.rhc.lam) == ("tight", True, 0.3)
     sc = from_dict(_tables("theorem3", 1, **{"lambda": 0.3}))
     assert (sc.rhc.bounds, sc.rhc.lam) == ("tight", 0.3)  # an explicit lambda is kept
 
@@ -276,6 +276,28 @@ def test_the_default_is_within_the_issues_targets_of_centralized() -> None:
             new, cen = simulate(sc), simulate(sc, "centralized")
             assert new.max_violation <= 1e-9
             assert new.cost <= 1.01 * cen.cost, (theorem, seed, new.cost / cen.cost)
+
+
+
+@pytest.mark.parametrize("theorem", ["theorem2", "theorem3"])
+def test_where_the_deep_box_binds_the_default_is_within_five_percent(theorem: str) -> None:
+    """The gap table's worst deep-binding rows (seed 3: deep state box at half the agent box,
+    deep action box at 0.3, Qbar = 20 I, no [rhc] table): +4.9 % and +2.2 % without rounds,
+    +2.5 % and +1.3 % with one (docs/split.md); the announced split (lambda 0.1) was +25 %."""
+    t = random_tables(np.random.default_rng(3), n=10, T=20, H=5, constrained=theorem,
+                      recursively_feasible=True)
+    c = t["constraints"]
+    for var, f in (("x", 0.5), ("u", 0.3)):
+        c[f"{var}bar_min"] = [f * v for v in c[f"{var}_min"]]
+        c[f"{var}bar_max"] = [f * v for v in c[f"{var}_max"]]
+    t["cost"]["Qbar"] = (20.0 * np.eye(2)).tolist()
+    del t["rhc"]
+    sc = from_dict(t)
+    new, cen = simulate(sc), simulate(sc, "centralized")
+    assert new.max_violation <= 1e-9 and new.max_slack <= 1e-7
+    assert new.cost <= 1.05 * cen.cost, new.cost / cen.cost
+    one = simulate(from_dict({**t, "rhc": {"rounds": 1}}))
+    assert one.max_violation <= 1e-9 and one.cost < new.cost
 
 
 def test_rounds_are_refused_where_they_do_not_run() -> None:
