@@ -71,9 +71,24 @@ def run_json(*args: str, timeout: float = 240) -> dict:
         code, out, err = launched.wait(timeout)
         assert code == 0, err[-2000:]
         assert launched.leftovers() == []
-        return json.loads(out)
+        summary = json.loads(out)
     finally:
         launched.close()
+    check_recording(summary)
+    return summary
+
+
+def check_recording(summary: dict) -> None:
+    """Every recorded run a test makes is read back by ``deepteams analyze``'s own count (from
+    the file, not the recorder's bookkeeping): what the recorder says it wrote is there."""
+    rec = summary.get("recording")
+    if not rec or summary.get("status") != "finished" or not rec.get("complete"):
+        return
+    from deepteams.broker.analysis import analyze
+
+    res = analyze(summary["run_dir"])
+    assert (res["messages"], res["missing"], res["malformed"]) == (rec["written"], 0, 0), \
+        (res["messages"], res["missing"], res["malformed"], rec)
 
 
 def wait_for(predicate, timeout: float, what: str) -> None:
