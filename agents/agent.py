@@ -20,6 +20,7 @@ import numpy as np
 import zenoh
 
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import (
     Inbox,
     Outbox,
@@ -33,7 +34,6 @@ from deepteams.common.runtime.cache import ProcessCache
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import agent_keys, note_aggregate, note_result, resume_of
-from deepteams.common.scenario import Scenario
 from deepteams.common.security import apply_tls
 from deepteams.common.security.certs import agent_role
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
@@ -513,7 +513,7 @@ def _finish_resumed(opts_list: list[AgentOptions], journal: Journal | None,
         with open_session(conf, f"agent {first.agent}") as session:
             agents = finish(session)
             # The token too: back, it makes a recorder ask for what the killed process had
-            # published that no recorder got (its restored cache: common/sentlog.py).
+            # published that no recorder got (its restored cache: common/runtime/restored.py).
             tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]
             for a in agents:
                 send_report(a.out, keys.report(a.i), a.i, a.k)

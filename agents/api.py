@@ -30,7 +30,7 @@ import numpy as np
 
 from deepteams.agents.scenario_tools import load_scenario, parse_overrides, problems
 from deepteams.common.errors import ConfigError, DeepTeamsError, RunError
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.simulate import simulate
 
 __all__ = ["load", "solve", "run", "read_run", "study", "validate", "plot", "Scenario", "Solution",

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from deepteams.common.errors import ConfigError, RunError
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import free_endpoint, free_endpoints
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import lost_with_killed, report_of
-from deepteams.common.scenario import Scenario
 from deepteams.common.security import tls_endpoint
 from deepteams.common.wire import message_id
 

@@ -1,7 +1,7 @@
 """Scenarios for users: the built-ins listed and shown, loading with errors that say what to
 type, and a validation that reports every problem of a file at once.
 
-The parser (:mod:`deepteams.common.scenario`) stops at the first problem and names its field;
+The parser (:mod:`deepteams.common.model.scenario`) stops at the first problem and names its field;
 this layer adds what a person needs: "did you mean H" for a misspelt key or table, the flag or
 keyword that set an overridden value, and the whole list of a file's problems.
 
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.scenario import Scenario, builtin_names, from_dict
+from deepteams.common.model.scenario import Scenario, builtin_names, from_dict
 
 __all__ = ["builtin_text", "describe", "builtins", "did_you_mean", "explain", "flag_overrides",
            "load_args", "load_scenario", "problems", "parse_overrides", "scenario_help", "to_toml"]
@@ -130,7 +130,7 @@ def explain(exc: ConfigError, origins: Mapping[str, str] | None = None) -> Confi
 def parse_overrides(overrides: Mapping[str, Any] | None) -> dict[str, Any]:
     """Dotted ``table.key`` overrides, checked: a key without its table (``n`` instead of
     ``team.n``) or an unknown table is a ConfigError naming it, with the likely key."""
-    from deepteams.common.scenario import _SECTION_KEYS
+    from deepteams.common.model.scenario import _SECTION_KEYS
 
     out: dict[str, Any] = {}
     if overrides is None:
@@ -185,10 +185,10 @@ _RUNTIME_OVERRIDES = {"team.n", "team.T"}
 
 def load_scenario(name_or_path: str | Path, overrides: Mapping[str, Any] | None = None,
                   origins: Mapping[str, str] | None = None) -> Scenario:
-    """:func:`deepteams.common.scenario.load` with :func:`explain`'s errors. With overrides
+    """:func:`deepteams.common.model.scenario.load` with :func:`explain`'s errors. With overrides
     other than n and T, the scenario's ``source`` is its TOML with them applied, so that what
     is recorded and loaded again (the recorder, ``analyze``) is the scenario that ran."""
-    from deepteams.common.scenario import load
+    from deepteams.common.model.scenario import load
 
     overrides = parse_overrides(overrides)
     origins = {k: v for k, v in (origins or {}).items() if k in overrides}

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from deepteams.common.errors import DeepTeamsError
-from deepteams.common.graphs import degrees
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.graphs import degrees
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.simulate import simulate, simulate_informed
 from deepteams.common.wire import Round, encode
 from deepteams.consensus import analysis

@@ -23,9 +23,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from deepteams.common.features import cost_gap  # noqa: E402
-from deepteams.common.scenario import load  # noqa: E402
-from deepteams.common.structural import terms_for_gap  # noqa: E402
+from deepteams.common.model.features import cost_gap  # noqa: E402
+from deepteams.common.model.scenario import load  # noqa: E402
+from deepteams.common.model.structural import terms_for_gap  # noqa: E402
 
 FLOOR = 1e-16  # gaps at round-off are drawn here on the log axis
 

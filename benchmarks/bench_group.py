@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from deepteams.agents.group import run_grouped_team
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.simulate import simulate
 
 

@@ -28,7 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from deepteams.common import rhc  # noqa: E402
-from deepteams.common.scenario import load  # noqa: E402
+from deepteams.common.model.scenario import load  # noqa: E402
 from deepteams.common.structures.base import simulate_base  # noqa: E402
 
 

@@ -15,15 +15,15 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from deepteams.common.centralized import CentralizedRHC  # noqa: E402
-from deepteams.common.controller import (  # noqa: E402
+from deepteams.common.control.centralized import CentralizedRHC  # noqa: E402
+from deepteams.common.control.controller import (  # noqa: E402
     GlobalPolicy,
     boxes_for,
     local_rhc_factory,
     make_gauge_for,
 )
-from deepteams.common.gauge import deep  # noqa: E402
-from deepteams.common.scenario import load  # noqa: E402
+from deepteams.common.control.gauge import deep  # noqa: E402
+from deepteams.common.model.scenario import load  # noqa: E402
 from deepteams.common.simulate import public_of  # noqa: E402
 
 

@@ -63,7 +63,7 @@ def main() -> None:
     ap.add_argument("--no-floor", action="store_true", help="skip the fan-out floor runs")
     args = ap.parse_args()
     floors = [] if args.no_floor else [fanout(args.n, 200)]
-    from deepteams.common.scenario import load
+    from deepteams.common.model.scenario import load
     from deepteams.common.simulate import simulate
 
     sc = load(args.scenario, overrides={"team.n": args.n, "team.T": args.steps})

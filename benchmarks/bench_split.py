@@ -5,7 +5,7 @@ one run; with ``--costs``, the table of costs instead.
     .venv/bin/python benchmarks/bench_split.py [--scenario example1-constrained] [--rounds 7]
     .venv/bin/python benchmarks/bench_split.py --costs [--seeds 20]
 
-What one agent process computes per step (common/controller.py, AgentController.act): the
+What one agent process computes per step (common/control/controller.py, AgentController.act): the
 global QP, its own local QP (with the announced split: the per-step boxes from the global plan
 and the projection on its own box), and the combination. Each construction replays its own
 closed-loop trajectory (from ``deepteams solve``) for agents 0, n/2 and n-1; the rounds alternate
@@ -25,11 +25,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from deepteams.common.bounds import check_guarantee  # noqa: E402
-from deepteams.common.controller import AgentController  # noqa: E402
+from deepteams.common.control.bounds import check_guarantee  # noqa: E402
+from deepteams.common.control.controller import AgentController  # noqa: E402
 from deepteams.common.errors import ConfigError  # noqa: E402
-from deepteams.common.generate import random_tables  # noqa: E402
-from deepteams.common.scenario import builtin_names, from_dict, load, load_text  # noqa: E402
+from deepteams.common.model.generate import random_tables  # noqa: E402
+from deepteams.common.model.scenario import builtin_names, from_dict, load, load_text  # noqa: E402
 from deepteams.common.simulate import public_of, simulate  # noqa: E402
 
 

@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 
 
 def _overrides(argv: list[str]) -> tuple[str, dict]:

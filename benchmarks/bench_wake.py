@@ -37,8 +37,8 @@ def main() -> None:
 
     from deepteams.agents.agent import Agent, AgentOptions, _Done
     from deepteams.broker.replay import iter_raw
+    from deepteams.common.model.scenario import load
     from deepteams.common.runtime.bus import make_config
-    from deepteams.common.scenario import load
 
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"

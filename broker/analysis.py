@@ -33,13 +33,13 @@ from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
 from deepteams.broker.replay import iter_raw, segments
+from deepteams.common.control.gauge import deep
 from deepteams.common.errors import ConfigError, LogError, ProtocolError
-from deepteams.common.gauge import deep
-from deepteams.common.noise import agent_noise
+from deepteams.common.model.noise import agent_noise
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.results import Trajectory
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import lost_with_killed
-from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import (
     Deep,

@@ -42,7 +42,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     text, name, overrides = "", "scenario", {}
     if args.scenario:
-        from deepteams.common.scenario import load
+        from deepteams.common.model.scenario import load
 
         if args.n is not None:
             overrides["team.n"] = args.n

@@ -16,9 +16,9 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from deepteams.common.errors import ConfigError, RunError
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.runtime.rundir import RunDir
-from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure
 from deepteams.common.structures.core import team_phases
 

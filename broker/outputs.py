@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.results import save_trajectory
-from deepteams.common.scenario import Scenario
 from deepteams.common.structures import TeamStructure
 from deepteams.common.structures.core import present_mask
 from deepteams.common.wire import Report

@@ -51,11 +51,11 @@ from deepteams.broker.losses import (
 )
 from deepteams.broker.outputs import write_outputs
 from deepteams.common.errors import ProtocolError, RunError
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import note_report
-from deepteams.common.scenario import Scenario
 from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
 from deepteams.common.security.certs import SERVER
 from deepteams.common.structures import GlobalSolver, TeamStructure, structure_of

@@ -13,10 +13,10 @@ from typing import Protocol
 
 import numpy as np
 
-from deepteams.common.parse import check_memory
-from deepteams.common.qp import QPSettings
+from deepteams.common.control.qp import QPSettings
+from deepteams.common.model.parse import check_memory
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.results import Result
-from deepteams.common.scenario import Scenario
 from deepteams.common.structures import structure_of
 from deepteams.common.structures.base import METHODS, public_of
 

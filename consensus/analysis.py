@@ -6,7 +6,7 @@ Chebyshev rounds tuned to ``ρ`` obey ``‖e_K‖ <= ‖e_0‖ / T_K(1/ρ) = 2 r
 with ``r = (1 - sqrt(1 - ρ²)) / ρ``, so they need about ``sqrt`` as many rounds.
 Norms are Euclidean (Frobenius for values of shape (n, m)).
 
->>> from deepteams.common.graphs import path
+>>> from deepteams.common.model.graphs import path
 >>> from deepteams.consensus.weights import best_constant
 >>> W = best_constant(path(3))
 >>> round(slem(W), 6)

@@ -57,7 +57,7 @@ class FloodPeer(Protocol):
 def hops(adj: np.ndarray, i: int) -> np.ndarray:
     """Every agent's distance to agent ``i`` along the graph ``adj`` (n, n), in edges.
 
-    >>> from deepteams.common.graphs import path
+    >>> from deepteams.common.model.graphs import path
     >>> hops(path(4), 1).tolist()
     [1, 0, 1, 2]
     """

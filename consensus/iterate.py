@@ -14,7 +14,7 @@ average, so the average is kept exactly in both forms.
 :func:`node_step` is the one computation a consensus node does per round; :func:`run_nodes`
 calls it in a Python loop over the agents and is the reference for the distributed protocol.
 
->>> from deepteams.common.graphs import path
+>>> from deepteams.common.model.graphs import path
 >>> from deepteams.consensus.weights import best_constant
 >>> W = best_constant(path(3))
 >>> plain(W, np.array([3.0, 0.0, 0.0]), 2)

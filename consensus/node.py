@@ -37,8 +37,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from deepteams.common.control.rhc import HorizonTemplate
 from deepteams.common.errors import ProtocolError
-from deepteams.common.rhc import HorizonTemplate
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import (
     Outbox,
     make_config,
@@ -57,7 +58,6 @@ from deepteams.common.runtime.views import (
     resume_of,
     rounds_of,
 )
-from deepteams.common.scenario import Scenario
 from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
 from deepteams.common.security.certs import agent_role
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of

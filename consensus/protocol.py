@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepteams.common import graphs
 from deepteams.common.errors import ConfigError
+from deepteams.common.model import graphs
 from deepteams.consensus import analysis, iterate, weights
 
 __all__ = ["ConsensusConfig", "Topology", "build_topology", "ConsensusEstimator"]

@@ -5,7 +5,7 @@ A weight design maps an adjacency matrix (n, n) to a symmetric, doubly stochasti
 average ``11ᵀz/n`` at the rate of the second largest eigenvalue modulus (SLEM) of ``W``.
 Every design checks its result with :func:`check_doubly_stochastic` before returning it.
 
->>> from deepteams.common.graphs import path
+>>> from deepteams.common.model.graphs import path
 >>> metropolis(path(3))
 array([[0.66666667, 0.33333333, 0.        ],
        [0.33333333, 0.33333333, 0.33333333],
@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from deepteams.common.errors import GraphError
-from deepteams.common.graphs import check_adjacency, degrees, laplacian, require_connected
+from deepteams.common.model.graphs import check_adjacency, degrees, laplacian, require_connected
 
 __all__ = [
     "WEIGHTS",
@@ -89,7 +89,7 @@ def from_edge_weights(adj: np.ndarray, w: np.ndarray) -> np.ndarray:
 
     Edges are ordered as ``np.nonzero(np.triu(adj, 1))``; rows sum to 1 by construction.
 
-    >>> from deepteams.common.graphs import path
+    >>> from deepteams.common.model.graphs import path
     >>> from_edge_weights(path(3), np.array([0.5, 0.25]))
     array([[0.5 , 0.5 , 0.  ],
            [0.5 , 0.25, 0.25],
@@ -135,7 +135,7 @@ def max_degree(adj: np.ndarray) -> np.ndarray:
 
     The ``+ 1`` keeps the smallest eigenvalue above -1, so it converges on bipartite graphs.
 
-    >>> from deepteams.common.graphs import star
+    >>> from deepteams.common.model.graphs import star
     >>> max_degree(star(3))
     array([[0.33333333, 0.33333333, 0.33333333],
            [0.33333333, 0.66666667, 0.        ],
@@ -275,7 +275,7 @@ def fastest(adj: np.ndarray, iters: int = 200, tol: float = 1e-9) -> np.ndarray:
 def design(name: str, adj: np.ndarray) -> np.ndarray:
     """Weight matrix (n, n) of the design ``name`` (one of :data:`WEIGHTS`) for ``adj``.
 
-    >>> from deepteams.common.graphs import complete
+    >>> from deepteams.common.model.graphs import complete
     >>> design("max-degree", complete(2))
     array([[0.5, 0.5],
            [0.5, 0.5]])

@@ -28,7 +28,7 @@ def test_wheel_has_only_the_deepteams_namespace(tmp_path: Path) -> None:
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
                     str(target), str(wheel)], check=True, capture_output=True, timeout=300)
-    code = ("import deepteams.common.scenario as s, deepteams.agents.cli as c; "
+    code = ("import deepteams.common.model.scenario as s, deepteams.agents.cli as c; "
             "print(s.__file__); print(len(s.builtin_names())); import deepteams; "
             "print(deepteams.__version__, deepteams.load('example1', n=3).n); "
             "c.main(['scenarios', 'show', 'example1-constrained'])")

@@ -14,8 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("agents", "broker", "consensus", "common", "scenarios")
 # The scenario parser and the model modules are the only ones that know which kind of team a
 # scenario declares; everything else goes through deepteams.common.structures.
-MODEL_MODULES = {"common/scenario.py", "common/tables.py", "common/populations.py", "common/features.py",
-                 "common/structural.py"}
+MODEL_MODULES = {f"common/model/{m}.py"
+                 for m in ("scenario", "tables", "populations", "features", "structural")}
 MODEL_BRANCH = re.compile(r"\.tables\.(populations|features|structural)\b|\b(sc|scp|scenario)\.kind\b"
                           r"""|\.kind\s*[!=]=\s*["'](base|populations|features)["']|\.extensions\b""")
 

@@ -38,8 +38,8 @@ from deepteams.broker.recording.layout import (
     TF_TOPIC,
     WORLD_FRAME,
 )
-from deepteams.common.cost import step_costs
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.cost import step_costs
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.wire import CLOUD, SUPERVISOR, Deep, Event, Round, State
 
 __all__ = ["Derived", "derived_schemas", "event_line", "fault_line", "position", "trail_agents",

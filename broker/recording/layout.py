@@ -46,7 +46,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from deepteams.common.errors import LogError, ProtocolError
-from deepteams.common.scenario import Scenario, load_text
+from deepteams.common.model.scenario import Scenario, load_text
 from deepteams.common.wire import (
     SUPERVISOR,
     VERSION,
@@ -168,7 +168,7 @@ def wire_schema(cls: type[Message]) -> dict[str, Any]:
     props.update({name: dict(schema) for name, schema in _HEADER_SCHEMA.items()})
     for name, kind in cls.KINDS.items():
         # A kind this module does not know yet is documented, not constrained (a viewer then
-        # reports "Unsupported type": every kind in common/wire.py should be in _KIND_SCHEMA).
+        # reports "Unsupported type": every kind in common/wire/messages.py should be in _KIND_SCHEMA).
         props[name] = dict(_KIND_SCHEMA.get(kind, {"description": f"wire kind {kind!r}"}))
     doc = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
     return {

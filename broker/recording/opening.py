@@ -19,8 +19,8 @@ from deepteams.broker.recording.panels import LAYOUT_NAME, layout_path, viewer_l
 from deepteams.broker.recording.recorder import Recorder
 from deepteams.broker.recording.writer import LogWriter
 from deepteams.common.errors import ConfigError, ProtocolError
+from deepteams.common.model.scenario import load_text
 from deepteams.common.runtime.rundir import RunDir
-from deepteams.common.scenario import load_text
 from deepteams.common.wire import VERSION, Keys
 
 __all__ = ["RecorderOptions", "open_recording", "check_options", "MODES", "JOURNAL_ENV",

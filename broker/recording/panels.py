@@ -32,8 +32,8 @@ from deepteams.broker.recording.layout import (
     TF_TOPIC,
     WORLD_FRAME,
 )
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.files import replace_text
-from deepteams.common.scenario import Scenario
 
 __all__ = ["viewer_layout", "layout_path", "write_layout", "LAYOUT_NAME"]
 

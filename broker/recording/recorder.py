@@ -43,7 +43,7 @@ from deepteams.broker.recording.writer import (
     raw_message,
 )
 from deepteams.common.errors import ConfigError, LogError, ProtocolError
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.wire import Deep, Event, Keys, Message, Report, Round, Shapes, State, decode
 
 __all__ = ["Recorder", "MIRROR_AGENTS"]

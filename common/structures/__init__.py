@@ -19,12 +19,12 @@ the in-process simulators and the summary never ask which kind they have:
   :meth:`deep_series`.
 
 Adding a kind is one module with a subclass and one line in :data:`KINDS`, plus what the
-scenario file says of it: its table in common/tables.py and its ``kind`` in common/scenario.py.
+scenario file says of it: its table in common/model/tables.py and its ``kind`` in common/model/scenario.py.
 """
 
 from __future__ import annotations
 
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.structures.base import BaseStructure
 from deepteams.common.structures.core import AgentLaw, GlobalSolver, Member, Plant, TeamStructure
 from deepteams.common.structures.features import FeatureStructure

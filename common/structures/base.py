@@ -1,9 +1,9 @@
 """The base model of the paper: one deep state xbar = (1/n) sum_i alpha_i x_i (m = 1).
 
-Public parameters: [mu, alphabar, kappa_max, rbar (d_x)] (common/gauge.py, public_quantities),
-then with ``rhc.bounds = "tight"`` the deep caps (2 (d_x + d_u), common/bounds.py, team_caps).
+Public parameters: [mu, alphabar, kappa_max, rbar (d_x)] (common/control/gauge.py, public_quantities),
+then with ``rhc.bounds = "tight"`` the deep caps (2 (d_x + d_u), common/control/bounds.py, team_caps).
 The in-process simulator is vectorized over the agents where the law is linear; the agents'
-laws (common/controller.py, AgentController) compute the same numbers row by row, so broadcast
+laws (common/control/controller.py, AgentController) compute the same numbers row by row, so broadcast
 runs reproduce ``deepteams solve`` to the last bit.
 """
 
@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.common.bounds import TIGHT, check_guarantee, team_caps
-from deepteams.common.centralized import CentralizedRHC, JointLQ
-from deepteams.common.controller import (
+from deepteams.common.control.bounds import TIGHT, check_guarantee, team_caps
+from deepteams.common.control.centralized import CentralizedRHC, JointLQ
+from deepteams.common.control.controller import (
     AgentController,
     GlobalPolicy,
     LocalLQ,
@@ -26,17 +26,17 @@ from deepteams.common.controller import (
     local_rhc_factory,
     make_gauge_for,
 )
-from deepteams.common.cost import max_violation, step_costs, team_cost
+from deepteams.common.control.gauge import deep, public_quantities
+from deepteams.common.control.local_team import LocalTeam
+from deepteams.common.control.qp import QPSettings
+from deepteams.common.control.rhc import HorizonTemplate
+from deepteams.common.control.rounds import local_sides, next_boxes
 from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.gauge import deep, public_quantities
-from deepteams.common.local_team import LocalTeam
-from deepteams.common.noise import team_noise
-from deepteams.common.parse import require_psd
-from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import HorizonTemplate
-from deepteams.common.rounds import local_sides, next_boxes
+from deepteams.common.model.cost import max_violation, step_costs, team_cost
+from deepteams.common.model.noise import team_noise
+from deepteams.common.model.parse import require_psd
+from deepteams.common.model.scenario import Phase, Scenario, deep_state_reference_to_standard
 from deepteams.common.runtime.results import Result
-from deepteams.common.scenario import Phase, Scenario, deep_state_reference_to_standard
 from deepteams.common.structures.core import Member, TeamStructure, team_phases
 
 __all__ = ["BaseStructure", "BaseLaw", "public_of", "simulate_base", "METHODS", "team_scenario"]
@@ -396,7 +396,7 @@ def _coordinate(sc: Scenario, team: LocalTeam, k: int, dx: np.ndarray, dr: np.nd
                 plan: tuple[np.ndarray, np.ndarray], kappa: np.ndarray, deep_gain: float,
                 rounds: int, price: np.ndarray | None = None
                 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float]:
-    """``rounds`` coordination rounds of step k after the first local solves (common/rounds.py):
+    """``rounds`` coordination rounds of step k after the first local solves (common/control/rounds.py):
     (dv (n, d_u), every agent's action box of step k (n, d_u) x 2, the largest slack)."""
     c = sc.constraints
     assert c is not None and team.last_V is not None and team.last_Y is not None

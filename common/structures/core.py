@@ -12,10 +12,10 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from deepteams.common.control.qp import QPSettings
 from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.noise import agent_noise
-from deepteams.common.qp import QPSettings
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.noise import agent_noise
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.wire import Shapes
 
 __all__ = ["Member", "AgentLaw", "GlobalSolver", "TeamStructure", "Plant", "TeamPhase", "team_phases",
@@ -45,7 +45,7 @@ def team_phases(sc: Scenario, losses: Mapping[int, int] | None = None) -> list[T
     is in force from the e-th distinct start on (epoch 0 from step 0). Without losses the phases
     are the scenario's own and the epoch is its attack phase.
 
-    >>> from deepteams.common.scenario import load
+    >>> from deepteams.common.model.scenario import load
     >>> sc = load("example1-attacked", overrides={"team.n": 4, "team.T": 30})
     >>> sc.phase_starts
     (0,)

@@ -3,7 +3,7 @@
 c_i = F_i, agent i's row of the feature matrix (alpha is feature 0); the aggregate rows are the
 feature deep states X^j = (1/n) sum_i F_ij x_i. Public parameters: FeaturePublic.to_vector()
 (the Gram matrix M = (1/n) sum_i F_i F_i' / gamma_i and (1/n) sum_i F_i r_i'). The math lives in
-common/features.py and common/structural.py; this module is its interface.
+common/model/features.py and common/model/structural.py; this module is its interface.
 """
 
 from __future__ import annotations
@@ -12,18 +12,18 @@ from typing import Any
 
 import numpy as np
 
+from deepteams.common.control.qp import QPSettings
 from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.features import (
+from deepteams.common.model.features import (
     FeatureAgentController,
     FeaturePublic,
     feature_public,
     simulate_team,
     true_cost,
 )
-from deepteams.common.qp import QPSettings
+from deepteams.common.model.scenario import Scenario
+from deepteams.common.model.structural import runtime_problem, team_problem
 from deepteams.common.runtime.results import Result
-from deepteams.common.scenario import Scenario
-from deepteams.common.structural import runtime_problem, team_problem
 from deepteams.common.structures.core import Member, TeamStructure
 
 __all__ = ["FeatureStructure", "FeatureLaw"]

@@ -2,7 +2,7 @@
 
 The aggregate rows are the sub-population deep states xbar_s = (1/n) sum_{i in N_s} alpha_i x_i;
 the deep state xbar is their sum. Public parameters: PopulationPublic.to_vector()
-(common/populations.py). The math lives in common/populations.py; this module is its interface.
+(common/model/populations.py). The math lives in common/model/populations.py; this module is its interface.
 """
 
 from __future__ import annotations
@@ -11,21 +11,21 @@ from typing import Any
 
 import numpy as np
 
+from deepteams.common.control.qp import QPSettings
 from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.population_laws import (
+from deepteams.common.model.population_laws import (
     PopulationAgentController,
     simulate_populations,
 )
-from deepteams.common.populations import (
+from deepteams.common.model.populations import (
     PopulationPublic,
     population_cost,
     population_public,
     population_violation,
     runtime_model,
 )
-from deepteams.common.qp import QPSettings
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.results import Result
-from deepteams.common.scenario import Scenario
 from deepteams.common.structures.core import Member, TeamStructure
 
 __all__ = ["PopulationStructure", "PopulationLaw"]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.simulate import simulate
 
 EXE = [sys.executable, "-m", "deepteams.agents.cli"]

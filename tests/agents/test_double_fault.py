@@ -15,7 +15,7 @@ import pytest
 from tests_agents_procs import run_json
 
 from deepteams.broker.analysis import analyze
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.simulate import simulate
 
 pytestmark = pytest.mark.processes

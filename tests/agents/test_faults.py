@@ -14,9 +14,9 @@ from tests_agents_procs import run_json  # noqa: F401  (see conftest)
 
 from deepteams.agents.summary import server_report
 from deepteams.broker.analysis import analyze
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.bus import make_config
 from deepteams.common.runtime.views import result_npz
-from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 from deepteams.common.wire import CLOUD, Control, Keys, encode
 
@@ -183,7 +183,7 @@ def test_a_killed_server_is_restarted_and_resumes_where_the_agents_are(tmp_path:
 def test_what_an_agent_published_while_no_recorder_listened_survives_its_kill(tmp_path: Path) -> None:
     """The recorder down for 10-18 steps and an agent killed in that window or just after (this
     seed kills agent 6 at step 55-59, the recorder at 40): before the agents kept what they
-    published on disk (common/sentlog.py), this run missed 17-20 of that agent's states in 5 of
+    published on disk (its journal: common/runtime), this run missed 17-20 of that agent's states in 5 of
     9 runs here (7 of 7 under load; the window's width varies with the machine's load)."""
     n, steps = 20, 60
     summary = run_json("run", "example1-constrained", "--n", str(n), "--steps", str(steps),
@@ -222,7 +222,7 @@ RESTART_AFTER_THE_END = r"""
 import json, sys
 from pathlib import Path
 from deepteams.common.runtime.bus import free_endpoints
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.consensus.node import NodeOptions, run_node
 from deepteams.consensus.protocol import ConsensusConfig, build_topology
 

@@ -13,10 +13,10 @@ import pytest
 from tests_agents_procs import run_json
 
 from deepteams.agents.summary import server_report
-from deepteams.common.features import feature_public
-from deepteams.common.scenario import load
+from deepteams.common.model.features import feature_public
+from deepteams.common.model.scenario import load
+from deepteams.common.model.structural import runtime_problem
 from deepteams.common.simulate import simulate
-from deepteams.common.structural import runtime_problem
 
 pytestmark = pytest.mark.processes
 

@@ -10,8 +10,8 @@ import pytest
 
 from deepteams.agents.group import groups
 from deepteams.common.errors import ConfigError
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.views import result_npz
-from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 
 pytestmark = pytest.mark.processes
@@ -33,7 +33,7 @@ def test_a_router_and_grouped_agents_reproduce_solve(tmp_path: Path, name: str, 
     # In a fresh interpreter: run_grouped_team forks, and this test process may hold Zenoh's
     # threads from earlier tests (a fork is safe only before any session is opened).
     code = (f"import json, numpy as np; from deepteams.agents.group import run_grouped_team; "
-            f"from deepteams.common.scenario import load; "
+            f"from deepteams.common.model.scenario import load; "
             f"res = run_grouped_team(load({name!r}, overrides={{'team.n': {n}, 'team.T': 8}}), {K}, "
             f"{str(tmp_path)!r}, timeout=120); "
             f"np.savez({str(tmp_path / 'res.npz')!r}, x=res['x'], u=res['u']); "

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from deepteams.common.errors import SolverError
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.structures import structure_of
 
 SC = load("example1-constrained", overrides={"team.n": 4, "team.T": 10})
@@ -21,7 +21,7 @@ import json, sys
 import numpy as np, zenoh
 from deepteams.agents.agent import Agent, AgentOptions
 from deepteams.common.runtime.bus import make_config
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.structures import structure_of
 from deepteams.common.wire import CLOUD, Deep, Params
 

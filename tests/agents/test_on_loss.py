@@ -19,10 +19,10 @@ from tests_agents_procs import Launched, run_json
 
 from deepteams.agents.summary import server_report
 from deepteams.broker.analysis import analyze
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.journal import read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import result_npz
-from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 from deepteams.common.structures import structure_of
 

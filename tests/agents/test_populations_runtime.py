@@ -13,8 +13,8 @@ import pytest
 from tests_agents_procs import Launched, run_json
 
 from deepteams.agents.summary import server_report
-from deepteams.common.populations import parse_populations, population_public
-from deepteams.common.scenario import load
+from deepteams.common.model.populations import parse_populations, population_public
+from deepteams.common.model.scenario import load
 from deepteams.common.simulate import simulate
 
 pytestmark = pytest.mark.processes

@@ -23,9 +23,9 @@ from oracles import joint_lq_open_loop, metropolis, ring_adjacency
 from tests_agents_procs import Launched, run_json, wait_for  # noqa: F401  (see conftest)
 
 from deepteams.agents.summary import server_report
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.bus import free_endpoint, make_config
 from deepteams.common.runtime.views import recording_report
-from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 from deepteams.common.wire import CLOUD, Keys, decode
 

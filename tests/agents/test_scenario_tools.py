@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from deepteams.agents.cli import build_parser
-from deepteams.common.scenario import builtin_names
+from deepteams.common.model.scenario import builtin_names
 
 EXE = [sys.executable, "-m", "deepteams.agents.cli"]
 
@@ -125,7 +125,7 @@ def test_to_toml_writes_back_what_was_read(name: str) -> None:
     import tomllib
 
     from deepteams.agents.scenario_tools import to_toml
-    from deepteams.common.scenario import load, load_text
+    from deepteams.common.model.scenario import load, load_text
     from deepteams.common.simulate import simulate
 
     sc = load(name, overrides={"team.n": 10})

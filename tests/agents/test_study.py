@@ -54,7 +54,7 @@ def test_study_writes_the_table_and_plots(tmp_path: Path) -> None:
 
 def test_the_grid_is_the_same_in_one_or_many_workers(tmp_path: Path) -> None:
     from deepteams.agents.study import StudyOptions, run_study
-    from deepteams.common.scenario import load
+    from deepteams.common.model.scenario import load
 
     sc = load("example1-constrained", overrides={"team.n": 12, "team.T": 8})
     timing = {"wall_per_step_s"}

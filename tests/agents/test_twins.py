@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from tests_agents_procs import run_json  # noqa: F401  (see conftest)
 
-from deepteams.common.scenario import builtin_names, load
+from deepteams.common.model.scenario import builtin_names, load
 from deepteams.common.simulate import simulate, simulate_informed
 from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
 

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.common.gauge import deep
-from deepteams.common.scenario import Scenario
+from deepteams.common.control.gauge import deep
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.simulate import simulate
 from deepteams.common.wire import CLOUD, Deep, Event, Keys, Register, Report, State, encode
 

@@ -32,9 +32,9 @@ from broker_procs import (  # noqa: E402
     new_run_id,
 )
 
+from deepteams.common.model.scenario import load  # noqa: E402
 from deepteams.common.runtime.bus import free_endpoint  # noqa: E402
 from deepteams.common.runtime.views import result_npz
-from deepteams.common.scenario import load  # noqa: E402
 
 
 @pytest.fixture

@@ -16,11 +16,11 @@ from deepteams.broker.analysis import ARRAYS, analyze, scalars, trajectory_from_
 from deepteams.broker.recording.layout import META_RUN
 from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.broker.recording.writer import LogWriter
-from deepteams.common.cost import max_violation, team_cost
+from deepteams.common.control.gauge import deep
 from deepteams.common.errors import LogError
-from deepteams.common.gauge import deep
+from deepteams.common.model.cost import max_violation, team_cost
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.views import recording_report
-from deepteams.common.scenario import load
 from deepteams.common.wire import Keys
 
 processes = pytest.mark.processes

@@ -10,7 +10,7 @@ from broker_procs import simulated_samples
 
 from deepteams.broker.analysis import analyze
 from deepteams.broker.recording.opening import RecorderOptions, open_recording
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.wire import Keys
 
 N, T = 5, 12

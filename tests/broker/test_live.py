@@ -28,7 +28,7 @@ from deepteams.broker.recording.layout import (
 )
 from deepteams.broker.recording.live import OLD_SUBPROTOCOL, SDK_SUBPROTOCOL, LiveView, rename_request
 from deepteams.broker.recording.opening import RecorderOptions, open_recording
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.wire import Keys
 
 DERIVED = [SCENE_TOPIC, TF_TOPIC, LOG_TOPIC, PLOT_DEEP_TOPIC, PLOT_COST_TOPIC, PLOT_SOLVE_TOPIC]

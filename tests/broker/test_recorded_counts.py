@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 from tests_agents_procs import run_json
 
 from deepteams.broker.recording.opening import RecorderOptions, open_recording
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.wire import Keys, decode
 
 CLI = [sys.executable, "-m", "deepteams.agents.cli"]

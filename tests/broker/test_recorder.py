@@ -36,11 +36,11 @@ from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.broker.recording.reader import is_finished, read_attachments, read_messages, read_metadata
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, LogWriter, decode_raw
 from deepteams.broker.replay import iter_raw
-from deepteams.common.cost import team_cost
 from deepteams.common.errors import ConfigError, ProtocolError
+from deepteams.common.model.cost import team_cost
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.bus import free_endpoint, make_config
 from deepteams.common.runtime.views import result_npz
-from deepteams.common.scenario import load
 from deepteams.common.wire import (
     CLOUD,
     MESSAGE_TYPES,

@@ -31,7 +31,7 @@ from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.broker.recording.panels import layout_path, viewer_layout
 from deepteams.broker.recording.reader import read_messages
 from deepteams.broker.replay import iter_raw
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.wire import CLOUD, Deep, Keys, State
 
 

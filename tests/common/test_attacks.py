@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.scenario import load, load_text
+from deepteams.common.model.scenario import load, load_text
 from deepteams.common.simulate import simulate
 
 UNCONSTRAINED = load("example1").source

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepteams.common.scenario import load, load_text
+from deepteams.common.model.scenario import load, load_text
 
 N = 8
 BASE = load("example1").source.replace('gamma = "alpha"', "gamma = 1.0").replace(

@@ -1,4 +1,4 @@
-"""The exact fast path of the horizon QPs (common/rhc.py): when the unconstrained minimizer lies
+"""The exact fast path of the horizon QPs (common/control/rhc.py): when the unconstrained minimizer lies
 in its boxes it is returned without piqp. Checked against piqp itself on random QPs, and the
 row form (all agents at once) against the one-agent form, bit for bit."""
 
@@ -9,9 +9,9 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from deepteams.common import rhc
-from deepteams.common.qp import QPSettings
-from deepteams.common.scenario import load
+from deepteams.common.control import rhc
+from deepteams.common.control.qp import QPSettings
+from deepteams.common.model.scenario import load
 from deepteams.common.simulate import simulate
 
 _PROPERTY = settings(max_examples=200, deadline=None, derandomize=True,

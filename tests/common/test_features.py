@@ -8,10 +8,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deepteams.common import features
-from deepteams.common.cost import team_cost
+from deepteams.common.control.riccati import riccati
 from deepteams.common.errors import ConfigError
-from deepteams.common.features import (
+from deepteams.common.model import features
+from deepteams.common.model.cost import team_cost
+from deepteams.common.model.features import (
     Decomposition,
     JointTeamLQ,
     batch_optimum,
@@ -26,9 +27,8 @@ from deepteams.common.features import (
     simulate_team,
     true_cost,
 )
-from deepteams.common.generate import random_tables
-from deepteams.common.riccati import riccati
-from deepteams.common.scenario import from_dict, load
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.scenario import from_dict, load
 from deepteams.common.simulate import simulate
 
 

@@ -15,18 +15,18 @@ import numpy as np
 import pytest
 
 from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.features import (
+from deepteams.common.model.features import (
     Decomposition,
     FeatureAgentController,
     FeaturePublic,
     feature_deep,
     feature_public,
 )
-from deepteams.common.generate import random_tables
-from deepteams.common.noise import team_noise
-from deepteams.common.scenario import Scenario, from_dict, load
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.noise import team_noise
+from deepteams.common.model.scenario import Scenario, from_dict, load
+from deepteams.common.model.structural import runtime_problem
 from deepteams.common.simulate import simulate
-from deepteams.common.structural import runtime_problem
 from deepteams.common.structures import structure_of
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepteams.common.scenario import load
+from deepteams.common.model.scenario import load
 from deepteams.common.structures import structure_of
 
 

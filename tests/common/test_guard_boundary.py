@@ -8,7 +8,7 @@ ubar_max = u_max reaches a lambda m + (1 - lambda) m in the deep action, the sam
 
 Property: for random factors, boxes and lambda, the boxes of Problems 3 and 4 are written here
 from the paper's Theorems 2 and 3 (with the exact gauge's kappa_i = alpha_i / (gamma_i mu) and
-the global box divided by kappa* = max(1, max_i |kappa_i|), as common/bounds.py documents), and
+the global box divided by kappa* = max(1, max_i |kappa_i|), as common/control/bounds.py documents), and
 the worst case of every agent's action and state and of the deep ones is found by enumerating
 the vertices of the boxes. The guard must accept exactly the scenarios whose worst case is inside
 Problem 2's constraints (up to rounding).
@@ -23,10 +23,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deepteams.common.bounds import make_boxes
+from deepteams.common.control.bounds import make_boxes
+from deepteams.common.control.gauge import make_gauge, public_quantities
 from deepteams.common.errors import ConfigError
-from deepteams.common.gauge import make_gauge, public_quantities
-from deepteams.common.scenario import load_text
+from deepteams.common.model.scenario import load_text
 
 
 def _text(alpha, gamma, lam: float, bounds: str, box: dict[str, list[float]]) -> str:

@@ -4,7 +4,7 @@ receding-horizon QP that a constrained simulation solves.
 Each local (Problem 3) and global (Problem 4) QP that ``simulate`` solves is recorded as it is
 solved (the real piqp runs; the spy only keeps its inputs and outputs). The test then writes the
 problem the QP stands for from the model alone, in its non-condensed form (docstring of
-common/rhc.py, with the code's 1/2 z'Pz + c'z scaling)::
+common/control/rhc.py, with the code's 1/2 z'Pz + c'z scaling)::
 
     min  1/2 sum_tau (|y_tau|_Q - 2 q_tau' y_tau + |v_{tau-1}|_R) + penalty * sum sigma
     s.t. y_{tau+1} = A y_tau + B v_tau (y_0 given),  v_lo <= v <= v_hi,
@@ -28,9 +28,9 @@ import pytest
 import scipy.sparse as sp
 from scipy.optimize import lsq_linear
 
-from deepteams.common import qp, rhc
-from deepteams.common.generate import random_scenario, random_tables
-from deepteams.common.scenario import from_dict, load
+from deepteams.common.control import qp, rhc
+from deepteams.common.model.generate import random_scenario, random_tables
+from deepteams.common.model.scenario import from_dict, load
 from deepteams.common.simulate import simulate
 
 STATIONARY = 1e-8  # residual of the Lagrangian's gradient, relative to the largest gradient entry
@@ -54,7 +54,7 @@ class Solved:
     y: np.ndarray  # (h, d_x)
     slack: float
     what: str
-    fast: bool = False  # answered by the exact fast path (common/rhc.py), not by piqp
+    fast: bool = False  # answered by the exact fast path (common/control/rhc.py), not by piqp
     price: np.ndarray | None = None  # (h d_u,) linear term on v (the tight split's price)
 
 
@@ -334,7 +334,7 @@ def test_kkt_on_many_random_scenarios(bounds: str, solved_qps: list[Solved]) -> 
 
 
 # --- the centralized baseline -------------------------------------------------------------
-# test_rhc.py compares the decomposed controller with the joint RHC of common/centralized.py;
+# test_rhc.py compares the decomposed controller with the joint RHC of common/control/centralized.py;
 # that comparison means something only if the joint QPs are solved to optimality. Here the
 # check is on the QP as handed to piqp (min 1/2 z'Pz + c'z, Az = b, Gz <= h_u, x_l <= z <= x_u),
 # with every vector update replayed, and the minimizer piqp returned.
@@ -430,7 +430,7 @@ def test_every_qp_of_the_population_centralized_rhc_satisfies_kkt(
         S: int, sparse_qps: list[GenericQP]) -> None:
     """The oracle of sub-populations (groups with their own A, B, Q, R; deep action rows on the
     sum of the groups' deep actions): the same check on each joint QP it solves."""
-    from deepteams.common.population_laws import simulate_populations
+    from deepteams.common.model.population_laws import simulate_populations
 
     sc = load("leader-follower-constrained", overrides={"team.n": 6, "team.T": 8})
     if S == 3:  # a third population and a deep action box that binds (hard rows, not bounds)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from deepteams.common.generate import random_scenario
-from deepteams.common.riccati import riccati, stationary
-from deepteams.common.scenario import load
+from deepteams.common.control.riccati import riccati, stationary
+from deepteams.common.model.generate import random_scenario
+from deepteams.common.model.scenario import load
 from deepteams.common.simulate import simulate
 
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepteams.common.controller import GlobalPolicy, boxes_for, make_gauge_for
-from deepteams.common.rhc import RecedingHorizon
-from deepteams.common.scenario import load_text
+from deepteams.common.control.controller import GlobalPolicy, boxes_for, make_gauge_for
+from deepteams.common.control.rhc import RecedingHorizon
+from deepteams.common.model.scenario import load_text
 from deepteams.common.simulate import simulate
 from deepteams.common.structures.base import public_of
 

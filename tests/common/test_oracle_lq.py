@@ -1,7 +1,7 @@
 """Problem 1 in process against the open-loop oracle of tests/agents/oracles.py.
 
 The decomposed solution (Theorem 1, exact gauge) and the centralized joint LQ both run on
-common/riccati.py, so comparing them with each other cannot see a mistake in the recursion
+common/control/riccati.py, so comparing them with each other cannot see a mistake in the recursion
 itself. The oracle solves the whole joint trajectory as one sparse KKT system from the cost as
 written, with no Riccati recursion and no gauge. A plant that is neither symmetric nor
 diagonal, so that a missing transpose shows.
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from oracles import joint_lq_open_loop
 
-from deepteams.common.scenario import load, load_text
+from deepteams.common.model.scenario import load, load_text
 from deepteams.common.simulate import simulate
 
 COUPLED = """

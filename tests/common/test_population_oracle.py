@@ -1,4 +1,4 @@
-"""The centralized receding horizon of sub-populations (common/centralized.py with groups,
+"""The centralized receding horizon of sub-populations (common/control/centralized.py with groups,
 ``solve --method centralized`` on a ``[[populations]]`` scenario): the oracle of their gap,
 checked against the joint LQ where no box binds and against scipy's own solver where boxes bind."""
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.optimize import LinearConstraint, minimize
 
-from deepteams.common.generate import random_tables
-from deepteams.common.population_laws import centralized_rhc, simulate_populations
-from deepteams.common.populations import parse_populations
-from deepteams.common.scenario import from_dict, load
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.population_laws import centralized_rhc, simulate_populations
+from deepteams.common.model.populations import parse_populations
+from deepteams.common.model.scenario import from_dict, load
 
 
 def _populated(seed: int, S: int, n: int = 5, T: int = 8, H: int = 4, theorem: str = "theorem3",

@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.generate import random_tables
-from deepteams.common.population_laws import (
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.population_laws import (
     JointPopulationLQ,
     population_boxes,
     simulate_populations,
 )
-from deepteams.common.populations import (
+from deepteams.common.model.populations import (
     parse_populations,
 )
-from deepteams.common.scenario import from_dict, load
+from deepteams.common.model.scenario import from_dict, load
 
 
 def _spd(rng: np.random.Generator, d: int, lo: float) -> list[list[float]]:
@@ -85,7 +85,7 @@ def test_joint_oracle_is_the_open_loop_least_squares_optimum() -> None:
     sc = _random(3, 2, n=5, T=6, d_x=2, d_u=2)
     model = parse_populations(sc)
     n, T, d_x, d_u = sc.n, sc.T, sc.d_x, sc.d_u
-    from deepteams.common.populations import population_cost
+    from deepteams.common.model.populations import population_cost
 
     def rollout(U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u = np.zeros((T, n, d_u))

@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 
 from deepteams.common.errors import ConfigError, ProtocolError
-from deepteams.common.generate import random_tables
-from deepteams.common.noise import team_noise
-from deepteams.common.population_laws import (
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.noise import team_noise
+from deepteams.common.model.population_laws import (
     PopulationAgentController,
     population_boxes,
     public_boxes,
     simulate_populations,
 )
-from deepteams.common.populations import (
+from deepteams.common.model.populations import (
     PopulationPublic,
     parse_populations,
     population_cost,
@@ -33,7 +33,7 @@ from deepteams.common.populations import (
     runtime_model,
     with_population_factors,
 )
-from deepteams.common.scenario import Scenario, from_dict, load
+from deepteams.common.model.scenario import Scenario, from_dict, load
 from deepteams.common.structures import structure_of
 
 

@@ -12,15 +12,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.generate import random_tables
-from deepteams.common.population_laws import (
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.population_laws import (
     check_announced,
     deep_shares,
     population_boxes,
     simulate_populations,
 )
-from deepteams.common.populations import parse_populations, population_public
-from deepteams.common.scenario import Scenario, from_dict, load
+from deepteams.common.model.populations import parse_populations, population_public
+from deepteams.common.model.scenario import Scenario, from_dict, load
 
 _MANY = settings(max_examples=200, deadline=None, derandomize=True,
                  suppress_health_check=[HealthCheck.too_slow])

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deepteams.common.generate import random_scenario, random_tables
-from deepteams.common.scenario import from_dict, load
+from deepteams.common.model.generate import random_scenario, random_tables
+from deepteams.common.model.scenario import from_dict, load
 from deepteams.common.simulate import simulate
 
 _PROPERTY = settings(max_examples=150, deadline=None, derandomize=True,
@@ -63,7 +63,7 @@ def test_rhc_with_full_horizon_and_inactive_constraints_is_lq() -> None:
     lq = simulate(base, "decomposed")
     tables_text = base.source + "\n[constraints]\nu_min = [-50.0, -50.0]\nu_max = [50.0, 50.0]\n" \
         "[rhc]\nH = 30\nlambda = 0.5\n"
-    from deepteams.common.scenario import load_text
+    from deepteams.common.model.scenario import load_text
 
     rhc_sc = load_text(tables_text, overrides={"team.n": 10, "team.T": 30})
     rhc = simulate(rhc_sc, "decomposed")

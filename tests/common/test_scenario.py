@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepteams.common.cost import team_cost, team_cost_as_written
 from deepteams.common.errors import ConfigError
-from deepteams.common.scenario import BUILTIN_SCENARIOS, builtin_names, load, load_text
+from deepteams.common.model.cost import team_cost, team_cost_as_written
+from deepteams.common.model.scenario import BUILTIN_SCENARIOS, builtin_names, load, load_text
 
 CONTRACT = """
 name = "example"
@@ -121,7 +121,7 @@ def test_theorem3_accepts_symmetric_boxes() -> None:
     # m_x of Theorem 3 is undefined in the paper when min(b, bbar) + max(a, abar) = 0.
     text = _with(CONTRACT, 'bounds = "theorem2"', 'bounds = "theorem3"')
     sc = load_text(text)
-    from deepteams.common.bounds import check_guarantee
+    from deepteams.common.control.bounds import check_guarantee
 
     boxes = check_guarantee(sc)
     np.testing.assert_allclose(boxes.local_u[1], [0.1, 0.1])

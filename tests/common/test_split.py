@@ -8,12 +8,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deepteams.common.bounds import check_guarantee
-from deepteams.common.controller import AgentController
+from deepteams.common.control.bounds import check_guarantee
+from deepteams.common.control.controller import AgentController
+from deepteams.common.control.gauge import deep
 from deepteams.common.errors import ConfigError
-from deepteams.common.gauge import deep
-from deepteams.common.generate import random_tables
-from deepteams.common.scenario import from_dict, load
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.scenario import from_dict, load
 from deepteams.common.simulate import public_of, simulate
 
 _MANY = settings(max_examples=300, deadline=None, derandomize=True,

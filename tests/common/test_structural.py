@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.features import (
+from deepteams.common.model.features import (
     Decomposition,
     JointTeamLQ,
     batch_optimum,
@@ -18,9 +18,9 @@ from deepteams.common.features import (
     simulate_team,
     true_cost,
 )
-from deepteams.common.generate import random_tables
-from deepteams.common.scenario import from_dict, load
-from deepteams.common.structural import simulate_structural, structural_terms, terms_for_gap
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.scenario import from_dict, load
+from deepteams.common.model.structural import simulate_structural, structural_terms, terms_for_gap
 
 
 def _scenario(seed: int, *, n: int = 6, T: int = 8, d_x: int = 2, d_u: int = 2, **structural: Any):
@@ -90,8 +90,8 @@ def test_a_heavy_soft_constraint_becomes_the_hard_one() -> None:
     tables["structural"] = {"actions": {"graph": "ring", "gain": -0.2, "weight": 1e6}}
     sc = from_dict(tables)
     res = simulate_structural(sc)
-    from deepteams.common.features import graph_adjacency
-    from deepteams.common.structural import graph_operator
+    from deepteams.common.model.features import graph_adjacency
+    from deepteams.common.model.structural import graph_operator
 
     H = -0.2 * np.kron(graph_operator(graph_adjacency("ring", sc.n, "g"), "laplacian"), np.eye(2))
     resid = [np.abs(res.u[k].reshape(-1) - H @ res.x[k].reshape(-1)).max() for k in range(sc.T - 1)]

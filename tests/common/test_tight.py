@@ -12,10 +12,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deepteams.common.bounds import check_guarantee, deep_caps, team_caps
-from deepteams.common.generate import random_tables
-from deepteams.common.rounds import next_boxes
-from deepteams.common.scenario import from_dict, load
+from deepteams.common.control.bounds import check_guarantee, deep_caps, team_caps
+from deepteams.common.control.rounds import next_boxes
+from deepteams.common.model.generate import random_tables
+from deepteams.common.model.scenario import from_dict, load
 from deepteams.common.simulate import public_of, simulate
 from deepteams.common.structures import structure_of
 
@@ -59,7 +59,7 @@ def test_an_explicit_bounds_value_is_kept(bounds: str) -> None:
 def test_sub_populations_default_to_their_tight_split() -> None:
     sc = load("leader-follower-constrained", overrides={"team.n": 5})
     assert sc.rhc.bounds == "announced"  # as the file says
-    from deepteams.common.scenario import load_text
+    from deepteams.common.model.scenario import load_text
 
     text = load("leader-follower-constrained").source.replace('bounds = "announced"\n', "")
     sc = load_text(text, overrides={"team.n": 5})
@@ -99,7 +99,7 @@ def test_the_caps_are_the_largest_share_the_deep_box_allows(seed: int, n: int) -
 @settings(max_examples=60, deadline=None, derandomize=True)
 def test_lemma_t_by_enumerating_the_vertices_of_the_own_boxes(seed: int, theorem: str) -> None:
     """Every corner of the own boxes (2^n per component) keeps every agent in [lo, hi] and the
-    deep sum in the deep box: no interval arithmetic of common/bounds.py is used."""
+    deep sum in the deep box: no interval arithmetic of common/control/bounds.py is used."""
     sc = from_dict(_tables(theorem, seed, n=4, deep_box=(0.5, 0.3)))
     boxes = check_guarantee(sc)
     kappa = sc.alpha / (sc.gamma * np.mean(sc.alpha**2 / sc.gamma))
@@ -229,7 +229,7 @@ def _populated(theorem: str, seed: int, S: int, n: int, **rhc: Any) -> dict[str,
           suppress_health_check=[HealthCheck.too_slow])
 def test_the_sub_populations_default_meets_every_constraint(theorem, seed, S, n, lam) -> None:
     """As for the base model, with 0-2 coordination rounds over all agents of all populations."""
-    from deepteams.common.population_laws import simulate_populations
+    from deepteams.common.model.population_laws import simulate_populations
 
     sc = from_dict(_populated(theorem, seed, S, n, rounds=seed % 3, **{"lambda": lam}))
     assert sc.rhc.bounds == "tight"
@@ -241,7 +241,7 @@ def test_the_sub_populations_default_meets_every_constraint(theorem, seed, S, n,
 def test_three_populations_within_five_percent_of_their_centralized_rhc() -> None:
     """Measured: the announced split is +14.8 % and +2.4 % over the oracle on these two
     scenarios (the paper's lambda = 0.5); the default (tight, with the price) is within 0.1 %."""
-    from deepteams.common.population_laws import simulate_populations
+    from deepteams.common.model.population_laws import simulate_populations
 
     for theorem, seed in (("theorem2", 1), ("theorem3", 3)):
         tables = _populated(theorem, seed, 3, 9, **{"lambda": 0.5})
@@ -261,7 +261,7 @@ def test_the_default_is_within_the_issues_targets_of_centralized() -> None:
     boxes, the paper's lambda = 0.5 kept) within 1 % of the centralized RHC."""
     text = load("example1-constrained").source.replace('bounds = "announced"\n', "")
     text = text.replace("lambda = 0.1\n", "")
-    from deepteams.common.scenario import load_text
+    from deepteams.common.model.scenario import load_text
 
     sc = load_text(text, name="example1-constrained")
     assert sc.rhc.bounds == "tight"
@@ -303,7 +303,7 @@ def test_where_the_deep_box_binds_the_default_is_within_five_percent(theorem: st
 def test_rounds_are_refused_where_they_do_not_run() -> None:
     """With the paper's splits (no own boxes to share), and by the distributed runtime."""
     from deepteams.common.errors import ConfigError
-    from deepteams.common.scenario import load_text
+    from deepteams.common.model.scenario import load_text
 
     with pytest.raises(ConfigError, match="rhc.rounds"):
         from_dict(_tables("theorem2", 1, bounds="theorem2", rounds=1))

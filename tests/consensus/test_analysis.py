@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from deepteams.common import graphs
 from deepteams.common.errors import ConfigError, GraphError
+from deepteams.common.model import graphs
 from deepteams.consensus import analysis, iterate, weights
 
 

@@ -1,4 +1,4 @@
-"""Tests for deepteams.common.graphs: builders, connectivity, edge lists, queries."""
+"""Tests for deepteams.common.model.graphs: builders, connectivity, edge lists, queries."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import cdist
 
-from deepteams.common import graphs
 from deepteams.common.errors import DimensionError, GraphError
+from deepteams.common.model import graphs
 
 RNG_POSITIONS = np.random.default_rng(7).random((40, 2))
 

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.polynomial import chebyshev as cheb
 
-from deepteams.common import graphs
 from deepteams.common.errors import ConfigError, DimensionError
+from deepteams.common.model import graphs
 from deepteams.consensus import iterate, weights
 from deepteams.consensus.analysis import predicted_rounds, slem
 

@@ -18,9 +18,9 @@ from oracles import (
 from tests_agents_procs import Launched, run_json, wait_for
 
 from deepteams.agents.summary import server_report
-from deepteams.common.gauge import deep
+from deepteams.common.control.gauge import deep
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.views import recording_report
-from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate, simulate_informed
 from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
 

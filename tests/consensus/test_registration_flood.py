@@ -10,11 +10,11 @@ import pytest
 import zenoh
 from tests_agents_procs import run_json, wait_for
 
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.bus import free_endpoints
 from deepteams.common.runtime.journal import read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import public_of, recording_report
-from deepteams.common.scenario import load
 from deepteams.common.structures import structure_of
 from deepteams.common.wire import Keys
 from deepteams.consensus.node import Node, NodeOptions, node_config

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import zenoh
 
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.bus import free_endpoints
 from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.runtime.views import rounds_of
-from deepteams.common.scenario import load
 from deepteams.common.wire import Keys, Round, encode
 from deepteams.consensus.node import REJOIN, REJOIN_ANSWERS, Node, NodeOptions, node_config
 from deepteams.consensus.protocol import ConsensusConfig, build_topology

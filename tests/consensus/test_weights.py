@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepteams.common import graphs
 from deepteams.common.errors import GraphError
+from deepteams.common.model import graphs
 from deepteams.consensus import weights
 from deepteams.consensus.analysis import slem
 

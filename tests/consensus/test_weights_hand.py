@@ -1,7 +1,7 @@
 """Weight designs against matrices computed by hand, on graphs where the two endpoints of an edge
 have different degrees (on a star max(d_i, d_j) is always the centre's, which hides a design
 that reads one endpoint only). The adjacency matrices are written out here too, not built with
-deepteams.common.graphs."""
+deepteams.common.model.graphs."""
 
 from __future__ import annotations
 

@@ -37,9 +37,9 @@ from tests_agents_procs import Launched, wait_for
 from deepteams.agents.cli import main
 from deepteams.agents.summary import server_report
 from deepteams.common.errors import ProtocolError
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.runtime.views import recording_report
-from deepteams.common.scenario import load
 from deepteams.common.security import tls_endpoint
 from deepteams.common.simulate import simulate
 from deepteams.common.structures import structure_of

@@ -28,8 +28,8 @@ import pytest
 from tests_agents_procs import session_members
 
 from deepteams.agents.cli import main
+from deepteams.common.model.scenario import load
 from deepteams.common.runtime.views import result_npz
-from deepteams.common.scenario import load
 from deepteams.common.simulate import simulate
 
 pytestmark = pytest.mark.processes

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepteams.common.rhc import FAR
+from deepteams.common.control.rhc import FAR
 
 __all__ = ["deep_sums", "leftover", "next_boxes", "local_sides"]
 

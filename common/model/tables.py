@@ -3,8 +3,8 @@
 ``[[populations]]``, ``[features]`` and ``[structural]`` are checked here, when the scenario is
 loaded: an unknown or misspelt key, a wrong type or shape is a :class:`ConfigError` naming the
 field (``features.cohesive.wieght``), so ``deepteams`` exits with code 2 before anything runs.
-The model modules (common/populations.py, common/features.py, common/structural.py) build their
-math from these records only.
+The model modules (common/model/populations.py, features.py, structural.py) build their math
+from these records only.
 
 >>> t = parse_tables({"features": {"k": 2, "cohesive": {"graph": "ring", "weight": 2.0}}}, 4, 3, 2, 2)
 >>> t.features.k, t.features.cohesive.weight, t.features.cohesive.graph
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from deepteams.common.errors import ConfigError, DimensionError
-from deepteams.common.parse import boolean, check_keys, matrix, number, require_psd, string, symmetric
+from deepteams.common.model.parse import boolean, check_keys, matrix, number, require_psd, string, symmetric
 
 __all__ = ["GRAPHS", "OPERATORS", "Graph", "PopulationTable", "FeatureSet", "Cohesive", "FeaturesTable",
            "SoftConstraint", "StructuralTable", "Tables", "parse_tables", "TABLE_KEYS"]

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deepteams.common.control.gauge import Gauge, make_gauge, public_quantities
 from deepteams.common.errors import ConfigError
-from deepteams.common.gauge import Gauge, make_gauge, public_quantities
 
 __all__ = ["Boxes", "OwnBox", "ANNOUNCED", "TIGHT", "OWN_BOX_SPLITS", "make_boxes", "kappa_star",
            "check_guarantee", "combined_ranges", "deep_caps", "team_caps"]

@@ -11,7 +11,7 @@ global term |xbar - s|_Qbar may be indefinite (Example 1 has Qbar = I - Q), so t
 written as the sum of squares (1/n) sum_i gamma_i |x_i - kappa_i xbar|_Q + |xbar|_{Q/mu + Qbar},
 which equals (1/n) sum_i gamma_i |x_i|_Q + |xbar|_Qbar wherever xbar = (1/n) sum alpha_i x_i
 (kappa_i = alpha_i / (gamma_i mu)) and is positive semi-definite under Assumption 1. With
-sub-populations the same per population (common/populations.py's derivation): deep states
+sub-populations the same per population (common/model/populations.py's derivation): deep states
 xbar_s, kappa_i = alpha_i / (gamma_i mu_s), and |(xbar_s)_s|_{diag(Q_s/mu_s) + 11' (x) Qbar},
 positive semi-definite as parse_populations checks.
 """
@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from deepteams.common.qp import QPSettings, SparseQP
-from deepteams.common.riccati import corrections, riccati
-from deepteams.common.scenario import Scenario
+from deepteams.common.control.qp import QPSettings, SparseQP
+from deepteams.common.control.riccati import corrections, riccati
+from deepteams.common.model.scenario import Scenario
 
 __all__ = ["JointLQ", "CentralizedRHC", "Group"]
 

@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepteams.common.bounds import ANNOUNCED, TIGHT, OwnBox
+from deepteams.common.control.bounds import ANNOUNCED, TIGHT, OwnBox
+from deepteams.common.control.rhc import FAR, StepBounds
 from deepteams.common.errors import ConfigError
-from deepteams.common.populations import PopulationModel, PopulationPublic, population_public
-from deepteams.common.rhc import FAR, StepBounds
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.populations import PopulationModel, PopulationPublic, population_public
+from deepteams.common.model.scenario import Scenario
 
 __all__ = ["PopulationBoxes", "population_boxes", "public_boxes", "deep_shares", "check_announced",
            "OwnSteps"]
@@ -221,7 +221,7 @@ def check_announced(sc: Scenario, model: PopulationModel, boxes: PopulationBoxes
 class OwnSteps:
     """Agent i's announced local boxes over a horizon, B_i - kappa_i (plan of its population).
 
-    The same arithmetic as LocalRHC.step_bounds (common/controller.py), for one population's
+    The same arithmetic as LocalRHC.step_bounds (common/control/controller.py), for one population's
     block of the global plan; used alike by PopulationRHC and PopulationAgentController.
     """
 

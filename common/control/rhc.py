@@ -62,7 +62,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepteams.common.qp import DenseQP, QPSettings
+from deepteams.common.control.qp import DenseQP, QPSettings
 
 __all__ = ["HorizonTemplate", "HorizonQP", "RecedingHorizon", "StepBounds", "FAR", "STATS",
            "FastPathStats", "rows_times", "inside_rows", "price_shift"]

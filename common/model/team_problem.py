@@ -1,9 +1,9 @@
 """The team problem of Section 4B: the terms of its cost, and its evaluation over all n agents.
 
 Each :class:`Term` holds its feature form (common weights and f features, what the
-decomposition of common/features.py solves) and, built on first use only, its exact joint form
+decomposition of common/model/features.py solves) and, built on first use only, its exact joint form
 over the stacked states of all n agents (what the true cost, the centralized oracle and the
-batch optimum use). See common/features.py for the derivation.
+batch optimum use). See common/model/features.py for the derivation.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from deepteams.common.graphs import laplacian
-from deepteams.common.noise import team_noise
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.graphs import laplacian
+from deepteams.common.model.noise import team_noise
+from deepteams.common.model.scenario import Scenario
 
 __all__ = ["STAGES", "Term", "TeamProblem", "base_term", "feature_set_term", "cohesive_term", "dominant",
            "true_cost", "rollout", "batch_optimum"]

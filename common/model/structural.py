@@ -20,7 +20,7 @@ over the features a_j = sqrt(n) Gamma^{1/2} p_j and b_j = sqrt(n) v_j (X^f = (1/
 The first part is local (Q += w M_x'M_x, R += w M_u'M_u, N += w M_x'M_u). Keeping the k largest
 sigma_j is the same soft constraint with G replaced by its rank-k truncation
 Gamma^{-1/2} sum_{j<=k} sigma_j p_j v_j' (so the truncated problem stays convex); at k = rank G it
-is exact. The feature form is then decomposed by common/features.py (gamma-orthogonalization of
+is exact. The feature form is then decomposed by common/model/features.py (gamma-orthogonalization of
 the 2k + 1 features, one global problem per coupled group).
 """
 
@@ -29,12 +29,17 @@ from __future__ import annotations
 import numpy as np
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.features import feature_terms, problem_from_scenario, refuse_unsupported, simulate_team
-from deepteams.common.graphs import weighted
+from deepteams.common.model.features import (
+    feature_terms,
+    problem_from_scenario,
+    refuse_unsupported,
+    simulate_team,
+)
+from deepteams.common.model.graphs import weighted
+from deepteams.common.model.scenario import Scenario
+from deepteams.common.model.tables import OPERATORS
+from deepteams.common.model.team_problem import TeamProblem, Term, dominant
 from deepteams.common.runtime.results import Result
-from deepteams.common.scenario import Scenario
-from deepteams.common.tables import OPERATORS
-from deepteams.common.team_problem import TeamProblem, Term, dominant
 
 __all__ = ["OPERATORS", "graph_operator", "soft_term", "structural_terms", "simulate_structural",
            "team_problem", "runtime_problem"]
@@ -114,7 +119,7 @@ def simulate_structural(sc: Scenario, method: str = "decomposed", k: int | str |
 
 
 def terms_for_gap(sc: Scenario, k: int | str | None) -> list[Term]:
-    """Builder for :func:`deepteams.common.features.cost_gap` over the structural truncation."""
+    """Builder for :func:`deepteams.common.model.features.cost_gap` over the structural truncation."""
     return _all_terms(sc, k)
 
 

@@ -4,7 +4,7 @@ An attack changes the influence factors alpha of some agents for steps start..en
 inclusive): denial of service and the leader attack set them to 0, ``factor`` to a value; the
 defences isolate the attacked agents (alpha = epsilon) or protect them (Example 1's
 alpha_i = n rho z_i / m + n (1 - rho)(1 - z_i) / (n - m) for m attacked agents). The scenario
-loader turns the attacks into phases of constant factors (common/scenario.py).
+loader turns the attacks into phases of constant factors (common/model/scenario.py).
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.parse import check_keys as _check_keys
-from deepteams.common.parse import number as _float
-from deepteams.common.parse import whole as _int
+from deepteams.common.model.parse import check_keys as _check_keys
+from deepteams.common.model.parse import number as _float
+from deepteams.common.model.parse import whole as _int
 
 __all__ = ["ATTACK_KINDS", "DEFENCES", "Attack", "parse_attacks", "apply_attacks"]
 

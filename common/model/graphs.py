@@ -394,7 +394,7 @@ def laplacian(adj: np.ndarray) -> np.ndarray:
 def weighted(spec: str | Iterable, n: int, where: str, *, directed: bool = False) -> np.ndarray:
     """Weighted adjacency (n, n) of ``"ring" | "complete" | "path" | "star"`` or an edge list.
 
-    An edge list is ``[[i, j], ...]`` or ``[[i, j, w], ...]`` (as parsed by common/tables.py);
+    An edge list is ``[[i, j], ...]`` or ``[[i, j, w], ...]`` (as parsed by common/model/tables.py);
     undirected unless ``directed`` (then ``[i, j]`` sets only A[i, j]: agent i looks at agent j).
 
     >>> weighted("path", 3, "g")

@@ -23,7 +23,7 @@ of size S d_x, with block-diagonal dynamics diag(A_s), diag(B_s) and weights
 
 The global cost couples the xbar_s only through xbar = sum_s xbar_s. The local laws are linear in
 (dx_i, dr_i) with operators shared inside N_s, so they keep (1/n) sum_{N_s} alpha_i dx_i = 0:
-the decomposition is the team optimum (S = 1 is common/gauge.py's exact gauge). A sub-population
+the decomposition is the team optimum (S = 1 is common/control/gauge.py's exact gauge). A sub-population
 whose factors are all zero has no deep state: its agents solve only their local problem.
 
 Receding horizon (Problems 3-4 with S sub-populations): u_i = dv_i + kappa_i vbar_s, with one
@@ -51,8 +51,8 @@ import numpy as np
 import scipy.linalg
 
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
-from deepteams.common.parse import require_psd
-from deepteams.common.scenario import Scenario
+from deepteams.common.model.parse import require_psd
+from deepteams.common.model.scenario import Scenario
 
 __all__ = [
     "Population", "PopulationModel", "parse_populations", "global_weights", "population_cost",

@@ -4,9 +4,9 @@
 Riccati or QP per agent, shared templates per population, one global problem over the stacked
 active deep states); :class:`PopulationAgentController` is agent i's share, from its private data
 and the public parameters only; :class:`JointPopulationLQ` is the centralized oracle. The model,
-its parsing, its public parameters and its cost are in common/populations.py, the derivation in
+its parsing, its public parameters and its cost are in common/model/populations.py, the derivation in
 its docstring and in docs/generalizations.md; the receding horizon's boxes in
-common/population_boxes.py.
+common/model/population_boxes.py.
 """
 
 from __future__ import annotations
@@ -17,10 +17,14 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from deepteams.common.centralized import CentralizedRHC, Group
+from deepteams.common.control.centralized import CentralizedRHC, Group
+from deepteams.common.control.qp import QPSettings
+from deepteams.common.control.rhc import FAR, HorizonTemplate, RecedingHorizon, StepBounds
+from deepteams.common.control.riccati import correction_operator, corrections, riccati
+from deepteams.common.control.rounds import next_boxes
 from deepteams.common.errors import ConfigError, DimensionError
-from deepteams.common.noise import team_noise
-from deepteams.common.population_boxes import (
+from deepteams.common.model.noise import team_noise
+from deepteams.common.model.population_boxes import (
     OwnSteps,
     PopulationBoxes,
     check_announced,
@@ -28,7 +32,7 @@ from deepteams.common.population_boxes import (
     population_boxes,
     public_boxes,
 )
-from deepteams.common.populations import (
+from deepteams.common.model.populations import (
     METHODS,
     Population,
     PopulationModel,
@@ -39,12 +43,8 @@ from deepteams.common.populations import (
     population_public,
     population_violation,
 )
-from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import FAR, HorizonTemplate, RecedingHorizon, StepBounds
-from deepteams.common.riccati import correction_operator, corrections, riccati
-from deepteams.common.rounds import next_boxes
+from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.results import Result
-from deepteams.common.scenario import Scenario
 
 __all__ = ["PopulationBoxes", "population_boxes", "public_boxes", "deep_shares", "check_announced",
            "PopulationGlobal", "PopulationLQ", "PopulationRHC", "PopulationAgentController",
@@ -219,7 +219,7 @@ class PopulationRHC(_Split):
 
     def _coordinate(self, k: int, dx: np.ndarray, actions: np.ndarray, plan: np.ndarray,
                     prices: dict, h: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
-        """``rhc.rounds`` coordination rounds (common/rounds.py) over all agents: the deep gain
+        """``rhc.rounds`` coordination rounds (common/control/rounds.py) over all agents: the deep gain
         of the sums is the number of active populations (each population's is 1)."""
         sc, m = self.sc, self.model
         c = sc.constraints
@@ -325,7 +325,7 @@ class PopulationAgentController:
 def centralized_rhc(sc: Scenario, model: PopulationModel,
                     settings: QPSettings = QPSettings(eps_abs=1e-9, eps_rel=1e-9)) -> CentralizedRHC:
     """The oracle of the constrained case: Problem 2 over the joint state, each agent with its
-    population's (A_s, B_s, Q_s, R_s), no gauge and no split (common/centralized.py)."""
+    population's (A_s, B_s, Q_s, R_s), no gauge and no split (common/control/centralized.py)."""
     groups = tuple(Group(p.members, p.A, p.B, p.Q, p.R) for p in model.pops)
     return CentralizedRHC(sc, settings, groups=groups, alpha=model.alpha, gamma=model.gamma)
 

@@ -26,17 +26,17 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.common.attacks import Attack, apply_attacks, parse_attacks
 from deepteams.common.errors import ConfigError, DimensionError
-from deepteams.common.parse import check_keys as _check_keys
-from deepteams.common.parse import check_memory
-from deepteams.common.parse import matrix as _matrix
-from deepteams.common.parse import number as _float
-from deepteams.common.parse import require_psd as _require_psd
-from deepteams.common.parse import symmetric as _symmetric
-from deepteams.common.parse import vector as _vector
-from deepteams.common.parse import whole as _int
-from deepteams.common.tables import TABLE_KEYS, Tables, parse_tables
+from deepteams.common.model.attacks import Attack, apply_attacks, parse_attacks
+from deepteams.common.model.parse import check_keys as _check_keys
+from deepteams.common.model.parse import check_memory
+from deepteams.common.model.parse import matrix as _matrix
+from deepteams.common.model.parse import number as _float
+from deepteams.common.model.parse import require_psd as _require_psd
+from deepteams.common.model.parse import symmetric as _symmetric
+from deepteams.common.model.parse import vector as _vector
+from deepteams.common.model.parse import whole as _int
+from deepteams.common.model.tables import TABLE_KEYS, Tables, parse_tables
 
 __all__ = [
     "Attack",
@@ -59,7 +59,7 @@ DEFAULT_ORDER = ("tight", "announced", "theorem2", "theorem3")
 DEFAULT_LAMBDA = 0.3  # lambda when neither rhc.bounds nor rhc.lambda is given (docs/split.md)
 
 _TOP_KEYS = {"name", "seed", "team", "dynamics", "cost", "agents", "constraints", "rhc", "attacks"}
-# Tables of the generalizations of Section 4: parsed into typed records (common/tables.py).
+# Tables of the generalizations of Section 4: parsed into typed records (common/model/tables.py).
 _TOP_KEYS |= set(TABLE_KEYS)
 _SECTION_KEYS = {
     "team": {"n", "T"},
@@ -99,7 +99,7 @@ class RHCSettings:
     bounds: str = "theorem2"
     penalty: float = 1e4  # exact-penalty weight of the soft state constraints
     bounds_chosen: bool = False  # True: the file had no rhc.bounds, ``bounds`` was chosen at load
-    rounds: int = 0  # coordination rounds per step (announced/tight, common/rounds.py)
+    rounds: int = 0  # coordination rounds per step (announced/tight, common/control/rounds.py)
 
 
 @dataclass(frozen=True)
@@ -411,7 +411,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
         raise ConfigError("rhc.lambda", f"expected a number in (0, 1), found {lam}")
     bounds = rhc_raw.get("bounds", DEFAULT_ORDER[0])
     if chosen and data.get("populations"):
-        bounds = "tight"  # the sub-populations' own boxes, with the price (common/population_boxes.py)
+        bounds = "tight"  # the sub-populations' own boxes, with the price (common/model/population_boxes.py)
     if bounds not in BOUND_CONSTRUCTIONS:
         raise ConfigError("rhc.bounds", f"expected one of {', '.join(BOUND_CONSTRUCTIONS)}")
     rounds = _int(rhc_raw.get("rounds", 0), "rhc.rounds", 0)
@@ -434,7 +434,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
         if chosen and not data.get("populations"):
             return _choose_bounds(scenario)
         # Deferred import: bounds depends on this module's dataclasses.
-        from deepteams.common.bounds import check_guarantee
+        from deepteams.common.control.bounds import check_guarantee
 
         for p in range(len(phases)):
             check_guarantee(scenario.for_phase(p), method="decomposed")
@@ -444,7 +444,7 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
 def _choose_bounds(scenario: Scenario) -> Scenario:
     """The first construction of DEFAULT_ORDER whose guarantee holds in every phase (the file
     has no rhc.bounds); the last one's error when none does."""
-    from deepteams.common.bounds import check_guarantee
+    from deepteams.common.control.bounds import check_guarantee
 
     error: ConfigError | None = None
     for bounds in DEFAULT_ORDER:

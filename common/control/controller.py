@@ -6,7 +6,7 @@ announced split (docs/split.md) the global problem is solved first and its plan 
 boxes of this step: B_i - kappa_i (vbar_tau, ybar_tau) per step of the horizon; the action is
 then u_i projected on B_i (it moves by at most the QP tolerance). The same
 objects serve the in-process simulator (all agents at once, vectorized where the law is linear:
-common/local_team.py)
+common/control/local_team.py)
 and the agent processes (one row each), so both compute the same numbers.
 """
 
@@ -16,11 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepteams.common.bounds import Boxes, make_boxes
-from deepteams.common.errors import ProtocolError
-from deepteams.common.gauge import Gauge, make_gauge
-from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import (
+from deepteams.common.control.bounds import Boxes, make_boxes
+from deepteams.common.control.gauge import Gauge, make_gauge
+from deepteams.common.control.qp import QPSettings
+from deepteams.common.control.rhc import (
     FAR,
     STATS,
     HorizonTemplate,
@@ -29,8 +28,9 @@ from deepteams.common.rhc import (
     price_shift,
     rows_times,
 )
-from deepteams.common.riccati import correction_operator, corrections, riccati
-from deepteams.common.scenario import Scenario
+from deepteams.common.control.riccati import correction_operator, corrections, riccati
+from deepteams.common.errors import ProtocolError
+from deepteams.common.model.scenario import Scenario
 
 __all__ = [
     "Public", "GlobalPolicy", "LocalLQ", "LocalRHC", "AgentController", "make_gauge_for",
@@ -250,10 +250,10 @@ class LocalRHC:
             given: StepBounds | None = None, price: np.ndarray | None = None) -> np.ndarray:
         """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only).
         ``given``: this solve's local boxes instead of B_i - kappa_i (plan) (a coordination
-        round, common/rounds.py). ``price``: :meth:`GlobalPolicy.price` (tight split), added
+        round, common/control/rounds.py). ``price``: :meth:`GlobalPolicy.price` (tight split), added
         to the objective as alpha_i / gamma_i times price' dv.
 
-        First the exact fast path (common/rhc.py): the unconstrained minimizer, the product of
+        First the exact fast path (common/control/rhc.py): the unconstrained minimizer, the product of
         one row of :meth:`RecedingHorizon.unconstrained_rows` (the in-process simulator computes
         all agents' rows at once, to the same bits), checked against the boxes; then the
         active-set path; piqp only when neither holds.

@@ -47,14 +47,13 @@ import numpy as np
 import scipy.linalg
 from scipy.sparse.csgraph import connected_components
 
+from deepteams.common.control.riccati import Gains, corrections
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
-from deepteams.common.graphs import laplacian
-from deepteams.common.graphs import weighted as graph_adjacency
-from deepteams.common.parse import require_psd
-from deepteams.common.riccati import Gains, corrections
-from deepteams.common.runtime.results import Result
-from deepteams.common.scenario import Scenario
-from deepteams.common.team_problem import (
+from deepteams.common.model.graphs import laplacian
+from deepteams.common.model.graphs import weighted as graph_adjacency
+from deepteams.common.model.parse import require_psd
+from deepteams.common.model.scenario import Scenario
+from deepteams.common.model.team_problem import (
     TeamProblem,
     Term,
     base_term,
@@ -65,6 +64,7 @@ from deepteams.common.team_problem import (
     rollout,
     true_cost,
 )
+from deepteams.common.runtime.results import Result
 
 __all__ = [
     "Term", "TeamProblem", "Decomposition", "JointTeamLQ", "FeaturePublic", "feature_public",

@@ -1,16 +1,16 @@
 """All agents' local problems at once: the in-process simulator's vectorized twin of
-:class:`~deepteams.common.controller.LocalRHC` (the same arithmetic row by row, so every agent's
+:class:`~deepteams.common.control.controller.LocalRHC` (the same arithmetic row by row, so every agent's
 dv is the one its own process computes, to the last bit)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from deepteams.common.bounds import Boxes
-from deepteams.common.controller import LocalRHC, local_rhc_factory
-from deepteams.common.qp import QPSettings
-from deepteams.common.rhc import FAR, RecedingHorizon, StepBounds, price_shift
-from deepteams.common.scenario import Scenario
+from deepteams.common.control.bounds import Boxes
+from deepteams.common.control.controller import LocalRHC, local_rhc_factory
+from deepteams.common.control.qp import QPSettings
+from deepteams.common.control.rhc import FAR, RecedingHorizon, StepBounds, price_shift
+from deepteams.common.model.scenario import Scenario
 
 __all__ = ["LocalTeam"]
 
@@ -80,7 +80,7 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.act of agent i, to the last bit.
 
         ``given``: (v_lo, v_hi, y_lo, y_hi), each (n, h d), this solve's local boxes instead of
-        B_i - kappa_i (plan) (a coordination round, common/rounds.py). ``price``: the tight
+        B_i - kappa_i (plan) (a coordination round, common/control/rounds.py). ``price``: the tight
         split's price (:meth:`GlobalPolicy.price`)."""
         h = self.rhc.horizon(k)
         self.last_slack = 0.0

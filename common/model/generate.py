@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from deepteams.common.scenario import Scenario, from_dict
+from deepteams.common.model.scenario import Scenario, from_dict
 
 __all__ = ["random_tables", "random_scenario"]
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepteams.common.gauge import deep
-from deepteams.common.scenario import Scenario
+from deepteams.common.control.gauge import deep
+from deepteams.common.model.scenario import Scenario
 
 __all__ = ["quad", "team_cost", "team_cost_as_written", "step_costs", "max_violation"]
 
