@@ -6,7 +6,7 @@ loop, measured in the same run, and the fraction of QPs answered by the exact fa
 
 For each n: ``deepteams solve``'s simulator (common/structures/base.py, simulate_base) with
 all local minimizers in one pass and piqp only for the agents where a bound binds, then the
-per-agent loop (vectorized=False: one LocalRHC.act per agent, the agent processes' code) on
+per-agent loop (vectorized=False: one LocalRHC.local_action per agent, the agent processes' code) on
 the same scenario. Both must give the same trajectories to the last bit (checked here too).
 µs per agent-step = wall time / (n (T - 1)); rounds alternate the two paths and the median is
 reported. The per-agent loop is skipped above ``--loop-max`` agents (it costs ~50 µs per

@@ -38,7 +38,7 @@ def local_qp_median_us(repeats: int = 3000) -> float:
     for _ in range(repeats):
         dx = rng.uniform(-1, 1, 2)
         t = time.perf_counter()
-        loc.act(0, dx, np.zeros(2))  # H = 10, d_x = d_u = 2: 20 variables
+        loc.local_action(0, dx, np.zeros(2))  # H = 10, d_x = d_u = 2: 20 variables
         times.append(time.perf_counter() - t)
     return float(np.median(times) * 1e6)
 
@@ -57,18 +57,18 @@ def step_times(n: int, steps: int) -> tuple[float, float]:
     for k in range(steps):
         t = time.perf_counter()
         xbar = deep(x, sc.alpha)
-        vbar = glob.act(k, xbar)
+        vbar = glob.global_action(k, xbar)
         dx = x - kappa[:, None] * xbar
-        u = np.stack([loc.act(k, dx[i], np.zeros(2)) for i, loc in enumerate(locs)]) + vbar
+        u = np.stack([loc.local_action(k, dx[i], np.zeros(2)) for i, loc in enumerate(locs)]) + vbar
         dec.append(time.perf_counter() - t)
         x = x + u
     cen_ctrl = CentralizedRHC(sc)
-    cen_ctrl.act(0, sc.x0)  # build the sparse QP once: setup is not a step
+    cen_ctrl.team_action(0, sc.x0)  # build the sparse QP once: setup is not a step
     x = sc.x0.copy()
     cen = []
     for k in range(steps):
         t = time.perf_counter()
-        u = cen_ctrl.act(k, x)
+        u = cen_ctrl.team_action(k, x)
         cen.append(time.perf_counter() - t)
         x = x + u
     return float(np.median(dec)), float(np.median(cen))

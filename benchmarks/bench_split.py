@@ -5,7 +5,7 @@ one run; with ``--costs``, the table of costs instead.
     .venv/bin/python benchmarks/bench_split.py [--scenario example1-constrained] [--rounds 7]
     .venv/bin/python benchmarks/bench_split.py --costs [--seeds 20]
 
-What one agent process computes per step (common/control/controller.py, AgentController.act): the
+What one agent process computes per step (common/control/controller.py, AgentController.agent_action): the
 global QP, its own local QP (with the announced split: the per-step boxes from the global plan
 and the projection on its own box), and the combination. Each construction replays its own
 closed-loop trajectory (from ``deepteams solve``) for agents 0, n/2 and n-1; the rounds alternate
@@ -46,7 +46,7 @@ def _controllers(sc, agents: list[int]) -> list[AgentController]:
 
 
 def one_round(runs: dict, agents: list[int], first: str) -> dict[str, float]:
-    """CPU seconds of AgentController.act per construction over all steps and the given agents.
+    """CPU seconds of AgentController.agent_action per construction over all steps and the given agents.
 
     Fresh controllers; the first solve of each builds the QPs (setup is not a step). The two
     constructions alternate step by step (``first`` starts), so both see the same machine.
@@ -54,7 +54,7 @@ def one_round(runs: dict, agents: list[int], first: str) -> dict[str, float]:
     ctrls = {name: _controllers(sc, agents) for name, (sc, _, _) in runs.items()}
     for name, (_, x, xbar) in runs.items():
         for c, i in zip(ctrls[name], agents, strict=True):
-            c.act(0, x[0, i], xbar[0])
+            c.agent_action(0, x[0, i], xbar[0])
     names = list(runs)
     order = names[names.index(first):] + names[:names.index(first)]
     spent = dict.fromkeys(runs, 0.0)
@@ -64,7 +64,7 @@ def one_round(runs: dict, agents: list[int], first: str) -> dict[str, float]:
             _, x, xbar = runs[name]
             for c, i in zip(ctrls[name], agents, strict=True):
                 t = time.thread_time()
-                c.act(k, x[k, i], xbar[k])
+                c.agent_action(k, x[k, i], xbar[k])
                 spent[name] += time.thread_time() - t
     return spent
 

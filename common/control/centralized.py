@@ -49,7 +49,7 @@ class JointLQ:
         self.T = sc.T
         self.n, self.d_u = n, sc.d_u
 
-    def act(self, k: int, x: np.ndarray) -> np.ndarray:
+    def team_action(self, k: int, x: np.ndarray) -> np.ndarray:
         """x (n, d_x) -> u (n, d_u)."""
         if k >= self.T - 1:
             return np.zeros((self.n, self.d_u))
@@ -229,7 +229,7 @@ class CentralizedRHC:
         self._problems: dict[int, _HorizonProblem] = {}
         self.last_slack = 0.0
 
-    def act(self, k: int, x: np.ndarray) -> np.ndarray:
+    def team_action(self, k: int, x: np.ndarray) -> np.ndarray:
         sc = self.sc
         h = min(sc.rhc.H, sc.T - 1 - k)
         if h <= 0:

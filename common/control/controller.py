@@ -93,11 +93,11 @@ class GlobalPolicy:
             return None
         return self.rhc.last_actions, self.rhc.last_plan
 
-    def act(self, k: int, xbar: np.ndarray) -> np.ndarray:
+    def global_action(self, k: int, xbar: np.ndarray) -> np.ndarray:
         if k >= self.T - 1:
             return np.zeros(self.d_u)
         if self.rhc is not None:
-            return self.rhc.act(k, xbar, self.q)
+            return self.rhc.first_action(k, xbar, self.q)
         return self.gains.theta[k] @ xbar + self.gains.L[k] @ self.g[k + 1]
 
     def price(self, k: int, xbar: np.ndarray) -> np.ndarray | None:
@@ -159,7 +159,7 @@ class LocalLQ:
         self.d_u = sc.d_u
         self.last_slack = 0.0
 
-    def act(self, k: int, dx: np.ndarray, dr: np.ndarray) -> np.ndarray:
+    def local_action(self, k: int, dx: np.ndarray, dr: np.ndarray) -> np.ndarray:
         """dx, dr: (m, d_x) -> dv (m, d_u)."""
         if k >= self.T - 1:
             return np.zeros((dx.shape[0], self.d_u))
@@ -245,7 +245,7 @@ class LocalRHC:
         ky = self.kappa * plan[1].reshape(-1)
         return StepBounds(v_lo=ulo_t - kv, v_hi=uhi_t - kv, y_lo=xlo_t - ky, y_hi=xhi_t - ky)
 
-    def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
+    def local_action(self, k: int, dx: np.ndarray, dr: np.ndarray,
             plan: tuple[np.ndarray, np.ndarray] | None = None,
             given: StepBounds | None = None, price: np.ndarray | None = None) -> np.ndarray:
         """dx, dr: (d_x,) -> dv (d_u,); ``plan``: the global plan (announced split only).
@@ -260,7 +260,7 @@ class LocalRHC:
         """
         h = self.rhc.horizon(k)
         if h <= 0:
-            return self.rhc.act(k, dx, self._q)  # u_T = 0
+            return self.rhc.first_action(k, dx, self._q)  # u_T = 0
         tpl = self.rhc.template(h)
         rhc = self.rhc
         # The minimizer [v*; y*] of one row (RecedingHorizon.unconstrained_rows' product) and
@@ -298,8 +298,8 @@ class LocalRHC:
             self._q = np.tile(self.Q @ dr, (self.T, 1))
             self._dr_key = key
         if bounds is None and mine is None:
-            return self.rhc.act(k, dx, self._q, try_fast=False)
-        return self.rhc.act(k, dx, self._q, bounds, try_fast=False, price=mine)
+            return self.rhc.first_action(k, dx, self._q, try_fast=False)
+        return self.rhc.first_action(k, dx, self._q, bounds, try_fast=False, price=mine)
 
     def project(self, u: np.ndarray) -> np.ndarray:
         """u on the agent's own action box (announced split; the identity otherwise)."""
@@ -352,19 +352,19 @@ class AgentController:
     def last_slack(self) -> float:
         return max(self.glob.last_slack, self.local.last_slack)
 
-    def act(self, k: int, x: np.ndarray, xbar: np.ndarray,
+    def agent_action(self, k: int, x: np.ndarray, xbar: np.ndarray,
             solution: np.ndarray | None = None) -> np.ndarray:
         """u_i at step k from the own state x (d_x,) and the deep state xbar (d_x,).
 
         ``solution``: the global problem's solution at this step as the cloud server broadcast
         it (:meth:`GlobalPolicy.solution`); None: solve it here, as in the paper."""
-        vbar = self.glob.act(k, xbar) if solution is None else self.glob.take(k, solution, x.size)
+        vbar = self.glob.global_action(k, xbar) if solution is None else self.glob.take(k, solution, x.size)
         self.last_global = vbar
         dx = x - self.kappa * xbar
         if isinstance(self.local, LocalLQ):
-            dv = self.local.act(k, dx[None, :], self.dr[None, :])[0]
+            dv = self.local.local_action(k, dx[None, :], self.dr[None, :])[0]
         else:
             price = self.glob.price(k, xbar) if self.local.price_weight != 0.0 else None
-            dv = self.local.act(k, dx, self.dr, self.glob.plan, price=price)
+            dv = self.local.local_action(k, dx, self.dr, self.glob.plan, price=price)
             return self.local.project(dv + self.kappa * vbar)
         return dv + self.kappa * vbar

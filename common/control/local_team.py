@@ -17,7 +17,7 @@ __all__ = ["LocalTeam"]
 
 class LocalTeam:
     """All agents' local problems at once (the in-process simulator), with the arithmetic of
-    :meth:`LocalRHC.act` row by row.
+    :meth:`LocalRHC.local_action` row by row.
 
     Per step: every agent's unconstrained minimizer in one pass (:meth:`RecedingHorizon.\
 unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elementwise as
@@ -73,11 +73,11 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         ky = self.kappa[:, None] * plan[1].reshape(-1)[None, :]
         return ulo_t - kv, uhi_t - kv, xlo_t - ky, xhi_t - ky
 
-    def act(self, k: int, dx: np.ndarray, dr: np.ndarray,
+    def local_action(self, k: int, dx: np.ndarray, dr: np.ndarray,
             plan: tuple[np.ndarray, np.ndarray] | None = None,
             given: tuple[np.ndarray, ...] | None = None,
             price: np.ndarray | None = None) -> np.ndarray:
-        """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.act of agent i, to the last bit.
+        """dx, dr: (n, d_x) -> dv (n, d_u): row i is LocalRHC.local_action of agent i, to the last bit.
 
         ``given``: (v_lo, v_hi, y_lo, y_hi), each (n, h d), this solve's local boxes instead of
         B_i - kappa_i (plan) (a coordination round, common/control/rounds.py). ``price``: the tight
@@ -96,7 +96,7 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         V, Y, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides, offset=offset)
         dv = V[:, :self.d_u].copy()
         bind = np.flatnonzero(~ok)
-        if bind.size:  # the active-set path for the rows where a bound binds (LocalRHC.act's)
+        if bind.size:  # the active-set path for the rows where a bound binds (LocalRHC.local_action's)
             sub = [side[bind] if np.ndim(side) == 2 else side for side in sides]
             p = None if w is None or price is None else w[bind, None] * price[None, :]
             Vb, Yb, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub, price=p)
@@ -108,7 +108,7 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         for i in np.flatnonzero(~ok):
             loc = self.local(int(i))
             mine = None if given is None else StepBounds(*(side[i] for side in given))
-            dv[i] = loc.act(k, dx[i], dr[i], plan, mine, price)
+            dv[i] = loc.local_action(k, dx[i], dr[i], plan, mine, price)
             self.last_slack = max(self.last_slack, loc.last_slack)
             if self.keep_plans:
                 assert loc.rhc.last_actions is not None and loc.rhc.last_plan is not None

@@ -345,7 +345,7 @@ class RecedingHorizon:
         """h = min(H, T - 1 - k): the number of actions planned at 0-based step k."""
         return min(self.H, self.T - 1 - k)
 
-    def act(self, k: int, y: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None, *,
+    def first_action(self, k: int, y: np.ndarray, q: np.ndarray, bounds: StepBounds | None = None, *,
             try_fast: bool = True, price: np.ndarray | None = None) -> np.ndarray:
         h = self.horizon(k)
         d_u = self.B.shape[1]

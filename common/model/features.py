@@ -288,7 +288,7 @@ class Decomposition:
         self.g_local = core.local_corrections(core.projected(prob.r, self.E_groups))
         self.gamma = g
 
-    def act(self, k: int, x: np.ndarray) -> np.ndarray:
+    def team_action(self, k: int, x: np.ndarray) -> np.ndarray:
         """x (n, d_x) -> u (n, d_u) at 0-based step k."""
         if k >= self.T - 1:
             return np.zeros((self.n, self.d_u))
@@ -322,7 +322,7 @@ class FeatureAgentController:
         self.last_slack = 0.0
         self._plan: list[tuple[np.ndarray, np.ndarray]] = []  # per group (Z, W) of the last act
 
-    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
+    def agent_action(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
         """u_i (d_u,) at step k from the own state x (d_x,) and the feature deep states X (f, d_x)."""
         if k >= self.T - 1:
             return np.zeros(self.d_u)
@@ -368,7 +368,7 @@ class JointTeamLQ:
         self.g = corrections(self.gains, jq)
         self.n, self.T, self.d_u = n, prob.T, prob.B.shape[1]
 
-    def act(self, k: int, x: np.ndarray) -> np.ndarray:
+    def team_action(self, k: int, x: np.ndarray) -> np.ndarray:
         if k >= self.T - 1:
             return np.zeros((self.n, self.d_u))
         return (self.gains.theta[k] @ x.reshape(-1) + self.gains.L[k] @ self.g[k + 1]).reshape(self.n, -1)

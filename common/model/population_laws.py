@@ -82,11 +82,11 @@ class PopulationGlobal:
             return None, None
         return self.rhc.last_actions, self.rhc.last_plan
 
-    def act(self, k: int, X: np.ndarray) -> np.ndarray:
+    def global_action(self, k: int, X: np.ndarray) -> np.ndarray:
         if k >= self.T - 1:
             return np.zeros(self.Bg.shape[1])
         if self.rhc is not None:
-            return self.rhc.act(k, X, self.qg)
+            return self.rhc.first_action(k, X, self.qg)
         return self.gains.theta[k] @ X + self.gains.L[k] @ self.g[k + 1]
 
     def price(self, k: int, X: np.ndarray, slot: int, d_u: int) -> np.ndarray | None:
@@ -142,12 +142,12 @@ class PopulationLQ(_Split):
         self.glob = PopulationGlobal(sc, model.pops, self.public, None)
         self.local = [_local_lq(p, sc.T) for p in model.pops]
 
-    def act(self, k: int, x: np.ndarray) -> np.ndarray:
+    def team_action(self, k: int, x: np.ndarray) -> np.ndarray:
         sc, m = self.sc, self.model
         if k >= sc.T - 1:
             return np.zeros((sc.n, sc.d_u))
         X, dx = self.split(x)
-        vbar = self.glob.act(k, X)
+        vbar = self.glob.global_action(k, X)
         dv = np.empty((sc.n, sc.d_u))
         for p, (theta, M) in zip(m.pops, self.local, strict=True):
             i = p.members
@@ -182,13 +182,13 @@ class PopulationRHC(_Split):
                                             sc.d_u, sc.d_x)
         self.last_slack = 0.0
 
-    def act(self, k: int, x: np.ndarray) -> np.ndarray:
+    def team_action(self, k: int, x: np.ndarray) -> np.ndarray:
         sc = self.sc
         if k >= sc.T - 1:
             self.last_slack = 0.0
             return np.zeros((sc.n, sc.d_u))
         X, dx = self.split(x)
-        vbar = self.glob.act(k, X)
+        vbar = self.glob.global_action(k, X)
         actions, plan = self.glob.plan
         m = self.model
         prices = {}
@@ -199,10 +199,10 @@ class PopulationRHC(_Split):
             q = np.broadcast_to(self.q_local[i], (sc.T, sc.d_x))
             own = self.own[i]
             if own is None:
-                dv[i] = loc.act(k, dx[i], q)
+                dv[i] = loc.first_action(k, dx[i], q)
             else:
                 g = prices.get(int(m.of[i]))
-                dv[i] = loc.act(k, dx[i], q, own.bounds(loc.horizon(k), actions, plan),
+                dv[i] = loc.first_action(k, dx[i], q, own.bounds(loc.horizon(k), actions, plan),
                                 price=None if g is None else (m.alpha[i] / m.gamma[i]) * g)
         box_u = None
         h = self.local[0].horizon(k)
@@ -248,7 +248,7 @@ class PopulationRHC(_Split):
                                    y_lo=np.maximum(by[0][i] - kap[i] * ky[i], -FAR),
                                    y_hi=np.minimum(by[1][i] - kap[i] * ky[i], FAR))
                 q = np.broadcast_to(self.q_local[i], (sc.T, d_x))
-                dv[i] = loc.act(k, dx[i], q, given,
+                dv[i] = loc.first_action(k, dx[i], q, given,
                                 price=None if g is None else (m.alpha[i] / m.gamma[i]) * g)
         return dv, (bv[0][:, :d_u], bv[1][:, :d_u])
 
@@ -296,24 +296,25 @@ class PopulationAgentController:
         self.last_global = np.zeros(sc.d_u)
         self.last_vbar = np.zeros(self.active.size * sc.d_u)  # every population's global action
 
-    def act(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
+    def agent_action(self, k: int, x: np.ndarray, X: np.ndarray) -> np.ndarray:
         """u_i at step k from the own state x (d_x,) and the deep states X (S, d_x)."""
         if k >= self.T - 1:
             self.last_slack = 0.0
             return np.zeros(self.d_u)
-        vbar = self.glob.act(k, X[self.active].reshape(-1))
+        vbar = self.glob.global_action(k, X[self.active].reshape(-1))
         self.last_vbar = vbar
         dx = x - self.kappa * X[self.s]
         if self.rhc is None:
             dv = (dx[None, :] @ self.theta[k].T + self.dr[None, :] @ self.M[k].T)[0]
         elif self.own is None:
-            dv = self.rhc.act(k, dx, self.q_local)
+            dv = self.rhc.first_action(k, dx, self.q_local)
             self.last_slack = max(self.glob.last_slack, self.rhc.last_slack)
         else:  # the announced split: the rest of the own box, given the global plan
             actions, plan = self.glob.plan
             g = self.glob.price(k, X[self.active].reshape(-1), self.slot, self.d_u) if self.priced else None
-            dv = self.rhc.act(k, dx, self.q_local, self.own.bounds(self.rhc.horizon(k), actions, plan),
-                              price=None if g is None else self.price_weight * g)
+            box = self.own.bounds(self.rhc.horizon(k), actions, plan)
+            dv = self.rhc.first_action(k, dx, self.q_local, box,
+                                       price=None if g is None else self.price_weight * g)
             self.last_slack = max(self.glob.last_slack, self.rhc.last_slack)
         mine = vbar.reshape(self.active.size, -1)[self.slot] if self.slot >= 0 else np.zeros(self.d_u)
         self.last_global = mine
@@ -350,7 +351,7 @@ class JointPopulationLQ:
         self.g = corrections(self.gains, q)
         self.T, self.n, self.d_u = sc.T, n, sc.d_u
 
-    def act(self, k: int, x: np.ndarray) -> np.ndarray:
+    def team_action(self, k: int, x: np.ndarray) -> np.ndarray:
         if k >= self.T - 1:
             return np.zeros((self.n, self.d_u))
         return (self.gains.theta[k] @ x.reshape(-1) + self.gains.L[k] @ self.g[k + 1]).reshape(self.n, -1)
@@ -375,7 +376,7 @@ def simulate_populations(sc: Scenario, method: str = "decomposed",
     x[0] = sc.x0
     max_slack = 0.0
     for k in range(T):
-        u[k] = ctrl.act(k, x[k])
+        u[k] = ctrl.team_action(k, x[k])
         max_slack = max(max_slack, getattr(ctrl, "last_slack", 0.0))
         if k < T - 1:
             for p in model.pops:

@@ -256,7 +256,7 @@ def rollout(prob: TeamProblem, ctrl: Any) -> tuple[np.ndarray, np.ndarray]:
     w = team_noise(prob.seed, n, T, d_x, prob.noise_std)
     x[0] = prob.x0
     for k in range(T):
-        u[k] = ctrl.act(k, x[k])
+        u[k] = ctrl.team_action(k, x[k])
         if k < T - 1:
             x[k + 1] = x[k] @ prob.A.T + u[k] @ prob.B.T + w[k]
     return x, u

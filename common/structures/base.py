@@ -104,7 +104,7 @@ class BaseLaw:
         return self.ctrl.last_slack
 
     def act(self, k: int, x: np.ndarray, X: np.ndarray, solution: np.ndarray | None = None) -> np.ndarray:
-        return self.ctrl.act(k, x, X[0], solution)
+        return self.ctrl.agent_action(k, x, X[0], solution)
 
     def predict(self, k: int, X: np.ndarray) -> np.ndarray:
         # Section 3C, fully decentralized: the deep action is the own global action.
@@ -118,7 +118,7 @@ class BaseGlobal:
         self.glob = glob
 
     def solution(self, k: int, X: np.ndarray) -> np.ndarray:
-        return self.glob.solution(k, self.glob.act(k, X[0]))
+        return self.glob.solution(k, self.glob.global_action(k, X[0]))
 
 
 class BaseStructure(TeamStructure):
@@ -278,7 +278,7 @@ def simulate_base(sc: Scenario, method: str = "decomposed", settings: QPSettings
     """Run the base model with all agents in this process.
 
     ``vectorized``: the local RHC problems of all agents at once (LocalTeam: every unconstrained
-    minimizer in one pass, piqp only where a bound binds); False: one LocalRHC.act per agent,
+    minimizer in one pass, piqp only where a bound binds); False: one LocalRHC.local_action per agent,
     as the agent processes do. Both give the same numbers to the last bit.
 
     When attacks change the factors mid-run, every phase starts from the state reached, with
@@ -334,7 +334,7 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
         ctrl = JointLQ(sc) if sc.constraints is None else CentralizedRHC(sc)
         for k in range(first, end):
             xbar[k] = deep(x[k], sc.alpha)
-            u[k] = ctrl.act(k, x[k])
+            u[k] = ctrl.team_action(k, x[k])
             max_slack = max(max_slack, getattr(ctrl, "last_slack", 0.0))
             if k < T - 1:
                 x[k + 1] = _step(sc, x[k], u[k], w[k])
@@ -366,23 +366,24 @@ def _run_phase(sc: Scenario, method: str, settings: QPSettings, first: int, end:
         team.keep_plans = rounds > 0
     for k in range(first, end):
         xbar[k] = deep(x[k], sc.alpha)
-        vbar = glob.act(k, xbar[k])
+        vbar = glob.global_action(k, xbar[k])
         dx = x[k] - kappa[:, None] * xbar[k][None, :]
         plan = glob.plan if own is not None else None
         price = glob.price(k, xbar[k]) if boxes is not None and boxes.priced else None
         box_u = own
         if team is not None:
-            dv = team.act(k, dx, dr, plan, price=price)
+            dv = team.local_action(k, dx, dr, plan, price=price)
             max_slack = max(max_slack, team.last_slack)
             if rounds and plan is not None and team.last_V is not None:
                 dv, box_u, slack = _coordinate(sc, team, k, dx, dr, plan, kappa, gauge.deep_gain, rounds,
                                                price)
                 max_slack = max(max_slack, slack)
         elif locals_ is not None:
-            dv = np.stack([loc.act(k, dx[i], dr[i], plan, price=price) for i, loc in enumerate(locals_)])
+            dv = np.stack([loc.local_action(k, dx[i], dr[i], plan, price=price)
+                           for i, loc in enumerate(locals_)])
             max_slack = max(max_slack, max(loc.last_slack for loc in locals_))
         else:
-            dv = local.act(k, dx, dr)
+            dv = local.local_action(k, dx, dr)
         max_slack = max(max_slack, glob.last_slack)
         u[k] = dv + kappa[:, None] * vbar[None, :]
         if box_u is not None:  # LocalRHC.project, for all agents at once (same arithmetic)
@@ -413,7 +414,7 @@ def _coordinate(sc: Scenario, team: LocalTeam, k: int, dx: np.ndarray, dr: np.nd
         bv = next_boxes(sc.alpha, kappa, Zv, *tile[:4], deep_gain)
         by = next_boxes(sc.alpha, kappa, Zy, *tile[4:], deep_gain)
         sv, sy = local_sides(kappa, bv, vplan, False), local_sides(kappa, by, yplan, True)
-        dv = team.act(k, dx, dr, plan, (sv[0], sv[1], sy[0], sy[1]), price)
+        dv = team.local_action(k, dx, dr, plan, (sv[0], sv[1], sy[0], sy[1]), price)
         slack = max(slack, team.last_slack)
     d_u = sc.d_u
     return dv, (bv[0][:, :d_u], bv[1][:, :d_u]), slack

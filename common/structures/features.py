@@ -37,7 +37,7 @@ class FeatureLaw:
     def act(self, k: int, x: np.ndarray, X: np.ndarray, solution: np.ndarray | None = None) -> np.ndarray:
         if solution is not None:
             raise ProtocolError("a global solution for a team with features: its agents solve their own")
-        return self.ctrl.act(k, x, X)
+        return self.ctrl.agent_action(k, x, X)
 
     def predict(self, k: int, X: np.ndarray) -> np.ndarray:
         return self.ctrl.predict(k, X)

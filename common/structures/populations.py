@@ -43,7 +43,7 @@ class PopulationLaw:
     def act(self, k: int, x: np.ndarray, X: np.ndarray, solution: np.ndarray | None = None) -> np.ndarray:
         if solution is not None:
             raise ProtocolError("a global solution for a team of sub-populations: its agents solve their own")
-        return self.ctrl.act(k, x, X)
+        return self.ctrl.agent_action(k, x, X)
 
     def predict(self, k: int, X: np.ndarray) -> np.ndarray:
         """xbar_s <- A_s xbar_s + B_s vbar_s for the populations with a deep state."""

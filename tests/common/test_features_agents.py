@@ -84,7 +84,7 @@ def _per_agent(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
     x[0] = sc.x0
     for k in range(sc.T):
         X = feature_deep(np.stack([np.outer(F[i], x[k, i]) for i in range(sc.n)]))
-        u[k] = np.stack([c.act(k, x[k, i], X) for i, c in enumerate(ctrls)])
+        u[k] = np.stack([c.agent_action(k, x[k, i], X) for i, c in enumerate(ctrls)])
         if k < sc.T - 1:
             x[k + 1] = x[k] @ sc.A.T + u[k] @ sc.B.T + w[k]
     return x, u

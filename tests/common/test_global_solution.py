@@ -35,9 +35,9 @@ def test_taking_the_servers_solution_is_solving(name: str) -> None:
     for k in range(sc.T):
         xbar = rng.uniform(-1.5, 1.5, sc.d_x)
         x = rng.uniform(-1.5, 1.5, sc.d_x)
-        solution = solver.glob.solution(k, solver.glob.act(k, xbar))
-        u_solve = solving.act(k, x, xbar)
-        u_take = taking.act(k, x, xbar, solution)
+        solution = solver.glob.solution(k, solver.glob.global_action(k, xbar))
+        u_solve = solving.agent_action(k, x, xbar)
+        u_take = taking.agent_action(k, x, xbar, solution)
         np.testing.assert_array_equal(u_take, u_solve)
         assert taking.last_slack == solving.last_slack
         np.testing.assert_array_equal(taking.last_global, solving.last_global)
@@ -50,8 +50,8 @@ def test_taking_the_servers_solution_is_solving(name: str) -> None:
 
 def test_a_solution_of_the_wrong_length_is_refused() -> None:
     sc, solver, _, taking = _controllers("example1-constrained")
-    solution = solver.glob.solution(0, solver.glob.act(0, np.zeros(sc.d_x)))
+    solution = solver.glob.solution(0, solver.glob.global_action(0, np.zeros(sc.d_x)))
     with pytest.raises(ValueError, match="global solution of"):
-        taking.act(0, np.zeros(sc.d_x), np.zeros(sc.d_x), solution[:-1])
+        taking.agent_action(0, np.zeros(sc.d_x), np.zeros(sc.d_x), solution[:-1])
     with pytest.raises(ValueError, match="for step 12"):  # a horizon of 1 has fewer numbers
-        taking.act(sc.T - 2, np.zeros(sc.d_x), np.zeros(sc.d_x), solution)
+        taking.agent_action(sc.T - 2, np.zeros(sc.d_x), np.zeros(sc.d_x), solution)

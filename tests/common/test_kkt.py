@@ -77,7 +77,7 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
     """
     record: list[Solved] = []
     current: list[rhc.RecedingHorizon] = []
-    act, solve = rhc.RecedingHorizon.act, rhc.HorizonQP.solve
+    act, solve = rhc.RecedingHorizon.first_action, rhc.HorizonQP.solve
     rows = rhc.RecedingHorizon.unconstrained_rows
     box_rows = rhc.RecedingHorizon.box_rows
 
@@ -122,7 +122,7 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
         keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi, kw.get("price"))
         return V, Y, ok
 
-    monkeypatch.setattr(rhc.RecedingHorizon, "act", spy_act)
+    monkeypatch.setattr(rhc.RecedingHorizon, "first_action", spy_act)
     monkeypatch.setattr(rhc.HorizonQP, "solve", spy_solve)
     monkeypatch.setattr(rhc.RecedingHorizon, "unconstrained_rows", spy_rows)
     monkeypatch.setattr(rhc.RecedingHorizon, "box_rows", spy_box_rows)

@@ -202,12 +202,12 @@ def test_every_plan_has_the_horizon_of_the_table() -> None:
     y = np.ones(d_x)
     for k, h in enumerate(HORIZONS):
         assert rhc.horizon(k) == h and glob.horizon(k) == h, k
-        rhc.act(k, y, q)
+        rhc.first_action(k, y, q)
         if h:
             assert rhc.last_actions.shape == (h, d_u) and rhc.last_plan.shape == (h, d_x), k
         else:
             assert rhc.last_actions is None and rhc.last_plan is None
-        vbar = glob.act(k, y)
+        vbar = glob.global_action(k, y)
         # The cloud's broadcast: slack, vbar, then the whole plan (h actions, h states).
         assert glob.solution(k, vbar).size == 1 + d_u + h * (d_u + d_x), k
 

@@ -116,7 +116,7 @@ def test_the_first_action_is_the_one_scipy_finds(seed: int, S: int) -> None:
     sc = from_dict(_populated(seed, S, n=4))
     model = parse_populations(sc)
     ctrl = centralized_rhc(sc, model)
-    u0 = ctrl.act(0, sc.x0)
+    u0 = ctrl.team_action(0, sc.x0)
     assert ctrl.last_slack <= 1e-7
     want, _ = _scipy_first_action(sc, model, sc.x0, 0, min(sc.rhc.H, sc.T - 1))
     np.testing.assert_allclose(u0, want, atol=2e-4 * max(1.0, float(np.abs(want).max())))

@@ -84,7 +84,7 @@ def _per_agent(sc: Scenario):
     for k in range(T):
         X = population_deep(model.of, model.S, model.alpha[:, None] * x[k])  # what the server sends
         for i, c in enumerate(ctrls):
-            u[k, i] = c.act(k, x[k, i], X)
+            u[k, i] = c.agent_action(k, x[k, i], X)
             slack = max(slack, c.last_slack)
         if k < T - 1:  # the plants exactly as simulate_populations steps them (the controller is tested)
             for p in model.pops:

@@ -94,7 +94,7 @@ def test_announced_is_exact_row_by_row(bounds: str) -> None:
                              sc.r[i], agent=i) for i in range(sc.n)]
     for k in range(sc.T):
         xbar = deep(ref.x[k], sc.alpha)
-        u = np.stack([c.act(k, ref.x[k, i], xbar) for i, c in enumerate(ctrls)])
+        u = np.stack([c.agent_action(k, ref.x[k, i], xbar) for i, c in enumerate(ctrls)])
         assert np.array_equal(u, ref.u[k]), k
 
 
