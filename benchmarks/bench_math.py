@@ -32,7 +32,7 @@ def local_qp_median_us(repeats: int = 3000) -> float:
     public = public_of(sc)
     gauge = make_gauge_for(public, "decomposed")
     boxes = boxes_for(sc, gauge, public)
-    loc = local_rhc_factory(sc, boxes)(0)
+    loc = local_rhc_factory(sc, boxes, kappa=gauge.kappa(sc.alpha, sc.gamma))(0)
     rng = np.random.default_rng(0)
     times = []
     for _ in range(repeats):
@@ -48,7 +48,7 @@ def step_times(n: int, steps: int) -> tuple[float, float]:
     public = public_of(sc)
     gauge = make_gauge_for(public, "decomposed")
     boxes = boxes_for(sc, gauge, public)
-    make = local_rhc_factory(sc, boxes)
+    make = local_rhc_factory(sc, boxes, kappa=gauge.kappa(sc.alpha, sc.gamma))
     locs = [make(i) for i in range(n)]
     glob = GlobalPolicy(sc, gauge, boxes)
     kappa = gauge.kappa(sc.alpha, sc.gamma)
