@@ -15,7 +15,7 @@ import argparse
 import math
 from collections.abc import Callable
 
-__all__ = ["seconds", "seconds_or_zero", "positive", "probability", "count", "port"]
+__all__ = ["seconds", "seconds_or_zero", "positive", "probability", "count", "port", "run_id"]
 
 
 def _number(text: str, what: str) -> float:
@@ -86,3 +86,15 @@ def port(text: str) -> int:
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"expected a port in 0..65535 (0: a free one), found {text!r}")
     return value
+
+
+def run_id(text: str) -> str:
+    """A run id: one word, a Zenoh key chunk and a folder name (deepteams.common.wire.Keys)."""
+    from deepteams.common.errors import ProtocolError
+    from deepteams.common.wire import Keys
+
+    try:
+        Keys(text)
+    except ProtocolError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text

@@ -8,7 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
-from deepteams.agents.argtypes import count, port, positive, probability, seconds, seconds_or_zero
+from deepteams.agents.argtypes import count, port, positive, probability, run_id, seconds, seconds_or_zero
 from deepteams.agents.scenario_tools import scenario_help
 
 __all__ = ["add_all", "run_options"]
@@ -249,7 +249,7 @@ def add_all(sub) -> None:
     _global_solver_arg(p)
     p.add_argument("--out", type=Path, metavar="RUN_DIR",
                    help="output folder (default logs/<run id>)")
-    p.add_argument("--run", help="run id: the Zenoh keys live under deepteams/<run>/ "
+    p.add_argument("--run", type=run_id, help="run id: the Zenoh keys live under deepteams/<run>/ "
                                  "(default: a fresh one)")
     p.add_argument("--listen", metavar="ENDPOINT",
                    help="the cloud server's Zenoh endpoint (default: a free loopback TCP port)")
@@ -341,7 +341,7 @@ def add_all(sub) -> None:
                     "--connect.",
     )
     _common(p)
-    p.add_argument("--run", required=True, help="run id shared by the broker and its agents")
+    p.add_argument("--run", type=run_id, required=True, help="run id shared by the broker and its agents")
     p.add_argument("--listen", metavar="ENDPOINT",
                    help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT}, with --certs "
                         "its tls/ twin; use tls/0.0.0.0:PORT with --certs to accept other "
@@ -373,7 +373,7 @@ def add_all(sub) -> None:
     )
     _common(p)
     p.add_argument("--id", type=count(0), required=True, help="this agent's id, 0..n-1")
-    p.add_argument("--run", required=True, help="run id shared with the broker")
+    p.add_argument("--run", type=run_id, required=True, help="run id shared with the broker")
     p.add_argument("--connect", metavar="ENDPOINT",
                    help=f"the broker's Zenoh endpoint, tcp/HOST:PORT or with --certs tls/HOST:PORT "
                         f"(default {DEFAULT_ENDPOINT}, or its tls/ twin)")

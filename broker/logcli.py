@@ -10,7 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-from deepteams.agents.argtypes import port, positive, seconds, seconds_or_zero
+from deepteams.agents.argtypes import port, positive, run_id, seconds, seconds_or_zero
 from deepteams.common.errors import ConfigError
 
 __all__ = ["add_log_commands"]
@@ -172,7 +172,7 @@ def add_log_commands(sub) -> None:
     )
     p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
                    help="Zenoh router endpoint of the run, tcp/HOST:PORT (repeatable)")
-    p.add_argument("--run", required=True, help="run id: records the keys deepteams/RUN/**")
+    p.add_argument("--run", type=run_id, required=True, help="run id: records the keys deepteams/RUN/**")
     p.add_argument("--out", required=True, type=Path, metavar="FILE.mcap", help="the MCAP file to write")
     p.add_argument("--scenario", help="the run's scenario (TOML file or built-in name), stored in the "
                                       "log so that `deepteams analyze` can compute the cost")

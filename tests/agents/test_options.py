@@ -28,6 +28,8 @@ BAD = [
     (["replay", "f.mcap"], "--speed", "0"), (["replay", "f.mcap"], "--delay", "-1"),
     (["record", "--run", "r", "--out", "f.mcap"], "--finish-timeout", "0"),
     (["plot", "example1", "--out", "f.png"], "--shown", "0"),
+    (["broker", "example1"], "--run", ".."), (["agent", "example1", "--id", "0"], "--run", "a/b"),
+    (["record", "--out", "f.mcap"], "--run", "*"), (RUN, "--run", "../escape"),
 ]
 
 
