@@ -135,7 +135,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
         raise ConfigError(exc.field, f"{exc.problem}; the run: {ended}") from None
     meta = read_metadata(files[0])
     keys = Keys(_run_id(meta, files[0]))
-    sc = scenario_from_metadata(meta)
+    sc = scenario_from_metadata(meta, files[0])
     st = structure_of(sc) if sc is not None else None
     shapes = st.shapes if st is not None else None
     seen = Seen()
@@ -236,7 +236,8 @@ def scalars(result: dict[str, Any]) -> dict[str, Any]:
 def trajectory_from_log(path: str | Path) -> Trajectory:
     """The recorded run as a :class:`Trajectory` (for ``deepteams plot FILE.mcap``)."""
     res = analyze(path)
-    sc = scenario_from_metadata(read_metadata(segments(path)[0]))
+    first = segments(path)[0]
+    sc = scenario_from_metadata(read_metadata(first), first)
     s = sc.s if sc is not None else np.full_like(res["xbar"], np.nan)
     attacked = np.array(sc.attacked_agents if sc is not None else (), dtype=int)
     meta = {k: res[k] for k in ("file", "run", "scenario", "n", "T", "cost", "max_violation",

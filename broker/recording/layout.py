@@ -42,6 +42,7 @@ What describes the run
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -70,6 +71,7 @@ __all__ = [
     "scenario_from_metadata",
     "META_RUN",
     "META_SCENARIO",
+    "SCENARIO_ATTACHMENT",
     "META_REPORT",
     "SCENE_TOPIC",
     "LOG_TOPIC",
@@ -89,6 +91,7 @@ __all__ = [
 
 META_RUN = "deepteams.run"
 META_SCENARIO = "deepteams.scenario"
+SCENARIO_ATTACHMENT = "scenario.toml"  # the scenario file, stored once: as this attachment
 META_REPORT = "deepteams.recorder"
 SCENE_TOPIC = "/deepteams/scene"
 LOG_TOPIC = "/deepteams/log"
@@ -217,10 +220,21 @@ def key_kind(keys: Keys, key: str) -> tuple[type[Message] | None, int | None]:
 # Scenario metadata
 
 
-def scenario_from_metadata(meta: Mapping[str, Mapping[str, str]]) -> Scenario | None:
-    """The Scenario a log was recorded with, or None when the log carries no scenario."""
+def scenario_from_metadata(meta: Mapping[str, Mapping[str, str]],
+                           path: str | os.PathLike[str] | None = None) -> Scenario | None:
+    """The Scenario a log was recorded with, or None when the log carries no scenario. Its TOML
+    is the attachment ``scenario.toml`` of ``path`` (files before 0.2 held it in the metadata
+    record too: either is read)."""
     rec = meta.get(META_SCENARIO)
-    if not rec or not rec.get("toml"):
+    if not rec:
+        return None
+    if not rec.get("toml") and path is not None:
+        from deepteams.broker.recording.reader import read_attachments
+
+        got = [a for a in read_attachments(path) if a.name == rec.get("attachment", SCENARIO_ATTACHMENT)]
+        if got:
+            rec = {**rec, "toml": got[-1].data.decode("utf-8", errors="replace")}
+    if not rec.get("toml"):
         return None
     try:
         overrides = json.loads(rec.get("overrides", "{}"))

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deepteams.broker.recording.layout import META_RUN, META_SCENARIO
+from deepteams.broker.recording.layout import META_RUN, META_SCENARIO, SCENARIO_ATTACHMENT
 from deepteams.broker.recording.panels import LAYOUT_NAME, layout_path, viewer_layout, write_layout
 from deepteams.broker.recording.recorder import Recorder
 from deepteams.broker.recording.writer import LogWriter
@@ -126,8 +126,9 @@ def _metadata(opts: RecorderOptions, keys: Keys, started_ns: int) -> dict[str, d
         }
     }
     if opts.scenario_text:
+        # The TOML itself is the attachment (stored once; scenario_from_metadata reads it).
         meta[META_SCENARIO] = {"name": opts.scenario_name, "overrides": overrides,
-                               "toml": opts.scenario_text}
+                               "attachment": SCENARIO_ATTACHMENT}
     return meta
 
 
@@ -152,7 +153,7 @@ def open_recording(opts: RecorderOptions) -> Recorder:
         for name, data in meta.items():
             log.add_metadata(name, data)
         if opts.scenario_text:
-            log.add_attachment("scenario.toml", "application/toml", opts.scenario_text.encode(), started)
+            log.add_attachment(SCENARIO_ATTACHMENT, "application/toml", opts.scenario_text.encode(), started)
         log.add_attachment(LAYOUT_NAME, "application/json", json.dumps(layout, indent=1).encode(),
                            started)
         if not _SEGMENT.fullmatch(Path(out).name):  # a later segment's layout is the first's

@@ -105,7 +105,8 @@ def test_recorder_without_zenoh_rebuilds_the_simulated_run(tmp_path: Path) -> No
     assert report["complete"] and report["totals"]["missing"] == 0
     assert report["totals"]["written"] == len(samples) and report["totals"]["malformed"] == 0
     meta = read_metadata(tmp_path / "sim.mcap")
-    rebuilt = scenario_from_metadata(meta)
+    assert "toml" not in meta["deepteams.scenario"]  # the scenario is stored once: the attachment
+    rebuilt = scenario_from_metadata(meta, tmp_path / "sim.mcap")
     assert rebuilt is not None and rebuilt.n == 5 and rebuilt.T == 12 and rebuilt.source == sc.source
     scenes = [m.message for m in read_messages(tmp_path / "sim.mcap", topics=[SCENE_TOPIC])]
     assert len(scenes) == sc.T
