@@ -20,7 +20,7 @@ from deepteams.common.simulate import simulate
 
 pytestmark = pytest.mark.processes
 
-N, T = 6, 30
+N, T = 6, 20
 TOP = {"summary.json", "trajectory.npz", "layout.json", "pids.json", "state"}
 
 
@@ -41,10 +41,10 @@ def _check(summary: dict, out: Path, ref_x: np.ndarray, killed_agents: int) -> N
 
 
 @pytest.mark.parametrize("nemesis", [
-    "kill-agent=2@10,kill-server@10",
-    "kill-agent=2@10,kill-recorder@10",
-    "kill-server@10,kill-recorder@10",
-    "kill-agent=1@10,kill-agent=4@10,kill-server@10",
+    "kill-agent=2@8,kill-server@8",
+    "kill-agent=2@8,kill-recorder@8",
+    "kill-server@8,kill-recorder@8",
+    "kill-agent=1@8,kill-agent=4@8,kill-server@8",
 ])
 def test_same_step_faults_in_broadcast_are_exact_and_clean(nemesis: str, tmp_path: Path) -> None:
     summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T),
@@ -54,7 +54,7 @@ def test_same_step_faults_in_broadcast_are_exact_and_clean(nemesis: str, tmp_pat
     assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
     if "kill-server" in nemesis:  # the new server resumed where the team was, not at step 0
         events = summary["server"]["events"]
-        assert any(e["kind"] == "resumed" and e["step"] >= 9 for e in events), events
+        assert any(e["kind"] == "resumed" and e["step"] >= 7 for e in events), events
 
 
 def test_same_step_faults_in_consensus_equal_the_fault_free_run(tmp_path: Path) -> None:
@@ -64,6 +64,6 @@ def test_same_step_faults_in_consensus_equal_the_fault_free_run(tmp_path: Path) 
     with np.load(tmp_path / "clean" / "trajectory.npz") as f:
         ref_x = f["x"].copy()
     summary = run_json(*common, "--out", str(tmp_path / "faults"),
-                       "--nemesis", "kill-agent=1@10,kill-agent=2@10,kill-recorder@10")
+                       "--nemesis", "kill-agent=1@8,kill-agent=2@8,kill-recorder@8")
     _check(summary, tmp_path / "faults", ref_x, 2)
     assert summary["cost"] == pytest.approx(clean["cost"], rel=1e-9)

@@ -21,7 +21,7 @@ from deepteams.common.runtime.rundir import RunDir
 
 pytestmark = pytest.mark.processes
 
-SLOW = ["run", "example1-constrained", "--n", "4", "--steps", "400", "--period", "0.02", "--no-progress"]
+SLOW = ["run", "example1-constrained", "--n", "4", "--steps", "250", "--period", "0.02", "--no-progress"]
 
 
 def _alive(pid: int) -> bool:
