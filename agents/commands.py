@@ -173,7 +173,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from deepteams.agents.agent import AgentOptions, run_agent
 
     sc = _load(args)
-    if not 0 <= args.id < sc.n:
+    if args.id is not None and not 0 <= args.id < sc.n:
         from deepteams.common.errors import ConfigError
 
         raise ConfigError("--id", f"expected an agent id in 0..{sc.n - 1}, found {args.id}")
@@ -184,9 +184,17 @@ def cmd_agent(args: argparse.Namespace) -> int:
         plain_endpoint(connect, "--connect")
     else:
         tls_endpoint(connect, "--connect", strict=True)
+    if args.ids is not None:
+        from deepteams.agents.host import HostOptions, parse_ids, run_host
+
+        return run_host(HostOptions(
+            scenario=sc, ids=parse_ids(args.ids, sc.n), run=args.run, connect=connect,
+            out=args.out if args.out is not None else Path("logs") / args.run, method=args.method,
+            certs=args.certs, restarts=args.restarts, agents_per_process=args.agents_per_process,
+            mode=args.mode))
     return run_agent(AgentOptions(scenario=sc, agent=args.id, run=args.run,
                                   connect=[connect], method=args.method, out=args.out,
-                                  certs=args.certs))
+                                  certs=args.certs, mode=args.mode))
 
 
 def _certs_arg(p: argparse.ArgumentParser, role: str) -> None:
@@ -372,14 +380,27 @@ def add_all(sub) -> None:
                     "solve the local and global problems, apply u_i, publish x_i.",
     )
     _common(p)
-    p.add_argument("--id", type=count(0), required=True, help="this agent's id, 0..n-1")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", type=count(0), help="one agent in this process, 0..n-1")
+    who.add_argument("--ids", metavar="SPEC",
+                     help="this host's agents, ids and ranges (0-9 or 0,3,5-7): one process each "
+                          "(or --agents-per-process), a crashed one restarted as 'deepteams run' does; "
+                          "pids.json and the journals in --out; exit 0 when all finished")
+    p.add_argument("--restarts", type=count(0), default=3, metavar="N",
+                   help="with --ids: restart a crashed agent up to N times, exactly (default 3)")
+    p.add_argument("--agents-per-process", type=count(1), default=1, metavar="K",
+                   help="with --ids: K consecutive agents per process (default 1)")
+    p.add_argument("--mode", choices=("broadcast", "predicted"), default="broadcast",
+                   help="broadcast (default) or predicted, as the broker's run")
     p.add_argument("--run", type=run_id, required=True, help="run id shared with the broker")
     p.add_argument("--connect", metavar="ENDPOINT",
                    help=f"the broker's Zenoh endpoint, tcp/HOST:PORT or with --certs tls/HOST:PORT "
                         f"(default {DEFAULT_ENDPOINT}, or its tls/ twin)")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="gauge of the local/global problems")
-    p.add_argument("--out", type=Path, metavar="DIR", help="write DIR/agents/<id>.npz at the end")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="the agents' journals (DIR/state, their results in them) and, with --ids, "
+                        "DIR/pids.json (default with --ids: logs/<run>)")
     _certs_arg(p, "agent-<id>.pem/agent-<id>.key")
     p.set_defaults(func=cmd_agent)
 

@@ -40,6 +40,7 @@ class Supervised:
     children: Children
     removable: bool  # --on-loss continue, for a team that can go on without an agent
     consensus: bool = False
+    remote_server: bool = False  # deepteams agent --ids: the cloud server runs on another host
     launch: dict[int, Callable[[], int]] = field(default_factory=dict)  # agent -> its restart
     launch_group: dict[str, Callable[[], int]] = field(default_factory=dict)  # "agents a-b" -> ...
     launch_server: Callable[[], int] | None = None
@@ -149,7 +150,7 @@ def _group_exited(s: Supervised, name: str, code: int) -> str | None:
 
 def _agent_exited(s: Supervised, name: str, code: int) -> str | None:
     i = first_id(name)
-    server_up = s.consensus or "server" in s.children.pids.values()
+    server_up = s.consensus or s.remote_server or "server" in s.children.pids.values()
     if i in s.launch and s.faults.may_restart(i) and server_up:
         s.faults.agent_died(i, code, last_step(s.structure, s.out, i), s.killed_at(i), "restarted")
         pid = s.launch[i]()

@@ -1,0 +1,157 @@
+"""The agents of one host: ``deepteams agent SCENARIO --ids SPEC`` (multi-machine runs).
+
+Each host of a multi-machine run starts its share of the team with one command: the agents of
+``SPEC`` (ids and ranges, ``0-9``, ``0,3,5-7``), one process each or in groups of
+``--agents-per-process``, clients of the cloud server at ``--connect``. Like ``deepteams run``
+on one machine it restarts a crashed agent (up to ``--restarts``, exactly: it resumes from its
+journal), writes ``pids.json`` and one journal per process in ``--out`` and owns that directory
+while it runs; its fault handling is the supervisor's (agents/fault_kinds.py). It exits 0 when
+all its agents finished, 1 naming the first that failed for good, 128 + the signal when
+interrupted.
+
+>>> parse_ids("0,3,5-7", 10)
+[0, 3, 5, 6, 7]
+>>> parse_ids("4-2", 10)
+Traceback (most recent call last):
+...
+deepteams.common.errors.ConfigError: --ids: 4-2: a range a-b needs a <= b
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import select
+import signal
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from deepteams.agents.agent import AgentOptions, run_agent
+from deepteams.agents.fault_kinds import Supervised, on_exit
+from deepteams.agents.faults import Faults
+from deepteams.agents.group import run_group
+from deepteams.agents.processes import Children, agent_pids, fork_child
+from deepteams.common.errors import ConfigError
+from deepteams.common.model.scenario import Scenario
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.structures import structure_of
+
+__all__ = ["HostOptions", "parse_ids", "run_host"]
+
+
+def parse_ids(spec: str, n: int) -> list[int]:
+    """The agent ids of ``spec`` (comma-separated ids and ranges a-b), sorted, each in 0..n-1."""
+    ids: set[int] = set()
+    for item in (s.strip() for s in str(spec).split(",")):
+        if not item:
+            raise ConfigError("--ids", f"{spec!r}: an empty item (expected ids and ranges like 0-9,12)")
+        a, dash, b = item.partition("-")
+        try:
+            lo, hi = int(a), int(b) if dash else int(a)
+        except ValueError:
+            raise ConfigError("--ids", f"{item}: expected an id or a range a-b of ids") from None
+        if lo > hi:
+            raise ConfigError("--ids", f"{item}: a range a-b needs a <= b")
+        if lo < 0 or hi >= n:
+            raise ConfigError("--ids", f"{item}: the ids of this team are 0..{n - 1}")
+        ids.update(range(lo, hi + 1))
+    return sorted(ids)
+
+
+def _blocks(ids: list[int], per_process: int) -> list[list[int]]:
+    """Consecutive ids in processes of at most ``per_process`` (a group's ids are a range)."""
+    runs: list[list[int]] = []
+    for i in ids:
+        if runs and runs[-1][-1] == i - 1 and len(runs[-1]) < per_process:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    return runs
+
+
+@dataclass
+class HostOptions:
+    scenario: Scenario
+    ids: list[int]
+    run: str
+    connect: str
+    out: Path
+    method: str = "decomposed"
+    certs: Path | None = None
+    restarts: int = 3
+    agents_per_process: int = 1
+    mode: str = "broadcast"  # or "predicted"
+
+
+def run_host(o: HostOptions) -> int:
+    if o.agents_per_process > 1 and o.certs is not None:
+        raise ConfigError("--agents-per-process", "groups of agents run without --certs (one process "
+                                                  "holds one identity and one session)")
+    structure = structure_of(o.scenario)
+    structure.check_runtime(o.mode, o.method)
+    templates = structure.templates(o.method)  # built once, before the forks
+    run_dir = RunDir(o.out)
+    run_dir.claim()
+    try:
+        return _host(o, structure, templates)
+    finally:
+        run_dir.release()
+
+
+def _host(o: HostOptions, structure, templates) -> int:
+    faults = Faults(o.out, o.restarts, o.run)
+    faults.journal.flush()
+    children = Children()
+    # The cloud server is on another host: an agent is restarted whenever its restarts allow.
+    sup = Supervised(structure, o.out, faults, None, children, removable=False, remote_server=True)
+    interrupted: dict = {"signal": None}
+
+    def on_signal(signum, _frame) -> None:
+        interrupted["signal"] = interrupted["signal"] or signum
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    base = dict(scenario=o.scenario, run=o.run, connect=[o.connect], method=o.method, out=o.out,
+                templates=templates, mode=o.mode, structure=structure)
+    failure = None
+    try:
+        for ids in _blocks(o.ids, o.agents_per_process):
+            if len(ids) == 1:
+                a = AgentOptions(agent=ids[0], certs=o.certs, **base)
+                children.add(fork_child(lambda a=a: run_agent(a), []), f"agent {ids[0]}")
+                if o.mode != "predicted":  # predicted mode has no server to rejoin after registration
+                    sup.launch[ids[0]] = (lambda a=a: fork_child(
+                        lambda: run_agent(dataclasses.replace(a, resume=True)), []))
+            else:
+                g = [AgentOptions(agent=i, **base) for i in ids]
+                name = f"agents {ids[0]}-{ids[-1]}"
+                children.add(fork_child(lambda g=g: run_group(g), []), name)
+                if o.mode != "predicted":
+                    sup.launch_group[name] = (lambda g=g: fork_child(lambda: run_group(
+                        [dataclasses.replace(a, resume=True) for a in g]), []))
+        for i, pid in agent_pids(children).items():
+            faults.started("agent", pid, int(i), write=False)
+        faults.write()
+        while children.pids and interrupted["signal"] is None:
+            select.select([], [], [], 0.1)
+            for name, code in children.reap():
+                if code != 0 and failure is None:
+                    failure = on_exit(sup, name, code)
+            if failure is None and faults.io_error is not None:
+                failure = f"the run cannot go on: {faults.io_error}"
+            if failure:
+                break
+            faults.poll()
+    finally:
+        children.stop_all()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    restarts = sum(1 for f in faults.entries if f["action"] == "restarted")
+    who = f"{len(o.ids)} agent{'s' if len(o.ids) != 1 else ''} on this host"
+    if interrupted["signal"] is not None:
+        print(f"deepteams agent: {who}: interrupted", file=sys.stderr)
+        return 128 + int(interrupted["signal"])
+    if failure:
+        print(f"deepteams agent: {who}: {failure}", file=sys.stderr)
+        return 1
+    print(f"{who} finished ({restarts} restart{'s' if restarts != 1 else ''}); journals in {o.out / 'state'}")
+    return 0

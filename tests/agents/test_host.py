@@ -1,0 +1,83 @@
+"""``deepteams agent SCENARIO --ids SPEC``: one command per host of a multi-machine run. It
+starts those agents, restarts a crashed one exactly (as ``deepteams run`` does), writes
+pids.json and the journals in --out, exits 0 when all finished and 1 naming one that failed for
+good. Real processes on loopback: a ``deepteams broker`` and a host command. Before, each agent
+of another host was started by hand and a crash ended the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from tests_agents_procs import Launched, wait_for
+
+from deepteams.agents.cli import main
+from deepteams.common.model.scenario import load
+from deepteams.common.runtime.bus import free_endpoint
+from deepteams.common.simulate import simulate
+
+pytestmark = pytest.mark.processes
+
+N, T = 6, 150
+SC = ["example1-constrained", "--n", str(N), "--steps", str(T)]
+
+
+def _team(tmp_path: Path, *host_args: str) -> tuple[Launched, Launched, Path, Path]:
+    ep = free_endpoint()
+    broker_out, host_out = tmp_path / "broker", tmp_path / "host"
+    broker = Launched("broker", *SC, "--run", "hosts", "--listen", ep, "--out", str(broker_out),
+                      "--period", "0.04")
+    host = Launched("agent", *SC, "--ids", "0-5", "--run", "hosts", "--connect", ep, "--out", str(host_out),
+                    *host_args)
+    return broker, host, broker_out, host_out
+
+
+def _kill_agent_once_running(host_out: Path, i: int) -> int:
+    pids = host_out / "pids.json"
+    wait_for(lambda: pids.exists() and (host_out / "state" / f"agent-{i}.jnl").exists()
+             and (host_out / "state" / f"agent-{i}.jnl").stat().st_size > 4000, 60, f"agent {i} stepping")
+    pid = json.loads(pids.read_text())["agents"][str(i)]
+    os.kill(pid, signal.SIGKILL)
+    return pid
+
+
+def test_a_crashed_agent_on_a_host_is_restarted_and_the_run_is_exact(tmp_path: Path) -> None:
+    broker, host, broker_out, host_out = _team(tmp_path)
+    try:
+        killed = _kill_agent_once_running(host_out, 2)
+        code, out, err = host.wait(180)
+        assert code == 0, err[-2000:]
+        assert "6 agents on this host finished (1 restart)" in out
+        bcode, _, berr = broker.wait(60)
+        assert bcode == 0, berr[-2000:]
+    finally:
+        host.close()
+        broker.close()
+    pids = json.loads((host_out / "pids.json").read_text())
+    assert set(pids["agents"]) == {str(i) for i in range(N)} and pids["agents"]["2"] != killed
+    assert sorted(p.name for p in (host_out / "state").iterdir()) == sorted(
+        [f"agent-{i}.jnl" for i in range(N)] + ["supervisor.jnl"])
+    ref = simulate(load("example1-constrained", overrides={"team.n": N, "team.T": T}))
+    with np.load(broker_out / "trajectory.npz") as z:
+        np.testing.assert_allclose(z["x"], ref.x, rtol=0, atol=1e-9)
+
+
+def test_an_agent_lost_for_good_fails_the_host_naming_it(tmp_path: Path) -> None:
+    broker, host, _, _ = _team(tmp_path, "--restarts", "0")
+    try:
+        _kill_agent_once_running(tmp_path / "host", 4)
+        code, _, err = host.wait(120)
+    finally:
+        host.close()
+        broker.close()
+    assert code == 1 and "agent 4 exited with code -9" in err, err[-2000:]
+
+
+@pytest.mark.parametrize("spec", ["7", "3-1", "a", "0,,2", "-1"])
+def test_a_bad_spec_exits_2_naming_ids(spec: str, capsys) -> None:
+    code = main(["agent", *SC, "--ids", spec, "--run", "r"])
+    assert code == 2 and "--ids" in capsys.readouterr().err
