@@ -26,7 +26,7 @@ from deepteams.common.runtime.views import resume_of
 from deepteams.common.structures import TeamStructure
 from deepteams.common.wire import Keys
 
-__all__ = ["Supervised", "Kind", "KINDS", "on_exit", "recorder_exited", "last_step"]
+__all__ = ["Supervised", "Kind", "KINDS", "on_exit", "reap", "recorder_exited", "last_step"]
 
 
 @dataclass
@@ -181,6 +181,18 @@ def on_exit(s: Supervised, name: str, code: int) -> str | None:
         if kind.owns(s, name):
             return kind.exited(s, name, code)
     return f"{name} exited with code {code}"
+
+
+def reap(s: Supervised) -> str | None:
+    """The children that exited since the last call, each handled by its kind, and the fault
+    log's own state: a failure's text when the run cannot go on, else None."""
+    failure = None
+    for name, code in s.children.reap():
+        if code != 0 and failure is None:
+            failure = on_exit(s, name, code)
+    if failure is None and s.faults.io_error is not None:
+        failure = f"the run cannot go on: {s.faults.io_error}"
+    return failure
 
 
 def recorder_exited(s: Supervised, run_dir: RunDir) -> str | None:

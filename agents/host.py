@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from deepteams.agents.agent import AgentOptions, run_agent
-from deepteams.agents.fault_kinds import Supervised, on_exit
+from deepteams.agents.fault_kinds import Supervised, reap
 from deepteams.agents.faults import Faults
 from deepteams.agents.group import run_group
 from deepteams.agents.processes import Children, agent_pids, fork_child
@@ -133,11 +133,7 @@ def _host(o: HostOptions, structure, templates) -> int:
         faults.write()
         while children.pids and interrupted["signal"] is None:
             select.select([], [], [], 0.1)
-            for name, code in children.reap():
-                if code != 0 and failure is None:
-                    failure = on_exit(sup, name, code)
-            if failure is None and faults.io_error is not None:
-                failure = f"the run cannot go on: {faults.io_error}"
+            failure = reap(sup)
             if failure:
                 break
             faults.poll()

@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from deepteams.agents.fault_kinds import Supervised, on_exit, recorder_exited
+from deepteams.agents.fault_kinds import Supervised, reap, recorder_exited
 from deepteams.agents.faults import Faults, Nemesis, parse_nemesis
 from deepteams.agents.group import groups, run_group
 from deepteams.agents.processes import (
@@ -266,11 +266,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                     bar.update(got)
                 if got:
                     faults.progressed()
-            for name, code in children.reap():
-                if code != 0 and failure is None:
-                    failure = on_exit(sup, name, code)
-            if failure is None and faults.io_error is not None:
-                failure = f"the run cannot go on: {faults.io_error}"
+            failure = reap(sup)
             if failure:
                 break
             faults.poll()

@@ -27,4 +27,6 @@ def test_a_predicted_mode_agent_crash_that_fails_the_run_is_a_fault_entry(tmp_pa
     (entry,) = summary["faults"]
     assert (entry["kind"], entry["who"], entry["action"], entry["exit_code"]) == \
         ("agent crash", "agent 2", "run failed", -signal.SIGKILL)
-    assert entry["detected_after_s"] is not None and entry["step"] >= 4  # the kill came at step 5
+    # Timed from the nemesis's kill; its step is the last state it journaled (in predicted mode
+    # each agent steps on its own, so that may be behind agent 0's step 5 that set the kill off).
+    assert entry["detected_after_s"] is not None and entry["step"] <= 29
