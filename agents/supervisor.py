@@ -65,6 +65,7 @@ from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.runtime.views import recording_report
 from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import Keys
@@ -316,6 +317,10 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
     if certs is not None:
         summary["certs"], summary["certs_s"] = str(certs), certs_s
     summary["recording"] = recording_totals(out, len(recorder)) if opts.record else None
+    if opts.record and recorder:  # what recording.json held: the last recorder's whole report
+        report = recording_report(out, len(recorder) - 1)
+        if report:
+            summary["recorder"] = report
     summary["wall_s"] = time.time() - t0
     try:
         replace_text(run_dir.summary, json.dumps(summary, indent=1))

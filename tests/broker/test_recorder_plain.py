@@ -38,6 +38,7 @@ def test_a_run_of_plain_publishers_is_recorded_complete(tmp_path: Path) -> None:
     rec = summary["recording"]
     assert rec["missing"] == 0 and rec["complete"], rec
     report = recording_report(tmp_path)
+    assert summary["recorder"] == report  # what recording.json held is in summary.json
     assert report["drain"] == "complete" and report["totals"]["duplicates"] == 0, report["drain"]
     res = analyze(tmp_path)
     assert res["missing"] == 0 and res["states_missing"] == 0 and res["complete"]
