@@ -15,7 +15,8 @@ import argparse
 import math
 from collections.abc import Callable
 
-__all__ = ["seconds", "seconds_or_zero", "positive", "probability", "count", "port", "run_id"]
+__all__ = ["seconds", "seconds_or_zero", "positive", "probability", "count", "port", "run_id",
+           "add_zenoh_config"]
 
 
 def _number(text: str, what: str) -> float:
@@ -98,3 +99,13 @@ def run_id(text: str) -> str:
     except ProtocolError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
+
+
+def add_zenoh_config(p: argparse.ArgumentParser) -> None:
+    """``--zenoh-config FILE.json5`` on a command that opens Zenoh sessions."""
+    from pathlib import Path
+
+    p.add_argument("--zenoh-config", type=Path, metavar="FILE.json5",
+                   help="your Zenoh configuration (as zenohd reads it), merged over deepteams' for "
+                        "every session of the command, its forked processes too; 'mode' and "
+                        "'access_control' are deepteams' own")

@@ -10,6 +10,7 @@ import json
 import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from deepteams.agents.argtypes import count
 from deepteams.common.errors import ConfigError, DeepTeamsError
@@ -232,6 +233,18 @@ def _unknown_command(parser: argparse.ArgumentParser, argv: Sequence[str]) -> st
             + f" Commands: {', '.join(sub.choices)}")
 
 
+def _zenoh_config(args) -> None:
+    """``--zenoh-config``: checked now (exit 2 naming it), then read by every session's config,
+    forked processes included (deepteams.common.runtime.bus.ZENOH_CONFIG_ENV)."""
+    path = getattr(args, "zenoh_config", None)
+    if path is None:
+        return
+    from deepteams.common.runtime.bus import ZENOH_CONFIG_ENV, user_config
+
+    user_config(path)
+    os.environ[ZENOH_CONFIG_ENV] = str(Path(path).resolve())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     _one_blas_thread()
     parser = build_parser()
@@ -242,6 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     args = parser.parse_args(argv)
     try:
+        _zenoh_config(args)
         return int(args.func(args) or 0)
     except ConfigError as exc:
         print(f"deepteams {args.command}: {exc}", file=sys.stderr)

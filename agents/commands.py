@@ -8,7 +8,16 @@ import signal
 import sys
 from pathlib import Path
 
-from deepteams.agents.argtypes import count, port, positive, probability, run_id, seconds, seconds_or_zero
+from deepteams.agents.argtypes import (
+    add_zenoh_config,
+    count,
+    port,
+    positive,
+    probability,
+    run_id,
+    seconds,
+    seconds_or_zero,
+)
 from deepteams.agents.scenario_tools import scenario_help
 
 __all__ = ["add_all", "run_options"]
@@ -305,6 +314,7 @@ def add_all(sub) -> None:
     g.add_argument("--certs", type=Path, metavar="DIR",
                    help="the certificates of 'deepteams certs DIR --n N' (implies --secure; "
                         "default: made into RUN_DIR/certs)")
+    add_zenoh_config(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -339,6 +349,7 @@ def add_all(sub) -> None:
                    help="skip the real-process check (in-process grid only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    add_zenoh_config(p)
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser(
@@ -372,6 +383,7 @@ def add_all(sub) -> None:
                         "DIR/trajectory.npz (x, u, xbar as 'deepteams run' writes them) from the "
                         "states the server received; its journal goes to DIR/state")
     _certs_arg(p, "server.pem/server.key; as a router it enforces access control per role")
+    add_zenoh_config(p)
     p.set_defaults(func=cmd_broker)
 
     p = sub.add_parser(
@@ -402,6 +414,7 @@ def add_all(sub) -> None:
                    help="the agents' journals (DIR/state, their results in them) and, with --ids, "
                         "DIR/pids.json (default with --ids: logs/<run>)")
     _certs_arg(p, "agent-<id>.pem/agent-<id>.key")
+    add_zenoh_config(p)
     p.set_defaults(func=cmd_agent)
 
 

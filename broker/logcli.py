@@ -10,7 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-from deepteams.agents.argtypes import port, positive, run_id, seconds, seconds_or_zero
+from deepteams.agents.argtypes import add_zenoh_config, port, positive, run_id, seconds, seconds_or_zero
 from deepteams.common.errors import ConfigError
 
 __all__ = ["add_log_commands"]
@@ -197,6 +197,7 @@ def add_log_commands(sub) -> None:
     p.add_argument("--foxglove", type=port, metavar="PORT",
                    help="also serve the channels live to Foxglove on ws://127.0.0.1:PORT (0: any free "
                         "port, printed when recording starts)")
+    add_zenoh_config(p)
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser(
@@ -224,6 +225,7 @@ def add_log_commands(sub) -> None:
                         "endpoint becomes tls/; subscribers need a certificate of the same CA)")
     p.add_argument("--role", metavar="NAME",
                    help="with --certs: whose certificate to use (default server)")
+    add_zenoh_config(p)
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser(

@@ -18,6 +18,7 @@ import threading
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -31,7 +32,8 @@ from deepteams.common.wire import Message, Report, encode
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
            "Outbox", "Inbox", "send_report", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
            "CachingPublisher", "open_session", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV",
-           "lease_ms", "LEAN_RUNTIME", "use_lean_runtime"]
+           "lease_ms", "LEAN_RUNTIME", "use_lean_runtime", "ZENOH_CONFIG_ENV", "OWNED_KEYS", "user_config",
+           "apply_user_config"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -124,6 +126,56 @@ def use_lean_runtime() -> None:
     os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
 
 
+ZENOH_CONFIG_ENV = "DEEPTEAMS_ZENOH_CONFIG"
+"""Environment variable naming the user's Zenoh configuration (``--zenoh-config FILE.json5``):
+read by :func:`make_config` in every process (forked processes inherit it)."""
+
+OWNED_KEYS = ("mode", "access_control")
+"""Keys of a Zenoh configuration that deepteams owns: each process's role, and the run's access
+control (with ``--certs``). A user configuration that sets one is refused, naming it."""
+
+
+def user_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The user's Zenoh configuration (JSON5, as zenohd reads it), checked: ConfigError naming
+    ``--zenoh-config`` for a file that cannot be read, that Zenoh refuses, or that sets a key we
+    own (:data:`OWNED_KEYS`)."""
+    import json5
+
+    from deepteams.common.errors import ConfigError
+
+    try:
+        text = Path(path).read_text()
+        tree = json5.loads(text)
+    except (OSError, ValueError) as exc:
+        raise ConfigError("--zenoh-config", f"{path}: {exc}") from None
+    if not isinstance(tree, dict):
+        raise ConfigError("--zenoh-config", f"{path}: expected an object of Zenoh settings")
+    for key in OWNED_KEYS:
+        if key in tree:
+            raise ConfigError("--zenoh-config", f"{path}: {key!r} is deepteams' own (each process's role "
+                                                "and the run's access control); remove it")
+    try:
+        zenoh.Config.from_json5(text)
+    except (zenoh.ZError, ValueError) as exc:
+        raise ConfigError("--zenoh-config", f"{path}: Zenoh refuses it: {exc}") from None
+    return tree
+
+
+def _leaves(tree: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    for key, value in tree.items():
+        path = f"{prefix}/{key}" if prefix else str(key)
+        if isinstance(value, dict) and value:
+            yield from _leaves(value, path)
+        else:
+            yield path, value
+
+
+def apply_user_config(conf: zenoh.Config, tree: dict[str, Any]) -> None:
+    """The user's settings over ours, leaf by leaf (ours stay where the user sets nothing)."""
+    for path, value in _leaves(tree):
+        conf.insert_json5(path, json.dumps(value))
+
+
 def make_config(mode: str, *, listen: list[str] | None = None,
                 connect: list[str] | None = None,
                 connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Config:
@@ -164,6 +216,9 @@ def make_config(mode: str, *, listen: list[str] | None = None,
         conf.insert_json5("transport/unicast/accept_pending", json.dumps(ACCEPT_PENDING))
         # Do not wait for the router at startup; connect attempts keep going in the background.
         conf.insert_json5("connect/timeout_ms", "-1" if connect else "0")
+    user = os.environ.get(ZENOH_CONFIG_ENV, "").strip()
+    if user:  # --zenoh-config: the user's settings over ours (checked when the command started)
+        apply_user_config(conf, user_config(user))
     return conf
 
 

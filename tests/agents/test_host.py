@@ -81,3 +81,43 @@ def test_an_agent_lost_for_good_fails_the_host_naming_it(tmp_path: Path) -> None
 def test_a_bad_spec_exits_2_naming_ids(spec: str, capsys) -> None:
     code = main(["agent", *SC, "--ids", spec, "--run", "r"])
     assert code == 2 and "--ids" in capsys.readouterr().err
+
+
+def test_a_zenoh_config_file_changes_where_a_recorder_connects(tmp_path: Path) -> None:
+    """Observable: the recorder's --connect names a port where nothing listens; the user's Zenoh
+    file names the broker's router, and the recorder records the run. Without the file the same
+    command cannot open Zenoh (exit 1)."""
+    from deepteams.broker.analysis import analyze
+
+    ep, nothing = free_endpoint(), free_endpoint()
+    cfg = tmp_path / "zenoh.json5"
+    cfg.write_text(f'{{ connect: {{ endpoints: ["{ep}"] }} }}  // the broker, not --connect')
+    rec_args = ["record", "--run", "hosts", "--connect", nothing, "--scenario", "example1-constrained",
+                "--n", str(N), "--steps", "40"]
+    alone = Launched(*rec_args, "--out", str(tmp_path / "none.mcap"), "--wait", "1")
+    try:
+        code, _, err = alone.wait(60)
+    finally:
+        alone.close()
+    assert code == 1 and "cannot open Zenoh" in err, err[-1000:]
+    broker = Launched("broker", "example1-constrained", "--n", str(N), "--steps", "40", "--run", "hosts",
+                      "--listen", ep, "--out", str(tmp_path / "broker"), "--period", "0.03")
+    recorder = Launched(*rec_args, "--out", str(tmp_path / "run.mcap"), "--zenoh-config", str(cfg),
+                        "--wait", "30")
+    try:
+        wait_for(lambda: (tmp_path / "run.mcap").exists(), 60, "the recorder's file")
+        host = Launched("agent", "example1-constrained", "--n", str(N), "--steps", "40", "--ids", "0-5",
+                        "--run", "hosts", "--connect", ep, "--out", str(tmp_path / "host"))
+        try:
+            assert host.wait(120)[0] == 0
+        finally:
+            host.close()
+        assert broker.wait(60)[0] == 0
+        recorder.proc.send_signal(signal.SIGINT)
+        code, _, err = recorder.wait(60)
+        assert code == 0, err[-1000:]
+    finally:
+        recorder.close()
+        broker.close()
+    res = analyze(tmp_path / "run.mcap")
+    assert res["messages"] > 6 * 40 and res["states_missing"] == 0, (res["messages"], res["states_missing"])
