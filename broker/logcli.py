@@ -183,7 +183,8 @@ def add_log_commands(sub) -> None:
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="endpoints to listen on (peer or router mode)")
     p.add_argument("--wait", type=seconds_or_zero, default=0.0, metavar="S",
-                   help="keep trying to reach the router for S seconds (default 0: fail at once)")
+                   help="keep trying to reach the router for S seconds, every 10-50 ms (default 0: "
+                        "retry for 60 s, backing off to 1 s, as every deepteams client does)")
     p.add_argument("--quiet", type=seconds_or_zero, default=0.5, metavar="S",
                    help="on stop, wait until nothing arrived for S seconds (default 0.5)")
     p.add_argument("--finish-timeout", type=seconds, default=10.0, metavar="S",

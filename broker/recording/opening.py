@@ -44,7 +44,8 @@ class RecorderOptions:
     ``scenario_text`` (the TOML), ``scenario_name`` and ``overrides`` (dotted keys as for
     ``load_text``, e.g. ``{"team.n": 6, "team.T": 30}``) describe the scenario; with them the
     log alone can be analyzed. ``params``: any JSON-able run parameters. ``wait_s``: in client
-    mode, keep trying to reach the router this long (0: fail at once if it is not up).
+    mode, keep trying to reach the router this long, quickly (0: the clients' default, retrying
+    for 60 s with back-off: deepteams.common.runtime.bus.CONNECT_TIMEOUT_MS).
     ``foxglove_port``: also serve the JSON and derived channels live on the Foxglove WebSocket
     protocol on 127.0.0.1 (0 picks a free port, printed with the ready line of the CLI).
     ``earlier``: the segments this recording continues (a restarted recorder's predecessors;
