@@ -26,11 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
-from mcap.reader import make_reader
 
 from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import LIVELINESS_SCHEMA_NAME, raw_key
-from deepteams.broker.recording.reader import is_finished, read_messages, reading
+from deepteams.broker.recording.reader import is_finished, open_reader, read_messages, reading
 from deepteams.broker.recording.writer import RAW_SCHEMA_NAME, decode_raw
 from deepteams.common.errors import ConfigError, LogError
 from deepteams.common.runtime.bus import DEFAULT_ENDPOINT, make_config
@@ -54,7 +53,7 @@ def _wanted_topics(path: Path) -> set[str] | None:
     if not is_finished(path):
         return None
     with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
+        summary = open_reader(f).get_summary()
     if summary is None:
         return None
     names = {sid: s.name for sid, s in summary.schemas.items()}

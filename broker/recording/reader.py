@@ -24,7 +24,7 @@ from typing import Any, BinaryIO, NamedTuple
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.reader import make_reader
+from mcap.reader import SeekingReader
 from mcap.records import (
     Attachment,
     Channel,
@@ -51,6 +51,7 @@ __all__ = [
     "ScanStats",
     "scan_records",
     "reading",
+    "open_reader",
 ]
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
@@ -68,9 +69,10 @@ def _zstd_error() -> tuple[type[BaseException], ...]:
 # Anything that can go wrong while decoding one complete record means it is corrupt.
 # (lz4 reports bad frames as RuntimeError; CRC and UTF-8 failures are ValueErrors.)
 # What mcap's reader raises on a damaged file (lengths past the end, bad UTF-8, ids that were
-# never declared, integers too large): every one becomes a LogError naming the file.
+# never declared, integers too large, a length that asks for more memory than there is): every
+# one becomes a LogError naming the file.
 _CORRUPT_RECORD = (McapError, struct.error, ValueError, RuntimeError, KeyError, IndexError, EOFError,
-                   OverflowError, OSError, *_zstd_error())
+                   OverflowError, OSError, MemoryError, *_zstd_error())
 
 
 def _reject_constant(name: str) -> Any:
@@ -146,6 +148,13 @@ def _logged(topic: str, schema: Schema | None, channel: Channel, msg: Message) -
     )
 
 
+def open_reader(f: BinaryIO) -> SeekingReader:
+    """mcap's reader of a finished file, refusing a record longer than the file itself (a
+    damaged length field would otherwise have it allocate up to 4 GiB, or fail with MemoryError)."""
+    size = os.fstat(f.fileno()).st_size
+    return SeekingReader(f, record_size_limit=max(size, 1 << 16))
+
+
 def read_messages(
     path: str | os.PathLike[str], *, topics: Iterable[str] | None = None
 ) -> Iterator[LoggedMessage]:
@@ -161,7 +170,7 @@ def read_messages(
             return
         f.seek(0)
         try:
-            for schema, channel, msg in make_reader(f).iter_messages(topics=wanted):
+            for schema, channel, msg in open_reader(f).iter_messages(topics=wanted):
                 yield _logged(channel.topic, schema, channel, msg)
         except LogError:
             raise
@@ -211,7 +220,7 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
     with open(path, "rb") as f, reading(path):
         if _has_footer(f):
             f.seek(0)
-            records: Iterable[Any] = make_reader(f).iter_metadata()
+            records: Iterable[Any] = open_reader(f).iter_metadata()
         else:
             records = scan_records(f, ScanStats())
         return {r.name: dict(r.metadata) for r in records if isinstance(r, Metadata)}
@@ -222,7 +231,7 @@ def read_attachments(path: str | os.PathLike[str]) -> list[LoggedAttachment]:
     with open(path, "rb") as f, reading(path):
         if _has_footer(f):
             f.seek(0)
-            records: Iterable[Any] = make_reader(f).iter_attachments()
+            records: Iterable[Any] = open_reader(f).iter_attachments()
         else:
             records = scan_records(f, ScanStats())
         return [
