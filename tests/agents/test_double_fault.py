@@ -48,7 +48,7 @@ def _check(summary: dict, out: Path, ref_x: np.ndarray, killed_agents: int) -> N
 ])
 def test_same_step_faults_in_broadcast_are_exact_and_clean(nemesis: str, tmp_path: Path) -> None:
     summary = run_json("run", "example1-constrained", "--n", str(N), "--steps", str(T),
-                       "--out", str(tmp_path), "--step-timeout", "2", "--nemesis", nemesis)
+                       "--out", str(tmp_path), "--nemesis", nemesis)
     ref = simulate(load("example1-constrained", overrides={"team.n": N, "team.T": T}))
     _check(summary, tmp_path, ref.x, nemesis.count("kill-agent"))
     assert summary["cost"] == pytest.approx(ref.cost, rel=1e-9)
