@@ -340,7 +340,11 @@ def from_journals(rec: Recorder, run_dir: Path) -> int:
     taken = 0
     root = rec.keys.root + "/"
     for path in RunDir(run_dir).journals():
-        for r in read_journal(path, rec.keys.run).sent():
+        view = read_journal(path, rec.keys.run)
+        unsure = view.unconfirmed()  # a lost process's last puts: maybe never sent
+        for r in view.sent():
+            if (r.key, r.seq) in unsure:
+                continue
             if r.key.startswith(root) and not rec.seen.contains(r.key, r.body):
                 rec.on_sample(time.time_ns(), r.key, r.body, True)
                 taken += 1

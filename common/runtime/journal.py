@@ -233,6 +233,20 @@ class JournalView:
                 last[r.key] = r.seq
         return out
 
+    def unconfirmed(self) -> set[tuple[str, int]]:
+        """(key, seq) of the last publication per key of this journal's last process if it ended
+        without a Report (killed, never restarted: an agent lost for good). Journaled before its
+        put, it may never have left the process, so a recording does not take it from here."""
+        last: dict[str, int] = {}
+        reported = False
+        for r in self.records:
+            if r.kind == START:
+                last, reported = {}, False
+            elif r.kind == SENT:
+                last[r.key] = r.seq
+                reported = reported or r.key.endswith("/report")
+        return set() if reported else set(last.items())
+
     def last_sent(self, keep: int) -> dict[str, deque[bytes]]:
         """The last ``keep`` payloads per key."""
         out: dict[str, deque[bytes]] = {}
