@@ -29,38 +29,29 @@ def _number(text: str, what: str) -> float:
     return value
 
 
-def seconds(text: str) -> float:
-    """A duration > 0 (a timeout: 0 would step over every agent)."""
-    what = "a finite number of seconds > 0"
+def _checked(text: str, what: str, ok: Callable[[float], bool]) -> float:
     value = _number(text, what)
-    if value <= 0:
+    if not ok(value):
         raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
     return value
+
+
+def seconds(text: str) -> float:
+    """A duration > 0 (a timeout: 0 would step over every agent)."""
+    return _checked(text, "a finite number of seconds > 0", lambda v: v > 0)
 
 
 def seconds_or_zero(text: str) -> float:
     """A duration >= 0 (a pacing or a delay: 0 is none)."""
-    what = "a finite number of seconds >= 0"
-    value = _number(text, what)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
-    return value
+    return _checked(text, "a finite number of seconds >= 0", lambda v: v >= 0)
 
 
 def positive(text: str) -> float:
-    what = "a finite number > 0"
-    value = _number(text, what)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
-    return value
+    return _checked(text, "a finite number > 0", lambda v: v > 0)
 
 
 def probability(text: str) -> float:
-    what = "a probability in (0, 1]"
-    value = _number(text, what)
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
-    return value
+    return _checked(text, "a probability in (0, 1]", lambda v: 0 < v <= 1)
 
 
 def count(minimum: int) -> Callable[[str], int]:
