@@ -49,6 +49,8 @@ from typing import Any
 from deepteams.common.errors import LogError, ProtocolError
 from deepteams.common.model.scenario import Scenario, load_text
 from deepteams.common.wire import (
+    Batch,
+    BatchRegister,
     SUPERVISOR,
     VERSION,
     Control,
@@ -151,6 +153,8 @@ _KIND_SCHEMA: dict[str, dict[str, Any]] = {
              "description": "m rows of d_x numbers, row after row"},
     "floats": {"type": "array", "items": {"type": "number"}},
     "ints": {"type": "array", "items": {"type": "integer"}},
+    "f64": {"type": "array", "items": {"type": "number"},
+            "description": "a group's rows, row after row (packed float64 on the wire)"},
 }
 
 
@@ -190,7 +194,11 @@ def wire_json(msg: Message) -> dict[str, Any]:
                            "step": msg.step, "seq": msg.seq, "stamp_ns": msg.stamp_ns}
     for name in msg.KINDS:
         value = getattr(msg, name)
-        out[name] = list(value) if isinstance(value, tuple) else value
+        if isinstance(value, tuple):
+            value = list(value)
+        elif hasattr(value, "tolist"):  # a group's packed rows ("f64")
+            value = value.tolist()
+        out[name] = value
     return out
 
 
@@ -212,6 +220,10 @@ def key_kind(keys: Keys, key: str) -> tuple[type[Message] | None, int | None]:
         keys.register(who): Register, keys.state(who): State, keys.round(who): Round,
         keys.report(who): Report, keys.event(who): Event, keys.params: Params, keys.deep: Deep,
     }
+    group = keys.group_of(key)
+    if group is not None:
+        table = {keys.batch(*group): Batch, keys.group_register(*group): BatchRegister,
+                 keys.group_report(*group): Report}
     cls = table.get(key)
     return (cls, who) if cls is not None else (None, None)
 

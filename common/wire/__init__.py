@@ -14,7 +14,7 @@ version, every field's type, vector lengths for this scenario, finite numbers, a
 sender matches the key the message came on. Failures raise :class:`ProtocolError`.
 """
 
-from deepteams.common.wire.codec import decode, decode_round, encode, encode_round, message_id, rows
+from deepteams.common.wire.codec import decode, decode_round, encode, encode_round, message_id, packed, rows
 from deepteams.common.wire.keys import Keys
 from deepteams.common.wire.messages import (
     CLOUD,
@@ -22,6 +22,8 @@ from deepteams.common.wire.messages import (
     MESSAGE_TYPES,
     SUPERVISOR,
     VERSION,
+    Batch,
+    BatchRegister,
     Control,
     Deep,
     Event,
@@ -37,5 +39,6 @@ from deepteams.common.wire.messages import (
 __all__ = [
     "VERSION", "MAX_PAYLOAD", "CLOUD", "SUPERVISOR", "Shapes", "Message", "Register", "Params",
     "State", "Deep", "Control", "Event", "Round", "Report", "encode", "decode", "Keys",
-    "MESSAGE_TYPES", "rows", "encode_round", "decode_round", "message_id",
+    "MESSAGE_TYPES", "rows", "encode_round", "decode_round", "message_id", "Batch", "BatchRegister",
+    "packed",
 ]

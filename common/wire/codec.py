@@ -27,12 +27,16 @@ from deepteams.common.wire.messages import (
     Shapes,
 )
 
-__all__ = ["encode", "decode", "encode_round", "decode_round", "message_id", "rows"]
+__all__ = ["encode", "decode", "encode_round", "decode_round", "message_id", "rows", "packed"]
 
 def _vec(v: Any) -> list[float]:
     if type(v) is tuple and all(type(a) is float for a in v):
         return list(v)  # already flat Python floats (every decoded message)
     return np.asarray(v, dtype=float).reshape(-1).tolist()
+
+
+def _f64(v: Any) -> bytes:
+    return np.ascontiguousarray(v, dtype="<f8").reshape(-1).tobytes()
 
 
 def encode(msg: Message) -> bytes:
@@ -41,7 +45,7 @@ def encode(msg: Message) -> bytes:
     cls = type(msg)
     fields_of = _ENCODERS.get(cls)
     if fields_of is None:  # the type's fields in one expression (common/wire/fast.py)
-        fields_of = _ENCODERS[cls] = fast_encoder(cls, _vec, cls.TAG, VERSION)
+        fields_of = _ENCODERS[cls] = fast_encoder(cls, _vec, cls.TAG, VERSION, _f64)
     return _packer().pack(fields_of(msg))
 
 
@@ -72,6 +76,13 @@ def _check(kind: str, value: Any, name: str, shapes: Shapes | None) -> Any:
         if not isinstance(value, str) or len(value) > 16384:
             raise ProtocolError(f"field {name}: expected a string of at most 16384 characters")
         return value
+    if kind == "f64":
+        if not isinstance(value, bytes) or len(value) % 8:
+            raise ProtocolError(f"field {name}: expected packed float64 numbers (bytes, a multiple of 8)")
+        arr = np.frombuffer(value, dtype="<f8")
+        if not np.isfinite(arr).all():
+            raise ProtocolError(f"field {name}: entries must be finite numbers")
+        return arr
     # vectors
     if not isinstance(value, list):
         raise ProtocolError(f"field {name}: expected a list of numbers")
@@ -110,7 +121,9 @@ def _spec(cls: type[Message], shapes: Shapes | None) -> tuple[tuple[str, str, in
         out = []
         for name, kind in cls.KINDS.items():
             want = -1
-            if kind in ("x", "u", "z", "rows", "floats"):
+            if kind == "f64":
+                kind = "slow"  # packed arrays: only _check decodes them
+            elif kind in ("x", "u", "z", "rows", "floats"):
                 if shapes is not None and kind == "rows":
                     want = shapes.m * shapes.d_x
                     kind = "vec" if want or not shapes.d_x else "slow"
@@ -132,7 +145,7 @@ def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message
         raise ProtocolError(f"payload of {len(payload)} bytes exceeds the cap of {MAX_PAYLOAD}")
     try:
         raw = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
-                              max_bin_len=0, max_ext_len=0, max_map_len=0,
+                              max_bin_len=MAX_PAYLOAD, max_ext_len=0, max_map_len=0,
                               max_str_len=1 << 14, max_array_len=1 << 16)
     except Exception as exc:  # msgpack raises many types on hostile input
         raise ProtocolError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
@@ -202,7 +215,7 @@ def message_id(payload: bytes) -> tuple[int, int] | None:
     """
     try:
         raw = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
-                              max_bin_len=0, max_ext_len=0, max_map_len=0,
+                              max_bin_len=MAX_PAYLOAD, max_ext_len=0, max_map_len=0,
                               max_str_len=1 << 14, max_array_len=1 << 16)
     except Exception:  # noqa: BLE001 - msgpack raises many types on hostile input
         return None
@@ -243,3 +256,12 @@ def rows(values: tuple[float, ...], count: int, d: int, name: str) -> np.ndarray
                             f"found {len(values)}")
     return np.array(values, dtype=float).reshape(count, d)
 
+
+
+def packed(values: np.ndarray, count: int, d: int, name: str) -> np.ndarray:
+    """A decoded "f64" field of ``count`` rows of length d as an array (count, d); ProtocolError
+    if its length does not fit."""
+    if values.size != count * d:
+        raise ProtocolError(f"field {name}: expected {count} x {d} = {count * d} numbers, "
+                            f"found {values.size}")
+    return values.reshape(count, d)

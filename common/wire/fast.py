@@ -69,13 +69,15 @@ def decoder(cls: type, spec: tuple[tuple[str, str, int], ...]) -> Callable[[list
 
 
 def encoder(cls: type, vec: Callable[[Any], list[float]], tag: int,
-            version: int) -> Callable[[Any], tuple]:
+            version: int, f64: Callable[[Any], bytes] | None = None) -> Callable[[Any], tuple]:
     """``fields(msg) -> tuple``: what wire.encode packs for a ``cls`` message, in one
-    expression (``vec``: wire's vector conversion)."""
+    expression (``vec``: wire's vector conversion; ``f64``: its packed arrays')."""
     parts = [str(tag), str(version), "int(m.sender)", "int(m.step)", "int(m.seq)", "int(m.stamp_ns)"]
     for name, kind in cls.KINDS.items():  # type: ignore[attr-defined]
         if kind in ("x", "u", "z", "rows", "floats"):
             parts.append(f"vec(m.{name})")
+        elif kind == "f64":
+            parts.append(f"f64(m.{name})")
         elif kind == "float":
             parts.append(f"float(m.{name})")
         elif kind == "int":
@@ -83,6 +85,6 @@ def encoder(cls: type, vec: Callable[[Any], list[float]], tag: int,
         else:
             parts.append(f"m.{name}")
     src = f"def body(m):\n    return ({', '.join(parts)},)\n"
-    scope: dict[str, Any] = {"vec": vec}
+    scope: dict[str, Any] = {"vec": vec, "f64": f64}
     exec(compile(src, f"<wirefast encode {cls.__name__}>", "exec"), scope)  # noqa: S102
     return scope["body"]

@@ -11,6 +11,7 @@ from deepteams.common.wire.messages import CLOUD, SUPERVISOR
 __all__ = ["Keys"]
 
 _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_GROUP = re.compile(r"(0|[1-9][0-9]{0,8})-(0|[1-9][0-9]{0,8})")
 
 @dataclass(frozen=True)
 class Keys:
@@ -41,6 +42,51 @@ class Keys:
 
     def round(self, i: int) -> str:
         return f"{self.root}/agent/{i}/round"
+
+    # -- a group of agents a..b (``--agents-per-process``): one identity, one subtree
+    @staticmethod
+    def group_name(a: int, b: int) -> str:
+        """``a-b``: the group of agents a..b (inclusive), in its keys and its journal's name."""
+        return f"{a}-{b}"
+
+    def batch(self, a: int, b: int) -> str:
+        return f"{self.root}/group/{a}-{b}/batch"
+
+    def group_register(self, a: int, b: int) -> str:
+        return f"{self.root}/group/{a}-{b}/register"
+
+    def group_report(self, a: int, b: int) -> str:
+        return f"{self.root}/group/{a}-{b}/report"
+
+    def group_tree(self, a: int | None = None, b: int | None = None) -> str:
+        """Everything group a..b publishes (``None``: every group's)."""
+        return f"{self.root}/group/**" if a is None else f"{self.root}/group/{a}-{b}/**"
+
+    @property
+    def all_batches(self) -> str:
+        return f"{self.root}/group/*/batch"
+
+    @property
+    def all_group_registers(self) -> str:
+        return f"{self.root}/group/*/register"
+
+    @property
+    def all_group_reports(self) -> str:
+        return f"{self.root}/group/*/report"
+
+    def group_of(self, key: str) -> tuple[int, int] | None:
+        """(a, b) of a group's key (``group/a-b/...`` or ``alive/a-b``), None for any other key
+        of this run; ProtocolError for a malformed group name."""
+        prefix = self.root + "/"
+        if not key.startswith(prefix):
+            return None
+        parts = key[len(prefix):].split("/")
+        if len(parts) < 2 or parts[0] not in ("group", "alive") or (parts[0] == "alive" and "-" not in parts[1]):
+            return None
+        m = _GROUP.fullmatch(parts[1])
+        if m is None or int(m.group(1)) > int(m.group(2)):
+            raise ProtocolError(f"key {key!r}: {parts[1]!r} is not a group a-b of agent ids (a <= b)")
+        return int(m.group(1)), int(m.group(2))
 
     def report(self, i: int) -> str:
         return f"{self.root}/cloud/report" if i == CLOUD else f"{self.root}/agent/{i}/report"
@@ -128,6 +174,10 @@ class Keys:
         if not key.startswith(prefix):
             raise ProtocolError(f"key {key!r} is not under {self.root}")
         parts = key[len(prefix):].split("/")
+        if parts[0] == "group" or (parts[0] == "alive" and len(parts) == 2 and "-" in parts[1]):
+            group = self.group_of(key)
+            if group is not None:  # a group speaks as its first agent
+                return group[0]
         if parts[0] in ("agent", "alive") and len(parts) >= 2:
             try:
                 return int(parts[1])

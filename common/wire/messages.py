@@ -12,7 +12,8 @@ from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
 __all__ = ["VERSION", "MAX_PAYLOAD", "CLOUD", "SUPERVISOR", "Shapes", "Message", "Register", "Params",
-           "State", "Deep", "Control", "Event", "Round", "Report", "MESSAGE_TYPES"]
+           "State", "Deep", "Control", "Event", "Round", "Report", "Batch", "BatchRegister",
+           "MESSAGE_TYPES"]
 
 VERSION = 2  # 2: one m-row aggregate for every team structure (deepteams.common.structures)
 MAX_PAYLOAD = 1 << 20  # bytes; the largest legitimate message is a few KiB
@@ -36,7 +37,9 @@ class Shapes:
 
 # Field kinds: "int", "float", "str", "x" (d_x floats), "u" (d_u floats), "z" (d_z floats),
 # "rows" (an m-row aggregate or contribution: m d_x floats, row after row), "floats" (any
-# number of floats; the receiver checks the length against its structure).
+# number of floats; the receiver checks the length against its structure), "f64" (a packed
+# little-endian float64 array, msgpack bin: a group's K rows; decoded to a read-only numpy
+# array, every entry finite; the receiver checks the length against the group's size).
 @dataclass(frozen=True)
 class Message:
     sender: int
@@ -158,7 +161,44 @@ class Report(Message):
                                        "per_key": "str"}
 
 
+@dataclass(frozen=True)
+class Batch(Message):
+    """A group's step (``--agents-per-process K``): the states of its agents ``sender`` ..
+    ``sender + count - 1`` at step t (count x d_x, row after row), the actions u_{t-1} they
+    applied (count x d_u), the group's partial aggregate (the sum of its agents' contributions
+    c_i x_i', m rows, summed in agent order), its largest slack so far and the CPU time of
+    its last step's solves. One message per group and step instead of K States."""
+
+    count: int = 0
+    x: Any = b""
+    u_prev: Any = b""
+    partial: tuple[float, ...] = ()
+    slack: float = 0.0
+    solve_ns: int = 0
+    TAG: ClassVar[int] = 9
+    KINDS: ClassVar[dict[str, str]] = {"count": "int", "x": "f64", "u_prev": "f64", "partial": "rows",
+                                       "slack": "float", "solve_ns": "int"}
+
+
+@dataclass(frozen=True)
+class BatchRegister(Message):
+    """A group's registration: the Register of each of its agents ``sender`` ..
+    ``sender + count - 1``, field by field (alpha, gamma: count; c: count x m; r: count x d_x)."""
+
+    count: int = 0
+    alpha: Any = b""
+    c: Any = b""
+    gamma: Any = b""
+    r: Any = b""
+    pid: int = 0
+    epoch: int = 0
+    TAG: ClassVar[int] = 10
+    KINDS: ClassVar[dict[str, str]] = {"count": "int", "alpha": "f64", "c": "f64", "gamma": "f64",
+                                       "r": "f64", "pid": "int", "epoch": "int"}
+
+
 MESSAGE_TYPES: dict[int, type[Message]] = {
-    cls.TAG: cls for cls in (Register, Params, State, Deep, Control, Event, Round, Report)
+    cls.TAG: cls for cls in (Register, Params, State, Deep, Control, Event, Round, Report, Batch,
+                             BatchRegister)
 }
 

@@ -26,6 +26,9 @@ WIDE = Shapes(d_x=11, d_u=1, m=1, d_z=0)
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 ints = st.integers(-2**63, 2**63 - 1)
 LENGTHS = {"x": SH.d_x, "u": SH.d_u, "z": SH.d_z, "rows": SH.m * SH.d_x}
+# The types with a fast path: a group's packed arrays ("f64") always take the general one
+# (tests/common/test_wire_batch.py).
+FAST_TYPES = [cls for cls in MESSAGE_TYPES.values() if "f64" not in cls.KINDS.values()]
 
 
 def _value(kind: str, lengths: dict[str, int]):
@@ -47,9 +50,9 @@ def _message(cls, lengths=LENGTHS):
     return st.builds(cls, **header, **{name: _value(kind, lengths) for name, kind in cls.KINDS.items()})
 
 
-messages = st.one_of(*(_message(cls) for cls in MESSAGE_TYPES.values()))
+messages = st.one_of(*(_message(cls) for cls in FAST_TYPES))
 wide_messages = st.one_of(*(_message(cls, {"x": 11, "u": 1, "z": -1, "rows": 11})
-                            for cls in MESSAGE_TYPES.values()))
+                            for cls in FAST_TYPES))
 
 
 def _reference_bytes(msg) -> bytes:
@@ -136,7 +139,7 @@ def test_decode_with_the_fast_path_answers_as_the_general_codec(case) -> None:
     assert _outcome(payload, shapes, cls, sender) == _general(payload, shapes, cls, sender)
 
 
-@pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()))
+@pytest.mark.parametrize("cls", FAST_TYPES)
 def test_the_fast_decoder_takes_what_encode_writes(cls) -> None:
     """Else the tests above would pass with a fast path that never answers."""
     fast = wirefast.decoder(cls, wire._spec(cls, SH))
@@ -154,7 +157,7 @@ BAD = {"int": [True, 1.0, "1", None, 2**64 - 1, [1]],
        "vec": [[math.nan], [math.inf, 1.0], [True], [1], [None], "v", None, 1.0]}
 
 
-@pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()))
+@pytest.mark.parametrize("cls", FAST_TYPES)
 def test_each_field_replaced_by_each_bad_value_answers_as_the_general_codec(cls) -> None:
     """Every field of every type, one bad value at a time: in place of one entry of a vector
     (its length kept), of the whole vector, of a number or a string."""
@@ -196,7 +199,7 @@ def _encode_field_by_field(msg) -> bytes:
                           int(msg.stamp_ns), *body], use_bin_type=True)
 
 
-@pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()))
+@pytest.mark.parametrize("cls", FAST_TYPES)
 def test_encode_converts_numpy_and_ints_as_the_field_loop_did(cls) -> None:
     sample = {"int": np.int64(7), "float": 3, "str": "s", "floats": np.array([0.25, 1.0])}
     msg = cls(np.int64(1), np.int32(2), 3, np.uint64(4),
