@@ -1,5 +1,7 @@
-"""Several agents in one OS process, for scale studies (``--agents-per-process K``).
+"""Several agents in one OS process (``--agents-per-process K``).
 
+In broadcast mode a group is batched (agents/batch.py): its agents step together and publish
+one message per step. In consensus and predicted modes (below) a group is K agents side by side:
 K :class:`deepteams.agents.agent.Agent` objects share one Zenoh client session and one inbox.
 Each keeps its own keys, messages, sequence numbers, controller, plant, liveliness token,
 checkpoint and result file, so the server, the recorder, replay and analysis see exactly what K
@@ -15,8 +17,9 @@ import signal
 import time
 
 from deepteams.agents.agent import AgentOptions, run_agents
+from deepteams.agents.batch import batched, run_batched
 from deepteams.common.errors import ConfigError
-from deepteams.common.runtime.views import result_of
+from deepteams.common.runtime.views import results_of
 
 __all__ = ["run_group", "groups"]
 
@@ -36,16 +39,16 @@ def _check(opts_list: list[AgentOptions]) -> None:
         if (o.run, o.connect, o.mode, o.certs) != (first.run, first.connect, first.mode, first.certs):
             raise ConfigError("--agents-per-process", "the agents of a group share run, connect, "
                                                       "mode and certs")
-    if first.certs is not None:
-        raise ConfigError("--agents-per-process", "grouped agents share one session and so one "
-                                                  "identity: not with --secure")
+    if first.certs is not None and not batched(first):
+        raise ConfigError("--agents-per-process", "unbatched groups (consensus and predicted modes) share "
+                                                  "one session for K identities: not with --secure")
 
 
 def run_group(opts_list: list[AgentOptions]) -> int:
     """Run the agents of ``opts_list`` in this process until the run ends (exit codes as
     :func:`deepteams.agents.agent.run_agents`, the same loop as one agent alone)."""
     _check(opts_list)
-    return run_agents(opts_list)
+    return run_batched(opts_list) if batched(opts_list[0]) else run_agents(opts_list)
 
 
 def run_grouped_team(sc, per_process: int, out, *, run: str = "grouped", method: str = "decomposed",
@@ -117,8 +120,9 @@ def run_grouped_team(sc, per_process: int, out, *, run: str = "grouped", method:
     os.close(r)
     x = np.full((sc.T, sc.n, sc.d_x), np.nan)
     u = np.full((sc.T, sc.n, sc.d_u), np.nan)
+    results = results_of(out, sc.n)
     for i in range(sc.n):
-        res = result_of(out, i)
+        res = results.get(i)
         if res is not None:
             x[:, i], u[:, i] = res["x"], res["u"]
     return {"x": x, "u": u, "server_code": codes[server], "group_codes": [codes[p] for p in pids[1:]],

@@ -22,7 +22,7 @@ from deepteams.broker.losses import read_removed
 from deepteams.common.runtime.journal import read_journal
 from deepteams.common.runtime.results import save_trajectory
 from deepteams.common.runtime.rundir import RunDir
-from deepteams.common.runtime.views import report_of, result_of, resume_of
+from deepteams.common.runtime.views import report_of, results_of, resume_of
 from deepteams.common.structures import TeamStructure
 from deepteams.common.structures.core import present_mask, team_phases
 from deepteams.version import __version__
@@ -78,8 +78,9 @@ def summarize(structure: TeamStructure, out: Path, run: str, opts: RunOptions, s
     statuses: dict[str, int] = {}
     xhat = np.full((sc.T, sc.n, sc.d_x), np.nan)
     registered, finished, late = [], [], 0
+    results = results_of(out, sc.n)  # each journal read once (a group's holds K results)
     for i in range(sc.n):
-        res = result_of(out, i)
+        res = results.get(i)
         if res is None:
             missing.append(i)
             if i in losses:

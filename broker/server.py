@@ -62,6 +62,8 @@ from deepteams.common.structures import GlobalSolver, TeamStructure, structure_o
 from deepteams.common.structures.core import TeamPhase, epoch_at, team_phases
 from deepteams.common.wire import (
     CLOUD,
+    Batch,
+    BatchRegister,
     Control,
     Deep,
     Event,
@@ -71,6 +73,7 @@ from deepteams.common.wire import (
     Report,
     State,
     decode,
+    packed,
     rows,
 )
 
@@ -148,6 +151,16 @@ class Broker:
         self.last_deep: Deep | None = None  # the last broadcast, repeated for a rejoining agent
         self.repeat_due, self.next_repeat = False, 0.0  # a repeat asked for; when one may go out
         self.held: dict[tuple[int, int], State] = {}  # (step, agent) -> a state ahead of the clock
+        # Batched groups (agents/batch.py): first agent -> last, its registration, its last
+        # partial aggregate and rows, and batches ahead of the clock (step, first agent).
+        self.groups: dict[int, int] = {}
+        self.group_regs: dict[int, BatchRegister] = {}
+        self.partials: dict[int, np.ndarray] = {}
+        self.group_rows: dict[int, np.ndarray] = {}
+        self.held_batches: dict[tuple[int, int], Batch] = {}
+        self.in_group = np.zeros(opts.scenario.n, dtype=bool)
+        self.group_C: dict[int, np.ndarray] = {}  # first agent -> the group's loadings (K, m)
+        self.reg_epoch = np.full(opts.scenario.n, -1)  # each agent's registered phase
         self.k0 = 0  # the first step of this server (> 0 after a restart)
         self.k = -1  # the step being collected (-1: registration)
         # Permanent losses: the removals decided so far (a restarted server reads them back).
@@ -165,12 +178,15 @@ class Broker:
         self.subs = [
             self.inbox.subscribe(session, self.keys.all_registers, "register"),
             self.inbox.subscribe(session, self.keys.all_states, "state"),
+            self.inbox.subscribe(session, self.keys.all_batches, "batch"),
+            self.inbox.subscribe(session, self.keys.all_group_registers, "register_group"),
             self.inbox.liveliness(session, self.keys.all_alive),
             self.inbox.subscribe(session, self.keys.ctl("stop"), "stop"),
         ]
         if opts.outputs or not opts.predicted:
             self.subs.append(self.inbox.subscribe(session, self.keys.all_reports,
                                                   "report"))
+            self.subs.append(self.inbox.subscribe(session, self.keys.all_group_reports, "report"))
 
     # -- helpers
     def stamp(self) -> int:
@@ -216,9 +232,21 @@ class Broker:
 
     def liveliness(self, tag: str, key: str, step: int) -> None:
         try:
+            group = self.keys.group_of(key)
             i = self.keys.sender_of(key)
         except ProtocolError as exc:
             self.drop(exc)
+            return
+        if group is not None:
+            ids = set(range(group[0], min(group[1], self.sc.n - 1) + 1))
+            if tag == "alive":
+                self.alive |= ids
+                self.gone -= ids
+            elif ids & (self.alive | set(self.regs)):
+                self.alive -= ids
+                self.gone |= ids
+                self.event("left", group[0], f"agents {group[0]}-{group[1]} left (liveliness token gone)",
+                           step)
             return
         if tag == "alive":
             self.alive.add(i)
@@ -280,6 +308,16 @@ class Broker:
                 if st is not None:
                     self.held[(st.step, st.sender)] = st
                 continue
+            if tag == "batch":
+                bt = self.on_batch(key, payload)
+                if bt is not None:
+                    self.held_batches[(bt.step, bt.sender)] = bt
+                continue
+            if tag == "register_group":
+                got = self.on_register_group(key, payload)
+                if got is not None:
+                    missing -= set(range(got[0], got[1] + 1))
+                continue
             if tag != "register":
                 continue
             i = self.on_register(key, payload)
@@ -339,6 +377,9 @@ class Broker:
         except ProtocolError as exc:
             self.drop(exc)
             return None
+        if self.in_group[i]:
+            self.drop(ProtocolError(f"registration: agent {i} is registered in a group"))
+            return None
         prev = self.regs.get(i)
         if prev is not None and reg.epoch < prev.epoch:
             return i  # a stale retry of an earlier phase
@@ -353,6 +394,7 @@ class Broker:
                            max(self.k, -1))
         else:
             self.regs[i] = reg
+            self.reg_epoch[i] = reg.epoch
             if prev is None:
                 self.event("joined", i, f"agent {i} registered (pid {reg.pid})")
                 return i
@@ -363,6 +405,128 @@ class Broker:
             self.repeat_due = True
             self.repeat()
         return i
+
+    def on_register_group(self, key: str, payload: bytes) -> tuple[int, int] | None:
+        """A batched group's registration (agents/batch.py): each of its agents' Register, with
+        the checks of :meth:`on_register`; (a, b), or None when it was dropped."""
+        n, m = self.sc.n, self.st.m
+        try:
+            group = self.keys.group_of(key)
+            if group is None:
+                raise ProtocolError(f"key {key!r} is not a group's")
+            a, b = group
+            K = b - a + 1
+            reg = decode(payload, self.shapes, expect=BatchRegister, sender=a)
+            if b >= n:
+                raise ProtocolError(f"agents {a}-{b} outside 0..{n - 1}")
+            if reg.count != K:
+                raise ProtocolError(f"group registration: count {reg.count} for the {K} agents {a}-{b}")
+            alpha = packed(reg.alpha, K, 1, "alpha")[:, 0]
+            C = packed(reg.c, K, m, "c")
+            gamma = packed(reg.gamma, K, 1, "gamma")[:, 0]
+            r = packed(reg.r, K, self.sc.d_x, "r")
+            for j in range(K):
+                self.st.check_member(a + j, C[j], float(gamma[j]))
+            now = self.sc.phase_index(max(self.k, reg.step, 0))
+            if not 0 <= reg.epoch <= now:
+                raise ProtocolError(f"registration for phase {reg.epoch}: the run is in phase {now}")
+            if any(i in self.removed for i in range(a, b + 1)):
+                raise ProtocolError(f"registration: agents {a}-{b} include one removed from the team")
+            if self.groups.get(a, b) != b or (a not in self.groups and self.in_group[a:b + 1].any()) \
+                    or any(i in self.regs for i in range(a, b + 1) if not self.in_group[i]):
+                raise ProtocolError(f"registration: agents {a}-{b} overlap another registration")
+        except ProtocolError as exc:
+            self.drop(exc)
+            return None
+        prev = self.group_regs.get(a)
+        if prev is not None and reg.epoch < prev.epoch:
+            return a, b
+        if prev is not None and reg.epoch == prev.epoch:
+            if _group_body(reg) != _group_body(prev):
+                self.drop(ProtocolError(f"registration: a second, different one of agents {a}-{b} "
+                                        f"for phase {reg.epoch}"))
+                return a, b
+            if reg.pid != prev.pid:
+                self.event("rejoined", a, f"agents {a}-{b} rejoined (pid {reg.pid}, was {prev.pid})",
+                           max(self.k, -1))
+        self.group_regs[a] = reg
+        if prev is None or reg.epoch != prev.epoch or reg.pid != prev.pid:
+            self.groups[a] = b
+            self.in_group[a:b + 1] = True
+            self.group_C[a] = C.copy()
+            self.reg_epoch[a:b + 1] = reg.epoch
+            for j in range(K):
+                self.regs[a + j] = Register(a + j, reg.step, reg.seq, reg.stamp_ns, alpha=float(alpha[j]),
+                                            c=tuple(C[j].tolist()), gamma=float(gamma[j]),
+                                            r=tuple(r[j].tolist()), pid=reg.pid, epoch=reg.epoch)
+        if prev is None:
+            self.event("joined", a, f"agents {a}-{b} registered as a group (pid {reg.pid})")
+            return a, b
+        if self.params is not None and reg.epoch == self.sc.phase_index(max(self.params.step, 0)):
+            self.repeat_due = True
+            self.repeat()
+        return a, b
+
+    def on_batch(self, key: str, payload: bytes) -> Batch | None:
+        """A valid Batch of a registered group (its rows kept for --out), else None (dropped).
+        Its partial aggregate must be the sum of its rows' contributions under the loadings
+        the group registered: a wrong one is refused, not summed."""
+        sc, m = self.sc, self.st.m
+        try:
+            group = self.keys.group_of(key)
+            if group is None:
+                raise ProtocolError(f"key {key!r} is not a group's")
+            a, b = group
+            K = b - a + 1
+            bt = decode(payload, self.shapes, expect=Batch, sender=a)
+            if self.groups.get(a) != b:
+                raise ProtocolError(f"a batch of agents {a}-{b}, not a registered group")
+            if bt.count != K:
+                raise ProtocolError(f"batch: count {bt.count} for the {K} agents {a}-{b}")
+            x = packed(bt.x, K, sc.d_x, "x")
+            up = packed(bt.u_prev, K, sc.d_u, "u_prev")
+            P = rows(bt.partial, m, sc.d_x, "partial")
+            C = self.group_C[a]
+            terms = C[:, :, None] * x[:, None, :]
+            if not (np.abs(terms.sum(axis=0) - P) <= 1e-9 * (1.0 + np.abs(terms).sum(axis=0))).all():
+                raise ProtocolError(f"batch of agents {a}-{b} at step {bt.step}: its partial aggregate is "
+                                    "not the sum of its rows' contributions")
+        except ProtocolError as exc:
+            self.drop(exc)
+            return None
+        self.max_slack = max(self.max_slack, bt.slack)
+        if 0 <= bt.step < sc.T:
+            new = ~np.isfinite(self.x[bt.step, a:b + 1]).all(axis=1)
+            self.x[bt.step, a:b + 1][new] = x[new]
+            if bt.step > 0:
+                self.u[bt.step - 1, a:b + 1][new] = up[new]
+        return bt
+
+    def take_batch(self, bt: Batch, have: np.ndarray) -> None:
+        """Group bt.sender's batch of the step being collected: its partial and rows count."""
+        a = bt.sender
+        b = self.groups[a]
+        self.partials[a] = rows(bt.partial, self.st.m, self.sc.d_x, "partial")
+        self.group_rows[a] = packed(bt.x, b - a + 1, self.sc.d_x, "x")
+        have[a:b + 1] = True
+
+    def aggregate(self, contrib: np.ndarray, present: list[int]) -> np.ndarray:
+        """X of the agents present: their contributions summed in agent order, bit for bit
+        the in-process simulator's; with batched groups, the singles' contributions plus each
+        group's partial (a group with agents removed: the present ones' rows)."""
+        n = self.sc.n
+        if not self.groups:
+            return self.st.aggregate(contrib if len(present) == n else contrib[present])
+        pres = np.zeros(n, dtype=bool)
+        pres[present] = True
+        total = contrib[pres & ~self.in_group].sum(axis=0)
+        for a, b in sorted(self.groups.items()):
+            sub = pres[a:b + 1]
+            if sub.all() and a in self.partials:
+                total = total + self.partials[a]
+            elif sub.any() and a in self.group_rows:
+                total = total + self.st.partial(self.group_C[a][sub], self.group_rows[a][sub])
+        return total / len(present)
 
     def repeat(self) -> None:
         """The repeat a re-registration asked for, at most every REPEAT_MIN_S: one repeat serves
@@ -396,18 +560,24 @@ class Broker:
                 self.u[st.step - 1, i] = st.u_prev
         return st
 
-    def on_report(self, key: str, payload: bytes) -> int | None:
-        """A closing Report; the sender's id, or None when it was dropped as malformed."""
+    def on_report(self, key: str, payload: bytes) -> range | None:
+        """A closing Report; the ids of its sender (a group's: all of them), or None when it was
+        dropped as malformed."""
         try:
+            group = self.keys.group_of(key)
             i = self.keys.sender_of(key)
             rep = decode(payload, None, expect=Report, sender=i)
             if not 0 <= i < self.sc.n:
                 raise ProtocolError(f"agent id {i} outside 0..{self.sc.n - 1}")
+            if group is not None and self.groups.get(group[0]) != group[1]:
+                raise ProtocolError(f"a report of agents {group[0]}-{group[1]}, not a registered group")
         except ProtocolError as exc:
             self.drop(exc)
             return None
-        self.reports.setdefault(i, rep)
-        return i
+        ids = range(i, i + 1) if group is None else range(group[0], group[1] + 1)
+        for j in ids:
+            self.reports.setdefault(j, rep)
+        return ids
 
     def wait_reports(self, timeout: float) -> None:
         """The closing Reports of the agents that took part (bounded by ``timeout``)."""
@@ -425,11 +595,13 @@ class Broker:
                 return
             tag, key, payload = item
             if tag == "report":
-                i = self.on_report(key, payload)
-                if i is not None:
-                    missing.discard(i)
+                ids = self.on_report(key, payload)
+                if ids is not None:
+                    missing.difference_update(ids)
             elif tag == "register":  # a restarted agent (predicted mode: the run goes on)
                 self.on_register(key, payload)
+            elif tag == "register_group":
+                self.on_register_group(key, payload)
             elif tag == "gone":
                 self.liveliness(tag, key, self.sc.T)
                 missing = set(self.regs) - self.gone - set(self.removed) - set(self.reports)
@@ -477,6 +649,11 @@ class Broker:
                     have[i] = True
                 if j <= k:
                     del self.held[(j, i)]
+            for (j, a), bt in list(self.held_batches.items()):
+                if j == k and a in self.groups:
+                    self.take_batch(bt, have)
+                if j <= k:
+                    del self.held_batches[(j, a)]
             self.check_lost()
             # Every agent present, also one whose process died: its restart resumes where it
             # was, and waiting for it (up to the step timeout) keeps the run exact. An agent the
@@ -484,7 +661,7 @@ class Broker:
             # (The full check is O(n): run it only when the count of states says it may pass,
             # not on every message, which made a step O(n^2): 10^4 agents, ~1 min a step.)
             while int(have.sum()) < len(self.present) or \
-                    not all(have[i] and self.regs[i].epoch >= phase for i in self.present):
+                    not _all_in(have, self.reg_epoch, np.asarray(self.present, dtype=int), phase):
                 item = self.next_item(deadline, self.check_lost)
                 if item is None:
                     break
@@ -493,8 +670,20 @@ class Broker:
                     self.liveliness(tag, key, k)
                 elif tag == "register":
                     self.on_register(key, payload)
+                elif tag == "register_group":
+                    self.on_register_group(key, payload)
                 elif tag == "report":
                     self.on_report(key, payload)
+                elif tag == "batch":
+                    bt = self.on_batch(key, payload)
+                    if bt is None:
+                        continue
+                    if bt.step == k:
+                        self.take_batch(bt, have)
+                    elif bt.step > k:
+                        self.held_batches[(bt.step, bt.sender)] = bt
+                    else:
+                        self.late += 1
                 elif tag == "state":
                     st = self.on_state(key, payload)
                     if st is None:
@@ -518,14 +707,22 @@ class Broker:
             missing = [i for i in present if not have[i]]
             if missing:
                 self.stragglers += len(missing)
+                told: set[int] = set()
                 for i in missing:
-                    self.event("straggled", i, f"agent {i} did not report step {k} within "
-                               f"{self.opts.step_timeout:g} s; its last state is used", k)
+                    if not self.in_group[i]:
+                        self.event("straggled", i, f"agent {i} did not report step {k} within "
+                                   f"{self.opts.step_timeout:g} s; its last state is used", k)
+                        continue
+                    a = max(g for g in self.groups if g <= i)
+                    if a not in told:  # one event per group
+                        told.add(a)
+                        self.event("straggled", a, f"agents {a}-{self.groups[a]} did not report step {k} "
+                                   f"within {self.opts.step_timeout:g} s; their last states are used", k)
             if self.opts.period > 0:
                 wait = t_first + k * self.opts.period - time.monotonic()
                 if wait > 0:
                     time.sleep(wait)
-            X = self.st.aggregate(contrib if len(present) == n else contrib[present])
+            X = self.aggregate(contrib, present)
             glob: tuple[float, ...] = ()
             if self.global_solver is not None:
                 t_solve = time.thread_time_ns()
@@ -546,6 +743,15 @@ class Broker:
                     self.opts.progress_fd = None
         t_last = time.monotonic()
         return {"stepping_s": t_last - t_first, "step_wall_median_s": float(np.median(step_wall))}
+
+
+def _all_in(have: np.ndarray, epochs: np.ndarray, present: np.ndarray, phase: int) -> bool:
+    """Every agent present has reported this step, registered for its phase."""
+    return bool((have[present] & (epochs[present] >= phase)).all())
+
+
+def _group_body(reg: BatchRegister) -> tuple:
+    return (reg.count, reg.alpha.tobytes(), reg.c.tobytes(), reg.gamma.tobytes(), reg.r.tobytes(), reg.epoch)
 
 
 def _without_pid(reg: Register) -> dict:

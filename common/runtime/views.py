@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from deepteams.common.errors import ProtocolError
-from deepteams.common.runtime.journal import Journal, JournalView, read_journal
+from deepteams.common.runtime.journal import FACT, Journal, JournalView, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.wire import Keys, Shapes, State, decode, decode_round
 
 __all__ = ["Resume", "resume_of", "note_aggregate", "rounds_of", "note_public", "public_of",
            "note_result", "result_of", "lost_with_killed", "agent_keys", "note_report", "report_of",
-           "result_npz", "recording_report"]
+           "result_npz", "recording_report", "results_of", "group_results"]
 
 
 @dataclass(frozen=True)
@@ -132,10 +132,14 @@ def recording_report(run_dir: Path, segment: int = 0) -> dict:
 
 
 def result_of(run_dir: Path, i: int) -> dict | None:
-    """Agent i's result: ``x``, ``u``, ``xhat`` and ``meta`` (a dict), or None. Reads a run
-    directory of the layout before ``state/`` (``agents/<i>.npz``) too."""
+    """Agent i's result: ``x``, ``u``, ``xhat`` and ``meta`` (a dict), or None. Reads a
+    batched group's result (its row of the group's) and a run directory of the layout before
+    ``state/`` (``agents/<i>.npz``) too."""
     z = result_npz(run_dir, i)
     if z is None:
+        path = RunDir(run_dir).journal_of(i)
+        if path.name.startswith("agents-"):
+            return group_results(read_journal(path)).get(i)
         return None
     try:
         with z:
@@ -143,6 +147,47 @@ def result_of(run_dir: Path, i: int) -> dict | None:
                     "meta": json.loads(str(z["meta"]))}
     except (OSError, ValueError, KeyError):
         return None
+
+
+def group_results(view: JournalView) -> dict[int, dict]:
+    """Every agent's result in a batched group's journal (the fact ``results/<a>-<b>``), as
+    :func:`result_of` gives it: the group's counters go to its first agent (so that sums over
+    agents count them once), its CPU times are shared evenly."""
+    out: dict[int, dict] = {}
+    for r in view.records:
+        if r.kind != FACT or not r.key.startswith("results/"):
+            continue
+        try:
+            with np.load(io.BytesIO(r.body)) as z:
+                x, u, xhat, meta = z["x"], z["u"], z["xhat"], json.loads(str(z["meta"]))
+            a, b = (int(v) for v in meta["agents"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        K = b - a + 1
+        if x.shape[1] != K:
+            continue
+        share = {f: int(meta.get(f, 0)) // K for f in ("solve_ns", "msg_ns", "cpu_ns")}
+        for j in range(K):
+            mine = dict(meta, agent=a + j, **share)
+            if j:
+                mine.update(messages=0, bytes=0)
+            out[a + j] = {"x": x[:, j], "u": u[:, j], "xhat": xhat, "meta": mine}
+    return out
+
+
+def results_of(run_dir: Path, n: int) -> dict[int, dict]:
+    """Every agent's result (:func:`result_of`) of a run directory, each journal read once."""
+    rd = RunDir(run_dir)
+    out: dict[int, dict] = {}
+    for path in rd.journals():
+        if path.name.startswith("agents-"):
+            out.update(group_results(read_journal(path)))
+    for i in range(n):
+        if i not in out:
+            res = result_of(run_dir, i)
+            if res is not None:
+                out[i] = res
+    return out
 
 
 def lost_with_killed(run_dir: Path, recorded: dict[str, set[int]]) -> int:

@@ -207,6 +207,13 @@ class TeamStructure(ABC):
         """The public parameters as named JSON values (for summaries and logs)."""
         return {"public": [float(v) for v in public]}
 
+    @staticmethod
+    def partial(C: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """sum_j c_j x_j' (m, d) over the rows of the loadings C (K, m) and states x (K, d), in
+        row order: a batched group's partial aggregate, as the group computes it and the
+        cloud server checks it (agents/batch.py)."""
+        return (C[:, :, None] * x[:, None, :]).sum(axis=0)
+
     def aggregate(self, contrib: np.ndarray) -> np.ndarray:
         """X = (1/n) sum_i c_i x_i' from the contributions (n, m, d), summed in agent order."""
         return contrib.sum(axis=0) / contrib.shape[0]

@@ -11,7 +11,7 @@ import pytest
 from deepteams.agents.group import groups
 from deepteams.common.errors import ConfigError
 from deepteams.common.model.scenario import load
-from deepteams.common.runtime.views import result_npz
+from deepteams.common.runtime.views import result_of
 from deepteams.common.simulate import simulate
 
 pytestmark = pytest.mark.processes
@@ -45,16 +45,23 @@ def test_a_router_and_grouped_agents_reproduce_solve(tmp_path: Path, name: str, 
     with np.load(tmp_path / "res.npz") as z:
         res = {"x": z["x"], "u": z["u"]}
     ref = simulate(sc)
-    tol = 0.0 if sc.kind == "base" else 1e-12
+    # One group: its partial is the server's sum in agent order, bit for bit; several: the
+    # partials' sum, another order of the same additions.
+    tol = 0.0 if K == n else 1e-12
     np.testing.assert_allclose(res["x"], ref.x, rtol=0, atol=tol)
     np.testing.assert_allclose(res["u"], ref.u, rtol=0, atol=tol)
-    for i in range(n):  # every agent its own result, keys and counters
-        with result_npz(tmp_path, i) as f:
-            meta = json.loads(str(f["meta"]))
+    for i in range(n):  # every agent's row of its group's result
+        got = result_of(tmp_path, i)
+        meta = got["meta"]
         assert meta["agent"] == i and meta["status"] == "finished" and meta["steps"] == sc.T
-        keys = set(meta["per_key"])
-        assert any(k.endswith(f"/agent/{i}/state") for k in keys)
-        assert all(f"/agent/{i}/" in k for k in keys)
+        a = i - i % K
+        b = min(a + K, n) - 1
+        assert meta["agents"] == [a, b]
+        # A batched group speaks on its own keys only: one batch per step, not a state per agent.
+        keys = set(meta["per_key"]) if i == a else set()
+        assert all(f"/group/{a}-{b}/" in k for k in keys)
+        if i == a:
+            assert meta["per_key"][f"deepteams/grouped/group/{a}-{b}/batch"]["messages"] == sc.T
 
 
 def test_run_agents_per_process_is_exact_and_a_killed_group_restarts(tmp_path: Path) -> None:
