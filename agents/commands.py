@@ -33,6 +33,45 @@ def _global_solver_arg(p: argparse.ArgumentParser) -> None:
                         "it itself, as in the paper (the same numbers, n times the work)")
 
 
+def _consensus_args(p: argparse.ArgumentParser, note: str = "") -> None:
+    """The consensus options, one set for ``run``, ``broker`` and ``agent`` (across hosts every
+    host and the broker are given the same: each builds the same graph and weights)."""
+    g = p.add_argument_group("consensus mode", note or None)
+    g.add_argument("--topology", default="ring",
+                   choices=("complete", "ring", "path", "star", "grid", "geometric", "knn",
+                            "erdos-renyi", "edges"),
+                   help="communication graph (default ring); geometric/knn use the initial "
+                        "positions")
+    g.add_argument("--rounds", type=count(1), metavar="K", help="consensus rounds per control step")
+    g.add_argument("--tol", type=positive, metavar="EPS",
+                   help="instead of --rounds: rounds predicted for this relative error")
+    g.add_argument("--max-rounds", type=count(1), default=10_000, metavar="K",
+                   help="cap on the rounds chosen from --tol (default 10000)")
+    g.add_argument("--weights", default="metropolis",
+                   choices=("metropolis", "max-degree", "best-constant", "fastest"),
+                   help="consensus weight design (default metropolis)")
+    g.add_argument("--accel", choices=("none", "chebyshev"), default="none",
+                   help="acceleration of the rounds: none (default) or chebyshev")
+    g.add_argument("--radius", type=positive, help="geometric graph radius")
+    g.add_argument("--knn", type=count(1), metavar="K", help="neighbours per agent of the knn graph")
+    g.add_argument("--p", type=probability, help="edge probability of the Erdos-Renyi graph")
+    g.add_argument("--edges", metavar="FILE", help="edge list file ('i j' per line, 0-based)")
+    g.add_argument("--round-timeout", type=seconds, default=5.0, metavar="S",
+                   help="seconds to wait for a neighbour's round before using its last value")
+
+
+def consensus_config(args: argparse.Namespace):
+    """The :class:`~deepteams.consensus.protocol.ConsensusConfig` of parsed consensus options
+    (ConfigError naming the flag for a bad combination: --rounds or --tol is needed)."""
+    from deepteams.consensus.protocol import ConsensusConfig
+
+    return ConsensusConfig(
+        topology=args.topology, weights=args.weights, accel=None if args.accel == "none" else args.accel,
+        rounds=args.rounds, tol=args.tol, max_rounds=args.max_rounds, radius=args.radius, k=args.knn,
+        p=args.p, edges=args.edges, round_timeout=args.round_timeout,
+    )
+
+
 def _load(args: argparse.Namespace):
     from deepteams.agents.scenario_tools import load_args
 
@@ -91,16 +130,7 @@ def run_options(args: argparse.Namespace, sc):
     ``deepteams.run``, which fills the same namespace from its keywords)."""
     from deepteams.agents.supervisor import RunOptions
 
-    consensus = None
-    accel = None if args.accel == "none" else args.accel
-    if args.mode == "consensus":
-        from deepteams.consensus.protocol import ConsensusConfig
-
-        consensus = ConsensusConfig(
-            topology=args.topology, weights=args.weights, accel=accel, rounds=args.rounds,
-            tol=args.tol, max_rounds=args.max_rounds, radius=args.radius, k=args.knn,
-            p=args.p, edges=args.edges, round_timeout=args.round_timeout,
-        )
+    consensus = consensus_config(args) if args.mode == "consensus" else None
     return RunOptions(
         scenario=sc, mode=args.mode, method=args.method, out=args.out, run=args.run,
         listen=args.listen, step_timeout=run_step_timeout(args.step_timeout, sc.n),
@@ -169,6 +199,14 @@ def cmd_broker(args: argparse.Namespace) -> int:
     from deepteams.broker.server import BrokerOptions, serve
 
     sc = _load(args)
+    if args.mode == "consensus":
+        from deepteams.broker.collector import CollectorOptions, collect
+
+        return collect(CollectorOptions(
+            scenario=sc, run=args.run, consensus=consensus_config(args),
+            listen=[] if args.connect else [_default_endpoint(args.listen, args.certs)],
+            connect=args.connect or [], out=args.out, certs=args.certs, method=args.method,
+            register_timeout=args.register_timeout))
     return serve(BrokerOptions(
         scenario=sc, run=args.run, listen=[_default_endpoint(args.listen, args.certs)],
         connect=args.connect or [], step_timeout=run_step_timeout(args.step_timeout, sc.n),
@@ -189,6 +227,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from deepteams.common.security import plain_endpoint, tls_endpoint
 
     connect = _default_endpoint(args.connect, args.certs)
+    consensus = consensus_config(args) if args.mode == "consensus" else None
     if args.certs is None:
         plain_endpoint(connect, "--connect")
     else:
@@ -200,7 +239,12 @@ def cmd_agent(args: argparse.Namespace) -> int:
             scenario=sc, ids=parse_ids(args.ids, sc.n), run=args.run, connect=connect,
             out=args.out if args.out is not None else Path("logs") / args.run, method=args.method,
             certs=args.certs, restarts=args.restarts, agents_per_process=args.agents_per_process,
-            mode=args.mode))
+            mode=args.mode, consensus=consensus))
+    if consensus is not None:
+        from deepteams.agents.host import consensus_peer
+
+        return consensus_peer(sc, args.id, args.run, connect, consensus, out=args.out,
+                              certs=args.certs, method=args.method)()
     return run_agent(AgentOptions(scenario=sc, agent=args.id, run=args.run,
                                   connect=[connect], method=args.method, out=args.out,
                                   certs=args.certs, mode=args.mode))
@@ -239,28 +283,7 @@ def add_all(sub) -> None:
                    help="how agents learn the deep state (Section 3C): broadcast by the cloud "
                         "server; consensus rounds among neighbours (no server); predicted from "
                         "the global plan after registration (no communication)")
-    g = p.add_argument_group("consensus mode")
-    g.add_argument("--topology", default="ring",
-                   choices=("complete", "ring", "path", "star", "grid", "geometric", "knn",
-                            "erdos-renyi", "edges"),
-                   help="communication graph (default ring); geometric/knn use the initial "
-                        "positions")
-    g.add_argument("--rounds", type=count(1), metavar="K", help="consensus rounds per control step")
-    g.add_argument("--tol", type=positive, metavar="EPS",
-                   help="instead of --rounds: rounds predicted for this relative error")
-    g.add_argument("--max-rounds", type=count(1), default=10_000, metavar="K",
-                   help="cap on the rounds chosen from --tol (default 10000)")
-    g.add_argument("--weights", default="metropolis",
-                   choices=("metropolis", "max-degree", "best-constant", "fastest"),
-                   help="consensus weight design (default metropolis)")
-    g.add_argument("--accel", choices=("none", "chebyshev"), default="none",
-                   help="acceleration of the rounds: none (default) or chebyshev")
-    g.add_argument("--radius", type=positive, help="geometric graph radius")
-    g.add_argument("--knn", type=count(1), metavar="K", help="neighbours per agent of the knn graph")
-    g.add_argument("--p", type=probability, help="edge probability of the Erdos-Renyi graph")
-    g.add_argument("--edges", metavar="FILE", help="edge list file ('i j' per line, 0-based)")
-    g.add_argument("--round-timeout", type=seconds, default=5.0, metavar="S",
-                   help="seconds to wait for a neighbour's round before using its last value")
+    _consensus_args(p)
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="gauge of the local/global problems (default: the exact one)")
     _global_solver_arg(p)
@@ -357,9 +380,17 @@ def add_all(sub) -> None:
         description="Collect registrations, publish the public parameters, then aggregate and "
                     "broadcast the deep state every step. Opens Zenoh in router mode on --listen "
                     "(no separate zenohd needed), or connects to an external router with "
-                    "--connect.",
+                    "--connect. With --mode consensus it is the router of a consensus run across "
+                    "hosts instead: no aggregate, every peer's rounds pass through it to its "
+                    "neighbours, and --out holds the summary and trajectory of the peers' results "
+                    "(received over Zenoh), as 'deepteams run --mode consensus' writes them.",
     )
     _common(p)
+    p.add_argument("--mode", choices=("broadcast", "consensus"), default="broadcast",
+                   help="broadcast (default): the cloud server; consensus: the router and the "
+                        "results' collector of 'deepteams agent --mode consensus' hosts (give it "
+                        "the run's consensus options below, the same as every host's)")
+    _consensus_args(p, "with --mode consensus: the run's graph and rounds, the same on every host")
     p.add_argument("--run", type=run_id, required=True, help="run id shared by the broker and its agents")
     p.add_argument("--listen", metavar="ENDPOINT",
                    help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT}, with --certs "
@@ -371,7 +402,9 @@ def add_all(sub) -> None:
                    help="seconds the server waits for a step's states before using stragglers' "
                         "last values (default 5, or 2 ms per agent if more, as in 'run')")
     p.add_argument("--register-timeout", type=seconds, default=120.0, metavar="S",
-                   help="how long to wait for all n registrations (default 120)")
+                   help="how long to wait for all n registrations (default 120); with --mode "
+                        "consensus: for every peer to appear, and at most this long without any "
+                        "peer's message before giving up")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",
                    help="the agents' gauge: the global solution is sent for this method only "
                         "(agents of another method solve the global problem themselves)")
@@ -381,7 +414,9 @@ def add_all(sub) -> None:
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="write DIR/summary.json (the server's own summary under 'server') and "
                         "DIR/trajectory.npz (x, u, xbar as 'deepteams run' writes them) from the "
-                        "states the server received; its journal goes to DIR/state")
+                        "states the server received; its journal goes to DIR/state. With --mode "
+                        "consensus: from the peers' results (asked of each over Zenoh), which it "
+                        "keeps in DIR/state")
     _certs_arg(p, "server.pem/server.key; as a router it enforces access control per role")
     add_zenoh_config(p)
     p.set_defaults(func=cmd_broker)
@@ -402,8 +437,11 @@ def add_all(sub) -> None:
                    help="with --ids: restart a crashed agent up to N times, exactly (default 3)")
     p.add_argument("--agents-per-process", type=count(1), default=1, metavar="K",
                    help="with --ids: K consecutive agents per process (default 1)")
-    p.add_argument("--mode", choices=("broadcast", "predicted"), default="broadcast",
-                   help="broadcast (default) or predicted, as the broker's run")
+    p.add_argument("--mode", choices=("broadcast", "predicted", "consensus"), default="broadcast",
+                   help="broadcast (default) or predicted, as the broker's run; consensus: peers "
+                        "of a 'deepteams broker --mode consensus' run (the same consensus options "
+                        "as the broker's), every link through its router at --connect")
+    _consensus_args(p, "with --mode consensus: the run's graph and rounds, the same as the broker's")
     p.add_argument("--run", type=run_id, required=True, help="run id shared with the broker")
     p.add_argument("--connect", metavar="ENDPOINT",
                    help=f"the broker's Zenoh endpoint, tcp/HOST:PORT or with --certs tls/HOST:PORT "

@@ -9,6 +9,12 @@ while it runs; its fault handling is the supervisor's (agents/fault_kinds.py). I
 all its agents finished, 1 naming the first that failed for good, 128 + the signal when
 interrupted.
 
+``--mode consensus`` (with the run's consensus options, the same as every other host's and the
+broker's): its agents are consensus peers (consensus/node.py), each a client of the router of
+``deepteams broker --mode consensus`` at ``--connect``, through which every round goes, to a
+neighbour on this host too (deepteams.broker.collector); a crashed peer is restarted from its
+journal and rejoins its neighbours exactly, as under ``deepteams run --mode consensus``.
+
 >>> parse_ids("0,3,5-7", 10)
 [0, 3, 5, 6, 7]
 >>> parse_ids("4-2", 10)
@@ -36,7 +42,7 @@ from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.structures import structure_of
 
-__all__ = ["HostOptions", "parse_ids", "run_host"]
+__all__ = ["HostOptions", "parse_ids", "run_host", "consensus_peer"]
 
 
 def parse_ids(spec: str, n: int) -> list[int]:
@@ -80,30 +86,57 @@ class HostOptions:
     certs: Path | None = None
     restarts: int = 3
     agents_per_process: int = 1
-    mode: str = "broadcast"  # or "predicted"
+    mode: str = "broadcast"  # or "predicted", or "consensus" (with ``consensus``)
+    consensus: object | None = None  # deepteams.consensus.protocol.ConsensusConfig
+
+
+def consensus_peer(sc: Scenario, i: int, run: str, connect: str, cfg, *, out: Path | None = None,
+                   certs: Path | None = None, method: str = "decomposed", topology=None, templates=None,
+                   structure=None):
+    """Consensus peer i of a run across hosts, a client of the broker's router at ``connect``
+    (deepteams.broker.collector): ``(resume=False) -> exit code``, to call after the fork."""
+    from deepteams.consensus.node import NodeOptions, run_node
+    from deepteams.consensus.protocol import build_topology
+
+    if topology is None:
+        topology = build_topology(cfg, sc.n, sc.x0, seed=sc.seed)
+    opts = NodeOptions(scenario=sc, agent=i, run=run, endpoints=[], topology=topology, accel=cfg.accel,
+                       method=method, out=out, round_timeout=cfg.round_timeout, templates=templates,
+                       structure=structure, certs=certs, router=[connect])
+    return lambda resume=False: run_node(dataclasses.replace(opts, resume=resume))
 
 
 def run_host(o: HostOptions) -> int:
-    if o.agents_per_process > 1 and o.certs is not None:
-        raise ConfigError("--agents-per-process", "groups of agents run without --certs (one process "
-                                                  "holds one identity and one session)")
+    if o.agents_per_process > 1 and (o.certs is not None or o.mode == "consensus"):
+        raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode "
+                                                  "without --certs (one process holds one identity "
+                                                  "and one session)")
+    if o.mode == "consensus" and o.consensus is None:
+        raise ConfigError("--rounds", "consensus mode needs the run's topology and rounds")
     structure = structure_of(o.scenario)
     structure.check_runtime(o.mode, o.method)
     templates = structure.templates(o.method)  # built once, before the forks
+    topology = None
+    if o.mode == "consensus":  # the graph every host and the broker build alike, once
+        from deepteams.consensus.protocol import build_topology
+
+        topology = build_topology(o.consensus, o.scenario.n, o.scenario.x0, seed=o.scenario.seed)
     run_dir = RunDir(o.out)
     run_dir.claim()
     try:
-        return _host(o, structure, templates)
+        return _host(o, structure, templates, topology)
     finally:
         run_dir.release()
 
 
-def _host(o: HostOptions, structure, templates) -> int:
+def _host(o: HostOptions, structure, templates, topology) -> int:
     faults = Faults(o.out, o.restarts, o.run)
     faults.journal.flush()
     children = Children()
-    # The cloud server is on another host: an agent is restarted whenever its restarts allow.
-    sup = Supervised(structure, o.out, faults, None, children, removable=False, remote_server=True)
+    # The cloud server (or the consensus router) is on another host: an agent is restarted
+    # whenever its restarts allow.
+    sup = Supervised(structure, o.out, faults, None, children, removable=False, remote_server=True,
+                     consensus=o.mode == "consensus")
     interrupted: dict = {"signal": None}
 
     def on_signal(signum, _frame) -> None:
@@ -114,7 +147,13 @@ def _host(o: HostOptions, structure, templates) -> int:
                 templates=templates, mode=o.mode, structure=structure)
     failure = None
     try:
-        for ids in _blocks(o.ids, o.agents_per_process):
+        for i in (o.ids if o.mode == "consensus" else []):  # a peer resumes from its journal
+            peer = consensus_peer(o.scenario, i, o.run, o.connect, o.consensus, out=o.out, certs=o.certs,
+                                  method=o.method, topology=topology, templates=templates,
+                                  structure=structure)
+            children.add(fork_child(peer, []), f"agent {i}")
+            sup.launch[i] = (lambda peer=peer: fork_child(lambda: peer(resume=True), []))
+        for ids in (_blocks(o.ids, o.agents_per_process) if o.mode != "consensus" else []):
             if len(ids) == 1:
                 a = AgentOptions(agent=ids[0], certs=o.certs, **base)
                 children.add(fork_child(lambda a=a: run_agent(a), []), f"agent {ids[0]}")

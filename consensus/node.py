@@ -20,6 +20,12 @@ The request does not depend on the order in which a neighbour learns of the old 
 and the new one's token (liveliness), which is not fixed: neighbours also repeat their rounds
 when they see the token of a neighbour come back after it was gone.
 
+Across hosts (``router``: ``deepteams agent --mode consensus``, deepteams.broker.collector) the
+node is a client of the broker's router instead, which forwards its rounds to the neighbours
+subscribed to them (all links through the router: Zenoh routers do not broker between peers in
+peer mode without gossip, which stays off); the rounds, hence the numbers, are the same. At its
+end it answers the broker's query for its result (:func:`offer_result`).
+
 With ``certs`` (``deepteams run --mode consensus --secure``) every link is ``tls/`` with mutual
 TLS as ``agent-<i>``, and the peer's own access control (default deny) admits neighbour j only
 on ``agent/<j>/**`` of this run and forwards to it only agent i's keys; a recorder (a peer every
@@ -28,8 +34,12 @@ agent connects to) may subscribe to everything (deepteams.common.security.peer_a
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,7 +77,7 @@ from deepteams.consensus.iterate import chebyshev_omegas
 from deepteams.consensus.mailbox import RoundMailbox
 from deepteams.consensus.protocol import Topology
 
-__all__ = ["NodeOptions", "run_node"]
+__all__ = ["NodeOptions", "run_node", "result_key", "result_bytes", "RESULT_LIMIT"]
 
 REGISTRATION = -1  # the step tag of the registration rounds
 REJOIN = -1  # the round tag of a restarted peer's request: repeat your rounds of this and the last step
@@ -92,11 +102,27 @@ class NodeOptions:
     structure: TeamStructure | None = None  # built before fork; else from the scenario
     certs: Path | None = None  # mutual TLS as agent-<i> and this peer's access control
     resume: bool = False  # a restart: resume from its journal (RUN_DIR/state) at its last step
+    # Multi-host (``deepteams agent --mode consensus``): a client of the broker's router at these
+    # endpoints, every link through it (no listen endpoint, ``endpoints`` unused); at its end
+    # it answers the broker's query for its result (agent/<i>/result), waiting for it up to
+    # ``result_timeout`` seconds.
+    router: list[str] = field(default_factory=list)
+    result_timeout: float = 60.0
 
 
 def node_config(opts: NodeOptions) -> zenoh.Config:
-    """Peer mode: listen on the own endpoint, connect to the lower-id neighbours (and extras)."""
+    """Peer mode: listen on the own endpoint, connect to the lower-id neighbours (and extras).
+    With ``router`` (across hosts): a client of the broker's router, which forwards every round
+    and whose access control (deepteams.common.security.acl.consensus_router_access_control)
+    admits agent i's subscriptions to its neighbours' rounds only."""
     i, topo = opts.agent, opts.topology
+    if opts.router:
+        conf = make_config("client", connect=list(opts.router))
+        if opts.certs is not None:
+            for ep in opts.router:
+                tls_endpoint(ep, "--connect", strict=True)
+            secure_config(conf, opts.certs, agent_role(i))
+        return conf
     # A restarted peer connects to every neighbour: the links of the higher ids died with it.
     connect = [opts.endpoints[j] for j in topo.neighbors(i) if j < i or opts.resume] + opts.extra_connect
     conf = make_config("peer", listen=[opts.endpoints[i]], connect=connect)
@@ -124,9 +150,10 @@ class Node:
         self.w_ij = [float(self.topo.W[self.i, j]) for j in self.nbrs]
         self.inbox = RoundMailbox()
         # The publishers' caches serve a restarted recorder only: without one (no extra
-        # endpoint to connect to) plain publishers do, at less cost per put. Round keys carry
+        # endpoint to connect to, no router a recorder may join) plain publishers do, at less
+        # cost per put. Round keys carry
         # R messages a step: their caches keep as many steps as the others'.
-        cache = publisher_cache() if opts.extra_connect else 0
+        cache = publisher_cache() if opts.extra_connect or opts.router else 0
         self.out = Outbox(session, self.i, cache=cache * max(1, int(self.topo.rounds)) if cache else 0)
         if journal is not None:  # a restart continues the counts (and sequence numbers) per key
             self.out.persist(journal, resume=resume)
@@ -474,19 +501,69 @@ def run_node(opts: NodeOptions) -> int:
         except TimeoutError as exc:
             status, code = f"failed: {exc}", 1
         send_report(out, keys.report(i), i, steps)
-        time.sleep(0.2)  # let the last round and the report leave before closing (peer links)
+
+        def meta() -> dict:
+            return {"agent": i, "steps": steps, "status": status, "max_slack": max_slack,
+                    "dropped": node.dropped, "late": node.late, "solve_ns": solve_ns, "msg_ns": msg_ns,
+                    "cpu_ns": time.process_time_ns() - cpu0, "registered_at": registered_at,
+                    "finished_at": time.time(), "degree": len(topo.neighbors(i)), **out.counters()}
+
+        result = None
+        noted = bool(opts.router) and status == "finished"
+        if noted:  # across hosts: the broker asks for the result once it has the Report
+            result = meta()
+            if journal is not None:
+                note_result(journal, i, X, U, est, result)
+            if not offer_result(session, keys, i, result_bytes(X, U, est, result), opts.result_timeout):
+                print(f"deepteams consensus peer {i}: the broker did not ask for its result within "
+                      f"{opts.result_timeout:g} s (it stays in {path})", file=sys.stderr)
+        else:
+            time.sleep(0.2)  # let the last round and the report leave before closing (peer links)
         token.undeclare()
         for s in node.subs:
             s.undeclare()
-        counters = out.counters()
-        late, dropped = node.late, node.dropped
-    cpu = time.process_time_ns() - cpu0
-    if journal is not None:
-        meta = {"agent": i, "steps": steps, "status": status, "max_slack": max_slack,
-                "dropped": dropped, "late": late, "solve_ns": solve_ns, "msg_ns": msg_ns,
-                "cpu_ns": cpu, "registered_at": registered_at, "finished_at": time.time(),
-                "degree": len(topo.neighbors(i)),
-                **counters}
-        note_result(journal, i, X, U, est, meta)
+        if result is None:
+            result = meta()
+    if journal is not None and not noted:
+        note_result(journal, i, X, U, est, result)
     out.close()
     return code
+
+
+RESULT_LIMIT = 64 << 20
+"""The largest result a broker accepts (bytes): a peer's x, u and xhat of T steps plus its meta."""
+
+
+def result_key(keys: Keys, i: int) -> str:
+    """Where peer i answers the broker's query for its result (deepteams broker --mode consensus)."""
+    return f"{keys.agent_prefix(i)}result"
+
+
+def result_bytes(x: np.ndarray, u: np.ndarray, xhat: np.ndarray, meta: dict) -> bytes:
+    """A peer's result as the broker receives it: the npz of its journal's result record."""
+    buf = io.BytesIO()
+    np.savez(buf, x=x, u=u, xhat=xhat, meta=np.array(json.dumps(meta)))
+    return buf.getvalue()
+
+
+def offer_result(session: zenoh.Session, keys: Keys, i: int, body: bytes, timeout: float) -> bool:
+    """Answer queries for this peer's result until one was answered and has had time to leave,
+    or ``timeout`` seconds; True if one was."""
+    answered = threading.Event()
+    key = result_key(keys, i)
+
+    def on_query(query: zenoh.Query) -> None:  # replies at once: never blocks Zenoh's thread
+        try:
+            query.reply(key, body)
+        except zenoh.ZError:
+            return
+        answered.set()
+
+    queryable = session.declare_queryable(key, on_query)
+    try:
+        if not answered.wait(timeout):
+            return False
+        time.sleep(0.2)  # the reply leaves before the session closes
+        return True
+    finally:
+        queryable.undeclare()

@@ -6,10 +6,12 @@ Two pieces, both plain dicts (JSON-able) so they can be inspected, logged and te
   ``agent-<i>``): the run's CA as the only trust root, the role's certificate and key on both the
   listening and the connecting side, client certificates required (``enable_mtls``) and the server
   name checked against the certificate on connect.
-- :func:`router_access_control` is ``access_control`` for the cloud server's router, and
-  :func:`peer_access_control` the one of a consensus peer. Default deny; one subject per
-  certificate common name; each subject gets exactly the messages its role sends (``ingress``)
-  and receives (``egress``).
+- :func:`router_access_control` is ``access_control`` for the cloud server's router,
+  :func:`peer_access_control` the one of a consensus peer, and
+  :func:`consensus_router_access_control` the one of the router of a consensus run across
+  hosts (``deepteams broker --mode consensus``), through which every peer's links go. Default
+  deny; one subject per certificate common name; each subject gets exactly the messages its
+  role sends (``ingress``) and receives (``egress``).
 
 :func:`apply_tls` and :func:`apply_access_control` insert them into a ``zenoh.Config`` (or a dict
 of the same shape) built by :func:`deepteams.common.runtime.bus.make_config`; :func:`secure_config` does
@@ -63,6 +65,7 @@ from deepteams.common.errors import ConfigError
 from deepteams.common.security.certs import RECORDER, SERVER, agent_role, cert_path, key_path
 
 __all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
+           "consensus_router_access_control",
            "recorder_access_control", "apply_access_control", "secure_config", "tls_endpoint",
            "check_certs", "role_of_agent", "plain_endpoint", "Security", "ALL_MESSAGES"]
 
@@ -329,6 +332,52 @@ def peer_access_control(run: str, i: int, neighbours: Iterable[int], *,
         acl.allow(RECORDER, "egress", ["liveliness_token"], [K.alive(i)])
     # Peer i's own caches (its session is local here): only the recorder queries them.
     _cache_rules(acl, K, {}, recorder, queried=mine)
+    return acl.block()
+
+
+def consensus_router_access_control(run: str, neighbours: Mapping[int, Iterable[int]], *,
+                                    recorder: bool = True) -> dict[str, Any]:
+    """``access_control`` of the router of ``deepteams broker --mode consensus`` (default deny),
+    through which every consensus link of a multi-host run goes (``neighbours``: agent -> its
+    neighbours in the graph, every agent of the team a key).
+
+    - ``agent-<i>`` may put only on ``agent/<i>/**`` and declare only its token ``alive/<i>``;
+      it may subscribe only to its neighbours' rounds (``agent/<j>/round``) and the liveliness
+      tokens, and receives only its neighbours' rounds and tokens;
+    - it receives the subscriptions to its own keys (its neighbours', the broker's, a
+      recorder's: write-side filtering, see the module docstring), and the broker's query for
+      its result (``agent/<i>/result``), on which alone it may declare a queryable and reply;
+    - ``recorder``: as on the cloud server's router (:func:`router_access_control`).
+
+    The broker's own session is local to the router: its subscriptions and its query are not
+    filtered, what reaches it never crosses a link.
+    """
+    K = _keys(run)
+    acl = _Acl()
+    ids = sorted(int(i) for i in neighbours)
+    if not ids or ids != list(range(len(ids))):
+        raise ConfigError("--n", f"expected the neighbours of agents 0..n-1, found agents {ids[:5]}...")
+    agents = [agent_role(i) for i in ids]
+    for i in ids:
+        cn = agent_role(i)
+        nbrs = sorted(set(int(j) for j in neighbours[i]) - {i})
+        result = f"{K.agent_prefix(i)}result"
+        acl.allow(cn, "ingress", ["put"], [K.agent_tree(i)])
+        acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(i)])
+        acl.allow(cn, "ingress", ["declare_subscriber"], [K.round(j) for j in nbrs])
+        acl.allow(cn, "egress", ["put"], [K.round(j) for j in nbrs])
+        acl.allow(cn, "egress", ["liveliness_token"], [K.alive(j) for j in nbrs])
+        acl.allow(cn, "ingress", ["declare_queryable", "reply"], [result])
+        acl.allow(cn, "egress", ["query"], [result])
+    acl.allow(agents, "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [K.tree("alive")])
+    acl.allow(agents, "egress", ["declare_subscriber"], [K.all])
+    if recorder:
+        acl.allow(RECORDER, "ingress", ["declare_subscriber"], [K.all])
+        acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [K.tree("alive")])
+        acl.allow(RECORDER, "egress", ["put"], [K.all])
+        acl.allow(RECORDER, "egress", ["liveliness_token"], [K.tree("alive")])
+    _cache_rules(acl, K, {agent_role(i): [K.agent_tree(i)] for i in ids}, recorder)
     return acl.block()
 
 
