@@ -1,0 +1,110 @@
+"""``deepteams agent --mode consensus --ids SPEC`` against ``deepteams broker --mode consensus``:
+two host commands on loopback, each with its own --out, every round through the broker's
+router. A peer killed -9 on one host is restarted from its journal there and the broker's
+outputs (from the peers' results, received over Zenoh) stay exact; without restarts the host
+fails naming it. Bad consensus options exit 2 naming the flag; a broker whose peers never
+come exits 1 naming them instead of waiting for ever."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from tests_agents_procs import Launched, wait_for
+
+from deepteams.agents.cli import main
+from deepteams.common.model.scenario import load
+from deepteams.common.runtime.bus import free_endpoint
+from deepteams.common.simulate import simulate_informed
+from deepteams.consensus.protocol import ConsensusConfig, ConsensusEstimator, build_topology
+
+pytestmark = pytest.mark.processes
+
+N, T, K = 8, 200, 6
+SC = ["example1-constrained", "--n", str(N), "--steps", str(T)]
+CONSENSUS = ["--mode", "consensus", "--topology", "ring", "--rounds", str(K)]
+
+
+def _team(tmp_path: Path, *host_args: str) -> tuple[Launched, Launched, Launched, Path]:
+    ep = free_endpoint()
+    run = ["--run", "ring"]
+    broker = Launched("broker", *SC, *CONSENSUS, *run, "--listen", ep, "--out", str(tmp_path / "cloud"))
+    host = ["agent", *SC, *CONSENSUS, *run, "--connect", ep]
+    a = Launched(*host, "--ids", "0-3", "--out", str(tmp_path / "a"), *host_args)
+    b = Launched(*host, "--ids", "4-7", "--out", str(tmp_path / "b"))
+    return broker, a, b, tmp_path / "cloud"
+
+
+def _kill_once_stepping(host_out: Path, i: int) -> int:
+    """SIGKILL agent i of a host once its journal holds a good part of the run (about step 100)."""
+    jnl = host_out / "state" / f"agent-{i}.jnl"
+    wait_for(lambda: (host_out / "pids.json").exists() and jnl.exists() and jnl.stat().st_size > 20_000,
+             90, f"agent {i} stepping")
+    pid = json.loads((host_out / "pids.json").read_text())["agents"][str(i)]
+    os.kill(pid, signal.SIGKILL)
+    return pid
+
+
+def test_a_killed_peer_is_restarted_on_its_host_and_the_broker_output_is_exact(tmp_path: Path) -> None:
+    broker, a, b, cloud = _team(tmp_path)
+    try:
+        killed = _kill_once_stepping(tmp_path / "a", 2)
+        code_a, out_a, err_a = a.wait(180)
+        code_b, _, err_b = b.wait(60)
+        code, out, err = broker.wait(60)
+    finally:
+        for p in (a, b, broker):
+            p.close()
+    assert (code_a, code_b, code) == (0, 0, 0), (err_a[-1500:], err_b[-1500:], err[-1500:])
+    assert "4 agents on this host finished (1 restart)" in out_a
+    assert json.loads((tmp_path / "a" / "pids.json").read_text())["agents"]["2"] != killed
+    summary = json.loads((cloud / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["agent_status"] == {"finished": N}, summary
+    # The in-process twin of the protocol (W^K per step, equal to `deepteams run --mode consensus`
+    # to 1e-12: tests/consensus/test_node.py): the restart changed nothing.
+    sc = load("example1-constrained", overrides={"team.n": N, "team.T": T})
+    topo = build_topology(ConsensusConfig(topology="ring", rounds=K), N, sc.x0, seed=sc.seed)
+    twin = simulate_informed(sc, ConsensusEstimator(topo, None))
+    with np.load(cloud / "trajectory.npz") as z:
+        np.testing.assert_allclose(z["x"], twin.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(z["u"], twin.u, rtol=0, atol=1e-9)
+    assert summary["cost"] == pytest.approx(twin.cost, rel=1e-9)
+
+
+def test_without_restarts_the_host_of_a_killed_peer_fails_naming_it(tmp_path: Path) -> None:
+    broker, a, b, _ = _team(tmp_path, "--restarts", "0")
+    try:
+        _kill_once_stepping(tmp_path / "a", 2)
+        code, _, err = a.wait(120)
+    finally:
+        for p in (a, b, broker):
+            p.close()
+    assert code == 1 and "agent 2 exited with code -9" in err, err[-2000:]
+
+
+def test_a_broker_whose_peers_never_come_fails_naming_them(tmp_path: Path) -> None:
+    broker = Launched("broker", *SC, *CONSENSUS, "--run", "alone", "--listen", free_endpoint(),
+                      "--out", str(tmp_path), "--register-timeout", "1")
+    try:
+        code, _, err = broker.wait(60)
+    finally:
+        broker.close()
+    assert code == 1 and "agents 0, 1, 2, 3, 4, 5, 6, 7 never appeared within 1 s" in err, err[-1000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["cost"] is None and "never appeared" in summary["error"]
+
+
+@pytest.mark.parametrize(("args", "flag"), [
+    (["broker", *SC, "--run", "r", "--mode", "consensus"], "--rounds"),
+    (["agent", *SC, "--run", "r", "--ids", "0-3", "--mode", "consensus"], "--rounds"),
+    (["agent", *SC, "--run", "r", "--ids", "0-3", *CONSENSUS, "--agents-per-process", "2"],
+     "--agents-per-process"),
+    (["broker", *SC, "--run", "r", *CONSENSUS, "--listen", "tls/127.0.0.1:1"], "--listen"),
+])
+def test_bad_consensus_options_exit_2_naming_the_flag(args: list[str], flag: str, capsys) -> None:
+    assert main(args) == 2
+    assert flag in capsys.readouterr().err
