@@ -32,7 +32,14 @@ from deepteams.common.control.controller import GlobalPolicy, LocalLQ, boxes_for
 from deepteams.common.control.local_team import LocalTeam
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
 from deepteams.common.model.noise import agent_noise
-from deepteams.common.runtime.bus import Inbox, Outbox, make_config, open_session, send_report, use_lean_runtime
+from deepteams.common.runtime.bus import (
+    Inbox,
+    Outbox,
+    make_config,
+    open_session,
+    send_report,
+    use_lean_runtime,
+)
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import note_aggregate
@@ -88,7 +95,8 @@ class GroupLaw:
         alpha = np.array([mb.alpha for mb in members])
         gamma = np.array([mb.gamma for mb in members])
         self.kappa = gauge.kappa(alpha, gamma)
-        self.dr = np.stack([np.asarray(mb.r, float) for mb in members]) - self.kappa[:, None] * p.r_bar[None, :]
+        r = np.stack([np.asarray(mb.r, float) for mb in members])
+        self.dr = r - self.kappa[:, None] * p.r_bar[None, :]
         self.glob = GlobalPolicy(scp, gauge, boxes)
         self.lq: LocalLQ | None = None
         self.team: LocalTeam | None = None
@@ -500,6 +508,7 @@ def run_batched(opts_list: list[AgentOptions]) -> int:
                 sub.undeclare()
             counters = g.out.counters()
     if journal is not None:
-        note_group_result(journal, g.a, g.b, g.x, g.u, g.xhat, g.meta(counters, time.process_time_ns() - cpu0))
+        meta = g.meta(counters, time.process_time_ns() - cpu0)
+        note_group_result(journal, g.a, g.b, g.x, g.u, g.xhat, meta)
     g.out.close()
     return code

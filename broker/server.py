@@ -172,6 +172,8 @@ class Broker:
         self.next_poll = 0.0
         n, T = sc.n, sc.T
         self.x = np.full((T, n, sc.d_x), np.nan)  # what the states said, for --out
+        self.seen = np.zeros((T, n), dtype=bool)  # which of them came
+        self._senders: dict[str, int] = {}  # a State's key -> its agent (parsed once)
         self.u = np.zeros((T, n, sc.d_u))
         self.reports: dict[int, Report] = {}
         self.max_slack = 0.0
@@ -496,7 +498,8 @@ class Broker:
             return None
         self.max_slack = max(self.max_slack, bt.slack)
         if 0 <= bt.step < sc.T:
-            new = ~np.isfinite(self.x[bt.step, a:b + 1]).all(axis=1)
+            new = ~self.seen[bt.step, a:b + 1]
+            self.seen[bt.step, a:b + 1] = True
             self.x[bt.step, a:b + 1][new] = x[new]
             if bt.step > 0:
                 self.u[bt.step - 1, a:b + 1][new] = up[new]
@@ -545,19 +548,25 @@ class Broker:
         """A valid State of this run (its x and u_prev kept for --out), else None (dropped)."""
         n, T = self.sc.n, self.sc.T
         try:
-            i = self.keys.sender_of(key)
+            i = self._senders.get(key)
+            if i is None:  # the first State on this key (the key's parse, once per agent)
+                i = self.keys.sender_of(key)
+                if not 0 <= i < n or key != self.keys.state(i):
+                    raise ProtocolError(f"agent id {i} outside 0..{n - 1}")
+                self._senders[key] = i
+            # The decoder checks the contribution's m rows of d_x (Shapes.m of this run).
             st = decode(payload, self.shapes, expect=State, sender=i)
-            if not 0 <= i < n:
-                raise ProtocolError(f"agent id {i} outside 0..{n - 1}")
-            rows(st.contrib, self.st.m, self.sc.d_x, "contrib")  # m rows c_i x_i'
         except ProtocolError as exc:
             self.drop(exc)
             return None
-        self.max_slack = max(self.max_slack, st.slack)
-        if 0 <= st.step < T and not np.isfinite(self.x[st.step, i]).all():
-            self.x[st.step, i] = st.x
-            if st.step > 0:
-                self.u[st.step - 1, i] = st.u_prev
+        if st.slack > self.max_slack:
+            self.max_slack = st.slack
+        k = st.step
+        if 0 <= k < T and not self.seen[k, i]:
+            self.seen[k, i] = True
+            self.x[k, i] = st.x
+            if k > 0:
+                self.u[k - 1, i] = st.u_prev
         return st
 
     def on_report(self, key: str, payload: bytes) -> range | None:
@@ -690,7 +699,7 @@ class Broker:
                         continue
                     i = st.sender
                     if st.step == k:
-                        contrib[i] = rows(st.contrib, m, d, "contrib")
+                        contrib[i].reshape(-1)[:] = st.contrib  # m rows c_i x_i', checked by decode
                         have[i] = True
                     elif st.step > k:
                         self.held[(st.step, i)] = st
@@ -742,7 +751,9 @@ class Broker:
                 except OSError:
                     self.opts.progress_fd = None
         t_last = time.monotonic()
-        return {"stepping_s": t_last - t_first, "step_wall_median_s": float(np.median(step_wall))}
+        return {"stepping_s": t_last - t_first, "step_wall_median_s": float(np.median(step_wall)),
+                "step_wall_first_s": step_wall[0] if step_wall else None,
+                "step_wall_max_s": max(step_wall, default=None)}
 
 
 def _all_in(have: np.ndarray, epochs: np.ndarray, present: np.ndarray, phase: int) -> bool:
@@ -790,6 +801,7 @@ def serve(opts: BrokerOptions) -> int:
     summary: dict = {"status": "starting", "run": opts.run}
     code = 0
     t_open = time.time()
+    cpu0 = time.process_time()
     with open_session(conf, "cloud server") as session:
         broker = Broker(opts, session)
         if opts.progress_fd is not None:
@@ -852,6 +864,12 @@ def serve(opts: BrokerOptions) -> int:
             "global_solver": "server" if broker.global_solver is not None else "agents",
             "global_solve_ns": broker.solve_ns,
         })
+        # The process's CPU (every thread: Zenoh's too), per agent and step served.
+        cpu = time.process_time() - cpu0
+        steps = max(broker.k - broker.k0 + 1, 0) if broker.k >= 0 else 0
+        summary["cpu_s"] = cpu
+        summary["cpu_per_agent_step_us"] = cpu * 1e6 / (steps * len(broker.present)) \
+            if steps and broker.present else None
         if broker.params is not None:
             summary["params"] = broker.st.describe_public(np.array(broker.params.public))
         # Written before the session closes: a router with thousands of declarations may take
