@@ -154,6 +154,21 @@ class Agent:
             u_prev=tuple(self.u_prev.tolist()), slack=self.max_slack, solve_ns=self.last_solve_ns))
         self.msg_ns += time.thread_time_ns() - t
 
+    def publish_lagged(self) -> None:
+        """The state of a step this agent went through without actuation (:meth:`catch_up`),
+        published late like any other: the server's trajectory and the recording then hold
+        what its plant did in the steps it was cut off or hung (the server counts it ``late``;
+        its aggregate of that step had used the agent's last state). No aggregate is journaled
+        with it: the agent acted on none."""
+        j, x = self.k, self.plant.x
+        mb = self.st.member(self.i, self.sc.phase_index(j))
+        key = self.state_key
+        self.t_published = time.monotonic()
+        self.out.put(key, State(
+            self.i, j, self.out.next_seq(key), time.time_ns(), x=tuple(x.tolist()),
+            contrib=tuple(self.st.contribution(mb, x).reshape(-1).tolist()),
+            u_prev=tuple(self.u_prev.tolist()), slack=self.max_slack, solve_ns=0))
+
     def rejoin(self) -> None:
         """Register again (header step: the current one) and repeat the states of the last two
         steps, so that a restarted cloud server can resume where the team is."""
@@ -239,6 +254,7 @@ class Agent:
             self.plant.advance(self.k, self.u_prev)
             self.k += 1
             self.x[self.k] = self.plant.x
+            self.publish_lagged()
         if self.sc.phase_index(step) != self.phase:  # the factors changed meanwhile
             self.phase = self.sc.phase_index(step)
             self.member = self.st.member(self.i, self.phase)
@@ -418,12 +434,17 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
                         retry = min(2.0 * retry, 8.0)
                         next_retry = now + retry
                     elif now - last_heard > max(first.rejoin_after, SILENT_STEPS * step_gap) \
-                            and now >= next_retry:
-                        # Silence mid-run: the cloud server may have been restarted. Register
-                        # again with the current step and repeat the last two states, from which
-                        # a new server resumes (the old one repeats its last broadcast). Silence
-                        # is counted in steps too: a 1000-agent step takes seconds on 2 cores,
-                        # and 1000 rejoins at once would swamp a server that is only slow.
+                            and now >= next_retry and _connected(session):
+                        # Silence mid-run: the cloud server may have been restarted, or this
+                        # host cut off. Register again with the current step and repeat the last
+                        # two states, from which a new server resumes (the old one repeats its
+                        # last broadcast, and a cut-off agent catches up). Silence is counted in
+                        # steps too: a 1000-agent step takes seconds on 2 cores, and 1000
+                        # rejoins at once would swamp a server that is only slow. Only while
+                        # Zenoh has a router: with none (a partition longer than the lease
+                        # closed the session; Zenoh reconnects by itself) the puts would go
+                        # nowhere and fill the publisher caches a recorder asks afterwards; the
+                        # first tick after the reconnection rejoins.
                         for a in live:
                             if a.status == "running":
                                 a.rejoin()
@@ -464,6 +485,15 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
         _write_result(a, a.result(c, cpu))
         a.out.close()
     return code
+
+
+def _connected(session: zenoh.Session) -> bool:
+    """Whether this client has a router now (False between a lost session and Zenoh's
+    reconnection, e.g. while its host is cut off for longer than the lease)."""
+    try:
+        return bool(session.info.routers_zid())
+    except zenoh.ZError:  # a session closing: nothing to rejoin through
+        return False
 
 
 FINISH_CONNECT_MS = 2000  # a restart after the last step: how long to try to send the Report
