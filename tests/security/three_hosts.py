@@ -79,6 +79,7 @@ class Team:
     on_a: range
     on_b: range
     broker_args: list[str] = field(default_factory=list)
+    zenoh_args: list[str] = field(default_factory=list)  # e.g. --zenoh-config FILE: every command
     procs: list[Proc] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -101,7 +102,7 @@ class Team:
         return [self.scenario, "--n", str(self.n), "--steps", str(self.T), "--run", RUN]
 
     def start(self, ns: str, name: str, *args: str) -> Proc:
-        p = Proc(ns, name, self.logs, list(args))
+        p = Proc(ns, name, self.logs, [*args, *self.zenoh_args])
         self.procs.append(p)
         return p
 
