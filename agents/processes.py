@@ -377,16 +377,20 @@ def wait_ready(fd: int, children: Children, timeout: float) -> None:
     raise RunError(f"the cloud server did not start listening within {timeout:g} s")
 
 
-def secure_certs(opts: RunOptions, out: Path, n: int, endpoint: str) -> Path:
-    """The run's certificates: ``opts.certs`` checked, else RUN_DIR/certs (made if absent)."""
+def secure_certs(opts: RunOptions, out: Path, n: int, endpoint: str,
+                 groups: list[tuple[int, int]] | None = None) -> Path:
+    """The run's certificates: ``opts.certs`` checked, else RUN_DIR/certs (made if absent);
+    ``groups``: the batched groups (a, b), one identity each."""
     from deepteams.common.security import check_certs
-    from deepteams.common.security.certs import RECORDER, SERVER, agent_role, generate
+    from deepteams.common.security.certs import generate, roles
 
-    roles = [SERVER, RECORDER, *(agent_role(i) for i in range(n))]
+    groups = groups or []
+    roles = roles(n, groups)
     if opts.certs is not None:
         if not Path(opts.certs).is_dir():
+            more = f" --agents-per-process {opts.agents_per_process}" if groups else ""
             raise ConfigError("--certs", f"{opts.certs} is not a directory of certificates "
-                                         f"(make one with 'deepteams certs DIR --n {n}')")
+                                         f"(make one with 'deepteams certs DIR --n {n}{more}')")
         for role in roles:
             check_certs(opts.certs, role)
         return Path(opts.certs)
@@ -397,7 +401,7 @@ def secure_certs(opts: RunOptions, out: Path, n: int, endpoint: str) -> Path:
         return certs
     host = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
     extra = [host] if host and host not in ("0.0.0.0", "::", "localhost", "127.0.0.1") else []
-    generate(certs, n, extra)
+    generate(certs, n, extra, groups=groups)
     return certs
 
 

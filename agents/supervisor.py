@@ -107,9 +107,11 @@ def supervise(opts: RunOptions) -> dict:
     if opts.agents_per_process < 1:
         raise ConfigError("--agents-per-process",
                           f"expected an integer >= 1, found {opts.agents_per_process}")
-    if opts.agents_per_process > 1 and (opts.mode == "consensus" or opts.secure or opts.certs):
-        raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode "
-                          "without --secure (one process holds one identity and one session)")
+    if opts.agents_per_process > 1 and opts.mode == "consensus":
+        raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode")
+    if opts.agents_per_process > 1 and opts.mode == "predicted" and (opts.secure or opts.certs):
+        raise ConfigError("--agents-per-process", "predicted-mode groups are K identities in one session: "
+                          "not with --secure (broadcast groups are batched, one identity each)")
     run = opts.run or new_run_id()
     try:  # before anything is created: the id names a folder and every key of the run
         Keys(run)
@@ -133,7 +135,9 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
     t_certs = time.monotonic()
     if secure:
         endpoint = tls_endpoint(opts.listen, strict=True) if opts.listen else tls_endpoint(free_endpoint())
-        certs = secure_certs(opts, out, sc.n, endpoint)
+        batched = [(g[0], g[-1]) for g in groups(sc.n, opts.agents_per_process)] \
+            if opts.agents_per_process > 1 and opts.mode == "broadcast" else []
+        certs = secure_certs(opts, out, sc.n, endpoint, batched)
         connect = local_endpoint(endpoint)
     else:
         endpoint = plain_endpoint(opts.listen) if opts.listen else free_endpoint()
@@ -198,6 +202,8 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                                         out=out, progress_fd=w_fd,
                                         predicted=predicted, structure=structure, certs=certs,
                                         method=opts.method, global_solver=opts.global_solver,
+                                        groups=[(g[0], g[-1]) for g in groups(sc.n, opts.agents_per_process)]
+                                        if opts.agents_per_process > 1 and not predicted else [],
                                         # the recorder receives through this router: it stays
                                         # open until the recorder has finished (below)
                                         hold_s=(opts.timeout + server_hold_s(sc.n)
@@ -216,7 +222,7 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                 g = [AgentOptions(scenario=sc, agent=i, run=run, connect=[connect], method=opts.method,
                                   out=out, templates=templates, mode=opts.mode, structure=structure,
                                   progress_fd=w_fd if predicted and i == 0 else None,
-                                  rejoin_after=max(1.0, opts.step_timeout))
+                                  rejoin_after=max(1.0, opts.step_timeout), certs=certs)
                      for i in ids]
                 keep = [r_fd] if predicted and ids[0] == 0 else [r_fd, w_fd]
                 name = f"agents {ids[0]}-{ids[-1]}"

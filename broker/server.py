@@ -104,6 +104,8 @@ class BrokerOptions:
     hold_s: float = 0.0  # > 0: after the run, keep the router open until SIGTERM (at most this long)
     method: str = "decomposed"  # the agents' gauge, for the global solution
     global_solver: str = "server"  # "server": solve the global problem once per step; "agents": they do
+    groups: list[tuple[int, int]] = field(default_factory=list)  # batched groups (a, b): the ACL's identities
+    check_partials: bool = True  # False only to show in a test what the check of a batch's partial stops
 
 
 
@@ -490,9 +492,11 @@ class Broker:
             P = rows(bt.partial, m, sc.d_x, "partial")
             C = self.group_C[a]
             terms = C[:, :, None] * x[:, None, :]
-            if not (np.abs(terms.sum(axis=0) - P) <= 1e-9 * (1.0 + np.abs(terms).sum(axis=0))).all():
-                raise ProtocolError(f"batch of agents {a}-{b} at step {bt.step}: its partial aggregate is "
-                                    "not the sum of its rows' contributions")
+            # The group's sum, to rounding (another machine's numpy may add in another order).
+            off = np.abs(terms.sum(axis=0) - P) > 1e-9 * (1.0 + np.abs(terms).sum(axis=0))
+            if self.opts.check_partials and off.any():
+                raise ProtocolError("partial aggregate not the sum of its rows' contributions: "
+                                    f"agents {a}-{b}, step {bt.step}")
         except ProtocolError as exc:
             self.drop(exc)
             return None
@@ -790,7 +794,7 @@ def server_config(opts: BrokerOptions) -> zenoh.Config:
             tls_endpoint(ep, "--connect" if opts.connect else "--listen", strict=True)
     conf = make_config(mode, listen=[] if opts.connect else opts.listen, connect=opts.connect)
     if opts.certs is not None:
-        acl = None if opts.connect else router_access_control(opts.run, opts.scenario.n)
+        acl = None if opts.connect else router_access_control(opts.run, opts.scenario.n, groups=opts.groups)
         secure_config(conf, opts.certs, SERVER, acl)
     return conf
 

@@ -62,7 +62,7 @@ from pathlib import Path
 from typing import Any
 
 from deepteams.common.errors import ConfigError
-from deepteams.common.security.certs import RECORDER, SERVER, agent_role, cert_path, key_path
+from deepteams.common.security.certs import RECORDER, SERVER, agent_role, cert_path, group_role, key_path
 
 __all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
            "consensus_router_access_control",
@@ -248,8 +248,8 @@ def _keys(run: str) -> Any:
     return Keys(run)
 
 
-def router_access_control(run: str, n: int, *, recorder: bool = True,
-                          server_remote: bool = True) -> dict[str, Any]:
+def router_access_control(run: str, n: int, *, recorder: bool = True, server_remote: bool = True,
+                          groups: Iterable[tuple[int, int]] = ()) -> dict[str, Any]:
     """``access_control`` for the router that the cloud server opens (default deny).
 
     - ``agent-<i>`` may put only on ``agent/<i>/**``, declare only the liveliness token
@@ -259,8 +259,13 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
     - ``recorder`` may subscribe to everything of the run (samples and liveliness) and put
       nothing (it publishes no key).
 
+    - ``group-<a>-<b>`` (a batched group, agents/batch.py) may put only on ``group/<a>-<b>/**``
+      and declare only its token ``alive/<a>-<b>``: it speaks for its own agents and no others
+      (the server checks that a batch's rows are the group's count and its partial their sum);
+      it subscribes and receives as an agent does.
+
     The rules every agent shares (its subscriptions, what it receives) are one rule each with
-    all agent subjects, so the block grows by two rules per agent.
+    all agent subjects, so the block grows by two rules per agent (and per group).
 
     The server's own session inside the router is local: the ACL filters links only, so its
     puts reach the agents through the agents' egress rules.
@@ -274,6 +279,15 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
     for i, cn in enumerate(agents):
         acl.allow(cn, "ingress", ["put"], [K.agent_tree(i)])
         acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(i)])
+    groups = list(groups)
+    for a, b in groups:
+        if not 0 <= a <= b < n:
+            raise ConfigError("--groups", f"group {a}-{b}: expected a range a <= b of ids 0..{n - 1}")
+        acl.allow(group_role(a, b), "ingress", ["put"], [K.group_tree(a, b)])
+        acl.allow(group_role(a, b), "ingress", ["liveliness_token"], [K.alive(K.group_name(a, b))])
+    senders = {cn: [K.agent_tree(i)] for i, cn in enumerate(agents)}
+    senders.update({group_role(a, b): [K.group_tree(a, b)] for a, b in groups})
+    agents = agents + [group_role(a, b) for a, b in groups]
     acl.allow(agents, "ingress", ["declare_subscriber"], cloud_in)
     acl.allow(agents, "egress", ["put"], cloud_in)
     # The subscriptions to the agents' keys (the server's, the recorder's) must reach them:
@@ -282,10 +296,10 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
     acl.allow(agents, "egress", ["declare_subscriber"], [K.all])
     if server_remote:
         acl.allow(SERVER, "ingress", ["put"], K.server_trees)
-        acl.allow(SERVER, "ingress", ["declare_subscriber"], [K.agent_tree()])
+        acl.allow(SERVER, "ingress", ["declare_subscriber"], [K.agent_tree(), K.group_tree()])
         acl.allow(SERVER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                   [K.tree("alive")])
-        acl.allow(SERVER, "egress", ["put"], [K.agent_tree()])
+        acl.allow(SERVER, "egress", ["put"], [K.agent_tree(), K.group_tree()])
         acl.allow(SERVER, "egress", ["liveliness_token"], [K.tree("alive")])
         acl.allow(SERVER, "egress", ["declare_subscriber"],
                   K.server_trees)
@@ -296,7 +310,6 @@ def router_access_control(run: str, n: int, *, recorder: bool = True,
                   [K.tree("alive")])
         acl.allow(RECORDER, "egress", ["put"], everything)
         acl.allow(RECORDER, "egress", ["liveliness_token"], [K.tree("alive")])
-    senders = {cn: [K.agent_tree(i)] for i, cn in enumerate(agents)}
     if server_remote:
         senders[SERVER] = K.server_trees
     _cache_rules(acl, K, senders, recorder)
@@ -346,7 +359,8 @@ def consensus_router_access_control(run: str, neighbours: Mapping[int, Iterable[
       tokens, and receives only its neighbours' rounds and tokens;
     - it receives the subscriptions to its own keys (its neighbours', the broker's, a
       recorder's: write-side filtering, see the module docstring), and the broker's query for
-      its result (``agent/<i>/result``), on which alone it may declare a queryable and reply;
+      its result (``agent/<i>/result``), on which alone it may declare a queryable and reply,
+      and the broker's ``ctl/stop`` (when the run fails);
     - ``recorder``: as on the cloud server's router (:func:`router_access_control`).
 
     The broker's own session is local to the router: its subscriptions and its query are not
@@ -371,6 +385,8 @@ def consensus_router_access_control(run: str, neighbours: Mapping[int, Iterable[
         acl.allow(cn, "egress", ["query"], [result])
     acl.allow(agents, "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [K.tree("alive")])
     acl.allow(agents, "egress", ["declare_subscriber"], [K.all])
+    acl.allow(agents, "ingress", ["declare_subscriber"], [K.ctl("stop")])  # the broker's stop
+    acl.allow(agents, "egress", ["put"], [K.ctl("stop")])
     if recorder:
         acl.allow(RECORDER, "ingress", ["declare_subscriber"], [K.all])
         acl.allow(RECORDER, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],

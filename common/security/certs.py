@@ -22,7 +22,8 @@ from pathlib import Path
 
 from deepteams.common.errors import ConfigError
 
-__all__ = ["CA", "SERVER", "RECORDER", "agent_role", "roles", "cert_path", "key_path",
+__all__ = ["CA", "SERVER", "RECORDER", "agent_role", "group_role", "parse_groups", "roles", "cert_path",
+           "key_path",
            "generate", "DEFAULT_DAYS", "add_subcommand"]
 
 CA = "ca"
@@ -37,9 +38,37 @@ def agent_role(i: int) -> str:
     return f"agent-{int(i)}"
 
 
-def roles(n: int) -> list[str]:
-    """Every identity of a run of ``n`` agents, in the order the files are written."""
-    return [SERVER, RECORDER, *(agent_role(i) for i in range(n))]
+def group_role(a: int, b: int) -> str:
+    """The role of the batched group of agents a..b (agents/batch.py): one process, one identity."""
+    return f"group-{int(a)}-{int(b)}"
+
+
+def parse_groups(spec: str, n: int, option: str = "--groups") -> list[tuple[int, int]]:
+    """``"0-9,10-19"``: the groups a..b of a run of n agents (disjoint ranges of ids).
+
+    >>> parse_groups("0-9,10-19", 20)
+    [(0, 9), (10, 19)]
+    """
+    out: list[tuple[int, int]] = []
+    for item in (s.strip() for s in str(spec).split(",")):
+        a, dash, b = item.partition("-")
+        if not dash or not a.isdigit() or not b.isdigit():
+            raise ConfigError(option, f"{item!r}: expected a range a-b of agent ids, like 0-9")
+        lo, hi = int(a), int(b)
+        if not lo <= hi < n:
+            raise ConfigError(option, f"{item}: a group is a range a-b with a <= b of ids 0..{n - 1}")
+        out.append((lo, hi))
+    out.sort()
+    for (_, b1), (a2, _) in zip(out, out[1:], strict=False):
+        if a2 <= b1:
+            raise ConfigError(option, f"groups overlap at agent {a2}")
+    return out
+
+
+def roles(n: int, groups: Sequence[tuple[int, int]] = ()) -> list[str]:
+    """Every identity of a run of ``n`` agents (and its batched ``groups``), in the order the
+    files are written."""
+    return [SERVER, RECORDER, *(agent_role(i) for i in range(n)), *(group_role(a, b) for a, b in groups)]
 
 
 def cert_path(certs_dir: str | Path, role: str) -> Path:
@@ -85,7 +114,7 @@ def _write(path: Path, data: bytes, mode: int) -> None:
 
 
 def generate(certs_dir: str | Path, n: int, hosts: Sequence[str] = (), *,
-             days: int = DEFAULT_DAYS) -> list[Path]:
+             days: int = DEFAULT_DAYS, groups: Sequence[tuple[int, int]] = ()) -> list[Path]:
     """Write the CA and the certificates of every role; return the paths written.
 
     Raises ConfigError naming ``--n``, ``--host`` or ``DIR`` on bad input (nothing is written then).
@@ -96,7 +125,7 @@ def generate(certs_dir: str | Path, n: int, hosts: Sequence[str] = (), *,
         raise ConfigError("--days", f"expected a validity >= 1 day, found {days}")
     sans = _san_entries(hosts)
     directory = Path(certs_dir)
-    names = [CA, *roles(n)]
+    names = [CA, *roles(n, groups)]
     targets = [p for r in names for p in (cert_path(directory, r), key_path(directory, r))]
     existing = [p.name for p in targets if p.exists() or p.is_symlink()]
     if existing:
@@ -153,7 +182,7 @@ def generate(certs_dir: str | Path, n: int, hosts: Sequence[str] = (), *,
         _write(key_path(directory, CA), pem_key(ca_key), 0o600)
         written.append(key_path(directory, CA))
         aki = x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski)
-        for role in roles(n):
+        for role in roles(n, groups):
             key = ec.generate_private_key(ec.SECP256R1())
             cert = (
                 x509.CertificateBuilder()
@@ -185,11 +214,28 @@ def generate(certs_dir: str | Path, n: int, hosts: Sequence[str] = (), *,
     return written
 
 
+def cli_groups(args) -> list[tuple[int, int]]:
+    """The batched groups of ``--groups SPEC`` or ``--agents-per-process K`` (K > 1: the
+    consecutive groups of ``deepteams run``), for the commands that take them."""
+    spec, per = getattr(args, "groups", None), getattr(args, "agents_per_process", None) or 1
+    if spec and per > 1:
+        raise ConfigError("--groups", "give --groups or --agents-per-process, not both")
+    if spec:
+        return parse_groups(spec, args.n)
+    if per < 1:
+        raise ConfigError("--agents-per-process", f"expected an integer >= 1, found {per}")
+    if per == 1:
+        return []
+    return [(s, min(s + per, args.n) - 1) for s in range(0, args.n, per)]
+
+
 def cmd_certs(args) -> int:
-    written = generate(args.dir, args.n, args.host or ())
+    groups = cli_groups(args)
+    written = generate(args.dir, args.n, args.host or (), groups=groups)
     hosts = ", ".join((*DEFAULT_SANS, *(args.host or ())))
+    more = f", {len(groups)} groups" if groups else ""
     print(f"wrote a CA and {len(written) // 2 - 1} certificates (server, recorder, agent-0.."
-          f"agent-{args.n - 1}; names {hosts}) to {args.dir}")
+          f"agent-{args.n - 1}{more}; names {hosts}) to {args.dir}")
     return 0
 
 
@@ -204,6 +250,12 @@ def add_subcommand(sub) -> None:
     )
     p.add_argument("dir", metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--n", type=int, required=True, help="number of agents (one certificate each)")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                   help="also one certificate group-A-B per batched group of K consecutive agents "
+                        "(as deepteams run --agents-per-process K groups them)")
+    p.add_argument("--groups", metavar="SPEC",
+                   help="also one certificate per batched group of SPEC: ranges a-b, like 0-9,10-19 "
+                        "(the groups of each host's deepteams agent --ids ... --agents-per-process K)")
     p.add_argument("--host", action="append", metavar="HOST",
                    help="a further host name or IP address the certificates are valid for "
                         "(repeatable; the machines that listen, e.g. the server's address)")

@@ -47,7 +47,7 @@ def test_a_router_and_grouped_agents_reproduce_solve(tmp_path: Path, name: str, 
     ref = simulate(sc)
     # One group: its partial is the server's sum in agent order, bit for bit; several: the
     # partials' sum, another order of the same additions.
-    tol = 0.0 if K == n else 1e-12
+    tol = 0.0 if n == K else 1e-12
     np.testing.assert_allclose(res["x"], ref.x, rtol=0, atol=tol)
     np.testing.assert_allclose(res["u"], ref.u, rtol=0, atol=tol)
     for i in range(n):  # every agent's row of its group's result
@@ -78,3 +78,20 @@ def test_run_agents_per_process_is_exact_and_a_killed_group_restarts(tmp_path: P
     ref = simulate(load("example1-constrained", overrides={"team.n": 40, "team.T": 30}))
     with np.load(tmp_path / "trajectory.npz") as f:
         np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
+
+
+def test_secure_batched_groups_are_exact_and_one_identity_each(tmp_path: Path) -> None:
+    """deepteams run --secure --agents-per-process: a certificate per group, the router's access
+    control per group, the run equal to solve and the recording complete."""
+    from tests_agents_procs import run_json
+
+    summary = run_json("run", "example1-constrained", "--n", "12", "--steps", "10", "--secure",
+                       "--agents-per-process", "4", "--out", str(tmp_path))
+    assert summary["status"] == "finished" and summary["recording"]["complete"], summary
+    assert summary["dropped"] == 0
+    assert {p.name for p in (tmp_path / "certs").glob("group-*.pem")} == \
+        {"group-0-3.pem", "group-4-7.pem", "group-8-11.pem"}
+    ref = simulate(load("example1-constrained", overrides={"team.n": 12, "team.T": 10}))
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(f["u"], ref.u, rtol=0, atol=1e-9)

@@ -1,0 +1,105 @@
+"""A batched group is one identity (agents/batch.py): ``group-<a>-<b>`` speaks for its own agents
+only, and the cloud server sums a group's partial aggregate only if it is the sum of its rows.
+
+Both defences are shown first to fail without them: the router without its access control
+delivers group 0-3's forgeries on group 4-7's keys (and an agent's); the server without its
+check of the partial broadcasts the aggregate a lying group made up.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from sessions import STEP_S, Node
+
+from deepteams.agents.cli import main
+from deepteams.common.runtime.bus import free_endpoints
+from deepteams.common.security import router_access_control, tls_endpoint
+
+pytestmark = pytest.mark.processes
+
+RUN = "grp1"
+ROOT = f"deepteams/{RUN}"
+N = 8
+GROUPS = [(0, 3), (4, 7)]
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("grp") / "certs"
+    assert main(["certs", str(d), "--n", str(N), "--agents-per-process", "4"]) == 0
+    assert (d / "group-0-3.pem").exists() and (d / "group-4-7.key").exists()
+    return d
+
+
+def test_certs_for_groups_by_spec_and_bad_specs(tmp_path: Path, capsys) -> None:
+    assert main(["certs", str(tmp_path / "c"), "--n", "10", "--groups", "0-4,5-9"]) == 0
+    assert {p.name for p in (tmp_path / "c").glob("group-*.pem")} == {"group-0-4.pem", "group-5-9.pem"}
+    for spec, what in (("0-4,3-9", "overlap"), ("0-10", "ids 0..9"), ("4-2", "a <= b"), ("x", "range a-b")):
+        assert main(["certs", str(tmp_path / spec), "--n", "10", "--groups", spec]) == 2
+        err = capsys.readouterr().err
+        assert "--groups" in err and what in err, err
+        assert not (tmp_path / spec).exists()
+
+
+@pytest.mark.parametrize("acl", [True, False], ids=["defended", "undefended"])
+def test_group_0_3_cannot_speak_for_group_4_7_or_an_agent(certs, acl: bool) -> None:
+    (ep,) = [tls_endpoint(e) for e in free_endpoints(1)]
+    attack = [f"{ROOT}/group/4-7/batch", f"{ROOT}/group/4-7/register", f"{ROOT}/agent/5/state",
+              f"{ROOT}/group/0-7/batch"]
+    allowed = f"{ROOT}/group/0-3/batch"
+    with Node(mode="router", listen=[ep], certs=str(certs), role="server",
+              acl=router_access_control(RUN, N, groups=GROUPS) if acl else None) as server:
+        assert server.opened().startswith("OPEN")
+        for key in ("group/*/batch", "group/*/register", "agent/*/state"):
+            server.send(f"sub {ROOT}/{key}")
+        server.send(f"lsub {ROOT}/alive/*")
+        with Node(mode="client", connect=[ep], certs=str(certs), role="group-0-3") as attacker:
+            assert attacker.opened().startswith("OPEN")
+            attacker.send(f"sub {ROOT}/cloud/**")
+            attacker.send(f"token {ROOT}/alive/4-7")  # a forged token first ...
+            attacker.send(f"token {ROOT}/alive/0-3")  # ... then its own, on the same link
+            assert server.expect(lambda s: s == f"ALIVE {ROOT}/alive/0-3", STEP_S), server.lines
+            for k in range(40):  # bounded: until the sentinel (its own key) is through
+                for key in attack:
+                    attacker.send(f"put {key} attack{k}")
+                attacker.send(f"put {allowed} ok{k}")
+                if server.wait_new(lambda s: s.startswith(f"GOT {allowed} "), 0.25) or server.got(allowed):
+                    break
+            else:
+                pytest.fail("the group's own batch never arrived")
+            for key in attack:
+                attacker.send(f"put {key} final")
+            attacker.send(f"put {allowed} final")
+            assert server.expect(lambda s: s == f"GOT {allowed} final", STEP_S), server.lines
+            forged = {key: server.got(key, "final") for key in attack}
+            token = server.expect(lambda s: s == f"ALIVE {ROOT}/alive/4-7", 0) is not None
+    if acl:
+        assert not any(forged.values()) and not token, (forged, token)
+    else:  # the same puts without the access control all arrive: the check above can fail
+        assert all(forged.values()) and token, (forged, token)
+
+
+HOSTILE = Path(__file__).with_name("hostile_group.py")
+
+
+@pytest.mark.parametrize("check", [True, False], ids=["defended", "undefended"])
+def test_a_wrong_partial_is_refused_not_summed(tmp_path: Path, check: bool) -> None:
+    """A real server and a group (a real Zenoh client) that reports true rows with a partial
+    ten times their sum: the aggregate broadcast is the lie's without the check; with it the
+    batch is dropped (named) and the lie never reaches a deep state."""
+    p = subprocess.run([sys.executable, str(HOSTILE), str(tmp_path), json.dumps(check)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert got["deeps"], got  # the server broadcast something either way
+    lied = [d for d in got["deeps"] if abs(d["X"] - got["lie"]) < 1e-9]
+    if check:
+        assert not lied, got
+        assert any("partial aggregate" in r for r in got["drop_reasons"]), got
+    else:
+        assert lied and lied[0]["step"] == 0, got
