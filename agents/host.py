@@ -13,7 +13,9 @@ interrupted.
 broker's): its agents are consensus peers (consensus/node.py), each a client of the router of
 ``deepteams broker --mode consensus`` at ``--connect``, through which every round goes, to a
 neighbour on this host too (deepteams.broker.collector); a crashed peer is restarted from its
-journal and rejoins its neighbours exactly, as under ``deepteams run --mode consensus``.
+journal and rejoins its neighbours exactly, as under ``deepteams run --mode consensus``. When
+the broker stops the run (a peer lost for good, on any host), the peers end as ``stopped`` and
+this command exits 1 saying so.
 
 >>> parse_ids("0,3,5-7", 10)
 [0, 3, 5, 6, 7]
@@ -106,6 +108,19 @@ def consensus_peer(sc: Scenario, i: int, run: str, connect: str, cfg, *, out: Pa
     return lambda resume=False: run_node(dataclasses.replace(opts, resume=resume))
 
 
+def _stopped(o: HostOptions) -> list[tuple[int, str]]:
+    """This host's consensus peers that ended on the broker's stop: (agent, status)."""
+    from deepteams.common.runtime.views import result_of
+
+    found = []
+    for i in o.ids:
+        res = result_of(o.out, i)
+        status = str(res["meta"].get("status", "")) if res is not None else ""
+        if status.startswith("stopped"):
+            found.append((i, status))
+    return found
+
+
 def run_host(o: HostOptions) -> int:
     if o.agents_per_process > 1 and (o.certs is not None or o.mode == "consensus"):
         raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode "
@@ -187,6 +202,12 @@ def _host(o: HostOptions, structure, templates, topology) -> int:
         return 128 + int(interrupted["signal"])
     if failure:
         print(f"deepteams agent: {who}: {failure}", file=sys.stderr)
+        return 1
+    stopped = _stopped(o) if o.mode == "consensus" else []
+    if stopped:  # the broker ended the run (a peer lost for good elsewhere, say): not finished
+        i, status = stopped[0]
+        print(f"deepteams agent: {who}: agent {i} {status} (by the broker; {len(stopped)} stopped)",
+              file=sys.stderr)
         return 1
     print(f"{who} finished ({restarts} restart{'s' if restarts != 1 else ''}); journals in {o.out / 'state'}")
     return 0

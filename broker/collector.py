@@ -16,8 +16,12 @@ summary and trajectory are then those of ``deepteams run`` (agents/summary.py: t
 function builds both), plus what only the broker knows (``consensus``, ``collected``).
 
 The broker ends when it has all n results (exit 0), when SIGINT/SIGTERM stop it (3), or with
-exit 1 when a peer has not appeared within ``--register-timeout`` or no peer has sent
-anything for that long (its summary then names the agents whose results are missing).
+exit 1 when a peer has not appeared within ``--register-timeout``, when one left (its
+liveliness token gone: lost for good on its host, or cut off longer than Zenoh's lease) without
+its result and did not come back within that time, or when no peer has sent anything for that
+long; its summary then names them. Whenever it ends without all results it sends ``ctl/stop``
+with the reason: every peer still running ends as ``stopped: <reason>`` (exit 0, its host then
+exits 1 saying so) instead of waiting ``--round-timeout`` for every round of a lost neighbour.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import zenoh
 
 from deepteams.common.errors import ProtocolError, RunError
 from deepteams.common.model.scenario import Scenario
-from deepteams.common.runtime.bus import Inbox, make_config, open_session
+from deepteams.common.runtime.bus import Inbox, Outbox, make_config, open_session
 from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.journal import Journal
 from deepteams.common.runtime.rundir import RunDir
@@ -50,7 +54,7 @@ from deepteams.common.security import (
 )
 from deepteams.common.security.certs import SERVER
 from deepteams.common.structures import TeamStructure, structure_of
-from deepteams.common.wire import Keys, Report, decode
+from deepteams.common.wire import CLOUD, Control, Keys, Report, decode
 from deepteams.consensus.node import RESULT_LIMIT, result_key
 from deepteams.consensus.protocol import ConsensusConfig, Topology, build_topology
 
@@ -135,7 +139,9 @@ class Collector:
         self.subs = [self.inbox.subscribe(session, self.keys.all_reports, "report"),
                      self.inbox.subscribe(session, self.keys.all_states, "state"),
                      self.inbox.liveliness(session, self.keys.all_alive)]
+        self.outbox = Outbox(session, CLOUD, cache=0)
         self.seen: set[int] = set()
+        self.gone: dict[int, float] = {}  # a peer whose token went, without its result: since when
         self.reported: set[int] = set()
         self.results: set[int] = set()
         self.asked: dict[int, float] = {}
@@ -180,6 +186,10 @@ class Collector:
             return
         if tag == "alive":
             self.seen.add(i)
+            self.gone.pop(i, None)
+        elif tag == "gone":
+            if i not in self.results:
+                self.gone.setdefault(i, time.monotonic())
         elif tag == "report":
             try:
                 decode(payload, self.st.shapes, expect=Report, sender=i)
@@ -212,19 +222,32 @@ class Collector:
             missing = sorted(set(range(self.n)) - self.results)
             if len(self.seen) < self.n and now - t_start > limit:
                 absent = sorted(set(range(self.n)) - self.seen)
-                raise RunError(f"agents {_ids(absent)} never appeared within {limit:g} s "
+                raise RunError(f"{_agents(absent)} never appeared within {limit:g} s "
                                "(--register-timeout)")
+            away = sorted(i for i, t in self.gone.items() if i not in self.results and now - t > limit)
+            if away:  # lost for good on its host (or cut off): the run cannot be exact any more
+                raise RunError(f"{_agents(away)} left the run without a result and did not come "
+                               f"back within {limit:g} s (--register-timeout)")
             if now - last_heard > limit:
                 raise RunError(f"no peer has sent anything for {limit:g} s; results missing for "
-                               f"agents {_ids(missing)}")
+                               f"{_agents(missing)}")
+
+    def stop(self, reason: str) -> None:
+        """Tell every peer the run is over (ctl/stop): they end as stopped, not crashed."""
+        key = self.keys.ctl("stop")
+        self.outbox.put(key, Control(CLOUD, -1, self.outbox.next_seq(key), time.time_ns(), reason=reason))
+        time.sleep(0.2)  # the stop leaves before the router closes
 
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
+        self.outbox.close()
 
 
-def _ids(ids: list[int]) -> str:
-    return ", ".join(map(str, ids[:20])) + (f" (and {len(ids) - 20} more)" if len(ids) > 20 else "")
+def _agents(ids: list[int]) -> str:
+    """``agent 2``, ``agents 0, 1, 3`` (the first 20, and how many more)."""
+    listed = ", ".join(map(str, ids[:20])) + (f" (and {len(ids) - 20} more)" if len(ids) > 20 else "")
+    return f"agent{'s' if len(ids) != 1 else ''} {listed}"
 
 
 def collect(o: CollectorOptions) -> int:
@@ -257,8 +280,10 @@ def collect(o: CollectorOptions) -> int:
                 c.run()
             except _Stop:
                 status, code = "interrupted", 3
+                c.stop("interrupted")
             except RunError as exc:
                 status, failure, code = "failed", str(exc), 1
+                c.stop(f"failed: {exc}")
             finally:
                 for sig, handler in old.items():
                     signal.signal(sig, handler)

@@ -14,7 +14,8 @@ probably because that thread then waits for the GIL while the main thread holds 
 every sample behind it waits too.
 
 Items are ``(j, payload)`` for a round message of neighbour ``j``, and ``("alive", key)``,
-``("gone", key)`` or ``("wake", "")`` otherwise.
+``("gone", key)``, ``("stop", payload)`` (the broker's ctl/stop across hosts) or ``("wake", "")``
+otherwise.
 """
 
 from __future__ import annotations
@@ -68,6 +69,15 @@ class RoundMailbox:
             push(("alive" if alive else "gone", str(sample.key_expr)))
 
         return session.liveliness().declare_subscriber(key, on_token, history=True)
+
+    def control(self, session: zenoh.Session, key: str):
+        """The broker's run control on ``key``: ``("stop", payload)`` items (rare: signalled at once)."""
+        push = self._push
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            push(("stop", sample.payload.to_bytes()))
+
+        return session.declare_subscriber(key, on_sample)
 
     def wake(self) -> None:
         self._push(("wake", ""))

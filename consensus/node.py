@@ -71,7 +71,17 @@ from deepteams.common.runtime.views import (
 from deepteams.common.security import peer_access_control, secure_config, tls_endpoint
 from deepteams.common.security.certs import agent_role
 from deepteams.common.structures import AgentLaw, TeamStructure, structure_of
-from deepteams.common.wire import Keys, Register, Round, State, decode_round, encode_round
+from deepteams.common.wire import (
+    CLOUD,
+    Control,
+    Keys,
+    Register,
+    Round,
+    State,
+    decode,
+    decode_round,
+    encode_round,
+)
 from deepteams.consensus.flood import run_flood
 from deepteams.consensus.iterate import chebyshev_omegas
 from deepteams.consensus.mailbox import RoundMailbox
@@ -158,6 +168,7 @@ class Node:
         if journal is not None:  # a restart continues the counts (and sequence numbers) per key
             self.out.persist(journal, resume=resume)
         self.stop = False
+        self.stopped: str | None = None  # the broker's ctl/stop reason (across hosts)
         self.buffer: dict[tuple[int, int], dict[int, tuple[float, ...]]] = {}
         self.last: dict[int, tuple[float, ...]] = {}
         self.gone: set[int] = set()
@@ -167,6 +178,8 @@ class Node:
         self.answered: dict[int, tuple[int, int]] = {}  # neighbour -> (step, rejoin requests answered)
         self.subs = [self.inbox.subscribe(session, self.keys.round(j), j) for j in self.nbrs]
         self.subs.append(self.inbox.liveliness(session, self.keys.all_alive))
+        if opts.router:  # across hosts: the broker stops the run when it fails (a peer lost for good)
+            self.subs.append(self.inbox.control(session, self.keys.ctl("stop")))
         self.present: set[int] = set()
         self.sent: dict[tuple[int, int], list[tuple[float, ...]]] = {}  # this and the last step's rounds
         # registration flood messages: (step, round) -> sender -> chunk -> z
@@ -183,6 +196,15 @@ class Node:
         tag, payload = item
         if type(tag) is int:  # a round message of neighbour tag
             self._round(tag, payload)
+            return
+        if tag == "stop":
+            try:
+                c = decode(payload, expect=Control, sender=CLOUD)
+            except ProtocolError:
+                self.dropped += 1
+                return
+            self.stopped = c.reason or "stopped"
+            self.stop = True
             return
         if tag in ("alive", "gone"):
             key = payload
@@ -497,7 +519,10 @@ def run_node(opts: NodeOptions) -> int:
                     X[k + 1] = plant.x
             status = "finished"
         except _Stopped:
-            status, code = "interrupted", 3
+            if node.stopped is not None:  # the broker's stop: the run is over, not this peer broken
+                status = f"stopped: {node.stopped}"
+            else:
+                status, code = "interrupted", 3
         except TimeoutError as exc:
             status, code = f"failed: {exc}", 1
         send_report(out, keys.report(i), i, steps)

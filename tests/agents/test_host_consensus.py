@@ -2,8 +2,8 @@
 two host commands on loopback, each with its own --out, every round through the broker's
 router. A peer killed -9 on one host is restarted from its journal there and the broker's
 outputs (from the peers' results, received over Zenoh) stay exact; without restarts the host
-fails naming it. Bad consensus options exit 2 naming the flag; a broker whose peers never
-come exits 1 naming them instead of waiting for ever."""
+fails naming it and the broker stops the run everywhere. Bad consensus options exit 2 naming
+the flag; a broker whose peers never come exits 1 naming them instead of waiting for ever."""
 
 from __future__ import annotations
 
@@ -29,10 +29,12 @@ SC = ["example1-constrained", "--n", str(N), "--steps", str(T)]
 CONSENSUS = ["--mode", "consensus", "--topology", "ring", "--rounds", str(K)]
 
 
-def _team(tmp_path: Path, *host_args: str) -> tuple[Launched, Launched, Launched, Path]:
+def _team(tmp_path: Path, *host_args: str, broker_args: tuple[str, ...] = ()) -> tuple[
+        Launched, Launched, Launched, Path]:
     ep = free_endpoint()
     run = ["--run", "ring"]
-    broker = Launched("broker", *SC, *CONSENSUS, *run, "--listen", ep, "--out", str(tmp_path / "cloud"))
+    broker = Launched("broker", *SC, *CONSENSUS, *run, "--listen", ep, "--out", str(tmp_path / "cloud"),
+                      *broker_args)
     host = ["agent", *SC, *CONSENSUS, *run, "--connect", ep]
     a = Launched(*host, "--ids", "0-3", "--out", str(tmp_path / "a"), *host_args)
     b = Launched(*host, "--ids", "4-7", "--out", str(tmp_path / "b"))
@@ -75,15 +77,27 @@ def test_a_killed_peer_is_restarted_on_its_host_and_the_broker_output_is_exact(t
     assert summary["cost"] == pytest.approx(twin.cost, rel=1e-9)
 
 
-def test_without_restarts_the_host_of_a_killed_peer_fails_naming_it(tmp_path: Path) -> None:
-    broker, a, b, _ = _team(tmp_path, "--restarts", "0")
+def test_a_peer_lost_for_good_fails_its_host_and_the_broker_stops_the_others(tmp_path: Path) -> None:
+    """Without restarts the killed peer's host fails naming it (and stops its other peers); the
+    broker gives them --register-timeout to come back, then fails naming them and stops host B's
+    peers, which would otherwise wait --round-timeout (5 s) for each of their remaining rounds
+    with a lost neighbour (about 170 steps x 6 rounds here)."""
+    broker, a, b, cloud = _team(tmp_path, "--restarts", "0", broker_args=("--register-timeout", "8"))
     try:
         _kill_once_stepping(tmp_path / "a", 2)
-        code, _, err = a.wait(120)
+        code_a, _, err_a = a.wait(120)
+        code, _, err = broker.wait(60)
+        code_b, _, err_b = b.wait(60)
     finally:
         for p in (a, b, broker):
             p.close()
-    assert code == 1 and "agent 2 exited with code -9" in err, err[-2000:]
+    assert code_a == 1 and "agent 2 exited with code -9" in err_a, err_a[-2000:]
+    # Agent 2 first: host A's other peers went a moment later (host A stopped them on failing).
+    assert code == 1 and "agent 2 left the run without a result" in err, err[-2000:]
+    assert code_b == 1 and "stopped: failed: agent 2 left the run" in err_b, err_b[-2000:]
+    summary = json.loads((cloud / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["cost"] is None
+    assert summary["agents_reporting"] == 0  # host B's peers were stopped: no result is a finished one
 
 
 def test_a_broker_whose_peers_never_come_fails_naming_them(tmp_path: Path) -> None:
