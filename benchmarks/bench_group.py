@@ -1,56 +1,87 @@
-"""Grouped agents at scale: n agents in groups of K per process against deepteams solve.
+"""Batched groups at scale: ``deepteams run --agents-per-process K`` against ``deepteams solve``.
 
-    .venv/bin/python benchmarks/bench_group.py [--n 10000] [--per-process 500] [--steps 5]
+    .venv/bin/python benchmarks/bench_group.py [--cases 10000:500:20 100000:5000:10] [--pairs 2]
 
-Forks the cloud server and ceil(n / K) group processes (agents/group.py, broadcast mode), and
-prints the wall time from the first fork to the last exit, beside the time of ``deepteams solve``
-for the same scenario in this run (the baseline), and the largest |run - solve| of x and u; then
-the stepping phase's time (the server's ``stepping_s``), its stragglers, and the CPU time of all
-the run's processes (less noisy than wall time on a shared machine).
+For each case n:K:T, alternated ``--pairs`` times in one period (this machine is noisy): the
+in-process simulator (``deepteams solve``'s ``simulate``, one core) timed as T / its wall time,
+then the distributed run with recording on (the server, the recorder and ceil(n / K) group
+processes on all cores), its steps per second from its summary (T / the stepping phase).
+Prints both, their ratio (issue 27's goals: >= 0.7 at n = 10^4, >= 1.0 at n = 10^5), the largest
+|run - solve| of x and u, whether the recording is complete, ``deepteams analyze``'s history
+violations and missing states, and the CPU per agent step of the groups and of the server.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from deepteams.agents.group import run_grouped_team
-from deepteams.common.model.scenario import load
-from deepteams.common.simulate import simulate
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def solve_rate(n: int, T: int, scenario: str) -> tuple[float, object]:
+    from deepteams.common.model.scenario import load
+    from deepteams.common.simulate import simulate
+
+    sc = load(scenario, overrides={"team.n": n, "team.T": T})
+    t = time.perf_counter()
+    ref = simulate(sc)
+    return T / (time.perf_counter() - t), ref
+
+
+def run_case(n: int, K: int, T: int, scenario: str, out: Path) -> dict:
+    cmd = [sys.executable, "-m", "deepteams.agents.cli", "run", scenario, "--n", str(n), "--steps", str(T),
+           "--agents-per-process", str(K), "--out", str(out), "--json", "--no-progress"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    if p.returncode != 0:
+        return {"error": p.stderr[-500:]}
+    summary = json.loads(p.stdout)
+    a = subprocess.run([sys.executable, "-m", "deepteams.agents.cli", "analyze", str(out / "run.mcap"),
+                        "--json"], capture_output=True, text=True, timeout=1800)
+    analysis = json.loads(a.stdout) if a.returncode == 0 else {}
+    return {"summary": summary, "analysis": analysis}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenario", default="example1-constrained")
-    ap.add_argument("--n", type=int, default=10_000)
-    ap.add_argument("--per-process", type=int, default=500)
-    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--cases", nargs="+", default=["10000:500:20", "100000:5000:10"])
+    ap.add_argument("--pairs", type=int, default=2)
     args = ap.parse_args()
-    sc = load(args.scenario, overrides={"team.n": args.n, "team.T": args.steps})
-    t = time.perf_counter()
-    ref = simulate(sc)
-    solve_s = time.perf_counter() - t
-    with tempfile.TemporaryDirectory() as out:
-        res = run_grouped_team(sc, args.per_process, out)
-        served = Path(out) / "broker.json"
-        broker = json.loads(served.read_text()) if served.exists() else {}
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    err = max(float(np.nanmax(np.abs(res["x"] - ref.x))), float(np.nanmax(np.abs(res["u"] - ref.u))))
-    ok = res["server_code"] == 0 and set(res["group_codes"]) == {0} and np.isfinite(res["x"]).all()
-    print(f"n={args.n} K={args.per_process} T={args.steps}: grouped run {res['wall_s']:.1f} s "
-          f"({len(res['group_codes'])} processes, {'ok' if ok else 'FAILED'}), solve {solve_s:.2f} s "
-          f"(ratio {res['wall_s'] / solve_s:.0f}x); max |run - solve| = {err:.3g} (goal: <= 1e-9 "
-          f"in <= 120 s)")
-    print(f"  stepping {broker.get('stepping_s', float('nan')):.1f} s, stragglers "
-          f"{broker.get('stragglers', '?')}, CPU of all processes {ru.ru_utime + ru.ru_stime:.1f} s")
-    if not ok:
-        print(f"  exit codes: server {res['server_code']}, groups {res['group_codes']}")
+    for case in args.cases:
+        n, K, T = (int(v) for v in case.split(":"))
+        for pair in range(args.pairs):
+            rate, ref = solve_rate(n, T, args.scenario)
+            with tempfile.TemporaryDirectory() as tmp:
+                got = run_case(n, K, T, args.scenario, Path(tmp) / "run")
+                if "error" in got:
+                    print(f"n={n} K={K} T={T} pair {pair}: run FAILED: {got['error']}")
+                    continue
+                s, an = got["summary"], got["analysis"]
+                with np.load(Path(tmp) / "run" / "trajectory.npz") as z:
+                    err = max(float(np.max(np.abs(z["x"] - ref.x))), float(np.max(np.abs(z["u"] - ref.u))))
+            ratio = s["steps_per_s"] / rate
+            rec = s.get("recording", {})
+            cons = an.get("consistency", {})
+            cpu = s["cpu_per_agent_step_us"]
+            server = s.get("server", {})
+            print(f"n={n} K={K} T={T} pair {pair}: solve {rate:.2f} steps/s, "
+                  f"run {s['steps_per_s']:.2f} steps/s "
+                  f"-> ratio {ratio:.2f}; max |run - solve| {err:.2g}; recording complete "
+                  f"{rec.get('complete')} ({rec.get('written')} messages, missing {rec.get('missing')}); "
+                  f"analyze: violations {cons.get('violations')}, states missing {an.get('states_missing')}; "
+                  f"groups' CPU per agent step {sum(cpu.values()):.1f} us (solve {cpu['solve']:.1f}), "
+                  f"server {server.get('cpu_per_agent_step_us') or float('nan'):.2f} us; "
+                  f"launch {s.get('launch_s') or float('nan'):.1f} s, "
+                  f"wall {s.get('wall_s') or float('nan'):.1f} s")
 
 
 if __name__ == "__main__":
