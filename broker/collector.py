@@ -11,9 +11,11 @@ The outputs come from the peers over Zenoh, not from files: when peer i's closin
 arrives, the broker asks for its result (a query on ``agent/<i>/result``, answered by the peer
 before it closes: its trajectory, the estimates it acted on and its counters, the record its
 own journal keeps), asking again every :data:`RETRY_S` until it has it. Each result is checked
-(size, shapes, the agent it names) and kept as that agent's result in ``--out``/state, and the
-summary and trajectory are then those of ``deepteams run`` (agents/summary.py: the same
-function builds both), plus what only the broker knows (``consensus``, ``collected``).
+(size, shapes, the agent it names, the consensus options it ran: ``fingerprint``) and kept as
+that agent's result in ``--out``/state, and the summary and trajectory are then those of
+``deepteams run`` (agents/summary.py: the same function builds both), plus what only the broker
+knows (``consensus``, ``collected``). A peer that ran other options than the broker's (another
+graph, K or acceleration: a host given other flags) fails the run, named.
 
 The broker ends when it has all n results (exit 0), when SIGINT/SIGTERM stop it (3), or with
 exit 1 when a peer has not appeared within ``--register-timeout``, when one left (its
@@ -56,7 +58,7 @@ from deepteams.common.security.certs import SERVER
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import CLOUD, Control, Keys, Report, decode
 from deepteams.consensus.node import RESULT_LIMIT, result_key
-from deepteams.consensus.protocol import ConsensusConfig, Topology, build_topology
+from deepteams.consensus.protocol import ConsensusConfig, Topology, build_topology, fingerprint
 
 __all__ = ["CollectorOptions", "collect", "collector_config", "check_result", "RETRY_S"]
 
@@ -130,8 +132,11 @@ class _Stop(Exception):
 class Collector:
     """The results of the run's n peers, received over the session into ``out``/state."""
 
-    def __init__(self, o: CollectorOptions, st: TeamStructure, session: zenoh.Session, out: Path) -> None:
+    def __init__(self, o: CollectorOptions, st: TeamStructure, session: zenoh.Session, out: Path,
+                 topo: Topology) -> None:
         self.o, self.st, self.session, self.out = o, st, session, out
+        self.fingerprint = fingerprint(topo, o.consensus.accel)
+        self.mismatched: list[int] = []  # peers whose result says they ran other consensus options
         self.n = st.sc.n
         self.keys = Keys(o.run)
         self.inbox = Inbox()
@@ -167,6 +172,8 @@ class Collector:
         except ProtocolError as exc:
             self.rejected.append(str(exc))
             return
+        if meta.get("consensus") != self.fingerprint:
+            self.mismatched.append(i)
         journal = Journal(RunDir(self.out).agent(i), self.o.run, fresh=True)
         try:
             note_result(journal, i, x, u, xhat, meta)
@@ -269,7 +276,7 @@ def collect(o: CollectorOptions) -> int:
         t0 = time.time()
         status, failure, code = "finished", None, 0
         with open_session(conf, "consensus broker") as session:
-            c = Collector(o, st, session, out)
+            c = Collector(o, st, session, out, topo)
 
             def on_signal(signum, _frame) -> None:
                 c.stopping = True
@@ -278,6 +285,10 @@ def collect(o: CollectorOptions) -> int:
             old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
             try:
                 c.run()
+                if c.mismatched:
+                    raise RunError(f"{_agents(sorted(c.mismatched))} ran other consensus options (graph, "
+                                   "weights, rounds or acceleration) than this broker's: give every host "
+                                   "and the broker the same")
             except _Stop:
                 status, code = "interrupted", 3
                 c.stop("interrupted")
@@ -298,7 +309,7 @@ def collect(o: CollectorOptions) -> int:
                           "accel": o.consensus.accel, "rounds": topo.rounds, "rho": topo.rho,
                           "edges": len(topo.edges()), "links": "through this router"},
             "collected": {"results": len(c.results), "reports": len(c.reported),
-                          "rejected": c.rejected[:20]},
+                          "rejected": c.rejected[:20], "other_options": sorted(c.mismatched)},
             "recording": None,
             "wall_s": time.time() - t0,
         })

@@ -85,7 +85,7 @@ from deepteams.common.wire import (
 from deepteams.consensus.flood import run_flood
 from deepteams.consensus.iterate import chebyshev_omegas
 from deepteams.consensus.mailbox import RoundMailbox
-from deepteams.consensus.protocol import Topology
+from deepteams.consensus.protocol import Topology, fingerprint
 
 __all__ = ["NodeOptions", "run_node", "result_key", "result_bytes", "RESULT_LIMIT"]
 
@@ -531,7 +531,8 @@ def run_node(opts: NodeOptions) -> int:
             return {"agent": i, "steps": steps, "status": status, "max_slack": max_slack,
                     "dropped": node.dropped, "late": node.late, "solve_ns": solve_ns, "msg_ns": msg_ns,
                     "cpu_ns": time.process_time_ns() - cpu0, "registered_at": registered_at,
-                    "finished_at": time.time(), "degree": len(topo.neighbors(i)), **out.counters()}
+                    "finished_at": time.time(), "degree": len(topo.neighbors(i)),
+                    "consensus": fingerprint(topo, opts.accel), **out.counters()}
 
         result = None
         noted = bool(opts.router) and status == "finished"

@@ -17,7 +17,7 @@ from deepteams.common.errors import ConfigError
 from deepteams.common.model import graphs
 from deepteams.consensus import analysis, iterate, weights
 
-__all__ = ["ConsensusConfig", "Topology", "build_topology", "ConsensusEstimator"]
+__all__ = ["ConsensusConfig", "Topology", "build_topology", "ConsensusEstimator", "fingerprint"]
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,19 @@ def build_topology(cfg: ConsensusConfig, n: int, positions: np.ndarray, seed: in
     diameter = _diameter(adj)
     return Topology(adj=adj, W=W, rho=rho, rounds=K, registration_rounds=max(diameter, 1),
                     diameter=diameter)
+
+
+def fingerprint(topo: Topology, accel: str | None) -> str:
+    """What fixes a consensus run's numbers (the graph, its weights, K, the acceleration), in 16
+    hex digits: every peer of a run across hosts puts it in its result and the broker compares
+    it with its own (hosts given other options than the broker's)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(topo.adj, dtype=bool).tobytes())
+    h.update(np.ascontiguousarray(topo.W, dtype=float).tobytes())
+    h.update(f"{topo.adj.shape[0]}|{topo.rounds}|{topo.registration_rounds}|{accel or 'none'}".encode())
+    return h.hexdigest()[:16]
 
 
 class ConsensusEstimator:

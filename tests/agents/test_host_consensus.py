@@ -112,6 +112,27 @@ def test_a_broker_whose_peers_never_come_fails_naming_them(tmp_path: Path) -> No
     assert summary["status"] == "failed" and summary["cost"] is None and "never appeared" in summary["error"]
 
 
+def test_a_host_given_other_consensus_options_fails_the_broker_naming_its_agents(tmp_path: Path) -> None:
+    """Host B runs K = 5 where the broker and host A run K = 6 (short round timeouts: the run
+    goes on, inexact). Each result says which options it ran: the broker fails naming 4-7."""
+    ep = free_endpoint()
+    short = [*SC[:-1], "20", "--run", "mixed", "--round-timeout", "0.05"]  # T = 20
+    broker = Launched("broker", *short, *CONSENSUS, "--listen", ep, "--out", str(tmp_path / "cloud"))
+    a = Launched("agent", *short, *CONSENSUS, "--connect", ep, "--ids", "0-3", "--out", str(tmp_path / "a"))
+    b = Launched("agent", *short, *CONSENSUS[:-1], str(K - 1), "--connect", ep, "--ids", "4-7",
+                 "--out", str(tmp_path / "b"))
+    try:
+        code, _, err = broker.wait(120)
+        codes = (a.wait(60)[0], b.wait(60)[0])
+    finally:
+        for p in (a, b, broker):
+            p.close()
+    assert code == 1 and "agents 4, 5, 6, 7 ran other consensus options" in err, err[-2000:]
+    assert codes == (0, 0)  # each host ran what it was told
+    summary = json.loads((tmp_path / "cloud" / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["collected"]["other_options"] == [4, 5, 6, 7]
+
+
 @pytest.mark.parametrize(("args", "flag"), [
     (["broker", *SC, "--run", "r", "--mode", "consensus"], "--rounds"),
     (["agent", *SC, "--run", "r", "--ids", "0-3", "--mode", "consensus"], "--rounds"),
