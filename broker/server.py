@@ -472,10 +472,9 @@ class Broker:
         return a, b
 
     def on_batch(self, key: str, payload: bytes) -> Batch | None:
-        """A valid Batch of a registered group (its rows kept for --out), else None (dropped).
-        Its partial aggregate must be the sum of its rows' contributions under the loadings
-        the group registered: a wrong one is refused, not summed."""
-        sc, m = self.sc, self.st.m
+        """A well-formed Batch of a registered group, else None (dropped); its partial is
+        checked, and its rows kept for --out, by :meth:`take_batch`."""
+        sc = self.sc
         try:
             group = self.keys.group_of(key)
             if group is None:
@@ -487,35 +486,59 @@ class Broker:
                 raise ProtocolError(f"a batch of agents {a}-{b}, not a registered group")
             if bt.count != K:
                 raise ProtocolError(f"batch: count {bt.count} for the {K} agents {a}-{b}")
-            x = packed(bt.x, K, sc.d_x, "x")
-            up = packed(bt.u_prev, K, sc.d_u, "u_prev")
-            P = rows(bt.partial, m, sc.d_x, "partial")
-            C = self.group_C[a]
-            terms = C[:, :, None] * x[:, None, :]
-            # The group's sum, to rounding (another machine's numpy may add in another order).
-            off = np.abs(terms.sum(axis=0) - P) > 1e-9 * (1.0 + np.abs(terms).sum(axis=0))
-            if self.opts.check_partials and off.any():
-                raise ProtocolError("partial aggregate not the sum of its rows' contributions: "
-                                    f"agents {a}-{b}, step {bt.step}")
+            packed(bt.x, K, sc.d_x, "x")
+            packed(bt.u_prev, K, sc.d_u, "u_prev")
+            rows(bt.partial, self.st.m, sc.d_x, "partial")
         except ProtocolError as exc:
             self.drop(exc)
             return None
         self.max_slack = max(self.max_slack, bt.slack)
+        return bt
+
+    def take_batch(self, bt: Batch, have: np.ndarray | None = None) -> str:
+        """Group bt.sender's batch: "held" while the group's registration of the batch's phase
+        has not come (its loadings, to check the partial with, are new then), "dropped" when its
+        partial aggregate is not the sum of its rows' contributions under those loadings (a
+        wrong one is refused, not summed), else "taken": its rows kept for --out and, with
+        ``have`` (the step being collected), its partial and rows count; "stale" for a repeat
+        of a step before the group's latest loadings (no longer checkable, not used)."""
+        sc, a = self.sc, bt.sender
+        b = self.groups.get(a)
+        if b is None:
+            self.drop(ProtocolError(f"a batch of agents {a}-?, not a registered group"))
+            return "dropped"
+        phase = sc.phase_index(max(bt.step, 0))
+        if int(self.reg_epoch[a]) < phase:
+            return "held"
+        if int(self.reg_epoch[a]) > phase:  # a repeat from before the group's new loadings
+            return "stale"
+        K = b - a + 1
+        x = packed(bt.x, K, sc.d_x, "x")
+        P = rows(bt.partial, self.st.m, sc.d_x, "partial")
+        terms = self.group_C[a][:, :, None] * x[:, None, :]
+        # The group's sum, to rounding (another machine's numpy may add in another order).
+        off = np.abs(terms.sum(axis=0) - P) > 1e-9 * (1.0 + np.abs(terms).sum(axis=0))
+        if self.opts.check_partials and off.any():
+            self.drop(ProtocolError("partial aggregate not the sum of its rows' contributions: "
+                                    f"agents {a}-{b}, step {bt.step}"))
+            return "dropped"
         if 0 <= bt.step < sc.T:
             new = ~self.seen[bt.step, a:b + 1]
             self.seen[bt.step, a:b + 1] = True
             self.x[bt.step, a:b + 1][new] = x[new]
             if bt.step > 0:
-                self.u[bt.step - 1, a:b + 1][new] = up[new]
-        return bt
+                self.u[bt.step - 1, a:b + 1][new] = packed(bt.u_prev, K, sc.d_u, "u_prev")[new]
+        if have is not None:
+            self.partials[a] = P
+            self.group_rows[a] = x
+            have[a:b + 1] = True
+        return "taken"
 
-    def take_batch(self, bt: Batch, have: np.ndarray) -> None:
-        """Group bt.sender's batch of the step being collected: its partial and rows count."""
-        a = bt.sender
-        b = self.groups[a]
-        self.partials[a] = rows(bt.partial, self.st.m, self.sc.d_x, "partial")
-        self.group_rows[a] = packed(bt.x, b - a + 1, self.sc.d_x, "x")
-        have[a:b + 1] = True
+    def take_held(self, k: int, have: np.ndarray) -> None:
+        """The held batches of step k that can be taken now (earlier steps': forgotten)."""
+        for (j, a), bt in list(self.held_batches.items()):
+            if j < k or (j == k and self.take_batch(bt, have) != "held"):
+                del self.held_batches[(j, a)]
 
     def aggregate(self, contrib: np.ndarray, present: list[int]) -> np.ndarray:
         """X of the agents present: their contributions summed in agent order, bit for bit
@@ -662,11 +685,7 @@ class Broker:
                     have[i] = True
                 if j <= k:
                     del self.held[(j, i)]
-            for (j, a), bt in list(self.held_batches.items()):
-                if j == k and a in self.groups:
-                    self.take_batch(bt, have)
-                if j <= k:
-                    del self.held_batches[(j, a)]
+            self.take_held(k, have)
             self.check_lost()
             # Every agent present, also one whose process died: its restart resumes where it
             # was, and waiting for it (up to the step timeout) keeps the run exact. An agent the
@@ -684,18 +703,18 @@ class Broker:
                 elif tag == "register":
                     self.on_register(key, payload)
                 elif tag == "register_group":
-                    self.on_register_group(key, payload)
+                    if self.on_register_group(key, payload) is not None:
+                        self.take_held(k, have)  # a batch that waited for its new loadings
                 elif tag == "report":
                     self.on_report(key, payload)
                 elif tag == "batch":
                     bt = self.on_batch(key, payload)
                     if bt is None:
                         continue
-                    if bt.step == k:
-                        self.take_batch(bt, have)
-                    elif bt.step > k:
+                    if bt.step > k or (bt.step == k and self.take_batch(bt, have) == "held"):
                         self.held_batches[(bt.step, bt.sender)] = bt
-                    else:
+                    elif bt.step < k:
+                        self.take_batch(bt)  # its rows, for --out
                         self.late += 1
                 elif tag == "state":
                     st = self.on_state(key, payload)

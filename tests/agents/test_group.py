@@ -95,3 +95,19 @@ def test_secure_batched_groups_are_exact_and_one_identity_each(tmp_path: Path) -
     with np.load(tmp_path / "trajectory.npz") as f:
         np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
         np.testing.assert_allclose(f["u"], ref.u, rtol=0, atol=1e-9)
+
+
+def test_batched_groups_through_a_time_varying_attack_are_exact(tmp_path: Path) -> None:
+    """New factors mid-run: each group registers its new loadings with the batch of the phase's
+    first step; the server checks that batch's partial only against the new loadings (a batch
+    that comes before them waits), so no batch is dropped and the run equals solve."""
+    from tests_agents_procs import run_json
+
+    summary = run_json("run", "attack-timevarying", "--n", "12", "--steps", "40", "--agents-per-process", "5",
+                       "--out", str(tmp_path))
+    assert summary["status"] == "finished" and summary["recording"]["complete"], summary
+    assert summary["dropped"] == 0 and summary["stragglers"] == 0, summary["server"]["drop_reasons"]
+    ref = simulate(load("attack-timevarying", overrides={"team.n": 12, "team.T": 40}))
+    assert len(ref.x) == 40 and load("attack-timevarying", overrides={"team.T": 40}).phase_starts[1:]
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
