@@ -182,8 +182,8 @@ class Broker:
         self.subs = [
             self.inbox.subscribe(session, self.keys.all_registers, "register"),
             self.inbox.subscribe(session, self.keys.all_states, "state"),
-            self.inbox.subscribe(session, self.keys.all_batches, "batch"),
             self.inbox.subscribe(session, self.keys.all_group_registers, "register_group"),
+            self.inbox.subscribe(session, self.keys.all_batches, "batch"),
             self.inbox.liveliness(session, self.keys.all_alive),
             self.inbox.subscribe(session, self.keys.ctl("stop"), "stop"),
         ]
@@ -315,7 +315,7 @@ class Broker:
             if tag == "batch":
                 bt = self.on_batch(key, payload)
                 if bt is not None:
-                    self.held_batches[(bt.step, bt.sender)] = bt
+                    self.hold_batch(bt)
                 continue
             if tag == "register_group":
                 got = self.on_register_group(key, payload)
@@ -472,8 +472,10 @@ class Broker:
         return a, b
 
     def on_batch(self, key: str, payload: bytes) -> Batch | None:
-        """A well-formed Batch of a registered group, else None (dropped); its partial is
-        checked, and its rows kept for --out, by :meth:`take_batch`."""
+        """A well-formed Batch on a group's key, else None (dropped); its group's registration
+        and its partial are checked, and its rows kept for --out, by :meth:`take_batch`. (A
+        group's batches may come before its registration: a restarted server's subscriptions
+        reach the group's publishers one key at a time.)"""
         sc = self.sc
         try:
             group = self.keys.group_of(key)
@@ -482,8 +484,8 @@ class Broker:
             a, b = group
             K = b - a + 1
             bt = decode(payload, self.shapes, expect=Batch, sender=a)
-            if self.groups.get(a) != b:
-                raise ProtocolError(f"a batch of agents {a}-{b}, not a registered group")
+            if b >= sc.n:
+                raise ProtocolError(f"agents {a}-{b} outside 0..{sc.n - 1}")
             if bt.count != K:
                 raise ProtocolError(f"batch: count {bt.count} for the {K} agents {a}-{b}")
             packed(bt.x, K, sc.d_x, "x")
@@ -503,10 +505,9 @@ class Broker:
         ``have`` (the step being collected), its partial and rows count; "stale" for a repeat
         of a step before the group's latest loadings (no longer checkable, not used)."""
         sc, a = self.sc, bt.sender
-        b = self.groups.get(a)
-        if b is None:
-            self.drop(ProtocolError(f"a batch of agents {a}-?, not a registered group"))
-            return "dropped"
+        b = a + bt.count - 1
+        if self.groups.get(a) != b:  # not (yet) registered as this group: it may register now
+            return "held"
         phase = sc.phase_index(max(bt.step, 0))
         if int(self.reg_epoch[a]) < phase:
             return "held"
@@ -533,6 +534,16 @@ class Broker:
             self.group_rows[a] = x
             have[a:b + 1] = True
         return "taken"
+
+    HELD_STEPS = 2  # batches kept per group for steps not collected yet (a rejoin repeats two)
+
+    def hold_batch(self, bt: Batch) -> None:
+        """Keep a batch for a later step (or a later registration): at most HELD_STEPS steps per
+        group, the latest (so no sender can fill the server's memory)."""
+        self.held_batches[(bt.step, bt.sender)] = bt
+        mine = sorted(j for j, a in self.held_batches if a == bt.sender)
+        for j in mine[:-self.HELD_STEPS]:
+            del self.held_batches[(j, bt.sender)]
 
     def take_held(self, k: int, have: np.ndarray) -> None:
         """The held batches of step k that can be taken now (earlier steps': forgotten)."""
@@ -712,7 +723,7 @@ class Broker:
                     if bt is None:
                         continue
                     if bt.step > k or (bt.step == k and self.take_batch(bt, have) == "held"):
-                        self.held_batches[(bt.step, bt.sender)] = bt
+                        self.hold_batch(bt)
                     elif bt.step < k:
                         self.take_batch(bt)  # its rows, for --out
                         self.late += 1

@@ -111,3 +111,28 @@ def test_batched_groups_through_a_time_varying_attack_are_exact(tmp_path: Path) 
     assert len(ref.x) == 40 and load("attack-timevarying", overrides={"team.T": 40}).phase_starts[1:]
     with np.load(tmp_path / "trajectory.npz") as f:
         np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
+
+
+def test_batched_groups_survive_server_group_and_recorder_kills_exactly(tmp_path: Path) -> None:
+    """A restarted server learns of the groups again from their rejoins (whose batches may come
+    before their registrations: the new server's subscriptions reach a group one key at a
+    time); before batches waited for a registration, this run straggled a group at the resumed
+    step and ended inexact with 3 different aggregates of one step in the recording."""
+    import subprocess
+    import sys
+
+    from tests_agents_procs import run_json
+
+    summary = run_json("run", "example1-constrained", "--n", "12", "--steps", "30",
+                       "--agents-per-process", "4", "--out", str(tmp_path),
+                       "--nemesis", "kill-server@10,kill-agent=5@15,kill-recorder@20")
+    assert summary["status"] == "finished" and summary["recording"]["complete"], summary
+    assert {f["who"] for f in summary["faults"]} >= {"server", "agents 4-7", "recorder"}, summary["faults"]
+    assert summary["stragglers"] == 0 and summary["dropped"] == 0, summary["server"]["drop_reasons"]
+    ref = simulate(load("example1-constrained", overrides={"team.n": 12, "team.T": 30}))
+    with np.load(tmp_path / "trajectory.npz") as f:
+        np.testing.assert_allclose(f["x"], ref.x, rtol=0, atol=1e-9)
+    a = subprocess.run([sys.executable, "-m", "deepteams.agents.cli", "analyze", str(tmp_path), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    got = json.loads(a.stdout)
+    assert got["states_missing"] == 0 and got["consistency"]["violations"] == 0, got["consistency"]
