@@ -32,8 +32,8 @@ from deepteams.common.wire import Message, Report, encode
 __all__ = ["DEFAULT_ENDPOINT", "CONNECT_TIMEOUT_MS", "make_config", "free_endpoint", "free_endpoints",
            "Outbox", "Inbox", "send_report", "PUBLISHER_CACHE", "CACHE_ENV", "publisher_cache",
            "CachingPublisher", "open_session", "LEASE_MS", "KEEP_ALIVES", "LEASE_ENV",
-           "lease_ms", "LEAN_RUNTIME", "use_lean_runtime", "ZENOH_CONFIG_ENV", "OWNED_KEYS", "user_config",
-           "apply_user_config"]
+           "lease_ms", "LEAN_RUNTIME", "use_lean_runtime", "ROUTER_RX_THREADS", "ROUTER_RX_ENV",
+           "router_runtime", "ZENOH_CONFIG_ENV", "OWNED_KEYS", "user_config", "apply_user_config"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -126,6 +126,32 @@ def use_lean_runtime() -> None:
     os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
 
 
+ROUTER_RX_THREADS = 32
+"""Worker threads of a router's receiving runtime (``ZENOH_RUNTIME``'s ``rx``; zenoh's default
+is a few). Zenoh (1.10) sets ``SO_LINGER`` to 10 s on its TCP and TLS sockets and closes a
+link from the receiving task that found its lease expired: when the peer is unreachable (a
+host cut off for longer than the lease) and something is still unsent, ``close()`` blocks that
+worker thread for up to 10 s. With zenoh's few rx workers, the sessions of a cut-off host
+expiring together blocked all of them, and the router read nobody else's messages until the
+link came back: with host B (10 agents) cut off for 6 s and a 2 s lease, host A's 10 agents
+straggled for 4 steps as well (every run, ``gdb``: every rx worker in ``close``); with 24 rx
+workers, none did (B's 10 sessions closed at once). So a router has this many, enough for a
+cut-off host of up to about this many agent processes (idle workers only park).
+``DEEPTEAMS_ZENOH_ROUTER_RX`` (:data:`ROUTER_RX_ENV`) sets it (0: zenoh's default); a
+``ZENOH_RUNTIME`` already set is kept as it is."""
+
+ROUTER_RX_ENV = "DEEPTEAMS_ZENOH_ROUTER_RX"
+
+
+def router_runtime() -> str | None:
+    """The ``ZENOH_RUNTIME`` a router process gets (None: zenoh's default)."""
+    try:
+        threads = int(os.environ.get(ROUTER_RX_ENV, "") or ROUTER_RX_THREADS)
+    except ValueError:
+        threads = ROUTER_RX_THREADS
+    return f"(rx: (worker_threads: {threads}))" if threads > 0 else None
+
+
 ZENOH_CONFIG_ENV = "DEEPTEAMS_ZENOH_CONFIG"
 """Environment variable naming the user's Zenoh configuration (``--zenoh-config FILE.json5``):
 read by :func:`make_config` in every process (forked processes inherit it)."""
@@ -195,8 +221,12 @@ def make_config(mode: str, *, listen: list[str] | None = None,
     accepting hundreds of others.
 
     The session lease is :func:`lease_ms` (:data:`LEASE_MS`, 10 s, unless overridden) with
-    :data:`KEEP_ALIVES` keep-alives per lease.
+    :data:`KEEP_ALIVES` keep-alives per lease. A router's process gets :data:`ROUTER_RX_THREADS`
+    receiving threads (:func:`router_runtime`, unless ``ZENOH_RUNTIME`` is set): call this
+    before the process's first session, as every command does.
     """
+    if mode == "router" and (runtime := router_runtime()) is not None:
+        os.environ.setdefault("ZENOH_RUNTIME", runtime)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
