@@ -1,5 +1,5 @@
-"""A partition longer than Zenoh's lease (docs/faults.md, "Network partitions"): host B cut off
-for 5 s with a 2 s lease (``--zenoh-config``, every command), step timeout 1 s.
+"""A partition longer than Zenoh's lease (docs/faults.md, "Network partitions"): host B (10
+agents) cut off for 5 s with a 2 s lease (``--zenoh-config``, every command), step timeout 1.5 s.
 
 What is expected: the router on C closes B's sessions when the lease runs out (the server
 records ``left`` for each of B's agents); the server waits up to ``--step-timeout`` per step
@@ -10,7 +10,8 @@ broadcast, and they catch up: their plants went on without actuation (u = 0) thr
 they missed, and they publish those steps' states late, so the server's trajectory, its cost
 and the recording are whole. Every command exits 0, the recording is complete (missing 0) and
 its history check passes (in this scenario a plant without actuation stays where it is, so the
-straggled steps' aggregates are those of the recorded states too).
+straggled steps' aggregates are those of the recorded states too). Host A is not disturbed:
+its agents never straggle.
 
 The namespaces are made and removed by the test, also when it fails; without ``ip netns``
 (iproute2, root) it skips, saying why.
@@ -34,11 +35,12 @@ from deepteams.common.runtime.views import result_npz
 pytestmark = pytest.mark.processes
 
 SCENARIO = "example1-constrained"
-N, T = 6, 80
-ON_A, ON_B = range(0, 3), range(3, 6)
+N, T = 20, 80
+ON_A, ON_B = range(0, 10), range(10, 20)
+WATCH_A, WATCH_B = 1, 14  # whose journals say where each host is
 LEASE_MS = 2000
 CUT_S = 5.0  # host B's link down: longer than the lease (a deliberate, measured fault)
-STEP_TIMEOUT_S = 1.0
+STEP_TIMEOUT_S = 1.5
 REJOIN_S = 10.0  # B stepping again at most this long after the link is back (measured: below 2 s)
 RUN_S = 90.0
 
@@ -56,14 +58,14 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
         try:
             broker, recorder = team.start_cloud()
             host_a, host_b = team.start_hosts()
-            wait_for(lambda: team.step_of(4) >= 20, 60, "agent 4 at step 20")
-            k_cut = team.step_of(4)
+            wait_for(lambda: team.step_of(WATCH_B) >= 20, 60, "B at step 20")
+            k_cut = team.step_of(WATCH_B)
             t_down = net.link_b.down()
             time.sleep(CUT_S)
-            during = team.step_of(4), team.step_of(1)
+            during = team.step_of(WATCH_B), team.step_of(WATCH_A)
             t_up = net.link_b.up()
-            back = wait_for(lambda: team.step_of(4) > during[0] + 1, REJOIN_S, "host B stepping again")
-            print(f"cut at step {k_cut} for {t_up - t_down:.2f} s (agents 4 and 1 then at {during}); "
+            back = wait_for(lambda: team.step_of(WATCH_B) > during[0] + 1, REJOIN_S, "host B stepping again")
+            print(f"cut at step {k_cut} for {t_up - t_down:.2f} s (B and A then at steps {during}); "
                   f"B stepping again {back:.2f} s after the link was back")
             assert during[1] > during[0] + 1, during  # A's agents went on without B
             deadline = time.monotonic() + RUN_S
@@ -81,21 +83,21 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     # B's sessions ended with the lease (their tokens went) and came back (none gone at the end).
     assert {e["agent"] for e in events if e["kind"] == "left"} == set(ON_B), events
     assert summary["server"]["gone"] == []
-    # Stragglers: B's agents, each for one run of consecutive steps from the cut on. A's agents
-    # may straggle too while B's stalled sessions have not closed yet (docs/faults.md: measured
-    # in 1 of 6 runs at n = 6, in every run at n = 20), but only within that window.
+    # Stragglers: B's agents only, each for one run of consecutive steps from the cut on (the
+    # state of the step after the cut may still have got through). A's agents never: the
+    # router closing B's expired sessions no longer stops it reading A's (common/runtime/bus.py,
+    # ROUTER_RX_THREADS; before, A's agents straggled through the whole cut at n = 20).
     straggled: dict[int, list[int]] = defaultdict(list)
     for e in events:
         if e["kind"] == "straggled":
             straggled[e["agent"]].append(e["step"])
-    assert set(ON_B) <= set(straggled) <= set(range(N))
+    assert set(straggled) == set(ON_B), straggled
     assert summary["stragglers"] == sum(map(len, straggled.values()))
     for i in ON_B:
         steps = straggled[i]
-        assert steps == list(range(steps[0], steps[-1] + 1)) and k_cut <= steps[0] <= k_cut + 1, (i, steps)
+        assert steps == list(range(steps[0], steps[-1] + 1)) and k_cut <= steps[0] <= k_cut + 2, (i, steps)
         assert len(steps) >= CUT_S / STEP_TIMEOUT_S - 2, (i, steps)  # the cut, a step timeout each
     window = range(min(min(straggled[i]) for i in ON_B), max(max(straggled[i]) for i in ON_B) + 1)
-    assert all(k in window for i in ON_A for k in straggled.get(i, [])), (window, straggled)
     # Each of B's agents went through the steps it missed without actuation (u = 0) and said so.
     with np.load(team.out_c / "trajectory.npz") as z:
         x_server, u_server = z["x"], z["u"]
