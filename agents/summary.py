@@ -41,7 +41,22 @@ def _lost_trajectory(structure: TeamStructure, out: Path, run: str, i: int, unti
     journal; its last action counts 0 (no actuation) if it died before recording it."""
     from deepteams.common.wire import Keys
 
-    view = read_journal(RunDir(out).journal_of(i), run)
+    path = RunDir(out).journal_of(i)
+    view = read_journal(path, run)
+    if view and path.name.startswith("agents-"):  # a batched group's: its rows of every batch
+        from deepteams.agents.batch import group_resume
+
+        a, _, b = path.stem.removeprefix("agents-").partition("-")
+        g = group_resume(view, Keys(run), int(a), int(b), structure.shapes, structure.m)
+        if g is not None:
+            _, xs, us, _, _ = g
+            for k, xk in xs.items():
+                if k < until:
+                    x[k, i] = xk[i - int(a)]
+            for k, uk in us.items():
+                if k < until:
+                    u[k, i] = uk[i - int(a)]
+            return
     r = resume_of(view, Keys(run), i, structure.shapes, structure.m) if view else None
     if r is None:
         return
