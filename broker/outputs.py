@@ -32,7 +32,7 @@ def write_outputs(out: Path, sc: Scenario, st: TeamStructure, served: dict, *, r
     agents present at each step count (``removed``: the permanent losses)."""
     complete = bool(np.isfinite(x[present_mask(sc, removed)]).all())
     stepping = served.get("stepping_s")
-    reported = reports.values()
+    reported = list({id(r): r for r in reports.values()}.values())  # a batched group's Report: once
     summary = {
         "scenario": sc.name, "run": run, "mode": "predicted" if predicted else "broadcast",
         "status": served["status"], "interrupted": served["status"] == "interrupted",
