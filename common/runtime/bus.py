@@ -136,7 +136,8 @@ expiring together blocked all of them, and the router read nobody else's message
 link came back: with host B (10 agents) cut off for 6 s and a 2 s lease, host A's 10 agents
 straggled for 4 steps as well (every run, ``gdb``: every rx worker in ``close``); with 24 rx
 workers, none did (B's 10 sessions closed at once). So a router has this many, enough for a
-cut-off host of up to about this many agent processes (idle workers only park).
+cut-off host of up to about this many agent processes (idle workers only park), when
+:func:`open_session` opens it as its process's first session.
 ``DEEPTEAMS_ZENOH_ROUTER_RX`` (:data:`ROUTER_RX_ENV`) sets it (0: zenoh's default); a
 ``ZENOH_RUNTIME`` already set is kept as it is."""
 
@@ -221,12 +222,9 @@ def make_config(mode: str, *, listen: list[str] | None = None,
     accepting hundreds of others.
 
     The session lease is :func:`lease_ms` (:data:`LEASE_MS`, 10 s, unless overridden) with
-    :data:`KEEP_ALIVES` keep-alives per lease. A router's process gets :data:`ROUTER_RX_THREADS`
-    receiving threads (:func:`router_runtime`, unless ``ZENOH_RUNTIME`` is set): call this
-    before the process's first session, as every command does.
+    :data:`KEEP_ALIVES` keep-alives per lease. A router opened with :func:`open_session` as
+    its process's first session gets :data:`ROUTER_RX_THREADS` receiving threads.
     """
-    if mode == "router" and (runtime := router_runtime()) is not None:
-        os.environ.setdefault("ZENOH_RUNTIME", runtime)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -261,7 +259,7 @@ def open_session(conf: zenoh.Config, what: str) -> Iterator[zenoh.Session]:
     lose what the process still has to write (its result, its summary) after the session ends.
     Everything has been sent by then; the close's timeout only ends the wait for the teardown.
     """
-    session = zenoh.open(conf)
+    session = _open(conf)
     try:
         yield session
     finally:
@@ -283,6 +281,21 @@ def open_session(conf: zenoh.Config, what: str) -> Iterator[zenoh.Session]:
                   "going on without waiting", file=sys.stderr)
         for exc in failed:
             print(f"deepteams: {what}: closing the Zenoh session: {exc}", file=sys.stderr)
+
+
+def _open(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open``; a router with :func:`router_runtime` as ``ZENOH_RUNTIME`` (read when the
+    process's first session starts zenoh's runtime), set for the open only: processes forked or
+    started later (agents: :func:`use_lean_runtime`) do not inherit it."""
+    runtime = router_runtime() if json.loads(conf.get_json("mode")) == "router" else None
+    ours = runtime is not None and "ZENOH_RUNTIME" not in os.environ
+    if ours:
+        os.environ["ZENOH_RUNTIME"] = runtime
+    try:
+        return zenoh.open(conf)
+    finally:
+        if ours:
+            os.environ.pop("ZENOH_RUNTIME", None)
 
 
 CLOSE_WAIT_S = 15.0
