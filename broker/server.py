@@ -698,12 +698,13 @@ class Broker:
                     del self.held[(j, i)]
             self.take_held(k, have)
             self.check_lost()
+            got = int(have.sum())  # kept per message (a sum per message was a tenth of the server's CPU)
             # Every agent present, also one whose process died: its restart resumes where it
             # was, and waiting for it (up to the step timeout) keeps the run exact. An agent the
             # supervisor declares lost for good is removed from this step on (check_lost).
             # (The full check is O(n): run it only when the count of states says it may pass,
             # not on every message, which made a step O(n^2): 10^4 agents, ~1 min a step.)
-            while int(have.sum()) < len(self.present) or \
+            while got < len(self.present) or \
                     not _all_in(have, self.reg_epoch, np.asarray(self.present, dtype=int), phase):
                 item = self.next_item(deadline, self.check_lost)
                 if item is None:
@@ -716,6 +717,7 @@ class Broker:
                 elif tag == "register_group":
                     if self.on_register_group(key, payload) is not None:
                         self.take_held(k, have)  # a batch that waited for its new loadings
+                        got = int(have.sum())
                 elif tag == "report":
                     self.on_report(key, payload)
                 elif tag == "batch":
@@ -727,6 +729,7 @@ class Broker:
                     elif bt.step < k:
                         self.take_batch(bt)  # its rows, for --out
                         self.late += 1
+                    got = int(have.sum())
                 elif tag == "state":
                     st = self.on_state(key, payload)
                     if st is None:
@@ -734,7 +737,9 @@ class Broker:
                     i = st.sender
                     if st.step == k:
                         contrib[i].reshape(-1)[:] = st.contrib  # m rows c_i x_i', checked by decode
-                        have[i] = True
+                        if not have[i]:
+                            have[i] = True
+                            got += 1
                     elif st.step > k:
                         self.held[(st.step, i)] = st
                     else:
