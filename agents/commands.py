@@ -212,8 +212,15 @@ def cmd_broker(args: argparse.Namespace) -> int:
         connect=args.connect or [], step_timeout=run_step_timeout(args.step_timeout, sc.n),
         register_timeout=args.register_timeout, period=args.period, out=args.out,
         certs=args.certs, outputs=args.out is not None, method=args.method,
-        global_solver=args.global_solver,
+        global_solver=args.global_solver, groups=_groups(args, sc.n),
     ))
+
+
+def _groups(args: argparse.Namespace, n: int) -> list[tuple[int, int]]:
+    """``deepteams broker --groups SPEC``: every host's batched groups, for the access control."""
+    from deepteams.common.security.certs import parse_groups
+
+    return parse_groups(args.groups, n) if args.groups else []
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -418,6 +425,10 @@ def add_all(sub) -> None:
                         "consensus: from the peers' results (asked of each over Zenoh), which it "
                         "keeps in DIR/state")
     _certs_arg(p, "server.pem/server.key; as a router it enforces access control per role")
+    p.add_argument("--groups", metavar="SPEC",
+                   help="with --certs: every host's batched groups ('deepteams agent --ids ... "
+                        "--agents-per-process K'), ranges a-b like 0-499,500-999; each speaks as "
+                        "group-<a>-<b> ('deepteams certs --groups SPEC') on its own keys only")
     add_zenoh_config(p)
     p.set_defaults(func=cmd_broker)
 

@@ -122,10 +122,11 @@ def _stopped(o: HostOptions) -> list[tuple[int, str]]:
 
 
 def run_host(o: HostOptions) -> int:
-    if o.agents_per_process > 1 and (o.certs is not None or o.mode == "consensus"):
-        raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode "
-                                                  "without --certs (one process holds one identity "
-                                                  "and one session)")
+    secure_unbatched = o.certs is not None and o.mode != "broadcast"
+    if o.agents_per_process > 1 and (o.mode == "consensus" or secure_unbatched):
+        raise ConfigError("--agents-per-process", "groups of agents run in broadcast mode (batched: one "
+                                                  "identity each, group-<a>-<b>, with --certs) or in "
+                                                  "predicted mode without --certs")
     if o.mode == "consensus" and o.consensus is None:
         raise ConfigError("--rounds", "consensus mode needs the run's topology and rounds")
     structure = structure_of(o.scenario)
@@ -176,7 +177,7 @@ def _host(o: HostOptions, structure, templates, topology) -> int:
                     sup.launch[ids[0]] = (lambda a=a: fork_child(
                         lambda: run_agent(dataclasses.replace(a, resume=True)), []))
             else:
-                g = [AgentOptions(agent=i, **base) for i in ids]
+                g = [AgentOptions(agent=i, certs=o.certs, **base) for i in ids]
                 name = f"agents {ids[0]}-{ids[-1]}"
                 children.add(fork_child(lambda g=g: run_group(g), []), name)
                 if o.mode != "predicted":

@@ -121,3 +121,41 @@ def test_a_zenoh_config_file_changes_where_a_recorder_connects(tmp_path: Path) -
         broker.close()
     res = analyze(tmp_path / "run.mcap")
     assert res["messages"] > 6 * 40 and res["states_missing"] == 0, (res["messages"], res["states_missing"])
+
+
+def test_two_hosts_of_secure_batched_groups_equal_solve(tmp_path: Path) -> None:
+    """Two host commands of batched groups (one identity group-<a>-<b> each) and a secure broker
+    that knows the groups (--groups): the broker's --out equals solve; a crashed group on a host
+    is restarted exactly."""
+    from deepteams.common.security import tls_endpoint
+
+    certs = tmp_path / "certs"
+    assert main(["certs", str(certs), "--n", "12", "--groups", "0-3,4-7,8-11"]) == 0
+    sc_args = ["example1-constrained", "--n", "12", "--steps", "60"]
+    ep = tls_endpoint(free_endpoint())
+    broker = Launched("broker", *sc_args, "--run", "gh", "--listen", ep, "--out", str(tmp_path / "b"),
+                      "--certs", str(certs), "--groups", "0-3,4-7,8-11", "--period", "0.03")
+    hosts = [Launched("agent", *sc_args, "--ids", ids, "--agents-per-process", "4", "--run", "gh",
+                      "--connect", ep, "--certs", str(certs), "--out", str(tmp_path / name))
+             for ids, name in (("0-7", "A"), ("8-11", "B"))]
+    try:
+        jnl = tmp_path / "A" / "state" / "agents-4-7.jnl"
+        wait_for(lambda: jnl.exists() and jnl.stat().st_size > 6000, 60, "group 4-7 stepping")
+        os.kill(json.loads((tmp_path / "A" / "pids.json").read_text())["agents"]["5"], signal.SIGKILL)
+        outs = []
+        for h in hosts:
+            code, out, err = h.wait(180)
+            assert code == 0, err[-2000:]
+            outs.append(out)
+        assert "8 agents on this host finished (1 restart)" in outs[0], outs
+        bcode, _, berr = broker.wait(60)
+        assert bcode == 0, berr[-2000:]
+    finally:
+        for h in hosts:
+            h.close()
+        broker.close()
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["dropped"] == 0 and summary["agents_reporting"] == 12, summary
+    ref = simulate(load("example1-constrained", overrides={"team.n": 12, "team.T": 60}))
+    with np.load(tmp_path / "b" / "trajectory.npz") as z:
+        np.testing.assert_allclose(z["x"], ref.x, rtol=0, atol=1e-9)
