@@ -42,7 +42,7 @@ from deepteams.common.runtime.bus import (
 )
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
 from deepteams.common.runtime.rundir import RunDir
-from deepteams.common.runtime.views import note_aggregate
+from deepteams.common.runtime.views import aggregates_of, note_aggregate
 from deepteams.common.security import apply_tls
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.structures.base import BaseStructure
@@ -394,12 +394,7 @@ def group_resume(view: JournalView, keys: Keys, a: int, b: int, shapes, m: int):
         last = bt
     if last is None:
         return None
-    Xs: dict[int, np.ndarray] = {}
-    for body in view.facts(f"X/{a}"):
-        rec = np.frombuffer(body, dtype=np.float64)
-        if rec.size == 1 + m * d_x:
-            Xs[int(rec[0])] = rec[1:].reshape(m, d_x).copy()
-    return last.step, xs, us, Xs, float(last.slack)
+    return last.step, xs, us, aggregates_of(view, a, m, d_x), float(last.slack)
 
 
 def note_group_result(journal: Journal, a: int, b: int, x: np.ndarray, u: np.ndarray, xhat: np.ndarray,

@@ -410,19 +410,23 @@ class Broker:
             self.repeat()
         return i
 
+    def group_key(self, key: str) -> tuple[int, int]:
+        """(a, b) of a group's key of this run; ProtocolError for any other key."""
+        group = self.keys.group_of(key)
+        if group is None:
+            raise ProtocolError(f"key {key!r} is not a group's")
+        if group[1] >= self.sc.n:
+            raise ProtocolError(f"agents {group[0]}-{group[1]} outside 0..{self.sc.n - 1}")
+        return group
+
     def on_register_group(self, key: str, payload: bytes) -> tuple[int, int] | None:
         """A batched group's registration (agents/batch.py): each of its agents' Register, with
         the checks of :meth:`on_register`; (a, b), or None when it was dropped."""
-        n, m = self.sc.n, self.st.m
+        m = self.st.m
         try:
-            group = self.keys.group_of(key)
-            if group is None:
-                raise ProtocolError(f"key {key!r} is not a group's")
-            a, b = group
+            a, b = self.group_key(key)
             K = b - a + 1
             reg = decode(payload, self.shapes, expect=BatchRegister, sender=a)
-            if b >= n:
-                raise ProtocolError(f"agents {a}-{b} outside 0..{n - 1}")
             if reg.count != K:
                 raise ProtocolError(f"group registration: count {reg.count} for the {K} agents {a}-{b}")
             alpha = packed(reg.alpha, K, 1, "alpha")[:, 0]
@@ -478,14 +482,9 @@ class Broker:
         reach the group's publishers one key at a time.)"""
         sc = self.sc
         try:
-            group = self.keys.group_of(key)
-            if group is None:
-                raise ProtocolError(f"key {key!r} is not a group's")
-            a, b = group
+            a, b = self.group_key(key)
             K = b - a + 1
             bt = decode(payload, self.shapes, expect=Batch, sender=a)
-            if b >= sc.n:
-                raise ProtocolError(f"agents {a}-{b} outside 0..{sc.n - 1}")
             if bt.count != K:
                 raise ProtocolError(f"batch: count {bt.count} for the {K} agents {a}-{b}")
             packed(bt.x, K, sc.d_x, "x")

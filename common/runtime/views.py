@@ -22,7 +22,7 @@ from deepteams.common.runtime.journal import FACT, Journal, JournalView, read_jo
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.wire import Keys, Shapes, State, decode, decode_round
 
-__all__ = ["Resume", "resume_of", "note_aggregate", "rounds_of", "note_public", "public_of",
+__all__ = ["Resume", "resume_of", "aggregates_of", "note_aggregate", "rounds_of", "note_public", "public_of",
            "note_result", "result_of", "lost_with_killed", "agent_keys", "note_report", "report_of",
            "result_npz", "recording_report", "results_of", "group_results"]
 
@@ -52,6 +52,17 @@ def note_aggregate(journal: Journal, i: int, k: int, X: np.ndarray) -> None:
     journal.fact(f"X/{i}", rec.tobytes())
 
 
+def aggregates_of(view: JournalView, i: int, m: int, d_x: int) -> dict[int, np.ndarray]:
+    """Every aggregate X_k (m, d_x) that agent i (or the group it leads) acted on: the facts
+    ``X/<i>`` of :func:`note_aggregate`."""
+    Xs: dict[int, np.ndarray] = {}
+    for body in view.facts(f"X/{i}"):
+        rec = np.frombuffer(body, dtype=np.float64)
+        if rec.size == 1 + m * d_x:
+            Xs[int(rec[0])] = rec[1:].reshape(m, d_x).copy()
+    return Xs
+
+
 def resume_of(view: JournalView, keys: Keys, i: int, shapes: Shapes, m: int) -> Resume | None:
     """Agent i's checkpoint in ``view``; None before its first State."""
     d_x, d_u = shapes.d_x, shapes.d_u
@@ -69,11 +80,7 @@ def resume_of(view: JournalView, keys: Keys, i: int, shapes: Shapes, m: int) -> 
         last = s
     if last is None:
         return None
-    Xs: dict[int, np.ndarray] = {}
-    for body in view.facts(f"X/{i}"):
-        rec = np.frombuffer(body, dtype=np.float64)
-        if rec.size == 1 + m * d_x:
-            Xs[int(rec[0])] = rec[1:].reshape(m, d_x).copy()
+    Xs = aggregates_of(view, i, m, d_x)
     k = last.step
     return Resume(step=k, slack=float(last.slack), x=xs[k], u_prev=us.get(k - 1, np.zeros(d_u)),
                   xs=xs, us=us, Xs=Xs)
