@@ -12,7 +12,8 @@ stdin, one JSON object per line; after each, one line ``OK <json>`` (or ``FAIL <
 - ``{"cmd": "index"}`` -> ``{"names": [...]}``: the names answering the index query
 - ``{"cmd": "fetch", "held": {key: [[seq, stamp]]}, "timeout": s, "out": FILE}``: fetch_journals,
   the result written to FILE as msgpack ``{name: {"records": [[kind, seq, key, body]],
-  "complete", "error", "meta"}}`` -> ``{"names": [...]}``
+  "complete", "error", "meta", "views"}}`` (``views``: what the RemoteJournal's methods say)
+  -> ``{"names": [...]}``
 - ``{"cmd": "raw", "selector": S, "payload": HEX or null, "timeout": s}``: one query ->
   ``{"ok": [envelope "t" of each ok reply], "err": [text of each error reply]}``
 - ``{"cmd": "quit"}`` (or end of input).
@@ -88,7 +89,11 @@ def main() -> int:
                     got = fetch_journals(session, keys, held, float(c.get("timeout", 5.0)),
                                          names=c.get("names"))
                     out = {name: {"records": [[r.kind, r.seq, r.key, r.body] for r in v.records],
-                                  "complete": v.complete, "error": v.error, "meta": v.meta}
+                                  "complete": v.complete, "error": v.error, "meta": v.meta,
+                                  "views": {"unconfirmed": sorted(v.unconfirmed()),
+                                            "killed_last": v.killed_last(), "per_key": v.per_key(),
+                                            "starts": v.starts(), "run": v.run(),
+                                            "sent": [[r.key, r.seq, r.body] for r in v.sent()]}}
                            for name, v in got.items()}
                     Path(c["out"]).write_bytes(msgpack.packb(out, use_bin_type=True))
                     emit("OK " + json.dumps({"names": sorted(got)}))

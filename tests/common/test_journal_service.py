@@ -142,11 +142,12 @@ def _sent(records) -> list[tuple[str, int, bytes]]:
 def _views_match(got: dict, path: Path) -> None:
     """The views a recorder needs, as the serving host computes them from the file."""
     view = read_journal(path, RUN)
-    meta = got["meta"]
-    assert {(k, s) for k, s in meta["unconfirmed"]} == view.unconfirmed()
-    assert meta["killed_last"] == view.killed_last()
-    assert meta["per_key"] == view.per_key()
-    assert meta["starts"] == view.starts() and meta["run"] == RUN
+    v = got["views"]  # the RemoteJournal's methods, in the fetching process
+    assert {(k, s) for k, s in v["unconfirmed"]} == view.unconfirmed()
+    assert v["killed_last"] == view.killed_last()
+    assert v["per_key"] == view.per_key()
+    assert v["starts"] == view.starts() and v["run"] == RUN
+    assert [tuple(e) for e in v["sent"]] == _sent(got["records"])
 
 
 # ----------------------------------------------------------------------------- without Zenoh
@@ -366,6 +367,12 @@ def test_a_killed_and_restarted_writers_file_is_served_whole(net, tmp_path: Path
     killed = read_journal(path, RUN)
     assert _sent(first["records"]) == [(r.key, r.seq, r.body) for r in killed.sent()]
     assert {(k, s) for k, s in first["meta"]["unconfirmed"]} == killed.unconfirmed() != set()
+    # What from_journals would take (a lost process's last put left out), from the wire and
+    # from the disk: the same.
+    unsure = {(k, s) for k, s in first["meta"]["unconfirmed"]}
+    taken = [(k, s, p) for k, s, p in _sent(first["records"]) if (k, s) not in unsure]
+    assert taken == [(r.key, r.seq, r.body) for r in killed.sent()
+                     if (r.key, r.seq) not in killed.unconfirmed()]
     # The restart continues the numbering in the same file; the server reads it at each query.
     last = max(r.seq for r in killed.sent())
     j = Journal(path, RUN, fresh=False)
