@@ -29,6 +29,7 @@ FIRST_TWO = [
 EXPENSIVE = {
     "deepteams run example1-constrained --foxglove 8765 --period 0.1",
     "deepteams study example1-constrained --out study",
+    "deepteams run example1-constrained --n 10000 --agents-per-process 500 --steps 20 --no-progress",
 }
 MAX_N, MAX_STEPS = 10, 30
 
