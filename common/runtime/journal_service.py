@@ -411,8 +411,9 @@ class RemoteJournal(JournalView):
     ``sent()`` yields only the records fetched; ``unconfirmed()``, ``killed_last()``,
     ``per_key()``, ``starts()`` and ``run()`` are the whole journal's, as
     :func:`~deepteams.common.runtime.journal.read_journal` gives them on the serving host.
-    ``complete``: every part and the end arrived (else the records are what did; the views
-    are empty when the end is missing). ``error``: an error reply's text, if any.
+    ``complete``: every part and the end arrived (else the records are what did; without the
+    end the views are empty, but :meth:`unconfirmed` is the last record of each key fetched).
+    ``error``: an error reply's text, if any.
     """
 
     def __init__(self, name: str, records: list[Record], meta: dict[str, Any] | None, *,
@@ -434,6 +435,14 @@ class RemoteJournal(JournalView):
         return int(self.meta.get("starts", 0) or 0)
 
     def unconfirmed(self) -> set[tuple[str, int]]:
+        """As the serving host says; without its end (an answer cut short), the last record
+        of each key fetched, to be safe: one of them may be a lost process's put that never
+        left it (a later fetch, holding what came, asks again for what is sure)."""
+        if "unconfirmed" not in self.meta:
+            last: dict[str, int] = {}
+            for r in self.sent():
+                last[r.key] = r.seq
+            return set(last.items())
         return {(str(k), int(s)) for k, s in self.meta.get("unconfirmed", [])}
 
     def killed_last(self, keep=None) -> dict[str, list[int]]:

@@ -161,6 +161,12 @@ def test_held_runs_and_queries_are_checked() -> None:
     assert h.covers((21, 1000, 1021, 2000)) and not h.covers((1, 1000, 1001, 2000))
     assert h.covers((1, 3, 5001, 5003)) and not h.covers((1, 3, 6001, 6003))
     assert held_ids([("k", 1, 7), ("k", 2, 8, "x")]) == {"k": [(1, 7), (2, 8)]}
+    from deepteams.common.runtime.journal import Record
+    from deepteams.common.runtime.journal_service import RemoteJournal
+
+    cut = RemoteJournal("a", [Record(SENT, s, k, b"") for k, s in (("x", 1), ("x", 2), ("y", 1))],
+                        None, complete=False)  # an answer without its end: nothing sure of the last
+    assert cut.unconfirmed() == {("x", 2), ("y", 1)} and cut.per_key() == {} and not cut.complete
     op, held = _parse_query(fetch_query({"k": whole[:3]}))
     assert op == "fetch" and held["k"].holds(2, 1002) and not held["k"].holds(4, 1004)
     assert _parse_query(None)[0] == "index"
