@@ -328,10 +328,21 @@ class Run:
 
         return read_metadata(self.recordings()[0])
 
+    def agent_states(self) -> dict[str, np.ndarray]:
+        """Every agent state the recording holds, one row each whether it came as a State or
+        in a group's Batch (``--agents-per-process``): ``step``, ``agent`` (N,), ``x``
+        (N, d_x), ``u_prev`` (N, d_u), in the order recorded (whole arrays: a batch of 5000
+        agents is 5000 rows, taken apart at numpy speed)."""
+        from deepteams.broker.analysis import agent_rows
+
+        return agent_rows(self.run_dir)
+
     def messages(self, topics: list[str] | None = None) -> Iterator[Any]:
         """The recorded messages, decoded, segment after segment: each has ``topic``,
         ``message`` (a dict), ``log_time_ns``, ``publish_time_ns``, ``schema_name`` and
-        ``sequence``. ``topics`` keeps only those MCAP topics."""
+        ``sequence``. ``topics`` keeps only those MCAP topics. A group's states are one
+        message per step on ``.../group/<a>-<b>/batch`` (``x``: its agents' rows, row after
+        row); :meth:`agent_states` reads States and batches alike."""
         from deepteams.broker.recording.reader import read_messages
 
         for segment in self.recordings():
@@ -353,6 +364,8 @@ def read_run(run_dir: str | os.PathLike[str]) -> Run:
         states = [m.message for m in r.messages()  # the decoded channels (raw/... the bytes)
                   if m.topic.startswith("deepteams/") and m.topic.endswith("/state")]
         assert len(states) == 3 * 4 and (states[0]["type"], len(states[0]["x"])) == ("State", 2)
+        rows = r.agent_states()  # one row per agent and step, States and groups' batches alike
+        assert rows["x"].shape == (3 * 4, 2) and sorted(set(rows["agent"].tolist())) == [0, 1, 2]
     """
     d = Path(run_dir)
     if not d.is_dir():

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from deepteams.broker.recording.batches import BatchRows, batch_rows
 from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import META_REPORT, META_RUN, key_kind, scenario_from_metadata
 from deepteams.broker.recording.reader import read_metadata
@@ -42,6 +43,7 @@ from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import lost_with_killed
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import (
+    Batch,
     Deep,
     Event,
     Keys,
@@ -55,7 +57,11 @@ from deepteams.common.wire import (
     decode,
 )
 
-__all__ = ["ARRAYS", "analyze", "trajectory_from_log", "scalars", "consistency", "segments"]
+__all__ = ["ARRAYS", "analyze", "agent_rows", "trajectory_from_log", "scalars", "consistency", "segments"]
+
+MISSING_LISTED = 1000
+"""``states_missing_by_agent`` lists at most this many agents (the lowest ids); ``agents_missing_states``
+counts them all."""
 
 ARRAYS = ("x", "u", "xbar", "xbar_broadcast")
 """Keys of :func:`analyze`'s result that hold numpy arrays."""
@@ -79,6 +85,8 @@ def _decoded(paths: list[Path], keys: Keys, shapes: Shapes | None,
         cls, sender = key_kind(keys, s.key)
         try:
             msg = decode(s.payload, shapes, expect=cls, sender=sender)
+            if isinstance(msg, Batch):  # rows that fit its group and the run's sizes
+                _batch(keys, s.key, msg, shapes)
         except ProtocolError:
             malformed += 1
             continue
@@ -86,22 +94,36 @@ def _decoded(paths: list[Path], keys: Keys, shapes: Shapes | None,
     return out, malformed
 
 
-def _sizes(sc: Scenario | None,
-           msgs: list[tuple[str, int, Message]]) -> tuple[int, int, int, int, np.ndarray]:
+def _batch(keys: Keys, key: str, msg: Batch, shapes: Shapes | None) -> BatchRows:
+    """A recorded batch's rows (:func:`.recording.batches.batch_rows`), checked against the
+    run's sizes when known."""
+    if shapes is None:
+        return batch_rows(keys, key, msg)
+    return batch_rows(keys, key, msg, shapes.d_x, shapes.d_u, shapes.m or None)
+
+
+def _sizes(sc: Scenario | None, msgs: list[tuple[str, int, Message]],
+           keys: Keys) -> tuple[int, int, int, int, np.ndarray]:
     """n, T, d_x, d_u and alpha: from the scenario, else from the messages themselves."""
     if sc is not None:
         return sc.n, sc.T, sc.d_x, sc.d_u, sc.alpha
-    states = [m for _, _, m in msgs if isinstance(m, State)]
+    rows: list[BatchRows] = []
     params = [m for _, _, m in msgs if isinstance(m, Params)]
-    if not states:
-        raise LogError("the log holds no scenario and no State messages; nothing to rebuild")
-    n = params[0].n if params else max(m.sender for m in states) + 1
-    T = max(m.step for m in states) + 1
+    for key, _, m in msgs:
+        if isinstance(m, State):
+            rows.append(BatchRows(m.step, m.sender, np.asarray(m.x, dtype=float)[None, :],
+                                  np.asarray(m.u_prev, dtype=float)[None, :], np.asarray(m.contrib)))
+        elif isinstance(m, Batch):
+            rows.append(batch_rows(keys, key, m))
+    if not rows:
+        raise LogError("the log holds no scenario and no State or Batch messages; nothing to rebuild")
+    n = params[0].n if params else max(r.first + r.count for r in rows)
+    T = max(r.step for r in rows) + 1
     alpha = np.ones(n)
     for _, _, m in msgs:
         if isinstance(m, Register) and 0 <= m.sender < n:
             alpha[m.sender] = m.alpha
-    return n, T, len(states[0].x), len(states[0].u_prev), alpha
+    return n, T, rows[0].x.shape[1], rows[0].u_prev.shape[1], alpha
 
 
 def _json_meta(meta: dict, record: str, field: str, default: Any) -> Any:
@@ -118,11 +140,14 @@ def _json_meta(meta: dict, record: str, field: str, default: Any) -> Any:
 def analyze(path: str | Path) -> dict[str, Any]:
     """Rebuild the run recorded at ``path``.
 
-    Returns scalars (``cost``, ``max_violation`` — None unless every state was recorded —,
+    A group's Batch counts as the States of its agents (one row each). Returns scalars
+    (``cost``, ``max_violation`` — None unless every state was recorded —,
     ``deep_state_error``: the largest |broadcast x̄ₜ − (1/n)Σαᵢxᵢ,ₜ|∞, 0 for broadcast runs),
     the arrays of :data:`ARRAYS`, the events, ``duplicates`` (messages recorded twice, read once),
     ``conflicts``, ``states_repeated`` (a step's State of an agent sent again, e.g. after a
-    restart: the first one is used), and ``traffic``: per channel the messages and bytes
+    restart: the first one is used), ``states_missing`` (agent-steps never recorded),
+    ``agents_missing_states`` and ``states_missing_by_agent`` (agent -> how many, for at most
+    :data:`MISSING_LISTED` agents), and ``traffic``: per channel the messages and bytes
     in total and per step (``*_per_step``, shape (T,); traffic outside steps 0..T-1 apart).
     """
     path = Path(path)
@@ -140,7 +165,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
     shapes = st.shapes if st is not None else None
     seen = Seen()
     msgs, malformed = _decoded(files, keys, shapes, seen)
-    n, T, d_x, d_u, alpha = _sizes(sc, msgs)
+    n, T, d_x, d_u, alpha = _sizes(sc, msgs, keys)
 
     x = np.full((T, n, d_x), np.nan)
     u = np.zeros((T, n, d_u))
@@ -176,6 +201,17 @@ def analyze(path: str | Path) -> dict[str, Any]:
             x[k, i], seen_x[k, i] = m.x, True
             if k >= 1:
                 u[k - 1, i], seen_u[k - 1, i] = m.u_prev, True
+        elif isinstance(m, Batch) and 0 <= m.step < T:  # its agents' rows, as their States
+            r = _batch(keys, key, m, shapes)
+            k, ids = r.step, r.ids
+            inside = ids < n
+            ids = ids[inside]
+            new = ~seen_x[k, ids]
+            repeated += int(ids.size - new.sum())
+            fresh = ids[new]
+            x[k, fresh], seen_x[k, fresh] = r.x[inside][new], True
+            if k >= 1:
+                u[k - 1, fresh], seen_u[k - 1, fresh] = r.u_prev[inside][new], True
         elif isinstance(m, Deep) and 0 <= m.step < T and np.isnan(xbar_b[m.step]).all():
             xbar_b[m.step] = m.xbar
         elif isinstance(m, Event):
@@ -188,6 +224,8 @@ def analyze(path: str | Path) -> dict[str, Any]:
             rounds += 1
 
     complete = bool(seen_x.all() and seen_u.all())
+    per_agent = (~seen_x).sum(axis=0)
+    short = np.flatnonzero(per_agent)
     if st is not None:
         xbar = st.deep_series(np.nan_to_num(x, nan=np.nan))
     else:
@@ -213,10 +251,12 @@ def analyze(path: str | Path) -> dict[str, Any]:
         "file": str(path), "run": keys.run, "scenario": sc.name if sc is not None else None,
         "params": params, "n": n, "T": T, "d_x": d_x, "d_u": d_u,
         "complete": complete, "states_missing": int((~seen_x).sum()),
+        "agents_missing_states": int(short.size),
+        "states_missing_by_agent": {int(i): int(per_agent[i]) for i in short[:MISSING_LISTED]},
         "states_repeated": repeated, "duplicates": seen.duplicates, "conflicts": seen.conflicts,
         "cost": st.cost(x, u) if complete and st is not None else None,
         "max_violation": st.violation(x, u) if complete and st is not None else None,
-        "consistency": consistency(st, msgs) if st is not None else None,
+        "consistency": consistency(st, msgs, keys=keys) if st is not None else None,
         "deep_state_error": deep_err, "consensus_rounds": rounds,
         "messages": sum(written.values()), "bytes": sum(t["bytes"] for t in traffic.values()),
         "malformed": malformed, "published": dict(published), "missing": missing,
@@ -226,6 +266,36 @@ def analyze(path: str | Path) -> dict[str, Any]:
         "run_ended": RunDir(path).ended() if path.is_dir() else None,
         "x": x, "u": u, "xbar": xbar, "xbar_broadcast": xbar_b,
     }
+
+
+def agent_rows(path: str | Path) -> dict[str, np.ndarray]:
+    """Every agent state recorded at ``path`` (a file or a run directory), one row each, in the
+    order recorded: a State is one row, a group's Batch one row per agent (taken apart in
+    whole arrays). Keys ``step``, ``agent`` (N,), ``x`` (N, d_x), ``u_prev`` (N, d_u). Copies
+    a restarted recorder got again are read once; malformed samples are left out."""
+    files = segments(path)
+    meta = read_metadata(files[0])
+    keys = Keys(_run_id(meta, files[0]))
+    sc = scenario_from_metadata(meta, files[0])
+    shapes = structure_of(sc).shapes if sc is not None else None
+    msgs, _ = _decoded(files, keys, shapes)
+    rows = [r for r in (_rows_of(keys, key, m, shapes) for key, _, m in msgs) if r is not None]
+    if not rows:
+        d_x, d_u = (sc.d_x, sc.d_u) if sc is not None else (0, 0)
+        return {"step": np.zeros(0, dtype=int), "agent": np.zeros(0, dtype=int),
+                "x": np.zeros((0, d_x)), "u_prev": np.zeros((0, d_u))}
+    return {"step": np.concatenate([np.full(r.count, r.step) for r in rows]),
+            "agent": np.concatenate([r.ids for r in rows]),
+            "x": np.concatenate([r.x for r in rows]), "u_prev": np.concatenate([r.u_prev for r in rows])}
+
+
+def _rows_of(keys: Keys, key: str, m: Message, shapes: Shapes | None) -> BatchRows | None:
+    if isinstance(m, Batch):
+        return _batch(keys, key, m, shapes)
+    if isinstance(m, State):
+        return BatchRows(m.step, m.sender, np.asarray(m.x, dtype=float)[None, :],
+                         np.asarray(m.u_prev, dtype=float)[None, :], np.asarray(m.contrib, dtype=float))
+    return None
 
 
 def scalars(result: dict[str, Any]) -> dict[str, Any]:
@@ -245,29 +315,40 @@ def trajectory_from_log(path: str | Path) -> Trajectory:
     return Trajectory(x=res["x"], u=res["u"], xbar=res["xbar"], s=s, attacked=attacked, meta=meta)
 
 
-def consistency(st: TeamStructure, msgs: list[tuple[str, int, Message]], tol: float = 1e-9) -> dict[str, Any]:
+def _loadings(st: TeamStructure, phase: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every agent's loadings c_i (n, m) and plant A_i (n, d, d), B_i (n, d, d_u) of ``phase``."""
+    members = [st.member(i, phase) for i in range(st.sc.n)]
+    return (np.stack([mb.c for mb in members]), np.stack([mb.A for mb in members]),
+            np.stack([mb.B for mb in members]))
+
+
+def consistency(st: TeamStructure, msgs: list[tuple[str, int, Message]], tol: float = 1e-9,
+                keys: Keys | None = None) -> dict[str, Any]:
     """The history check of a recorded run (0 violations on every clean or recovered run).
 
     ``violations`` counts: aggregates unequal to the aggregate of the recorded contributions of
-    their step (when every contribution of that step is recorded), contributions unequal to the
-    agent's loadings times its state, states that do not follow the agent's plant with its
-    recorded action and noise, and (agent, step) or step recorded twice with different content,
-    or missing between an agent's first and last recorded step. ``first`` lists the first few.
+    their step (when every agent's state of that step is recorded: the States' contributions
+    and the groups' partials), contributions unequal to the agent's loadings times its state
+    (a State's c_i x_i'; a batch's partial against the sum of its agents'), states that do not
+    follow the agent's plant with its recorded action and noise, and (agent, step) or step
+    recorded twice with different content, or missing between an agent's first and last
+    recorded step. ``first`` lists the first few. A group's Batch is its agents' States, one
+    row each (``keys``: the run's, to read the group of a batch's key; without them batches
+    are left out). Vectorized over agents: a run of 10^5 agents is checked in seconds.
     """
     sc = st.sc
-    n, T, m, d = sc.n, sc.T, st.m, sc.d_x
-    states: dict[tuple[int, int], list[State]] = defaultdict(list)
+    n, T, m, d, du = sc.n, sc.T, st.m, sc.d_x, sc.d_u
+    x = np.full((T, n, d), np.nan)
+    u = np.full((T, n, du), np.nan)
+    have = np.zeros((T, n), dtype=bool)
+    one: dict[tuple[int, int], State] = {}  # (step, agent) -> its first State
+    batches: dict[tuple[int, int], BatchRows] = {}  # (step, first agent) -> its first batch
     deeps: dict[int, list[Deep]] = defaultdict(list)
-    for _, _, msg in msgs:
-        if isinstance(msg, State) and 0 <= msg.sender < n and 0 <= msg.step < T:
-            states[(msg.step, msg.sender)].append(msg)
-        elif isinstance(msg, Deep) and 0 <= msg.step < T:
-            deeps[msg.step].append(msg)
     found: list[str] = []
     counts = {"aggregate": 0, "contribution": 0, "plant": 0, "duplicate": 0, "missing": 0}
 
-    def bad(kind: str, text: str) -> None:
-        counts[kind] += 1
+    def bad(kind: str, text: str, times: int = 1) -> None:
+        counts[kind] += times
         if len(found) < 20:
             found.append(f"{kind}: {text}")
 
@@ -275,34 +356,108 @@ def consistency(st: TeamStructure, msgs: list[tuple[str, int, Message]], tol: fl
         a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
         return a.shape == b.shape and bool(np.all(np.abs(a - b) <= tol * np.maximum(1.0, np.abs(b))))
 
-    one: dict[tuple[int, int], State] = {}
-    for (k, i), got in states.items():
-        if any(g.x != got[0].x or g.contrib != got[0].contrib or g.u_prev != got[0].u_prev for g in got[1:]):
-            bad("duplicate", f"agent {i} step {k}: {len(got)} different states")
-        one[(k, i)] = got[0]
+    def same(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # per row: equal bit for bit
+        return (a == b).all(axis=1)
+
+    for key, _, msg in msgs:
+        if isinstance(msg, State) and 0 <= msg.sender < n and 0 <= msg.step < T:
+            k, i = msg.step, msg.sender
+            first = one.get((k, i))
+            if first is not None:
+                if msg.x != first.x or msg.contrib != first.contrib or msg.u_prev != first.u_prev:
+                    bad("duplicate", f"agent {i} step {k}: different states")
+                continue
+            if have[k, i]:  # also in a batch
+                if not (np.array_equal(x[k, i], msg.x) and (k == 0 or np.array_equal(u[k, i], msg.u_prev))):
+                    bad("duplicate", f"agent {i} step {k}: a State unlike its group's batch")
+                continue
+            one[(k, i)] = msg
+            x[k, i], u[k, i], have[k, i] = msg.x, msg.u_prev, True
+        elif isinstance(msg, Batch) and keys is not None and 0 <= msg.step < T:
+            try:
+                r = batch_rows(keys, key, msg, d, du, m)
+            except ProtocolError:
+                continue  # malformed: counted by analyze
+            k, ids = r.step, r.ids
+            if ids[-1] >= n:
+                continue
+            first_batch = batches.get((k, r.first))
+            if first_batch is not None:
+                if not (np.array_equal(first_batch.x, r.x) and np.array_equal(first_batch.u_prev, r.u_prev)
+                        and np.array_equal(first_batch.partial, r.partial)):
+                    bad("duplicate", f"group {r.first}-{ids[-1]} step {k}: different batches")
+                continue
+            batches[(k, r.first)] = r
+            known = have[k, ids]
+            if known.any():  # agents whose State (or another batch) came first
+                differ = known & ~(same(x[k, ids], r.x) & (same(u[k, ids], r.u_prev) if k else True))
+                if differ.any():
+                    bad("duplicate", f"group {r.first}-{ids[-1]} step {k}: rows unlike their agents' "
+                        f"states ({int(differ.sum())})", int(differ.sum()))
+            fresh = ids[~known]
+            x[k, fresh], u[k, fresh], have[k, fresh] = r.x[~known], r.u_prev[~known], True
+        elif isinstance(msg, Deep) and 0 <= msg.step < T:
+            deeps[msg.step].append(msg)
     for k, got in deeps.items():
         if any(g.X != got[0].X or g.xbar != got[0].xbar for g in got[1:]):
             bad("duplicate", f"step {k}: {len(got)} different aggregates")
-    members = {}
+
+    phases: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def phase_of(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p = sc.phase_index(k)
+        if p not in phases:
+            phases[p] = _loadings(st, p)
+        return phases[p]
+
+    # Contributions: each State's against c_i x_i'; each batch's partial against its agents' sum.
+    recorded = np.zeros((T, m, d))  # per step: the sum of the recorded contributions and partials
+    covered = np.zeros(T, dtype=int)
     for (k, i), s in sorted(one.items()):
-        phase = sc.phase_index(k)
-        mb = members.get((i, phase)) or members.setdefault((i, phase), st.member(i, phase))
-        if not close(s.contrib, st.contribution(mb, np.array(s.x)).reshape(-1)):
+        C = phase_of(k)[0]
+        c = np.array(s.contrib, dtype=float)
+        if not close(c, np.outer(C[i], s.x).reshape(-1)):
             bad("contribution", f"agent {i} step {k}: the contribution is not c_i x_i'")
-        prev = one.get((k - 1, i))
-        if prev is not None:
-            w = agent_noise(sc.seed, i, sc.T, d, sc.noise_std)[k - 1]
-            want = (np.array(prev.x)[None, :] @ mb.A.T + np.array(s.u_prev)[None, :] @ mb.B.T)[0] + w
-            if not close(s.x, want):
-                bad("plant", f"agent {i} step {k}: x does not follow the plant from step {k - 1}")
-    for i in range(n):
-        steps = sorted(k for (k, j) in one if j == i)
-        if steps:
-            for k in sorted(set(range(steps[0], steps[-1] + 1)) - set(steps)):
-                bad("missing", f"agent {i} step {k}")
+        if c.size == m * d:
+            recorded[k] += c.reshape(m, d)
+            covered[k] += 1
+    for (k, a), r in sorted(batches.items()):
+        C = phase_of(k)[0]
+        want = np.einsum("im,id->md", C[r.ids], r.x)
+        if not close(r.partial, want.reshape(-1)):
+            bad("contribution", f"group {a}-{a + r.count - 1} step {k}: the partial is not the sum of "
+                "c_i x_i' over its agents")
+        recorded[k] += r.partial.reshape(m, d)
+        covered[k] += r.count
+    # The plant: x_k = A_i x_{k-1} + B_i u_{k-1} + w_{k-1}, for every agent recorded at both.
+    if T > 1:
+        noise = sc.noise_std != 0.0
+        w = np.stack([agent_noise(sc.seed, i, sc.T, d, sc.noise_std) for i in range(n)], axis=1) \
+            if noise else np.zeros((T - 1, n, d))
+        for k in range(1, T):
+            both = np.flatnonzero(have[k] & have[k - 1])
+            if not both.size:
+                continue
+            _, A, B = phase_of(k)
+            want = (np.einsum("nij,nj->ni", A[both], x[k - 1, both])
+                    + np.einsum("nij,nj->ni", B[both], u[k, both]) + w[k - 1, both])
+            off = ~(np.abs(x[k, both] - want) <= tol * np.maximum(1.0, np.abs(want))).all(axis=1)
+            for i in both[off][:20]:
+                bad("plant", f"agent {i} step {k}: x does not follow the plant from step {k - 1}", 0)
+            counts["plant"] += int(off.sum())
+    # Missing: between an agent's first and last recorded step.
+    anyone = have.any(axis=0)
+    if anyone.any():
+        first_k = np.argmax(have, axis=0)
+        last_k = T - 1 - np.argmax(have[::-1], axis=0)
+        gaps = np.where(anyone, last_k - first_k + 1 - have.sum(axis=0), 0)
+        for i in np.flatnonzero(gaps)[:20]:
+            for k in range(first_k[i], last_k[i] + 1):
+                if not have[k, i]:
+                    bad("missing", f"agent {i} step {k}", 0)
+        counts["missing"] += int(gaps.sum())
+    # Aggregates: the mean of the step's contributions (TeamStructure.aggregate), when all are in.
     for k, got in deeps.items():
-        if all((k, i) in one for i in range(n)):
-            contrib = np.stack([np.array(one[(k, i)].contrib).reshape(m, d) for i in range(n)])
-            if not close(np.array(got[0].X).reshape(m, d), st.aggregate(contrib)):
-                bad("aggregate", f"step {k}: the broadcast aggregate is not that of the recorded states")
+        if have[k].all() and covered[k] == n and not close(np.array(got[0].X).reshape(m, d), recorded[k] / n):
+            bad("aggregate", f"step {k}: the broadcast aggregate is not that of the recorded states")
     return {"violations": sum(counts.values()), "by_kind": counts, "first": found}

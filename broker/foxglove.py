@@ -1,7 +1,8 @@
 """Foxglove messages as plain dicts, and the official JSON schemas they follow.
 
 The schemas in ``foxglove_schemas/`` (``foxglove.SceneUpdate``, ``foxglove.Log``,
-``foxglove.FrameTransform``) are verbatim copies of the ``jsonschema`` export of the npm package
+``foxglove.FrameTransform``, ``foxglove.PointCloud``) are verbatim copies of the ``jsonschema``
+export of the npm package
 ``@foxglove/schemas`` 2.1.0 (``tests/broker/test_foxglove_node.py`` checks that
 they still match it). Register a channel with them and write what the builders return::
 
@@ -13,6 +14,7 @@ Times are Foxglove ``{"sec", "nsec"}`` objects built from integer nanoseconds.
 
 from __future__ import annotations
 
+import base64
 import copy
 import functools
 import json
@@ -31,6 +33,7 @@ from deepteams.common.errors import DimensionError, LogError
 __all__ = [
     "SCENE_UPDATE",
     "LOG",
+    "POINT_CLOUD",
     "FRAME_TRANSFORM",
     "SCHEMA_NAMES",
     "LogLevel",
@@ -39,6 +42,8 @@ __all__ = [
     "timestamp",
     "log_message",
     "scene_update",
+    "trail_update",
+    "point_cloud",
     "frame_transform",
     "dashes",
 ]
@@ -46,7 +51,8 @@ __all__ = [
 SCENE_UPDATE = "foxglove.SceneUpdate"
 LOG = "foxglove.Log"
 FRAME_TRANSFORM = "foxglove.FrameTransform"
-SCHEMA_NAMES = (SCENE_UPDATE, LOG, FRAME_TRANSFORM)
+POINT_CLOUD = "foxglove.PointCloud"
+SCHEMA_NAMES = (SCENE_UPDATE, LOG, FRAME_TRANSFORM, POINT_CLOUD)
 
 Color = tuple[float, float, float, float]
 """RGBA, each in [0, 1]."""
@@ -324,18 +330,18 @@ def scene_update(
     trails: Mapping[int, ArrayLike] | None = None,
     com_trail: ArrayLike | None = None,
     style: SceneStyle = SceneStyle(),  # noqa: B008 (frozen, so sharing the default is safe)
+    spheres: Collection[int] | None = None,
 ) -> dict[str, Any]:
     """A ``foxglove.SceneUpdate`` of the swarm at one instant, and the paths so far.
 
     Entities: ``agent/<i>`` (a sphere per agent, red if ``i`` is in ``attacked``; metadata
-    ``attacked`` = "true"/"false"), ``deep_state`` and ``target`` (a ring of their own color
-    around a small dot, so agents inside stay visible) and, when ``edges`` is given, ``graph``:
-    one line list with a segment per edge ``(i, j)`` (no lines for an empty list, so the
-    previous graph is cleared). With ``trails`` (agent -> its positions so far, (m, 2) or
-    (m, 3), oldest first): ``trail/<i>``, a line strip, red and dashed for an attacked agent;
-    with ``com_trail`` (the deep state's positions so far): ``trail/deep_state``, blue dotted.
-    Rows of a trail that are not finite (steps not seen) are left out. In a 2-D scene the rings
-    and trails are drawn one agent diameter above the plane (z), over the agents' spheres.
+    ``attacked`` = "true"/"false"; ``spheres``: only these agents, e.g. the attacked ones when
+    the swarm itself is a :func:`point_cloud`; None: every agent), ``deep_state`` and
+    ``target`` (a ring of their own color around a small dot, so agents inside stay visible)
+    and, when ``edges`` is given, ``graph``: one line list with a segment per edge ``(i, j)``
+    (no lines for an empty list, so the previous graph is cleared). With ``trails`` and
+    ``com_trail``: the entities of :func:`trail_update` too. In a 2-D scene the rings and
+    trails are drawn one agent diameter above the plane (z), over the agents' spheres.
 
     ``agents``: positions, shape (n, 2) or (n, 3) (z = 0 when 2-D); ``deep_state`` and
     ``target``: the position part, shape (2,) or (3,).
@@ -348,16 +354,21 @@ def scene_update(
     if bad:
         raise LogError(f"attacked agents {sorted(bad)[:5]} are not in 0..{n - 1}")
     time = timestamp(timestamp_ns)
-    finite = np.isfinite(pos).all(axis=1)
+    drawn = range(n) if spheres is None else sorted({operator.index(i) for i in spheres})
+    if any(not 0 <= i < n for i in drawn):
+        raise LogError(f"spheres of agents outside 0..{n - 1}")
+    shown = pos[list(drawn)] if edges is None else pos
+    finite = np.isfinite(shown).all(axis=1)
     if not finite.all():  # the first agent that is not, by name
-        _point3(f"agents[{int(np.argmin(finite))}]", pos[int(np.argmin(finite))])
-    # One conversion for all agents (per-agent checks were a fifth of a 100-agent scene's time).
-    points = [{"x": v[0], "y": v[1], "z": v[2] if len(v) == 3 else 0.0} for v in pos.tolist()]
+        j = int(np.argmin(finite))
+        _point3(f"agents[{drawn[j] if edges is None else j}]", shown[j])
     hit = {operator.index(i) for i in attacked}
     # A flat scene: markers and trails just above the agents' spheres, so none hides them.
     lift = style.agent_diameter if pos.shape[1] == 2 else 0.0
     entities = []
-    for i, p in enumerate(points):
+    # One conversion for the agents drawn (per-agent checks were a fifth of a 100-agent scene's time).
+    for i, v in zip(drawn, pos[list(drawn)].tolist(), strict=True):
+        p = {"x": v[0], "y": v[1], "z": v[2] if len(v) == 3 else 0.0}
         color = style.attacked_color if i in hit else style.agent_color
         sphere = _sphere(p, style.agent_diameter, color)
         entity = _entity(time, frame_id, f"agent/{i}", spheres=[sphere], lines=[])
@@ -376,8 +387,40 @@ def scene_update(
         ring = _ring(center, diameter, color, style.marker_width_px)
         entities.append(_entity(time, frame_id, entity_id, spheres=[dot], lines=[ring]))
     if edges is not None:
+        points = [{"x": v[0], "y": v[1], "z": v[2] if len(v) == 3 else 0.0} for v in pos.tolist()]
         lines = _graph_lines(points, edges, style)
         entities.append(_entity(time, frame_id, "graph", spheres=[], lines=lines))
+    if trails is not None or com_trail is not None:
+        entities += _trail_entities(time, frame_id, n, pos.shape[1], hit, trails, com_trail, style)
+    return {"deletions": [], "entities": entities}
+
+
+def trail_update(
+    timestamp_ns: int,
+    frame_id: str,
+    n: int,
+    dim: int,
+    trails: Mapping[int, ArrayLike],
+    com_trail: ArrayLike | None = None,
+    attacked: Collection[int] = frozenset(),
+    *,
+    style: SceneStyle = SceneStyle(),  # noqa: B008
+) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` of the paths so far: ``trails`` (agent -> its positions,
+    (m, 2) or (m, 3), oldest first) as ``trail/<i>``, a line strip, red and dashed for an
+    attacked agent; ``com_trail`` (the deep state's positions) as ``trail/deep_state``, blue
+    dotted. Rows that are not finite (steps not seen) are left out; in a 2-D scene (``dim``)
+    they are drawn one agent diameter above the plane. ``n``: the number of agents."""
+    hit = {operator.index(i) for i in attacked}
+    entities = _trail_entities(timestamp(timestamp_ns), frame_id, n, dim, hit, trails, com_trail, style)
+    return {"deletions": [], "entities": entities}
+
+
+def _trail_entities(time: dict[str, int], frame_id: str, n: int, dim: int, hit: Collection[int],
+                    trails: Mapping[int, ArrayLike] | None, com_trail: ArrayLike | None,
+                    style: SceneStyle) -> list[dict[str, Any]]:
+    lift = style.agent_diameter if dim == 2 else 0.0
+    entities = []
     for i, path in sorted((trails or {}).items()):
         i = operator.index(i)
         if not 0 <= i < n:
@@ -390,7 +433,47 @@ def scene_update(
         rows = _points3("com_trail", com_trail) + [0.0, 0.0, lift]
         lines = _trail(rows, style.com_color, style.com_width_px, style.dot)
         entities.append(_entity(time, frame_id, "trail/deep_state", spheres=[], lines=lines))
-    return {"deletions": [], "entities": entities}
+    return entities
+
+
+_FLOAT32 = 7  # foxglove.NumericType
+_UINT32 = 6
+_CLOUD_FIELDS = [{"name": "x", "offset": 0, "type": _FLOAT32}, {"name": "y", "offset": 4, "type": _FLOAT32},
+                 {"name": "z", "offset": 8, "type": _FLOAT32},
+                 {"name": "rgba", "offset": 12, "type": _UINT32}]
+_CLOUD_DTYPE = np.dtype([("xyz", "<f4", (3,)), ("rgba", "<u4")])
+
+
+def point_cloud(timestamp_ns: int, frame_id: str, points: ArrayLike,
+                colors: ArrayLike | None = None, *, color: Color = SceneStyle.agent_color) -> dict[str, Any]:
+    """A ``foxglove.PointCloud`` of every agent in one message (one entity whatever n is):
+    ``points`` (n, 2) or (n, 3) (z = 0 when 2-D; rows that are not finite are left out),
+    packed as float32 x, y, z and a uint32 ``rgba`` field (0xAARRGGBB, bytes b, g, r, a: what
+    Lichtblick's "RGBA" color mode shows as r, g, b, a; bytes stored r, g, b, a showed blue as
+    orange), ``colors`` (n, 4) in [0, 1] per point, else ``color`` for all. Vectorized: a
+    cloud of 10^5 agents is 1.6 MB of packed points, built at numpy speed."""
+    pos = np.asarray(points, dtype=float)
+    if pos.ndim != 2 or pos.shape[1] not in (2, 3):
+        raise DimensionError("points", "(n, 2) or (n, 3)", pos.shape)
+    keep = np.isfinite(pos).all(axis=1)
+    rows = np.zeros(int(keep.sum()), dtype=_CLOUD_DTYPE)
+    rows["xyz"][:, :pos.shape[1]] = pos[keep]
+    rgba = np.asarray(color if colors is None else colors, dtype=float)
+    if colors is not None:
+        if rgba.shape != (pos.shape[0], 4):
+            raise DimensionError("colors", f"({pos.shape[0]}, 4)", rgba.shape)
+        rgba = rgba[keep]
+    c = np.clip(np.rint(rgba * 255.0), 0, 255).astype(np.uint32)
+    rows["rgba"] = (c[..., 3] << 24) | (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
+    return {
+        "timestamp": timestamp(timestamp_ns),
+        "frame_id": str(frame_id),
+        "pose": {"position": dict(_IDENTITY_POSE["position"]),
+                 "orientation": dict(_IDENTITY_POSE["orientation"])},
+        "point_stride": _CLOUD_DTYPE.itemsize,
+        "fields": [dict(f) for f in _CLOUD_FIELDS],
+        "data": base64.b64encode(rows.tobytes()).decode("ascii"),
+    }
 
 
 def frame_transform(timestamp_ns: int, parent: str, child: str,

@@ -19,6 +19,7 @@ components for d_x > 3 (:func:`position`); the plots carry the full vectors.
 from __future__ import annotations
 
 import json
+import time
 from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import replace
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from deepteams.broker import foxglove
+from deepteams.broker.recording.batches import BatchRows
 from deepteams.broker.recording.layout import (
     LOG_TOPIC,
     PLOT_CONSENSUS_TOPIC,
@@ -35,7 +37,9 @@ from deepteams.broker.recording.layout import (
     PLOT_SCHEMAS,
     PLOT_SOLVE_TOPIC,
     SCENE_TOPIC,
+    SWARM_TOPIC,
     TF_TOPIC,
+    TRAILS_TOPIC,
     WORLD_FRAME,
 )
 from deepteams.common.model.cost import step_costs
@@ -43,7 +47,7 @@ from deepteams.common.model.scenario import Scenario
 from deepteams.common.wire import CLOUD, SUPERVISOR, Deep, Event, Round, State
 
 __all__ = ["Derived", "derived_schemas", "event_line", "fault_line", "position", "trail_agents",
-           "scene_style", "TRAIL_AGENTS", "TRAIL_POINTS", "trail_steps"]
+           "scene_style", "TRAIL_AGENTS", "TRAIL_POINTS", "TRAIL_PERIOD_S", "trail_steps", "positions"]
 
 TRAIL_AGENTS = 30
 """At most this many agents get a trail (the paper's figures show 30); every agent a sphere."""
@@ -63,6 +67,8 @@ def derived_schemas() -> dict[str, tuple[str, Mapping[str, Any]]]:
     """Schema name and JSON Schema of every derived topic."""
     return {
         SCENE_TOPIC: (foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE)),
+        SWARM_TOPIC: (foxglove.POINT_CLOUD, foxglove.json_schema(foxglove.POINT_CLOUD)),
+        TRAILS_TOPIC: (foxglove.SCENE_UPDATE, foxglove.json_schema(foxglove.SCENE_UPDATE)),
         LOG_TOPIC: (foxglove.LOG, foxglove.json_schema(foxglove.LOG)),
         TF_TOPIC: (foxglove.FRAME_TRANSFORM, foxglove.json_schema(foxglove.FRAME_TRANSFORM)),
         **PLOT_SCHEMAS,
@@ -181,61 +187,201 @@ def _who(sender: int) -> str:
     return {CLOUD: "cloud", SUPERVISOR: "supervisor"}.get(sender, f"agent/{sender}")
 
 
+TRAIL_PERIOD_S = 0.5
+"""The trails (``/deepteams/trails``) are drawn again at most this often (wall time), and at a
+run's last step: a trail update is hundreds of points per agent trailed, the swarm's cloud one
+packed array, so the scene of every step stays cheap while the paths lag by at most this."""
+
+
+def positions(rows: np.ndarray) -> np.ndarray:
+    """:func:`position` of every row of ``rows`` (k, d) at once: (k, 2) or (k, 3)."""
+    rows = np.asarray(rows, dtype=float)
+    d = rows.shape[1]
+    if d == 1:
+        return np.column_stack([rows[:, 0], np.zeros(len(rows))])
+    return rows if d in (2, 3) else rows[:, :2]
+
+
 class Derived:
-    """The latest state per agent and the trajectories so far; builds the derived messages."""
+    """The latest state per agent (arrays, one row an agent: a group's batch is one slice) and
+    the trajectories so far; builds the derived messages."""
 
     def __init__(self, sc: Scenario | None, edges: list | None = None,
-                 from_states: bool = False) -> None:
+                 from_states: bool = False, *, trail_period_s: float = TRAIL_PERIOD_S) -> None:
         self.sc = sc
         self.edges = [tuple(e) for e in edges] if edges else None  # the communication graph
         self.consensus = self.edges is not None  # only consensus runs have a graph
         # No cloud broadcast every step (consensus, predicted modes): draw scenes from states.
         self.from_states = from_states
+        self.trail_period_s = trail_period_s
+        self._trails_drawn = -float("inf")  # monotonic time of the last trail update
         self.reported: dict[int, int] = defaultdict(int)
         self.rounds: dict[tuple[int, int], dict[int, np.ndarray]] = {}
         self.round0_mean: dict[int, np.ndarray] = {}
-        self.latest: dict[int, np.ndarray] = {}
-        self.slack: dict[int, float] = {}
-        self.solve_ns: dict[int, int] = {}
+        n = sc.n if sc is not None else 0
+        self._d: int | None = sc.d_x if sc is not None else None
+        self._latest = np.full((n, self._d or 0), np.nan)  # agent -> its latest state
+        self._slack = np.full(n, np.nan)
+        self._solve = np.full(n, np.nan)  # ns
+        self._pending: list[State] = []  # States not taken in yet (:meth:`flush`)
+        self._scenes_due: dict[int, tuple[Deep, np.ndarray, np.ndarray]] = {}  # step -> its Deep
+        self._count: dict[int, int] = {}  # step -> States received
+        self._n_full = sc.n if sc is not None else 1 << 62  # a step this full: flush
         self.stage = 0  # stages 0..stage-1 have been costed
         self.cost = 0.0
         self.style = scene_style(sc)
         self.trailed: set[int] = set(trail_agents(sc.n, sc.attacked_agents)) if sc is not None \
             else set(range(TRAIL_AGENTS))
+        self._trail_ids = np.array(sorted(self.trailed), dtype=int)
         self.paths: dict[int, dict[int, np.ndarray]] = defaultdict(dict)  # agent -> step -> pos
         self.com_path: dict[int, np.ndarray] = {}  # step -> drawn deep state
+        self._colors: np.ndarray | None = None
         if sc is not None:
             self.x = np.full((sc.T, sc.n, sc.d_x), np.nan)
             self.u = np.full((sc.T, sc.n, sc.d_u), np.nan)
             self.u[-1] = 0.0  # u_T = 0 is never sent
+            self._have_x = np.zeros((sc.T, sc.n), dtype=bool)
+            self._have_u = np.zeros((sc.T, sc.n), dtype=bool)
+            self._have_u[-1] = True
+            self._nx = np.zeros(sc.T, dtype=int)
+            self._nu = np.zeros(sc.T, dtype=int)
+            self._nu[-1] = sc.n
+
+    @property
+    def latest(self) -> dict[int, np.ndarray]:
+        """The latest state of every agent heard from (a view for tests and tools)."""
+        seen = np.flatnonzero(np.isfinite(self._latest).all(axis=1)) if self._latest.size else []
+        return {int(i): self._latest[i] for i in seen}
+
+    def _grow(self, end: int, d: int) -> None:
+        """Room for agents up to ``end`` (no scenario: the table grows with the ids seen)."""
+        if self._d is None:
+            self._d = d
+            self._latest = np.full((self._latest.shape[0], d), np.nan)
+        if end > self._latest.shape[0]:
+            if self.sc is not None:
+                raise ValueError(f"agents up to {end - 1}: the scenario has {self.sc.n}")
+            cap = max(end, 2 * self._latest.shape[0])
+            grown = np.full((cap, self._d), np.nan)
+            grown[:self._latest.shape[0]] = self._latest
+            self._latest = grown
+            self._slack = np.concatenate([self._slack, np.full(cap - len(self._slack), np.nan)])
+            self._solve = np.concatenate([self._solve, np.full(cap - len(self._solve), np.nan)])
 
     def on_state(self, st: State) -> list[tuple[str, dict[str, Any]]]:
-        i, k = st.sender, st.step
-        self.latest[i] = np.asarray(st.x, dtype=float)
-        if i in self.trailed and k >= 0 and self.latest[i].size:
-            self.paths[i][k] = position(self.latest[i])
-        self.slack[i] = st.slack
-        self.solve_ns[i] = st.solve_ns
+        """A State: queued (the hot path: one append), taken in with the others of its step by
+        :meth:`flush` (at the next Deep or batch, or once a step has as many States as agents)."""
+        self._pending.append(st)
+        k = st.step
+        got = self._count[k] = self._count.get(k, 0) + 1
+        if got >= self._n_full or k in self._scenes_due:  # a step's last state, or one awaited
+            return self.flush()
+        return []
+
+    def on_batch(self, rows: BatchRows, slack: float, solve_ns: int,
+                 stamp_ns: int) -> list[tuple[str, dict[str, Any]]]:
+        """A group's batch (:func:`.batches.batch_rows`): its agents' rows in one go; the
+        group's slack for each, its solve time shared evenly."""
+        out = self.flush()
+        return out + self._rows(rows.step, rows.first, rows.x, rows.u_prev, slack,
+                                solve_ns / max(rows.count, 1), stamp_ns)
+
+    def flush(self, final: bool = False) -> list[tuple[str, dict[str, Any]]]:
+        """Take in the queued States, a step's at a time (vectorized); what they complete.
+        ``final``: the recording ends, so draw the scenes still waiting for states too."""
+        pending, self._pending = self._pending, []
+        out: list[tuple[str, dict[str, Any]]] = []
+        if not pending:
+            return out + (self._due(final=True) if final and self._scenes_due else [])
+        if final:
+            return self._take(pending) + self._due(final=True)
+        return self._take(pending)
+
+    def _take(self, pending: list[State]) -> list[tuple[str, dict[str, Any]]]:
+        out: list[tuple[str, dict[str, Any]]] = []
+        width = {len(st.x) for st in pending}
+        uwidth = {len(st.u_prev) for st in pending}
+        if len(width) > 1 or len(uwidth) > 1:  # mixed sizes (no scenario to check them): one by one
+            for st in pending:
+                out += self._rows(st.step, st.sender, np.asarray(st.x, dtype=float)[None, :],
+                                  np.asarray(st.u_prev, dtype=float)[None, :], st.slack,
+                                  st.solve_ns, st.stamp_ns)
+            return out
+        by_step: dict[int, list[State]] = defaultdict(list)
+        for st in pending:
+            by_step[st.step].append(st)
+        for k, group in by_step.items():
+            ids = np.fromiter((st.sender for st in group), dtype=int, count=len(group))
+            x = np.array([st.x for st in group], dtype=float).reshape(len(group), -1)
+            u = np.array([st.u_prev for st in group], dtype=float).reshape(len(group), -1)
+            slack = np.fromiter((st.slack for st in group), dtype=float, count=len(group))
+            solve = np.fromiter((st.solve_ns for st in group), dtype=float, count=len(group))
+            out += self._rows(k, ids, x, u, slack, solve, max(st.stamp_ns for st in group))
+        return out
+
+    def _rows(self, k: int, who: int | np.ndarray, x: np.ndarray, u_prev: np.ndarray,
+              slack: float | np.ndarray, solve_ns: float | np.ndarray,
+              stamp_ns: int) -> list[tuple[str, dict[str, Any]]]:
+        """Rows of step ``k``: agents ``who`` (an array of ids, or the first of a contiguous
+        slice), their states x (count, d_x), actions u_prev (count, d_u), slack and solve
+        times (one value or one each)."""
+        count = x.shape[0]
+        if not count:
+            return []
+        ids = np.arange(who, who + count) if np.ndim(who) == 0 else np.asarray(who, dtype=int)
+        ok = ids >= 0
+        if not ok.all():
+            ids, x, u_prev = ids[ok], x[ok], u_prev[ok]
+            slack = slack[ok] if np.ndim(slack) else slack
+            solve_ns = solve_ns[ok] if np.ndim(solve_ns) else solve_ns
+            if not ids.size:
+                return []
         sc = self.sc
-        if sc is not None and 0 <= i < sc.n and 0 <= k < sc.T:
-            self.x[k, i] = st.x
-            if k >= 1:
-                self.u[k - 1, i] = st.u_prev
+        end = int(ids.max()) + 1
+        if sc is not None and end > sc.n:
+            raise ValueError(f"agents up to {end - 1}: the scenario has {sc.n}")
+        if sc is None or x.shape[1] == sc.d_x:
+            self._grow(end, x.shape[1])
+            if x.shape[1] == self._d:
+                self._latest[ids] = x
+                if k >= 0 and self._d:
+                    hit = np.flatnonzero(np.isin(ids, self._trail_ids, assume_unique=False))
+                    for j in hit:
+                        self.paths[int(ids[j])][k] = position(x[j])
+            self._slack[ids] = slack
+            self._solve[ids] = solve_ns
+        out: list[tuple[str, dict[str, Any]]] = []
+        if sc is None or not 0 <= k < sc.T or x.shape[1] != sc.d_x:
+            return out
+        uniq, first = np.unique(ids, return_index=True)
+        new = ~self._have_x[k, uniq]
+        added = int(new.sum())
+        self.x[k, ids] = x
+        self._have_x[k, uniq] = True
+        self._nx[k] += added
+        if k >= 1 and u_prev.shape[1] == sc.d_u:
+            fresh = ~self._have_u[k - 1, uniq]
+            self.u[k - 1, ids] = u_prev
+            self._have_u[k - 1, uniq] = True
+            self._nu[k - 1] += int(fresh.sum())
         # A stage completes with the last state of the next step (or of the last step), which
         # may come after that step's Deep message.
-        out = [(PLOT_COST_TOPIC, m) for m in self._costs()] if k >= self.stage else []
-        if self.from_states and sc is not None and 0 <= k < sc.T:
-            self.reported[k] += 1
+        if k >= self.stage:
+            out += [(PLOT_COST_TOPIC, m) for m in self._costs()]
+        if self._scenes_due and added:
+            out += self._due()
+        if self.from_states and added:
+            self.reported[k] += added
             if self.reported[k] == sc.n:  # every state of step k: draw it with the true xbar
                 alpha = sc.for_phase(sc.phase_index(k)).alpha
-                xbar = alpha @ np.nan_to_num(self.x[k]) / sc.n
-                d = Deep(CLOUD, k, 0, st.stamp_ns, xbar=tuple(xbar), s=tuple(sc.s[k]), live=sc.n)
-                out.append((SCENE_TOPIC, self._scene(d, xbar, sc.s[k])))
+                xbar = alpha @ self.x[k] / sc.n
+                d = Deep(CLOUD, k, 0, stamp_ns, xbar=tuple(xbar), s=tuple(sc.s[k]), live=sc.n)
+                out += self._scene(d, xbar, sc.s[k])
                 out.append((PLOT_DEEP_TOPIC, {"step": k, "xbar": xbar.tolist(),
                                               "s": sc.s[k].tolist(), "live": sc.n,
                                               "distance_to_target":
                                                   float(np.linalg.norm(xbar - sc.s[k]))}))
-                out.append((PLOT_SOLVE_TOPIC, self._solve(k)))  # no Deep message to hang it on
+                out.append((PLOT_SOLVE_TOPIC, self._solve_plot(k)))  # no Deep message to hang it on
         return out
 
     def on_round(self, r: Round) -> list[tuple[str, dict[str, Any]]]:
@@ -260,46 +406,97 @@ class Derived:
 
     def on_deep(self, d: Deep) -> list[tuple[str, dict[str, Any]]]:
         xbar, s = np.asarray(d.xbar, dtype=float), np.asarray(d.s, dtype=float)
-        out: list[tuple[str, dict[str, Any]]] = []
+        out = self.flush()
         if xbar.size and s.size == xbar.size and not self.from_states:
-            out.append((SCENE_TOPIC, self._scene(d, xbar, s)))
+            if self.sc is not None and 0 <= d.step < self.sc.T:  # drawn once its states are in
+                self._scenes_due[d.step] = (d, xbar, s)
+                out += self._due()
+            else:
+                out += self._scene(d, xbar, s)
             out.append((PLOT_DEEP_TOPIC, {"step": d.step, "xbar": xbar.tolist(), "s": s.tolist(),
                                           "distance_to_target": float(np.linalg.norm(xbar - s)),
                                           "live": d.live}))
         if not self.from_states:  # else drawn with each step's last state
-            out.append((PLOT_SOLVE_TOPIC, self._solve(d.step)))
+            out.append((PLOT_SOLVE_TOPIC, self._solve_plot(d.step)))
         out.extend((PLOT_COST_TOPIC, m) for m in self._costs())
         return out
 
-    def _solve(self, step: int) -> dict[str, Any]:
-        solve = [v / 1e6 for v in self.solve_ns.values()]
+    def _due(self, final: bool = False) -> list[tuple[str, dict[str, Any]]]:
+        """The scenes of broadcast steps whose states are all in (or that a later step's
+        broadcast, or the end, overtook), in step order: a step's scene shows that step, even
+        when its Deep message came before some of its states."""
+        out: list[tuple[str, dict[str, Any]]] = []
+        due = self._scenes_due
+        for k in sorted(due):
+            if final or self._nx[k] >= self.sc.n or max(due) > k:
+                out += self._scene(*due.pop(k))
+            else:
+                break
+        return out
+
+    def _solve_plot(self, step: int) -> dict[str, Any]:
+        known = self._solve[np.isfinite(self._solve)] / 1e6
+        slack = self._slack[np.isfinite(self._slack)]
         return {
-            "step": step, "agents": len(self.latest),
-            "max_slack": max(self.slack.values(), default=0.0),
-            "mean_solve_ms": float(np.mean(solve)) if solve else 0.0,
-            "max_solve_ms": max(solve, default=0.0),
+            "step": step, "agents": int(known.size),
+            "max_slack": float(slack.max()) if slack.size else 0.0,
+            "mean_solve_ms": float(known.mean()) if known.size else 0.0,
+            "max_solve_ms": float(known.max()) if known.size else 0.0,
         }
 
-    def _scene(self, d: Deep, xbar: np.ndarray, s: np.ndarray) -> dict[str, Any]:
+    def _scene(self, d: Deep, xbar: np.ndarray, s: np.ndarray) -> list[tuple[str, dict[str, Any]]]:
+        """The swarm's cloud, the scene (rings, attacked agents, graph) and, at most every
+        :attr:`trail_period_s` and at the last step, the trails."""
         sc = self.sc
-        n = sc.n if sc is not None else max(self.latest, default=-1) + 1
-        rows = []
-        for i in range(n):
-            v = self.latest.get(i)
-            if v is None or v.size != xbar.size:
-                v = sc.x0[i] if sc is not None else xbar
-            rows.append(_position(v))
+        n = sc.n if sc is not None else int(np.flatnonzero(np.isfinite(self._latest[:, 0]))[-1]) + 1 \
+            if self._latest.size and np.isfinite(self._latest[:, 0]).any() else 0
+        if sc is not None:  # the step's own states; else the latest; else the start
+            if self._d != xbar.size:
+                rows = np.full((n, xbar.size), np.nan)
+            elif 0 <= d.step < sc.T and self._have_x[d.step].all():
+                rows = self.x[d.step]
+            else:
+                rows = self._latest[:n].copy()
+                if 0 <= d.step < sc.T:
+                    rows[self._have_x[d.step]] = self.x[d.step, self._have_x[d.step]]
+            unknown = np.isnan(rows).any(axis=1)
+            if unknown.any():
+                rows = rows.copy()
+                rows[unknown] = np.asarray(sc.x0, dtype=float)[unknown]
+        elif self._d == xbar.size:
+            rows = self._latest[:n].copy()
+            rows[np.isnan(rows).any(axis=1)] = xbar
+        else:
+            rows = np.repeat(xbar[None, :], n, axis=0)
         attacked = [i for i in (sc.attacked_agents if sc is not None else ()) if i < n]
-        agents = np.array(rows) if rows else np.zeros((0, _position(xbar).size))
+        agents = positions(rows) if n else np.zeros((0, _position(xbar).size))
         edges = [(i, j) for i, j in self.edges if i < n and j < n] if self.edges else None
         here = _position(xbar)
         if d.step >= 0:
             self.com_path[d.step] = here
-        dim = agents.shape[1]
-        trails = {i: _path(self.paths[i], dim) for i in sorted(self.trailed) if i < n and self.paths.get(i)}
-        com = _path(self.com_path, dim) if self.com_path else None
-        return foxglove.scene_update(max(d.stamp_ns, 0), WORLD_FRAME, agents, here, _position(s),
-                                     attacked, edges, trails=trails, com_trail=com, style=self.style)
+        stamp = max(d.stamp_ns, 0)
+        colors = self._cloud_colors(n, attacked)
+        out = [(SWARM_TOPIC, foxglove.point_cloud(stamp, WORLD_FRAME, agents, colors)),
+               (SCENE_TOPIC, foxglove.scene_update(stamp, WORLD_FRAME, agents, here, _position(s), attacked,
+                                                   edges, style=self.style, spheres=attacked))]
+        now = time.monotonic()
+        last = sc is not None and d.step == sc.T - 1
+        if last or now - self._trails_drawn >= self.trail_period_s:
+            self._trails_drawn = now
+            dim = agents.shape[1]
+            trails = {i: _path(self.paths[i], dim) for i in sorted(self.trailed)
+                      if i < n and self.paths.get(i)}
+            com = _path(self.com_path, dim) if self.com_path else None
+            out.append((TRAILS_TOPIC, foxglove.trail_update(stamp, WORLD_FRAME, n, dim, trails, com,
+                                                            attacked, style=self.style)))
+        return out
+
+    def _cloud_colors(self, n: int, attacked: list[int]) -> np.ndarray:
+        if self._colors is None or len(self._colors) != n:
+            colors = np.tile(np.asarray(self.style.agent_color, dtype=float), (n, 1))
+            colors[attacked] = self.style.attacked_color
+            self._colors = colors
+        return self._colors
 
     def _costs(self) -> list[dict[str, Any]]:
         sc = self.sc
@@ -308,7 +505,7 @@ class Derived:
             return out
         while self.stage < sc.T:
             k = self.stage
-            if not (np.isfinite(self.x[k]).all() and np.isfinite(self.u[k]).all()):
+            if self._nx[k] < sc.n or self._nu[k] < sc.n:
                 break
             one = sc.replace(s=sc.s[k:k + 1], qbar=sc.qbar[k:k + 1])
             c = float(step_costs(one, self.x[k:k + 1], self.u[k:k + 1])[0])

@@ -4,9 +4,12 @@ The recorder (:mod:`.recorder`) writes these; replay and analysis read them.
 
 Channels written (in the order a viewer's topic list sorts them: ``/`` first, ``raw/`` last)
     Derived channels, topics starting with ``/`` (never a Zenoh key, never replayed): what a
-    user opens. ``/deepteams/scene`` (``foxglove.SceneUpdate`` on every Deep message: a sphere
-    per agent at its latest state, the deep state and the target s as rings, the scenario's
-    attacked agents in red, trails of the paths so far), ``/deepteams/tf``
+    user opens. ``/deepteams/swarm`` (``foxglove.PointCloud`` on every Deep message: every
+    agent at its latest state, one point each, the attacked ones red: one message whatever n
+    is), ``/deepteams/scene`` (``foxglove.SceneUpdate`` with it: the deep state and the target
+    s as rings, the scenario's attacked agents as red spheres, the consensus graph),
+    ``/deepteams/trails`` (``foxglove.SceneUpdate``: the bounded trails of the paths so far, at
+    most every :data:`.channels.TRAIL_PERIOD_S` of wall time and at the last step), ``/deepteams/tf``
     (``foxglove.FrameTransform``: the ``world`` frame, once, at the start of the recording),
     ``/deepteams/log`` (``foxglove.Log``: Event messages, malformed samples, the recorder's
     closing line), ``/deepteams/plot/deep_state``, ``/deepteams/plot/team_cost`` (needs the
@@ -49,10 +52,10 @@ from typing import Any
 from deepteams.common.errors import LogError, ProtocolError
 from deepteams.common.model.scenario import Scenario, load_text
 from deepteams.common.wire import (
-    Batch,
-    BatchRegister,
     SUPERVISOR,
     VERSION,
+    Batch,
+    BatchRegister,
     Control,
     Deep,
     Event,
@@ -76,6 +79,8 @@ __all__ = [
     "SCENARIO_ATTACHMENT",
     "META_REPORT",
     "SCENE_TOPIC",
+    "SWARM_TOPIC",
+    "TRAILS_TOPIC",
     "LOG_TOPIC",
     "PLOT_DEEP_TOPIC",
     "PLOT_COST_TOPIC",
@@ -96,6 +101,8 @@ META_SCENARIO = "deepteams.scenario"
 SCENARIO_ATTACHMENT = "scenario.toml"  # the scenario file, stored once: as this attachment
 META_REPORT = "deepteams.recorder"
 SCENE_TOPIC = "/deepteams/scene"
+SWARM_TOPIC = "/deepteams/swarm"
+TRAILS_TOPIC = "/deepteams/trails"
 LOG_TOPIC = "/deepteams/log"
 PLOT_DEEP_TOPIC = "/deepteams/plot/deep_state"
 PLOT_COST_TOPIC = "/deepteams/plot/team_cost"

@@ -38,7 +38,9 @@ from deepteams.broker.recording.layout import (
     PLOT_DEEP_TOPIC,
     PLOT_SOLVE_TOPIC,
     SCENE_TOPIC,
+    SWARM_TOPIC,
     TF_TOPIC,
+    TRAILS_TOPIC,
 )
 
 __all__ = ["LiveView", "SubprotocolProxy", "KEEP", "SDK_SUBPROTOCOL", "OLD_SUBPROTOCOL"]
@@ -50,7 +52,7 @@ _MAX_HEAD = 64 * 1024
 
 KEEP: dict[str, int] = {
     LOG_TOPIC: 20_000, PLOT_DEEP_TOPIC: 20_000, PLOT_COST_TOPIC: 20_000, PLOT_SOLVE_TOPIC: 20_000,
-    PLOT_CONSENSUS_TOPIC: 50_000, SCENE_TOPIC: 1, TF_TOPIC: 1,
+    PLOT_CONSENSUS_TOPIC: 50_000, SCENE_TOPIC: 1, SWARM_TOPIC: 1, TRAILS_TOPIC: 1, TF_TOPIC: 1,
 }
 """Per topic, how many of its latest messages a late subscriber is sent."""
 

@@ -34,8 +34,9 @@ Restarts lose nothing
     killed one), so the copies it gets again are dropped as duplicates (:mod:`.dedup`) and its
     report counts the whole run. An agent killed while no recorder listened took its cache with
     it; its restart serves what it had journaled (deepteams.common.runtime.restored), and the
-    recorder asks for it with one more query of that agent's keys when its token appears
-    (an agent already heard from, at most once a second). A recording still incomplete at its
+    recorder asks for it with one more query of that agent's keys (a group's: its
+    ``group/<a>-<b>/`` keys) when its token appears (one already heard from, at most once a
+    second). A recording still incomplete at its
     end takes what it lacks from the processes' journals (:func:`from_journals`): what a
     killed recorder had received but not written, what no one was left to serve.
 
@@ -72,7 +73,7 @@ from deepteams.broker.recording.opening import (
     open_recording,
 )
 from deepteams.broker.recording.recorder import Recorder
-from deepteams.common.errors import ConfigError
+from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.runtime.bus import PUBLISHER_CACHE, make_config
 from deepteams.common.runtime.cache import CACHED
 from deepteams.common.runtime.files import replace_text
@@ -289,14 +290,24 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
                 (deepteams.common.sentlog): ask it, once its token appears, if it is an agent
                 already heard from (a first start has nothing to serve), at most once a second."""
                 while not back.empty():
-                    who = back.get().rsplit("/", 1)[1]
-                    if not (who.isascii() and who.isdigit()) or int(who) not in rec.senders:
+                    token = back.get()
+                    who = token.rsplit("/", 1)[1]
+                    try:
+                        group = keys.group_of(token)  # a group's token: alive/<a>-<b>
+                    except ProtocolError:
+                        continue
+                    if group is not None:
+                        first, tree = group[0], keys.group_tree(*group)
+                    elif who.isascii() and who.isdigit():
+                        first, tree = int(who), keys.agent_tree(who)
+                    else:
+                        continue
+                    if first not in rec.senders:
                         continue
                     now = time.monotonic()
-                    if now - asked.get(int(who), -1.0) >= 1.0:
-                        asked[int(who)] = now
-                        history.requery(session, f"{keys.adv(keys.agent_tree(who))}"
-                                                 f"?_max={history_samples(opts)};_anyke")
+                    if now - asked.get(first, -1.0) >= 1.0:
+                        asked[first] = now
+                        history.requery(session, f"{keys.adv(tree)}?_max={history_samples(opts)};_anyke")
 
             drain = _loop(rec, inbox, stop, signals, opts, watch, requery)
             if opts.mode == "client":  # False: the router closed first, and what it still held is lost

@@ -5,8 +5,10 @@
 ``layout.json`` next to ``run.mcap``, so ``RUN_DIR/layout.json`` for ``deepteams run``;
 ``FILE.layout.json`` next to any other ``FILE.mcap``) and attaches it to the file.
 
-Panels: a 3D panel on ``/deepteams/scene`` following the ``world`` frame (top-down for 1-D and
-2-D states, the camera on the scenario's initial states and targets), a Log panel (type id
+Panels: a 3D panel on ``/deepteams/swarm`` (every agent a point of one cloud,
+:func:`swarm_settings`), ``/deepteams/scene`` and ``/deepteams/trails``, following the ``world``
+frame (top-down for 1-D and 2-D states, the camera on the scenario's initial states and
+targets), a Log panel (type id
 ``RosOut``) on ``/deepteams/log``, and plots of the deep state against the target, the distance
 to the target, the team cost so far, the largest QP slack and, in consensus mode, the
 consensus error of every round.
@@ -29,7 +31,9 @@ from deepteams.broker.recording.layout import (
     PLOT_DEEP_TOPIC,
     PLOT_SOLVE_TOPIC,
     SCENE_TOPIC,
+    SWARM_TOPIC,
     TF_TOPIC,
+    TRAILS_TOPIC,
     WORLD_FRAME,
 )
 from deepteams.common.model.scenario import Scenario
@@ -90,6 +94,15 @@ def _column(ids: list[str]) -> str | dict[str, Any]:
             "splitPercentage": 100.0 / len(ids)}
 
 
+def swarm_settings(sc: Scenario | None) -> dict[str, Any]:
+    """The 3D panel's settings of the swarm's cloud: round points, colored by their ``rgba``
+    field (blue; red for the attacked agents), smaller the more agents there are (pixels)."""
+    n = sc.n if sc is not None else 100
+    return {"visible": True, "pointSize": float(min(8.0, max(2.0, 80.0 / math.sqrt(max(n, 1))))),
+            "pointShape": "circle", "colorMode": "rgba", "colorField": "rgba", "rgbByteOrder": "rgba",
+            "explicitAlpha": 1, "decayTime": 0}
+
+
 def viewer_layout(sc: Scenario | None, *, consensus: bool = False) -> dict[str, Any]:
     """The layout of a recording of ``sc`` (None: no scenario known; generic camera)."""
     camera = _camera(sc)
@@ -105,7 +118,8 @@ def viewer_layout(sc: Scenario | None, *, consensus: bool = False) -> dict[str, 
         "followTf": WORLD_FRAME,
         "scene": {"transforms": {"showLabel": False, "axisScale": 0.0}},
         "transforms": {f"frame:{WORLD_FRAME}": {"visible": False}, "frame:swarm": {"visible": False}},
-        "topics": {SCENE_TOPIC: {"visible": True}, TF_TOPIC: {"visible": True}},
+        "topics": {SWARM_TOPIC: swarm_settings(sc), SCENE_TOPIC: {"visible": True},
+                   TRAILS_TOPIC: {"visible": True}, TF_TOPIC: {"visible": True}},
         "layers": {"grid": {
             "visible": True, "frameLocked": True, "label": "Grid", "instanceId": "grid",
             "layerId": "foxglove.Grid", "size": grid_size, "divisions": 20, "lineWidth": 1,

@@ -18,6 +18,7 @@ from typing import Any
 
 from deepteams.broker import foxglove
 from deepteams.broker.recording import writer
+from deepteams.broker.recording.batches import batch_rows, register_rows
 from deepteams.broker.recording.channels import Derived, derived_schemas, event_line, fault_line
 from deepteams.broker.recording.dedup import Seen
 from deepteams.broker.recording.layout import (
@@ -44,7 +45,19 @@ from deepteams.broker.recording.writer import (
 )
 from deepteams.common.errors import ConfigError, LogError, ProtocolError
 from deepteams.common.model.scenario import Scenario
-from deepteams.common.wire import Deep, Event, Keys, Message, Report, Round, Shapes, State, decode
+from deepteams.common.wire import (
+    Batch,
+    BatchRegister,
+    Deep,
+    Event,
+    Keys,
+    Message,
+    Report,
+    Round,
+    Shapes,
+    State,
+    decode,
+)
 
 __all__ = ["Recorder", "MIRROR_AGENTS"]
 
@@ -84,6 +97,16 @@ class Recorder:
         self.keys = keys
         self.sc = sc
         self.shapes = Shapes(sc.d_x, sc.d_u) if sc is not None else None
+        self._m: int | None = None  # the aggregate's rows, to check a batch's partial
+        if sc is not None:
+            from deepteams.common.structures import structure_of
+
+            try:
+                self._m = structure_of(sc).m
+            except (ConfigError, ValueError):
+                self._m = None
+            else:  # the contributions' length known: States decode on the wire's fast path
+                self.shapes = Shapes(sc.d_x, sc.d_u, self._m)
         self.channels: dict[str, _Channel] = defaultdict(_Channel)
         self.reports: dict[int, dict[str, int]] = {}
         self.published: dict[str, int] = {}  # key -> messages on it, summed over the Reports
@@ -189,6 +212,13 @@ class Recorder:
         except ProtocolError as exc:
             self._malformed(t_ns, key, payload, str(exc))
             return
+        rows = None
+        if isinstance(msg, Batch | BatchRegister):  # rows that fit its group, or malformed
+            try:
+                rows = self._group_rows(key, msg)
+            except ProtocolError as exc:
+                self._malformed(t_ns, key, payload, str(exc))
+                return
         stamp = msg.stamp_ns if 0 <= msg.stamp_ns < _UINT64 else t_ns
         seq = msg.seq if 0 <= msg.seq < _UINT32 else 0
         js = wire_json(msg) if self.mirror else None
@@ -203,7 +233,7 @@ class Recorder:
             ch.bytes -= len(payload)
             self._over_limit(t_ns, str(exc))
             self.senders.add(msg.sender)
-            self._derive(t_ns, key, msg)
+            self._derive(t_ns, key, msg, rows)
             return
         except LogError as exc:  # e.g. another message type on a key already seen
             self._malformed(t_ns, key, payload, str(exc))
@@ -212,7 +242,15 @@ class Recorder:
             self._serve(key, js, t_ns)
         ch.seqs.add(msg.seq)
         self.senders.add(msg.sender)
-        self._derive(t_ns, key, msg)
+        self._derive(t_ns, key, msg, rows)
+
+    def _group_rows(self, key: str, msg: Batch | BatchRegister) -> Any:
+        """A group's message taken apart (.batches); ProtocolError if it does not fit its key."""
+        sc = self.sc
+        if isinstance(msg, Batch):
+            return batch_rows(self.keys, key, msg, sc.d_x if sc else None, sc.d_u if sc else None,
+                              self._m)
+        return register_rows(self.keys, key, msg, self._m, sc.d_x if sc else None)
 
     def seed(self, paths: list[Path] | None = None) -> None:
         """Take in what the earlier segments hold (default :attr:`earlier`), without writing it.
@@ -249,6 +287,13 @@ class Recorder:
             ch.malformed += 1
             self.malformed += 1
             return
+        if isinstance(msg, Batch | BatchRegister):
+            try:
+                self._group_rows(key, msg)
+            except ProtocolError:
+                ch.malformed += 1
+                self.malformed += 1
+                return
         ch.seqs.add(msg.seq)
         self.senders.add(msg.sender)
         if isinstance(msg, Report):
@@ -299,18 +344,18 @@ class Recorder:
         self.log.write(topic, raw_message(payload), log_time_ns=t_ns, publish_time_ns=publish_ns,
                        sequence=seq)
 
-    def _derive(self, t_ns: int, key: str, msg: Message) -> None:
+    def _derive(self, t_ns: int, key: str, msg: Message, rows: Any = None) -> None:
         try:
-            if isinstance(msg, State | Deep | Round):
+            if isinstance(msg, State | Deep | Round | Batch):
                 if isinstance(msg, State):
                     made = self._derived.on_state(msg)
+                elif isinstance(msg, Batch):
+                    made = self._derived.on_batch(rows, msg.slack, msg.solve_ns, msg.stamp_ns)
                 elif isinstance(msg, Deep):
                     made = self._derived.on_deep(msg)
                 else:
                     made = self._derived.on_round(msg)
-                for topic, message in made:
-                    name, schema = self._derived_schemas[topic]
-                    self._write_derived(topic, name, schema, message, t_ns, max(msg.stamp_ns, 0))
+                self._write_made(made, t_ns, max(msg.stamp_ns, 0))
             elif isinstance(msg, Event):
                 level, who, text = event_line(msg)
                 self._log_line(t_ns, max(msg.stamp_ns, 0), level, who, text)
@@ -321,6 +366,19 @@ class Recorder:
             if self.derived_errors <= _MAX_MALFORMED_LOGS:
                 self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
                                f"no derived output for {key}: {exc}")
+
+    def _write_made(self, made: list, t_ns: int, stamp: int) -> None:
+        for topic, message in made:
+            name, schema = self._derived_schemas[topic]
+            self._write_derived(topic, name, schema, message, t_ns, stamp)
+
+    def flush_derived(self, t_ns: int) -> None:
+        """Derive what the States queued so far complete (:meth:`.channels.Derived.flush`)."""
+        try:
+            self._write_made(self._derived.flush(final=True), t_ns, t_ns)
+        except (LogError, ValueError) as exc:
+            self.derived_errors += 1
+            self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder", f"no derived output: {exc}")
 
     def _on_report(self, msg: Report) -> None:
         try:
@@ -368,6 +426,7 @@ class Recorder:
 
     def finish(self, **extra: Any) -> dict[str, Any]:
         """Close the recording: a last log line, the report as metadata, the MCAP footer."""
+        self.flush_derived(time.time_ns())
         ended = time.time_ns()
         report = self.report(file=str(self.log.path), started_ns=self.started_ns, ended_ns=ended, **extra)
         t = report["totals"]

@@ -21,7 +21,18 @@ import numpy as np
 from deepteams.common.control.gauge import deep
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.simulate import simulate
-from deepteams.common.wire import CLOUD, Deep, Event, Keys, Register, Report, State, encode
+from deepteams.common.wire import (
+    CLOUD,
+    Batch,
+    BatchRegister,
+    Deep,
+    Event,
+    Keys,
+    Register,
+    Report,
+    State,
+    encode,
+)
 
 CLI = [sys.executable, "-m", "deepteams.agents.cli"]
 LOGCLI = CLI  # the log commands are deepteams subcommands
@@ -135,9 +146,27 @@ def validate(node: str, path: Path, *flags: str) -> tuple[int, dict[str, Any]]:
     return done.returncode, json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def simulated_samples(sc: Scenario, keys: Keys):
-    """The traffic of a broadcast run of ``sc`` as (key, payload), from the in-process simulator."""
+def cloud_points(cloud: dict) -> np.ndarray:
+    """The points of a ``foxglove.PointCloud`` message: a record array with ``xyz`` and ``rgba``
+    (bytes r, g, b, a)."""
+    import base64
+
+    assert [f["name"] for f in cloud["fields"]] == ["x", "y", "z", "rgba"] and cloud["point_stride"] == 16
+    packed = np.dtype([("xyz", "<f4", (3,)), ("rgba", "<u4")])
+    raw = np.frombuffer(base64.b64decode(cloud["data"]), dtype=packed)
+    out = np.zeros(len(raw), dtype=np.dtype([("xyz", "<f4", (3,)), ("rgba", "u1", (4,))]))
+    out["xyz"] = raw["xyz"]
+    for j, shift in enumerate((16, 8, 0, 24)):  # 0xAARRGGBB
+        out["rgba"][:, j] = (raw["rgba"] >> shift) & 0xFF
+    return out
+
+
+def simulated_samples(sc: Scenario, keys: Keys, groups: tuple[tuple[int, int], ...] = ()):
+    """The traffic of a broadcast run of ``sc`` as (key, payload), from the in-process simulator;
+    ``groups`` (a, b): those agents publish one Batch per step (and a BatchRegister) instead of
+    their States, as a group process does; the others one State each."""
     res = simulate(sc)
+    grouped = {i for a, b in groups for i in range(a, b + 1)}
     seq: dict[str, int] = defaultdict(int)
     per_sender: dict[int, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     t = 1_700_000_000_000_000_000
@@ -150,17 +179,30 @@ def simulated_samples(sc: Scenario, keys: Keys):
         return key, encode(cls(sender, step, seq[key], t, **body))
 
     out = [put(keys.register(i), Register, i, -1, alpha=float(sc.alpha[i]), c=(float(sc.alpha[i]),),
-               gamma=float(sc.gamma[i]), r=tuple(sc.r[i])) for i in range(sc.n)]
+               gamma=float(sc.gamma[i]), r=tuple(sc.r[i])) for i in range(sc.n) if i not in grouped]
+    for a, b in groups:
+        ids = slice(a, b + 1)
+        out.append(put(keys.group_register(a, b), BatchRegister, a, -1, count=b - a + 1,
+                       alpha=sc.alpha[ids], c=sc.alpha[ids], gamma=sc.gamma[ids], r=sc.r[ids]))
     for k in range(sc.T):
         for i in range(sc.n):
+            if i in grouped:
+                continue
             u_prev = res.u[k - 1, i] if k else np.zeros(sc.d_u)
             out.append(put(keys.state(i), State, i, k, x=tuple(res.x[k, i]),
                            contrib=tuple(sc.alpha[i] * res.x[k, i]), u_prev=tuple(u_prev)))
+        for a, b in groups:
+            ids = slice(a, b + 1)
+            u_prev = res.u[k - 1, ids] if k else np.zeros((b - a + 1, sc.d_u))
+            partial = (sc.alpha[ids, None] * res.x[k, ids]).sum(axis=0)
+            out.append(put(keys.batch(a, b), Batch, a, k, count=b - a + 1, x=res.x[k, ids], u_prev=u_prev,
+                           partial=tuple(partial)))
         xbar = tuple(deep(res.x[k], sc.alpha))
         out.append(put(keys.deep, Deep, CLOUD, k, xbar=xbar, X=xbar, s=tuple(sc.s[k]), live=sc.n))
     out.append(put(keys.event(CLOUD), Event, CLOUD, 3, kind="attack", agent=1, text="agent 1 attacked"))
-    for sender in [*range(sc.n), CLOUD]:
-        key = keys.report(sender)
+    for sender in [*(i for i in range(sc.n) if i not in grouped), *(a for a, _ in groups), CLOUD]:
+        key = keys.group_report(*next(g for g in groups if g[0] == sender)) \
+            if any(g[0] == sender for g in groups) else keys.report(sender)
         counts = dict(per_sender[sender])
         counts[key] = 1
         out.append(put(key, Report, sender, -1, per_key=json.dumps(counts)))

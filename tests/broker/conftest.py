@@ -89,3 +89,16 @@ def node() -> str:
     return node_exe
 
 
+
+
+@pytest.fixture(scope="session")
+def grouped_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """``deepteams run`` with groups (--agents-per-process 4, n = 10: two groups of 4 and one
+    of 2, each publishing one Batch per step) and its own recorder: the run directory and the
+    summary it printed."""
+    d = tmp_path_factory.mktemp("grouped")
+    done = subprocess.run([*CLI, "run", "example1-attacked", "--n", "10", "--steps", "8",
+                           "--agents-per-process", "4", "--out", str(d), "--json", "--no-progress"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return d, json.loads(done.stdout)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from deepteams.broker.analysis import ARRAYS, analyze, scalars, trajectory_from_
 from deepteams.broker.recording.layout import META_RUN
 from deepteams.broker.recording.opening import RecorderOptions, open_recording
 from deepteams.broker.recording.writer import LogWriter
+from deepteams.broker.replay import iter_raw
 from deepteams.common.control.gauge import deep
 from deepteams.common.errors import LogError
 from deepteams.common.model.cost import max_violation, team_cost
@@ -164,3 +166,39 @@ def test_analysis_of_a_simulated_run(tmp_path: Path, with_scenario: bool) -> Non
         assert got["max_violation"] == max_violation(sc, res.x, res.u)
     else:  # shapes from the messages; the cost needs the scenario
         assert (got["n"], got["T"], got["cost"], got["scenario"]) == (4, 10, None, None)
+
+
+@processes
+def test_a_grouped_run_is_read_from_its_batches(grouped_run: tuple[Path, dict], tmp_path: Path) -> None:
+    """A run whose agents are in groups (one Batch per group and step, real processes, real
+    Zenoh, its own recorder): analyze, read_run, plot and the viewer's cloud see every agent's
+    state of every step, as from States."""
+    from broker_procs import cloud_points
+
+    import deepteams
+    from deepteams.broker.recording.layout import SWARM_TOPIC
+    from deepteams.broker.recording.reader import read_messages
+
+    d, summary = grouped_run
+    keys = {s.key for s in iter_raw(d) if s.payload is not None}
+    assert any("/group/" in k and k.endswith("/batch") for k in keys)
+    assert not any(k.endswith("/state") for k in keys)  # every agent in a group
+    res = analyze(d)
+    assert res["complete"] and res["states_missing"] == 0 and res["malformed"] == 0
+    assert res["consistency"]["violations"] == 0, res["consistency"]
+    assert res["cost"] == summary["cost"] and res["missing"] == 0
+    run = deepteams.read_run(d)
+    assert np.array_equal(res["x"], run.x)
+    rows = run.agent_states()
+    assert rows["x"].shape == (10 * 8, 2)
+    x = np.full_like(run.x, np.nan)
+    x[rows["step"], rows["agent"]] = rows["x"]
+    assert np.array_equal(x, run.x)
+    clouds = [m.message for m in read_messages(d / "run.mcap", topics=[SWARM_TOPIC])]
+    assert len(clouds) == 8
+    assert np.array_equal(cloud_points(clouds[-1])["xyz"][:, :2], run.x[-1].astype(np.float32))
+    fig = tmp_path / "fig.png"
+    code = subprocess.run([*CLI, "plot", str(d / "run.mcap"), "--out", str(fig)], capture_output=True,
+                          text=True, timeout=120)
+    assert code.returncode == 0, code.stderr[-2000:]
+    assert fig.read_bytes()[1:4] == b"PNG"

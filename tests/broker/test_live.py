@@ -7,6 +7,7 @@ WebSocket. Every wait is bounded and on something the client printed.
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import select
@@ -24,7 +25,9 @@ from deepteams.broker.recording.layout import (
     PLOT_DEEP_TOPIC,
     PLOT_SOLVE_TOPIC,
     SCENE_TOPIC,
+    SWARM_TOPIC,
     TF_TOPIC,
+    TRAILS_TOPIC,
 )
 from deepteams.broker.recording.live import OLD_SUBPROTOCOL, SDK_SUBPROTOCOL, LiveView, rename_request
 from deepteams.broker.recording.opening import RecorderOptions, open_recording
@@ -159,7 +162,8 @@ def test_a_late_viewer_gets_announced_channels_history_and_the_latest_scene(
     rec = open_recording(RecorderOptions("live", [], tmp_path / "live.mcap", scenario_text=sc.source,
                                          scenario_name=sc.name, overrides={"team.n": 5, "team.T": 12}))
     rec.live = LiveView(0)
-    wanted = {SCENE_TOPIC: 1, TF_TOPIC: 1, LOG_TOPIC: 1, PLOT_DEEP_TOPIC: sc.T}
+    wanted = {SCENE_TOPIC: 1, TRAILS_TOPIC: 1, SWARM_TOPIC: 1, TF_TOPIC: 1, LOG_TOPIC: 1,
+              PLOT_DEEP_TOPIC: sc.T}
     client = Client(node, rec.live.port, protocol, wanted)
     try:
         assert client.line("open", 20) == {"protocol": protocol}
@@ -179,8 +183,11 @@ def test_a_late_viewer_gets_announced_channels_history_and_the_latest_scene(
     assert [m["step"] for m in got[PLOT_DEEP_TOPIC]] == list(range(sc.T))
     assert any("attacked" in m["message"] for m in got[LOG_TOPIC])
     assert got[TF_TOPIC][0]["parent_frame_id"] == "world"
-    scene = {e["id"]: e for e in got[SCENE_TOPIC][-1]["entities"]}
-    # The latest scene: a trail per agent, one point per step (an attacked one is dashed).
+    assert {e["id"] for e in got[SCENE_TOPIC][-1]["entities"]} >= {"deep_state", "target"}
+    cloud = got[SWARM_TOPIC][-1]
+    assert len(base64.b64decode(cloud["data"])) == sc.n * cloud["point_stride"]  # every agent
+    scene = {e["id"]: e for e in got[TRAILS_TOPIC][-1]["entities"]}
+    # The latest trails: a trail per agent, one point per step (an attacked one is dashed).
     calm = next(i for i in range(sc.n) if i not in sc.attacked_agents)
     assert len(scene[f"trail/{calm}"]["lines"][0]["points"]) == sc.T
     assert {f"trail/{i}" for i in range(sc.n)} | {"trail/deep_state"} <= set(scene)

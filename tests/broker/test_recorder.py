@@ -10,9 +10,20 @@ from collections import defaultdict
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 import zenoh
-from broker_procs import CLI, LOGCLI, NODE_DIR, Procs, RecordedRun, new_run_id, simulated_samples, validate
+from broker_procs import (
+    CLI,
+    LOGCLI,
+    NODE_DIR,
+    Procs,
+    RecordedRun,
+    cloud_points,
+    new_run_id,
+    simulated_samples,
+    validate,
+)
 
 from deepteams.agents.summary import server_report
 from deepteams.broker import foxglove
@@ -23,6 +34,7 @@ from deepteams.broker.recording.layout import (
     PLOT_DEEP_TOPIC,
     RAW_PREFIX,
     SCENE_TOPIC,
+    SWARM_TOPIC,
     key_kind,
     raw_key,
     raw_topic,
@@ -114,10 +126,16 @@ def test_recorder_without_zenoh_rebuilds_the_simulated_run(tmp_path: Path) -> No
     assert attacked
     red = dict(zip("rgba", foxglove.SceneStyle().attacked_color, strict=True))
     last = {e["id"]: e for e in scenes[-1]["entities"]}
-    for i in range(sc.n):
+    assert {i for i in last if i.startswith("agent/")} == {f"agent/{i}" for i in attacked}
+    for i in attacked:  # a red sphere each, over the swarm's cloud
         sphere = last[f"agent/{i}"]["spheres"][0]
-        assert (sphere["color"] == red) == (i in attacked)
+        assert sphere["color"] == red
         assert [sphere["pose"]["position"][c] for c in "xy"] == list(res.x[-1, i])
+    clouds = [m.message for m in read_messages(tmp_path / "sim.mcap", topics=[SWARM_TOPIC])]
+    assert len(clouds) == sc.T
+    cloud = cloud_points(clouds[-1])  # every agent, at float32, the attacked ones red
+    assert cloud["xyz"][:, :2] == pytest.approx(res.x[-1].astype(np.float32), abs=0)
+    assert [tuple(c) == (230, 26, 26, 255) for c in cloud["rgba"]] == [i in attacked for i in range(sc.n)]
     assert [last["target"]["spheres"][0]["pose"]["position"][c] for c in "xy"] == list(sc.s[-1])
     costs = [m.message for m in read_messages(tmp_path / "sim.mcap", topics=[PLOT_COST_TOPIC])]
     assert [c["step"] for c in costs] == list(range(sc.T))
@@ -420,3 +438,61 @@ def test_consensus_run_log_has_scenes_graph_and_consensus_error(procs: Procs, tm
     assert errors[2]["max_error"] < errors[0]["max_error"]  # the rounds contract
     code, result = validate(node, tmp_path / "run.mcap")
     assert code == 0 and result["error_count"] == 0, result
+
+
+@processes
+def test_hostile_batches_are_kept_raw_and_the_genuine_ones_drawn(procs: Procs, tmp_path: Path) -> None:
+    """A real recorder of a real Zenoh session's genuine and hostile group batches: a wrong
+    count, rows of the wrong length, NaN, another group's key, a sender that is not its
+    group's first agent. None stops it; each is malformed and kept as sent; the genuine
+    batches are recorded as their agents' states (analysis, the swarm's cloud)."""
+    from broker_procs import cloud_points
+
+    from deepteams.broker.analysis import analyze
+    from deepteams.broker.recording.layout import SWARM_TOPIC
+    from deepteams.common.wire import Batch
+
+    endpoint, run = free_endpoint(), new_run_id("grp")
+    keys = Keys(run)
+    out, report_path = tmp_path / "grp.mcap", tmp_path / "grp.json"
+    procs.router(endpoint)
+    rec = procs.recorder(endpoint, run, out, "--report", str(report_path), "--scenario",
+                         "example1-constrained", "--n", "4", "--steps", "2", "--quiet", "0.3")
+    rows = np.array([[1.0, 2.0], [3.0, 4.0]])
+
+    def batch(step: int, x: np.ndarray = rows, sender: int = 2, count: int = 2, partial=(2.0, 3.0)) -> bytes:
+        return encode(Batch(sender, step, step + 1, time.time_ns(), count=count, x=x,
+                            u_prev=np.zeros((len(x), 2)), partial=partial))
+
+    nan = bytearray(batch(0))
+    at = nan.index(np.float64(4.0).tobytes())
+    nan[at:at + 8] = np.float64("nan").tobytes()  # one entry of x NaN
+    hostile = [(keys.batch(2, 3), batch(0, count=3)), (keys.batch(2, 3), batch(0, x=rows[:1])),
+               (keys.batch(2, 3), bytes(nan)), (keys.batch(0, 1), batch(0)),
+               (keys.batch(2, 3), batch(0, sender=3)), (keys.batch(2, 3), batch(0, partial=(1.0,)))]
+    genuine = [(keys.batch(2, 3), batch(0)), (keys.batch(2, 3), batch(1, x=rows + 1))]
+    per_key = {keys.batch(2, 3): len(genuine) + 5, keys.batch(0, 1): 1, keys.group_report(2, 3): 1}
+    report = encode(Report(2, -1, 1, time.time_ns(), per_key=json.dumps(per_key)))
+    deep = encode(Deep(-1, 0, 1, time.time_ns(), xbar=(1.0, 1.0), X=(1.0, 1.0), s=(2.0, 2.0), live=4))
+    with _client(endpoint) as session:
+        for key, payload in [*hostile, genuine[0]]:
+            session.put(key, payload)
+        session.put(keys.deep, deep)
+        session.put(*genuine[1])
+        session.put(keys.group_report(2, 3), report)
+        wait_on_disk(out, lambda ms: any(m.topic == keys.group_report(2, 3) for m in ms), 30, "the Report")
+    code, _, err = rec.stop(signal.SIGINT)
+    assert code == 0, err
+    rep = json.loads(report_path.read_text())
+    assert rep["totals"]["malformed"] == len(hostile) and rep["totals"]["missing"] == 0, rep["totals"]
+    kept = [s.payload for s in iter_raw(out) if s.payload is not None]
+    assert sorted(kept) == sorted([p for _, p in [*hostile, *genuine]] + [deep, report])
+    warnings = [m.message["message"] for m in read_messages(out, topics=[LOG_TOPIC])]
+    assert sum("malformed sample" in w for w in warnings) == len(hostile)
+    assert any("count 3, group 2-3 has 2 agents" in w for w in warnings)
+    cloud = cloud_points([m.message for m in read_messages(out, topics=[SWARM_TOPIC])][-1])
+    assert cloud["xyz"][2:, :2].tolist() == rows.tolist()  # agents 2 and 3 where their batch put them
+    res = analyze(out)
+    assert res["malformed"] == len(hostile)
+    assert np.array_equal(res["x"][:, 2:], np.stack([rows, rows + 1]))
+    assert res["states_missing_by_agent"] == {0: 2, 1: 2}

@@ -129,3 +129,28 @@ def test_replay_of_some_topics_as_fast_as_possible(recorded_run: RecordedRun, pr
     # a complete recording would give another).
     rep = json.loads(report.read_text())
     assert rep["drain"] == "timeout" and not rep["complete"], rep
+
+
+@processes
+def test_a_replay_of_a_grouped_run_has_its_batches(grouped_run, procs: Procs, tmp_path: Path) -> None:
+    """Batches replay as any payload: a fresh recorder of the replay holds the same bytes,
+    complete against the replayed Reports, and reads as the same run."""
+    from deepteams.broker.analysis import analyze
+
+    d, summary = grouped_run
+    endpoint = free_endpoint()
+    copy, report = tmp_path / "replayed.mcap", tmp_path / "replayed.json"
+    procs.router(endpoint)
+    run = json.loads((d / "summary.json").read_text())["run"]
+    rec = procs.recorder(endpoint, run, copy, "--report", str(report), "--scenario", "example1-attacked",
+                         "--n", "10", "--steps", "8")
+    code, out, err = procs.start([*LOGCLI, "replay", str(d / "run.mcap"), "--connect", endpoint,
+                                  "--speed", "50"]).wait(60)
+    assert code == 0, err
+    code, _, err = rec.stop(signal.SIGINT)
+    assert code == 0, err
+    original = payloads(d / "run.mcap")
+    assert payloads(copy) == original and any(k.endswith("/batch") for k in original)
+    assert json.loads(report.read_text())["complete"]
+    res = analyze(copy)
+    assert res["complete"] and res["consistency"]["violations"] == 0 and res["cost"] == summary["cost"]
