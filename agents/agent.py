@@ -32,6 +32,7 @@ from deepteams.common.runtime.bus import (
 )
 from deepteams.common.runtime.cache import ProcessCache
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
+from deepteams.common.runtime.journal_service import linger, serve_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import agent_keys, note_aggregate, note_result, resume_of
 from deepteams.common.security import apply_tls
@@ -59,6 +60,7 @@ class AgentOptions:
     certs: Path | None = None  # mutual TLS as agent-<i> (deepteams.common.security.certs); None: plain TCP
     resume: bool = False  # a restart: resume from its journal (RUN_DIR/state, common/runtime)
     rejoin_after: float = 1.0  # silence mid-run (s) after which the agent registers again
+    serve_journal: bool = False  # across hosts: serve the journal to a recorder, stay while one is there
 
 
 REPORT_LINGER_S = 0.3
@@ -401,6 +403,8 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
             for key in (keys.register(a.i), a.state_key, keys.report(a.i)):
                 a.out.publisher(key)
         tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]
+        service = serve_journal(session, keys, None, journal) \
+            if first.serve_journal and journal is not None else None
         for a in agents:
             a.register()
         retry = first.register_retry  # doubles up to 8 s: a slow launch is not a registration storm
@@ -475,6 +479,9 @@ def run_agents(opts_list: list[AgentOptions]) -> int:
             # Let the Reports leave before the session closes: a query to the router is not a
             # flush (a client may answer it locally), so give the transmission queue time to drain.
             time.sleep(REPORT_LINGER_S)
+            if service is not None:  # a recorder on another host may still ask for what it missed
+                linger(session, keys)
+                service.undeclare()
             for t in tokens:
                 t.undeclare()
             for sub in subs:

@@ -41,6 +41,7 @@ from deepteams.common.runtime.bus import (
     use_lean_runtime,
 )
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
+from deepteams.common.runtime.journal_service import linger, serve_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import aggregates_of, note_aggregate
 from deepteams.common.security import apply_tls
@@ -445,6 +446,8 @@ def run_batched(opts_list: list[AgentOptions]) -> int:
         for key in (g.register_key, g.batch_key, g.report_key):
             g.out.publisher(key)
         token = session.liveliness().declare_token(g.token_key)
+        service = serve_journal(session, keys, None, journal) \
+            if first.serve_journal and journal is not None else None
         if not done:
             g.register()
         retry = first.register_retry
@@ -498,6 +501,9 @@ def run_batched(opts_list: list[AgentOptions]) -> int:
         finally:
             send_report(g.out, g.report_key, g.a, g.k)
             time.sleep(REPORT_LINGER_S)
+            if service is not None:  # a recorder on another host may still ask for what it missed
+                linger(session, keys)
+                service.undeclare()
             token.undeclare()
             for sub in subs:
                 sub.undeclare()

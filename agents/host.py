@@ -160,7 +160,7 @@ def _host(o: HostOptions, structure, templates, topology) -> int:
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     base = dict(scenario=o.scenario, run=o.run, connect=[o.connect], method=o.method, out=o.out,
-                templates=templates, mode=o.mode, structure=structure)
+                templates=templates, mode=o.mode, structure=structure, serve_journal=True)
     failure = None
     try:
         for i in (o.ids if o.mode == "consensus" else []):  # a peer resumes from its journal

@@ -54,6 +54,7 @@ from deepteams.common.errors import ProtocolError, RunError
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.runtime.journal import Journal, read_journal
+from deepteams.common.runtime.journal_service import linger, serve_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import note_report
 from deepteams.common.security import plain_endpoint, router_access_control, secure_config, tls_endpoint
@@ -842,6 +843,10 @@ def serve(opts: BrokerOptions) -> int:
     cpu0 = time.process_time()
     with open_session(conf, "cloud server") as session:
         broker = Broker(opts, session)
+        # deepteams broker (across hosts): its journal served to a recorder anywhere, and the
+        # router kept up while one is there, so it can ask the agents' journals (their hosts').
+        service = serve_journal(session, broker.keys, None, broker.journal) \
+            if opts.outputs and broker.journal is not None else None
         if opts.progress_fd is not None:
             os.write(opts.progress_fd, b"R")  # listening: agents may connect now
 
@@ -881,6 +886,9 @@ def serve(opts: BrokerOptions) -> int:
             # say the last broadcast and the stop reached them (bounded).
             broker.wait_reports(opts.report_wait)
         summary["reports_wait_s"] = time.monotonic() - t_reports
+        if service is not None:
+            summary["recorder_wait_s"] = linger(session, broker.keys)
+            service.undeclare()
         if opts.hold_s > 0 and summary["status"] in ("finished", "stopped"):
             if opts.progress_fd is not None:  # b"E": the run is over, this router stays open
                 try:

@@ -623,3 +623,42 @@ def journal_access_rules(acl: Any, K: Any, senders: Mapping[str, Iterable[str]],
 
         acl.allow(RECORDER, "ingress", ["query"], every)
         acl.allow(RECORDER, "egress", ["reply"], every)
+
+
+LINGER_S = 60.0
+"""How long, at most, a process that serves its journal stays after its run for a recorder."""
+
+
+def linger(session: zenoh.Session, keys: Any, timeout: float = LINGER_S, poll: float = 0.25) -> float:
+    """Stay while a recorder is there (its token, ``Keys.recorder_alive``), at most ``timeout``
+    seconds; return how long. Across hosts a recorder takes what it missed from the journals at
+    its end, after the agents' closing Reports: a process that serves its journal
+    (:func:`serve_journal`) keeps serving it until the recorder has finished and gone."""
+    gone = threading.Event()
+    present = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:  # never blocks: Zenoh's thread
+        if sample.kind == zenoh.SampleKind.PUT:
+            present.set()
+            gone.clear()
+        else:
+            gone.set()
+
+    t0 = time.monotonic()
+    try:  # no recorder now: nothing to wait for (the query ends with the router's last answer)
+        if not any(r.ok is not None for r in session.liveliness().get(keys.recorder_alive, timeout=1.0)):
+            return time.monotonic() - t0
+    except Exception:  # noqa: BLE001 - zenoh raises its own error type: no answer, no recorder
+        return time.monotonic() - t0
+    sub = session.liveliness().declare_subscriber(keys.recorder_alive, on_token, history=True)
+    try:
+        # The history's answer comes with the declaration's round trip: a short wait tells
+        # (gone meanwhile: no token in it).
+        if not present.wait(min(1.0, timeout)):
+            return time.monotonic() - t0
+        deadline = t0 + timeout
+        while not gone.is_set() and time.monotonic() < deadline:
+            gone.wait(poll)
+    finally:
+        sub.undeclare()
+    return time.monotonic() - t0

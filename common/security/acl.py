@@ -62,6 +62,7 @@ from pathlib import Path
 from typing import Any
 
 from deepteams.common.errors import ConfigError
+from deepteams.common.runtime.journal_service import journal_access_rules
 from deepteams.common.security.certs import RECORDER, SERVER, agent_role, cert_path, group_role, key_path
 
 __all__ = ["tls_config", "apply_tls", "router_access_control", "peer_access_control",
@@ -313,6 +314,18 @@ def router_access_control(run: str, n: int, *, recorder: bool = True, server_rem
     if server_remote:
         senders[SERVER] = K.server_trees
     _cache_rules(acl, K, senders, recorder)
+    # The journals (across hosts, deepteams.common.runtime.journal_service): each process serves
+    # its own only, and only the recorder asks; while the recorder's token is there they stay.
+    journals = {agent_role(i): [f"agent-{i}"] for i in range(n)}
+    journals.update({group_role(a, b): [f"agents-{a}-{b}"] for a, b in groups})
+    if server_remote:
+        journals[SERVER] = ["server"]
+    journal_access_rules(acl, K, journals, recorder)
+    if recorder:
+        acl.allow(RECORDER, "ingress", ["liveliness_token"], [K.recorder_alive])
+        acl.allow(agents, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [K.recorder_alive])
+        acl.allow(agents, "egress", ["liveliness_token"], [K.recorder_alive])
     return acl.block()
 
 

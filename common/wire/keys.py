@@ -81,7 +81,9 @@ class Keys:
         if not key.startswith(prefix):
             return None
         parts = key[len(prefix):].split("/")
-        if len(parts) < 2 or parts[0] not in ("group", "alive") or (parts[0] == "alive" and "-" not in parts[1]):
+        if len(parts) < 2 or parts[0] not in ("group", "alive"):
+            return None
+        if parts[0] == "alive" and "-" not in parts[1]:
             return None
         m = _GROUP.fullmatch(parts[1])
         if m is None or int(m.group(1)) > int(m.group(2)):
@@ -107,6 +109,12 @@ class Keys:
 
     def alive(self, i: int | str) -> str:
         return f"{self.root}/alive/{i}"
+
+    @property
+    def recorder_alive(self) -> str:
+        """The recorder's liveliness token: processes that serve their journals (across hosts)
+        stay up while it is there (deepteams.common.runtime.journal_service.linger)."""
+        return f"{self.root}/recorder/alive"
 
     @property
     def all(self) -> str:
