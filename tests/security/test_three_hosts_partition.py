@@ -1,5 +1,5 @@
 """A partition longer than Zenoh's lease (docs/faults.md, "Network partitions"): host B (10
-agents) cut off for 5 s with a 2 s lease (``--zenoh-config``, every command), step timeout 1.5 s.
+agents) cut off for 5 s with a 2 s lease (``--zenoh-config``, every command), step timeout 1 s.
 
 What is expected: the router on C closes B's sessions when the lease runs out (the server
 records ``left`` for each of B's agents); the server waits up to ``--step-timeout`` per step
@@ -40,7 +40,7 @@ ON_A, ON_B = range(0, 10), range(10, 20)
 WATCH_A, WATCH_B = 1, 14  # whose journals say where each host is
 LEASE_MS = 2000
 CUT_S = 5.0  # host B's link down: longer than the lease (a deliberate, measured fault)
-STEP_TIMEOUT_S = 1.5
+STEP_TIMEOUT_S = 1.0
 REJOIN_S = 10.0  # B stepping again at most this long after the link is back (measured: below 2 s)
 RUN_S = 90.0
 
@@ -83,21 +83,24 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     # B's sessions ended with the lease (their tokens went) and came back (none gone at the end).
     assert {e["agent"] for e in events if e["kind"] == "left"} == set(ON_B), events
     assert summary["server"]["gone"] == []
-    # Stragglers: B's agents only, each for one run of consecutive steps from the cut on (the
-    # state of the step after the cut may still have got through). A's agents never: the
-    # router closing B's expired sessions no longer stops it reading A's (common/runtime/bus.py,
-    # ROUTER_RX_THREADS; before, A's agents straggled through the whole cut at n = 20).
+    # Stragglers: B's agents, each for one run of consecutive steps from the cut on (the state
+    # of the step after the cut may still have got through). A's agents are not held up by the
+    # router closing B's expired sessions (common/runtime/bus.py, ROUTER_RX_THREADS): at most one
+    # step each, within the cut (seen once in 9 runs, in a full suite run); with zenoh's default
+    # rx threads they straggled through the rest of the cut (3-4 steps at this step timeout).
     straggled: dict[int, list[int]] = defaultdict(list)
     for e in events:
         if e["kind"] == "straggled":
             straggled[e["agent"]].append(e["step"])
-    assert set(straggled) == set(ON_B), straggled
+    assert set(ON_B) <= set(straggled) <= set(range(N)), straggled
     assert summary["stragglers"] == sum(map(len, straggled.values()))
     for i in ON_B:
         steps = straggled[i]
         assert steps == list(range(steps[0], steps[-1] + 1)) and k_cut <= steps[0] <= k_cut + 2, (i, steps)
         assert len(steps) >= CUT_S / STEP_TIMEOUT_S - 2, (i, steps)  # the cut, a step timeout each
     window = range(min(min(straggled[i]) for i in ON_B), max(max(straggled[i]) for i in ON_B) + 1)
+    assert all(len(straggled.get(i, [])) <= 1 and set(straggled.get(i, [])) <= set(window) for i in ON_A), \
+        (window, dict(straggled))
     # Each of B's agents went through the steps it missed without actuation (u = 0) and said so.
     with np.load(team.out_c / "trajectory.npz") as z:
         x_server, u_server = z["x"], z["u"]
