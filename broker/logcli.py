@@ -57,7 +57,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         overrides=overrides, report_path=args.report, quiet_s=args.quiet,
         finish_timeout=args.finish_timeout, mode=args.mode, listen=args.listen or [],
         wait_s=args.wait, overwrite=args.overwrite, foxglove_port=args.foxglove,
-        params={"command": "deepteams record", "connect": args.connect},
+        params={"command": "deepteams record", "connect": args.connect}, until_stop=args.until_stop,
     )
 
     def ready(rec) -> None:
@@ -189,6 +189,9 @@ def add_log_commands(sub) -> None:
                    help="on stop, wait until nothing arrived for S seconds (default 0.5)")
     p.add_argument("--finish-timeout", type=seconds, default=10.0, metavar="S",
                    help="on stop, wait at most S seconds for the senders' last messages (default 10)")
+    p.add_argument("--until-stop", action="store_true",
+                   help="also finish on the run's end (the cloud server's stop), after its senders' "
+                        "last messages and, across hosts, what it missed from their journals")
     p.add_argument("--report", type=Path, metavar="FILE.json",
                    help="also write the closing report (written vs published per channel) here")
     p.add_argument("--overwrite", action="store_true", help="replace FILE.mcap if it exists")

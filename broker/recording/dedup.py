@@ -81,5 +81,9 @@ class Seen:
         if mid is not None:
             self._ids.setdefault((key, mid[0], mid[1]), hash(payload))
 
+    def ids(self) -> list[tuple[str, int, int]]:
+        """Every message held, as (key, seq, stamp_ns)."""
+        return list(self._ids)
+
     def __len__(self) -> int:
         return len(self._ids)

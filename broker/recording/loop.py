@@ -271,6 +271,8 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             keys = rec.keys
             subs = [session.declare_subscriber(keys.all, on_sample),
                     session.liveliness().declare_subscriber(keys.all_alive, on_token, history=True)]
+            # Processes on other hosts stay, serving their journals, while this token is there.
+            presence = session.liveliness().declare_token(keys.recorder_alive)
             # A query answered by the router after the declarations: they are in place.
             for _reply in session.liveliness().get(keys.all_alive, timeout=5.0):
                 pass
@@ -312,14 +314,15 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
             drain = _loop(rec, inbox, stop, signals, opts, watch, requery)
             if opts.mode == "client":  # False: the router closed first, and what it still held is lost
                 drain["router_connected"] = bool(session.info.routers_zid())
+            if (rec.senders - set(rec.reports) or not rec.complete()) \
+                    and os.environ.get(JOURNAL_ENV, "1").strip() != "0":
+                _settle(rec, inbox)
+                drain["from_remote_journals"] = from_remote_journals(rec, session, REMOTE_JOURNALS_S)
+            presence.undeclare()
             for sub in subs:
                 sub.undeclare()
         history.release()  # a history query still out: what it held back is recorded all the same
-        while True:  # whatever the callbacks queued before the undeclarations
-            try:
-                _handle(rec, inbox.get_nowait())
-            except queue.Empty:
-                break
+        _settle(rec, inbox)  # whatever the callbacks queued before the undeclarations
         if (rec.senders - set(rec.reports) or not rec.complete()) \
                 and os.environ.get(JOURNAL_ENV, "1").strip() != "0":
             drain["from_journals"] = from_journals(rec, Path(opts.out).parent)
@@ -336,6 +339,53 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
         path.parent.mkdir(parents=True, exist_ok=True)
         replace_text(path, json.dumps(report, indent=1))
     return 0
+
+
+def _is_stop(payload: bytes) -> bool:
+    """The cloud server's stop (a valid Control from it), not anyone's bytes on ctl/stop."""
+    from deepteams.common.wire import CLOUD, Control, decode
+
+    try:
+        decode(payload, None, expect=Control, sender=CLOUD)
+    except ProtocolError:
+        return False
+    return True
+
+
+REMOTE_JOURNALS_S = 30.0  # at most this long for the journals of other hosts (all of them)
+
+
+def _settle(rec: Recorder, inbox: queue.SimpleQueue) -> None:
+    """What the callbacks queued so far, handled (so that it counts as held)."""
+    while True:
+        try:
+            _handle(rec, inbox.get_nowait())
+        except queue.Empty:
+            return
+
+
+def from_remote_journals(rec: Recorder, session: zenoh.Session, timeout: float) -> dict:
+    """What the run's processes on any host published and this recorder never got, asked of
+    their journals over Zenoh (deepteams.common.runtime.journal_service: each process serves its
+    own; across hosts they stay while this recorder's token is there): the same records as
+    :func:`from_journals` takes from files, a lost process's last unconfirmed puts left out.
+    Returns {"taken": n, "journals": answered, "cut": names whose answer came incomplete}."""
+    from deepteams.common.runtime.journal_service import fetch_journals, held_ids
+
+    taken, cut = 0, []
+    root = rec.keys.root + "/"
+    views = fetch_journals(session, rec.keys, held_ids(rec.seen.ids()), timeout)
+    for name, view in sorted(views.items()):
+        if not view.complete:
+            cut.append(name)
+        unsure = view.unconfirmed()
+        for r in view.sent():
+            if (r.key, r.seq) in unsure:
+                continue
+            if r.key.startswith(root) and not rec.seen.contains(r.key, r.body):
+                rec.on_sample(time.time_ns(), r.key, r.body, True)
+                taken += 1
+    return {"taken": taken, "journals": len(views), "cut": cut}
 
 
 def from_journals(rec: Recorder, run_dir: Path) -> int:
@@ -428,6 +478,7 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
           tick: Callable[[], None] | None = None) -> dict[str, Any]:
     """Record until stopped, then drain: see the module docstring. ``tick`` runs every turn."""
     last_rx = time.monotonic()
+    stop_key = rec.keys.ctl("stop")
     t_stop: float | None = None
     t_done: float | None = None  # since when every sender's Report is in and complete
     next_check = 0.0
@@ -442,6 +493,9 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
             watch.poll(rec, now)
         if tick is not None:
             tick()
+        if opts.until_stop and item is not None and item[0] == "sample" and item[2] == stop_key \
+                and _is_stop(item[3]):
+            stop.set()  # the run's end: drain as on a signal
         if item is not None and _handle(rec, item):
             last_rx = now
         elif rec.log.messages_written != flushed:

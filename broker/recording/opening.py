@@ -79,6 +79,7 @@ class RecorderOptions:
     segment: int = 0  # ... and which segment of the run's recording this recorder writes
     earlier: list[Path] | None = None
     faults: Path | None | bool = None
+    until_stop: bool = False  # also finish on the run's own stop (the cloud server's ctl/stop)
 
 
 def earlier_segments(out: Path) -> list[Path]:
