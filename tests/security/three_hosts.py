@@ -112,7 +112,10 @@ class Team:
                             "--certs", str(self.certs_c), "--out", str(self.out_c), *self.broker_args)
         recorder = self.start(c, "recorder", "record", "--run", RUN, "--connect", f"tls/127.0.0.1:{PORT}",
                               "--certs", str(self.certs_c), "--scenario", self.scenario, "--n", str(self.n),
-                              "--steps", str(self.T), "--out", str(self.mcap), "--wait", "30")
+                              "--steps", str(self.T), "--out", str(self.mcap), "--wait", "30",
+                              # it ends with the run: the hosts' agents and the broker stay
+                              # (serving their journals) while it is there
+                              "--until-stop")
         wait_for(lambda: self.mcap.exists() or recorder.proc.poll() is not None, 60, "the recorder's file")
         assert recorder.proc.poll() is None, recorder.err()
         return broker, recorder
