@@ -134,9 +134,11 @@ host cut off for longer than the lease) and something is still unsent, ``close()
 worker thread for up to 10 s. With zenoh's few rx workers, the sessions of a cut-off host
 expiring together blocked all of them, and the router read nobody else's messages until the
 link came back: with host B (10 agents) cut off for 6 s and a 2 s lease, host A's 10 agents
-straggled for 4 steps as well (every run, ``gdb``: every rx worker in ``close``); with 24 rx
-workers, none did (B's 10 sessions closed at once). So a router has this many, enough for a
-cut-off host of up to about this many agent processes (idle workers only park), when
+straggled for 4 steps as well (every run, ``gdb``: every rx worker in ``close``); with 24 or
+32 rx workers, none did (B's 10 sessions closed at once, 10 workers waiting in the kernel's
+linger, the others reading; tests/security/test_three_hosts_partition.py). So a router has
+this many, enough for a cut-off host of up to about this many agent processes (idle workers
+only park; their cost at n = 300 and more is not measured yet on a quiet machine), when
 :func:`open_session` opens it as its process's first session.
 ``DEEPTEAMS_ZENOH_ROUTER_RX`` (:data:`ROUTER_RX_ENV`) sets it (0: zenoh's default); a
 ``ZENOH_RUNTIME`` already set is kept as it is."""
