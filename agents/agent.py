@@ -175,7 +175,11 @@ class Agent:
         """Register again (header step: the current one) and repeat the states of the last two
         steps, so that a restarted cloud server can resume where the team is."""
         self.register()
-        for j in (self.k - 1, self.k):
+        self.repeat_states((self.k - 1, self.k))
+
+    def repeat_states(self, steps) -> None:
+        """Publish again the states of these steps (as journaled: the same content, new seqs)."""
+        for j in steps:
             if j < 0:
                 continue
             mb = self.st.member(self.i, self.sc.phase_index(j))
@@ -250,6 +254,10 @@ class Agent:
         """Rejoin at ``step`` after a hang: the server used this agent's last state meanwhile;
         its plant went on without actuation (u = 0) through the steps it missed."""
         self.lagged += step - self.k
+        # Its last state may have died with its session (a partition longer than the lease):
+        # sent again, or the server's record of that step would lack it (the recorder gets it
+        # from the publisher cache, the server does not ask).
+        self.repeat_states((self.k,))
         while self.k < step:
             self.u[self.k] = 0.0
             self.u_prev = np.zeros(self.sc.d_u)

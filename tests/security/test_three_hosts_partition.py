@@ -117,6 +117,7 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     assert summary["cost"] is not None and summary["states_complete"] is True
 
     res = analyze(team.mcap)
+    print("left", [(e["agent"], e["step"]) for e in events if e["kind"] == "left"])
     print("stragglers", dict(straggled), "messages", res["messages"],
           "consistency", res["consistency"]["by_kind"])
     assert res["missing"] == 0 and res["states_missing"] == 0, (res["missing"], res["states_missing"])
