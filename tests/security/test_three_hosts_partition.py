@@ -1,5 +1,5 @@
 """A partition longer than Zenoh's lease (docs/faults.md, "Network partitions"): host B (10
-agents) cut off for 5 s with a 2 s lease (``--zenoh-config``, every command), step timeout 1 s.
+agents) cut off for 6 s with a 3 s lease (``--zenoh-config``, every command), step timeout 1 s.
 
 What is expected: the router on C closes B's sessions when the lease runs out (the server
 records ``left`` for each of B's agents); the server waits up to ``--step-timeout`` per step
@@ -38,8 +38,8 @@ SCENARIO = "example1-constrained"
 N, T = 20, 80
 ON_A, ON_B = range(0, 10), range(10, 20)
 WATCH_A, WATCH_B = 1, 14  # whose journals say where each host is
-LEASE_MS = 2000
-CUT_S = 5.0  # host B's link down: longer than the lease (a deliberate, measured fault)
+LEASE_MS = 3000  # 2 s once lost a live agent of A in a full suite run on a loaded machine
+CUT_S = 6.0  # host B's link down: longer than the lease (a deliberate, measured fault)
 STEP_TIMEOUT_S = 1.0
 REJOIN_S = 10.0  # B stepping again at most this long after the link is back (measured: below 2 s)
 RUN_S = 90.0
