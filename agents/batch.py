@@ -260,7 +260,11 @@ class Group:
         """Register again and repeat the batches of the last two steps (a restarted server
         resumes from them)."""
         self.register()
-        for j in (self.k - 1, self.k):
+        self.repeat_batches((self.k - 1, self.k))
+
+    def repeat_batches(self, steps) -> None:
+        """Publish again the batches of these steps (the same rows, new sequence numbers)."""
+        for j in steps:
             if j < 0:
                 continue
             C = np.stack([np.asarray(self.st.member(i, self.sc.phase_index(j)).c, float) for i in self.ids])
@@ -301,6 +305,9 @@ class Group:
     def catch_up(self, step: int) -> None:
         """Rejoin at ``step`` after a hang: no actuation (u = 0) through the steps missed."""
         self.lagged += step - self.k
+        # Its last batch may have died with its session (a partition longer than the lease):
+        # sent again, or the server's record of that step would lack its rows.
+        self.repeat_batches((self.k,))
         while self.k < step:
             self.u[self.k] = 0.0
             self.u_prev = np.zeros((self.K, self.sc.d_u))
