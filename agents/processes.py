@@ -345,23 +345,36 @@ def consensus_endpoints(n: int, certs: Path | None = None) -> list[str]:
 
 def fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
                     extra_connect: list[str], structure, certs: Path | None = None,
-                    endpoints: list[str] | None = None) -> dict:
-    from deepteams.consensus.node import NodeOptions, run_node
+                    endpoints: list[str] | None = None,
+                    launch_group: dict | None = None) -> dict:
+    """Fork the consensus peers, one process each or, with ``opts.agents_per_process`` K > 1, K
+    per process (consensus.node.run_nodes: a thread, a session and a journal each); returns each
+    single peer's restart, and puts each group's in ``launch_group`` ("agents a-b")."""
+    from deepteams.agents.group import groups
+    from deepteams.consensus.node import NodeOptions, run_node, run_nodes
 
     if endpoints is None:
         endpoints = consensus_endpoints(sc.n, certs)
     cfg = opts.consensus
     launch: dict[int, Callable[[], int]] = {}
-    for i in range(sc.n):
-        n_opts = NodeOptions(scenario=sc, agent=i, run=run, endpoints=endpoints, topology=topology,
-                             accel=cfg.accel, method=opts.method, out=out,
-                             round_timeout=cfg.round_timeout, templates=templates, structure=structure,
-                             progress_fd=w_fd if i == 0 else None,
-                             extra_connect=extra_connect, certs=certs)
-        keep = [r_fd] if i == 0 else [r_fd, w_fd]
-        children.add(fork_child(lambda a=n_opts: run_node(a), keep), f"agent {i}")
-        launch[i] = (lambda a=n_opts: fork_child(
-            lambda: run_node(dataclasses.replace(a, resume=True, progress_fd=None)), [r_fd]))
+    per = max(opts.agents_per_process, 1)
+    for ids in groups(sc.n, per):
+        g = [NodeOptions(scenario=sc, agent=i, run=run, endpoints=endpoints, topology=topology,
+                         accel=cfg.accel, method=opts.method, out=out,
+                         round_timeout=cfg.round_timeout, templates=templates, structure=structure,
+                         progress_fd=w_fd if i == 0 else None,
+                         extra_connect=extra_connect, certs=certs) for i in ids]
+        keep = [r_fd] if ids[0] == 0 else [r_fd, w_fd]
+        if len(ids) == 1 and per == 1:
+            children.add(fork_child(lambda a=g[0]: run_node(a), keep), f"agent {ids[0]}")
+            launch[ids[0]] = (lambda a=g[0]: fork_child(
+                lambda: run_node(dataclasses.replace(a, resume=True, progress_fd=None)), [r_fd]))
+            continue
+        name = f"agents {ids[0]}-{ids[-1]}"
+        children.add(fork_child(lambda g=g: run_nodes(g), keep), name)
+        if launch_group is not None:
+            launch_group[name] = (lambda g=g: fork_child(lambda: run_nodes(
+                [dataclasses.replace(a, resume=True, progress_fd=None) for a in g]), [r_fd]))
     return launch
 
 

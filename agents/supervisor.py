@@ -107,8 +107,6 @@ def supervise(opts: RunOptions) -> dict:
     if opts.agents_per_process < 1:
         raise ConfigError("--agents-per-process",
                           f"expected an integer >= 1, found {opts.agents_per_process}")
-    if opts.agents_per_process > 1 and opts.mode == "consensus":
-        raise ConfigError("--agents-per-process", "groups of agents run in broadcast or predicted mode")
     if opts.agents_per_process > 1 and opts.mode == "predicted" and (opts.secure or opts.certs):
         raise ConfigError("--agents-per-process", "predicted-mode groups are K identities in one session: "
                           "not with --secure (broadcast groups are batched, one identity each)")
@@ -192,7 +190,8 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                     edges=topology.edges(), rounds=topology.rounds, certs=certs, peers=peer_endpoints)
                 recorder.append(launch_recorder())
             launch.update(fork_consensus(sc, run, opts, topology, templates, out, children, r_fd, w_fd,
-                                         rec_endpoint, structure, certs, endpoints=peer_endpoints))
+                                         rec_endpoint, structure, certs, endpoints=peer_endpoints,
+                                         launch_group=launch_group))
             endpoint = "peer-to-peer"
         else:
             predicted = opts.mode == "predicted"

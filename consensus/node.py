@@ -403,8 +403,10 @@ def run_node(opts: NodeOptions) -> int:
             node.stop = True
             node.inbox.wake()
 
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, on_signal)
+            signal.signal(signal.SIGTERM, on_signal)
+        _LIVE.append(node)  # a group's (run_nodes): stopped by its process's signal handler
         token = session.liveliness().declare_token(keys.alive(i))
         out = node.out
 
@@ -550,10 +552,43 @@ def run_node(opts: NodeOptions) -> int:
             s.undeclare()
         if result is None:
             result = meta()
+        _LIVE.remove(node)
     if journal is not None and not noted:
         note_result(journal, i, X, U, est, result)
     out.close()
     return code
+
+
+_LIVE: list = []  # the nodes running in this process (several in a group)
+
+
+def run_nodes(opts_list: list[NodeOptions]) -> int:
+    """Several consensus peers in one process (``--agents-per-process K``, unbatched): each its
+    own thread, Zenoh session, endpoint and journal, exactly as one per process; SIGINT and SIGTERM
+    stop them all. The exit code is the worst of theirs (0 done, 3 interrupted, 1 failed)."""
+    codes: dict[int, int] = {}
+
+    def one(o: NodeOptions) -> None:
+        code = 1
+        try:
+            code = run_node(o)
+        finally:
+            codes[o.agent] = code
+
+    def on_signal(signum, _frame) -> None:
+        for node in list(_LIVE):
+            node.stop = True
+            node.inbox.wake()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    threads = [threading.Thread(target=one, args=(o,), name=f"consensus peer {o.agent}") for o in opts_list]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    worst = [c for c in codes.values() if c != 0]
+    return 0 if not worst and len(codes) == len(opts_list) else (1 if 1 in worst or not worst else max(worst))
 
 
 RESULT_LIMIT = 64 << 20

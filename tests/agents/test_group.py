@@ -136,3 +136,26 @@ def test_batched_groups_survive_server_group_and_recorder_kills_exactly(tmp_path
                        capture_output=True, text=True, timeout=120)
     got = json.loads(a.stdout)
     assert got["states_missing"] == 0 and got["consistency"]["violations"] == 0, got["consistency"]
+
+
+def test_consensus_groups_equal_one_process_per_peer_and_a_killed_group_restarts(tmp_path: Path) -> None:
+    """--mode consensus --agents-per-process K: K peers a process (a thread, a session, an
+    endpoint and a journal each, consensus.node.run_nodes), the rounds unchanged: the trajectory
+    is the one-process-per-peer run's, also with a group killed and restarted mid-run."""
+    from tests_agents_procs import run_json
+
+    common = ["example1-constrained", "--mode", "consensus", "--topology", "ring", "--rounds", "6",
+              "--n", "8", "--steps", "30"]
+    one = run_json("run", *common, "--out", str(tmp_path / "one"))
+    assert one["status"] == "finished" and one["recording"]["complete"], one
+    grouped = run_json("run", *common, "--agents-per-process", "4", "--nemesis", "kill-agent=5@12",
+                       "--out", str(tmp_path / "grouped"))
+    assert grouped["status"] == "finished" and grouped["recording"]["complete"], grouped
+    (crash,) = grouped["faults"]
+    assert crash["who"] == "agents 4-7" and crash["action"] == "restarted", crash
+    pids = json.loads((tmp_path / "grouped" / "pids.json").read_text())["agents"]
+    assert len(set(pids.values())) == 2
+    with np.load(tmp_path / "one" / "trajectory.npz") as a, \
+            np.load(tmp_path / "grouped" / "trajectory.npz") as b:
+        np.testing.assert_allclose(b["x"], a["x"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b["u"], a["u"], rtol=0, atol=1e-9)
