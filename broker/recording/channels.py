@@ -232,7 +232,8 @@ class Derived:
         self.style = scene_style(sc)
         self.trailed: set[int] = set(trail_agents(sc.n, sc.attacked_agents)) if sc is not None \
             else set(range(TRAIL_AGENTS))
-        self._trail_ids = np.array(sorted(self.trailed), dtype=int)
+        self._trail_mask = np.zeros(max(self.trailed, default=-1) + 1, dtype=bool)  # agent -> trailed
+        self._trail_mask[sorted(self.trailed)] = True
         self.paths: dict[int, dict[int, np.ndarray]] = defaultdict(dict)  # agent -> step -> pos
         self.com_path: dict[int, np.ndarray] = {}  # step -> drawn deep state
         self._colors: np.ndarray | None = None
@@ -274,7 +275,8 @@ class Derived:
         self._pending.append(st)
         k = st.step
         got = self._count[k] = self._count.get(k, 0) + 1
-        if got >= self._n_full or k in self._scenes_due:  # a step's last state, or one awaited
+        # A step's last state (as many as agents), or one more of a step whose scene waits.
+        if got == self._n_full or (got > self._n_full and k in self._scenes_due):
             return self.flush()
         return []
 
@@ -345,7 +347,8 @@ class Derived:
             if x.shape[1] == self._d:
                 self._latest[ids] = x
                 if k >= 0 and self._d:
-                    hit = np.flatnonzero(np.isin(ids, self._trail_ids, assume_unique=False))
+                    trailed = self._trail_mask
+                    hit = np.flatnonzero(trailed[ids[ids < len(trailed)]]) if len(trailed) else ()
                     for j in hit:
                         self.paths[int(ids[j])][k] = position(x[j])
             self._slack[ids] = slack
@@ -353,17 +356,15 @@ class Derived:
         out: list[tuple[str, dict[str, Any]]] = []
         if sc is None or not 0 <= k < sc.T or x.shape[1] != sc.d_x:
             return out
-        uniq, first = np.unique(ids, return_index=True)
-        new = ~self._have_x[k, uniq]
-        added = int(new.sum())
         self.x[k, ids] = x
-        self._have_x[k, uniq] = True
-        self._nx[k] += added
+        self._have_x[k, ids] = True
+        before = self._nx[k]
+        self._nx[k] = np.count_nonzero(self._have_x[k])  # whatever repeats ids holds
+        added = int(self._nx[k] - before)
         if k >= 1 and u_prev.shape[1] == sc.d_u:
-            fresh = ~self._have_u[k - 1, uniq]
             self.u[k - 1, ids] = u_prev
-            self._have_u[k - 1, uniq] = True
-            self._nu[k - 1] += int(fresh.sum())
+            self._have_u[k - 1, ids] = True
+            self._nu[k - 1] = np.count_nonzero(self._have_u[k - 1])
         # A stage completes with the last state of the next step (or of the last step), which
         # may come after that step's Deep message.
         if k >= self.stage:

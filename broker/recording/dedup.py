@@ -70,6 +70,23 @@ class Seen:
         self.conflicts += 1
         return True
 
+    def first_id(self, key: str, mid: tuple[int, int] | None, payload: bytes, *, add: bool = True) -> bool:
+        """:meth:`first` of a sample whose header ``mid`` = (seq, stamp_ns) was read already
+        (the recorder decodes first: one parse of the payload, not two)."""
+        if mid is None:
+            return True
+        ident = (key, mid[0], mid[1])
+        old = self._ids.get(ident)
+        if old is None:
+            if add:
+                self._ids[ident] = hash(payload)
+            return True
+        if old == hash(payload):
+            self.duplicates += 1
+            return False
+        self.conflicts += 1
+        return True
+
     def contains(self, key: str, payload: bytes) -> bool:
         """Whether this sample (identity and bytes) was added before; counts nothing."""
         mid = message_id(payload)

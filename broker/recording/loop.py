@@ -469,6 +469,10 @@ def _handle(rec: Recorder, item: tuple) -> bool:
     return True
 
 
+BURST = 256
+"""Samples handled in a row once one arrives, before the loop's checks run again (they cost
+about as much as recording a sample)."""
+
 UNREPORTED_WAIT_S = 2.0
 DRAIN_CHECK_S = 0.05  # while draining a backlog: how often to check whether it is done
 
@@ -498,6 +502,14 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
             stop.set()  # the run's end: drain as on a signal
         if item is not None and _handle(rec, item):
             last_rx = now
+            for _ in range(BURST):  # what queued meanwhile, without the per-turn checks
+                try:
+                    item = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                if opts.until_stop and item[0] == "sample" and item[2] == stop_key and _is_stop(item[3]):
+                    stop.set()
+                _handle(rec, item)
         elif rec.log.messages_written != flushed:
             # Idle for 50 ms: put what is buffered on disk, so a SIGKILL during a lull loses
             # nothing (under load the writer flushes every FLUSH_INTERVAL_S by itself).

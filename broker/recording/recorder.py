@@ -16,11 +16,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import orjson
+
 from deepteams.broker import foxglove
 from deepteams.broker.recording import writer
 from deepteams.broker.recording.batches import batch_rows, register_rows
 from deepteams.broker.recording.channels import Derived, derived_schemas, event_line, fault_line
 from deepteams.broker.recording.dedup import Seen
+from deepteams.broker.recording.fastpath import state_decoder
 from deepteams.broker.recording.layout import (
     LIVELINESS_SCHEMA,
     LIVELINESS_SCHEMA_NAME,
@@ -41,7 +44,7 @@ from deepteams.broker.recording.writer import (
     RAW_SCHEMA_NAME,
     ChannelLimitError,
     LogWriter,
-    raw_message,
+    raw_json,
 )
 from deepteams.common.errors import ConfigError, LogError, ProtocolError
 from deepteams.common.model.scenario import Scenario
@@ -57,6 +60,7 @@ from deepteams.common.wire import (
     Shapes,
     State,
     decode,
+    message_id,
 )
 
 __all__ = ["Recorder", "MIRROR_AGENTS"]
@@ -65,6 +69,7 @@ _MAX_MALFORMED_LOGS = 100  # foxglove.Log lines about malformed samples; the cou
 _UINT32 = 2**32
 _UINT64 = 2**64
 
+_KIND_CACHE = 1 << 18  # keys whose type and sender are remembered (more: looked up each time)
 _RESERVED = 64  # channels kept for the derived ones (about 10) when keys have used the rest
 
 MIRROR_AGENTS = 2000
@@ -107,6 +112,8 @@ class Recorder:
                 self._m = None
             else:  # the contributions' length known: States decode on the wire's fast path
                 self.shapes = Shapes(sc.d_x, sc.d_u, self._m)
+        self._kinds: dict[str, tuple] = {}  # key -> key_kind(key), for up to _KIND_CACHE keys
+        self._fast = state_decoder(self.shapes)  # States on msgspec's path (.fastpath)
         self.channels: dict[str, _Channel] = defaultdict(_Channel)
         self.reports: dict[int, dict[str, int]] = {}
         self.published: dict[str, int] = {}  # key -> messages on it, summed over the Reports
@@ -201,16 +208,32 @@ class Recorder:
         A duplicate (:mod:`.dedup`) is counted on its channel and dropped.
         """
         ch = self.channels[key]
-        if not self.seen.first(key, payload, add=cached):
+        kind = self._kinds.get(key)
+        if kind is None:
+            kind = key_kind(self.keys, key)
+            if len(self._kinds) < _KIND_CACHE:
+                self._kinds[key] = kind
+        cls, sender = kind
+        msg = None
+        fast = self._fast if cls is State else None
+        if fast is not None:  # the bulk of a run: its States, on msgspec's path (.fastpath)
+            msg = fast.decode(payload)
+            if msg is not None and msg.sender != sender:
+                msg = None  # the wire's decoder says why
+        if msg is None:
+            fast = None
+            try:  # decoded first: its header is the identity (one msgpack parse, not two)
+                msg = decode(payload, self.shapes, expect=cls, sender=sender)
+            except ProtocolError as exc:
+                msg, why = None, str(exc)
+        ident = message_id(payload) if msg is None else (msg.seq, msg.stamp_ns)
+        if not self.seen.first_id(key, ident, payload, add=cached):
             ch.duplicates += 1
             return
         ch.written += 1
         ch.bytes += len(payload)
-        cls, sender = key_kind(self.keys, key)
-        try:
-            msg = decode(payload, self.shapes, expect=cls, sender=sender)
-        except ProtocolError as exc:
-            self._malformed(t_ns, key, payload, str(exc))
+        if msg is None:
+            self._malformed(t_ns, key, payload, why)
             return
         rows = None
         if isinstance(msg, Batch | BatchRegister):  # rows that fit its group, or malformed
@@ -221,19 +244,25 @@ class Recorder:
                 return
         stamp = msg.stamp_ns if 0 <= msg.stamp_ns < _UINT64 else t_ns
         seq = msg.seq if 0 <= msg.seq < _UINT32 else 0
-        js = wire_json(msg) if self.mirror else None
+        js = (wire_json(msg) if fast is None else fast.mirror(msg)) if self.mirror else None
         try:
+            raw = raw_topic(key)
+            if raw not in self._topics:
+                self._ensure(raw, RAW_SCHEMA_NAME, RAW_SCHEMA, of_key=True)
             if js is not None:
                 if key not in self._topics:
-                    self._ensure(key, schema_name(type(msg)), wire_schema(type(msg)), of_key=True)
-                self.log.write(key, js, log_time_ns=t_ns, publish_time_ns=stamp, sequence=seq)
-            self._write_raw(t_ns, key, payload, stamp, seq)
+                    mtype = State if fast is not None else type(msg)
+                    self._ensure(key, schema_name(mtype), wire_schema(mtype), of_key=True)
+                # The JSON (finite: decoded) and the raw payload, in one append.
+                self.log.write_json_pair(key, orjson.dumps(js), raw, raw_json(payload), t_ns, stamp, seq)
+            else:
+                self.log.write_json(raw, raw_json(payload), t_ns, stamp, seq)
         except ChannelLimitError as exc:  # not in the file: not written, and said so; still
             ch.written -= 1              # counted against its sender's Report and drawn
             ch.bytes -= len(payload)
             self._over_limit(t_ns, str(exc))
             self.senders.add(msg.sender)
-            self._derive(t_ns, key, msg, rows)
+            self._derive(t_ns, key, msg, rows, fast is not None)
             return
         except LogError as exc:  # e.g. another message type on a key already seen
             self._malformed(t_ns, key, payload, str(exc))
@@ -242,7 +271,7 @@ class Recorder:
             self._serve(key, js, t_ns)
         ch.seqs.add(msg.seq)
         self.senders.add(msg.sender)
-        self._derive(t_ns, key, msg, rows)
+        self._derive(t_ns, key, msg, rows, fast is not None)
 
     def _group_rows(self, key: str, msg: Batch | BatchRegister) -> Any:
         """A group's message taken apart (.batches); ProtocolError if it does not fit its key."""
@@ -340,14 +369,14 @@ class Recorder:
     def _write_raw(self, t_ns: int, key: str, payload: bytes, publish_ns: int, seq: int) -> None:
         """The exact payload on ``raw/<key>`` (same times and sequence as its JSON)."""
         topic = raw_topic(key)
-        self._ensure(topic, RAW_SCHEMA_NAME, RAW_SCHEMA, of_key=True)
-        self.log.write(topic, raw_message(payload), log_time_ns=t_ns, publish_time_ns=publish_ns,
-                       sequence=seq)
+        if topic not in self._topics:
+            self._ensure(topic, RAW_SCHEMA_NAME, RAW_SCHEMA, of_key=True)
+        self.log.write_json(topic, raw_json(payload), t_ns, publish_ns, seq)
 
-    def _derive(self, t_ns: int, key: str, msg: Message, rows: Any = None) -> None:
+    def _derive(self, t_ns: int, key: str, msg: Message, rows: Any = None, state: bool = False) -> None:
         try:
-            if isinstance(msg, State | Deep | Round | Batch):
-                if isinstance(msg, State):
+            if state or isinstance(msg, State | Deep | Round | Batch):
+                if state or isinstance(msg, State):
                     made = self._derived.on_state(msg)
                 elif isinstance(msg, Batch):
                     made = self._derived.on_batch(rows, msg.slack, msg.solve_ns, msg.stamp_ns)

@@ -39,6 +39,7 @@ import importlib.util
 import json
 import math
 import os
+import struct
 import threading
 import time
 from collections.abc import Iterable, Mapping
@@ -48,6 +49,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 import orjson
+from mcap.records import MessageIndex
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
@@ -62,6 +64,7 @@ __all__ = [
     "LogWriter",
     "decode_raw",
     "raw_message",
+    "raw_json",
     "compression",
 ]
 
@@ -165,6 +168,66 @@ def _encode(topic: str, message: Mapping[str, Any]) -> bytes:
     return data
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # a Message record: opcode, length, channel, sequence, times
+_MESSAGE_OPCODE = 0x05
+
+
+class _FastIndex(MessageIndex):
+    """A chunk's message index of one channel, written in one pack (the same bytes)."""
+
+    def write(self, stream: Any) -> None:
+        recs = self.records
+        flat = [v for rec in recs for v in rec]
+        stream.write(struct.pack(f"<BQHI{len(flat)}Q", 0x07, 6 + 16 * len(recs), self.channel_id,
+                                 16 * len(recs), *flat))
+
+
+class _FastAppend:
+    """``Writer.add_message`` in one struct pack: what it does (the file's statistics, the
+    chunk's times and message index, the record, the chunk closed when full), without building a
+    ``Message`` object and writing it field by field (about 40 us a message, a third of what the
+    recorder spent per message). It reaches into the mcap writer's private state; ``ok`` is
+    False when that is not what this mcap version has, and the writer then calls add_message
+    (tests/broker/test_writer_fast.py checks that both write the same bytes)."""
+
+    def __init__(self, writer: Writer) -> None:
+        self.writer = writer
+        try:
+            self.stats = writer._Writer__statistics  # noqa: SLF001
+            self.chunk = writer._Writer__chunk_builder  # noqa: SLF001
+            self.chunk_size = writer._Writer__chunk_size  # noqa: SLF001
+            self.finalize = writer._Writer__maybe_finalize_chunk  # noqa: SLF001
+            self.ok = (self.chunk is not None and hasattr(self.chunk, "message_indices")
+                       and hasattr(self.chunk.record_writer, "_buffer")
+                       and hasattr(self.stats, "channel_message_counts"))
+        except AttributeError:
+            self.ok = False
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        st, ch = self.stats, self.chunk
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if ch.num_messages == 0 or log_time < ch.message_start_time:
+            ch.message_start_time = log_time
+        if log_time > ch.message_end_time:
+            ch.message_end_time = log_time
+        buf = ch.record_writer._buffer  # noqa: SLF001
+        offset = buf.tell()
+        try:
+            ch.message_indices[channel_id].records.append((log_time, offset))
+        except KeyError:
+            ch.message_indices[channel_id] = _FastIndex(channel_id=channel_id, records=[(log_time, offset)])
+        ch.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, 22 + len(data), channel_id, sequence, log_time,
+                                     publish_time) + data)
+        if offset + 31 + len(data) > self.chunk_size:
+            self.finalize()
+
+
 def _check_schema(schema_name: str, json_schema: Mapping[str, Any]) -> None:
     if not schema_name:
         raise LogError("schema_name is empty; name the schema, e.g. 'deepteams.AgentState'")
@@ -240,6 +303,7 @@ class LogWriter:
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression())
             self._writer.start(profile=profile, library=_LIBRARY)
+            self._fast = _FastAppend(self._writer)
         except BaseException:
             self._file.close()
             raise
@@ -294,19 +358,51 @@ class LogWriter:
         )
         if not isinstance(sequence, int | np.integer) or not 0 <= sequence < _UINT32:
             raise LogError(f"{topic}: sequence {sequence!r} must be an integer in 0 .. 2**32-1")
-        data = _encode(topic, message)
+        self._append(topic, _encode(topic, message), log_time, publish_time, int(sequence))
+
+    def write_json(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int,
+                   sequence: int) -> None:
+        """:meth:`write` of a message already encoded (compact JSON of finite numbers, times in
+        0 .. 2**64-1 and the sequence in 0 .. 2**32-1, as the caller checked): the recorder's
+        hot path, which encodes a message once for the file and the live view."""
+        self._append(topic, data, log_time_ns, publish_time_ns, sequence)
+
+    def write_json_pair(self, topic: str, data: bytes, topic2: str, data2: bytes, log_time_ns: int,
+                        publish_time_ns: int, sequence: int) -> None:
+        """Two :meth:`write_json` of the same times and sequence in one append (a message's JSON
+        and its raw payload)."""
         with self._lock:
-            self._check_open()
+            if self._finished:
+                self._check_open()
+            info, info2 = self._channels.get(topic), self._channels.get(topic2)
+            if info is None or info2 is None:
+                missing = topic if info is None else topic2
+                raise LogError(f"{missing}: no such channel; call channel({missing!r}, ...) first")
+            add = self._fast.add if self._fast.ok else self._writer.add_message
+            add(info.id, log_time_ns, data, publish_time_ns, sequence)
+            add(info2.id, log_time_ns, data2, publish_time_ns, sequence)
+            self.messages_written += 2
+            if self._flush_interval is not None:
+                now = time.monotonic()
+                if now - self._last_flush >= self._flush_interval:
+                    self._flush(now)
+
+    def _append(self, topic: str, data: bytes, log_time: int, publish_time: int, sequence: int) -> None:
+        with self._lock:
+            if self._finished:
+                self._check_open()
             info = self._channels.get(topic)
             if info is None:
                 raise LogError(f"{topic}: no such channel; call channel({topic!r}, ...) first")
-            self._writer.add_message(info.id, log_time, data, publish_time, int(sequence))
+            if self._fast.ok:
+                self._fast.add(info.id, log_time, data, publish_time, sequence)
+            else:
+                self._writer.add_message(info.id, log_time, data, publish_time, sequence)
             self.messages_written += 1
-            if (
-                self._flush_interval is not None
-                and time.monotonic() - self._last_flush >= self._flush_interval
-            ):
-                self._flush()
+            if self._flush_interval is not None:
+                now = time.monotonic()
+                if now - self._last_flush >= self._flush_interval:
+                    self._flush(now)
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Adds a named record of string pairs (run configuration, versions) and flushes; the
@@ -367,9 +463,9 @@ class LogWriter:
         """Channels registered so far (at most :data:`MAX_CHANNELS`)."""
         return len(self._channels)
 
-    def _flush(self) -> None:
+    def _flush(self, now: float | None = None) -> None:
         self._writer.flush()
-        self._last_flush = time.monotonic()
+        self._last_flush = time.monotonic() if now is None else now
 
     def _register(
         self, topic: str, schema_name: str, schema_data: bytes, metadata: dict[str, str]
@@ -403,6 +499,15 @@ def raw_message(raw: bytes) -> dict[str, str]:
     if not isinstance(raw, bytes | bytearray | memoryview):
         raise LogError(f"raw must be the payload bytes, not {type(raw).__name__}")
     return {"encoding": "msgpack", "data": base64.b64encode(raw).decode("ascii")}
+
+
+def raw_json(raw: bytes) -> bytes:
+    """:func:`raw_message` already encoded: the bytes :meth:`LogWriter.write` would write for it.
+
+    >>> raw_json(b"\\x93") == orjson.dumps(raw_message(b"\\x93"))
+    True
+    """
+    return b'{"encoding":"msgpack","data":"' + base64.b64encode(raw) + b'"}'
 
 
 def decode_raw(message: Mapping[str, Any]) -> bytes:
