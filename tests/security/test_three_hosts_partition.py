@@ -81,7 +81,9 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     events = summary["server"]["events"]
     assert summary["status"] == "finished" and summary["agents_reporting"] == N, summary
     # B's sessions ended with the lease (their tokens went) and came back (none gone at the end).
-    assert {e["agent"] for e in events if e["kind"] == "left"} == set(ON_B), events
+    # (An agent's token going after the last step, at step T, is its process ending.)
+    left = [(e["agent"], e["step"]) for e in events if e["kind"] == "left"]
+    assert {i for i, k in left if k < T} == set(ON_B), left
     assert summary["server"]["gone"] == []
     # Stragglers: B's agents, each for one run of consecutive steps from the cut on (the state
     # of the step after the cut may still have got through). A's agents are not held up by the
@@ -117,7 +119,7 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     assert summary["cost"] is not None and summary["states_complete"] is True
 
     res = analyze(team.mcap)
-    print("left", [(e["agent"], e["step"]) for e in events if e["kind"] == "left"])
+    print("left", left)
     print("stragglers", dict(straggled), "messages", res["messages"],
           "consistency", res["consistency"]["by_kind"])
     assert res["missing"] == 0 and res["states_missing"] == 0, (res["missing"], res["states_missing"])
