@@ -597,7 +597,7 @@ RESULT_LIMIT = 64 << 20
 
 def result_key(keys: Keys, i: int) -> str:
     """Where peer i answers the broker's query for its result (deepteams broker --mode consensus)."""
-    return f"{keys.agent_prefix(i)}result"
+    return keys.result(i)
 
 
 def result_bytes(x: np.ndarray, u: np.ndarray, xhat: np.ndarray, meta: dict) -> bytes:

@@ -55,7 +55,7 @@ def _netns_problem() -> str | None:
 
 
 def _needs(item: pytest.Item) -> str | None:
-    if item.path.name == "test_two_hosts.py":
+    if item.path.name.startswith(("test_two_hosts", "test_three_hosts")):  # network namespaces
         return "netns"
     if "node" in getattr(item, "fixturenames", ()) and item.path.name == "test_foxglove_node.py":
         return "node"

@@ -388,7 +388,7 @@ def consensus_router_access_control(run: str, neighbours: Mapping[int, Iterable[
     for i in ids:
         cn = agent_role(i)
         nbrs = sorted(set(int(j) for j in neighbours[i]) - {i})
-        result = f"{K.agent_prefix(i)}result"
+        result = K.result(i)
         acl.allow(cn, "ingress", ["put"], [K.agent_tree(i)])
         acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(i)])
         acl.allow(cn, "ingress", ["declare_subscriber"], [K.round(j) for j in nbrs])

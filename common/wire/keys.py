@@ -90,6 +90,10 @@ class Keys:
             raise ProtocolError(f"key {key!r}: {parts[1]!r} is not a group a-b of agent ids (a <= b)")
         return int(m.group(1)), int(m.group(2))
 
+    def result(self, i: int) -> str:
+        """Where a consensus peer across hosts answers the broker's query for its result."""
+        return f"{self.root}/agent/{i}/result"
+
     def report(self, i: int) -> str:
         return f"{self.root}/cloud/report" if i == CLOUD else f"{self.root}/agent/{i}/report"
 
