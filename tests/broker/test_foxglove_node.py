@@ -7,6 +7,7 @@ ajv). They need Node.js >= 18 with npm on PATH and run ``npm ci`` in ``tests/nod
 
 from __future__ import annotations
 
+import base64
 import json
 import shutil
 import subprocess
@@ -202,7 +203,7 @@ def official_schemas(node: str) -> dict[str, Any]:
     script = (
         "const s = require('@foxglove/schemas/jsonschema');"
         "console.log(JSON.stringify({SceneUpdate: s.SceneUpdate, Log: s.Log,"
-        " FrameTransform: s.FrameTransform}));"
+        " FrameTransform: s.FrameTransform, PointCloud: s.PointCloud}));"
     )
     done = subprocess.run(
         [node, "-e", script], cwd=NODE_DIR, capture_output=True, text=True, timeout=60, check=True
@@ -261,6 +262,7 @@ def test_embedded_schemas_are_the_official_ones(node: str) -> None:
     assert foxglove.json_schema(foxglove.SCENE_UPDATE) == official["SceneUpdate"]
     assert foxglove.json_schema(foxglove.LOG) == official["Log"]
     assert foxglove.json_schema(foxglove.FRAME_TRANSFORM) == official["FrameTransform"]
+    assert foxglove.json_schema(foxglove.POINT_CLOUD) == official["PointCloud"]
 
 
 def test_a_deepteams_log_passes_foxglove_conformance(node: str, tmp_path: Path) -> None:
@@ -322,3 +324,20 @@ def test_invalid_messages_are_reported(node: str, tmp_path: Path, make_error: An
     rc, report = validate(node, path)
     assert rc == 1 and report["error_count"] >= 1
     assert all(expected in error for error in report["errors"]), report["errors"]
+
+
+def test_a_swarm_cloud_passes_foxglove_conformance(node: str, tmp_path: Path) -> None:
+    """Every agent in one foxglove.PointCloud, 2-D and 3-D, a color each or one for all."""
+    path = tmp_path / "cloud.mcap"
+    rng = np.random.default_rng(3)
+    with LogWriter(path) as log:
+        log.channel("/swarm", foxglove.POINT_CLOUD, foxglove.json_schema(foxglove.POINT_CLOUD))
+        for k, (n, d) in enumerate([(5, 2), (1000, 3), (0, 2)]):
+            colors = rng.random((n, 4)) if k == 1 else None
+            cloud = foxglove.point_cloud(10 + k, "world", rng.random((n, d)), colors)
+            assert len(base64.b64decode(cloud["data"])) == 16 * n
+            log.write("/swarm", cloud, log_time_ns=10 + k)
+    rc, report = validate(node, path, "--require-indexed")
+    assert (rc, report["errors"], report["validated"]) == (0, [], 3)
+    with pytest.raises(DimensionError):
+        foxglove.point_cloud(0, "world", np.zeros((3, 4)))
