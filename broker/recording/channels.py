@@ -331,17 +331,15 @@ class Derived:
         if not count:
             return []
         ids = np.arange(who, who + count) if np.ndim(who) == 0 else np.asarray(who, dtype=int)
-        ok = ids >= 0
+        sc = self.sc
+        ok = (ids >= 0) & (ids < sc.n) if sc is not None else ids >= 0  # others are not drawn
         if not ok.all():
             ids, x, u_prev = ids[ok], x[ok], u_prev[ok]
             slack = slack[ok] if np.ndim(slack) else slack
             solve_ns = solve_ns[ok] if np.ndim(solve_ns) else solve_ns
             if not ids.size:
                 return []
-        sc = self.sc
         end = int(ids.max()) + 1
-        if sc is not None and end > sc.n:
-            raise ValueError(f"agents up to {end - 1}: the scenario has {sc.n}")
         if sc is None or x.shape[1] == sc.d_x:
             self._grow(end, x.shape[1])
             if x.shape[1] == self._d:

@@ -246,3 +246,16 @@ def test_a_step_is_drawn_with_its_own_states_even_after_its_broadcast() -> None:
     assert points == [[0.0, 1.0], [1.0, 0.0], [2.0, 0.0]]
     made = der.flush(final=True)  # the end: step 2's scene, its states never came
     assert [t for t, _ in made].count(SWARM_TOPIC) == 1
+
+
+def test_a_state_of_an_unknown_agent_spoils_no_other_agents_view() -> None:
+    """A State of an agent the scenario does not have (a hostile key) is recorded, not drawn;
+    the step's other states are drawn as usual."""
+    sc = load("example1-attacked", overrides={"team.n": 2, "team.T": 2})
+    der = Derived(sc, trail_period_s=0.0)
+    made = []
+    for i in (0, 7, 1):
+        made += der.on_state(State(i, 0, 1, 10, x=(float(i), 1.0), contrib=(0.0, 0.0), u_prev=(0.0, 0.0)))
+    made += der.on_deep(Deep(CLOUD, 0, 1, 20, xbar=(1.0, 1.0), s=(2.0, 2.0), live=2))
+    points = cloud_points(_last(made, SWARM_TOPIC))["xyz"][:, :2].tolist()
+    assert points == [[0.0, 1.0], [1.0, 1.0]]
