@@ -141,7 +141,7 @@ this many, enough for a cut-off host of up to about this many agent processes (i
 only park; their cost at n = 300 and more is not measured yet on a quiet machine), when
 :func:`open_session` opens it as its process's first session.
 ``DEEPTEAMS_ZENOH_ROUTER_RX`` (:data:`ROUTER_RX_ENV`) sets it (0: zenoh's default); a
-``ZENOH_RUNTIME`` already set is kept as it is."""
+``ZENOH_RUNTIME`` already set is kept as it is, but for the agents' :data:`LEAN_RUNTIME`."""
 
 ROUTER_RX_ENV = "DEEPTEAMS_ZENOH_ROUTER_RX"
 
@@ -290,14 +290,20 @@ def _open(conf: zenoh.Config) -> zenoh.Session:
     process's first session starts zenoh's runtime), set for the open only: processes forked or
     started later (agents: :func:`use_lean_runtime`) do not inherit it."""
     runtime = router_runtime() if json.loads(conf.get_json("mode")) == "router" else None
-    ours = runtime is not None and "ZENOH_RUNTIME" not in os.environ
+    before = os.environ.get("ZENOH_RUNTIME")
+    # Ours to replace: none, or the agents' lean one (use_lean_runtime in this process, or
+    # inherited from one that ran agents): one worker would stall a router on the first close.
+    ours = runtime is not None and before in (None, LEAN_RUNTIME)
     if ours:
         os.environ["ZENOH_RUNTIME"] = runtime
     try:
         return zenoh.open(conf)
     finally:
         if ours:
-            os.environ.pop("ZENOH_RUNTIME", None)
+            if before is None:
+                os.environ.pop("ZENOH_RUNTIME", None)
+            else:
+                os.environ["ZENOH_RUNTIME"] = before
 
 
 CLOSE_WAIT_S = 15.0

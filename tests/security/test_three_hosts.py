@@ -63,8 +63,9 @@ def test_a_killed_agent_and_a_4s_cut_link_leave_the_three_host_run_exact(tmp_pat
             back = wait_for(lambda: team.step_of(15) > k_cut + 1, 60, "host B stepping again")
             print(f"cut at step {k_cut}, {t_up - t_down:.2f} s down (agents 15 and 5 at steps {during}); "
                   f"B stepping again {back:.2f} s after up")
-            # The team waited for B: nobody stepped more than one step on during the cut.
-            assert max(during) <= k_cut + 1, (k_cut, during)
+            # The team waited for B: nobody stepped on by more than what was in flight at the cut
+            # (B's state of the next step, the broadcast answering it).
+            assert max(during) <= k_cut + 2, (k_cut, during)
             deadline = time.monotonic() + RUN_S
             codes = {p.name: p.wait(deadline - time.monotonic()) for p in (host_a, host_b, broker)}
             assert codes == {"host-a": 0, "host-b": 0, "broker": 0}, \
