@@ -38,7 +38,7 @@ SCENARIO = "example1-constrained"
 N, T = 20, 80
 ON_A, ON_B = range(0, 10), range(10, 20)
 WATCH_A, WATCH_B = 1, 14  # whose journals say where each host is
-LEASE_MS = 3000  # 2 s once lost a live agent of A in a full suite run on a loaded machine
+LEASE_MS = 3000
 CUT_S = 6.0  # host B's link down: longer than the lease (a deliberate, measured fault)
 STEP_TIMEOUT_S = 1.0
 REJOIN_S = 10.0  # B stepping again at most this long after the link is back (measured: below 2 s)
@@ -88,8 +88,9 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     # Stragglers: B's agents, each for one run of consecutive steps from the cut on (the state
     # of the step after the cut may still have got through). A's agents are not held up by the
     # router closing B's expired sessions (common/runtime/bus.py, ROUTER_RX_THREADS): at most one
-    # step each, within the cut (seen once in 9 runs, in a full suite run); with zenoh's default
-    # rx threads they straggled through the rest of the cut (3-4 steps at this step timeout).
+    # step each, within the cut (never seen since the router also replaces an inherited lean
+    # runtime); with zenoh's default rx threads, or the agents' lean runtime, they straggled
+    # through the rest of the cut and some of their sessions expired too.
     straggled: dict[int, list[int]] = defaultdict(list)
     for e in events:
         if e["kind"] == "straggled":
