@@ -245,6 +245,9 @@ class Broker:
         if group is not None:
             ids = set(range(group[0], min(group[1], self.sc.n - 1) + 1))
             if tag == "alive":
+                if ids & self.gone:
+                    self.event("back", group[0], f"agents {group[0]}-{group[1]} are back (liveliness token "
+                               "again)", step)
                 self.alive |= ids
                 self.gone -= ids
             elif ids & (self.alive | set(self.regs)):
@@ -254,6 +257,8 @@ class Broker:
                            step)
             return
         if tag == "alive":
+            if i in self.gone:  # after a partition (or a restart): its return, beside its 'left'
+                self.event("back", i, f"agent {i} is back (liveliness token again)", step)
             self.alive.add(i)
             self.gone.discard(i)
         elif i in self.alive or i in self.regs:

@@ -85,6 +85,8 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     left = [(e["agent"], e["step"]) for e in events if e["kind"] == "left"]
     assert {i for i, k in left if k < T} == set(ON_B), left
     assert summary["server"]["gone"] == []
+    back = {e["agent"] for e in events if e["kind"] == "back"}  # each one's return, beside its 'left'
+    assert back == set(ON_B), back
     # Stragglers: B's agents, each for one run of consecutive steps from the cut on (the state
     # of the step after the cut may still have got through). A's agents are not held up by the
     # router closing B's expired sessions (common/runtime/bus.py, ROUTER_RX_THREADS): at most one
