@@ -294,7 +294,7 @@ def _open(conf: zenoh.Config) -> zenoh.Session:
     # Ours to replace: none, or the agents' lean one (use_lean_runtime in this process, or
     # inherited from one that ran agents): one worker would stall a router on the first close.
     ours = runtime is not None and before in (None, LEAN_RUNTIME)
-    if ours:
+    if runtime is not None and ours:
         os.environ["ZENOH_RUNTIME"] = runtime
     try:
         return zenoh.open(conf)
