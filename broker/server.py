@@ -556,6 +556,13 @@ class Broker:
             if j < k or (j == k and self.take_batch(bt, have) != "held"):
                 del self.held_batches[(j, a)]
 
+    def present_index(self) -> np.ndarray:
+        """The agents present as an index array (made again only when the team changes)."""
+        cached = getattr(self, "_present_index", None)
+        if cached is None or cached[0] is not self.present:
+            cached = self._present_index = (self.present, np.asarray(self.present, dtype=int))
+        return cached[1]
+
     def aggregate(self, contrib: np.ndarray, present: list[int]) -> np.ndarray:
         """X of the agents present: their contributions summed in agent order, bit for bit
         the in-process simulator's; with batched groups, the singles' contributions plus each
@@ -564,8 +571,9 @@ class Broker:
         if not self.groups:
             return self.st.aggregate(contrib if len(present) == n else contrib[present])
         pres = np.zeros(n, dtype=bool)
-        pres[present] = True
-        total = contrib[pres & ~self.in_group].sum(axis=0)
+        pres[self.present_index()] = True
+        singles = pres & ~self.in_group
+        total = contrib[singles].sum(axis=0) if singles.any() else np.zeros(contrib.shape[1:])
         for a, b in sorted(self.groups.items()):
             sub = pres[a:b + 1]
             if sub.all() and a in self.partials:
@@ -710,7 +718,7 @@ class Broker:
             # (The full check is O(n): run it only when the count of states says it may pass,
             # not on every message, which made a step O(n^2): 10^4 agents, ~1 min a step.)
             while got < len(self.present) or \
-                    not _all_in(have, self.reg_epoch, np.asarray(self.present, dtype=int), phase):
+                    not _all_in(have, self.reg_epoch, self.present_index(), phase):
                 item = self.next_item(deadline, self.check_lost)
                 if item is None:
                     break
@@ -757,7 +765,8 @@ class Broker:
                     self.event("straggled", i, f"agent {i} did not re-register for step {k}; "
                                "its previous factors are used", k)
                 self.publish_params(k)
-            missing = [i for i in present if not have[i]]
+            idx = self.present_index()
+            missing = idx[~have[idx]].tolist()  # vectorized: a list over 10^4 agents was 1 ms a step
             if missing:
                 self.stragglers += len(missing)
                 told: set[int] = set()
