@@ -195,8 +195,14 @@ class Collector:
             self.seen.add(i)
             self.gone.pop(i, None)
         elif tag == "gone":
+            self.seen.add(i)  # it was there (its token's appearance may have been missed)
             if i not in self.results:
                 self.gone.setdefault(i, time.monotonic())
+        elif tag == "state":
+            # A peer's State says it is there too: a token declared while this subscriber's
+            # history was being taken can be missed (seen once in CI under load: a peer that had
+            # stepped 100 steps was reported as never having appeared).
+            self.seen.add(i)
         elif tag == "report":
             try:
                 decode(payload, self.st.shapes, expect=Report, sender=i)
