@@ -10,7 +10,7 @@ retransmits what was queued once the link is back, and the server's clock waits)
 (``deepteams analyze``: missing 0, 0 history violations).
 
 The namespaces are made and removed by the test, also when it fails; without ``ip netns``
-(iproute2, root) it skips, saying why.
+(iproute2, root) the suite stops before its first test, naming it (tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 import pytest
-from netns import qdisc, star, unavailable
+from netns import qdisc, star
 from three_hosts import Team, wait_for
 
 from deepteams.broker.analysis import analyze
@@ -37,10 +37,6 @@ CUT_S = 4.0  # host B's link down (a deliberate, measured fault)
 STEP_TIMEOUT_S = 15.0  # more than the cut plus TCP's retransmission back-off after it (measured: see below)
 RUN_S = 120.0
 
-_why = unavailable()
-
-
-@pytest.mark.skipif(_why is not None, reason=f"needs network namespaces: {_why}")
 def test_a_killed_agent_and_a_4s_cut_link_leave_the_three_host_run_exact(tmp_path) -> None:
     with star() as net:
         assert "rate 20Mbit" in qdisc(net.b, net.link_b.dev), qdisc(net.b, net.link_b.dev)

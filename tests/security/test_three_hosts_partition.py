@@ -14,7 +14,7 @@ straggled steps' aggregates are those of the recorded states too). Host A is not
 its agents never straggle.
 
 The namespaces are made and removed by the test, also when it fails; without ``ip netns``
-(iproute2, root) it skips, saying why.
+(iproute2, root) the suite stops before its first test, naming it (tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
-from netns import star, unavailable
+from netns import star
 from three_hosts import Team, wait_for
 
 from deepteams.broker.analysis import analyze
@@ -44,10 +44,6 @@ STEP_TIMEOUT_S = 1.0
 REJOIN_S = 10.0  # B stepping again at most this long after the link is back (measured: below 2 s)
 RUN_S = 90.0
 
-_why = unavailable()
-
-
-@pytest.mark.skipif(_why is not None, reason=f"needs network namespaces: {_why}")
 def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -> None:
     cfg = tmp_path / "zenoh.json5"
     cfg.write_text(f"{{ transport: {{ link: {{ tx: {{ lease: {LEASE_MS} }} }} }} }}\n")
