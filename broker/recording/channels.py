@@ -42,7 +42,7 @@ from deepteams.broker.recording.layout import (
     TRAILS_TOPIC,
     WORLD_FRAME,
 )
-from deepteams.common.model.cost import step_costs
+from deepteams.common.model.cost import stage_cost
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.wire import CLOUD, SUPERVISOR, Deep, Event, Round, State
 
@@ -229,6 +229,7 @@ class Derived:
         self._n_full = sc.n if sc is not None else 1 << 62  # a step this full: flush
         self.stage = 0  # stages 0..stage-1 have been costed
         self.cost = 0.0
+        self._phases: list[Scenario] | None = None  # sc.for_phase(p) of each phase, made at the first cost
         self.style = scene_style(sc)
         self.trailed: set[int] = set(trail_agents(sc.n, sc.attacked_agents)) if sc is not None \
             else set(range(TRAIL_AGENTS))
@@ -506,8 +507,9 @@ class Derived:
             k = self.stage
             if self._nx[k] < sc.n or self._nu[k] < sc.n:
                 break
-            one = sc.replace(s=sc.s[k:k + 1], qbar=sc.qbar[k:k + 1])
-            c = float(step_costs(one, self.x[k:k + 1], self.u[k:k + 1])[0])
+            if self._phases is None:
+                self._phases = [sc.for_phase(p) for p in range(len(sc.phase_starts))]
+            c = stage_cost(sc, k, self.x[k], self.u[k], self._phases)
             self.cost += c
             out.append({"step": k, "stage_cost": c, "team_cost_so_far": self.cost})
             self.stage += 1

@@ -12,7 +12,7 @@ import numpy as np
 from deepteams.common.control.gauge import deep
 from deepteams.common.model.scenario import Scenario
 
-__all__ = ["quad", "team_cost", "team_cost_as_written", "step_costs", "max_violation"]
+__all__ = ["quad", "team_cost", "team_cost_as_written", "step_costs", "stage_cost", "max_violation"]
 
 
 def quad(v: np.ndarray, M: np.ndarray) -> np.ndarray:
@@ -34,6 +34,16 @@ def step_costs(sc: Scenario, x: np.ndarray, u: np.ndarray) -> np.ndarray:
             _step_costs(scp, x[a:b], u[a:b], sc.s[a:b], sc.qbar[a:b]) for a, b, scp in sc.segments()
         ])
     return _step_costs(sc, x, u, sc.s, sc.qbar)
+
+
+def stage_cost(sc: Scenario, k: int, x: np.ndarray, u: np.ndarray,
+               phases: list[Scenario] | None = None) -> float:
+    """(1/n) sum_i c^i_t of step k alone (its entry of :func:`step_costs`): x (n, d_x) and
+    u (n, d_u) that step's, charged with the factors of the phase in force at k. ``phases``:
+    ``[sc.for_phase(p) ...]`` made once by a caller that asks step after step."""
+    p = sc.phase_index(k)
+    scp = phases[p] if phases is not None else sc.for_phase(p)
+    return float(_step_costs(scp, x[None], u[None], sc.s[k:k + 1], sc.qbar[k:k + 1])[0])
 
 
 def _step_costs(sc: Scenario, x: np.ndarray, u: np.ndarray, s: np.ndarray,
