@@ -85,6 +85,37 @@ worker.join()
 print(f"received {got[0]}", flush=True)
 """
 
+BARE_FIFO = r"""
+import signal, sys, threading, zenoh
+from deepteams.common.runtime.bus import make_config
+stop = threading.Event()
+for sig in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, lambda *_: stop.set())
+got = [0]
+with zenoh.open(make_config("client", connect=[sys.argv[1]])) as s:
+    sub = s.declare_subscriber(sys.argv[2] + "/**", zenoh.handlers.FifoChannel(1 << 16))
+
+    def drain():
+        while True:
+            try:
+                smp = sub.recv()
+            except Exception:
+                return
+            (str(smp.key_expr), smp.payload.to_bytes())
+            got[0] += 1
+
+    worker = threading.Thread(target=drain)
+    worker.start()
+    for _ in s.liveliness().get(sys.argv[2] + "/alive/*", timeout=5.0):
+        pass
+    print("recording", flush=True)
+    while not stop.wait(0.05):
+        pass
+    sub.undeclare()
+    worker.join()
+print(f"received {got[0]}", flush=True)
+"""
+
 
 def package_of(commit: str, into: Path) -> Path:
     """The package ``deepteams`` of ``commit`` (pyproject's package-dir layout) under ``into``;
@@ -108,6 +139,21 @@ def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _threads_cpu(pid: int) -> str:
+    """CPU seconds of a process's busiest threads, by name (BENCH_DEBUG)."""
+    rows = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/stat") as f:
+                head, rest = f.read().rsplit(")", 1)
+        except OSError:
+            continue
+        fields = rest.split()
+        rows.append(((int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), head.split("(", 1)[1]))
+    rows.sort(reverse=True)
+    return ", ".join(f"{name} {cpu:.2f}" for cpu, name in rows[:6])
 
 
 def _caught_up(pid: int, timeout: float = 20.0) -> float:
@@ -199,8 +245,8 @@ def trial(variant: str, args: argparse.Namespace, out: Path) -> dict:
     os.close(w)
     assert os.read(r, 1) == b"R"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    if variant == "bare":
-        argv = [sys.executable, "-c", BARE, endpoint, keys.root]
+    if variant in ("bare", "fifo"):
+        argv = [sys.executable, "-c", BARE if variant == "bare" else BARE_FIFO, endpoint, keys.root]
     else:
         argv = [*CLI, "record", "--connect", endpoint, "--run", keys.run, "--out", str(out / f"{name}.mcap"),
                 "--scenario", SCENARIO, "--n", str(args.n), "--steps", str(total), "--wait", "20",
@@ -211,6 +257,9 @@ def trial(variant: str, args: argparse.Namespace, out: Path) -> dict:
         run = ("import cProfile, sys; from deepteams.agents.cli import main; sys.argv = ['deepteams'] + "
                f"{argv[3:]!r}; cProfile.run('main()', {os.environ['BENCH_CPROFILE']!r})")
         argv = [sys.executable, "-c", run]
+    if os.environ.get("BENCH_PYSPY") and variant == "recorder":  # sampled, all threads, native frames
+        argv = ["py-spy", "record", "--threads", "--rate", "250", "--format", "raw",
+                "-o", os.environ["BENCH_PYSPY"], "--", *argv]
     rec = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                            start_new_session=True)
     deadline = time.monotonic() + 60
@@ -234,7 +283,7 @@ def trial(variant: str, args: argparse.Namespace, out: Path) -> dict:
     rate = float(end[1:])
     c1 = _caught_up(rec.pid)
     if os.environ.get("BENCH_DEBUG"):
-        print(f"    cpu {c0:.2f} -> {c1:.2f} s", flush=True)
+        print(f"    cpu {c0:.2f} -> {c1:.2f} s; by thread: {_threads_cpu(rec.pid)}", flush=True)
     for pid in kids:
         os.waitpid(pid, 0)
     os.killpg(rec.pid, signal.SIGINT)  # the recorder's own session (py-spy's too, when profiling)
@@ -247,7 +296,7 @@ def trial(variant: str, args: argparse.Namespace, out: Path) -> dict:
     os.close(r)
     messages = args.steps * (args.n + 1)
     report = {}
-    if variant != "bare":
+    if variant not in ("bare", "fifo"):
         try:
             with open(out / f"{name}.json") as f:
                 report = json.load(f)
@@ -265,8 +314,11 @@ def main() -> None:
     ap.add_argument("--run", action="store_true", help="also time deepteams run (the full system)")
     ap.add_argument("--before", default=None, metavar="COMMIT",
                     help="a commit of this checkout whose recorder to measure too (e.g. HEAD~3)")
+    ap.add_argument("--fifo", action="store_true",
+                    help="also a bare recorder that takes samples from a FIFO channel (no callback)")
     args = ap.parse_args()
-    variants = ["bare", "recorder", *(["before"] if args.before else []), *(["run"] if args.run else [])]
+    variants = ["bare", *(["fifo"] if args.fifo else []), "recorder", *(["before"] if args.before else []),
+                *(["run"] if args.run else [])]
     results: dict[str, list[dict]] = {v: [] for v in variants}
     with tempfile.TemporaryDirectory() as d:
         if args.before:

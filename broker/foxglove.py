@@ -310,11 +310,14 @@ def _trail(path: np.ndarray, rgba: Color, width_px: float,
     return [_line(_LINE_LIST, _xyz(pts), rgba, width_px)] if len(pts) else []
 
 
+_RING_UNIT = [(float(np.cos(t)), float(np.sin(t))) for t in np.linspace(0.0, 2 * np.pi, _RING_SIDES,
+                                                                          endpoint=False)]
+
+
 def _ring(center: dict[str, float], diameter: float, rgba: Color, width_px: float) -> dict[str, Any]:
-    a = np.linspace(0.0, 2 * np.pi, _RING_SIDES, endpoint=False)
     r = diameter / 2
-    pts = [{"x": center["x"] + r * float(np.cos(t)), "y": center["y"] + r * float(np.sin(t)),
-            "z": center["z"]} for t in a]
+    cx, cy, cz = center["x"], center["y"], center["z"]
+    pts = [{"x": cx + r * c, "y": cy + r * s, "z": cz} for c, s in _RING_UNIT]
     return _line(_LINE_LOOP, pts, rgba, width_px)
 
 

@@ -469,6 +469,29 @@ def _handle(rec: Recorder, item: tuple) -> bool:
     return True
 
 
+_RECORDED = ("sample", "alive")
+
+
+def _handle_burst(rec: Recorder, items: list[tuple]) -> None:
+    """Inbox items in their order: the samples through :meth:`Recorder.on_samples` (runs of
+    States at once), the tokens one by one."""
+    start = 0
+    for j, item in enumerate(items):
+        if item[0] != "sample":
+            if j > start:
+                rec.on_samples(items[start:j])
+            _handle(rec, item)
+            start = j + 1
+    if start < len(items):
+        rec.on_samples(items[start:] if start else items)
+
+
+def feed(rec: Recorder, items: list[tuple]) -> None:
+    """Inbox items handed over as the loop does, in bursts (benchmarks/bench_recorder_offline.py)."""
+    for j in range(0, len(items), BURST + 1):
+        _handle_burst(rec, items[j:j + BURST + 1])
+
+
 BURST = 256
 """Samples handled in a row once one arrives, before the loop's checks run again (they cost
 about as much as recording a sample)."""
@@ -500,8 +523,9 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
         if opts.until_stop and item is not None and item[0] == "sample" and item[2] == stop_key \
                 and _is_stop(item[3]):
             stop.set()  # the run's end: drain as on a signal
-        if item is not None and _handle(rec, item):
+        if item is not None and item[0] in _RECORDED:
             last_rx = now
+            burst = [item]
             for _ in range(BURST):  # what queued meanwhile, without the per-turn checks
                 try:
                     item = inbox.get_nowait()
@@ -509,7 +533,8 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
                     break
                 if opts.until_stop and item[0] == "sample" and item[2] == stop_key and _is_stop(item[3]):
                     stop.set()
-                _handle(rec, item)
+                burst.append(item)
+            _handle_burst(rec, burst)
         elif rec.log.messages_written != flushed:
             # Idle for 50 ms: put what is buffered on disk, so a SIGKILL during a lull loses
             # nothing (under load the writer flushes every FLUSH_INTERVAL_S by itself).

@@ -113,6 +113,9 @@ class Recorder:
             else:  # the contributions' length known: States decode on the wire's fast path
                 self.shapes = Shapes(sc.d_x, sc.d_u, self._m)
         self._kinds: dict[str, tuple] = {}  # key -> key_kind(key), for up to _KIND_CACHE keys
+        # A State key recorded once on the fast path -> its channels' ids (JSON mirror or None,
+        # raw): its next States go through _states (no live view: it serves each one).
+        self._pairs: dict[str, tuple[int | None, int]] = {}
         self._fast = state_decoder(self.shapes)  # States on msgspec's path (.fastpath)
         self.channels: dict[str, _Channel] = defaultdict(_Channel)
         self.reports: dict[int, dict[str, int]] = {}
@@ -152,6 +155,7 @@ class Recorder:
         self._live = view
         if view is None:
             return
+        self._pairs.clear()  # every State served: one by one
         for topic, (name, schema) in self._derived_schemas.items():
             if topic == PLOT_CONSENSUS_TOPIC and not self._derived.consensus:
                 continue
@@ -200,6 +204,81 @@ class Recorder:
                             t_ns, stamp)
 
     # -- samples
+    def on_samples(self, items: list[tuple]) -> None:
+        """Inbox items of samples, ``("sample", t_ns, key, payload, cached)``, in their order:
+        each as :meth:`on_sample` does, the States of keys already recorded once on the fast
+        path in runs (:meth:`_states`: the same outcome, a third of the time)."""
+        pairs, on_sample = self._pairs, self.on_sample
+        run: list[tuple] = []
+        for item in items:
+            if item[2] in pairs:
+                run.append(item)
+                continue
+            if run:
+                self._states(run)
+                run = []
+            on_sample(item[1], item[2], item[3], item[4])
+        if run:
+            self._states(run)
+
+    def _states(self, run: list[tuple]) -> None:
+        """:meth:`on_sample` of States on keys in :attr:`_pairs`, inlined: decoded by msgspec
+        (anything it refuses, or of another sender, goes to :meth:`on_sample`, which says why),
+        deduplicated, counted, their JSON mirror and raw payload written in one
+        :meth:`LogWriter.write_many` up to each step a State completes, and derived."""
+        assert self._fast is not None
+        decode, mirror = self._fast.decode, self._fast.mirror
+        pairs, kinds, channels, senders = self._pairs, self._kinds, self.channels, self.senders
+        seen = self.seen
+        ids = seen._ids  # noqa: SLF001 - Seen.first_id, inlined
+        on_state = self._derived.on_state
+        dumps = orjson.dumps
+        writes: list[tuple[int, int, bytes, int, int]] = []
+        for _, t_ns, key, payload, cached in run:
+            msg = decode(payload)
+            if msg is None or msg.sender != kinds[key][1]:
+                if writes:
+                    self.log.write_many(writes)
+                    writes = []
+                self.on_sample(t_ns, key, payload, cached)
+                continue
+            ident = (key, msg.seq, msg.stamp_ns)
+            old = ids.get(ident)
+            ch = channels[key]
+            if old is None:
+                if cached:
+                    ids[ident] = hash(payload)
+            elif old == hash(payload):
+                seen.duplicates += 1
+                ch.duplicates += 1
+                continue
+            else:
+                seen.conflicts += 1
+            ch.written += 1
+            ch.bytes += len(payload)
+            stamp = msg.stamp_ns if 0 <= msg.stamp_ns < _UINT64 else t_ns
+            seq = msg.seq if 0 <= msg.seq < _UINT32 else 0
+            json_id, raw_id = pairs[key]
+            if json_id is not None:
+                writes.append((json_id, t_ns, dumps(mirror(msg)), stamp, seq))
+            writes.append((raw_id, t_ns, raw_json(payload), stamp, seq))
+            ch.seqs.add(msg.seq)
+            senders.add(msg.sender)
+            try:
+                made = on_state(msg)
+            except (LogError, ValueError) as exc:
+                self._derive_failed(t_ns, key, exc)
+                continue
+            if made:  # the step's last State: what it completes, after it
+                self.log.write_many(writes)
+                writes = []
+                try:
+                    self._write_made(made, t_ns, max(msg.stamp_ns, 0))
+                except (LogError, ValueError) as exc:
+                    self._derive_failed(t_ns, key, exc)
+        if writes:
+            self.log.write_many(writes)
+
     def on_sample(self, t_ns: int, key: str, payload: bytes, cached: bool = False) -> None:
         """One received sample; never raises for anything the sample contains.
 
@@ -269,6 +348,10 @@ class Recorder:
             return
         if js is not None:
             self._serve(key, js, t_ns)
+        if fast is not None and self._live is None and key in self._kinds and key not in self._pairs:
+            # The key's channels exist: its next States go the fast way (.on_samples).
+            self._pairs[key] = (self.log.channel_id(key) if js is not None else None,
+                                self.log.channel_id(raw))
         ch.seqs.add(msg.seq)
         self.senders.add(msg.sender)
         self._derive(t_ns, key, msg, rows, fast is not None)
@@ -391,10 +474,13 @@ class Recorder:
             elif isinstance(msg, Report):
                 self._on_report(msg)
         except (LogError, ValueError) as exc:  # a derived message that cannot be drawn
-            self.derived_errors += 1
-            if self.derived_errors <= _MAX_MALFORMED_LOGS:
-                self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
-                               f"no derived output for {key}: {exc}")
+            self._derive_failed(t_ns, key, exc)
+
+    def _derive_failed(self, t_ns: int, key: str, exc: Exception) -> None:
+        self.derived_errors += 1
+        if self.derived_errors <= _MAX_MALFORMED_LOGS:
+            self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
+                           f"no derived output for {key}: {exc}")
 
     def _write_made(self, made: list, t_ns: int, stamp: int) -> None:
         for topic, message in made:

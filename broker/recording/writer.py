@@ -4,11 +4,13 @@ Every channel carries JSON (message encoding ``json``) described by a JSON Schem
 encoding ``jsonschema``) whose root is an object, the form Foxglove reads natively.
 
 Durability (chunk size and flushing)
-    Messages are grouped in zstd-compressed chunks of at most ``CHUNK_SIZE`` = 64 KiB
+    Messages are grouped in zstd-compressed chunks of at most ``CHUNK_SIZE`` = 1 MiB
     (uncompressed), and a chunk is also closed and handed to the operating system whenever
     ``FLUSH_INTERVAL_S`` = 0.2 s have passed since the last flush (checked on every write).
     A writer killed with SIGKILL therefore loses only the messages of the last 0.2 s before its
-    last write (less if 64 KiB fill first); everything older is in complete chunks on disk.
+    last write (less if 1 MiB fill first); everything older is in complete chunks on disk.
+    Chunks are compressed at zstd level ``ZSTD_LEVEL`` = 1, not mcap's default 3: half the
+    time for 2 % more bytes on a recorder's chunks.
     ``finish()`` also fsyncs; periodic flushes do not, so a power cut may lose more.
     Compression is zstd when the ``zstandard`` module is importable (a dependency of ``mcap``),
     else none.
@@ -49,6 +51,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 import orjson
+from mcap import writer as _mcap_writer
 from mcap.records import MessageIndex
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
@@ -58,6 +61,7 @@ from deepteams.version import __version__, provenance
 
 __all__ = [
     "CHUNK_SIZE",
+    "ZSTD_LEVEL",
     "FLUSH_INTERVAL_S",
     "RAW_SCHEMA_NAME",
     "RAW_SCHEMA",
@@ -68,8 +72,14 @@ __all__ = [
     "compression",
 ]
 
-CHUNK_SIZE = 64 * 1024
-"""Largest uncompressed chunk, bytes. Small so that a crash loses little."""
+CHUNK_SIZE = 1024 * 1024
+"""Largest uncompressed chunk, bytes. A crash loses at most FLUSH_INTERVAL_S of messages
+whatever it is (each flush closes the chunk); each chunk indexes every channel it holds, and
+with 64 KiB chunks (about one step of a 100-agent run, 200 channels) those indexes and their
+summary were a fifth of the recorder's time (issue 27)."""
+
+ZSTD_LEVEL = 1
+"""The chunks' zstd level (see the module's docstring)."""
 
 FLUSH_INTERVAL_S = 0.2
 """Longest time, seconds, a written message waits in memory before reaching the OS."""
@@ -93,6 +103,25 @@ _LIBRARY = f"deepteams.broker.recording.writer {__version__}; {LIBRARY_IDENTIFIE
 _RUN_RECORD = "deepteams.run"
 _UINT32 = 2**32
 _UINT64 = 2**64
+
+
+class _Zstd:
+    """What mcap's writer calls as ``zstandard.compress``, at :data:`ZSTD_LEVEL` (its own call
+    takes the library's default level, and the writer has no option for it); anything else is
+    the ``zstandard`` module's. A compressor a call: they are not shared between threads."""
+
+    def __init__(self, module: Any) -> None:
+        self._module = module
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+    def compress(self, data: bytes) -> bytes:
+        return self._module.ZstdCompressor(level=ZSTD_LEVEL).compress(data)
+
+
+if getattr(_mcap_writer, "zstandard", None) is not None and not isinstance(_mcap_writer.zstandard, _Zstd):
+    _mcap_writer.zstandard = _Zstd(_mcap_writer.zstandard)
 
 
 def compression() -> CompressionType:
@@ -204,28 +233,39 @@ class _FastAppend:
             self.ok = False
 
     def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        self.add_many(((channel_id, log_time, data, publish_time, sequence),))
+
+    def add_many(self, records: Iterable[tuple[int, int, bytes, int, int]]) -> None:
+        """:meth:`add` of each ``(channel_id, log_time, data, publish_time, sequence)``, in order
+        (the recorder's runs of States: one call, not one a message)."""
         st, ch = self.stats, self.chunk
-        if st.message_count == 0 or log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[channel_id] += 1
-        st.message_count += 1
-        if ch.num_messages == 0 or log_time < ch.message_start_time:
-            ch.message_start_time = log_time
-        if log_time > ch.message_end_time:
-            ch.message_end_time = log_time
-        buf = ch.record_writer._buffer  # noqa: SLF001
-        offset = buf.tell()
-        try:
-            ch.message_indices[channel_id].records.append((log_time, offset))
-        except KeyError:
-            ch.message_indices[channel_id] = _FastIndex(channel_id=channel_id, records=[(log_time, offset)])
-        ch.num_messages += 1
-        buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, 22 + len(data), channel_id, sequence, log_time,
-                                     publish_time) + data)
-        if offset + 31 + len(data) > self.chunk_size:
-            self.finalize()
+        counts = st.channel_message_counts
+        indices = ch.message_indices
+        pack = _MESSAGE_HEAD.pack
+        size = self.chunk_size
+        for channel_id, log_time, data, publish_time, sequence in records:
+            if st.message_count == 0 or log_time < st.message_start_time:
+                st.message_start_time = log_time
+            if log_time > st.message_end_time:
+                st.message_end_time = log_time
+            counts[channel_id] += 1
+            st.message_count += 1
+            if ch.num_messages == 0 or log_time < ch.message_start_time:
+                ch.message_start_time = log_time
+            if log_time > ch.message_end_time:
+                ch.message_end_time = log_time
+            buf = ch.record_writer._buffer  # noqa: SLF001
+            offset = buf.tell()
+            index = indices.get(channel_id)
+            if index is None:
+                indices[channel_id] = _FastIndex(channel_id=channel_id, records=[(log_time, offset)])
+            else:
+                index.records.append((log_time, offset))
+            ch.num_messages += 1
+            buf.write(pack(_MESSAGE_OPCODE, 22 + len(data), channel_id, sequence, log_time, publish_time)
+                      + data)
+            if offset + 31 + len(data) > size:
+                self.finalize()
 
 
 def _check_schema(schema_name: str, json_schema: Mapping[str, Any]) -> None:
@@ -382,6 +422,31 @@ class LogWriter:
             add(info.id, log_time_ns, data, publish_time_ns, sequence)
             add(info2.id, log_time_ns, data2, publish_time_ns, sequence)
             self.messages_written += 2
+            if self._flush_interval is not None:
+                now = time.monotonic()
+                if now - self._last_flush >= self._flush_interval:
+                    self._flush(now)
+
+    def channel_id(self, topic: str) -> int:
+        """The id of channel ``topic`` (LogError if there is none), for :meth:`write_many`."""
+        info = self._channels.get(topic)
+        if info is None:
+            raise LogError(f"{topic}: no such channel; call channel({topic!r}, ...) first")
+        return info.id
+
+    def write_many(self, records: list[tuple[int, int, bytes, int, int]]) -> None:
+        """:meth:`write_json` of each ``(channel_id, log_time_ns, data, publish_time_ns,
+        sequence)`` in order, the caller having checked them as there (ids from
+        :meth:`channel_id`)."""
+        with self._lock:
+            if self._finished:
+                self._check_open()
+            if self._fast.ok:
+                self._fast.add_many(records)
+            else:
+                for channel_id, log_time, data, publish_time, sequence in records:
+                    self._writer.add_message(channel_id, log_time, data, publish_time, sequence)
+            self.messages_written += len(records)
             if self._flush_interval is not None:
                 now = time.monotonic()
                 if now - self._last_flush >= self._flush_interval:
