@@ -17,6 +17,10 @@ that agent's result in ``--out``/state, and the summary and trajectory are then 
 knows (``consensus``, ``collected``). A peer that ran other options than the broker's (another
 graph, K or acceleration: a host given other flags) fails the run, named.
 
+The peers take no step before the broker's subscriptions have reached them (they wait until
+the publisher of their Report matches one; consensus.node.Node.wait_for_broker): the broker
+sees every peer's token, States and end, however early a host started.
+
 The broker ends when it has all n results (exit 0), when SIGINT/SIGTERM stop it (3), or with
 exit 1 when a peer has not appeared within ``--register-timeout``, when one left (its
 liveliness token gone: lost for good on its host, or cut off longer than Zenoh's lease) without
@@ -141,9 +145,14 @@ class Collector:
         self.keys = Keys(o.run)
         self.inbox = Inbox()
         self.replies: queue.SimpleQueue = queue.SimpleQueue()
-        self.subs = [self.inbox.subscribe(session, self.keys.all_reports, "report"),
+        # A peer takes no step before the last of these, the subscription to its Report, has
+        # reached it (consensus.node.Node.wait_for_broker), so the other two are in place too.
+        # The router accepts peers before zenoh.open returns (~0.5 s after it listens, more
+        # under load): peers used to run meanwhile, and one lost before these subscriptions
+        # left nothing to deliver (its token gone, its States past): "never appeared".
+        self.subs = [self.inbox.liveliness(session, self.keys.all_alive),
                      self.inbox.subscribe(session, self.keys.all_states, "state"),
-                     self.inbox.liveliness(session, self.keys.all_alive)]
+                     self.inbox.subscribe(session, self.keys.all_reports, "report")]
         self.outbox = Outbox(session, CLOUD, cache=0)
         self.seen: set[int] = set()
         self.gone: dict[int, float] = {}  # a peer whose token went, without its result: since when

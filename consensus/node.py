@@ -23,8 +23,10 @@ when they see the token of a neighbour come back after it was gone.
 Across hosts (``router``: ``deepteams agent --mode consensus``, deepteams.broker.collector) the
 node is a client of the broker's router instead, which forwards its rounds to the neighbours
 subscribed to them (all links through the router: Zenoh routers do not broker between peers in
-peer mode without gossip, which stays off); the rounds, hence the numbers, are the same. At its
-end it answers the broker's query for its result (:func:`offer_result`).
+peer mode without gossip, which stays off); the rounds, hence the numbers, are the same. It
+takes no step before the broker's subscription to its Report has reached it
+(:meth:`Node.wait_for_broker`), and at its end it answers the broker's query for its result
+(:func:`offer_result`).
 
 With ``certs`` (``deepteams run --mode consensus --secure``) every link is ``tls/`` with mutual
 TLS as ``agent-<i>``, and the peer's own access control (default deny) admits neighbour j only
@@ -290,6 +292,21 @@ class Node:
                 raise TimeoutError(f"agent {self.i}: neighbours {missing} never appeared")
             self.pump(0.05)
 
+    def wait_for_broker(self, timeout: float | None = None) -> None:
+        """Across hosts: until the broker's subscription to this peer's Report has reached it
+        (the publisher matches), so the broker sees this peer's token, its States and its end.
+        Its router accepts peers before it subscribes (its session opens ~0.5 s after it
+        listens, more on a loaded machine): a peer that stepped meanwhile, and was lost, was
+        never seen by it. TimeoutError after ``timeout`` (default: the start timeout)."""
+        pub = self.out.publisher(self.keys.report(self.i))
+        wait = self.opts.start_timeout if timeout is None else timeout
+        deadline = time.monotonic() + wait
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"agent {self.i}: no broker subscribed to its report within {wait:g} s "
+                                   f"(is `deepteams broker --mode consensus --run {self.opts.run}` running?)")
+            self.pump(0.02)
+
     def forget(self, step: int) -> None:
         for key in [key for key in self.sent if key[0] != step and (key[0] < 0 or key[0] < step - 1)]:
             del self.sent[key]
@@ -446,6 +463,8 @@ def run_node(opts: NodeOptions) -> int:
             return st.law(public, mb, method=opts.method), mb
 
         try:
+            if opts.router:  # across hosts: not a step before the broker can see it
+                node.wait_for_broker()
             # Restarted in the last step: its neighbours may have finished and gone. Its last
             # action counts 0 (u_T = 0, no horizon left), its state is in the checkpoint, so
             # with no neighbour back within a round timeout it is done (it used to wait for

@@ -1,6 +1,7 @@
 """``deepteams agent --mode consensus --ids SPEC`` against ``deepteams broker --mode consensus``:
 two host commands on loopback, each with its own --out, every round through the broker's
-router. A peer killed -9 on one host is restarted from its journal there and the broker's
+router; the peers take no step before the broker has subscribed (it may come after them). A
+peer killed -9 on one host is restarted from its journal there and the broker's
 outputs (from the peers' results, received over Zenoh) stay exact; without restarts the host
 fails naming it and the broker stops the run everywhere. Bad consensus options exit 2 naming
 the flag; a broker whose peers never come exits 1 naming them instead of waiting for ever."""
@@ -10,6 +11,9 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +102,80 @@ def test_a_peer_lost_for_good_fails_its_host_and_the_broker_stops_the_others(tmp
     summary = json.loads((cloud / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["cost"] is None
     assert summary["agents_reporting"] == 0  # host B's peers were stopped: no result is a finished one
+
+
+ROUTER = r"""
+import collections, sys, time
+from pathlib import Path
+from deepteams.common.runtime.bus import make_config, open_session
+from deepteams.common.wire import Keys
+
+ep, keys, log, stop = sys.argv[1], Keys(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4])
+seen = collections.deque()
+
+def note(what):
+    return lambda sample: seen.append(f"{what} {sample.key_expr} {sample.kind}\n")  # only hands over
+
+with open_session(make_config("router", listen=[ep]), "test router") as s:
+    subs = [s.liveliness().declare_subscriber(keys.all_alive, note("token"), history=True),
+            s.declare_subscriber(keys.all_states, note("state"))]
+    deadline = time.monotonic() + 300
+    with log.open("a") as f:
+        while not stop.exists() and time.monotonic() < deadline:
+            while seen:
+                f.write(seen.popleft())
+            f.flush()
+            time.sleep(0.02)
+    for sub in subs:
+        sub.undeclare()
+"""
+
+
+def test_the_peers_take_no_step_before_the_broker_subscribes(tmp_path: Path) -> None:
+    """The hosts' peers connect to an external router (in a child interpreter: this process
+    opens no session) long before the broker, a client of it (--connect), comes: they wait for
+    its subscriptions (consensus.node.Node.wait_for_broker), then run exactly. They used to
+    step without it: on the broker's own router they were accepted ~0.5 s before it subscribed
+    (zenoh.open returns that long after listening), and a peer lost meanwhile was reported as
+    never having appeared (the flake of the test above, under load)."""
+    ep = free_endpoint()
+    log, stop = tmp_path / "router.log", tmp_path / "stop"
+    router = subprocess.Popen([sys.executable, "-c", ROUTER, ep, "late", str(log), str(stop)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    short = [*SC[:-1], "20", "--run", "late"]  # T = 20
+    host = ["agent", *short, *CONSENSUS, "--connect", ep]
+    a = Launched(*host, "--ids", "0-3", "--out", str(tmp_path / "a"))
+    b = Launched(*host, "--ids", "4-7", "--out", str(tmp_path / "b"))
+    procs = [a, b]
+
+    def lines(what: str) -> set[str]:
+        text = log.read_text() if log.exists() else ""
+        return {ln.split()[1] for ln in text.splitlines() if ln.startswith(what + " ") and ln.endswith("PUT")}
+
+    try:
+        wait_for(lambda: len(lines("token")) == N, 90, "the 8 peers' tokens on the router")
+        time.sleep(2.0)  # every neighbour there: without the wait they would be stepping by now
+        assert not lines("state"), sorted(lines("state"))
+        broker = Launched("broker", *short, *CONSENSUS, "--connect", ep, "--out", str(tmp_path / "cloud"))
+        procs.append(broker)
+        code, _, err = broker.wait(120)
+        code_a, _, err_a = a.wait(60)
+        code_b, _, err_b = b.wait(60)
+    finally:
+        stop.touch()
+        for p in procs:
+            p.close()
+        try:
+            router.wait(30)
+        finally:
+            if router.poll() is None:
+                router.kill()
+                router.wait(10)
+    assert (code, code_a, code_b) == (0, 0, 0), (err[-1500:], err_a[-1500:], err_b[-1500:])
+    assert router.returncode == 0, router.stderr.read()[-1500:] if router.stderr else ""
+    assert len(lines("state")) == N  # the router had them, once the broker was there
+    summary = json.loads((tmp_path / "cloud" / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["agent_status"] == {"finished": N}, summary
 
 
 def test_a_broker_whose_peers_never_come_fails_naming_them(tmp_path: Path) -> None:
