@@ -58,12 +58,15 @@ def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> RecordedRun:
         rec = ps.recorder(endpoint, run, mcap, "--scenario", SCENARIO, *SIZE, "--report", str(report))
         agents = [ps.start([*CLI, "agent", SCENARIO, *SIZE, "--id", str(i), "--run", run,
                             "--connect", endpoint, "--out", str(d)]) for i in range(N)]
-        code, _, err = broker.wait(120)
-        assert code == 0, err[-2000:]
+        # The supervisor's order at the end too: every agent has exited (each after its closing
+        # Report), then the recorder is stopped and drains while the broker holds the router;
+        # the broker, which stays while a recorder's token is there (at most 60 s), ends last.
         for a in agents:
-            code, _, err = a.wait(30)
+            code, _, err = a.wait(120)
             assert code == 0, err[-2000:]
         code, out, err = rec.stop(signal.SIGINT)
+        assert code == 0, err[-2000:]
+        code, _, err = broker.wait(60)
         assert code == 0, err[-2000:]
     finally:
         ps.close()
