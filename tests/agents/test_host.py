@@ -86,7 +86,8 @@ def test_a_bad_spec_exits_2_naming_ids(spec: str, capsys) -> None:
 def test_a_zenoh_config_file_changes_where_a_recorder_connects(tmp_path: Path) -> None:
     """Observable: the recorder's --connect names a port where nothing listens; the user's Zenoh
     file names the broker's router, and the recorder records the run. Without the file the same
-    command cannot open Zenoh (exit 1)."""
+    command cannot open Zenoh (exit 1). The recorder finishes on the run's stop (--until-stop),
+    as across hosts: the host's agents and the broker stay while its token is there."""
     from deepteams.broker.analysis import analyze
 
     ep, nothing = free_endpoint(), free_endpoint()
@@ -103,19 +104,18 @@ def test_a_zenoh_config_file_changes_where_a_recorder_connects(tmp_path: Path) -
     broker = Launched("broker", "example1-constrained", "--n", str(N), "--steps", "40", "--run", "hosts",
                       "--listen", ep, "--out", str(tmp_path / "broker"), "--period", "0.03")
     recorder = Launched(*rec_args, "--out", str(tmp_path / "run.mcap"), "--zenoh-config", str(cfg),
-                        "--wait", "30")
+                        "--wait", "30", "--until-stop")
     try:
         wait_for(lambda: (tmp_path / "run.mcap").exists(), 60, "the recorder's file")
         host = Launched("agent", "example1-constrained", "--n", str(N), "--steps", "40", "--ids", "0-5",
                         "--run", "hosts", "--connect", ep, "--out", str(tmp_path / "host"))
         try:
-            assert host.wait(120)[0] == 0
+            code, _, err = recorder.wait(120)
+            assert code == 0, err[-1000:]
+            assert host.wait(60)[0] == 0
         finally:
             host.close()
         assert broker.wait(60)[0] == 0
-        recorder.proc.send_signal(signal.SIGINT)
-        code, _, err = recorder.wait(60)
-        assert code == 0, err[-1000:]
     finally:
         recorder.close()
         broker.close()
