@@ -20,8 +20,9 @@ class LocalTeam:
     :meth:`LocalRHC.local_action` row by row.
 
     Per step: every agent's unconstrained minimizer in one pass (:meth:`RecedingHorizon.\
-unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elementwise as
-    :meth:`LocalRHC.step_bounds` builds them, and piqp only for the agents whose minimizer
+stacked_rows`, row i bit-identical to agent i's own), its boxes built elementwise as
+    :meth:`LocalRHC.step_bounds` builds them (stacked over [v; y] as LocalRHC stacks them), the
+    active-set path for the rows where a bound binds, and piqp only for the agents whose minimizer
     leaves a box: those call their own :class:`LocalRHC` (made at first need), which repeats
     the same check on its row and solves. So every agent's dv is the one its process computes.
     """
@@ -45,7 +46,7 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
         if boxes.own_u is not None and boxes.own_x is not None:  # OwnBox.of is elementwise
             self.own_u = boxes.own_u.of(kappa)
             self.own_x = boxes.own_x.of(kappa)
-        self._tiles: dict[int, tuple[np.ndarray, ...]] = {}
+        self._stack: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.last_slack = 0.0
         self.last_fast = 0  # agents answered by the fast path at the last step
         self.keep_plans = False  # True: keep every agent's local plan (coordination rounds)
@@ -57,21 +58,28 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
             self.locals[i] = self.make(i)
         return self.locals[i]
 
-    def _sides(self, h: int, plan: tuple[np.ndarray, np.ndarray] | None):
-        if self.own_u is None or self.own_x is None:
-            tpl = self.rhc.template(h)
-            return tpl.v_lo, tpl.v_hi, tpl.y_lo, tpl.y_hi
-        if h not in self._tiles:  # as LocalRHC.step_bounds, one row per agent
-            (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
-            self._tiles[h] = (np.tile(ulo, (1, h)), np.tile(uhi, (1, h)),
-                              np.tile(np.maximum(xlo, -FAR), (1, h)),
-                              np.tile(np.minimum(xhi, FAR), (1, h)))
-        ulo_t, uhi_t, xlo_t, xhi_t = self._tiles[h]
-        if plan is None:
-            return ulo_t, uhi_t, xlo_t, xhi_t
-        kv = self.kappa[:, None] * plan[0].reshape(-1)[None, :]
-        ky = self.kappa[:, None] * plan[1].reshape(-1)[None, :]
-        return ulo_t - kv, uhi_t - kv, xlo_t - ky, xhi_t - ky
+    def _stacked(self, h: int, plan: tuple[np.ndarray, np.ndarray] | None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) over [v_0..v_{h-1}; y_1..y_h], stacked as the minimizer [v*; y*] is: the
+        template's boxes ((h (d_u + d_x),), for all rows), or every agent's
+        :meth:`LocalRHC.step_bounds` ((n, h (d_u + d_x)), elementwise the same numbers: each
+        side minus kappa_i times the plan, the same product and difference)."""
+        base = self._stack.get(h)
+        if base is None:  # made once per horizon length
+            if self.own_u is None or self.own_x is None:
+                tpl = self.rhc.template(h)
+                base = (np.concatenate((tpl.v_lo, tpl.y_lo)), np.concatenate((tpl.v_hi, tpl.y_hi)))
+            else:
+                (ulo, uhi), (xlo, xhi) = self.own_u, self.own_x
+                base = (np.ascontiguousarray(np.hstack((np.tile(ulo, (1, h)),
+                                                        np.tile(np.maximum(xlo, -FAR), (1, h))))),
+                        np.ascontiguousarray(np.hstack((np.tile(uhi, (1, h)),
+                                                        np.tile(np.minimum(xhi, FAR), (1, h))))))
+            self._stack[h] = base
+        if plan is None or self.own_u is None or self.own_x is None:
+            return base
+        kp = self.kappa[:, None] * np.concatenate((plan[0].reshape(-1), plan[1].reshape(-1)))[None, :]
+        return base[0] - kp, base[1] - kp
 
     def local_action(self, k: int, dx: np.ndarray, dr: np.ndarray,
             plan: tuple[np.ndarray, np.ndarray] | None = None,
@@ -88,16 +96,25 @@ unconstrained_rows`, row i bit-identical to agent i's own), its boxes built elem
             self.last_fast = 0
             self.last_V = self.last_Y = None
             return np.zeros((self.n, self.d_u))
-        sides = self._sides(h, plan) if given is None else given
+        if given is None:
+            lo, hi = self._stacked(h, plan)
+        else:
+            lo, hi = np.hstack((given[0], given[2])), np.hstack((given[1], given[3]))
         w = self.price_weights if price is not None else None
         offset = None
         if w is not None and price is not None:
             offset = w[:, None] * price_shift(self.rhc.template(h), price)[None, :]
-        V, Y, ok = self.rhc.unconstrained_rows(h, dx, dr, *sides, offset=offset)
+        VY, ok = self.rhc.stacked_rows(h, dx, dr, lo, hi, offset=offset)
+        nv = h * self.d_u
+        V, Y = VY[:, :nv], VY[:, nv:]
         dv = V[:, :self.d_u].copy()
         bind = np.flatnonzero(~ok)
         if bind.size:  # the active-set path for the rows where a bound binds (LocalRHC.local_action's)
-            sub = [side[bind] if np.ndim(side) == 2 else side for side in sides]
+            if lo.ndim == 2:
+                lo_b, hi_b = lo[bind], hi[bind]
+            else:
+                lo_b, hi_b = lo, hi
+            sub = (lo_b[..., :nv], hi_b[..., :nv], lo_b[..., nv:], hi_b[..., nv:])
             p = None if w is None or price is None else w[bind, None] * price[None, :]
             Vb, Yb, okb = self.rhc.box_rows(h, dx[bind], dr[bind], V[bind], *sub, price=p)
             dv[bind[okb]] = Vb[okb, :self.d_u]

@@ -41,6 +41,8 @@ The local problems of a team share their template and have constant references
 elementwise products and sums only, in a fixed order (:func:`rows_times`): row i is the same
 bits whether it is computed alone (an agent process) or among 10^5 rows (the in-process
 simulator), which BLAS products of different shapes do not promise.
+:meth:`RecedingHorizon.stacked_rows` is the same with the boxes stacked as [v*; y*] is (the
+team's and the batched groups' check, in half the array operations).
 
 **The active-set path** (:meth:`RecedingHorizon.box_rows`, same constant-reference rows) answers
 QPs whose action box binds but no state row: it guesses which action bounds are active (first
@@ -109,9 +111,12 @@ def rows_times(Z: np.ndarray, W: np.ndarray) -> np.ndarray:
     computed in a batch to the last bit.
     """
     m, p = Z.shape
-    if m * p * W.shape[1] <= _ACCUMULATE_MAX:
+    if m * W.shape[1] <= _ACCUMULATE_MAX:
         # The same sum in one call: add.accumulate is sequential by definition (r_j = r_{j-1}
         # + P_j), so these are the loop's operations in the loop's order, 5x faster for one row.
+        # Only for a few rows: its inner loop runs 5-30x slower per element than the column
+        # loop's, which wins from ~10 rows of 20 columns on (a group of 500 agents' active set
+        # took 2x solve's time per row in rows_times with the old bound, m p q <= 2^16).
         return np.add.accumulate(Z[:, :, None] * W[None, :, :], axis=1)[:, -1]
     out = Z[:, 0:1] * W[0]
     for j in range(1, p):
@@ -119,8 +124,9 @@ def rows_times(Z: np.ndarray, W: np.ndarray) -> np.ndarray:
     return out
 
 
-_ACCUMULATE_MAX = 1 << 16
-"""Largest m p q for which :func:`rows_times` builds the (m, p, q) products at once (512 KiB)."""
+_ACCUMULATE_MAX = 256
+"""Largest m q (rows times columns of the result) for which :func:`rows_times` builds the
+(m, p, q) products at once and sums them with add.accumulate (one agent's products: m = 1)."""
 
 
 def price_shift(tpl: HorizonTemplate, price: np.ndarray) -> np.ndarray:
@@ -396,6 +402,24 @@ class RecedingHorizon:
         ok = inside_rows(V, Y, v_lo, v_hi, y_lo, y_hi)
         STATS.fast[self.kind] += int(ok.sum())
         return V, Y, ok
+
+    def stacked_rows(self, h: int, y0: np.ndarray, ref: np.ndarray, lo, hi,
+                     offset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`unconstrained_rows` with the boxes stacked as the minimizer is: ``lo, hi``
+        over [v_0..v_{h-1}; y_1..y_h], (h (d_u + d_x),) for all rows or (m, ...) per row.
+
+        Returns (VY (m, h (d_u + d_x)), ok (m,)): the same minimizers and the same verdicts (the
+        same comparisons on the same numbers) in half the array operations, which is what a
+        group of a few hundred rows pays per step (its rows cost as the team's; its calls do not
+        shrink with it). Rows with ok are counted as fast.
+        """
+        VY = rows_times(np.concatenate([y0, ref], axis=1), self.template(h).W)
+        if offset is not None:
+            VY += offset
+        ok = (lo <= VY).all(axis=1)
+        ok &= (hi >= VY).all(axis=1)
+        STATS.fast[self.kind] += int(ok.sum())
+        return VY, ok
 
     def box_rows(self, h: int, y0: np.ndarray, ref: np.ndarray, V0: np.ndarray, v_lo, v_hi,
                  y_lo, y_hi, max_iter: int = 8, price: np.ndarray | None = None

@@ -138,13 +138,46 @@ def test_rows_are_bit_identical_alone_or_in_a_batch(seed, d_x, d_u, h, m) -> Non
         np.testing.assert_allclose(Y[i], y_star, rtol=0, atol=1e-11 * (1 + np.abs(y_star).max()))
 
 
+@given(seed=st.integers(0, 2**31 - 1), d_x=st.integers(1, 3), d_u=st.integers(1, 3),
+       h=st.integers(1, 6), m=st.integers(1, 300), per_row=st.booleans(), offset=st.booleans())
+@settings(max_examples=60, deadline=None, derandomize=True)
+def test_stacked_rows_are_unconstrained_rows(seed, d_x, d_u, h, m, per_row, offset) -> None:
+    """stacked_rows (the boxes stacked over [v; y], as the team and the batched groups check
+    them) gives unconstrained_rows' minimizers and verdicts, bit for bit, and row i alone is
+    row i of the batch (m up to 300 crosses rows_times' switch from add.accumulate to the loop)."""
+    rng = np.random.default_rng(seed)
+    A, B, Q, R = _model(rng, d_x, d_u)
+    inf_u = (np.full(d_u, -np.inf), np.full(d_u, np.inf))
+    inf_x = (np.full(d_x, -np.inf), np.full(d_x, np.inf))
+    rh = rhc.RecedingHorizon(A, B, Q, R, T=h + 1, H=h, v_box=inf_u, y_box=inf_x, penalty=1e3)
+    nv, ny = h * d_u, h * d_x
+    y0, ref = rng.standard_normal((m, d_x)), rng.standard_normal((m, d_x))
+    shape = (m,) if per_row else ()
+    v_lo, v_hi = rng.uniform(-3, 0, (*shape, nv)), rng.uniform(0, 3, (*shape, nv))
+    y_lo, y_hi = rng.uniform(-6, 0, (*shape, ny)), rng.uniform(0, 6, (*shape, ny))
+    off = rng.standard_normal((m, nv + ny)) * 0.1 if offset else None
+    V, Y, ok = rh.unconstrained_rows(h, y0, ref, v_lo, v_hi, y_lo, y_hi, offset=off)
+    lo, hi = np.concatenate((v_lo, y_lo), axis=-1), np.concatenate((v_hi, y_hi), axis=-1)
+    VY, ok2 = rh.stacked_rows(h, y0, ref, lo, hi, offset=None if off is None else off.copy())
+    np.testing.assert_array_equal(VY[:, :nv], V)
+    np.testing.assert_array_equal(VY[:, nv:], Y)
+    np.testing.assert_array_equal(ok2, ok)
+    event(f"some rows inside: {bool(ok.any())}, some outside: {bool((~ok).any())}")
+    for i in sorted({0, m // 2, m - 1}):
+        lo_i, hi_i = (lo[i:i + 1], hi[i:i + 1]) if per_row else (lo, hi)
+        VYi, oki = rh.stacked_rows(h, y0[i:i + 1], ref[i:i + 1], lo_i, hi_i,
+                                   offset=None if off is None else off[i:i + 1].copy())
+        np.testing.assert_array_equal(VYi[0], VY[i])
+        assert oki[0] == ok2[i]
+
+
 def test_rows_times_one_row_equals_that_row_of_a_large_batch() -> None:
     """Small products go through add.accumulate, large ones through the column loop: a row
     computed alone (an agent) equals the same row of the team's batch (``solve``) bit for bit."""
     rng = np.random.default_rng(7)
     for p, q in ((4, 40), (20, 20), (1, 3)):
         W = rng.standard_normal((p, q)) * 10.0 ** rng.uniform(-3, 3, (p, q))
-        m = rhc._ACCUMULATE_MAX // (p * q) + 50  # the batch takes the loop
+        m = rhc._ACCUMULATE_MAX // q + 50  # the batch takes the loop
         Z = rng.standard_normal((m, p)) * 10.0 ** rng.uniform(-3, 3, (m, p))
         batch = rhc.rows_times(Z, W)
         for i in (0, m // 3, m - 1):

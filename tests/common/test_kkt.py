@@ -71,14 +71,16 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
     """Every horizon QP answered during the test, by piqp or by the exact fast path.
 
     HorizonQP.solve (piqp, or its own fast path) with the RecedingHorizon that asked for it, and
-    every row of RecedingHorizon.unconstrained_rows found inside its boxes and of box_rows found
-    to be a KKT point (the fast paths of the local problems, one agent or all agents at once):
+    every row of RecedingHorizon.unconstrained_rows or stacked_rows found inside its boxes and of
+    box_rows found to be a KKT point (the fast paths of the local problems, one agent or all
+    agents at once):
     the returned point is that QP's answer, so it is checked like piqp's.
     """
     record: list[Solved] = []
     current: list[rhc.RecedingHorizon] = []
     act, solve = rhc.RecedingHorizon.first_action, rhc.HorizonQP.solve
     rows = rhc.RecedingHorizon.unconstrained_rows
+    stacked = rhc.RecedingHorizon.stacked_rows
     box_rows = rhc.RecedingHorizon.box_rows
 
     def spy_act(self, k, y, q, *bounds, **kw):
@@ -117,6 +119,14 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
         keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi, prices)
         return V, Y, ok
 
+    def spy_stacked(self, h, y0, ref, lo, hi, offset=None):
+        VY, ok = stacked(self, h, y0, ref, lo, hi, offset=offset)
+        nv = h * self.B.shape[1]
+        prices = None if offset is None else -offset[:, :nv] @ _hessian(self, h).T
+        keep(self, h, y0, ref, VY[:, :nv], VY[:, nv:], ok, lo[..., :nv], hi[..., :nv], lo[..., nv:],
+             hi[..., nv:], prices)
+        return VY, ok
+
     def spy_box_rows(self, h, y0, ref, V0, v_lo, v_hi, y_lo, y_hi, **kw):
         V, Y, ok = box_rows(self, h, y0, ref, V0, v_lo, v_hi, y_lo, y_hi, **kw)
         keep(self, h, y0, ref, V, Y, ok, v_lo, v_hi, y_lo, y_hi, kw.get("price"))
@@ -125,6 +135,7 @@ def solved_qps(monkeypatch: pytest.MonkeyPatch) -> list[Solved]:
     monkeypatch.setattr(rhc.RecedingHorizon, "first_action", spy_act)
     monkeypatch.setattr(rhc.HorizonQP, "solve", spy_solve)
     monkeypatch.setattr(rhc.RecedingHorizon, "unconstrained_rows", spy_rows)
+    monkeypatch.setattr(rhc.RecedingHorizon, "stacked_rows", spy_stacked)
     monkeypatch.setattr(rhc.RecedingHorizon, "box_rows", spy_box_rows)
     return record
 
