@@ -257,6 +257,9 @@ def trial(variant: str, args: argparse.Namespace, out: Path) -> dict:
         run = ("import cProfile, sys; from deepteams.agents.cli import main; sys.argv = ['deepteams'] + "
                f"{argv[3:]!r}; cProfile.run('main()', {os.environ['BENCH_CPROFILE']!r})")
         argv = [sys.executable, "-c", run]
+    if os.environ.get("BENCH_PERF") and variant == "recorder":  # every thread, by shared object
+        argv = ["perf", "record", "-q", "-e", "cpu-clock", "-F", "999", "-o", os.environ["BENCH_PERF"], "--",
+                *argv]
     if os.environ.get("BENCH_PYSPY") and variant == "recorder":  # sampled, all threads, native frames
         argv = ["py-spy", "record", "--threads", "--rate", "250", "--format", "raw",
                 "-o", os.environ["BENCH_PYSPY"], "--", *argv]
