@@ -38,7 +38,10 @@ def _run(tmp_path: Path, remote: bool) -> tuple[dict, dict]:
         jnl = tmp_path / "host" / "state" / "agent-0.jnl"
         wait_for(lambda: jnl.exists() and jnl.stat().st_size > 30 * 120, 60, "agent 0 at step 30")
         rec_env = {**env, **({} if remote else {"DEEPTEAMS_RECORDER_JOURNALS": "0"})}
-        recorder = Launched("record", "--run", "rj", "--connect", ep, "--until-stop",
+        # Live, the recording cannot become complete (the caches lost the gap): its drain after
+        # the stop waits out --finish-timeout before it turns to the journals. The stop and the
+        # Reports come within it (3 s, not the default 10).
+        recorder = Launched("record", "--run", "rj", "--connect", ep, "--until-stop", "--finish-timeout", "3",
                             "--out", str(tmp_path / "rec" / "run.mcap"), "--scenario", "example1-constrained",
                             "--n", str(N), "--steps", str(T),
                             "--report", str(tmp_path / "rec" / "report.json"), env=rec_env)
