@@ -496,6 +496,10 @@ BURST = 256
 """Samples handled in a row once one arrives, before the loop's checks run again (they cost
 about as much as recording a sample)."""
 
+GATHER_S = 0.003
+"""When the inbox is empty, the loop sleeps this long before it waits on it: the samples that
+come meanwhile are taken with one wake of this thread instead of one each (3-6 % of the
+recorder's CPU per message at n = 100, alternated with waking on each; 10 ms gained no more)."""
 UNREPORTED_WAIT_S = 2.0
 DRAIN_CHECK_S = 0.05  # while draining a backlog: how often to check whether it is done
 
@@ -512,9 +516,13 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
     flushed = rec.log.messages_written
     while True:
         try:
-            item = inbox.get(timeout=0.05)
+            item = inbox.get_nowait()
         except queue.Empty:
-            item = None
+            time.sleep(GATHER_S)  # let samples gather: one wake for many, not one each
+            try:
+                item = inbox.get(timeout=0.05 - GATHER_S)
+            except queue.Empty:
+                item = None
         now = time.monotonic()
         if watch is not None:
             watch.poll(rec, now)
