@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import queue
+import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -29,6 +33,16 @@ def session_members(sid: int) -> list[int]:
     return out
 
 
+def session_leftovers(sid: int, grace: float = 3.0) -> list[int]:
+    """The processes still in session ``sid`` after ``grace`` seconds ([] as soon as none is)."""
+    deadline = time.monotonic() + grace
+    while time.monotonic() < deadline:
+        if not session_members(sid):
+            return []
+        time.sleep(0.05)
+    return session_members(sid)
+
+
 class Launched:
     """A ``deepteams`` command in its own session; ``close()`` kills whatever is left."""
 
@@ -46,13 +60,7 @@ class Launched:
         return [p for p in session_members(self.sid) if p != self.sid]
 
     def leftovers(self, grace: float = 3.0) -> list[int]:
-        deadline = time.monotonic() + grace
-        while time.monotonic() < deadline:
-            left = session_members(self.sid)
-            if not left:
-                return []
-            time.sleep(0.05)
-        return session_members(self.sid)
+        return session_leftovers(self.sid, grace)
 
     def close(self) -> None:
         for pid in session_members(self.sid):
@@ -65,8 +73,113 @@ class Launched:
             self.proc.wait(timeout=10)
 
 
+class _Launcher:
+    """forked_cli.py: the process that forks each :class:`Forked` command (started at its first
+    use, again if it died); it ends with this process (its stdin closes)."""
+
+    proc: subprocess.Popen | None = None
+    lines: queue.SimpleQueue
+
+    @classmethod
+    def start(cls, job: dict) -> int:
+        if cls.proc is None or cls.proc.poll() is not None:
+            cls.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("forked_cli.py"))],
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                        bufsize=1)
+            cls.lines = queue.SimpleQueue()
+            threading.Thread(target=cls._read, args=(cls.proc, cls.lines), daemon=True).start()
+        assert cls.proc.stdin is not None
+        cls.proc.stdin.write(json.dumps(job) + "\n")
+        cls.proc.stdin.flush()
+        line = cls.next_line(60)
+        assert line is not None and line.startswith("started "), f"forked_cli.py: {line!r}"
+        return int(line.split()[1])
+
+    @classmethod
+    def stop(cls) -> None:
+        if cls.proc is not None:
+            cls.proc.kill()  # our own child, by its handle
+            cls.proc.wait(timeout=10)
+            cls.proc = None
+
+    @classmethod
+    def close(cls) -> None:
+        """At exit: its stdin closed, it ends (killed if it does not within 10 s)."""
+        if cls.proc is not None and cls.proc.poll() is None:
+            assert cls.proc.stdin is not None
+            cls.proc.stdin.close()
+            try:
+                cls.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                cls.stop()
+
+    @staticmethod
+    def _read(proc: subprocess.Popen, lines: queue.SimpleQueue) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.put(line.strip())
+        lines.put(None)
+
+    @classmethod
+    def next_line(cls, timeout: float) -> str | None:
+        try:
+            return cls.lines.get(timeout=max(timeout, 0.01))
+        except queue.Empty:
+            return None
+
+
+atexit.register(_Launcher.close)
+
+
+class Forked:
+    """``deepteams ARGS`` as a fork of forked_cli.py (a fresh process with the modules of
+    ``deepteams run`` imported, as ``deepteams study`` runs its real runs), in a session of its
+    own: :class:`Launched`'s ``wait``, ``leftovers`` and ``close``, without a new interpreter."""
+
+    def __init__(self, *args: str, tmp: Path) -> None:
+        tmp.mkdir(parents=True, exist_ok=True)
+        self.dir = tmp
+        self.pid = self.sid = _Launcher.start({"argv": list(args), "env": dict(os.environ),
+                                               "cwd": os.getcwd(), "dir": str(tmp)})
+        self.returncode: int | None = None
+
+    def wait(self, timeout: float) -> tuple[int, str, str]:
+        deadline = time.monotonic() + timeout
+        while self.returncode is None:
+            line = _Launcher.next_line(deadline - time.monotonic())
+            if line is None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(["deepteams"], timeout)
+            assert line is not None, "forked_cli.py ended"
+            word, pid, code = line.split()
+            assert (word, int(pid)) == ("exited", self.pid), line
+            self.returncode = int(code)
+        return (self.returncode, (self.dir / "stdout").read_text(), (self.dir / "stderr").read_text())
+
+    def leftovers(self, grace: float = 3.0) -> list[int]:
+        return session_leftovers(self.sid, grace)
+
+    def close(self) -> None:
+        for pid in session_members(self.sid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        try:
+            if self.returncode is None:
+                self.wait(10)
+        except BaseException:
+            _Launcher.stop()  # out of step with its answers: the next command gets a new one
+            raise
+        finally:
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+
 def run_json(*args: str, timeout: float = 240) -> dict:
-    launched = Launched(*args, "--json")
+    """``deepteams ARGS --json`` (a :class:`Forked` command) must exit 0 and leave no process
+    behind; its summary, whose recording is read back (:func:`check_recording`)."""
+    import tempfile
+
+    launched = Forked(*args, "--json", tmp=Path(tempfile.mkdtemp(prefix="deepteams-cli-")))
     try:
         code, out, err = launched.wait(timeout)
         assert code == 0, err[-2000:]
