@@ -4,20 +4,20 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from tests_agents_procs import cli
 
 from deepteams.common.model.scenario import load
 from deepteams.common.simulate import simulate
 
-EXE = [sys.executable, "-m", "deepteams.agents.cli"]
-
 
 def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([*EXE, *args], capture_output=True, text=True, timeout=timeout)
+    """``deepteams ARGS`` in a process of its own (a fork of the tests' launcher, as
+    ``python -m deepteams.agents.cli ARGS`` would run it: tests_agents_procs.cli)."""
+    return cli(*args, timeout=timeout)
 
 
 def test_solve_json_is_one_object_with_the_contract_keys(tmp_path: Path) -> None:

@@ -6,19 +6,19 @@ from __future__ import annotations
 import json
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from tests_agents_procs import cli
 
 from deepteams.agents.cli import build_parser
 from deepteams.common.model.scenario import builtin_names
 
-EXE = [sys.executable, "-m", "deepteams.agents.cli"]
-
 
 def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([*EXE, *args], capture_output=True, text=True, timeout=timeout)
+    """``deepteams ARGS`` in a process of its own (a fork of the tests' launcher, as
+    ``python -m deepteams.agents.cli ARGS`` would run it: tests_agents_procs.cli)."""
+    return cli(*args, timeout=timeout)
 
 
 def test_scenarios_list_names_every_builtin_with_one_line() -> None:

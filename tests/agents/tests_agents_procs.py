@@ -136,11 +136,12 @@ class Forked:
     ``deepteams run`` imported, as ``deepteams study`` runs its real runs), in a session of its
     own: :class:`Launched`'s ``wait``, ``leftovers`` and ``close``, without a new interpreter."""
 
-    def __init__(self, *args: str, tmp: Path) -> None:
-        tmp.mkdir(parents=True, exist_ok=True)
-        self.dir = tmp
-        self.pid = self.sid = _Launcher.start({"argv": list(args), "env": dict(os.environ),
-                                               "cwd": os.getcwd(), "dir": str(tmp)})
+    def __init__(self, *args: str, env: dict | None = None, cwd: Path | None = None) -> None:
+        import tempfile
+
+        self.dir = Path(tempfile.mkdtemp(prefix="deepteams-cli-"))  # its stdout and stderr
+        self.pid = self.sid = _Launcher.start({"argv": list(args), "env": {**os.environ, **(env or {})},
+                                               "cwd": str(cwd or os.getcwd()), "dir": str(self.dir)})
         self.returncode: int | None = None
 
     def wait(self, timeout: float) -> tuple[int, str, str]:
@@ -174,12 +175,22 @@ class Forked:
             shutil.rmtree(self.dir, ignore_errors=True)
 
 
+def cli(*args: str, timeout: float = 120, env: dict | None = None,
+        cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """``deepteams ARGS`` to its end (a :class:`Forked` command, whatever it left killed), as
+    ``subprocess.run([*CLI, *args], capture_output=True, text=True)`` would give it."""
+    launched = Forked(*args, env=env, cwd=cwd)
+    try:
+        code, out, err = launched.wait(timeout)
+    finally:
+        launched.close()
+    return subprocess.CompletedProcess([*CLI, *args], code, out, err)
+
+
 def run_json(*args: str, timeout: float = 240) -> dict:
     """``deepteams ARGS --json`` (a :class:`Forked` command) must exit 0 and leave no process
     behind; its summary, whose recording is read back (:func:`check_recording`)."""
-    import tempfile
-
-    launched = Forked(*args, "--json", tmp=Path(tempfile.mkdtemp(prefix="deepteams-cli-")))
+    launched = Forked(*args, "--json")
     try:
         code, out, err = launched.wait(timeout)
         assert code == 0, err[-2000:]
