@@ -95,6 +95,16 @@ class Proc:
         self.proc.wait(timeout=10)
 
 
+def run_cli(*args: str, timeout: float = 120, env: dict | None = None) -> tuple[int, str, str]:
+    """``deepteams ARGS`` to its end in a process of its own (exit code, stdout, stderr): a fork
+    of the tests' launcher, as ``python -m deepteams.agents.cli ARGS`` would run it
+    (tests/agents/tests_agents_procs.py, ``cli``)."""
+    from tests_agents_procs import cli
+
+    p = cli(*args, timeout=timeout, env=env)
+    return p.returncode, p.stdout, p.stderr
+
+
 class Procs:
     """Every process a test starts; ``close()`` kills them all."""
 

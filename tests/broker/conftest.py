@@ -30,6 +30,7 @@ from broker_procs import (  # noqa: E402
     Procs,
     RecordedRun,
     new_run_id,
+    run_cli,
 )
 
 from deepteams.common.model.scenario import load  # noqa: E402
@@ -100,8 +101,8 @@ def grouped_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     of 2, each publishing one Batch per step) and its own recorder: the run directory and the
     summary it printed."""
     d = tmp_path_factory.mktemp("grouped")
-    done = subprocess.run([*CLI, "run", "example1-attacked", "--n", "10", "--steps", "8",
-                           "--agents-per-process", "4", "--out", str(d), "--json", "--no-progress"],
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return d, json.loads(done.stdout)
+    code, out, err = run_cli("run", "example1-attacked", "--n", "10", "--steps", "8",
+                             "--agents-per-process", "4", "--out", str(d), "--json", "--no-progress",
+                             timeout=300)
+    assert code == 0, err[-3000:]
+    return d, json.loads(out)

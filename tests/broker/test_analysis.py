@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
-from broker_procs import CLI, LOGCLI, SCENARIO, SIZE, Procs, RecordedRun, simulated_samples
+from broker_procs import SCENARIO, SIZE, Procs, RecordedRun, run_cli, simulated_samples
 from matplotlib import image
 from matplotlib.figure import Figure
 
@@ -69,8 +68,8 @@ def test_the_swarm_plot_draws_the_trajectory(recorded_run: RecordedRun, tmp_path
 def test_analysis_equals_the_summary_of_deepteams_run(procs: Procs, tmp_path: Path) -> None:
     """``deepteams run`` records by default (the supervisor starts the recorder after the server
     listens and before any agent exists); the log alone gives back the summary exactly."""
-    code, out, err = procs.start([*CLI, "run", SCENARIO, *SIZE, "--out", str(tmp_path), "--json",
-                                  "--no-progress"]).wait(120)
+    code, out, err = run_cli("run", SCENARIO, *SIZE, "--out", str(tmp_path), "--json", "--no-progress",
+                             timeout=120)
     assert code == 0, err[-2000:]
     summary = json.loads(out)
     run = summary["run"]
@@ -116,8 +115,8 @@ def test_analysis_of_a_standalone_recording(recorded_run: RecordedRun) -> None:
 
 @processes
 def test_analyze_and_plot_commands(recorded_run: RecordedRun, procs: Procs, tmp_path: Path) -> None:
-    code, out, err = procs.start([*LOGCLI, "analyze", str(recorded_run.mcap), "--json",
-                                  "--out", str(tmp_path / "t.npz")]).wait(60)
+    code, out, err = run_cli("analyze", str(recorded_run.mcap), "--json", "--out", str(tmp_path / "t.npz"),
+                             timeout=60)
     assert code == 0, err
     printed = json.loads(out)
     res = analyze(recorded_run.mcap)
@@ -125,16 +124,16 @@ def test_analyze_and_plot_commands(recorded_run: RecordedRun, procs: Procs, tmp_
     assert printed == json.loads(json.dumps(scalars(res)))
     with np.load(tmp_path / "t.npz") as f:
         assert np.array_equal(f["x"], res["x"]) and np.array_equal(f["s"], recorded_run.scenario.s)
-    code, out, err = procs.start([*LOGCLI, "analyze", str(recorded_run.mcap)]).wait(60)
+    code, out, err = run_cli("analyze", str(recorded_run.mcap), timeout=60)
     assert code == 0 and "cost " in out and "agent/*/state" in out, err
     traj = trajectory_from_log(recorded_run.mcap)
     assert traj.x.shape == (recorded_run.scenario.T, recorded_run.scenario.n, 2)
     assert traj.meta["cost"] == res["cost"]
     fig = tmp_path / "fig.png"
-    code, _, err = procs.start([*CLI, "plot", str(recorded_run.mcap), "--out", str(fig)]).wait(120)
+    code, _, err = run_cli("plot", str(recorded_run.mcap), "--out", str(fig), timeout=120)
     assert code == 0, err
     assert image.imread(fig).shape[:2] == PLOT_PIXELS
-    code, _, err = procs.start([*LOGCLI, "analyze", str(tmp_path / "missing.mcap")]).wait(60)
+    code, _, err = run_cli("analyze", str(tmp_path / "missing.mcap"), timeout=60)
     assert code == 2 and "no such file" in err
 
 
@@ -198,7 +197,6 @@ def test_a_grouped_run_is_read_from_its_batches(grouped_run: tuple[Path, dict], 
     assert len(clouds) == 8
     assert np.array_equal(cloud_points(clouds[-1])["xyz"][:, :2], run.x[-1].astype(np.float32))
     fig = tmp_path / "fig.png"
-    code = subprocess.run([*CLI, "plot", str(d / "run.mcap"), "--out", str(fig)], capture_output=True,
-                          text=True, timeout=120)
-    assert code.returncode == 0, code.stderr[-2000:]
+    code, _, err = run_cli("plot", str(d / "run.mcap"), "--out", str(fig), timeout=120)
+    assert code == 0, err[-2000:]
     assert fig.read_bytes()[1:4] == b"PNG"

@@ -22,8 +22,8 @@ FAST = state_decoder(SHAPES)
 GOOD = [State.TAG, VERSION, 3, 5, 6, 1_700_000_000_000_000_000, [0.1, 0.2], [0.1, 0.2], [0.0, 0.0], 0.0, 12]
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
-anything = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(), st.text(max_size=3),
-                     st.binary(max_size=9), st.lists(st.floats(), max_size=3),
+anything = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(),
+                     st.text(max_size=3), st.binary(max_size=9), st.lists(st.floats(), max_size=3),
                      st.lists(st.integers(-3, 3), max_size=3))
 
 
@@ -40,15 +40,16 @@ def _same(payload: bytes) -> None:
     js = FAST.mirror(got)
     assert js == wire_json(want) and orjson.dumps(js) == orjson.dumps(wire_json(want))
     for name in ("sender", "step", "seq", "stamp_ns", "slack", "solve_ns"):
-        assert getattr(got, name) == getattr(want, name) and type(getattr(got, name)) is type(getattr(want, name))
+        g, w = getattr(got, name), getattr(want, name)
+        assert g == w and type(g) is type(w)
     for name in ("x", "contrib", "u_prev"):
         assert tuple(getattr(got, name)) == getattr(want, name)
 
 
 @settings(max_examples=300, deadline=None)
 @given(x=st.lists(finite, min_size=2, max_size=2), c=st.lists(finite, min_size=2, max_size=2),
-       u=st.lists(finite, min_size=2, max_size=2), slack=finite, ints=st.lists(st.integers(0, 2**63), min_size=5,
-                                                                               max_size=5))
+       u=st.lists(finite, min_size=2, max_size=2), slack=finite,
+       ints=st.lists(st.integers(0, 2**63), min_size=5, max_size=5))
 def test_genuine_states_take_the_fast_path(x, c, u, slack, ints) -> None:
     payload = encode(State(ints[0], ints[1], ints[2], ints[3], x=tuple(x), contrib=tuple(c), u_prev=tuple(u),
                            slack=slack, solve_ns=ints[4]))

@@ -14,14 +14,13 @@ counts them anyway would keep right; and the log times, which must be wall-clock
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from collections import Counter
 from pathlib import Path
 
 import pytest
-from broker_procs import simulated_samples
+from broker_procs import run_cli, simulated_samples
 from mcap.reader import make_reader
 from tests_agents_procs import run_json
 
@@ -35,10 +34,9 @@ RAW = "raw/"  # the recorder's exact-payload topics: raw/<key>
 
 def _analyze(path: Path) -> dict:
     """``deepteams analyze --json``: the counts from the file alone, in another process."""
-    p = subprocess.run([*CLI, "analyze", str(path), "--json"], capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
-    return json.loads(p.stdout)
+    code, out, err = run_cli("analyze", str(path), "--json", timeout=300)
+    assert code == 0, err[-2000:]
+    return json.loads(out)
 
 
 def _raw_messages(path: Path) -> list[tuple[str, bytes, int, int]]:

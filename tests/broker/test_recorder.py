@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import zenoh
 from broker_procs import (
-    CLI,
     LOGCLI,
     NODE_DIR,
     Procs,
     RecordedRun,
     cloud_points,
     new_run_id,
+    run_cli,
     simulated_samples,
     validate,
 )
@@ -313,7 +313,7 @@ def test_sigkill_leaves_a_recoverable_file(recorded_run: RecordedRun, procs: Pro
     rc, report = validate(node, out)
     assert (rc, report["errors"], report["reader"]) == (0, [], "stream")
     recovered = tmp_path / "recovered.mcap"
-    code, stdout, err = procs.start([*LOGCLI, "log", "recover", str(out), "--out", str(recovered)]).wait(60)
+    code, stdout, err = run_cli("log", "recover", str(out), "--out", str(recovered), timeout=60)
     assert code == 0, err
     assert "(truncated)" in stdout
     assert is_finished(recovered) and len(list(read_messages(recovered))) == len(kept)
@@ -422,9 +422,9 @@ def test_consensus_run_log_has_scenes_graph_and_consensus_error(procs: Procs, tm
                                                                  node: str) -> None:
     """No cloud broadcast in consensus mode: the recorder draws each step from the states, with
     the communication graph as lines, and plots the consensus error of every round."""
-    code, out, err = procs.start([*CLI, "run", "example1-constrained", "--n", "6", "--steps", "8",
-                                  "--mode", "consensus", "--topology", "ring", "--rounds", "3",
-                                  "--out", str(tmp_path), "--json", "--no-progress"]).wait(120)
+    code, out, err = run_cli("run", "example1-constrained", "--n", "6", "--steps", "8", "--mode",
+                             "consensus", "--topology", "ring", "--rounds", "3", "--out", str(tmp_path),
+                             "--json", "--no-progress", timeout=120)
     assert code == 0, err[-2000:]
     summary = json.loads(out)
     assert summary["recording"]["complete"] and summary["recording"]["missing"] == 0

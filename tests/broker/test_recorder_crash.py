@@ -8,13 +8,11 @@ mechanism removes is real.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from broker_procs import run_cli
 
 from deepteams.broker.analysis import analyze
 from deepteams.broker.recording.opening import JOURNAL_ENV
@@ -24,17 +22,16 @@ from deepteams.common.runtime.views import recording_report
 
 pytestmark = pytest.mark.processes
 
-CLI = [sys.executable, "-m", "deepteams.agents.cli"]
 N, T = 8, 30
 NEMESIS = "kill-agent=3@5,kill-recorder@10"
 
 
 def _run(out: Path, *extra: str, n: int = N, nemesis: str = NEMESIS, **env: str) -> dict:
-    cmd = [*CLI, "run", "example1-constrained", "--n", str(n), "--steps", str(T), "--period", "0.05",
-           "--out", str(out), "--nemesis", nemesis, "--json", "--no-progress", *extra]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, **env})
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout)
+    code, stdout, err = run_cli("run", "example1-constrained", "--n", str(n), "--steps", str(T),
+                                "--period", "0.05", "--out", str(out), "--nemesis", nemesis, "--json",
+                                "--no-progress", *extra, timeout=120, env=env)
+    assert code == 0, err[-3000:]
+    return json.loads(stdout)
 
 
 def _log_lines(path: Path) -> list[str]:

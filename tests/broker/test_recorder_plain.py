@@ -11,12 +11,10 @@ processes, router, recorder and MCAP file.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from broker_procs import run_cli
 
 from deepteams.broker.analysis import analyze
 from deepteams.common.runtime.bus import CACHE_ENV
@@ -24,16 +22,14 @@ from deepteams.common.runtime.views import recording_report
 
 pytestmark = pytest.mark.processes
 
-CLI = [sys.executable, "-m", "deepteams.agents.cli"]
 
 
 def test_a_run_of_plain_publishers_is_recorded_complete(tmp_path: Path) -> None:
-    cmd = [*CLI, "run", "example1-constrained", "--n", "40", "--steps", "30",
-           "--out", str(tmp_path), "--json", "--no-progress"]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=180,
-                       env={**os.environ, CACHE_ENV: "0"})
-    assert p.returncode == 0, p.stderr[-3000:]
-    summary = json.loads(p.stdout)
+    code, out, err = run_cli("run", "example1-constrained", "--n", "40", "--steps", "30",
+                             "--out", str(tmp_path), "--json", "--no-progress", timeout=180,
+                             env={CACHE_ENV: "0"})
+    assert code == 0, err[-3000:]
+    summary = json.loads(out)
     assert summary["status"] == "finished"
     rec = summary["recording"]
     assert rec["missing"] == 0 and rec["complete"], rec
