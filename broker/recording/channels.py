@@ -331,39 +331,63 @@ class Derived:
         count = x.shape[0]
         if not count:
             return []
-        ids = np.arange(who, who + count) if np.ndim(who) == 0 else np.asarray(who, dtype=int)
         sc = self.sc
-        ok = (ids >= 0) & (ids < sc.n) if sc is not None else ids >= 0  # others are not drawn
-        if not ok.all():
-            ids, x, u_prev = ids[ok], x[ok], u_prev[ok]
-            slack = slack[ok] if np.ndim(slack) else slack
-            solve_ns = solve_ns[ok] if np.ndim(solve_ns) else solve_ns
-            if not ids.size:
+        at: slice | np.ndarray  # where the rows go: a slice for a contiguous range (a batch)
+        if np.ndim(who) == 0:  # agents who .. who + count - 1; those outside the team are not drawn
+            lo, hi = max(int(who), 0), min(int(who) + count, sc.n) if sc is not None else int(who) + count
+            if lo >= hi:
                 return []
-        end = int(ids.max()) + 1
+            if (lo, hi) != (who, who + count):
+                cut = slice(lo - int(who), hi - int(who))
+                x, u_prev = x[cut], u_prev[cut]
+                slack = slack[cut] if np.ndim(slack) else slack
+                solve_ns = solve_ns[cut] if np.ndim(solve_ns) else solve_ns
+            at, first, end = slice(lo, hi), lo, hi
+        else:
+            ids = np.asarray(who, dtype=int)
+            ok = (ids >= 0) & (ids < sc.n) if sc is not None else ids >= 0  # others are not drawn
+            if not ok.all():
+                ids, x, u_prev = ids[ok], x[ok], u_prev[ok]
+                slack = slack[ok] if np.ndim(slack) else slack
+                solve_ns = solve_ns[ok] if np.ndim(solve_ns) else solve_ns
+                if not ids.size:
+                    return []
+            at, first, end = ids, -1, int(ids.max()) + 1
         if sc is None or x.shape[1] == sc.d_x:
             self._grow(end, x.shape[1])
             if x.shape[1] == self._d:
-                self._latest[ids] = x
-                if k >= 0 and self._d:
+                self._latest[at] = x
+                if k >= 0 and self._d and len(self._trail_mask):
                     trailed = self._trail_mask
-                    hit = np.flatnonzero(trailed[ids[ids < len(trailed)]]) if len(trailed) else ()
-                    for j in hit:
-                        self.paths[int(ids[j])][k] = position(x[j])
-            self._slack[ids] = slack
-            self._solve[ids] = solve_ns
+                    if first >= 0:
+                        for j in np.flatnonzero(trailed[first:min(end, len(trailed))]):
+                            self.paths[first + int(j)][k] = position(x[j])
+                    else:
+                        inside = np.flatnonzero(ids < len(trailed))
+                        for j in inside[trailed[ids[inside]]]:
+                            self.paths[int(ids[j])][k] = position(x[j])
+            self._slack[at] = slack
+            self._solve[at] = solve_ns
         out: list[tuple[str, dict[str, Any]]] = []
         if sc is None or not 0 <= k < sc.T or x.shape[1] != sc.d_x:
             return out
-        self.x[k, ids] = x
-        self._have_x[k, ids] = True
+        self.x[k, at] = x
         before = self._nx[k]
-        self._nx[k] = np.count_nonzero(self._have_x[k])  # whatever repeats ids holds
+        if first >= 0:  # a range holds each agent once: count the new ones before they are set
+            self._nx[k] += x.shape[0] - np.count_nonzero(self._have_x[k, at])
+            self._have_x[k, at] = True
+        else:
+            self._have_x[k, at] = True
+            self._nx[k] = np.count_nonzero(self._have_x[k])  # whatever repeats ids holds
         added = int(self._nx[k] - before)
         if k >= 1 and u_prev.shape[1] == sc.d_u:
-            self.u[k - 1, ids] = u_prev
-            self._have_u[k - 1, ids] = True
-            self._nu[k - 1] = np.count_nonzero(self._have_u[k - 1])
+            self.u[k - 1, at] = u_prev
+            if first >= 0:
+                self._nu[k - 1] += u_prev.shape[0] - np.count_nonzero(self._have_u[k - 1, at])
+                self._have_u[k - 1, at] = True
+            else:
+                self._have_u[k - 1, at] = True
+                self._nu[k - 1] = np.count_nonzero(self._have_u[k - 1])
         # A stage completes with the last state of the next step (or of the last step), which
         # may come after that step's Deep message.
         if k >= self.stage:
