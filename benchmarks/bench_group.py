@@ -1,6 +1,7 @@
 """Batched groups at scale: ``deepteams run --agents-per-process K`` against ``deepteams solve``.
 
     .venv/bin/python benchmarks/bench_group.py [--cases 10000:500:20 100000:5000:10] [--pairs 2]
+                                               [--before COMMIT]
     .venv/bin/python benchmarks/bench_group.py --law [--cases 10000:500:20] [--pairs 5]
 
 For each case n:K:T, alternated ``--pairs`` times in one period (this machine is noisy): the
@@ -10,6 +11,8 @@ processes on all cores), its steps per second from its summary (T / the stepping
 Prints both, their ratio (issue 27's goals: >= 0.7 at n = 10^4, >= 1.0 at n = 10^5), the largest
 |run - solve| of x and u, whether the recording is complete, ``deepteams analyze``'s history
 violations and missing states, and the CPU per agent step of the groups and of the server.
+``--before COMMIT``: in each pair, after the run, the same run with that commit's package (on
+PYTHONPATH), against the same ``solve`` timing.
 
 ``--law``: the groups' law alone, in this process (no Zenoh, one core; less sensitive to a
 shared machine than the runs): the CPU time (thread time) of ceil(n / K) GroupLaws of K rows
@@ -32,6 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_recorder_floor import package_of  # the package of a commit, for --before
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -46,10 +50,12 @@ def solve_rate(n: int, T: int, scenario: str) -> tuple[float, object]:
     return T / (time.perf_counter() - t), ref
 
 
-def run_case(n: int, K: int, T: int, scenario: str, out: Path) -> dict:
+def run_case(n: int, K: int, T: int, scenario: str, out: Path, code: Path | None = None) -> dict:
+    """``deepteams run`` of this checkout, or with ``code`` of the package there (--before)."""
     cmd = [sys.executable, "-m", "deepteams.agents.cli", "run", scenario, "--n", str(n), "--steps", str(T),
            "--agents-per-process", str(K), "--out", str(out), "--json", "--no-progress"]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    env = {**os.environ, "PYTHONPATH": str(code)} if code is not None else None
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=env)
     if p.returncode != 0:
         return {"error": p.stderr[-500:]}
     summary = json.loads(p.stdout)
@@ -117,7 +123,16 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=["10000:500:20", "100000:5000:10"])
     ap.add_argument("--pairs", type=int, default=2)
     ap.add_argument("--law", action="store_true", help="the groups' law alone, in this process")
+    ap.add_argument("--before", default=None, metavar="COMMIT",
+                    help="also run that commit of this checkout in each pair (solve, run, before), "
+                         "for a ratio against the code before a change in the same period")
     args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        before = package_of(args.before, Path(d) / "before") if args.before else None
+        _main(args, before)
+
+
+def _main(args, before: Path | None) -> None:
     if args.law:
         for case in args.cases:
             n, K, T = (int(v) for v in case.split(":"))
@@ -127,28 +142,35 @@ def main() -> None:
         n, K, T = (int(v) for v in case.split(":"))
         for pair in range(args.pairs):
             rate, ref = solve_rate(n, T, args.scenario)
-            with tempfile.TemporaryDirectory() as tmp:
-                got = run_case(n, K, T, args.scenario, Path(tmp) / "run")
-                if "error" in got:
-                    print(f"n={n} K={K} T={T} pair {pair}: run FAILED: {got['error']}")
-                    continue
-                s, an = got["summary"], got["analysis"]
-                with np.load(Path(tmp) / "run" / "trajectory.npz") as z:
-                    err = max(float(np.max(np.abs(z["x"] - ref.x))), float(np.max(np.abs(z["u"] - ref.u))))
-            ratio = s["steps_per_s"] / rate
-            rec = s.get("recording", {})
-            cons = an.get("consistency", {})
-            cpu = s["cpu_per_agent_step_us"]
-            server = s.get("server", {})
-            print(f"n={n} K={K} T={T} pair {pair}: solve {rate:.2f} steps/s, "
-                  f"run {s['steps_per_s']:.2f} steps/s "
-                  f"-> ratio {ratio:.2f}; max |run - solve| {err:.2g}; recording complete "
-                  f"{rec.get('complete')} ({rec.get('written')} messages, missing {rec.get('missing')}); "
-                  f"analyze: violations {cons.get('violations')}, states missing {an.get('states_missing')}; "
-                  f"groups' CPU per agent step {sum(cpu.values()):.1f} us (solve {cpu['solve']:.1f}), "
-                  f"server {server.get('cpu_per_agent_step_us') or float('nan'):.2f} us; "
-                  f"launch {s.get('launch_s') or float('nan'):.1f} s, "
-                  f"wall {s.get('wall_s') or float('nan'):.1f} s")
+            for code in [None, *([before] if before is not None else [])]:
+                _report(n, K, T, args.scenario, pair, rate, ref, code)
+
+
+def _report(n: int, K: int, T: int, scenario: str, pair: int, rate: float, ref, code: Path | None) -> None:
+    """One run against ``solve``'s ``rate`` and trajectory ``ref``: its figures, one line."""
+    label = "run" if code is None else "before"
+    with tempfile.TemporaryDirectory() as tmp:
+        got = run_case(n, K, T, scenario, Path(tmp) / "run", code)
+        if "error" in got:
+            print(f"n={n} K={K} T={T} pair {pair}: {label} FAILED: {got['error']}")
+            return
+        s, an = got["summary"], got["analysis"]
+        with np.load(Path(tmp) / "run" / "trajectory.npz") as z:
+            err = max(float(np.max(np.abs(z["x"] - ref.x))), float(np.max(np.abs(z["u"] - ref.u))))
+        ratio = s["steps_per_s"] / rate
+        rec = s.get("recording", {})
+        cons = an.get("consistency", {})
+        cpu = s["cpu_per_agent_step_us"]
+        server = s.get("server", {})
+        print(f"n={n} K={K} T={T} pair {pair}: solve {rate:.2f} steps/s, "
+              f"{label} {s['steps_per_s']:.2f} steps/s "
+              f"-> ratio {ratio:.2f}; max |run - solve| {err:.2g}; recording complete "
+              f"{rec.get('complete')} ({rec.get('written')} messages, missing {rec.get('missing')}); "
+              f"analyze: violations {cons.get('violations')}, states missing {an.get('states_missing')}; "
+              f"groups' CPU per agent step {sum(cpu.values()):.1f} us (solve {cpu['solve']:.1f}), "
+              f"server {server.get('cpu_per_agent_step_us') or float('nan'):.2f} us; "
+              f"launch {s.get('launch_s') or float('nan'):.1f} s, "
+              f"wall {s.get('wall_s') or float('nan'):.1f} s")
 
 
 if __name__ == "__main__":

@@ -521,19 +521,27 @@ class Broker:
         K = b - a + 1
         x = packed(bt.x, K, sc.d_x, "x")
         P = rows(bt.partial, self.st.m, sc.d_x, "partial")
-        terms = self.group_C[a][:, :, None] * x[:, None, :]
-        # The group's sum, to rounding (another machine's numpy may add in another order).
-        off = np.abs(terms.sum(axis=0) - P) > 1e-9 * (1.0 + np.abs(terms).sum(axis=0))
-        if self.opts.check_partials and off.any():
-            self.drop(ProtocolError("partial aggregate not the sum of its rows' contributions: "
-                                    f"agents {a}-{b}, step {bt.step}"))
-            return "dropped"
+        if self.opts.check_partials:
+            # The group's sum sum_i c_i x_i' (m, d_x), to rounding (another machine's numpy may
+            # add in another order), the tolerance scaled by sum_i |c_i| |x_i|'.
+            C = self.group_C[a]
+            near = np.abs(C.T @ x - P) <= 1e-9 * (1.0 + np.abs(C).T @ np.abs(x))  # NaN: not near
+            if not near.all():
+                self.drop(ProtocolError("partial aggregate not the sum of its rows' contributions: "
+                                        f"agents {a}-{b}, step {bt.step}"))
+                return "dropped"
         if 0 <= bt.step < sc.T:
-            new = ~self.seen[bt.step, a:b + 1]
-            self.seen[bt.step, a:b + 1] = True
-            self.x[bt.step, a:b + 1][new] = x[new]
-            if bt.step > 0:
-                self.u[bt.step - 1, a:b + 1][new] = packed(bt.u_prev, K, sc.d_u, "u_prev")[new]
+            seen = self.seen[bt.step, a:b + 1]
+            if not seen.any():  # the usual case: the group's first batch of this step
+                self.x[bt.step, a:b + 1] = x
+                if bt.step > 0:
+                    self.u[bt.step - 1, a:b + 1] = packed(bt.u_prev, K, sc.d_u, "u_prev")
+            else:
+                new = ~seen
+                self.x[bt.step, a:b + 1][new] = x[new]
+                if bt.step > 0:
+                    self.u[bt.step - 1, a:b + 1][new] = packed(bt.u_prev, K, sc.d_u, "u_prev")[new]
+            seen[:] = True
         if have is not None:
             self.partials[a] = P
             self.group_rows[a] = x
