@@ -523,10 +523,13 @@ class Broker:
         P = rows(bt.partial, self.st.m, sc.d_x, "partial")
         if self.opts.check_partials:
             # The group's sum sum_i c_i x_i' (m, d_x), to rounding (another machine's numpy may
-            # add in another order), the tolerance scaled by sum_i |c_i| |x_i|'.
+            # add in another order), the tolerance scaled by sum_i |c_i| |x_i|'. Rows whose
+            # sum overflows (each finite) cannot be checked: with an infinite tolerance any
+            # partial would pass.
             C = self.group_C[a]
-            near = np.abs(C.T @ x - P) <= 1e-9 * (1.0 + np.abs(C).T @ np.abs(x))  # NaN: not near
-            if not near.all():
+            scale = np.abs(C).T @ np.abs(x)
+            near = np.abs(C.T @ x - P) <= 1e-9 * (1.0 + scale)  # NaN: not near
+            if not (near.all() and np.isfinite(scale).all()):
                 self.drop(ProtocolError("partial aggregate not the sum of its rows' contributions: "
                                         f"agents {a}-{b}, step {bt.step}"))
                 return "dropped"

@@ -1,11 +1,14 @@
 """A lying group against a real cloud server (tests/security/test_group_acl.py).
 
-    python hostile_group.py OUT_DIR CHECK
+    python hostile_group.py OUT_DIR CHECK [HOW]
 
 Forks the server (``check_partials`` = CHECK), then as group 0-3 of a 4-agent run registers
-its true loadings and, on the Params, reports step 0 with its agents' true initial states and a
-partial ten times their sum. Prints one JSON line: the deep states broadcast (step, X), the
-partial a liar would have made the team act on, and the server's drop reasons.
+its true loadings and, on the Params, reports step 0 with a partial ten times the sum of its
+agents' true initial states, and as its rows (HOW) those states ("tenfold", the default) or
+states near the largest float ("overflow": finite numbers whose sum is not, so that a check to
+a tolerance scaled by the rows' size admits any partial). Prints one JSON line: the deep states
+broadcast (step, X), the partial a liar would have made the team act on, and the server's drop
+reasons.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 
-def main(out: Path, check: bool) -> int:
+def main(out: Path, check: bool, how: str = "tenfold") -> int:
     from deepteams.broker.server import BrokerOptions, serve
     from deepteams.common.model.scenario import load
     from deepteams.common.runtime.bus import free_endpoint, make_config, open_session
@@ -51,6 +54,7 @@ def main(out: Path, check: bool) -> int:
     C = np.stack([m.c for m in members])
     x0 = np.stack([sc.x0[i] for i in range(4)])
     lie = 10.0 * st.partial(C, x0)
+    shown = x0 if how == "tenfold" else np.full_like(x0, np.finfo(float).max / 2)
     deeps = []
     got: list[tuple[str, bytes]] = []
     with open_session(make_config("client", connect=[endpoint]), "liar") as session:
@@ -65,7 +69,7 @@ def main(out: Path, check: bool) -> int:
             if not sent and not any(k == keys.params for k, _ in got):
                 session.put(keys.group_register(0, 3), encode(reg))  # until the Params come
             elif not sent:
-                session.put(keys.batch(0, 3), encode(Batch(0, 0, 1, time.time_ns(), count=4, x=x0,
+                session.put(keys.batch(0, 3), encode(Batch(0, 0, 1, time.time_ns(), count=4, x=shown,
                                                            u_prev=np.zeros((4, sc.d_u)),
                                                            partial=tuple(lie.reshape(-1)))))
                 sent = True
@@ -88,4 +92,4 @@ def main(out: Path, check: bool) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(Path(sys.argv[1]), json.loads(sys.argv[2])))
+    sys.exit(main(Path(sys.argv[1]), json.loads(sys.argv[2]), *sys.argv[3:4]))

@@ -87,12 +87,14 @@ def test_group_0_3_cannot_speak_for_group_4_7_or_an_agent(certs, acl: bool) -> N
 HOSTILE = Path(__file__).with_name("hostile_group.py")
 
 
+@pytest.mark.parametrize("how", ["tenfold", "overflow"])
 @pytest.mark.parametrize("check", [True, False], ids=["defended", "undefended"])
-def test_a_wrong_partial_is_refused_not_summed(tmp_path: Path, check: bool) -> None:
-    """A real server and a group (a real Zenoh client) that reports true rows with a partial
-    ten times their sum: the aggregate broadcast is the lie's without the check; with it the
-    batch is dropped (named) and the lie never reaches a deep state."""
-    p = subprocess.run([sys.executable, str(HOSTILE), str(tmp_path), json.dumps(check)],
+def test_a_wrong_partial_is_refused_not_summed(tmp_path: Path, check: bool, how: str) -> None:
+    """A real server and a group (a real Zenoh client) that reports a partial ten times the sum
+    of its true rows, with those rows or with rows whose sum overflows (each finite, as decode
+    demands): the aggregate broadcast is the lie's without the check; with it the batch is
+    dropped (named) and the lie never reaches a deep state."""
+    p = subprocess.run([sys.executable, str(HOSTILE), str(tmp_path), json.dumps(check), how],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-3000:]
     got = json.loads(p.stdout.strip().splitlines()[-1])
