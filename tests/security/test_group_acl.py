@@ -76,8 +76,13 @@ def test_group_0_3_cannot_speak_for_group_4_7_or_an_agent(certs, acl: bool) -> N
                 attacker.send(f"put {key} final")
             attacker.send(f"put {allowed} final")
             assert server.expect(lambda s: s == f"GOT {allowed} final", STEP_S), server.lines
-            forged = {key: server.got(key, "final") for key in attack}
-            token = server.expect(lambda s: s == f"ALIVE {ROOT}/alive/4-7", 0) is not None
+            if acl:  # nothing forged came before the group's own last put
+                forged = {key: server.got(key, "final") for key in attack}
+                token = server.expect(lambda s: s == f"ALIVE {ROOT}/alive/4-7", 0) is not None
+            else:  # each forgery comes, if not already seen (a loaded machine's callbacks lag)
+                forged = {key: server.expect(lambda s, key=key: s == f"GOT {key} final", STEP_S) is not None
+                          for key in attack}
+                token = server.expect(lambda s: s == f"ALIVE {ROOT}/alive/4-7", STEP_S) is not None
     if acl:
         assert not any(forged.values()) and not token, (forged, token)
     else:  # the same puts without the access control all arrive: the check above can fail
