@@ -18,7 +18,7 @@ knows (``consensus``, ``collected``). A peer that ran other options than the bro
 graph, K or acceleration: a host given other flags) fails the run, named.
 
 The peers take no step before the broker's subscriptions have reached them (they wait until
-the publisher of their Report matches one; consensus.node.Node.wait_for_broker): the broker
+its token ``collector/alive``, declared after them; consensus.node.Node.wait_for_broker): the broker
 sees every peer's token, States and end, however early a host started.
 
 The broker ends when it has all n results (exit 0), when SIGINT/SIGTERM stop it (3), or with
@@ -145,14 +145,16 @@ class Collector:
         self.keys = Keys(o.run)
         self.inbox = Inbox()
         self.replies: queue.SimpleQueue = queue.SimpleQueue()
-        # A peer takes no step before the last of these, the subscription to its Report, has
-        # reached it (consensus.node.Node.wait_for_broker), so the other two are in place too.
-        # The router accepts peers before zenoh.open returns (~0.5 s after it listens, more
-        # under load): peers used to run meanwhile, and one lost before these subscriptions
-        # left nothing to deliver (its token gone, its States past): "never appeared".
+        # A peer takes no step before the token declared after these subscriptions has reached
+        # it (consensus.node.Node.wait_for_broker), so they are in place. The router accepts
+        # peers before zenoh.open returns (~0.5 s after it listens, more under load): peers
+        # used to run meanwhile, and one lost before these subscriptions left nothing to
+        # deliver (its token gone, its States past): "never appeared". (A subscriber that
+        # matches the peers' keys is not enough: a recorder of the run's ``**`` is one.)
         self.subs = [self.inbox.liveliness(session, self.keys.all_alive),
                      self.inbox.subscribe(session, self.keys.all_states, "state"),
                      self.inbox.subscribe(session, self.keys.all_reports, "report")]
+        self.ready = session.liveliness().declare_token(self.keys.collector_alive)
         self.outbox = Outbox(session, CLOUD, cache=0)
         self.seen: set[int] = set()
         self.gone: dict[int, float] = {}  # a peer whose token went, without its result: since when
@@ -261,6 +263,7 @@ class Collector:
         time.sleep(0.2)  # the stop leaves before the router closes
 
     def close(self) -> None:
+        self.ready.undeclare()
         for s in self.subs:
             s.undeclare()
         self.outbox.close()

@@ -24,8 +24,8 @@ Across hosts (``router``: ``deepteams agent --mode consensus``, deepteams.broker
 node is a client of the broker's router instead, which forwards its rounds to the neighbours
 subscribed to them (all links through the router: Zenoh routers do not broker between peers in
 peer mode without gossip, which stays off); the rounds, hence the numbers, are the same. It
-takes no step before the broker's subscription to its Report has reached it
-(:meth:`Node.wait_for_broker`), and at its end it answers the broker's query for its result
+takes no step before the broker's token, declared once its subscriptions are in place, has
+reached it (:meth:`Node.wait_for_broker`), and at its end it answers the broker's query for its result
 (:func:`offer_result`).
 
 With ``certs`` (``deepteams run --mode consensus --secure``) every link is ``tls/`` with mutual
@@ -293,19 +293,32 @@ class Node:
             self.pump(0.05)
 
     def wait_for_broker(self, timeout: float | None = None) -> None:
-        """Across hosts: until the broker's subscription to this peer's Report has reached it
-        (the publisher matches), so the broker sees this peer's token, its States and its end.
-        Its router accepts peers before it subscribes (its session opens ~0.5 s after it
-        listens, more on a loaded machine): a peer that stepped meanwhile, and was lost, was
-        never seen by it. TimeoutError after ``timeout`` (default: the start timeout)."""
-        pub = self.out.publisher(self.keys.report(self.i))
+        """Across hosts: until the broker's token (``Keys.collector_alive``, declared once its
+        subscriptions are in place) has reached this peer, so the broker sees this peer's token,
+        its States and its end. Its router accepts peers before it subscribes (its session
+        opens ~0.5 s after it listens, more on a loaded machine): a peer that stepped meanwhile,
+        and was lost, was never seen by it. (A subscriber matching this peer's keys would not
+        do: a recorder of the run's ``**`` started first is one.) TimeoutError after
+        ``timeout`` (default: the start timeout)."""
+        there = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:  # Zenoh's thread: only sets the flag
+            if sample.kind == zenoh.SampleKind.PUT:
+                there.set()
+
         wait = self.opts.start_timeout if timeout is None else timeout
         deadline = time.monotonic() + wait
-        while not pub.matching_status.matching:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"agent {self.i}: no broker subscribed to its report within {wait:g} s "
-                                   f"(is `deepteams broker --mode consensus --run {self.opts.run}` running?)")
-            self.pump(0.02)
+        sub = self.out.session.liveliness().declare_subscriber(self.keys.collector_alive, on_token,
+                                                               history=True)
+        try:
+            while not there.is_set():
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"agent {self.i}: no broker subscribed to its report within "
+                                       f"{wait:g} s (is `deepteams broker --mode consensus --run "
+                                       f"{self.opts.run}` running?)")
+                self.pump(0.02)
+        finally:
+            sub.undeclare()
 
     def forget(self, step: int) -> None:
         for key in [key for key in self.sent if key[0] != step and (key[0] < 0 or key[0] < step - 1)]:

@@ -371,9 +371,10 @@ def consensus_router_access_control(run: str, neighbours: Mapping[int, Iterable[
       it may subscribe only to its neighbours' rounds (``agent/<j>/round``) and the liveliness
       tokens, and receives only its neighbours' rounds and tokens;
     - it receives the subscriptions to its own keys (its neighbours', the broker's, a
-      recorder's: write-side filtering, see the module docstring), and the broker's query for
-      its result (``agent/<i>/result``), on which alone it may declare a queryable and reply,
-      and the broker's ``ctl/stop`` (when the run fails);
+      recorder's: write-side filtering, see the module docstring), the broker's liveliness
+      token ``collector/alive`` (its subscriptions are in place: no step before it), the
+      broker's query for its result (``agent/<i>/result``), on which alone it may declare a
+      queryable and reply, and the broker's ``ctl/stop`` (when the run fails);
     - ``recorder``: as on the cloud server's router (:func:`router_access_control`).
 
     The broker's own session is local to the router: its subscriptions and its query are not
@@ -396,7 +397,9 @@ def consensus_router_access_control(run: str, neighbours: Mapping[int, Iterable[
         acl.allow(cn, "egress", ["liveliness_token"], [K.alive(j) for j in nbrs])
         acl.allow(cn, "ingress", ["declare_queryable", "reply"], [result])
         acl.allow(cn, "egress", ["query"], [result])
-    acl.allow(agents, "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [K.tree("alive")])
+    acl.allow(agents, "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+              [K.tree("alive"), K.collector_alive])
+    acl.allow(agents, "egress", ["liveliness_token"], [K.collector_alive])  # the broker is ready
     acl.allow(agents, "egress", ["declare_subscriber"], [K.all])
     acl.allow(agents, "ingress", ["declare_subscriber"], [K.ctl("stop")])  # the broker's stop
     acl.allow(agents, "egress", ["put"], [K.ctl("stop")])

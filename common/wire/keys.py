@@ -121,6 +121,13 @@ class Keys:
         return f"{self.root}/recorder/alive"
 
     @property
+    def collector_alive(self) -> str:
+        """The consensus broker's liveliness token across hosts, declared once its subscriptions
+        are in place (broker/collector.py): a peer takes no step before it sees it
+        (consensus.node.Node.wait_for_broker)."""
+        return f"{self.root}/collector/alive"
+
+    @property
     def all(self) -> str:
         return f"{self.root}/**"
 

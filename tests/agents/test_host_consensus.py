@@ -118,6 +118,7 @@ def note(what):
 
 with open_session(make_config("router", listen=[ep]), "test router") as s:
     subs = [s.liveliness().declare_subscriber(keys.all_alive, note("token"), history=True),
+            s.liveliness().declare_subscriber(keys.recorder_alive, note("recorder"), history=True),
             s.declare_subscriber(keys.all_states, note("state"))]
     deadline = time.monotonic() + 300
     with log.open("a") as f:
@@ -131,28 +132,36 @@ with open_session(make_config("router", listen=[ep]), "test router") as s:
 """
 
 
-def test_the_peers_take_no_step_before_the_broker_subscribes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("recorder_first", [False, True], ids=["alone", "after-a-recorder"])
+def test_the_peers_take_no_step_before_the_broker_subscribes(tmp_path: Path, recorder_first: bool) -> None:
     """The hosts' peers connect to an external router (in a child interpreter: this process
     opens no session) long before the broker, a client of it (--connect), comes: they wait for
     its subscriptions (consensus.node.Node.wait_for_broker), then run exactly. They used to
     step without it: on the broker's own router they were accepted ~0.5 s before it subscribed
     (zenoh.open returns that long after listening), and a peer lost meanwhile was reported as
-    never having appeared (the flake of the test above, under load)."""
+    never having appeared (the flake of the test above, under load). ``after-a-recorder``: a
+    recorder of the run's ``**`` is there first, whose subscription matches every key of the
+    peers (they once waited only for a subscriber of their Report: this one let them step)."""
     ep = free_endpoint()
     log, stop = tmp_path / "router.log", tmp_path / "stop"
     router = subprocess.Popen([sys.executable, "-c", ROUTER, ep, "late", str(log), str(stop)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     short = [*SC[:-1], "20", "--run", "late"]  # T = 20
     host = ["agent", *short, *CONSENSUS, "--connect", ep]
-    a = Launched(*host, "--ids", "0-3", "--out", str(tmp_path / "a"))
-    b = Launched(*host, "--ids", "4-7", "--out", str(tmp_path / "b"))
-    procs = [a, b]
+    procs: list[Launched] = []
 
     def lines(what: str) -> set[str]:
         text = log.read_text() if log.exists() else ""
         return {ln.split()[1] for ln in text.splitlines() if ln.startswith(what + " ") and ln.endswith("PUT")}
 
     try:
+        if recorder_first:
+            procs.append(Launched("record", "--connect", ep, "--run", "late",
+                                  "--out", str(tmp_path / "r.mcap")))
+            wait_for(lambda: lines("recorder"), 60, "the recorder's token on the router")
+        a = Launched(*host, "--ids", "0-3", "--out", str(tmp_path / "a"))
+        b = Launched(*host, "--ids", "4-7", "--out", str(tmp_path / "b"))
+        procs += [a, b]
         wait_for(lambda: len(lines("token")) == N, 90, "the 8 peers' tokens on the router")
         time.sleep(2.0)  # every neighbour there: without the wait they would be stepping by now
         assert not lines("state"), sorted(lines("state"))
