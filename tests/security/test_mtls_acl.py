@@ -12,6 +12,7 @@ control off delivers the forbidden message before the sentinel: the check can fa
 
 from __future__ import annotations
 
+from contextlib import ExitStack
 from pathlib import Path
 
 import pytest
@@ -192,8 +193,12 @@ def test_clients_without_the_runs_certificate_cannot_connect(certs, other_certs)
     with _router(certs, ep, acl=True, extra_listen=[tcp]) as server:
         assert server.opened().startswith("OPEN")
         server.send(f"sub {ROOT}/**")
-        for name, spec in refused.items():
-            with Node(mode="client", connect_timeout_ms=FAIL_CONNECT_MS, **spec) as client:
+        # The four refused clients at once, each with its own connect timeout (each waits it out).
+        with ExitStack() as stack:
+            clients = {name: stack.enter_context(
+                Node(mode="client", connect_timeout_ms=FAIL_CONNECT_MS, **spec))
+                for name, spec in refused.items()}
+            for name, client in clients.items():
                 line = client.opened()
                 assert line.startswith("FAIL") and "Unable to connect" in line, (name, line)
         # A TCP link has no certificate name, so no subject matches it under default deny.
