@@ -10,6 +10,7 @@ import shlex
 import subprocess
 import sys
 import tomllib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -38,9 +39,14 @@ def _blocks(lang: str) -> list[str]:
     return re.findall(rf"^```{lang}\n(.*?)^```", README, flags=re.S | re.M)
 
 
+def _command_blocks() -> list[list[str]]:
+    """The ``deepteams`` commands of each bash block after the first, block by block."""
+    return [[line.strip() for line in block.splitlines() if line.strip().startswith("deepteams ")]
+            for block in _blocks("bash")[1:]]
+
+
 def _commands() -> list[str]:
-    return [line.strip() for block in _blocks("bash")[1:] for line in block.splitlines()
-            if line.strip().startswith("deepteams ")]
+    return [line for block in _command_blocks() for line in block]
 
 
 def _cheap(line: str) -> bool:
@@ -74,14 +80,27 @@ def test_every_readme_command_parses() -> None:
 @pytest.mark.processes
 def test_the_readme_cheap_commands_run(tmp_path: Path) -> None:
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
-    ran = 0
-    for line in _commands():
-        if not _cheap(line):
-            continue
-        p = subprocess.run(["bash", "-c", line], cwd=tmp_path, env=env, capture_output=True,
-                           text=True, timeout=300, stdin=subprocess.DEVNULL)
-        assert p.returncode == 0, f"{line}\n{p.stderr[-2000:]}"
-        ran += 1
+
+    def run_block(lines: list[str]) -> list[tuple[str, int, str]]:
+        """One block's commands in order, as a reader pastes it (a line may read what an earlier
+        one wrote, e.g. mine.toml); the blocks are independent of each other."""
+        done = []
+        for line in lines:
+            p = subprocess.run(["bash", "-c", line], cwd=tmp_path, env=env, capture_output=True,
+                               text=True, timeout=300, stdin=subprocess.DEVNULL)
+            done.append((line, p.returncode, p.stderr[-2000:]))
+            if p.returncode != 0:
+                break
+        return done
+
+    blocks = [[line for line in block if _cheap(line)] for block in _command_blocks()]
+    # Two blocks at a time (two cores), the longest first.
+    blocks.sort(key=lambda b: -sum(3 if shlex.split(line)[1] == "run" else 1 for line in b))
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = [r for done in pool.map(run_block, [b for b in blocks if b]) for r in done]
+    for line, code, err in results:
+        assert code == 0, f"{line}\n{err}"
+    ran = len(results)
     assert ran >= 8
     assert (tmp_path / "fig4.png").read_bytes()[:4] == b"\x89PNG"
     assert "[rhc]" in (tmp_path / "mine.toml").read_text()
