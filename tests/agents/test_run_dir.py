@@ -14,14 +14,14 @@ import time
 from pathlib import Path
 
 import pytest
-from tests_agents_procs import Launched, run_json, wait_for
+from tests_agents_procs import Forked, Launched, run_json, wait_for
 
 from deepteams.broker.analysis import analyze
 from deepteams.common.runtime.rundir import RunDir
 
 pytestmark = pytest.mark.processes
 
-SLOW = ["run", "example1-constrained", "--n", "4", "--steps", "250", "--period", "0.02", "--no-progress"]
+SLOW = ["run", "example1-constrained", "--n", "4", "--steps", "150", "--period", "0.02", "--no-progress"]
 
 
 def _alive(pid: int) -> bool:
@@ -36,7 +36,7 @@ def test_a_second_run_in_the_same_directory_is_refused_and_the_first_is_intact(t
     first = Launched(*SLOW, "--out", str(tmp_path), "--json")
     try:
         wait_for(lambda: (tmp_path / "pids.json").exists(), 60, "the first run's pids.json")
-        second = Launched(*SLOW, "--out", str(tmp_path), "--json")
+        second = Forked(*SLOW, "--out", str(tmp_path), "--json")  # a fork: refused within ~0.3 s
         try:
             code, _, err = second.wait(60)
         finally:
