@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from sessions import FAIL_CONNECT_MS, Node
-from tests_agents_procs import Launched, wait_for
+from tests_agents_procs import Forked, wait_for
 
 from deepteams.agents.cli import main
 from deepteams.agents.summary import server_report
@@ -130,7 +130,7 @@ def _attacked_run(tmp: Path, certs: Path, secure: bool) -> dict:
         "agent-3's certificate": dict(connect=[tls], certs=str(certs), role="agent-3"),
     }
     sc = load(SCENARIO, overrides={"team.n": N, "team.T": T})
-    launched = Launched(*args)
+    launched = Forked(*args)  # a fork of the tests' launcher, as deepteams study runs its runs
     try:
         wait_for(lambda: _accepting(tcp), 60, f"the run's router on {tcp}")
         with ExitStack() as stack:
@@ -222,7 +222,7 @@ def test_secure_consensus_run_is_the_plain_one(tmp_path) -> None:
               "--rounds", "5", "--no-progress", "--json"]
     got = {}
     for name, extra in (("plain", []), ("secure", ["--secure"])):
-        launched = Launched(*common, "--out", str(tmp_path / name), *extra)
+        launched = Forked(*common, "--out", str(tmp_path / name), *extra)
         try:
             code, stdout, err = launched.wait(RUN_S)
             assert code == 0, err[-2000:]
