@@ -7,7 +7,7 @@ import signal
 from pathlib import Path
 
 import pytest
-from tests_agents_procs import Launched
+from tests_agents_procs import Forked
 
 pytestmark = pytest.mark.processes
 
@@ -15,7 +15,7 @@ pytestmark = pytest.mark.processes
 def test_a_predicted_mode_agent_crash_that_fails_the_run_is_a_fault_entry(tmp_path: Path) -> None:
     import json
 
-    run = Launched("run", "example1-constrained", "--n", "4", "--steps", "30", "--mode", "predicted",
+    run = Forked("run", "example1-constrained", "--n", "4", "--steps", "30", "--mode", "predicted",
                    "--nemesis", "kill-agent=2@5", "--out", str(tmp_path), "--json", "--no-progress")
     try:
         code, out, err = run.wait(120)

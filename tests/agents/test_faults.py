@@ -77,9 +77,9 @@ def test_agents_killed_at_the_last_step_finish_the_run_exactly(tmp_path: Path) -
 
 def test_the_same_kills_without_restarts_fail_the_run(tmp_path: Path) -> None:
     """The fault does harm without the defence: the run is lost."""
-    from tests_agents_procs import Launched
+    from tests_agents_procs import Forked
 
-    run = Launched("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--out", str(tmp_path),
+    run = Forked("run", "example1-constrained", "--n", str(N), "--steps", str(T), "--out", str(tmp_path),
                    "--nemesis", "seed=2,kill-agents=3", "--restarts", "0", "--on-loss", "fail", "--json",
                    "--no-record")
     try:

@@ -12,7 +12,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from tests_agents_procs import Launched
+from tests_agents_procs import Forked
 
 pytestmark = pytest.mark.processes
 
@@ -32,7 +32,7 @@ def small_disk(tmp_path: Path):
 
 def test_a_full_run_directory_ends_the_run_with_its_summary_and_the_cause(small_disk: Path) -> None:
     out = small_disk / "r"
-    run = Launched("run", "example1-constrained", "--n", "4", "--steps", "3000", "--out", str(out),
+    run = Forked("run", "example1-constrained", "--n", "4", "--steps", "3000", "--out", str(out),
                    "--json", "--no-progress")
     try:
         code, stdout, err = run.wait(120)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tests_agents_procs import Launched, run_json
+from tests_agents_procs import Forked, run_json
 
 from deepteams.agents.summary import server_report
 from deepteams.broker.analysis import analyze
@@ -102,7 +102,7 @@ def test_the_removal_survives_a_restart_of_the_cloud_server(tmp_path: Path) -> N
 
 
 def test_on_loss_fail_fails_the_run_as_before(tmp_path: Path) -> None:
-    run = Launched("run", NAME, "--n", str(N), "--steps", str(T), "--restarts", "0", "--period", "0.05",
+    run = Forked("run", NAME, "--n", str(N), "--steps", str(T), "--restarts", "0", "--period", "0.05",
                    "--on-loss", "fail", "--nemesis", f"kill-agent={LOST}@8", "--out", str(tmp_path),
                    "--json", "--no-record")
     try:
@@ -120,7 +120,7 @@ def test_on_loss_fail_fails_the_run_as_before(tmp_path: Path) -> None:
 @pytest.mark.parametrize("mode", ["consensus", "predicted"])
 def test_continue_is_refused_where_no_server_can_announce_a_new_phase(mode: str, tmp_path: Path) -> None:
     extra = ["--rounds", "3"] if mode == "consensus" else []
-    run = Launched("run", NAME, "--n", "4", "--steps", "5", "--mode", mode, *extra, "--on-loss", "continue",
+    run = Forked("run", NAME, "--n", "4", "--steps", "5", "--mode", mode, *extra, "--on-loss", "continue",
                    "--out", str(tmp_path))
     try:
         code, _, err = run.wait(60)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tests_agents_procs import Launched, run_json
+from tests_agents_procs import Forked, run_json
 
 from deepteams.agents.summary import server_report
 from deepteams.common.model.populations import parse_populations, population_public
@@ -54,7 +54,7 @@ def test_broadcast_reproduces_simulate_populations(name: str, tmp_path: Path) ->
     (("leader-follower", "--mode", "consensus", "--method", "paper", "--rounds", "2"), "decomposed"),
 ])
 def test_what_the_runtime_cannot_run_is_refused_before_any_process(args: tuple, match: str) -> None:
-    run = Launched("run", *args, "--n", str(N), "--json")
+    run = Forked("run", *args, "--n", str(N), "--json")
     try:
         code, _, err = run.wait(timeout=30)
         assert code == 2, err[-2000:]

@@ -90,9 +90,9 @@ def test_consensus_reproduces_its_twin(name: str, tmp_path: Path) -> None:
 
 
 def test_predicted_mode_refuses_factors_that_change_mid_run(tmp_path: Path) -> None:
-    from tests_agents_procs import Launched
+    from tests_agents_procs import Forked
 
-    run = Launched("run", "attack-dos", "--mode", "predicted", "--n", str(N), "--out", str(tmp_path))
+    run = Forked("run", "attack-dos", "--mode", "predicted", "--n", str(N), "--out", str(tmp_path))
     try:
         code, _, err = run.wait(60)
     finally:
