@@ -313,9 +313,9 @@ class Node:
         try:
             while not there.is_set():
                 if time.monotonic() > deadline:
-                    raise TimeoutError(f"agent {self.i}: no broker subscribed to its report within "
-                                       f"{wait:g} s (is `deepteams broker --mode consensus --run "
-                                       f"{self.opts.run}` running?)")
+                    raise TimeoutError(f"agent {self.i}: no broker ready (its token "
+                                       f"{self.keys.collector_alive}) within {wait:g} s (is `deepteams "
+                                       f"broker --mode consensus --run {self.opts.run}` running?)")
                 self.pump(0.02)
         finally:
             sub.undeclare()
