@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import math
 import os
 import secrets
 import select
@@ -32,7 +33,8 @@ from deepteams.common.wire import message_id
 __all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segment_path", "fork_recorder",
            "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
            "secure_certs", "local_endpoint", "consensus_endpoints", "ids_of", "first_id", "agent_pids",
-           "SERVER_HOLD_S", "server_hold_s", "recorder_finish_s", "recorder_kill_s"]
+           "SERVER_HOLD_S", "server_hold_s", "recorder_finish_s", "recorder_kill_s",
+           "RECORDER_FINISH_ENV", "recorder_finish_base_s"]
 
 MODES = ("broadcast", "consensus", "predicted")
 
@@ -168,9 +170,30 @@ n = 4000 in groups of 500 on 2 cores: its backlog took 18 s to drain; with a fix
 killed 5 s later and the run had no recording report."""
 
 
+RECORDER_FINISH_ENV = "DEEPTEAMS_RECORDER_FINISH_S"
+"""Environment variable: seconds instead of :data:`RECORDER_FINISH_S` (a number > 0). A recording
+that cannot complete (fault studies and tests with ``DEEPTEAMS_PUBLISHER_CACHE=0`` and
+``DEEPTEAMS_RECORDER_JOURNALS=0``: what a crash loses without them) waits out the whole bound."""
+
+
+def recorder_finish_base_s() -> float:
+    """:data:`RECORDER_FINISH_S`, or :data:`RECORDER_FINISH_ENV`'s value; ConfigError naming the
+    variable if that is not a number of seconds > 0."""
+    value = os.environ.get(RECORDER_FINISH_ENV, "").strip()
+    if not value:
+        return RECORDER_FINISH_S
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(RECORDER_FINISH_ENV, f"expected a number of seconds > 0, found {value!r}")
+    return seconds
+
+
 def recorder_finish_s(n: int) -> float:
     """How long the recorder of an n-agent run may drain after its SIGTERM."""
-    return RECORDER_FINISH_S + RECORDER_FINISH_PER_AGENT_S * n
+    return recorder_finish_base_s() + RECORDER_FINISH_PER_AGENT_S * n
 
 
 def recorder_kill_s(n: int) -> float:

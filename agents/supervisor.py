@@ -54,6 +54,7 @@ from deepteams.agents.processes import (
     fork_recorder,
     local_endpoint,
     new_run_id,
+    recorder_finish_base_s,
     recording_totals,
     secure_certs,
     server_hold_s,
@@ -104,6 +105,8 @@ def supervise(opts: RunOptions) -> dict:
     structure = structure_of(sc)  # once, before the forks: every process shares it
     structure.check_runtime(opts.mode, opts.method)
     removable = on_loss_policy(opts, structure)
+    if opts.record:
+        recorder_finish_base_s()  # a bad DEEPTEAMS_RECORDER_FINISH_S: its error before anything starts
     if opts.agents_per_process < 1:
         raise ConfigError("--agents-per-process",
                           f"expected an integer >= 1, found {opts.agents_per_process}")

@@ -50,3 +50,26 @@ def test_the_edge_of_each_range_is_accepted(flag, value, want) -> None:
 
     args = build_parser().parse_args([*RUN, flag, value])
     assert getattr(args, flag.lstrip("-").replace("-", "_")) == want
+
+
+@pytest.mark.parametrize("value", ["abc", "0", "-1", "nan", "inf"])
+def test_a_bad_recorder_drain_bound_exits_2_naming_the_variable(value, monkeypatch, tmp_path, capsys) -> None:
+    """``DEEPTEAMS_RECORDER_FINISH_S`` (the recorder's drain bound, for fault studies and tests):
+    anything but a number of seconds > 0 is refused before anything starts or is written."""
+    from deepteams.agents.processes import RECORDER_FINISH_ENV
+
+    monkeypatch.setenv(RECORDER_FINISH_ENV, value)
+    monkeypatch.chdir(tmp_path)
+    assert main(RUN) == 2
+    err = capsys.readouterr().err
+    assert f"{RECORDER_FINISH_ENV}: expected a number of seconds > 0, found {value!r}" in err, err
+    assert list(tmp_path.iterdir()) == []  # no run directory
+
+
+def test_the_recorder_drain_bound_is_taken_from_the_environment(monkeypatch) -> None:
+    from deepteams.agents.processes import RECORDER_FINISH_ENV, RECORDER_FINISH_S, recorder_finish_s
+
+    monkeypatch.delenv(RECORDER_FINISH_ENV, raising=False)
+    assert recorder_finish_s(0) == RECORDER_FINISH_S
+    monkeypatch.setenv(RECORDER_FINISH_ENV, " 2.5 ")
+    assert recorder_finish_s(0) == 2.5 and recorder_finish_s(1000) > 2.5

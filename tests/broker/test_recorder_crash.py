@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from broker_procs import run_cli
 
+from deepteams.agents.processes import RECORDER_FINISH_ENV
 from deepteams.broker.analysis import analyze
 from deepteams.broker.recording.opening import JOURNAL_ENV
 from deepteams.broker.recording.reader import read_messages
@@ -38,8 +39,13 @@ def _log_lines(path: Path) -> list[str]:
     return [m.message["message"] for m in read_messages(path, topics=["/deepteams/log"])]
 
 
+# Without caches and journals the recording cannot complete: its drain waits out its whole bound
+# (10 s by default), long after the last message that could come has come.
+LOSSY = {CACHE_ENV: "0", JOURNAL_ENV: "0", RECORDER_FINISH_ENV: "3"}
+
+
 def test_without_caches_and_journal_a_recorder_kill_loses_messages(tmp_path: Path) -> None:
-    summary = _run(tmp_path, **{CACHE_ENV: "0", JOURNAL_ENV: "0"})
+    summary = _run(tmp_path, **LOSSY)
     assert summary["status"] == "finished"
     assert summary["recording"]["missing"] > 0 and not summary["recording"]["complete"]
     res = analyze(tmp_path)
@@ -95,7 +101,7 @@ def test_a_grouped_run_loses_nothing_to_a_recorder_kill(tmp_path: Path, caches: 
     """Groups keep their agents' samples in one process cache (common/runtime/cache.py) instead of an
     advanced publisher per key: a restarted recorder gets them all the same, and drops the
     copies it already has; without caches the same kill loses messages."""
-    env = {} if caches else {CACHE_ENV: "0", JOURNAL_ENV: "0"}
+    env = {} if caches else LOSSY
     summary = _run(tmp_path, "--agents-per-process", "10", n=40,
                    nemesis="kill-agent=13@5,kill-recorder@10", **env)
     assert summary["status"] == "finished"
