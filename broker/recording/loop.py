@@ -567,6 +567,14 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
             # Everything every sender reported is in, yet samples keep coming (nothing counts
             # them: a flood on the run's keys through a router still open): do not wait for quiet.
             return {"drain": "complete, not quiet", "drain_s": now - t_stop}
+        if reported and rec.reports and not done and now - last_rx >= UNREPORTED_WAIT_S \
+                and now - t_stop >= UNREPORTED_WAIT_S:
+            # Every sender heard from has reported, what they reported is not all in, and nothing
+            # has come for UNREPORTED_WAIT_S: a sender's Report is its last message, so what is
+            # missing is not on its way (it died with a killed recorder, or in a killed sender's
+            # send queue). The journals may have it (after this loop); the finish timeout would
+            # only wait longer (a restarted recorder waited out all 10 s of a supervised run's).
+            return {"drain": "incomplete, all reported", "drain_s": now - t_stop}
         if now - t_stop >= opts.finish_timeout or signals["count"] >= 2:
             why = "timeout" if now - t_stop >= opts.finish_timeout else "second signal"
             return {"drain": why if not done else "complete, not quiet", "drain_s": now - t_stop}
