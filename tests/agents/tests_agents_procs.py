@@ -33,6 +33,15 @@ def session_members(sid: int) -> list[int]:
     return out
 
 
+def kill_session(sid: int) -> None:
+    """SIGKILL every process still in session ``sid`` (one the test started)."""
+    for pid in session_members(sid):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def session_leftovers(sid: int, grace: float = 3.0) -> list[int]:
     """The processes still in session ``sid`` after ``grace`` seconds ([] as soon as none is)."""
     deadline = time.monotonic() + grace
@@ -63,11 +72,7 @@ class Launched:
         return session_leftovers(self.sid, grace)
 
     def close(self) -> None:
-        for pid in session_members(self.sid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_session(self.sid)
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(timeout=10)
@@ -160,11 +165,7 @@ class Forked:
         return session_leftovers(self.sid, grace)
 
     def close(self) -> None:
-        for pid in session_members(self.sid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_session(self.sid)
         try:
             if self.returncode is None:
                 self.wait(10)
