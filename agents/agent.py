@@ -11,7 +11,6 @@ the next ones from its own law (Section 3C, fully decentralized).
 from __future__ import annotations
 
 import os
-import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from deepteams.agents.serve import REPORT_LINGER_S, Done, Stop, serve
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import (
-    Inbox,
     Outbox,
     make_config,
     open_session,
@@ -32,7 +31,6 @@ from deepteams.common.runtime.bus import (
 )
 from deepteams.common.runtime.cache import ProcessCache
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
-from deepteams.common.runtime.journal_service import linger, serve_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import agent_keys, note_aggregate, note_result, resume_of
 from deepteams.common.security import apply_tls
@@ -61,13 +59,6 @@ class AgentOptions:
     resume: bool = False  # a restart: resume from its journal (RUN_DIR/state, common/runtime)
     rejoin_after: float = 1.0  # silence mid-run (s) after which the agent registers again
     serve_journal: bool = False  # across hosts: serve the journal to a recorder, stay while one is there
-
-
-REPORT_LINGER_S = 0.3
-
-
-class _Done(Exception):
-    """The run is over for this agent (finished, stopped or interrupted)."""
 
 
 class Agent:
@@ -139,6 +130,23 @@ class Agent:
         self.resumed = True
 
     # -- publishing
+    # -- what agents/serve.py needs of a member
+    @property
+    def report_id(self) -> int:
+        return self.i
+
+    @property
+    def report_key(self) -> str:
+        return self.keys.report(self.i)
+
+    @property
+    def token_key(self) -> str:
+        return self.keys.alive(self.i)
+
+    @property
+    def own_keys(self) -> tuple[str, ...]:
+        return (self.keys.register(self.i), self.state_key, self.keys.report(self.i))
+
     def publish_state(self) -> None:
         t = time.thread_time_ns()
         # Journaled first (with the aggregate it acted on, in the State's write): a state the
@@ -282,7 +290,7 @@ class Agent:
             X = self.law.predict(self.k - 1, X)
 
     def step(self, X: np.ndarray, solution: np.ndarray | None = None) -> None:
-        """Act on the aggregate X (m, d_x) at step k, advance, publish; _Done after the last step.
+        """Act on the aggregate X (m, d_x) at step k, advance, publish; Done after the last step.
 
         ``solution``: the global problem's solution the server sent with X (None: solve it)."""
         sc, k = self.sc, self.k
@@ -312,7 +320,7 @@ class Agent:
             os.write(self.opts.progress_fd, b"s")
         if k == sc.T - 1:
             self.status = "finished"
-            raise _Done
+            raise Done
         self.plant.advance(k, u)
         self.u_prev = u
         self.k = k = k + 1
@@ -327,7 +335,7 @@ class Agent:
         """The run's stop (:func:`run_agents` first hands over the deep states it overtook)."""
         if self.status != "finished":
             self.status = "stopped: " + c.reason
-        raise _Done
+        raise Done
 
     def handle(self, tag: str, payload: bytes, key: str | None = None) -> None:
         """One message; ProtocolError when it is malformed or does not fit this run.
@@ -360,10 +368,6 @@ class Agent:
                 "solve_ns": self.solve_ns, "msg_ns": self.msg_ns, "cpu_ns": cpu_ns, **counters}
 
 
-SILENT_STEPS = 3.0  # silence of this many typical steps (and rejoin_after) before rejoining
-STOP_DRAIN_S = 2.0  # on the stop: at most this long for the deep states it overtook (ends when done)
-
-
 def run_agent(opts: AgentOptions) -> int:
     """Run agent ``opts.agent`` until the run ends. Exit codes: 0 done, 3 interrupted, 1 failed."""
     return run_agents([opts])
@@ -372,143 +376,29 @@ def run_agent(opts: AgentOptions) -> int:
 def run_agents(opts_list: list[AgentOptions]) -> int:
     """Run these agents (one, or a group of ``--agents-per-process``) on one Zenoh session until
     the run ends; each keeps its own keys, token, checkpoint and result. The server's parameters,
-    deep states and stop are subscribed once and handed to every agent in agent order.
-    Exit codes: 0 done, 3 interrupted, 1 failed (an agent timed out)."""
+    deep states and stop are subscribed once and handed to every agent in agent order
+    (agents/serve.py). Exit codes: 0 done, 3 interrupted, 1 failed (an agent timed out)."""
     first = opts_list[0]
-    keys = Keys(first.run)
-    stop = {"flag": False}
-    inbox = Inbox()
-
-    def on_signal(signum, _frame) -> None:
-        stop["flag"] = True
-        inbox.wake()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = Stop()
     journal, journaled = _journal(opts_list)
     if all(_reported_last_step(o, journaled) for o in opts_list):
         return _finish_resumed(opts_list, journal, journaled)
     cpu0 = time.process_time_ns()
-    code = 0
     use_lean_runtime()  # Zenoh's threads: one worker (common.bus.LEAN_RUNTIME)
     conf = make_config("client", connect=first.connect)
     if first.certs is not None:  # one session, one identity: a single agent (the group refuses it)
         apply_tls(conf, first.certs, agent_role(first.agent))
     with open_session(conf, f"agent {first.agent}") as session:
         # A group keeps its agents' samples in one cache behind one queryable (common/runtime/cache.py).
-        shared = ProcessCache(session, keys.root, publisher_cache()) \
+        shared = ProcessCache(session, Keys(first.run).root, publisher_cache()) \
             if len(opts_list) > 1 and publisher_cache() > 0 else None
         agents = [Agent(o, session, shared, journal, journaled) for o in opts_list]
-        live = list(agents)  # not yet done, in agent order
-        subs = [inbox.subscribe(session, keys.params, "params"),
-                inbox.subscribe(session, keys.deep, "deep"),
-                inbox.subscribe(session, keys.ctl("stop"), "stop")]
-        for a in agents:
-            # Every publisher this agent will use, declared before it registers: a declaration
-            # makes the router recompute its routes (O(its key expressions) each), so agents
-            # declaring their state publishers at step 0 and their Report publishers at the
-            # stop made those two moments slow. (A group declares none: common/runtime/cache.py.)
-            for key in (keys.register(a.i), a.state_key, keys.report(a.i)):
-                a.out.publisher(key)
-        tokens = [session.liveliness().declare_token(keys.alive(a.i)) for a in agents]
-        service = serve_journal(session, keys, None, journal) \
-            if first.serve_journal and journal is not None else None
-        for a in agents:
-            a.register()
-        retry = first.register_retry  # doubles up to 8 s: a slow launch is not a registration storm
-        step_gap, last_deep = 0.0, None  # (s) a running average of the time between deep states
-        next_retry = time.monotonic() + retry
-        last_heard = time.monotonic()
-
-        def deliver(tag: str, payload: bytes, key: str | None) -> None:
-            for a in list(live):
-                try:
-                    a.handle(tag, payload, key)
-                except ProtocolError:
-                    a.dropped += 1
-                except _Done:
-                    live.remove(a)
-
-        try:
-            while live:
-                if stop["flag"]:
-                    for a in live:
-                        a.status = "interrupted"
-                    code = 3
-                    break
-                item = inbox.get(timeout=0.25)
-                now = time.monotonic()
-                if item is None or item[0] == "wake":
-                    if any(a.law_phase < a.phase for a in live) and now >= next_retry:
-                        for a in live:
-                            if a.law_phase < a.phase:
-                                a.register()
-                        retry = min(2.0 * retry, 8.0)
-                        next_retry = now + retry
-                    elif now - last_heard > max(first.rejoin_after, SILENT_STEPS * step_gap) \
-                            and now >= next_retry and _connected(session):
-                        # Silence mid-run: the cloud server may have been restarted, or this
-                        # host cut off. Register again with the current step and repeat the last
-                        # two states, from which a new server resumes (the old one repeats its
-                        # last broadcast, and a cut-off agent catches up). Silence is counted in
-                        # steps too: a 1000-agent step takes seconds on 2 cores, and 1000
-                        # rejoins at once would swamp a server that is only slow. Only while
-                        # Zenoh has a router: with none (a partition longer than the lease
-                        # closed the session; Zenoh reconnects by itself) the puts would go
-                        # nowhere and fill the publisher caches a recorder asks afterwards; the
-                        # first tick after the reconnection rejoins.
-                        for a in live:
-                            if a.status == "running":
-                                a.rejoin()
-                        next_retry = now + first.rejoin_after
-                    if now - last_heard > first.idle_timeout:
-                        for a in live:
-                            a.status = "timed out"
-                        code = 1
-                        break
-                    continue
-                last_heard = now
-                tag, key, payload = item
-                if tag == "deep":  # the time between deep states: how long a step takes now
-                    if last_deep is not None:
-                        step_gap = 0.7 * step_gap + 0.3 * (now - last_deep)
-                    last_deep = now
-                if tag == "stop":
-                    # The stop may overtake the last deep state: hand what follows it first.
-                    deadline = time.monotonic() + STOP_DRAIN_S
-                    while any(a.status != "finished" for a in live) and time.monotonic() < deadline:
-                        more = inbox.get(timeout=0.02)
-                        if more is not None and more[0] == "deep":
-                            deliver("deep", more[2], more[1])
-                deliver(tag, payload, key)
-        finally:
-            for a in agents:
-                send_report(a.out, keys.report(a.i), a.i, a.k)
-            # Let the Reports leave before the session closes: a query to the router is not a
-            # flush (a client may answer it locally), so give the transmission queue time to drain.
-            time.sleep(REPORT_LINGER_S)
-            if service is not None:  # a recorder on another host may still ask for what it missed
-                linger(session, keys)
-                service.undeclare()
-            for t in tokens:
-                t.undeclare()
-            for sub in subs:
-                sub.undeclare()
-            counters = [a.out.counters() for a in agents]
+        code, counters = serve(session, first, agents, stop, journal)
     cpu = (time.process_time_ns() - cpu0) // len(agents)  # the process's CPU, shared evenly
     for a, c in zip(agents, counters, strict=True):
         _write_result(a, a.result(c, cpu))
         a.out.close()
     return code
-
-
-def _connected(session: zenoh.Session) -> bool:
-    """Whether this client has a router now (False between a lost session and Zenoh's
-    reconnection, e.g. while its host is cut off for longer than the lease)."""
-    try:
-        return bool(session.info.routers_zid())
-    except zenoh.ZError:  # a session closing: nothing to rejoin through
-        return False
 
 
 FINISH_CONNECT_MS = 2000  # a restart after the last step: how long to try to send the Report

@@ -22,26 +22,23 @@ from __future__ import annotations
 import io
 import json
 import os
-import signal
 import time
 
 import numpy as np
 
-from deepteams.agents.agent import REPORT_LINGER_S, SILENT_STEPS, STOP_DRAIN_S, AgentOptions
+from deepteams.agents.agent import AgentOptions
+from deepteams.agents.serve import Done, Stop, serve
 from deepteams.common.control.controller import GlobalPolicy, LocalLQ, boxes_for, make_gauge_for
 from deepteams.common.control.local_team import LocalTeam
 from deepteams.common.errors import InfeasibleError, ProtocolError, SolverError
 from deepteams.common.model.noise import agent_noise
 from deepteams.common.runtime.bus import (
-    Inbox,
     Outbox,
     make_config,
     open_session,
-    send_report,
     use_lean_runtime,
 )
 from deepteams.common.runtime.journal import Journal, JournalView, read_journal
-from deepteams.common.runtime.journal_service import linger, serve_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import aggregates_of, note_aggregate
 from deepteams.common.security import apply_tls
@@ -136,10 +133,6 @@ class GroupLaw:
         if self.own is not None:  # LocalRHC.project, row by row
             u = np.minimum(np.maximum(u, self.own[0]), self.own[1])
         return u
-
-
-class _Done(Exception):
-    """The run is over for this group."""
 
 
 class Group:
@@ -247,6 +240,15 @@ class Group:
                                 u_prev=u_prev, partial=tuple(self.partial(x, C).reshape(-1).tolist()),
                                 slack=self.max_slack, solve_ns=self.last_solve_ns))
 
+    # -- what agents/serve.py needs of a member
+    @property
+    def report_id(self) -> int:
+        return self.a
+
+    @property
+    def own_keys(self) -> tuple[str, ...]:
+        return (self.register_key, self.batch_key, self.report_key)
+
     def register(self) -> None:
         running = self.phase > 0 or self.status == "running" or self.resumed
         mbs = self.members
@@ -344,7 +346,7 @@ class Group:
         self.steps = k + 1
         if k == sc.T - 1:
             self.status = "finished"
-            raise _Done
+            raise Done
         self.advance(k, u)
         self.u_prev = u
         self.k = k = k + 1
@@ -369,7 +371,7 @@ class Group:
             c = decode(payload, self.shapes, expect=Control, sender=CLOUD)
             if self.status != "finished":
                 self.status = "stopped: " + c.reason
-            raise _Done
+            raise Done
         else:
             d = decode(payload, self.shapes, expect=Deep, sender=CLOUD)
             self.msg_ns += time.thread_time_ns() - t
@@ -416,26 +418,16 @@ def note_group_result(journal: Journal, a: int, b: int, x: np.ndarray, u: np.nda
 
 
 def run_batched(opts_list: list[AgentOptions]) -> int:
-    """Run group a..b on one Zenoh session until the run ends. Exit codes as an agent's:
-    0 done, 3 interrupted, 1 failed (timed out)."""
+    """Run group a..b on one Zenoh session until the run ends (agents/serve.py). Exit codes as
+    an agent's: 0 done, 3 interrupted, 1 failed (timed out)."""
     first = opts_list[0]
-    keys = Keys(first.run)
-    stop = {"flag": False}
-    inbox = Inbox()
-
-    def on_signal(signum, _frame) -> None:
-        stop["flag"] = True
-        inbox.wake()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = Stop()
     journal, journaled = None, None
     if first.out is not None:
         path = RunDir(first.out).group([o.agent for o in opts_list])
         journal = Journal(path, first.run, fresh=not first.resume)
         journaled = read_journal(path, first.run) if first.resume else None
     cpu0 = time.process_time_ns()
-    code = 0
     use_lean_runtime()
     conf = make_config("client", connect=first.connect)
     if first.certs is not None:
@@ -444,77 +436,9 @@ def run_batched(opts_list: list[AgentOptions]) -> int:
         apply_tls(conf, first.certs, group_role(opts_list[0].agent, opts_list[-1].agent))
     with open_session(conf, f"agents {opts_list[0].agent}-{opts_list[-1].agent}") as session:
         g = Group(opts_list, session, journal, journaled)
-        done = g.resumed and g.k == g.sc.T - 1  # killed after its last batch: only the end is left
-        if done:
+        if g.resumed and g.k == g.sc.T - 1:  # killed after its last batch: only the end is left
             g.status, g.steps = "finished", g.sc.T
-        subs = [inbox.subscribe(session, keys.params, "params"),
-                inbox.subscribe(session, keys.deep, "deep"),
-                inbox.subscribe(session, keys.ctl("stop"), "stop")]
-        for key in (g.register_key, g.batch_key, g.report_key):
-            g.out.publisher(key)
-        token = session.liveliness().declare_token(g.token_key)
-        service = serve_journal(session, keys, None, journal) \
-            if first.serve_journal and journal is not None else None
-        if not done:
-            g.register()
-        retry = first.register_retry
-        step_gap, last_deep = 0.0, None
-        next_retry = time.monotonic() + retry
-        last_heard = time.monotonic()
-
-        def deliver(tag: str, payload: bytes, key: str | None) -> bool:
-            try:
-                g.handle(tag, payload, key)
-            except ProtocolError:
-                g.dropped += 1
-            except _Done:
-                return True
-            return False
-
-        try:
-            while not done:
-                if stop["flag"]:
-                    g.status, code = "interrupted", 3
-                    break
-                item = inbox.get(timeout=0.25)
-                now = time.monotonic()
-                if item is None or item[0] == "wake":
-                    if g.law_phase < g.phase and now >= next_retry:
-                        g.register()
-                        retry = min(2.0 * retry, 8.0)
-                        next_retry = now + retry
-                    elif now - last_heard > max(first.rejoin_after, SILENT_STEPS * step_gap) \
-                            and now >= next_retry:
-                        if g.status == "running":  # silence mid-run: the server may be new
-                            g.rejoin()
-                        next_retry = now + first.rejoin_after
-                    if now - last_heard > first.idle_timeout:
-                        g.status, code = "timed out", 1
-                        break
-                    continue
-                last_heard = now
-                tag, key, payload = item
-                if tag == "deep":
-                    if last_deep is not None:
-                        step_gap = 0.7 * step_gap + 0.3 * (now - last_deep)
-                    last_deep = now
-                if tag == "stop":  # the stop may overtake the last deep state
-                    deadline = time.monotonic() + STOP_DRAIN_S
-                    while g.status != "finished" and time.monotonic() < deadline:
-                        more = inbox.get(timeout=0.02)
-                        if more is not None and more[0] == "deep" and deliver("deep", more[2], more[1]):
-                            break
-                done = deliver(tag, payload, key)
-        finally:
-            send_report(g.out, g.report_key, g.a, g.k)
-            time.sleep(REPORT_LINGER_S)
-            if service is not None:  # a recorder on another host may still ask for what it missed
-                linger(session, keys)
-                service.undeclare()
-            token.undeclare()
-            for sub in subs:
-                sub.undeclare()
-            counters = g.out.counters()
+        code, (counters,) = serve(session, first, [g], stop, journal)
     if journal is not None:
         meta = g.meta(counters, time.process_time_ns() - cpu0)
         note_group_result(journal, g.a, g.b, g.x, g.u, g.xhat, meta)

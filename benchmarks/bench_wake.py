@@ -35,7 +35,8 @@ def main() -> None:
 
     import zenoh
 
-    from deepteams.agents.agent import Agent, AgentOptions, _Done
+    from deepteams.agents.agent import Agent, AgentOptions
+    from deepteams.agents.serve import Done as _Done
     from deepteams.broker.replay import iter_raw
     from deepteams.common.model.scenario import load
     from deepteams.common.runtime.bus import make_config
