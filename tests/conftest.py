@@ -77,6 +77,8 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
     if problems:
         lines = [f"  {text}: needed by {len(wanted[need])} test(s), e.g. {wanted[need][0]}"
                  for need, text in problems]
-        pytest.exit("the test suite needs what this machine lacks:\n" + "\n".join(lines)
-                    + "\n.ci/run installs what it can (Node.js and npm, iproute2); or deselect "
-                      "those tests explicitly (--deselect PATH)", returncode=4)
+        # A usage error (exit code 4), not pytest.exit: an xdist worker's UsageError reaches
+        # the controller with its message, which then stops the run saying it.
+        raise pytest.UsageError("the test suite needs what this machine lacks:\n" + "\n".join(lines)
+                                + "\n.ci/run installs what it can (Node.js and npm, iproute2); or "
+                                  "deselect those tests explicitly (--deselect PATH)")
