@@ -65,9 +65,15 @@ def _needs(item: pytest.Item) -> str | None:
 @pytest.hookimpl(trylast=True)  # after -k, -m and --deselect: only the tests that will run
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config,
                                   items: list[pytest.Item]) -> None:
-    """Stop before the first test when a collected test lacks what it needs."""
+    """Stop before the first test when a collected test lacks what it needs; with xdist, the
+    tests that start real processes all go to one worker, one at a time (``--dist loadgroup``)."""
     wanted: dict[str, list[str]] = {}
     for item in items:
+        if item.get_closest_marker("processes") is not None:
+            # Runs of many processes wait on leases, kills and cut links by design: two at once
+            # on 2 cores turned a 8 s consensus run into 56 s and starved another run's agents
+            # (1 of 5 full runs); the rest of the suite runs beside them on the other worker.
+            item.add_marker(pytest.mark.xdist_group("processes"))
         need = _needs(item)
         if need is not None:
             wanted.setdefault(need, []).append(item.nodeid)
