@@ -175,6 +175,7 @@ class Node:
         self.last: dict[int, tuple[float, ...]] = {}
         self.gone: set[int] = set()
         self.late = 0
+        self.timeouts = 0  # rounds that waited out the round timeout
         self.dropped = 0
         self.step = REGISTRATION  # the step of the rounds in progress (rounds(), flood())
         self.answered: dict[int, tuple[int, int]] = {}  # neighbour -> (step, rejoin requests answered)
@@ -330,8 +331,15 @@ class Node:
         self.step = step
         return run_flood(self, step, mine, R, n, width, self.opts.round_timeout, self.topo.adj, check)
 
-    def rounds(self, step: int, z0: np.ndarray, R: int, omegas: np.ndarray) -> np.ndarray:
-        """R synchronous rounds from z0 (m,): plain Python floats, one wakeup per round."""
+    def rounds(self, step: int, z0: np.ndarray, R: int, omegas: np.ndarray,
+               last_step: bool = False) -> np.ndarray:
+        """R synchronous rounds from z0 (m,): plain Python floats, one wakeup per round.
+
+        ``last_step``: the run's last step. A neighbour gone (its token) that missed a round's
+        timeout is then not waited for in the next rounds while it stays gone: having finished
+        the run it sends no more (a peer restarted in the last step, whose neighbours finish and
+        leave meanwhile, waited out all R round timeouts: 50 s at R = 10); its value is its
+        last one, as after a timeout. Back (restarted), it is waited for again."""
         z_prev = z = tuple(float(a) for a in np.asarray(z0, dtype=float).reshape(-1))
         size = len(z)
         # Keep this step's rounds and the previous step's: a neighbour restarted from its last
@@ -348,6 +356,8 @@ class Node:
         degree, me = len(nbrs), self.i
         inbox, handle, on_round = self.inbox, self._handle, self._round
         items = inbox.items
+        gone = self.gone
+        skip: set[int] = set()  # the last step: gone neighbours that missed a round's timeout
         for r in range(R):
             sent[(step, r)] = [z]
             seq = out.next_seq(key)
@@ -366,6 +376,10 @@ class Node:
                 # Also a neighbour whose process died: restarted, it resumes this round, and
                 # waiting for it (up to the round timeout) keeps the estimates exact.
                 missing = degree if got is None else degree - len(got)
+                if skip and missing and missing == sum(
+                        1 for j in skip if j in gone and (got is None or j not in got)):
+                    self.late += missing  # only gone neighbours are missing: not waited for
+                    break
                 if not missing:
                     break
                 now = time.monotonic()
@@ -374,6 +388,9 @@ class Node:
                 remaining = deadline - now
                 if remaining <= 0:
                     self.late += missing
+                    self.timeouts += 1
+                    if last_step:
+                        skip.update(j for j in nbrs if j in gone and (got is None or j not in got))
                     break
                 if inbox.arm(missing):  # else something arrived meanwhile: handle it first
                     inbox.wait(min(remaining, 0.25))
@@ -534,7 +551,7 @@ def run_node(opts: NodeOptions) -> int:
                                              u_prev=tuple(np.asarray(u_prev, dtype=float).tolist()),
                                              slack=max_slack,
                                              solve_ns=last_solve))
-                Xhat = node.rounds(k, contrib, topo.rounds, omegas).reshape(m, d)
+                Xhat = node.rounds(k, contrib, topo.rounds, omegas, last_step=k == sc.T - 1).reshape(m, d)
                 Xhat_prev = Xhat
                 msg_ns += time.thread_time_ns() - t
                 est[k] = st.deep_state(Xhat)
