@@ -129,7 +129,6 @@ class Agent:
         self.member = self.st.member(self.i, self.phase)
         self.resumed = True
 
-    # -- publishing
     # -- what agents/serve.py needs of a member
     @property
     def report_id(self) -> int:
@@ -145,8 +144,9 @@ class Agent:
 
     @property
     def own_keys(self) -> tuple[str, ...]:
-        return (self.keys.register(self.i), self.state_key, self.keys.report(self.i))
+        return (self.keys.register(self.i), self.state_key, self.report_key)
 
+    # -- publishing
     def publish_state(self) -> None:
         t = time.thread_time_ns()
         # Journaled first (with the aggregate it acted on, in the State's write): a state the
@@ -332,7 +332,7 @@ class Agent:
         self.publish_state()
 
     def on_stop(self, c: Control) -> None:
-        """The run's stop (:func:`run_agents` first hands over the deep states it overtook)."""
+        """The run's stop (agents/serve.py first hands over the deep states it overtook)."""
         if self.status != "finished":
             self.status = "stopped: " + c.reason
         raise Done
