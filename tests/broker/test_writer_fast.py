@@ -23,6 +23,10 @@ def _write(path: Path, fast: bool) -> bytes:
             if k % 9 == 0:
                 log.write("/a", {"dict": k}, log_time_ns=t, sequence=k)
                 log.flush()
+            if k % 20 == 0:  # one call across several chunks (700 bytes), times out of order
+                a, c = log.channel_id("/a"), log.channel_id("raw/c")
+                log.write_many([(a if j % 3 else c, t + (j * 11) % 17, b'{"many":%d}' % j, t, j)
+                                for j in range(40)])
     return path.read_bytes()
 
 
@@ -30,5 +34,5 @@ def test_the_fast_append_writes_what_mcap_writes(tmp_path: Path) -> None:
     fast, ref = _write(tmp_path / "fast.mcap", True), _write(tmp_path / "ref.mcap", False)
     assert fast == ref
     got = [(m.topic, m.message, m.log_time_ns) for m in read_messages(tmp_path / "fast.mcap")]
-    assert len(got) == 60 * 3 + 7
+    assert len(got) == 60 * 3 + 7 + 3 * 40
     assert ("raw/c", raw_message(bytes([5])), 1_000 + (5 * 37) % 50) in got
