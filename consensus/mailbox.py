@@ -89,8 +89,10 @@ class RoundMailbox:
             self.need = k
             return True
 
-    def wait(self, timeout: float) -> None:
+    def wait(self, timeout: float) -> bool:
+        """Until signalled (True) or ``timeout`` seconds (False)."""
         try:
             self.signal.get(timeout=timeout)
         except queue.Empty:
-            pass
+            return False
+        return True

@@ -176,6 +176,7 @@ class Node:
         self.gone: set[int] = set()
         self.late = 0
         self.timeouts = 0  # rounds that waited out the round timeout
+        self.polls = 0  # waits in rounds that ended on the 0.25 s poll, nothing having woken them
         self.dropped = 0
         self.step = REGISTRATION  # the step of the rounds in progress (rounds(), flood())
         self.answered: dict[int, tuple[int, int]] = {}  # neighbour -> (step, rejoin requests answered)
@@ -336,10 +337,12 @@ class Node:
         """R synchronous rounds from z0 (m,): plain Python floats, one wakeup per round.
 
         ``last_step``: the run's last step. A neighbour gone (its token) that missed a round's
-        timeout is then not waited for in the next rounds while it stays gone: having finished
-        the run it sends no more (a peer restarted in the last step, whose neighbours finish and
-        leave meanwhile, waited out all R round timeouts: 50 s at R = 10); its value is its
-        last one, as after a timeout. Back (restarted), it is waited for again."""
+        timeout is then waited for one round timeout more in all (a grace shared by the rounds
+        that follow), not one per round: having finished the run it sends no more (a peer
+        restarted in the last step, whose neighbours finish and leave meanwhile, waited out all
+        R round timeouts: 50 s at R = 10); its value is then its last one, as after a timeout.
+        Back within the grace (restarted), it is waited for as any neighbour, so the estimate is
+        the one waiting gives; back later, it is waited for again from then on."""
         z_prev = z = tuple(float(a) for a in np.asarray(z0, dtype=float).reshape(-1))
         size = len(z)
         # Keep this step's rounds and the previous step's: a neighbour restarted from its last
@@ -358,6 +361,7 @@ class Node:
         items = inbox.items
         gone = self.gone
         skip: set[int] = set()  # the last step: gone neighbours that missed a round's timeout
+        grace_until = 0.0  # ... waited for until then, in whichever round
         for r in range(R):
             sent[(step, r)] = [z]
             seq = out.next_seq(key)
@@ -376,13 +380,16 @@ class Node:
                 # Also a neighbour whose process died: restarted, it resumes this round, and
                 # waiting for it (up to the round timeout) keeps the estimates exact.
                 missing = degree if got is None else degree - len(got)
-                if skip and missing and missing == sum(
-                        1 for j in skip if j in gone and (got is None or j not in got)):
-                    self.late += missing  # only gone neighbours are missing: not waited for
-                    break
                 if not missing:
                     break
                 now = time.monotonic()
+                away = 0  # of the missing: gone neighbours past a timeout of this step
+                if skip:
+                    skip.intersection_update(gone)  # one that came back is a neighbour again
+                    away = sum(1 for j in skip if got is None or j not in got)
+                    if away == missing and now >= grace_until:
+                        self.late += missing  # only they are missing, past their grace
+                        break
                 if deadline is None:
                     deadline = now + timeout
                 remaining = deadline - now
@@ -390,10 +397,16 @@ class Node:
                     self.late += missing
                     self.timeouts += 1
                     if last_step:
-                        skip.update(j for j in nbrs if j in gone and (got is None or j not in got))
+                        new = {j for j in nbrs if j in gone and (got is None or j not in got)} - skip
+                        if new:
+                            skip |= new
+                            grace_until = now + timeout
                     break
-                if inbox.arm(missing):  # else something arrived meanwhile: handle it first
-                    inbox.wait(min(remaining, 0.25))
+                if away == missing:
+                    remaining = min(remaining, grace_until - now)
+                # Armed for the others only: the gone ones wake this loop with their token.
+                if inbox.arm(missing - away) and not inbox.wait(min(remaining, 0.25)):
+                    self.polls += 1  # (arm False: something arrived meanwhile: handle it first)
             got = buffer.pop((step, r), None) or {}
             mixed = [w_ii * a for a in z]
             for j, w in zip(nbrs, w_ij, strict=True):
