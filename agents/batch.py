@@ -374,6 +374,8 @@ class Group:
             raise Done
         else:
             d = decode(payload, self.shapes, expect=Deep, sender=CLOUD)
+            if not 0 <= d.step < self.sc.T:  # the server broadcasts steps 0 .. T - 1 only
+                raise ProtocolError(f"a deep state for step {d.step}, this run has steps 0..{self.sc.T - 1}")
             self.msg_ns += time.thread_time_ns() - t
             self.on_deep(d)
 
