@@ -20,7 +20,7 @@ from deepteams.common.errors import ProtocolError
 from deepteams.common.runtime.bus import Inbox, Outbox, send_report
 from deepteams.common.runtime.journal import Journal
 from deepteams.common.runtime.journal_service import linger, serve_journal
-from deepteams.common.wire import Keys
+from deepteams.common.wire import Keys, is_stop
 
 __all__ = ["Done", "Member", "Stop", "serve", "connected",
            "REPORT_LINGER_S", "SILENT_STEPS", "STOP_DRAIN_S"]
@@ -182,13 +182,14 @@ def _loop(session: zenoh.Session, opts: Any, live: list[Member], stop: Stop) -> 
             if last_deep is not None:
                 step_gap = 0.7 * step_gap + 0.3 * (now - last_deep)
             last_deep = now
-        if tag == "stop":
-            # The stop may overtake the last deep state: hand what follows it first.
+        if tag == "stop" and is_stop(payload):
+            # The stop may overtake the last deep state: hand what follows it first (a stop
+            # that is not the server's starts no drain: one that is may follow it).
             deadline = time.monotonic() + STOP_DRAIN_S
             while any(m.status != "finished" for m in live) and time.monotonic() < deadline:
                 more = inbox.get(timeout=0.02)
-                if more is not None and more[0] == "deep":
-                    deliver("deep", more[2], more[1])
+                if more is not None and more[0] in ("deep", "params"):
+                    deliver(more[0], more[2], more[1])
         deliver(tag, payload, key)
     return 0
 

@@ -81,7 +81,7 @@ from deepteams.common.runtime.journal import Journal, read_journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.runtime.views import note_report
 from deepteams.common.security import Security, plain_endpoint, tls_endpoint
-from deepteams.common.wire import Keys
+from deepteams.common.wire import Keys, is_stop
 
 __all__ = ["record", "UNREPORTED_WAIT_S", "FAULTS_POLL_S", "HISTORY_SAMPLES", "history_selector"]
 
@@ -341,17 +341,6 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
     return 0
 
 
-def _is_stop(payload: bytes) -> bool:
-    """The cloud server's stop (a valid Control from it), not anyone's bytes on ctl/stop."""
-    from deepteams.common.wire import CLOUD, Control, decode
-
-    try:
-        decode(payload, None, expect=Control, sender=CLOUD)
-    except ProtocolError:
-        return False
-    return True
-
-
 REMOTE_JOURNALS_S = 30.0  # at most this long for the journals of other hosts (all of them)
 
 
@@ -529,7 +518,7 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
         if tick is not None:
             tick()
         if opts.until_stop and item is not None and item[0] == "sample" and item[2] == stop_key \
-                and _is_stop(item[3]):
+                and is_stop(item[3]):
             stop.set()  # the run's end: drain as on a signal
         if item is not None and item[0] in _RECORDED:
             last_rx = now
@@ -539,7 +528,7 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
                     item = inbox.get_nowait()
                 except queue.Empty:
                     break
-                if opts.until_stop and item[0] == "sample" and item[2] == stop_key and _is_stop(item[3]):
+                if opts.until_stop and item[0] == "sample" and item[2] == stop_key and is_stop(item[3]):
                     stop.set()
                 burst.append(item)
             _handle_burst(rec, burst)

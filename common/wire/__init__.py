@@ -14,7 +14,16 @@ version, every field's type, vector lengths for this scenario, finite numbers, a
 sender matches the key the message came on. Failures raise :class:`ProtocolError`.
 """
 
-from deepteams.common.wire.codec import decode, decode_round, encode, encode_round, message_id, packed, rows
+from deepteams.common.wire.codec import (
+    decode,
+    decode_round,
+    encode,
+    encode_round,
+    is_stop,
+    message_id,
+    packed,
+    rows,
+)
 from deepteams.common.wire.keys import Keys
 from deepteams.common.wire.messages import (
     CLOUD,
@@ -40,5 +49,5 @@ __all__ = [
     "VERSION", "MAX_PAYLOAD", "CLOUD", "SUPERVISOR", "Shapes", "Message", "Register", "Params",
     "State", "Deep", "Control", "Event", "Round", "Report", "encode", "decode", "Keys",
     "MESSAGE_TYPES", "rows", "encode_round", "decode_round", "message_id", "Batch", "BatchRegister",
-    "packed",
+    "packed", "is_stop",
 ]

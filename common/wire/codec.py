@@ -19,15 +19,17 @@ from deepteams.common.wire.fast import decoder as fast_decoder
 from deepteams.common.wire.fast import encoder as fast_encoder
 from deepteams.common.wire.messages import (
     _HEADER,
+    CLOUD,
     MAX_PAYLOAD,
     MESSAGE_TYPES,
     VERSION,
+    Control,
     Message,
     Round,
     Shapes,
 )
 
-__all__ = ["encode", "decode", "encode_round", "decode_round", "message_id", "rows", "packed"]
+__all__ = ["encode", "decode", "encode_round", "decode_round", "message_id", "rows", "packed", "is_stop"]
 
 def _vec(v: Any) -> list[float]:
     if type(v) is tuple and all(type(a) is float for a in v):
@@ -198,6 +200,15 @@ def decode(payload: bytes, shapes: Shapes | None = None, *, expect: type[Message
     if sender is not None and header[0] != sender:
         raise ProtocolError(f"sender {header[0]} does not match the key's sender {sender}")
     return cls(*header, **values)
+
+
+def is_stop(payload: bytes) -> bool:
+    """The cloud server's stop: a valid Control from it (not anyone's bytes on ``ctl/stop``)."""
+    try:
+        decode(payload, None, expect=Control, sender=CLOUD)
+    except ProtocolError:
+        return False
+    return True
 
 
 def encode_round(sender: int, step: int, seq: int, stamp_ns: int, round: int,
