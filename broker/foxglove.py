@@ -447,27 +447,45 @@ _CLOUD_FIELDS = [{"name": "x", "offset": 0, "type": _FLOAT32}, {"name": "y", "of
 _CLOUD_DTYPE = np.dtype([("xyz", "<f4", (3,)), ("rgba", "<u4")])
 
 
+def pack_rgba(colors: ArrayLike) -> np.ndarray:
+    """Colors in [0, 1], (n, 4) or one (4,), as :func:`point_cloud`'s packed uint32 ``rgba``
+    field: 0xAARRGGBB (bytes b, g, r, a), what Lichtblick's "RGBA" color mode shows as r, g, b,
+    a (bytes stored r, g, b, a showed blue as orange)."""
+    c = np.clip(np.rint(np.asarray(colors, dtype=float) * 255.0), 0, 255).astype(np.uint32)
+    return (c[..., 3] << 24) | (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
+
+
 def point_cloud(timestamp_ns: int, frame_id: str, points: ArrayLike,
-                colors: ArrayLike | None = None, *, color: Color = SceneStyle.agent_color) -> dict[str, Any]:
+                colors: ArrayLike | None = None, *, color: Color = SceneStyle.agent_color,
+                rgba: np.ndarray | None = None) -> dict[str, Any]:
     """A ``foxglove.PointCloud`` of every agent in one message (one entity whatever n is):
     ``points`` (n, 2) or (n, 3) (z = 0 when 2-D; rows that are not finite are left out),
-    packed as float32 x, y, z and a uint32 ``rgba`` field (0xAARRGGBB, bytes b, g, r, a: what
-    Lichtblick's "RGBA" color mode shows as r, g, b, a; bytes stored r, g, b, a showed blue as
-    orange), ``colors`` (n, 4) in [0, 1] per point, else ``color`` for all. Vectorized: a
+    packed as float32 x, y, z and a uint32 ``rgba`` field (:func:`pack_rgba`), ``colors``
+    (n, 4) in [0, 1] per point, else ``color`` for all; or ``rgba``, the colors already packed
+    (n,) (a caller that draws the same colors step after step packs them once). Vectorized: a
     cloud of 10^5 agents is 1.6 MB of packed points, built at numpy speed."""
     pos = np.asarray(points, dtype=float)
     if pos.ndim != 2 or pos.shape[1] not in (2, 3):
         raise DimensionError("points", "(n, 2) or (n, 3)", pos.shape)
+    n = pos.shape[0]
+    if rgba is not None:
+        packed = np.asarray(rgba, dtype=np.uint32)
+        if packed.shape != (n,):
+            raise DimensionError("rgba", f"({n},)", packed.shape)
+    elif colors is not None:
+        given = np.asarray(colors, dtype=float)
+        if given.shape != (n, 4):
+            raise DimensionError("colors", f"({n}, 4)", given.shape)
+        packed = pack_rgba(given)
+    else:
+        packed = pack_rgba(color)  # one for all
     keep = np.isfinite(pos).all(axis=1)
-    rows = np.zeros(int(keep.sum()), dtype=_CLOUD_DTYPE)
-    rows["xyz"][:, :pos.shape[1]] = pos[keep]
-    rgba = np.asarray(color if colors is None else colors, dtype=float)
-    if colors is not None:
-        if rgba.shape != (pos.shape[0], 4):
-            raise DimensionError("colors", f"({pos.shape[0]}, 4)", rgba.shape)
-        rgba = rgba[keep]
-    c = np.clip(np.rint(rgba * 255.0), 0, 255).astype(np.uint32)
-    rows["rgba"] = (c[..., 3] << 24) | (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
+    if not keep.all():
+        pos = pos[keep]
+        packed = packed[keep] if packed.ndim else packed
+    rows = np.zeros((pos.shape[0], 4), dtype="<f4")  # x, y, z and the rgba field's 4 bytes
+    rows[:, :pos.shape[1]] = pos
+    rows.view("<u4")[:, 3] = packed
     return {
         "timestamp": timestamp(timestamp_ns),
         "frame_id": str(frame_id),

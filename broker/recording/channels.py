@@ -499,8 +499,8 @@ class Derived:
         if d.step >= 0:
             self.com_path[d.step] = here
         stamp = max(d.stamp_ns, 0)
-        colors = self._cloud_colors(n, attacked)
-        out = [(SWARM_TOPIC, foxglove.point_cloud(stamp, WORLD_FRAME, agents, colors)),
+        rgba = self._cloud_colors(n, attacked)
+        out = [(SWARM_TOPIC, foxglove.point_cloud(stamp, WORLD_FRAME, agents, rgba=rgba)),
                (SCENE_TOPIC, foxglove.scene_update(stamp, WORLD_FRAME, agents, here, _position(s), attacked,
                                                    edges, style=self.style, spheres=attacked))]
         now = time.monotonic()
@@ -516,10 +516,11 @@ class Derived:
         return out
 
     def _cloud_colors(self, n: int, attacked: list[int]) -> np.ndarray:
+        """The cloud's colors, packed (foxglove.pack_rgba) once for the run's n."""
         if self._colors is None or len(self._colors) != n:
             colors = np.tile(np.asarray(self.style.agent_color, dtype=float), (n, 1))
             colors[attacked] = self.style.attacked_color
-            self._colors = colors
+            self._colors = foxglove.pack_rgba(colors)
         return self._colors
 
     def _costs(self) -> list[dict[str, Any]]:

@@ -168,7 +168,8 @@ def _nonfinite_path(value: Any, path: str = "$") -> str | None:
     return None
 
 
-_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+_ORJSON_ANY_KEYS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS  # 60 % slower: on demand
 
 
 def _encode(topic: str, message: Mapping[str, Any]) -> bytes:
@@ -181,8 +182,11 @@ def _encode(topic: str, message: Mapping[str, Any]) -> bytes:
     if not isinstance(message, Mapping):
         raise LogError(f"{topic}: a message must be a dict, not {type(message).__name__}")
     try:
-        data = orjson.dumps(message, default=_json_default, option=_ORJSON_OPTIONS)
-    except TypeError as e:  # orjson.JSONEncodeError is one
+        try:
+            data = orjson.dumps(message, default=_json_default, option=_ORJSON_OPTIONS)
+        except TypeError:  # orjson.JSONEncodeError is one; a key that is not a str, say
+            data = orjson.dumps(message, default=_json_default, option=_ORJSON_ANY_KEYS)
+    except TypeError as e:
         raise LogError(
             f"{topic}: {e}; log dicts with str keys of str, int, float, bool, None, lists "
             "and numpy arrays"
