@@ -133,14 +133,19 @@ def _loop(session: zenoh.Session, opts: Any, live: list[Member], stop: Stop) -> 
     next_retry = time.monotonic() + retry
     last_heard = time.monotonic()
 
-    def deliver(tag: str, payload: bytes, key: str | None) -> None:
+    def deliver(tag: str, payload: bytes, key: str | None) -> bool:
+        """Hand a message to every member; whether any took it (refused by all: not heard)."""
+        taken = False
         for m in list(live):
             try:
                 m.handle(tag, payload, key)
+                taken = True
             except ProtocolError:
                 m.dropped += 1
             except Done:
                 live.remove(m)
+                taken = True
+        return taken
 
     while live:
         if stop.flag:
@@ -149,47 +154,48 @@ def _loop(session: zenoh.Session, opts: Any, live: list[Member], stop: Stop) -> 
             return 3
         item = inbox.get(timeout=0.25)
         now = time.monotonic()
-        if item is None or item[0] == "wake":
-            if any(m.law_phase < m.phase for m in live) and now >= next_retry:
-                for m in live:
-                    if m.law_phase < m.phase:
-                        m.register()
-                retry = min(2.0 * retry, 8.0)
-                next_retry = now + retry
-            elif now - last_heard > max(opts.rejoin_after, SILENT_STEPS * step_gap) \
-                    and now >= next_retry and connected(session):
-                # Silence mid-run: the cloud server may have been restarted, or this host cut
-                # off. Register again with the current step and repeat the last two states, from
-                # which a new server resumes (the old one repeats its last broadcast, and a
-                # cut-off member catches up). Silence is counted in steps too: a 1000-agent step
-                # takes seconds on 2 cores, and 1000 rejoins at once would swamp a server that is
-                # only slow. Only while Zenoh has a router: with none (a partition longer than
-                # the lease closed the session; Zenoh reconnects by itself) the puts would go
-                # nowhere and fill the publisher caches a recorder asks afterwards; the first
-                # tick after the reconnection rejoins.
-                for m in live:
-                    if m.status == "running":
-                        m.rejoin()
-                next_retry = now + opts.rejoin_after
-            if now - last_heard > opts.idle_timeout:
-                for m in live:
-                    m.status = "timed out"
-                return 1
-            continue
-        last_heard = now
-        tag, key, payload = item
-        if tag == "deep":  # the time between deep states: how long a step takes now
-            if last_deep is not None:
-                step_gap = 0.7 * step_gap + 0.3 * (now - last_deep)
-            last_deep = now
-        if tag == "stop" and is_stop(payload):
-            # The stop may overtake the last deep state: hand what follows it first (a stop
-            # that is not the server's starts no drain: one that is may follow it).
-            deadline = time.monotonic() + STOP_DRAIN_S
-            while any(m.status != "finished" for m in live) and time.monotonic() < deadline:
-                more = inbox.get(timeout=0.02)
-                if more is not None and more[0] in ("deep", "params"):
-                    deliver(more[0], more[2], more[1])
-        deliver(tag, payload, key)
+        if item is not None and item[0] != "wake":
+            tag, key, payload = item
+            if tag == "stop" and is_stop(payload):
+                # The stop may overtake the last deep state: hand what follows it first (a stop
+                # that is not the server's starts no drain: one that is may follow it).
+                deadline = time.monotonic() + STOP_DRAIN_S
+                while any(m.status != "finished" for m in live) and time.monotonic() < deadline:
+                    more = inbox.get(timeout=0.02)
+                    if more is not None and more[0] in ("deep", "params"):
+                        deliver(more[0], more[2], more[1])
+            if deliver(tag, payload, key):
+                last_heard = now
+                if tag == "deep":  # the time between deep states: how long a step takes now
+                    if last_deep is not None:
+                        step_gap = 0.7 * step_gap + 0.3 * (now - last_deep)
+                    last_deep = now
+                continue
+            # Refused by every member (junk on the server's keys): the silence goes on.
+        if any(m.law_phase < m.phase for m in live) and now >= next_retry:
+            for m in live:
+                if m.law_phase < m.phase:
+                    m.register()
+            retry = min(2.0 * retry, 8.0)
+            next_retry = now + retry
+        elif now - last_heard > max(opts.rejoin_after, SILENT_STEPS * step_gap) \
+                and now >= next_retry and connected(session):
+            # Silence mid-run: the cloud server may have been restarted, or this host cut
+            # off. Register again with the current step and repeat the last two states, from
+            # which a new server resumes (the old one repeats its last broadcast, and a
+            # cut-off member catches up). Silence is counted in steps too: a 1000-agent step
+            # takes seconds on 2 cores, and 1000 rejoins at once would swamp a server that is
+            # only slow. Only while Zenoh has a router: with none (a partition longer than
+            # the lease closed the session; Zenoh reconnects by itself) the puts would go
+            # nowhere and fill the publisher caches a recorder asks afterwards; the first
+            # tick after the reconnection rejoins.
+            for m in live:
+                if m.status == "running":
+                    m.rejoin()
+            next_retry = now + opts.rejoin_after
+        if now - last_heard > opts.idle_timeout:
+            for m in live:
+                m.status = "timed out"
+            return 1
     return 0
 
