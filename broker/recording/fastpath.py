@@ -7,8 +7,8 @@ msgspec decodes the same msgpack array into a typed struct and validates it in C
 the tag and version, every header field an integer, each vector a list of exactly its length of
 numbers within the float64 range (which NaN and the infinities are not), slack a finite number,
 solve_ns an integer. It accepts a subset of what the wire's decoder accepts, with the same
-values (integers in float fields become floats, as there; newer trailing fields are ignored,
-as there); anything it refuses goes the general way (:func:`deepteams.common.wire.decode`),
+values (integers in float fields become floats, as there); a State with trailing fields (a
+newer version's) and anything else it refuses goes the general way (:func:`deepteams.common.wire.decode`),
 which then accepts or rejects it and says why. So the protocol stays the wire's
 (tests/broker/test_fastpath.py checks both on genuine and hostile payloads), the bytes on the
 wire stay msgpack, and old recordings read as before.
@@ -25,7 +25,7 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
-from deepteams.common.wire import VERSION, Shapes, State
+from deepteams.common.wire import MAX_PAYLOAD, VERSION, Shapes, State
 
 __all__ = ["StateDecoder", "state_decoder"]
 
@@ -42,8 +42,10 @@ def _struct(shapes: Shapes) -> type:
         "tag": Literal[State.TAG], "version": Literal[VERSION], "sender": int, "step": int, "seq": int,
         "stamp_ns": int, "x": vec(shapes.d_x), "contrib": vec(shapes.m * shapes.d_x),
         "u_prev": vec(shapes.d_u), "slack": Finite, "solve_ns": int}}
+    # No trailing fields: the wire ignores newer ones only within its limits (no maps, ext
+    # types, oversized strings, arrays or bins), which msgspec would not apply to them.
     return msgspec.defstruct("FastState", [(k, v) for k, v in namespace["__annotations__"].items()],
-                             array_like=True, frozen=True)
+                             array_like=True, frozen=True, forbid_unknown_fields=True)
 
 
 class StateDecoder:
@@ -54,6 +56,8 @@ class StateDecoder:
         self._decoder = msgspec.msgpack.Decoder(_struct(shapes))
 
     def decode(self, payload: bytes) -> Any | None:
+        if len(payload) > MAX_PAYLOAD:  # the wire's cap, before anything is parsed
+            return None
         try:
             return self._decoder.decode(payload)
         except (msgspec.DecodeError, msgspec.ValidationError):

@@ -324,13 +324,19 @@ class Recorder:
         stamp = msg.stamp_ns if 0 <= msg.stamp_ns < _UINT64 else t_ns
         seq = msg.seq if 0 <= msg.seq < _UINT32 else 0
         js = (wire_json(msg) if fast is None else fast.mirror(msg)) if self.mirror else None
+        mtype = State if fast is not None else type(msg)
+        if js is not None and key in self._topics and self._schemas[key][0] != schema_name(mtype):
+            # A key of no known type (decoded as any message) or a token's: its JSON channel
+            # holds another type, whose schema this one would break.
+            self._malformed(t_ns, key, payload, f"a {mtype.__name__} message on a key whose "
+                                                f"channel holds {self._schemas[key][0]}")
+            return
         try:
             raw = raw_topic(key)
             if raw not in self._topics:
                 self._ensure(raw, RAW_SCHEMA_NAME, RAW_SCHEMA, of_key=True)
             if js is not None:
                 if key not in self._topics:
-                    mtype = State if fast is not None else type(msg)
                     self._ensure(key, schema_name(mtype), wire_schema(mtype), of_key=True)
                 # The JSON (finite: decoded) and the raw payload, in one append.
                 self.log.write_json_pair(key, orjson.dumps(js), raw, raw_json(payload), t_ns, stamp, seq)
@@ -340,8 +346,9 @@ class Recorder:
             ch.written -= 1              # counted against its sender's Report and drawn
             ch.bytes -= len(payload)
             self._over_limit(t_ns, str(exc))
-            self.senders.add(msg.sender)
-            self._derive(t_ns, key, msg, rows, fast is not None)
+            if cls is not None:
+                self.senders.add(msg.sender)
+                self._derive(t_ns, key, msg, rows, fast is not None)
             return
         except LogError as exc:  # e.g. another message type on a key already seen
             self._malformed(t_ns, key, payload, str(exc))
@@ -353,6 +360,11 @@ class Recorder:
             self._pairs[key] = (self.log.channel_id(key) if js is not None else None,
                                 self.log.channel_id(raw))
         ch.seqs.add(msg.seq)
+        if cls is None:
+            # A key this version does not know: kept (raw and JSON), never drawn, and not its
+            # sender's (under access control any process may put below its own keys: a State
+            # or Report there claiming another sender must not stand for that sender's).
+            return
         self.senders.add(msg.sender)
         self._derive(t_ns, key, msg, rows, fast is not None)
 
@@ -407,6 +419,8 @@ class Recorder:
                 self.malformed += 1
                 return
         ch.seqs.add(msg.seq)
+        if cls is None:  # a key this version does not know: not its sender's (on_sample)
+            return
         self.senders.add(msg.sender)
         if isinstance(msg, Report):
             self._on_report(msg)

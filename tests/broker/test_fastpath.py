@@ -83,3 +83,16 @@ def test_nan_infinity_and_bools_are_refused_by_both(bad) -> None:
 
 def test_no_fast_path_without_all_sizes() -> None:
     assert state_decoder(None) is None and state_decoder(Shapes(2, 2)) is None
+
+
+@pytest.mark.parametrize("trailing", [{"a": 1}, "s" * 20000, list(range(70000)),
+                                      msgpack.ExtType(1, b"x"), b"\0" * (2 << 20)],
+                         ids=["map", "long-str", "long-array", "ext", "huge-bin"])
+def test_trailing_values_the_wire_refuses_are_not_taken(trailing) -> None:
+    """The wire ignores a newer trailing field only within its limits; msgspec would ignore any."""
+    payload = msgpack.packb([*GOOD, trailing], use_bin_type=True)
+    with pytest.raises(ProtocolError):
+        decode(payload, SHAPES, expect=State)
+    assert FAST.decode(payload) is None
+    assert FAST.decode(msgpack.packb([*GOOD, 7], use_bin_type=True)) is None  # the wire's way
+    _same(msgpack.packb([*GOOD, 7], use_bin_type=True))
