@@ -50,7 +50,7 @@ from deepteams.broker.losses import (
     write_removed,
 )
 from deepteams.broker.outputs import write_outputs
-from deepteams.common.errors import ProtocolError, RunError
+from deepteams.common.errors import ProtocolError, RunError, SolverError
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import Inbox, Outbox, make_config, open_session, send_report
 from deepteams.common.runtime.journal import Journal, read_journal
@@ -151,6 +151,7 @@ class Broker:
         self.params: Params | None = None
         self.global_solver: GlobalSolver | None = None  # the phase's global problem, if we solve it
         self.solve_ns = 0  # thread CPU of those solves
+        self.global_failures = 0  # steps whose global problem the server could not solve
         self.last_deep: Deep | None = None  # the last broadcast, repeated for a rejoining agent
         self.repeat_due, self.next_repeat = False, 0.0  # a repeat asked for; when one may go out
         self.held: dict[tuple[int, int], State] = {}  # (step, agent) -> a state ahead of the clock
@@ -354,12 +355,23 @@ class Broker:
         C = np.array([self.regs[i].c for i in idx]).reshape(n, self.st.m)
         gamma = np.array([self.regs[i].gamma for i in idx])
         r = np.array([self.regs[i].r for i in idx])
-        public = self.st.public(C, gamma, r)
-        self.global_solver = None
-        if self.opts.global_solver == "server" and not self.opts.predicted:
-            # Any member's law holds the team's global problem: solve it here, once per step.
-            member = self.st.member(idx[0], self.sc.phase_index(step))
-            self.global_solver = self.st.global_solver(public, member, method=self.opts.method, n=n)
+        try:
+            with np.errstate(all="ignore"):
+                public = self.st.public(C, gamma, r)
+            if not np.isfinite(public).all():
+                raise ArithmeticError("they are not all finite")
+            self.global_solver = None
+            if self.opts.global_solver == "server" and not self.opts.predicted:
+                # Any member's law holds the team's global problem: solve it here, once per step.
+                member = self.st.member(idx[0], self.sc.phase_index(step))
+                self.global_solver = self.st.global_solver(public, member, method=self.opts.method, n=n)
+        except (SolverError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            # Registered values no team problem takes (loadings of 1e200, references of 1e30):
+            # the run cannot go on, and ends as failed with its summary, not with a traceback.
+            span = {name: float(np.max(np.abs(v))) for name, v in (("c", C), ("gamma", gamma), ("r", r))}
+            raise RunError(f"the public parameters of phase {ph.epoch} cannot be computed from the "
+                           f"registrations ({type(exc).__name__}: {exc}); largest |c|, |gamma|, |r| "
+                           f"registered: {span['c']:.3g}, {span['gamma']:.3g}, {span['r']:.3g}") from exc
         self.params = Params(CLOUD, step, self.out.next_seq(self.keys.params), self.stamp(), n=n,
                              epoch=ph.epoch, public=tuple(public),
                              solver=self.opts.method if self.global_solver is not None else "")
@@ -799,7 +811,14 @@ class Broker:
             glob: tuple[float, ...] = ()
             if self.global_solver is not None:
                 t_solve = time.thread_time_ns()
-                glob = tuple(self.global_solver.solution(k, X).tolist())
+                try:
+                    glob = tuple(self.global_solver.solution(k, X).tolist())
+                except (SolverError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+                    # An aggregate the global problem cannot take (a State of 1e20, say): the
+                    # deep state goes out without a solution, each agent solves (or fails) alone.
+                    self.global_failures += 1
+                    self.event("global_failed", -1, f"the global problem of step {k} was not "
+                               f"solved ({type(exc).__name__}: {exc}); broadcast without its solution", k)
                 self.solve_ns += time.thread_time_ns() - t_solve
             self.last_deep = Deep(
                 CLOUD, k, self.out.next_seq(self.keys.deep), self.stamp(),
@@ -933,7 +952,7 @@ def serve(opts: BrokerOptions) -> int:
             "gone": sorted(broker.gone), **broker.out.counters(),
             "removed": {str(i): k for i, k in sorted(broker.removed.items())},
             "global_solver": "server" if broker.global_solver is not None else "agents",
-            "global_solve_ns": broker.solve_ns,
+            "global_solve_ns": broker.solve_ns, "global_failures": broker.global_failures,
         })
         # The process's CPU (every thread: Zenoh's too), per agent and step served.
         cpu = time.process_time() - cpu0

@@ -22,6 +22,9 @@ __all__ = ["Member", "AgentLaw", "GlobalSolver", "TeamStructure", "Plant", "Team
            "epoch_at", "present_mask"]
 
 
+_SUMMED = 1e8  # terms a registration may be summed with: overflow checked with this margin
+
+
 @dataclass(frozen=True)
 class TeamPhase:
     """Steps start..end-1 with one set of factors and one set of agents (the slow time scale).
@@ -189,6 +192,11 @@ class TeamStructure(ABC):
             raise ProtocolError(f"agent {i}: registered {c.size} loadings, the scenario has {self.m}")
         if not gamma > 0:
             raise ProtocolError(f"agent {i}: gamma must be > 0")
+        with np.errstate(all="ignore"):  # the team's sums of c^2 / gamma and 1 / gamma stay finite
+            big = not (np.isfinite(c * c / gamma * _SUMMED).all() and np.isfinite(_SUMMED / gamma))
+        if big:
+            raise ProtocolError(f"agent {i}: loadings {c.tolist()} and gamma {gamma!r} overflow the "
+                                f"team's public parameters")
 
     def check_public(self, public: np.ndarray) -> None:
         """ProtocolError unless ``public`` fits this structure (agents call it on every Params)."""

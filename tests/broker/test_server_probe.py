@@ -1,0 +1,116 @@
+"""A hostile probe of the cloud server: what one agent can put on its own keys must not kill
+the server, stall the run or change what it broadcasts beyond that agent's own share.
+
+A real Broker on a real Zenoh router session, fed genuine messages (the in-process simulator's
+states) on its inbox as its subscriptions would, in a fresh interpreter per case (Zenoh sessions
+stay out of pytest's process). Each case was first shown to do harm on the code before."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HARNESS = r"""
+import json, sys, time
+import numpy as np
+from deepteams.broker.server import Broker, BrokerOptions
+from deepteams.common.errors import RunError
+from deepteams.common.model.scenario import load
+from deepteams.common.runtime.bus import free_endpoint, make_config, open_session
+from deepteams.common.simulate import simulate
+from deepteams.common.structures import structure_of
+from deepteams.common.wire import Deep, Keys, Register, State, encode
+
+case = json.loads(sys.argv[1])
+sc = load("example1-constrained", overrides={"team.n": 4, "team.T": case.get("T", 4)})
+st = structure_of(sc)
+ref = simulate(sc)
+keys = Keys("probe")
+opts = BrokerOptions(scenario=sc, run="probe", listen=[free_endpoint()], structure=st,
+                     step_timeout=case.get("step_timeout", 0.5), register_timeout=2.0,
+                     period=case.get("period", 0.0))
+members = [st.member(i) for i in range(sc.n)]
+sent = []
+out = {}
+with open_session(make_config("router", listen=opts.listen), "probe") as session:
+    b = Broker(opts, session)
+    put = b.out.put
+    b.out.put = lambda key, msg: (sent.append(msg), put(key, msg))[1]
+    q = lambda tag, key, payload: b.inbox.queue.put((tag, key, payload))
+    for i in range(sc.n):
+        mb = members[i]
+        f = dict(alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r), pid=1, epoch=0)
+        step = -1
+        if i == 3:
+            f.update({k: tuple(v) if isinstance(v, list) else v for k, v in case.get("register", {}).items()})
+            step = case.get("register_step", -1)
+        q("register", keys.register(i), encode(Register(i, step, 1, time.time_ns(), **f)))
+    for k in range(sc.T):
+        for i in range(sc.n):
+            x = ref.x[k, i]
+            if i == 3 and k == case.get("huge_at", -1):
+                x = np.full(sc.d_x, case["huge"])
+            c = st.contribution(members[i], x).reshape(-1)
+            u = ref.u[k - 1, i] if k else np.zeros(sc.d_u)
+            q("state", keys.state(i), encode(State(i, k, k + 1, time.time_ns(), x=tuple(x.tolist()),
+                                                   contrib=tuple(c.tolist()), u_prev=tuple(u.tolist()))))
+    try:
+        b.register_all()
+        b.run_steps()
+        out["status"] = "finished"
+    except RunError as exc:
+        out["status"] = "failed: " + str(exc)
+    except Exception as exc:  # what would end the server's process: serve() catches RunError only
+        out["status"] = "raised " + type(exc).__name__
+    out["deeps"] = [[d.step, len(d.glob)] for d in sent if isinstance(d, Deep)]
+    out["drop_reasons"] = b.drop_reasons
+    out["global_failures"] = b.global_failures if hasattr(b, "global_failures") else None
+    out["events"] = [e["kind"] for e in b.events]
+    for s in b.subs:
+        s.undeclare()
+print(json.dumps(out))
+"""
+
+
+def _serve(case: dict) -> dict:
+    p = subprocess.run([sys.executable, "-c", HARNESS, json.dumps(case)], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def test_the_genuine_run_broadcasts_every_step_with_its_global_solution() -> None:
+    got = _serve({})
+    assert got["status"] == "finished" and got["global_failures"] == 0
+    assert [s for s, _ in got["deeps"]] == [0, 1, 2, 3] and all(g for _, g in got["deeps"][:-1])
+
+
+def test_a_state_of_huge_finite_numbers_does_not_kill_the_server() -> None:
+    """Agent 3's own State of step 1 at 1e20 (its contribution consistent): the global problem
+    of that aggregate fails in piqp (PIQP_MAX_ITER_REACHED), which escaped the server's loop and
+    ended its process after the deep state of step 0. Now that step's deep state goes out without
+    a global solution (the agents solve or fail alone), and the run goes on."""
+    got = _serve({"huge_at": 1, "huge": 1e20})
+    assert got["status"] == "finished", got
+    assert [s for s, _ in got["deeps"]] == [0, 1, 2, 3]
+    assert got["global_failures"] >= 1 and "global_failed" in got["events"]
+
+
+@pytest.mark.parametrize("register", [{"c": [1e200]}, {"gamma": 1e-320}], ids=["loadings", "gamma"])
+def test_a_registration_that_overflows_the_public_parameters_is_refused(register: dict) -> None:
+    """Loadings of 1e200 raised ZeroDivisionError in the public parameters (the process ended);
+    gamma = 1e-320 made them infinite, which every agent refuses. Now the registration is
+    dropped and named; the agent counts as not registered (here: the registration times out)."""
+    got = _serve({"register": register})
+    assert got["status"].startswith("failed: registration timed out"), got
+    assert "[3]" in got["status"] and got["drop_reasons"] == {"agent 3": 1}, got
+
+
+def test_references_no_global_problem_takes_leave_the_run_without_global_solutions() -> None:
+    """r = 1e30: the public parameters are finite but each step's global problem fails."""
+    got = _serve({"register": {"r": [1e30, 1e30]}})
+    assert got["status"] == "finished", got
+    assert [s for s, _ in got["deeps"]] == [0, 1, 2, 3]
