@@ -341,7 +341,12 @@ class Broker:
         # An agent at -1 (not yet resumed, or killed before its first state) is not where the
         # team is: the earliest step of those that are says it.
         steps = [self.regs[i].step for i in self.present if i not in lost]
-        self.k0 = min((k for k in steps if k >= 0), default=0)
+        k0 = min((k for k in steps if k >= 0), default=0)
+        if self.journal is not None:
+            # No agent is past what this server's predecessors broadcast (journaled before it
+            # went out; none in a fresh run): a registration's step beyond it is no one's.
+            k0 = min(k0, self.out.per_key.get(self.keys.deep, (0,))[0])
+        self.k0 = k0
         if self.k0 > 0:
             self.event("resumed", -1, f"cloud server restarted: resuming at step {self.k0}", self.k0)
         self.remove(lost - set(self.removed), self.k0)  # lost before the first step of this server

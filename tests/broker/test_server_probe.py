@@ -14,7 +14,8 @@ import sys
 import pytest
 
 HARNESS = r"""
-import json, sys, time
+import json, sys, tempfile, time
+from pathlib import Path
 import numpy as np
 from deepteams.broker.server import Broker, BrokerOptions
 from deepteams.common.errors import RunError
@@ -31,7 +32,7 @@ ref = simulate(sc)
 keys = Keys("probe")
 opts = BrokerOptions(scenario=sc, run="probe", listen=[free_endpoint()], structure=st,
                      step_timeout=case.get("step_timeout", 0.5), register_timeout=2.0,
-                     period=case.get("period", 0.0))
+                     period=case.get("period", 0.0), out=Path(tempfile.mkdtemp()))
 members = [st.member(i) for i in range(sc.n)]
 sent = []
 out = {}
@@ -114,3 +115,15 @@ def test_references_no_global_problem_takes_leave_the_run_without_global_solutio
     got = _serve({"register": {"r": [1e30, 1e30]}})
     assert got["status"] == "finished", got
     assert [s for s, _ in got["deeps"]] == [0, 1, 2, 3]
+
+
+def test_a_registration_step_does_not_move_a_fresh_run_forward() -> None:
+    """A fresh run registers at step -1; a restarted server resumes at the earliest step its
+    agents register with. Agent 3 registering with step 3 in a fresh run made the server start
+    at step 3 (steps 0-2 never broadcast, a 'resumed' event); with step 10**6 no step at all,
+    and the run said finished. A server now resumes no later than its predecessors' broadcasts
+    (its journal: none in a fresh run)."""
+    for step in (3, 10**6):
+        got = _serve({"register_step": step})
+        assert got["status"] == "finished", got
+        assert [s for s, _ in got["deeps"]] == [0, 1, 2, 3] and "resumed" not in got["events"], got
