@@ -808,10 +808,12 @@ class Broker:
                         told.add(a)
                         self.event("straggled", a, f"agents {a}-{self.groups[a]} did not report step {k} "
                                    f"within {self.opts.step_timeout:g} s; their last states are used", k)
-            if self.opts.period > 0:
-                wait = t_first + k * self.opts.period - time.monotonic()
-                if wait > 0:
-                    time.sleep(wait)
+            if self.opts.period > 0:  # step k0 + j goes out j periods after this server's first
+                due = t_first + (k - self.k0) * self.opts.period
+                while (wait := due - time.monotonic()) > 0:
+                    if self.stopping:  # a signal: not after the rest of the period
+                        raise _Stop
+                    time.sleep(min(wait, LOSS_POLL_S))
             X = self.aggregate(contrib, present)
             glob: tuple[float, ...] = ()
             if self.global_solver is not None:

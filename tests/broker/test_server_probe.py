@@ -127,3 +127,66 @@ def test_a_registration_step_does_not_move_a_fresh_run_forward() -> None:
         got = _serve({"register_step": step})
         assert got["status"] == "finished", got
         assert [s for s, _ in got["deeps"]] == [0, 1, 2, 3] and "resumed" not in got["events"], got
+
+
+RESTART = r"""
+import json, sys, tempfile, time
+from pathlib import Path
+import numpy as np
+from deepteams.broker.server import Broker, BrokerOptions
+from deepteams.common.model.scenario import load
+from deepteams.common.runtime.bus import free_endpoint, make_config, open_session
+from deepteams.common.simulate import simulate
+from deepteams.common.structures import structure_of
+from deepteams.common.wire import Deep, Keys, Register, State, encode
+
+T, K0, PERIOD = 22, 20, 0.5
+sc = load("example1-constrained", overrides={"team.n": 2, "team.T": T})
+st = structure_of(sc)
+ref = simulate(sc)
+keys = Keys("probe")
+out = Path(tempfile.mkdtemp())
+members = [st.member(i) for i in range(sc.n)]
+
+
+def serve(first: int, period: float) -> dict:
+    opts = BrokerOptions(scenario=sc, run="probe", listen=[free_endpoint()], structure=st, step_timeout=2.0,
+                         register_timeout=5.0, period=period, out=out)
+    with open_session(make_config("router", listen=opts.listen), "probe") as session:
+        b = Broker(opts, session)
+        sent = []
+        put = b.out.put
+        b.out.put = lambda key, msg: (sent.append((time.monotonic(), msg)), put(key, msg))[1]
+        for i, mb in enumerate(members):
+            b.inbox.queue.put(("register", keys.register(i), encode(Register(
+                i, first, 1, time.time_ns(), alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r),
+                pid=2 if first >= 0 else 1, epoch=0))))
+        for k in range(max(first, 0), T):
+            for i, mb in enumerate(members):
+                x = ref.x[k, i]
+                u = ref.u[k - 1, i] if k else np.zeros(sc.d_u)
+                b.inbox.queue.put(("state", keys.state(i), encode(State(
+                    i, k, k + 1, time.time_ns(), x=tuple(x.tolist()),
+                    contrib=tuple(st.contribution(mb, x).reshape(-1).tolist()), u_prev=tuple(u.tolist())))))
+        b.register_all()
+        t0 = time.monotonic()
+        b.run_steps()
+        deeps = [(t - t0, m.step) for t, m in sent if isinstance(m, Deep)]
+        for s in b.subs:
+            s.undeclare()
+    return {"k0": b.k0, "first_deep_after_s": deeps[0][0], "steps": [k for _, k in deeps]}
+
+
+serve(-1, 0.0)  # the run so far: every step broadcast (journaled)
+print(json.dumps(serve(K0, PERIOD)))  # a restarted server, its agents at step K0
+"""
+
+
+def test_a_restarted_server_paces_from_where_it_resumes() -> None:
+    """--period P counted from step 0: a server resuming at step 20 first slept 20 P (10 s at
+    P = 0.5) before any broadcast, reading nothing meanwhile; it paces from its first step now."""
+    p = subprocess.run([sys.executable, "-c", RESTART], capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert got["k0"] == 20 and got["steps"] == [20, 21], got
+    assert got["first_deep_after_s"] < 5.0, got  # 10 s before; here at once (a tenth of that)
