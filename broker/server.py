@@ -544,12 +544,16 @@ class Broker:
             # sum overflows (each finite) cannot be checked: with an infinite tolerance any
             # partial would pass.
             C = self.group_C[a]
+            own = self.st.partial(C, x)  # as the group sums it: the same bits from an honest one
             scale = np.abs(C).T @ np.abs(x)
-            near = np.abs(C.T @ x - P) <= 1e-9 * (1.0 + scale)  # NaN: not near
+            near = np.abs(own - P) <= 1e-9 * (1.0 + scale)  # NaN: not near
             if not (near.all() and np.isfinite(scale).all()):
                 self.drop(ProtocolError("partial aggregate not the sum of its rows' contributions: "
                                         f"agents {a}-{b}, step {bt.step}"))
                 return "dropped"
+            # What is summed is the rows' own partial: beside rows whose contributions cancel
+            # (+-1e300) the tolerance is huge, and any partial would pass it.
+            P = own
         if 0 <= bt.step < sc.T:
             seen = self.seen[bt.step, a:b + 1]
             if not seen.any():  # the usual case: the group's first batch of this step

@@ -54,7 +54,14 @@ def main(out: Path, check: bool, how: str = "tenfold") -> int:
     C = np.stack([m.c for m in members])
     x0 = np.stack([sc.x0[i] for i in range(4)])
     lie = 10.0 * st.partial(C, x0)
-    shown = x0 if how == "tenfold" else np.full_like(x0, np.finfo(float).max / 2)
+    if how == "tenfold":
+        shown = x0
+    elif how == "cancel":  # finite rows whose contributions cancel (c_0 == c_1): +-1e300
+        assert C[0, 0] == C[1, 0], C
+        shown = x0.copy()
+        shown[0], shown[1] = 1e300, -1e300
+    else:
+        shown = np.full_like(x0, np.finfo(float).max / 2)
     deeps = []
     got: list[tuple[str, bytes]] = []
     with open_session(make_config("client", connect=[endpoint]), "liar") as session:

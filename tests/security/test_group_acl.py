@@ -92,13 +92,15 @@ def test_group_0_3_cannot_speak_for_group_4_7_or_an_agent(certs, acl: bool) -> N
 HOSTILE = Path(__file__).with_name("hostile_group.py")
 
 
-@pytest.mark.parametrize("how", ["tenfold", "overflow"])
+@pytest.mark.parametrize("how", ["tenfold", "overflow", "cancel"])
 @pytest.mark.parametrize("check", [True, False], ids=["defended", "undefended"])
 def test_a_wrong_partial_is_refused_not_summed(tmp_path: Path, check: bool, how: str) -> None:
     """A real server and a group (a real Zenoh client) that reports a partial ten times the sum
-    of its true rows, with those rows or with rows whose sum overflows (each finite, as decode
-    demands): the aggregate broadcast is the lie's without the check; with it the batch is
-    dropped (named) and the lie never reaches a deep state."""
+    of its true rows, with those rows, with rows whose sum overflows (each finite, as decode
+    demands) or with rows whose contributions cancel (+-1e300: the check's tolerance, scaled
+    by the rows' size, let any partial pass): the aggregate broadcast is the lie's without the
+    check; with it the lie never reaches a deep state (the server sums the rows' own partial),
+    and a partial outside the tolerance is dropped, named."""
     p = subprocess.run([sys.executable, str(HOSTILE), str(tmp_path), json.dumps(check), how],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -107,6 +109,7 @@ def test_a_wrong_partial_is_refused_not_summed(tmp_path: Path, check: bool, how:
     lied = [d for d in got["deeps"] if abs(d["X"] - got["lie"]) < 1e-9]
     if check:
         assert not lied, got
-        assert any("partial aggregate" in r for r in got["drop_reasons"]), got
+        if how != "cancel":  # near the rows' sum to the rows' (huge) rounding: not summed all the same
+            assert any("partial aggregate" in r for r in got["drop_reasons"]), got
     else:
         assert lied and lied[0]["step"] == 0, got
