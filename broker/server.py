@@ -82,6 +82,7 @@ from deepteams.common.wire import (
 # them from here.
 __all__ = ["BrokerOptions", "serve"]
 
+MAX_DROP_REASONS = 64  # distinct reasons counted by name in the summary; the rest as "other"
 LOSS_POLL_S = 0.25
 REPEAT_MIN_S = 0.5  # at most one repeat of the last broadcast per this many seconds
 
@@ -155,6 +156,7 @@ class Broker:
         self.last_deep: Deep | None = None  # the last broadcast, repeated for a rejoining agent
         self.repeat_due, self.next_repeat = False, 0.0  # a repeat asked for; when one may go out
         self.held: dict[tuple[int, int], State] = {}  # (step, agent) -> a state ahead of the clock
+        self._held_steps: dict[int, list[int]] = {}  # agent -> the steps it has in held (hold_state)
         # Batched groups (agents/batch.py): first agent -> last, its registration, its last
         # partial aggregate and rows, and batches ahead of the clock (step, first agent).
         self.groups: dict[int, int] = {}
@@ -207,6 +209,8 @@ class Broker:
     def drop(self, exc: ProtocolError) -> None:
         self.dropped += 1
         reason = str(exc).split(":")[0][:60]
+        if reason not in self.drop_reasons and len(self.drop_reasons) >= MAX_DROP_REASONS:
+            reason = "other"  # reasons that name a sender's values: a flood of them stays bounded
         self.drop_reasons[reason] = self.drop_reasons.get(reason, 0) + 1
 
     def next_item(self, deadline: float, idle=None):
@@ -317,7 +321,7 @@ class Broker:
             if tag == "state":  # a restarted server: the agents repeat their last two states
                 st = self.on_state(key, payload)
                 if st is not None:
-                    self.held[(st.step, st.sender)] = st
+                    self.hold_state(st)
                 continue
             if tag == "batch":
                 bt = self.on_batch(key, payload)
@@ -574,6 +578,23 @@ class Broker:
 
     HELD_STEPS = 2  # batches kept per group for steps not collected yet (a rejoin repeats two)
 
+    def hold_state(self, st: State) -> None:
+        """Keep a State for a later step: at most HELD_STEPS steps per agent, the latest, and
+        none past the run's last step (so no sender can fill the server's memory: 300000 States
+        for steps >= T were all kept, 294 MiB)."""
+        if st.step >= self.sc.T:
+            self.drop(ProtocolError(f"state past the run's last step: step {st.step}, the run ends at "
+                                    f"{self.sc.T - 1}"))
+            return
+        i = st.sender
+        self.held[(st.step, i)] = st
+        mine = [j for j in self._held_steps.get(i, ()) if (j, i) in self.held and j != st.step]
+        mine.append(st.step)
+        mine.sort()
+        for j in mine[:-self.HELD_STEPS]:
+            del self.held[(j, i)]
+        self._held_steps[i] = mine[-self.HELD_STEPS:]
+
     def hold_batch(self, bt: Batch) -> None:
         """Keep a batch for a later step (or a later registration): at most HELD_STEPS steps per
         group, the latest (so no sender can fill the server's memory)."""
@@ -786,7 +807,7 @@ class Broker:
                             have[i] = True
                             got += 1
                     elif st.step > k:
-                        self.held[(st.step, i)] = st
+                        self.hold_state(st)
                     else:
                         self.late += 1
             present = list(self.present)

@@ -49,6 +49,11 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
             f.update({k: tuple(v) if isinstance(v, list) else v for k, v in case.get("register", {}).items()})
             step = case.get("register_step", -1)
         q("register", keys.register(i), encode(Register(i, step, 1, time.time_ns(), **f)))
+    for j in range(case.get("future", 0)):  # agent 3's own key: states for steps past the run
+        x = ref.x[0, 3]
+        q("state", keys.state(3), encode(State(3, sc.T + j, 100 + j, time.time_ns(), x=tuple(x.tolist()),
+                                               contrib=tuple(st.contribution(members[3], x).reshape(-1).tolist()),
+                                               u_prev=(0.0, 0.0))))
     for k in range(sc.T):
         for i in range(sc.n):
             x = ref.x[k, i]
@@ -70,6 +75,7 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
     out["drop_reasons"] = b.drop_reasons
     out["global_failures"] = b.global_failures if hasattr(b, "global_failures") else None
     out["events"] = [e["kind"] for e in b.events]
+    out["held"] = len(b.held)
     for s in b.subs:
         s.undeclare()
 print(json.dumps(out))
@@ -190,3 +196,13 @@ def test_a_restarted_server_paces_from_where_it_resumes() -> None:
     got = json.loads(p.stdout.strip().splitlines()[-1])
     assert got["k0"] == 20 and got["steps"] == [20, 21], got
     assert got["first_deep_after_s"] < 5.0, got  # 10 s before; here at once (a tenth of that)
+
+
+def test_states_for_steps_past_the_run_are_refused_not_held() -> None:
+    """States ahead of the step being collected are held for it; for steps past the run they
+    were held for ever (300000 of them: 294 MiB, each step scanning them all). Now they are
+    refused (named), and at most two future steps per agent are held."""
+    got = _serve({"future": 3000})
+    assert got["status"] == "finished" and [s for s, _ in got["deeps"]] == [0, 1, 2, 3], got
+    assert got["held"] == 0, got
+    assert got["drop_reasons"] == {"state past the run's last step": 3000}, got
