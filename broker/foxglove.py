@@ -445,6 +445,7 @@ _CLOUD_FIELDS = [{"name": "x", "offset": 0, "type": _FLOAT32}, {"name": "y", "of
                  {"name": "z", "offset": 8, "type": _FLOAT32},
                  {"name": "rgba", "offset": 12, "type": _UINT32}]
 _CLOUD_DTYPE = np.dtype([("xyz", "<f4", (3,)), ("rgba", "<u4")])
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def pack_rgba(colors: ArrayLike) -> np.ndarray:
@@ -459,7 +460,8 @@ def point_cloud(timestamp_ns: int, frame_id: str, points: ArrayLike,
                 colors: ArrayLike | None = None, *, color: Color = SceneStyle.agent_color,
                 rgba: np.ndarray | None = None) -> dict[str, Any]:
     """A ``foxglove.PointCloud`` of every agent in one message (one entity whatever n is):
-    ``points`` (n, 2) or (n, 3) (z = 0 when 2-D; rows that are not finite are left out),
+    ``points`` (n, 2) or (n, 3) (z = 0 when 2-D; rows that are not finite, or not as float32,
+    are left out),
     packed as float32 x, y, z and a uint32 ``rgba`` field (:func:`pack_rgba`), ``colors``
     (n, 4) in [0, 1] per point, else ``color`` for all; or ``rgba``, the colors already packed
     (n,) (a caller that draws the same colors step after step packs them once). Vectorized: a
@@ -479,7 +481,7 @@ def point_cloud(timestamp_ns: int, frame_id: str, points: ArrayLike,
         packed = pack_rgba(given)
     else:
         packed = pack_rgba(color)  # one for all
-    keep = np.isfinite(pos).all(axis=1)
+    keep = (np.abs(pos) <= _F32_MAX).all(axis=1)  # NaN, infinities and beyond float32: left out
     if not keep.all():
         pos = pos[keep]
         packed = packed[keep] if packed.ndim else packed

@@ -19,6 +19,7 @@ components for d_x > 3 (:func:`position`); the plots carry the full vectors.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections import defaultdict
 from collections.abc import Mapping
@@ -187,6 +188,9 @@ def _who(sender: int) -> str:
     return {CLOUD: "cloud", SUPERVISOR: "supervisor"}.get(sender, f"agent/{sender}")
 
 
+MAX_AGENTS_UNSCENARIOED = 1 << 20
+"""Agents drawn by a recording without a scenario (ids 0.. this - 1): its tables grow with the
+ids seen, and a hostile id must not ask for terabytes."""
 TRAIL_PERIOD_S = 0.5
 """The trails (``/deepteams/trails``) are drawn again at most this often (wall time), and at a
 run's last step: a trail update is hundreds of points per agent trailed, the swarm's cloud one
@@ -229,6 +233,7 @@ class Derived:
         self._n_full = sc.n if sc is not None else 1 << 62  # a step this full: flush
         self.stage = 0  # stages 0..stage-1 have been costed
         self.cost = 0.0
+        self.cost_lost_at: int | None = None  # the first stage whose cost is not finite
         self._phases: list[Scenario] | None = None  # sc.for_phase(p) of each phase, made at the first cost
         self.style = scene_style(sc)
         self.trailed: set[int] = set(trail_agents(sc.n, sc.attacked_agents)) if sc is not None \
@@ -263,7 +268,10 @@ class Derived:
         if end > self._latest.shape[0]:
             if self.sc is not None:
                 raise ValueError(f"agents up to {end - 1}: the scenario has {self.sc.n}")
-            cap = max(end, 2 * self._latest.shape[0])
+            if end > MAX_AGENTS_UNSCENARIOED:  # an id of 2**40 asked for 16 TiB (MemoryError)
+                raise ValueError(f"agent {end - 1}: without a scenario, agents 0.."
+                                 f"{MAX_AGENTS_UNSCENARIOED - 1} are drawn")
+            cap = min(max(end, 2 * self._latest.shape[0]), MAX_AGENTS_UNSCENARIOED)
             grown = np.full((cap, self._d), np.nan)
             grown[:self._latest.shape[0]] = self._latest
             self._latest = grown
@@ -332,9 +340,12 @@ class Derived:
         if not count:
             return []
         sc = self.sc
+        if sc is not None and not 0 <= k < sc.T:
+            return []  # a step outside the run: recorded, not drawn (nor its trails)
         at: slice | np.ndarray  # where the rows go: a slice for a contiguous range (a batch)
+        drawn = sc.n if sc is not None else MAX_AGENTS_UNSCENARIOED  # ids 0..drawn - 1; others not
         if np.ndim(who) == 0:  # agents who .. who + count - 1; those outside the team are not drawn
-            lo, hi = max(int(who), 0), min(int(who) + count, sc.n) if sc is not None else int(who) + count
+            lo, hi = max(int(who), 0), min(int(who) + count, drawn)
             if lo >= hi:
                 return []
             if (lo, hi) != (who, who + count):
@@ -345,7 +356,7 @@ class Derived:
             at, first, end = slice(lo, hi), lo, hi
         else:
             ids = np.asarray(who, dtype=int)
-            ok = (ids >= 0) & (ids < sc.n) if sc is not None else ids >= 0  # others are not drawn
+            ok = (ids >= 0) & (ids < drawn)
             if not ok.all():
                 ids, x, u_prev = ids[ok], x[ok], u_prev[ok]
                 slack = slack[ok] if np.ndim(slack) else slack
@@ -534,8 +545,16 @@ class Derived:
                 break
             if self._phases is None:
                 self._phases = [sc.for_phase(p) for p in range(len(sc.phase_starts))]
-            c = stage_cost(sc, k, self.x[k], self.u[k], self._phases)
+            with np.errstate(over="ignore", invalid="ignore"):  # a state too large: not finite
+                c = stage_cost(sc, k, self.x[k], self.u[k], self._phases)
+            self.stage += 1
+            if self.cost_lost_at is not None:
+                continue
+            if not math.isfinite(c) or not math.isfinite(self.cost + c):
+                # States so large their cost overflows (finite, as decoded): the team cost is
+                # not a number from here on, and is not plotted (JSON has no infinity).
+                self.cost_lost_at = k
+                continue
             self.cost += c
             out.append({"step": k, "stage_cost": c, "team_cost_so_far": self.cost})
-            self.stage += 1
         return out

@@ -344,13 +344,22 @@ def _record(opts: RecorderOptions, conf: zenoh.Config, stop: threading.Event,
 REMOTE_JOURNALS_S = 30.0  # at most this long for the journals of other hosts (all of them)
 
 
-def _settle(rec: Recorder, inbox: queue.SimpleQueue) -> None:
-    """What the callbacks queued so far, handled (so that it counts as held)."""
-    while True:
-        try:
-            _handle(rec, inbox.get_nowait())
-        except queue.Empty:
-            return
+SETTLE_S = 10.0
+"""At most this long for what the callbacks queued at the end (a flood on the run's keys while
+the subscriptions are still there would hold the recorder, and its file and report, for as
+long as the flood lasts)."""
+
+
+def _settle(rec: Recorder, inbox: queue.SimpleQueue, within: float = SETTLE_S) -> None:
+    """What the callbacks queued so far, handled (so that it counts as held), for at most
+    ``within`` seconds."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        for _ in range(BURST):
+            try:
+                _handle(rec, inbox.get_nowait())
+            except queue.Empty:
+                return
 
 
 def from_remote_journals(rec: Recorder, session: zenoh.Session, timeout: float) -> dict:
@@ -371,7 +380,7 @@ def from_remote_journals(rec: Recorder, session: zenoh.Session, timeout: float) 
         for r in view.sent():
             if (r.key, r.seq) in unsure:
                 continue
-            if r.key.startswith(root) and not rec.seen.contains(r.key, r.body):
+            if r.key.startswith(root) and not _held(rec, r.key, r.seq, r.body):
                 rec.on_sample(time.time_ns(), r.key, r.body, True)
                 taken += 1
     return {"taken": taken, "journals": len(views), "cut": cut}
@@ -395,10 +404,20 @@ def from_journals(rec: Recorder, run_dir: Path) -> int:
         for r in view.sent():
             if (r.key, r.seq) in unsure:
                 continue
-            if r.key.startswith(root) and not rec.seen.contains(r.key, r.body):
+            if r.key.startswith(root) and not _held(rec, r.key, r.seq, r.body):
                 rec.on_sample(time.time_ns(), r.key, r.body, True)
                 taken += 1
     return taken
+
+
+def _held(rec: Recorder, key: str, seq: int, body: bytes) -> bool:
+    """Whether the recording has this journaled message already: by its identity and bytes (a
+    cached sample's, remembered to drop its copies) or by its key's sequence number (live
+    samples of publishers without a cache are not remembered: each comes once)."""
+    if rec.seen.contains(key, body):
+        return True
+    ch = rec.channels.get(key)
+    return ch is not None and seq in ch.seqs
 
 
 class _FaultWatch:

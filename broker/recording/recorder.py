@@ -130,6 +130,7 @@ class Recorder:
         self.liveliness = 0
         self.derived_written = 0
         self.derived_errors = 0
+        self._cost_lost_logged = False  # the log line saying the team cost stopped, once
         self._topics: set[str] = set()
         self._schemas: dict[str, tuple[str, Mapping[str, Any]]] = {}
         self._live_seq: dict[str, int] = defaultdict(int)
@@ -497,9 +498,20 @@ class Recorder:
                            f"no derived output for {key}: {exc}")
 
     def _write_made(self, made: list, t_ns: int, stamp: int) -> None:
+        """The derived messages a sample completes, each on its own: one that cannot be written
+        (a value JSON cannot hold) costs that one, not the scenes and plots after it."""
         for topic, message in made:
             name, schema = self._derived_schemas[topic]
-            self._write_derived(topic, name, schema, message, t_ns, stamp)
+            try:
+                self._write_derived(topic, name, schema, message, t_ns, stamp)
+            except (LogError, ValueError) as exc:
+                self._derive_failed(t_ns, topic, exc)
+        lost = self._derived.cost_lost_at
+        if lost is not None and not self._cost_lost_logged:
+            self._cost_lost_logged = True
+            self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder",
+                           f"the team cost is not finite from step {lost} on (states too large for "
+                           "it): not plotted from there")
 
     def flush_derived(self, t_ns: int) -> None:
         """Derive what the States queued so far complete (:meth:`.channels.Derived.flush`)."""

@@ -8,16 +8,28 @@ the code before (as noted)."""
 from __future__ import annotations
 
 import json
+import queue
+import threading
+import time
 from pathlib import Path
 
 from broker_procs import cloud_points, simulated_samples
 
 from deepteams.broker.recording import loop as rloop
-from deepteams.broker.recording.layout import SWARM_TOPIC
+from deepteams.broker.recording.layout import (
+    LOG_TOPIC,
+    PLOT_COST_TOPIC,
+    SCENE_TOPIC,
+    SWARM_TOPIC,
+    TRAILS_TOPIC,
+)
 from deepteams.broker.recording.opening import RecorderOptions, open_recording
-from deepteams.broker.recording.reader import read_messages
+from deepteams.broker.recording.reader import read_messages, read_metadata
+from deepteams.broker.replay import iter_raw
 from deepteams.common.model.scenario import load
-from deepteams.common.wire import Deep, Event, Keys, Report, State, encode
+from deepteams.common.runtime.journal import Journal
+from deepteams.common.runtime.rundir import RunDir
+from deepteams.common.wire import Deep, Event, Keys, Report, State, decode, encode
 
 KEYS = Keys("probe")
 
@@ -26,10 +38,20 @@ def _scenario(n: int = 4, T: int = 3):
     return load("example1-constrained", overrides={"team.n": n, "team.T": T})
 
 
+def _open(path: Path, sc):
+    if sc is None:  # `deepteams record` without --scenario
+        return open_recording(RecorderOptions(run=KEYS.run, connect=[], out=path, faults=False))
+    return open_recording(RecorderOptions(run=KEYS.run, connect=[], out=path, scenario_text=sc.source,
+                                          scenario_name=sc.name, overrides={"team.n": sc.n, "team.T": sc.T},
+                                          faults=False))
+
+
+def _count(path: Path, *topics: str) -> dict[str, int]:
+    return {t: sum(1 for _ in read_messages(path, topics=[t])) for t in topics}
+
+
 def _record(path: Path, sc, items: list[tuple], tokens: tuple[str, ...] = ()) -> dict:
-    opts = RecorderOptions(run=KEYS.run, connect=[], out=path, scenario_text=sc.source,
-                           scenario_name=sc.name, overrides={"team.n": sc.n, "team.T": sc.T}, faults=False)
-    rec = open_recording(opts)
+    rec = _open(path, sc)
     for key in tokens:
         rec.on_liveliness(1_600_000_000_000_000_000, key, True)
     rloop.feed(rec, items)
@@ -90,3 +112,134 @@ def test_another_message_type_on_a_key_is_malformed_not_written_under_its_schema
     assert by_topic[KEYS.alive(2)] == ("deepteams.Liveliness", {"key": KEYS.alive(2), "alive": True})
     raw = [m.message for m in read_messages(tmp_path / "t.mcap", topics=["raw/" + extra])]
     assert len(raw) == 2  # both kept, as they came
+
+
+def _deeps_first(samples: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+    """Each step's Deep before the step's States (another path through the router): the States
+    then complete the step's scene and its cost."""
+    out, states = [], []
+    for key, payload in samples:
+        if key.endswith("/state"):
+            states.append((key, payload))
+        elif key == KEYS.deep:
+            out += [(key, payload)] + states
+            states = []
+        else:
+            out.append((key, payload))
+    return out + states
+
+
+def test_one_state_too_large_for_the_cost_costs_the_cost_plot_not_the_scenes(tmp_path: Path) -> None:
+    """Agent 0's State of step 1 at 1e200 (finite, as decoded): its cost overflowed, the team
+    cost stayed infinite, and every later step's cost message failed and took the step's scene
+    and cloud with it (8 steps: 2 scenes of 8). Now the scenes are all drawn, the team cost is
+    plotted up to that step and the log says so once."""
+    sc = _scenario(4, 8)
+    _, samples = simulated_samples(sc, KEYS)
+    hostile = []
+    for key, payload in _deeps_first(samples):
+        m = decode(payload)
+        if key == KEYS.state(0) and m.step == 1:
+            payload = encode(State(0, 1, m.seq, m.stamp_ns, x=(1e200, 1e200), contrib=(1e200, 1e200),
+                                   u_prev=m.u_prev))
+        hostile.append((key, payload))
+    genuine = _record(tmp_path / "genuine.mcap", sc, _items(_deeps_first(samples)))
+    report = _record(tmp_path / "huge.mcap", sc, _items(hostile))
+    want = _count(tmp_path / "genuine.mcap", SCENE_TOPIC, SWARM_TOPIC, PLOT_COST_TOPIC)
+    got = _count(tmp_path / "huge.mcap", SCENE_TOPIC, SWARM_TOPIC, PLOT_COST_TOPIC)
+    assert want == {SCENE_TOPIC: 8, SWARM_TOPIC: 8, PLOT_COST_TOPIC: 8} and genuine["complete"]
+    assert got[SCENE_TOPIC] == got[SWARM_TOPIC] == 8 and got[PLOT_COST_TOPIC] == 1, got
+    assert report["totals"]["derived_errors"] == 0 and report["complete"], report["totals"]
+    lines = [m.message["message"] for m in read_messages(tmp_path / "huge.mcap", topics=[LOG_TOPIC])]
+    assert sum("team cost is not finite from step 1" in line for line in lines) == 1, lines
+
+
+def test_a_state_for_a_step_outside_the_run_is_recorded_not_drawn(tmp_path: Path) -> None:
+    """A State of step 10**9 updated the agent's latest state and its trail (at 555, 555)."""
+    sc = _scenario(4, 6)
+    _, samples = simulated_samples(sc, KEYS)
+    j = next(j for j, (key, _) in enumerate(samples) if key == KEYS.deep)
+    far = (KEYS.state(0), encode(State(0, 10**9, 99, 5, x=(555.0, 555.0), contrib=(555.0, 555.0),
+                                       u_prev=(0.0, 0.0))))
+    report = _record(tmp_path / "far.mcap", sc, _items(samples[:j] + [far] + samples[j:]))
+    assert report["channels"][KEYS.state(0)]["written"] == sc.T + 1  # recorded
+    drawn = []
+    for m in read_messages(tmp_path / "far.mcap", topics=[TRAILS_TOPIC, SWARM_TOPIC]):
+        if m.topic == SWARM_TOPIC:
+            drawn.append(cloud_points(m.message)["xyz"][0].tolist()[:2])
+        else:
+            trail = next(e for e in m.message["entities"] if e["id"] == "trail/0")
+            drawn += [[p["x"], p["y"]] for line in trail["lines"] for p in line["points"]]
+    assert drawn and [555.0, 555.0] not in drawn
+
+
+def test_without_a_scenario_a_huge_agent_id_is_not_drawn_and_the_file_is_finished(tmp_path: Path) -> None:
+    """Without --scenario the recorder's tables grow with the ids seen: agent 2**40 asked for
+    16 TiB, and the MemoryError ended the recorder (its report never written)."""
+    big = 2**40
+    items = _items([(KEYS.state(big), encode(State(big, 0, 1, 5, x=(1.0, 2.0), contrib=(1.0, 2.0),
+                                                   u_prev=(0.0, 0.0)))),
+                    (KEYS.state(3), encode(State(3, 0, 1, 6, x=(0.5, 0.5), contrib=(0.5, 0.5),
+                                                 u_prev=(0.0, 0.0)))),
+                    (KEYS.deep, encode(Deep(-1, 0, 1, 7, xbar=(0.1, 0.2), X=(0.1, 0.2), s=(0.0, 0.0),
+                                            live=2)))])
+    report = _record(tmp_path / "big.mcap", None, items)
+    assert report["totals"]["written"] == 3
+    assert "deepteams.recorder" in read_metadata(tmp_path / "big.mcap")  # the report, in the file
+    clouds = [cloud_points(m.message) for m in read_messages(tmp_path / "big.mcap", topics=[SWARM_TOPIC])]
+    assert clouds and clouds[-1]["xyz"][3].tolist()[:2] == [0.5, 0.5]  # the others still drawn
+
+
+def test_journals_with_publisher_caches_off_add_only_what_is_missing(tmp_path: Path) -> None:
+    """With caches off (DEEPTEAMS_PUBLISHER_CACHE=0) live samples are not remembered, so at an
+    incomplete end the journals' every record looked missing: 25 written of 24 received + 1
+    missing became 49, each message twice."""
+    sc = _scenario(4, 3)
+    _, samples = simulated_samples(sc, KEYS)
+    journals: dict[int, Journal] = {}
+    for key, payload in samples:  # what each sender journals as it puts
+        m = decode(payload)
+        if m.sender not in journals:
+            journals[m.sender] = Journal(RunDir(tmp_path).state / f"p{m.sender}.jnl", KEYS.run)
+        journals[m.sender].sent(key, m.seq, payload)
+    for j in journals.values():
+        j.close()
+    lost = KEYS.report(3)  # agent 3's Report never came (killed at the very end)
+    rec = _open(tmp_path / "run.mcap", sc)
+    rloop.feed(rec, _items([(k, p) for k, p in samples if k != lost]))
+    taken = rloop.from_journals(rec, tmp_path)
+    report = rec.finish()
+    assert taken == 1 and report["complete"], (taken, report["totals"])
+    raw = [s.payload for s in iter_raw(tmp_path / "run.mcap", dedup=False) if s.payload is not None]
+    assert len(raw) == len(set(raw)) == len(samples)
+
+
+def test_the_end_of_a_recording_is_not_held_by_a_flood(tmp_path: Path) -> None:
+    """At the end the recorder takes what its callbacks queued, its subscriptions still there:
+    a flood on the run's keys held it (and its file and report) for as long as the flood lasted
+    (19.5 s for an 8 s one). Now that takes at most its bound, here 0.5 s, flood or not."""
+    rec = _open(tmp_path / "flood.mcap", _scenario())
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    junk = ("sample", 10**18, "deepteams/probe/agent/3/x", b"\xc1", False)
+    done, flooding = threading.Event(), threading.Event()
+
+    def flood() -> None:  # as callbacks would queue a publisher's junk, for at most 30 s
+        flooding.set()
+        end = time.monotonic() + 30.0
+        while not done.is_set() and time.monotonic() < end:
+            for _ in range(2000):
+                inbox.put(junk)
+            time.sleep(0.001)
+        flooding.clear()
+
+    t = threading.Thread(target=flood)
+    t.start()
+    try:
+        assert flooding.wait(10.0)
+        rloop._settle(rec, inbox, within=0.5)
+        still = flooding.is_set()  # returned while the flood went on
+    finally:
+        done.set()
+        t.join()
+    assert still
+    rec.finish()

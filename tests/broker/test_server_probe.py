@@ -51,9 +51,9 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
         q("register", keys.register(i), encode(Register(i, step, 1, time.time_ns(), **f)))
     for j in range(case.get("future", 0)):  # agent 3's own key: states for steps past the run
         x = ref.x[0, 3]
+        c = st.contribution(members[3], x).reshape(-1)
         q("state", keys.state(3), encode(State(3, sc.T + j, 100 + j, time.time_ns(), x=tuple(x.tolist()),
-                                               contrib=tuple(st.contribution(members[3], x).reshape(-1).tolist()),
-                                               u_prev=(0.0, 0.0))))
+                                               contrib=tuple(c.tolist()), u_prev=(0.0, 0.0))))
     for k in range(sc.T):
         for i in range(sc.n):
             x = ref.x[k, i]
