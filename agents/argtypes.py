@@ -16,7 +16,7 @@ import math
 from collections.abc import Callable
 
 __all__ = ["seconds", "seconds_or_zero", "positive", "probability", "count", "port", "run_id",
-           "add_zenoh_config"]
+           "endpoint", "add_zenoh_config"]
 
 
 def _number(text: str, what: str) -> float:
@@ -78,6 +78,17 @@ def port(text: str) -> int:
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"expected a port in 0..65535 (0: a free one), found {text!r}")
     return value
+
+
+def endpoint(text: str) -> str:
+    """A Zenoh endpoint, PROTOCOL/ADDRESS (tcp/HOST:PORT with a port in 0..65535)."""
+    from deepteams.common.errors import ConfigError
+    from deepteams.common.security.acl import endpoint_form
+
+    try:
+        return endpoint_form(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
 
 
 def run_id(text: str) -> str:

@@ -11,6 +11,7 @@ from pathlib import Path
 from deepteams.agents.argtypes import (
     add_zenoh_config,
     count,
+    endpoint,
     port,
     positive,
     probability,
@@ -298,7 +299,7 @@ def add_all(sub) -> None:
                    help="output folder (default logs/<run id>)")
     p.add_argument("--run", type=run_id, help="run id: the Zenoh keys live under deepteams/<run>/ "
                                  "(default: a fresh one)")
-    p.add_argument("--listen", metavar="ENDPOINT",
+    p.add_argument("--listen", type=endpoint, metavar="ENDPOINT",
                    help="the cloud server's Zenoh endpoint (default: a free loopback TCP port)")
     p.add_argument("--step-timeout", type=seconds, default=None, metavar="S",
                    help="seconds the server waits for a step's states before using stragglers' "
@@ -399,11 +400,11 @@ def add_all(sub) -> None:
                         "the run's consensus options below, the same as every host's)")
     _consensus_args(p, "with --mode consensus: the run's graph and rounds, the same on every host")
     p.add_argument("--run", type=run_id, required=True, help="run id shared by the broker and its agents")
-    p.add_argument("--listen", metavar="ENDPOINT",
+    p.add_argument("--listen", type=endpoint, metavar="ENDPOINT",
                    help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT}, with --certs "
                         "its tls/ twin; use tls/0.0.0.0:PORT with --certs to accept other "
                         "machines)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+    p.add_argument("--connect", action="append", type=endpoint, metavar="ENDPOINT",
                    help="connect to an external Zenoh router instead of being one")
     p.add_argument("--step-timeout", type=seconds, default=None, metavar="S",
                    help="seconds the server waits for a step's states before using stragglers' "
@@ -454,7 +455,7 @@ def add_all(sub) -> None:
                         "as the broker's), every link through its router at --connect")
     _consensus_args(p, "with --mode consensus: the run's graph and rounds, the same as the broker's")
     p.add_argument("--run", type=run_id, required=True, help="run id shared with the broker")
-    p.add_argument("--connect", metavar="ENDPOINT",
+    p.add_argument("--connect", type=endpoint, metavar="ENDPOINT",
                    help=f"the broker's Zenoh endpoint, tcp/HOST:PORT or with --certs tls/HOST:PORT "
                         f"(default {DEFAULT_ENDPOINT}, or its tls/ twin)")
     p.add_argument("--method", choices=("decomposed", "paper"), default="decomposed",

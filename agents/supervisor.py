@@ -62,7 +62,7 @@ from deepteams.agents.processes import (
     wait_ready,
 )
 from deepteams.agents.summary import hung_faults, summarize
-from deepteams.common.errors import ConfigError, ProtocolError
+from deepteams.common.errors import ConfigError, GraphError, ProtocolError
 from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.rundir import RunDir
@@ -96,6 +96,20 @@ def on_loss_policy(opts: RunOptions, structure: TeamStructure) -> bool:
             structure.check_team(0, ())  # says which kinds can
         return False  # the default for a kind that cannot: fail, as --on-loss fail
     return True
+
+
+_TOPOLOGY_FLAGS = {"radius=...": "--radius R", "k=...": "--knn K", "p=...": "--p P",
+                   "edges=...": "--edges FILE"}
+
+
+def topology_hint(message: str) -> str:
+    """A graph's error in the command line's words: "needs radius=...; pass it to build()" ->
+    "needs --radius R"."""
+    for param, flag in _TOPOLOGY_FLAGS.items():
+        if f"needs {param}" in message:
+            return message.split(f"needs {param}")[0] + f"needs {flag}"
+    return message
+
 
 def supervise(opts: RunOptions) -> dict:
     """Run the scenario over real processes; return the summary (also written to RUN_DIR)."""
@@ -131,7 +145,6 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
                run_dir: RunDir) -> dict:
     from deepteams.agents.agent import AgentOptions, run_agent
     from deepteams.broker.server import BrokerOptions, serve
-    run_dir.clear_state()  # an earlier run's journals (a new run in an old --out)
     secure = opts.secure or opts.certs is not None
     t_certs = time.monotonic()
     if secure:
@@ -145,6 +158,20 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
         certs = None
         connect = endpoint
     certs_s = time.monotonic() - t_certs
+    topology = None
+    if opts.mode == "consensus":
+        from deepteams.consensus.protocol import build_topology
+
+        if opts.consensus is None:
+            raise ConfigError("--topology", "consensus mode needs a topology and rounds")
+        try:
+            topology = build_topology(opts.consensus, sc.n, sc.x0, seed=sc.seed)
+        except GraphError as exc:  # a parameter missing, or a graph that does not connect the team
+            raise ConfigError("--topology", topology_hint(str(exc))) from None
+    nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
+    # Every option checked: only now an earlier run's journals go (a new run in an old --out;
+    # a refused command must not take the record of a killed run with it).
+    run_dir.clear_state()
     templates = structure.templates(opts.method)  # the QP matrices, built once before forking
     t0 = time.time()
     t0m = time.monotonic()
@@ -158,20 +185,12 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
         interrupted["signal"] = interrupted["signal"] or signal.Signals(signum).name
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    topology = None
-    if opts.mode == "consensus":
-        from deepteams.consensus.protocol import build_topology
-
-        if opts.consensus is None:
-            raise ConfigError("--topology", "consensus mode needs a topology and rounds")
-        topology = build_topology(opts.consensus, sc.n, sc.x0, seed=sc.seed)
     r_fd, w_fd = os.pipe()
     failure = None
     bar = None
     recorder: list[int] = []
     faults = Faults(out, opts.restarts, run)
     faults.journal.flush()  # its start record: the pid a second run in this directory is told
-    nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
     # The run's processes and how to restart them; their exits go to the fault kinds'
     # handlers (agents/fault_kinds.py).
     sup = Supervised(structure, out, faults, nemesis, children, removable, consensus=opts.mode == "consensus",

@@ -10,7 +10,15 @@ import argparse
 import json
 from pathlib import Path
 
-from deepteams.agents.argtypes import add_zenoh_config, port, positive, run_id, seconds, seconds_or_zero
+from deepteams.agents.argtypes import (
+    add_zenoh_config,
+    endpoint,
+    port,
+    positive,
+    run_id,
+    seconds,
+    seconds_or_zero,
+)
 from deepteams.common.errors import ConfigError
 
 __all__ = ["add_log_commands"]
@@ -170,7 +178,7 @@ def add_log_commands(sub) -> None:
                     "channels. Ctrl-C (or SIGTERM) finishes the file after the senders' last "
                     "messages are in.",
     )
-    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+    p.add_argument("--connect", action="append", required=True, type=endpoint, metavar="ENDPOINT",
                    help="Zenoh router endpoint of the run, tcp/HOST:PORT (repeatable)")
     p.add_argument("--run", type=run_id, required=True, help="run id: records the keys deepteams/RUN/**")
     p.add_argument("--out", required=True, type=Path, metavar="FILE.mcap", help="the MCAP file to write")
@@ -180,7 +188,7 @@ def add_log_commands(sub) -> None:
     p.add_argument("--steps", type=int, help="the run's --steps override of the scenario")
     p.add_argument("--mode", choices=("client", "peer", "router"), default="client",
                    help="Zenoh mode of the recorder (default client)")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+    p.add_argument("--listen", action="append", type=endpoint, metavar="ENDPOINT",
                    help="endpoints to listen on (peer or router mode)")
     p.add_argument("--wait", type=seconds_or_zero, default=0.0, metavar="S",
                    help="keep trying to reach the router for S seconds, every 10-50 ms (default 0: "
@@ -216,10 +224,11 @@ def add_log_commands(sub) -> None:
     p.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
     p.add_argument("--topics", metavar="PATTERN",
                    help="replay only keys matching this glob, e.g. 'deepteams/*/cloud/*'")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+    p.add_argument("--connect", action="append", type=endpoint, metavar="ENDPOINT",
                    help="router endpoint to publish to (repeatable); without it the replay is a "
                         f"router listening on --listen (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--listen", metavar="ENDPOINT", help="endpoint to listen on without --connect")
+    p.add_argument("--listen", type=endpoint, metavar="ENDPOINT",
+                   help="endpoint to listen on without --connect")
     p.add_argument("--delay", type=seconds_or_zero, default=0.0, metavar="S",
                    help="wait S seconds before the first message (let subscribers connect)")
     p.add_argument("--no-liveliness", action="store_true",

@@ -183,6 +183,7 @@ def tls_endpoint(endpoint: str, option: str = "--listen", *, strict: bool = Fals
     proto, sep, rest = endpoint.partition("/")
     if not sep or not rest or ":" not in rest:
         raise ConfigError(option, f"expected tls/HOST:PORT, found {endpoint!r}")
+    endpoint_form(endpoint, option)
     if proto == "tls":
         return endpoint
     if proto == "tcp" and not strict:
@@ -445,8 +446,30 @@ def secure_config(conf: Any, certs_dir: str | Path, role: str,
     return conf
 
 
+_HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")  # protocols whose address is HOST:PORT
+
+
+def endpoint_form(endpoint: str, option: str = "--listen") -> str:
+    """ConfigError naming ``option`` unless ``endpoint`` has Zenoh's form PROTOCOL/ADDRESS (and a
+    port in 0..65535 where the address is HOST:PORT): checked before any process starts, where
+    Zenoh's own error came from a child, after the run directory was taken."""
+    proto, sep, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if not (sep and address and proto and proto.replace("-", "").isalnum()):
+        raise ConfigError(option, f"expected an endpoint PROTOCOL/ADDRESS such as tcp/127.0.0.1:7447, "
+                                  f"found {endpoint!r}")
+    if proto in _HOST_PORT:
+        host, colon, port = address.rpartition(":")
+        if not (colon and host and port.isdigit() and int(port) <= 65535):
+            raise ConfigError(option, f"expected {proto}/HOST:PORT with a port in 0..65535, "
+                                      f"found {endpoint!r}")
+    return endpoint
+
+
 def plain_endpoint(endpoint: str, option: str = "--listen") -> str:
-    """ConfigError naming ``option`` when a run without certificates is given a ``tls/`` endpoint."""
+    """ConfigError naming ``option`` when a run without certificates is given a ``tls/`` endpoint,
+    or anything not of an endpoint's form (:func:`endpoint_form`)."""
+    endpoint_form(endpoint, option)
     if endpoint.startswith("tls/"):
         raise ConfigError(option, f"{endpoint!r} is a TLS endpoint: give --certs DIR (or run "
                                   "with --secure) to use it")

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from tests_agents_procs import Forked, Launched, run_json, wait_for
+from tests_agents_procs import Forked, Launched, cli, run_json, wait_for
 
 from deepteams.broker.analysis import analyze
 from deepteams.common.runtime.rundir import RunDir
@@ -95,3 +95,22 @@ def test_a_run_id_that_is_not_one_word_is_refused_before_anything_is_created(run
         launched.close()
     assert code == 2 and "--run" in err and "Traceback" not in err, err
     assert [p.name for p in tmp_path.rglob("*")] == ["here"]  # nothing made, here or above
+
+
+@pytest.mark.parametrize("bad", [["--nemesis", "bogus"], ["--nemesis", "kill-agent=7@2"], ["--listen", "foo"],
+                                 ["--mode", "consensus", "--topology", "geometric", "--rounds", "3"]],
+                         ids=["nemesis", "nemesis-agent", "listen", "topology"])
+def test_a_refused_command_leaves_an_earlier_runs_journals(tmp_path: Path, bad: list[str]) -> None:
+    """A run in an old --out clears the earlier run's journals, which for a run killed with
+    SIGKILL are its only record. That happened before the endpoint, topology and nemesis were
+    checked: a command refused for a typo (exit 2) took the killed run's journals with it."""
+    summary = run_json("run", "example1-constrained", "--n", "4", "--steps", "5", "--no-record",
+                       "--out", str(tmp_path))
+    assert summary["status"] == "finished"
+    (tmp_path / "summary.json").unlink()  # as a run killed with SIGKILL leaves it
+    before = {p.name: p.read_bytes() for p in RunDir(tmp_path).journals()}
+    assert len(before) >= 5, sorted(before)
+    p = cli("run", "example1-constrained", "--n", "4", "--steps", "5", "--no-record",
+            "--out", str(tmp_path), *bad)
+    assert p.returncode in (1, 2) and "Traceback" not in p.stderr, p.stderr
+    assert {p.name: p.read_bytes() for p in RunDir(tmp_path).journals()} == before
