@@ -196,9 +196,27 @@ def _default_endpoint(given: str | None, certs: Path | None) -> str:
     return tls_endpoint(DEFAULT_ENDPOINT) if certs is not None else DEFAULT_ENDPOINT
 
 
+def _not_finished(out: Path | None) -> None:
+    """ConfigError unless ``out`` is new or holds a run that did not finish: a server there
+    resumes an interrupted run from its journal, but would replace a finished run's outputs."""
+    from deepteams.common.errors import ConfigError
+    from deepteams.common.runtime.rundir import RunDir
+
+    if out is None or not RunDir(out).summary.exists():
+        return
+    try:
+        done = json.loads(RunDir(out).summary.read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(done, dict) and done.get("status") == "finished":
+        raise ConfigError("--out", f"{out} holds a finished run ({done.get('run', '?')}): its summary, "
+                                   "trajectory and journals would be replaced; choose another --out")
+
+
 def cmd_broker(args: argparse.Namespace) -> int:
     from deepteams.broker.server import BrokerOptions, serve
 
+    _not_finished(args.out)
     sc = _load(args)
     if args.mode == "consensus":
         from deepteams.broker.collector import CollectorOptions, collect
@@ -213,7 +231,7 @@ def cmd_broker(args: argparse.Namespace) -> int:
         connect=args.connect or [], step_timeout=run_step_timeout(args.step_timeout, sc.n),
         register_timeout=args.register_timeout, period=args.period, out=args.out,
         certs=args.certs, outputs=args.out is not None, method=args.method,
-        global_solver=args.global_solver, groups=_groups(args, sc.n),
+        global_solver=args.global_solver, groups=_groups(args, sc.n), say_failure=True,
     ))
 
 

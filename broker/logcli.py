@@ -37,6 +37,22 @@ def _existing(path: Path) -> Path:
     return path
 
 
+def _new_file(path: Path, overwrite: bool, option: str = "--out") -> Path:
+    """Where a command writes a file: ConfigError (exit 2) naming ``option`` if it is a
+    directory, lies under a file, or exists without ``--overwrite``; its folder made."""
+    if path.is_dir():
+        raise ConfigError(option, f"{path} is a directory; give a file's path")
+    if path.exists() and not overwrite:
+        raise ConfigError(option, f"{path} exists; pass --overwrite to replace it")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(option, f"{parent} is a file, not a folder to write {path.name} in")
+            break
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def _recording(path: Path) -> Path:
     """A recording file, or a run directory holding its segments."""
     if path.is_dir():
@@ -48,6 +64,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from deepteams.broker.recording.loop import record
     from deepteams.broker.recording.opening import RecorderOptions
 
+    _new_file(Path(args.out), args.overwrite)
     text, name, overrides = "", "scenario", {}
     if args.scenario:
         from deepteams.common.model.scenario import load
@@ -160,7 +177,9 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 def cmd_log_recover(args: argparse.Namespace) -> int:
     from deepteams.broker.recording.recover import recover
 
-    report = recover(_existing(args.file), args.out)
+    src = _existing(args.file)
+    out = src.with_name(f"{src.stem}.recovered.mcap") if args.out is None else args.out
+    report = recover(src, _new_file(out, args.overwrite))
     print(report)
     return 1 if report.chunks_discarded or report.messages_orphaned else 0
 
@@ -267,4 +286,5 @@ def add_log_commands(sub) -> None:
     r.add_argument("file", type=Path, metavar="FILE", help="the unfinished MCAP file")
     r.add_argument("--out", type=Path, metavar="OUT",
                    help="where to write (default FILE's stem + .recovered.mcap)")
+    r.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     r.set_defaults(func=cmd_log_recover)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -104,6 +105,7 @@ class BrokerOptions:
     outputs: bool = False  # also write out/summary.json and out/trajectory.npz (deepteams broker)
     report_wait: float = 3.0  # outputs: seconds to wait for the agents' closing Reports
     hold_s: float = 0.0  # > 0: after the run, keep the router open until SIGTERM (at most this long)
+    say_failure: bool = False  # print why the run failed on stderr (deepteams broker: no one else does)
     method: str = "decomposed"  # the agents' gauge, for the global solution
     global_solver: str = "server"  # "server": solve the global problem once per step; "agents": they do
     groups: list[tuple[int, int]] = field(default_factory=list)  # batched groups (a, b): the ACL's identities
@@ -951,6 +953,8 @@ def serve(opts: BrokerOptions) -> int:
             summary["error"] = str(exc)
             stop_reason = f"failed: {exc}"
             code = 1
+            if opts.say_failure:
+                print(f"deepteams broker: the run failed: {exc}", file=sys.stderr, flush=True)
         stop_key = broker.keys.ctl("stop")
         if not (opts.predicted and stop_reason == "finished"):
             broker.out.put(stop_key, Control(CLOUD, -1, broker.out.next_seq(stop_key),

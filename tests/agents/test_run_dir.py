@@ -114,3 +114,17 @@ def test_a_refused_command_leaves_an_earlier_runs_journals(tmp_path: Path, bad: 
             "--out", str(tmp_path), *bad)
     assert p.returncode in (1, 2) and "Traceback" not in p.stderr, p.stderr
     assert {p.name: p.read_bytes() for p in RunDir(tmp_path).journals()} == before
+
+
+def test_a_broker_keeps_a_finished_runs_outputs_and_says_why_it_failed(tmp_path: Path) -> None:
+    """`deepteams broker --out` of a finished run replaced its summary, trajectory and server
+    journal with an empty "failed" result; and a broker whose run failed exited 1 saying
+    nothing (the reason only in summary.json)."""
+    done = tmp_path / "done"
+    run_json("run", "example1", "--n", "3", "--steps", "3", "--no-record", "--out", str(done))
+    kept = {p.name: p.read_bytes() for p in done.iterdir() if p.is_file()}
+    p = cli("broker", "example1", "--run", "rb", "--out", str(done), "--register-timeout", "1")
+    assert p.returncode == 2 and "finished run" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert {q.name: q.read_bytes() for q in done.iterdir() if q.is_file()} == kept
+    p = cli("broker", "example1", "--run", "rb", "--out", str(tmp_path / "new"), "--register-timeout", "1")
+    assert p.returncode == 1 and "registration timed out" in p.stderr, p.stderr

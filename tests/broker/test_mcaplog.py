@@ -444,3 +444,29 @@ def test_command_line_recover(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     kept = [m.sequence for m in read_messages(tmp_path / "fixed.mcap")]
     assert 0 < len(kept) < 50 and kept == list(range(len(kept)))
     assert main(["log", "recover", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_recover_and_record_do_not_replace_a_file_unless_asked(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """`log recover t.mcap --out good.mcap` replaced the complete recording good.mcap with the
+    truncated one's recovery (exit 0), as it did any file; a second recover replaced the first
+    one's output. Now the file is kept and the command refused (exit 2) without --overwrite."""
+    good, cut = tmp_path / "good.mcap", tmp_path / "t.mcap"
+    write_states(good, 50, chunk_size=512)
+    data = good.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    assert main(["log", "recover", str(cut), "--out", str(good)]) == 2
+    assert "--overwrite" in capsys.readouterr().err and good.read_bytes() == data
+    assert main(["log", "recover", str(cut)]) == 0  # t.recovered.mcap
+    first = (tmp_path / "t.recovered.mcap").read_bytes()
+    assert main(["log", "recover", str(cut)]) == 2 and (tmp_path / "t.recovered.mcap").read_bytes() == first
+    assert main(["log", "recover", str(cut), "--out", str(good), "--overwrite"]) == 0
+    assert good.read_bytes() != data
+    (tmp_path / "file").write_text("x")
+    for out in (tmp_path, tmp_path / "file" / "r.mcap"):  # a folder; a path under a file
+        assert main(["log", "recover", str(cut), "--out", str(out)]) == 2
+        assert main(["record", "--run", "r", "--connect", "tcp/127.0.0.1:1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "is a directory" in err and "is a file" in err
+    assert main(["record", "--run", "r", "--connect", "tcp/127.0.0.1:1", "--out", str(good)]) == 2
+    assert "--overwrite" in capsys.readouterr().err  # not the writer's "overwrite=True"
