@@ -263,6 +263,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DeepTeamsError as exc:
         print(f"deepteams {args.command}: {exc}", file=sys.stderr)
         return 1
+    except (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError) as exc:
+        # A path the command cannot use (an --out under a file, a folder where a file goes, no
+        # write permission): the path and why, not a traceback.
+        where = exc.filename if exc.filename is not None else "a path"
+        print(f"deepteams {args.command}: cannot use {where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"deepteams {args.command}: interrupted", file=sys.stderr)
         return 130

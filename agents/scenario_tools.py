@@ -28,6 +28,7 @@ from typing import Any
 
 from deepteams.common.errors import ConfigError
 from deepteams.common.model.scenario import Scenario, builtin_names, from_dict
+from deepteams.common.structures import structure_of
 
 __all__ = ["builtin_text", "describe", "builtins", "did_you_mean", "explain", "flag_overrides",
            "load_args", "load_scenario", "problems", "parse_overrides", "scenario_help", "to_toml"]
@@ -309,9 +310,11 @@ def problems(name_or_path: str | Path, overrides: Mapping[str, Any] | None = Non
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         try:
-            text = p.read_text()
+            text = p.read_text(encoding="utf-8")
         except OSError as exc:
             return [ConfigError("<file>", f"cannot read {p}: {exc.strerror}")]
+        except UnicodeDecodeError:
+            return [ConfigError("<file>", f"{p} is not a scenario (a TOML text file): it is not UTF-8 text")]
         name = p.stem
     else:
         text, name = builtin_text(str(name_or_path)), str(name_or_path)
@@ -331,7 +334,10 @@ def problems(name_or_path: str | Path, overrides: Mapping[str, Any] | None = Non
     removed: set[str] = set()
     for _ in range(limit):
         try:
-            from_dict(copy.deepcopy(data), name=name)
+            sc = from_dict(copy.deepcopy(data), name=name)
+            # What solve and run check next, building the team's structure (populations that
+            # overlap or leave agents out, factors of 0, ...): valid only if that passes too.
+            structure_of(sc)
             break
         except ConfigError as exc:
             if exc.field in removed:  # a required key we took out: reported already

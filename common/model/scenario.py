@@ -229,7 +229,10 @@ def _sample_states(spec: Any, field_name: str, n: int, d: int, rng: np.random.Ge
                 raise ConfigError(f"{field_name}.normal.std", "must be >= 0")
             return mean + std * rng.standard_normal((n, d))
         raise ConfigError(f"{field_name}.{kind}", "unknown sampler; use uniform or normal")
-    arr = np.array(spec, dtype=float) if isinstance(spec, list) else None
+    try:
+        arr = np.array(spec, dtype=float) if isinstance(spec, list) else None
+    except (TypeError, ValueError):  # ragged rows, or not numbers
+        raise ConfigError(field_name, f"expected a list of {n} vectors of {d} numbers") from None
     if arr is None:
         raise ConfigError(field_name, f"expected a list of {n} vectors or a sampling table")
     if arr.shape != (n, d):
@@ -318,7 +321,10 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
     )
     if "s" not in cost:
         raise ConfigError("cost.s", "required: one vector, or T vectors")
-    s_raw = np.array(cost["s"], dtype=float)
+    try:
+        s_raw = np.array(cost["s"], dtype=float)
+    except (TypeError, ValueError):  # a string, a table, ragged rows
+        raise ConfigError("cost.s", f"expected one vector of {d_x} numbers, or T vectors") from None
     if s_raw.shape == (d_x,):
         s = np.tile(s_raw, (T, 1))
     elif s_raw.shape == (T, d_x):
@@ -512,9 +518,12 @@ def load(path_or_name: str | Path, *, overrides: dict[str, Any] | None = None) -
     p = Path(path_or_name)
     if p.suffix == ".toml" or p.exists():
         try:
-            text = p.read_text()
+            text = p.read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from exc
+        except UnicodeDecodeError:
+            raise ConfigError("<file>", f"{p} is not a scenario (a TOML text file): it is not "
+                                        "UTF-8 text") from None
         return load_text(text, name=p.stem, overrides=overrides)
     name = str(path_or_name)
     res = resources.files("deepteams.scenarios") / f"{name}.toml"

@@ -18,6 +18,7 @@ deepteams.common.errors.ConfigError: features.cohesive.wieght: unknown key; allo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -130,6 +131,8 @@ def _graph(spec: Any, where: str, n: int) -> Graph:
             raise ConfigError(f"{where}[{e}]", f"expected [i, j] or [i, j, weight], ids in 0..{n - 1}")
         if item[0] == item[1]:
             raise ConfigError(f"{where}[{e}]", "self-loops are not edges")
+        if len(item) == 3 and not math.isfinite(item[2]):
+            raise ConfigError(f"{where}[{e}]", f"the weight must be a finite number, found {item[2]!r}")
         edges.append((item[0], item[1], float(item[2]) if len(item) == 3 else 1.0))
     return tuple(edges)
 
@@ -216,6 +219,8 @@ def _features(raw: Any, n: int, T: int, d_x: int, d_u: int) -> FeaturesTable:
             s = np.tile(s, (T, 1))
         if s.shape != (T, d_x):
             raise DimensionError(f"{where}.s", f"({d_x},) or ({T}, {d_x})", s.shape)
+        if not np.isfinite(s).all():
+            raise ConfigError(f"{where}.s", "entries must be finite numbers")
         sets.append(FeatureSet(name=str(item.get("name", f"set{j}")), alpha=alpha,
                                Qbar=0.5 * (Qbar + Qbar.T), Rbar=0.5 * (Rbar + Rbar.T), s=s))
     cohesive = None

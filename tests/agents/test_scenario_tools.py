@@ -141,3 +141,38 @@ def test_a_misspelt_command_is_answered_with_did_you_mean() -> None:
     assert p.stderr.startswith("deepteams: unknown command 'slove'; did you mean solve?")
     p = run("scenario", "list")
     assert p.returncode == 2 and "did you mean scenarios?" in p.stderr
+
+
+def _variant(name: str, old: str, new: str) -> str:
+    text = run("scenarios", "show", name).stdout
+    assert re.search(old, text, re.M), old
+    return re.sub(old, new, text, count=1, flags=re.M)
+
+
+BAD = {  # what a review found validate called valid, or solve and run answered with a traceback
+    "s-string": ("example1-constrained", r"^s = .*$", 's = "abc"', "cost.s"),
+    "x0-ragged": ("example1-constrained", r"^x0 = .*$", "x0 = [[1.0, 2.0], [3.0]]", "agents.x0"),
+    "overlap": ("leader-follower", r"^# no `agents`.*$", "agents = [0, 1]", "populations[1].agents"),
+    "set-s-nan": ("cohesive", r"^cohesive = .*$", 'cohesive = { graph = "ring", weight = 2.0 }\n\n'
+                  "[[features.sets]]\nalpha = 1.0\ns = [nan, 0.0]", "features.sets[0].s"),
+    "edge-nan": ("cohesive", r"^cohesive = .*$", "cohesive = { graph = [[0, 1, nan]], weight = 2.0 }",
+                 "features.cohesive.graph[0]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_validate_refuses_what_solve_refuses_and_neither_raises(case: str, tmp_path: Path) -> None:
+    name, old, new, field = BAD[case]
+    f = tmp_path / f"{case}.toml"
+    f.write_text(_variant(name, old, new))
+    for argv in (["validate", str(f)], ["solve", str(f), "--out", str(tmp_path / "x.npz")]):
+        p = run(*argv)
+        assert p.returncode == 2 and f"{field}:" in p.stderr and "Traceback" not in p.stderr, (argv, p.stderr)
+
+
+def test_a_binary_file_is_not_a_scenario(tmp_path: Path) -> None:
+    f = tmp_path / "run.mcap"
+    f.write_bytes(b"\x89MCAP0\r\n\xff\xfe" * 10)
+    for argv in (["validate", str(f)], ["solve", str(f)]):
+        p = run(*argv)
+        assert p.returncode == 2 and "not UTF-8 text" in p.stderr and "Traceback" not in p.stderr, p.stderr
