@@ -167,6 +167,7 @@ class Broker:
         self.group_rows: dict[int, np.ndarray] = {}
         self.held_batches: dict[tuple[int, int], Batch] = {}
         self.in_group = np.zeros(opts.scenario.n, dtype=bool)
+        self.loadings = np.zeros((opts.scenario.n, self.st.m))  # each single agent's registered c
         self.group_C: dict[int, np.ndarray] = {}  # first agent -> the group's loadings (K, m)
         self.reg_epoch = np.full(opts.scenario.n, -1)  # each agent's registered phase
         self.k0 = 0  # the first step of this server (> 0 after a restart)
@@ -423,10 +424,12 @@ class Broker:
                 return i
             if reg.pid != prev.pid:  # the same agent in a new process: it was restarted
                 self.regs[i] = reg
+                self.loadings[i] = reg.c
                 self.event("rejoined", i, f"agent {i} rejoined (pid {reg.pid}, was {prev.pid})",
                            max(self.k, -1))
         else:
             self.regs[i] = reg
+            self.loadings[i] = reg.c
             self.reg_epoch[i] = reg.epoch
             if prev is None:
                 self.event("joined", i, f"agent {i} registered (pid {reg.pid})")
@@ -617,6 +620,24 @@ class Broker:
         if cached is None or cached[0] is not self.present:
             cached = self._present_index = (self.present, np.asarray(self.present, dtype=int))
         return cached[1]
+
+    def check_contributions(self, k: int, contrib: np.ndarray, have: np.ndarray, phase: int) -> None:
+        """Each single agent's contribution of step k is c_i x_i' of its registered loadings and
+        its reported state (one product an entry: the same bits on any machine); one that is
+        not (its true state beside a contribution ten times it, say) is dropped, named, and its
+        state's product summed instead, as a group's partial is replaced by its rows' sum."""
+        sc = self.sc
+        if not 0 <= k < sc.T:
+            return
+        rows = have & ~self.in_group & (self.reg_epoch == phase) & self.seen[k]
+        if not rows.any():
+            return
+        want = self.loadings[rows][:, :, None] * self.x[k][rows][:, None, :]
+        bad = (contrib[rows] != want).any(axis=(1, 2))
+        if bad.any():
+            for i in np.flatnonzero(rows)[bad]:
+                self.drop(ProtocolError(f"contribution not c_i x_i' of its state: agent {int(i)}, step {k}"))
+            contrib[rows] = want
 
     def aggregate(self, contrib: np.ndarray, present: list[int]) -> np.ndarray:
         """X of the agents present: their contributions summed in agent order, bit for bit
@@ -841,6 +862,7 @@ class Broker:
                     if self.stopping:  # a signal: not after the rest of the period
                         raise _Stop
                     time.sleep(min(wait, LOSS_POLL_S))
+            self.check_contributions(k, contrib, have, phase)
             X = self.aggregate(contrib, present)
             glob: tuple[float, ...] = ()
             if self.global_solver is not None:

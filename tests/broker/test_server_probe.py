@@ -60,6 +60,8 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
             if i == 3 and k == case.get("huge_at", -1):
                 x = np.full(sc.d_x, case["huge"])
             c = st.contribution(members[i], x).reshape(-1)
+            if i == 3 and k == case.get("lie_at", -1):
+                c = c * case["lie"]  # its true state, a contribution that is not c_3 x_3'
             u = ref.u[k - 1, i] if k else np.zeros(sc.d_u)
             q("state", keys.state(i), encode(State(i, k, k + 1, time.time_ns(), x=tuple(x.tolist()),
                                                    contrib=tuple(c.tolist()), u_prev=tuple(u.tolist()))))
@@ -72,6 +74,7 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
     except Exception as exc:  # what would end the server's process: serve() catches RunError only
         out["status"] = "raised " + type(exc).__name__
     out["deeps"] = [[d.step, len(d.glob)] for d in sent if isinstance(d, Deep)]
+    out["X"] = [list(d.X) for d in sent if isinstance(d, Deep)]
     out["drop_reasons"] = b.drop_reasons
     out["global_failures"] = b.global_failures if hasattr(b, "global_failures") else None
     out["events"] = [e["kind"] for e in b.events]
@@ -206,3 +209,13 @@ def test_states_for_steps_past_the_run_are_refused_not_held() -> None:
     assert got["status"] == "finished" and [s for s, _ in got["deeps"]] == [0, 1, 2, 3], got
     assert got["held"] == 0, got
     assert got["drop_reasons"] == {"state past the run's last step": 3000}, got
+
+
+def test_a_contribution_that_is_not_the_agents_state_times_its_loadings_is_not_summed() -> None:
+    """Agent 3 reports its true state and a contribution ten times c_3 x_3': the deep state
+    broadcast was the lie's (X[0] 0.529 against 0.049), the recording (its true x) hid it. The
+    server now sums c_i x_i' of the reported state (one product an entry: exact) and names it."""
+    genuine = _serve({})
+    got = _serve({"lie_at": 1, "lie": 10.0})
+    assert got["status"] == "finished" and got["X"] == genuine["X"], (got["X"], genuine["X"])
+    assert got["drop_reasons"] == {"contribution not c_i x_i' of its state": 1}, got
