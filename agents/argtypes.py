@@ -16,7 +16,7 @@ import math
 from collections.abc import Callable
 
 __all__ = ["seconds", "seconds_or_zero", "positive", "probability", "count", "port", "run_id",
-           "endpoint", "add_zenoh_config"]
+           "endpoint", "speed", "MIN_SPEED", "add_zenoh_config"]
 
 
 def _number(text: str, what: str) -> float:
@@ -48,6 +48,15 @@ def seconds_or_zero(text: str) -> float:
 
 def positive(text: str) -> float:
     return _checked(text, "a finite number > 0", lambda v: v > 0)
+
+
+MIN_SPEED = 1e-6  # a replay this slow takes 11 days a second of the run; slower overflowed
+
+
+def speed(text: str) -> float:
+    """A replay's time scale: 0 (as fast as possible) or at least MIN_SPEED."""
+    return _checked(text, f"a time scale of 0 (as fast as possible) or >= {MIN_SPEED:g}",
+                    lambda v: v == 0 or v >= MIN_SPEED)
 
 
 def probability(text: str) -> float:

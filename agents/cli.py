@@ -29,21 +29,28 @@ def cmd_solve(args: argparse.Namespace) -> int:
     res = simulate(sc, args.method)
     summary = res.summary(sc)
     summary["bounds_used"] = sc.rhc.bounds if sc.constrained else None  # docs/split.md
-    if args.out:
-        save_trajectory(args.out, res.x, res.u, res.xbar, sc.s, sc.attacked_agents, summary)
+    written = save_trajectory(args.out, res.x, res.u, res.xbar, sc.s, sc.attacked_agents, summary) \
+        if args.out else None
     if args.json:
         print(json.dumps(summary))
     else:
         print(f"{sc.name}: n={sc.n} T={sc.T} method={res.method} cost={res.cost:.10g} "
               f"max_violation={res.max_violation:.3g} wall={res.wall_s:.3f}s"
-              + (f" -> {args.out}" if args.out else ""))
+              + (f" -> {written}" if written else ""))
     return 0
+
+
+FIGURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg", "eps", "ps", "tif", "tiff", "webp")
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from deepteams.agents.plotting import plot_swarm
     from deepteams.common.runtime.results import Trajectory, load_trajectory
 
+    suffix = os.path.splitext(args.out)[1].lower().lstrip(".")
+    if suffix not in FIGURE_FORMATS:
+        raise ConfigError("--out", f"expected a figure file ({', '.join('.' + f for f in FIGURE_FORMATS)}), "
+                                   f"found {args.out!r}")
     src = args.source
     if os.path.isdir(src) and os.path.isfile(os.path.join(src, "trajectory.npz")):
         traj = load_trajectory(os.path.join(src, "trajectory.npz"))  # a run directory
@@ -254,6 +261,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(unknown, file=sys.stderr)
         return 2
     args = parser.parse_args(argv)
+    empty = [a for j, a in enumerate(argv) if a.endswith("=") and a.startswith("--")
+             or a.startswith("--") and j + 1 < len(argv) and argv[j + 1] == "" and "=" not in a]
+    if empty:  # an empty path ("" is the current folder to pathlib): said, not written there
+        flag = empty[0].rstrip("=")
+        print(f"deepteams {args.command}: {flag}: expected a value, found ''", file=sys.stderr)
+        return 2
     try:
         _zenoh_config(args)
         return int(args.func(args) or 0)

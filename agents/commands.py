@@ -64,8 +64,12 @@ def _consensus_args(p: argparse.ArgumentParser, note: str = "") -> None:
 def consensus_config(args: argparse.Namespace):
     """The :class:`~deepteams.consensus.protocol.ConsensusConfig` of parsed consensus options
     (ConfigError naming the flag for a bad combination: --rounds or --tol is needed)."""
+    from deepteams.common.errors import ConfigError
     from deepteams.consensus.protocol import ConsensusConfig
 
+    if args.rounds is not None and args.tol is not None:
+        raise ConfigError("--tol", "give --rounds K or --tol EPS, not both (--rounds fixes the rounds; "
+                                   "the tolerance would be ignored)")
     return ConsensusConfig(
         topology=args.topology, weights=args.weights, accel=None if args.accel == "none" else args.accel,
         rounds=args.rounds, tol=args.tol, max_rounds=args.max_rounds, radius=args.radius, k=args.knn,

@@ -18,7 +18,9 @@ __all__ = ["plot_swarm"]
 def plot_swarm(traj: Trajectory, out: str | Path, *, shown: int = 30, title: str | None = None,
                seed: int = 0) -> Path:
     """Draw ``shown`` robot trajectories (the attacked ones always), x̄ and the target."""
-    x, xbar = traj.x, traj.xbar
+    x, xbar, s = traj.x, traj.xbar, traj.s
+    if x.shape[2] == 1:  # 1-D states drawn at (x, 0), as the recorder's scene draws them
+        x, xbar, s = (np.concatenate([v, np.zeros_like(v)], axis=-1) for v in (x, xbar, s))
     n = x.shape[1]
     attacked = [int(i) for i in traj.attacked]
     others = [i for i in range(n) if i not in attacked]
@@ -34,7 +36,6 @@ def plot_swarm(traj: Trajectory, out: str | Path, *, shown: int = 30, title: str
         ax.plot(x[:, i, 0], x[:, i, 1], "--", color="tab:red", lw=2.0,
                 label="attacked robot" if k == 0 else None)
     ax.plot(xbar[:, 0], xbar[:, 1], ":", color="tab:blue", lw=2.4, label="center of mass")
-    s = traj.s
     if np.isfinite(s).all():
         ax.plot(s[-1, 0], s[-1, 1], marker="*", color="gold", mec="k", ms=16, ls="none",
                 label="target s")

@@ -14,10 +14,10 @@ from deepteams.agents.argtypes import (
     add_zenoh_config,
     endpoint,
     port,
-    positive,
     run_id,
     seconds,
     seconds_or_zero,
+    speed,
 )
 from deepteams.common.errors import ConfigError
 
@@ -238,7 +238,7 @@ def add_log_commands(sub) -> None:
     )
     p.add_argument("file", type=Path, metavar="FILE.mcap|RUN_DIR",
                    help="a recording, or a run directory (every .mcap segment in it)")
-    p.add_argument("--speed", type=positive, default=1.0, metavar="X",
+    p.add_argument("--speed", type=speed, default=1.0, metavar="X",
                    help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     p.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
     p.add_argument("--topics", metavar="PATTERN",

@@ -141,8 +141,9 @@ def replay(
     ``security``: mutual TLS with that role's certificate (``tls/`` endpoints only; the default
     listen endpoint becomes the ``tls/`` twin of the standard one).
     """
-    if not (isinstance(speed, int | float) and speed >= 0):  # also rejects NaN
-        raise ConfigError("speed", f"expected a factor >= 0 (0 = as fast as possible), found {speed!r}")
+    if not (isinstance(speed, int | float) and (speed == 0 or speed >= 1e-6)):  # also rejects NaN
+        raise ConfigError("speed", f"expected a factor of 0 (as fast as possible) or >= 1e-6 (slower "
+                                   f"overflows the clock), found {speed!r}")
     if not delay_s >= 0:
         raise ConfigError("delay", f"expected seconds >= 0, found {delay_s!r}")
     samples = [s for s in iter_raw(path, pattern=topics) if liveliness or s.payload is not None]

@@ -53,8 +53,11 @@ class Trajectory:
 
 def save_trajectory(path: str | Path, x, u, xbar, s, attacked, meta: dict,
                     present: np.ndarray | None = None, xhat: np.ndarray | None = None) -> Path:
-    """``xhat`` (T, n, d_x): the deep state each agent acted on (consensus, predicted)."""
+    """``xhat`` (T, n, d_x): the deep state each agent acted on (consensus, predicted). Returns
+    the path written: ``path``, with ``.npz`` added when it has another suffix (as numpy does)."""
     path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"x": x, "u": u, "xbar": xbar, "s": s, "attacked": np.asarray(attacked, dtype=int),
               "meta": np.array(json.dumps(meta))}
@@ -76,6 +79,19 @@ def load_trajectory(path: str | Path) -> Trajectory:
             s = f["s"] if "s" in f.files else np.full_like(xbar, np.nan)
             attacked = f["attacked"] if "attacked" in f.files else np.zeros(0, dtype=int)
             meta = json.loads(str(f["meta"])) if "meta" in f.files else {}
+    except ConfigError:
+        raise
     except (OSError, ValueError) as exc:
         raise ConfigError(str(path), f"cannot read trajectory file: {exc}") from exc
+    # The shapes the readers index (plot, analyze): x (T, n, d_x), u (T, n, d_u), xbar (T, d_x).
+    if x.ndim != 3 or 0 in x.shape:
+        raise ConfigError(f"{path}: x", f"expected states of shape (T, n, d_x), found {x.shape}")
+    T, _, d = x.shape
+    if u.ndim != 3 or u.shape[:2] != x.shape[:2]:
+        raise ConfigError(f"{path}: u", f"expected actions of shape ({T}, {x.shape[1]}, d_u), "
+                                        f"found {u.shape}")
+    if xbar.shape != (T, d):
+        raise ConfigError(f"{path}: xbar", f"expected deep states of shape ({T}, {d}), found {xbar.shape}")
+    if s.shape != (T, d):
+        s = np.full_like(xbar, np.nan)  # no usable target: not drawn
     return Trajectory(x=x, u=u, xbar=xbar, s=s, attacked=attacked, meta=meta)

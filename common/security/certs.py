@@ -217,7 +217,8 @@ def generate(certs_dir: str | Path, n: int, hosts: Sequence[str] = (), *,
 def cli_groups(args) -> list[tuple[int, int]]:
     """The batched groups of ``--groups SPEC`` or ``--agents-per-process K`` (K > 1: the
     consecutive groups of ``deepteams run``), for the commands that take them."""
-    spec, per = getattr(args, "groups", None), getattr(args, "agents_per_process", None) or 1
+    spec, per = getattr(args, "groups", None), getattr(args, "agents_per_process", None)
+    per = 1 if per is None else per
     if spec and per > 1:
         raise ConfigError("--groups", "give --groups or --agents-per-process, not both")
     if spec:

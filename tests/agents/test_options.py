@@ -25,7 +25,10 @@ BAD = [
     (["broker", "example1", "--run", "r"], "--step-timeout", "nan"),
     (["broker", "example1", "--run", "r"], "--register-timeout", "0"),
     (["agent", "example1", "--run", "r"], "--id", "-1"),
-    (["replay", "f.mcap"], "--speed", "0"), (["replay", "f.mcap"], "--delay", "-1"),
+    (["replay", "f.mcap"], "--speed", "-1"), (["replay", "f.mcap"], "--speed", "1e-300"),
+    (["replay", "f.mcap"], "--delay", "-1"), (RUN, "--listen", "foo"),
+    (RUN, "--listen", "tcp/127.0.0.1:99999"), (["agent", "example1", "--id", "0"], "--connect", "x:1"),
+    (["record", "--run", "r", "--out", "f.mcap"], "--connect", "tcp/host"),
     (["record", "--run", "r", "--out", "f.mcap"], "--finish-timeout", "0"),
     (["plot", "example1", "--out", "f.png"], "--shown", "0"),
     (["broker", "example1"], "--run", ".."), (["agent", "example1", "--id", "0"], "--run", "a/b"),
@@ -73,3 +76,48 @@ def test_the_recorder_drain_bound_is_taken_from_the_environment(monkeypatch) -> 
     assert recorder_finish_s(0) == RECORDER_FINISH_S
     monkeypatch.setenv(RECORDER_FINISH_ENV, " 2.5 ")
     assert recorder_finish_s(0) == 2.5 and recorder_finish_s(1000) > 2.5
+
+
+def test_replay_speed_0_is_as_fast_as_possible_as_its_help_says() -> None:
+    """The help (and replay()) said 0 = as fast as possible; the flag refused 0."""
+    from deepteams.agents.cli import build_parser
+
+    assert build_parser().parse_args(["replay", "f.mcap", "--speed", "0"]).speed == 0.0
+
+
+@pytest.mark.parametrize("argv", [
+    ["certs", "DIR", "--n", "4", "--agents-per-process", "0"],  # was taken as 1
+    [*RUN, "--mode", "consensus", "--topology", "ring", "--rounds", "2", "--tol", "1e-3"],  # --tol ignored
+    ["solve", "example1", "--out", ""], [*RUN, "--out="], ["plot", "example1", "--out", ""],
+    ["plot", "example1", "--out", "fig.xyz"],  # matplotlib's ValueError traceback
+])
+def test_what_would_be_ignored_or_written_elsewhere_is_refused(argv, tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main([a.replace("DIR", str(tmp_path / "c")) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert "expected" in err or "not both" in err, err
+    assert "Traceback" not in err and list(tmp_path.iterdir()) == [], (err, list(tmp_path.iterdir()))
+
+
+def test_solve_says_where_it_wrote(tmp_path, capsys) -> None:
+    """numpy adds .npz to another suffix: solve --out x.txt wrote x.txt.npz and said x.txt."""
+    assert main(["solve", "example1", "--n", "2", "--steps", "3", "--out", str(tmp_path / "x.txt")]) == 0
+    assert capsys.readouterr().out.rstrip().endswith(f"-> {tmp_path / 'x.txt.npz'}")
+    assert [p.name for p in tmp_path.iterdir()] == ["x.txt.npz"]
+
+
+def test_plot_draws_1d_states_and_refuses_a_trajectory_of_other_shapes(tmp_path, capsys) -> None:
+    """A trajectory of 1-D states raised IndexError in plot, one of 1-D arrays too."""
+    import numpy as np
+
+    from deepteams.common.runtime.results import save_trajectory
+
+    T, n = 4, 3
+    one = save_trajectory(tmp_path / "one.npz", np.ones((T, n, 1)), np.zeros((T, n, 1)), np.ones((T, 1)),
+                          np.zeros((T, 1)), [], {})
+    assert main(["plot", str(one), "--out", str(tmp_path / "one.png")]) == 0
+    assert (tmp_path / "one.png").stat().st_size > 0
+    np.savez(tmp_path / "flat.npz", x=np.ones(3), u=np.ones(3), xbar=np.ones(3))
+    assert main(["plot", str(tmp_path / "flat.npz"), "--out", str(tmp_path / "flat.png")]) == 2
+    err = capsys.readouterr().err
+    assert "x: expected states of shape (T, n, d_x)" in err and "Traceback" not in err, err
