@@ -277,17 +277,22 @@ def router_access_control(run: str, n: int, *, recorder: bool = True, server_rem
     K = _keys(run)
     acl = _Acl()
     cloud_in = [K.tree("cloud"), K.tree("ctl")]
-    agents = [agent_role(i) for i in range(n)]
-    for i, cn in enumerate(agents):
-        acl.allow(cn, "ingress", ["put"], [K.agent_tree(i)])
-        acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(i)])
     groups = list(groups)
     for a, b in groups:
         if not 0 <= a <= b < n:
             raise ConfigError("--groups", f"group {a}-{b}: expected a range a <= b of ids 0..{n - 1}")
+    # An agent of a batched group speaks only through its group's identity: its own would let
+    # one registration as a single agent lock the group out (the server refuses the overlap).
+    grouped = {i for a, b in groups for i in range(a, b + 1)}
+    singles = [i for i in range(n) if i not in grouped]
+    agents = [agent_role(i) for i in singles]
+    for i, cn in zip(singles, agents, strict=True):
+        acl.allow(cn, "ingress", ["put"], [K.agent_tree(i)])
+        acl.allow(cn, "ingress", ["liveliness_token"], [K.alive(i)])
+    for a, b in groups:
         acl.allow(group_role(a, b), "ingress", ["put"], [K.group_tree(a, b)])
         acl.allow(group_role(a, b), "ingress", ["liveliness_token"], [K.alive(K.group_name(a, b))])
-    senders = {cn: [K.agent_tree(i)] for i, cn in enumerate(agents)}
+    senders = {cn: [K.agent_tree(i)] for i, cn in zip(singles, agents, strict=True)}
     senders.update({group_role(a, b): [K.group_tree(a, b)] for a, b in groups})
     agents = agents + [group_role(a, b) for a, b in groups]
     acl.allow(agents, "ingress", ["declare_subscriber"], cloud_in)
@@ -317,7 +322,7 @@ def router_access_control(run: str, n: int, *, recorder: bool = True, server_rem
     _cache_rules(acl, K, senders, recorder)
     # The journals (across hosts, deepteams.common.runtime.journal_service): each process serves
     # its own only, and only the recorder asks; while the recorder's token is there they stay.
-    journals = {agent_role(i): [f"agent-{i}"] for i in range(n)}
+    journals = {agent_role(i): [f"agent-{i}"] for i in singles}
     journals.update({group_role(a, b): [f"agents-{a}-{b}"] for a, b in groups})
     if server_remote:
         journals[SERVER] = ["server"]

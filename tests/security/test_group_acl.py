@@ -89,6 +89,43 @@ def test_group_0_3_cannot_speak_for_group_4_7_or_an_agent(certs, acl: bool) -> N
         assert all(forged.values()) and token, (forged, token)
 
 
+@pytest.mark.parametrize("acl", [True, False], ids=["defended", "undefended"])
+def test_a_grouped_agents_own_identity_cannot_register_it_alone(certs, acl: bool) -> None:
+    """`deepteams certs --agents-per-process 4` also writes agent-<i> certificates, and the
+    router let agent-1 put on agent/1/**: one Register there, before its group's, made the
+    server refuse group 0-3 as overlapping (the run's registration timed out). An agent of a
+    group now speaks only through the group's identity. The window: after group 0-3's own put,
+    sent later on another link, has arrived, and STEP_S more."""
+    (ep,) = [tls_endpoint(e) for e in free_endpoints(1)]
+    forged = [f"{ROOT}/agent/1/register", f"{ROOT}/agent/1/state"]
+    allowed = f"{ROOT}/group/0-3/batch"
+    with Node(mode="router", listen=[ep], certs=str(certs), role="server",
+              acl=router_access_control(RUN, N, groups=GROUPS) if acl else None) as server:
+        assert server.opened().startswith("OPEN")
+        for key in ("agent/*/register", "agent/*/state", "group/*/batch"):
+            server.send(f"sub {ROOT}/{key}")
+        server.send(f"lsub {ROOT}/alive/*")
+        with Node(mode="client", connect=[ep], certs=str(certs), role="agent-1") as attacker, \
+                Node(mode="client", connect=[ep], certs=str(certs), role="group-0-3") as group:
+            assert attacker.opened().startswith("OPEN") and group.opened().startswith("OPEN")
+            attacker.send(f"token {ROOT}/alive/1")
+            for k in range(40):  # bounded: until the group's own put is through
+                for key in forged:
+                    attacker.send(f"put {key} attack{k}")
+                group.send(f"put {allowed} ok{k}")
+                if server.wait_new(lambda s: s.startswith(f"GOT {allowed} "), 0.25) or server.got(allowed):
+                    break
+            else:
+                pytest.fail("the group's own batch never arrived")
+            came = {key: server.expect(lambda s, key=key: s.startswith(f"GOT {key} "), STEP_S) is not None
+                    for key in forged}
+            token = server.expect(lambda s: s == f"ALIVE {ROOT}/alive/1", 0 if acl else STEP_S) is not None
+    if acl:
+        assert not any(came.values()) and not token, (came, token)
+    else:  # the same puts without the access control arrive
+        assert all(came.values()) and token, (came, token)
+
+
 HOSTILE = Path(__file__).with_name("hostile_group.py")
 
 
