@@ -193,6 +193,9 @@ class Scenario:
 # ----------------------------------------------------------------------------- parsing helpers
 
 
+MAX_RHC_ROUNDS = 1000  # coordination rounds per step a scenario may ask for (docs/split.md: 0-3)
+
+
 def _per_agent(value: Any, field_name: str, n: int) -> np.ndarray:
     """One value, a list of n, or { value = v, agents = [[i, v_i], ...] } (a few exceptions)."""
     if isinstance(value, dict):
@@ -421,6 +424,8 @@ def _parse(data: dict[str, Any], source: str, default_name: str) -> Scenario:
     if bounds not in BOUND_CONSTRUCTIONS:
         raise ConfigError("rhc.bounds", f"expected one of {', '.join(BOUND_CONSTRUCTIONS)}")
     rounds = _int(rhc_raw.get("rounds", 0), "rhc.rounds", 0)
+    if rounds > MAX_RHC_ROUNDS:  # each is a pass over every agent per step: 1e9 never ended
+        raise ConfigError("rhc.rounds", f"expected 0..{MAX_RHC_ROUNDS} coordination rounds, found {rounds}")
     if rounds and bounds not in ("announced", "tight"):
         raise ConfigError("rhc.rounds", 'coordination rounds need bounds = "tight" or "announced"')
     penalty = _float(rhc_raw.get("penalty", 1e4), "rhc.penalty")

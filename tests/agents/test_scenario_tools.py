@@ -155,6 +155,8 @@ BAD = {  # what a review found validate called valid, or solve and run answered 
     "overlap": ("leader-follower", r"^# no `agents`.*$", "agents = [0, 1]", "populations[1].agents"),
     "set-s-nan": ("cohesive", r"^cohesive = .*$", 'cohesive = { graph = "ring", weight = 2.0 }\n\n'
                   "[[features.sets]]\nalpha = 1.0\ns = [nan, 0.0]", "features.sets[0].s"),
+    "rounds-1e9": ("example1-constrained", r"^H = 10$", "H = 10\nrounds = 1000000000",
+                   "rhc.rounds"),  # passed validate; solve never ended
     "edge-nan": ("cohesive", r"^cohesive = .*$", "cohesive = { graph = [[0, 1, nan]], weight = 2.0 }",
                  "features.cohesive.graph[0]"),
 }
