@@ -18,6 +18,11 @@ import json
 import subprocess
 import sys
 
+import pytest
+
+# Processes of their own (Zenoh routers, floods): not beside the runs of many processes.
+pytestmark = pytest.mark.processes
+
 SCRIPT = r"""
 import json, time
 import zenoh

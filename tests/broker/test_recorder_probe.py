@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 from broker_procs import cloud_points, simulated_samples
 
 from deepteams.broker.recording import loop as rloop
@@ -30,6 +31,9 @@ from deepteams.common.model.scenario import load
 from deepteams.common.runtime.journal import Journal
 from deepteams.common.runtime.rundir import RunDir
 from deepteams.common.wire import Deep, Event, Keys, Report, State, decode, encode
+
+# A flood thread for a second: not beside the runs of many processes.
+pytestmark = pytest.mark.processes
 
 KEYS = Keys("probe")
 

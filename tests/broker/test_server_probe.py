@@ -13,6 +13,9 @@ import sys
 
 import pytest
 
+# Processes of their own (Zenoh routers, floods): not beside the runs of many processes.
+pytestmark = pytest.mark.processes
+
 HARNESS = r"""
 import json, sys, tempfile, time
 from pathlib import Path
