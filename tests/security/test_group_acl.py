@@ -117,8 +117,10 @@ def test_a_grouped_agents_own_identity_cannot_register_it_alone(certs, acl: bool
                     break
             else:
                 pytest.fail("the group's own batch never arrived")
-            came = {key: server.expect(lambda s, key=key: s.startswith(f"GOT {key} "), STEP_S) is not None
-                    for key in forged}
+            # One window of STEP_S for any forgery (the undefended ones come within it, each).
+            server.expect(lambda s: any(s.startswith(f"GOT {key} ") for key in forged), STEP_S)
+            came = {key: server.expect(lambda s, key=key: s.startswith(f"GOT {key} "), 0 if acl else STEP_S)
+                    is not None for key in forged}
             token = server.expect(lambda s: s == f"ALIVE {ROOT}/alive/1", 0 if acl else STEP_S) is not None
     if acl:
         assert not any(came.values()) and not token, (came, token)
