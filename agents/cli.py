@@ -252,6 +252,17 @@ def _zenoh_config(args) -> None:
     os.environ[ZENOH_CONFIG_ENV] = str(Path(path).resolve())
 
 
+def _empty_value(argv: list[str]) -> str | None:
+    """The first option given an empty value (``--out ''`` or ``--out=``), else None."""
+    for j, a in enumerate(argv):
+        if not a.startswith("--"):
+            continue
+        name, eq, value = a.partition("=")
+        if (eq and not value) or (not eq and j + 1 < len(argv) and argv[j + 1] == ""):
+            return name
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     _one_blas_thread()
     parser = build_parser()
@@ -261,10 +272,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(unknown, file=sys.stderr)
         return 2
     args = parser.parse_args(argv)
-    empty = [a for j, a in enumerate(argv) if a.endswith("=") and a.startswith("--")
-             or a.startswith("--") and j + 1 < len(argv) and argv[j + 1] == "" and "=" not in a]
-    if empty:  # an empty path ("" is the current folder to pathlib): said, not written there
-        flag = empty[0].rstrip("=")
+    flag = _empty_value(argv)
+    if flag is not None:  # an empty path ("" is the current folder to pathlib): said, not written there
         print(f"deepteams {args.command}: {flag}: expected a value, found ''", file=sys.stderr)
         return 2
     try:

@@ -8,6 +8,7 @@ check of the partial broadcasts the aggregate a lying group made up.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -46,32 +47,45 @@ def test_certs_for_groups_by_spec_and_bad_specs(tmp_path: Path, capsys) -> None:
         assert not (tmp_path / spec).exists()
 
 
-@pytest.mark.parametrize("acl", [True, False], ids=["defended", "undefended"])
-def test_group_0_3_cannot_speak_for_group_4_7_or_an_agent(certs, acl: bool) -> None:
+@contextlib.contextmanager
+def _router(certs: Path, acl: bool, subscribed: tuple[str, ...]):
+    """The server's router (its access control, or none) subscribed to ``subscribed`` and to
+    the tokens; (its Node, its endpoint)."""
     (ep,) = [tls_endpoint(e) for e in free_endpoints(1)]
-    attack = [f"{ROOT}/group/4-7/batch", f"{ROOT}/group/4-7/register", f"{ROOT}/agent/5/state",
-              f"{ROOT}/group/0-7/batch"]
-    allowed = f"{ROOT}/group/0-3/batch"
     with Node(mode="router", listen=[ep], certs=str(certs), role="server",
               acl=router_access_control(RUN, N, groups=GROUPS) if acl else None) as server:
         assert server.opened().startswith("OPEN")
-        for key in ("group/*/batch", "group/*/register", "agent/*/state"):
+        for key in subscribed:
             server.send(f"sub {ROOT}/{key}")
         server.send(f"lsub {ROOT}/alive/*")
+        yield server, ep
+
+
+def _put_until_through(server: Node, attacker: Node, forged: list[str], sender: Node, allowed: str) -> None:
+    """The attacker's forgeries, then the sender's put on ``allowed``, again until that arrives
+    (bounded)."""
+    for k in range(40):
+        for key in forged:
+            attacker.send(f"put {key} attack{k}")
+        sender.send(f"put {allowed} ok{k}")
+        if server.wait_new(lambda s: s.startswith(f"GOT {allowed} "), 0.25) or server.got(allowed):
+            return
+    pytest.fail("the group's own batch never arrived")
+
+
+@pytest.mark.parametrize("acl", [True, False], ids=["defended", "undefended"])
+def test_group_0_3_cannot_speak_for_group_4_7_or_an_agent(certs, acl: bool) -> None:
+    attack = [f"{ROOT}/group/4-7/batch", f"{ROOT}/group/4-7/register", f"{ROOT}/agent/5/state",
+              f"{ROOT}/group/0-7/batch"]
+    allowed = f"{ROOT}/group/0-3/batch"
+    with _router(certs, acl, ("group/*/batch", "group/*/register", "agent/*/state")) as (server, ep):  # noqa: SIM117
         with Node(mode="client", connect=[ep], certs=str(certs), role="group-0-3") as attacker:
             assert attacker.opened().startswith("OPEN")
             attacker.send(f"sub {ROOT}/cloud/**")
             attacker.send(f"token {ROOT}/alive/4-7")  # a forged token first ...
             attacker.send(f"token {ROOT}/alive/0-3")  # ... then its own, on the same link
             assert server.expect(lambda s: s == f"ALIVE {ROOT}/alive/0-3", STEP_S), server.lines
-            for k in range(40):  # bounded: until the sentinel (its own key) is through
-                for key in attack:
-                    attacker.send(f"put {key} attack{k}")
-                attacker.send(f"put {allowed} ok{k}")
-                if server.wait_new(lambda s: s.startswith(f"GOT {allowed} "), 0.25) or server.got(allowed):
-                    break
-            else:
-                pytest.fail("the group's own batch never arrived")
+            _put_until_through(server, attacker, attack, attacker, allowed)  # the sentinel: its own key
             for key in attack:
                 attacker.send(f"put {key} final")
             attacker.send(f"put {allowed} final")
@@ -96,27 +110,14 @@ def test_a_grouped_agents_own_identity_cannot_register_it_alone(certs, acl: bool
     server refuse group 0-3 as overlapping (the run's registration timed out). An agent of a
     group now speaks only through the group's identity. The window: after group 0-3's own put,
     sent later on another link, has arrived, and STEP_S more."""
-    (ep,) = [tls_endpoint(e) for e in free_endpoints(1)]
     forged = [f"{ROOT}/agent/1/register", f"{ROOT}/agent/1/state"]
     allowed = f"{ROOT}/group/0-3/batch"
-    with Node(mode="router", listen=[ep], certs=str(certs), role="server",
-              acl=router_access_control(RUN, N, groups=GROUPS) if acl else None) as server:
-        assert server.opened().startswith("OPEN")
-        for key in ("agent/*/register", "agent/*/state", "group/*/batch"):
-            server.send(f"sub {ROOT}/{key}")
-        server.send(f"lsub {ROOT}/alive/*")
+    with _router(certs, acl, ("agent/*/register", "agent/*/state", "group/*/batch")) as (server, ep):  # noqa: SIM117
         with Node(mode="client", connect=[ep], certs=str(certs), role="agent-1") as attacker, \
                 Node(mode="client", connect=[ep], certs=str(certs), role="group-0-3") as group:
             assert attacker.opened().startswith("OPEN") and group.opened().startswith("OPEN")
             attacker.send(f"token {ROOT}/alive/1")
-            for k in range(40):  # bounded: until the group's own put is through
-                for key in forged:
-                    attacker.send(f"put {key} attack{k}")
-                group.send(f"put {allowed} ok{k}")
-                if server.wait_new(lambda s: s.startswith(f"GOT {allowed} "), 0.25) or server.got(allowed):
-                    break
-            else:
-                pytest.fail("the group's own batch never arrived")
+            _put_until_through(server, attacker, forged, group, allowed)
             # One window of STEP_S for any forgery (the undefended ones come within it, each).
             server.expect(lambda s: any(s.startswith(f"GOT {key} ") for key in forged), STEP_S)
             came = {key: server.expect(lambda s, key=key: s.startswith(f"GOT {key} "), 0 if acl else STEP_S)
