@@ -33,14 +33,16 @@ def _global_solver_arg(p: argparse.ArgumentParser) -> None:
                         "and sends its solution with the deep state; 'agents': every agent solves "
                         "it itself, as in the paper (the same numbers, n times the work)")
 
+TOPOLOGY_CHOICES = ("complete", "ring", "path", "star", "grid", "geometric", "knn", "erdos-renyi", "edges")
+"""The communication graphs by name (deepteams.common.model.graphs.TOPOLOGIES; not imported
+here, so the CLI starts without the graph code)."""
+
 
 def _consensus_args(p: argparse.ArgumentParser, note: str = "") -> None:
     """The consensus options, one set for ``run``, ``broker`` and ``agent`` (across hosts every
     host and the broker are given the same: each builds the same graph and weights)."""
     g = p.add_argument_group("consensus mode", note or None)
-    g.add_argument("--topology", default="ring",
-                   choices=("complete", "ring", "path", "star", "grid", "geometric", "knn",
-                            "erdos-renyi", "edges"),
+    g.add_argument("--topology", default="ring", choices=TOPOLOGY_CHOICES,
                    help="communication graph (default ring); geometric/knn use the initial "
                         "positions")
     g.add_argument("--rounds", type=count(1), metavar="K", help="consensus rounds per control step")
@@ -382,6 +384,7 @@ def add_all(sub) -> None:
     p.add_argument("--n", type=int, help="override the number of agents")
     p.add_argument("--steps", type=int, help="override the horizon T")
     p.add_argument("--topologies", nargs="+", default=["ring", "grid", "star", "knn", "geometric"],
+                   choices=TOPOLOGY_CHOICES, metavar="TOPOLOGY",
                    help="topologies of the grid (default: ring grid star knn geometric; "
                         "complete is available but its n^2 Zenoh links are slow to set up)")
     p.add_argument("--rounds", nargs="+", type=count(1), default=[1, 2, 5, 10, 20, 50],

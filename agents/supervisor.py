@@ -38,9 +38,10 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from deepteams.agents.fault_kinds import Supervised, reap, recorder_exited
-from deepteams.agents.faults import Faults, Nemesis, parse_nemesis
+from deepteams.agents.faults import RECORDER, SERVER, Faults, Nemesis, NemesisEvent, parse_nemesis
 from deepteams.agents.group import groups, run_group
 from deepteams.agents.processes import (
     MODES,
@@ -70,6 +71,9 @@ from deepteams.common.runtime.views import recording_report
 from deepteams.common.security import plain_endpoint, tls_endpoint
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import Keys
+
+if TYPE_CHECKING:
+    from deepteams.consensus.protocol import Topology
 
 __all__ = ["RunOptions", "supervise", "new_run_id", "ON_LOSS", "on_loss_policy"]
 
@@ -111,6 +115,22 @@ def topology_hint(message: str) -> str:
     return message
 
 
+def _nemesis_of(opts: RunOptions, n: int, T: int) -> list[NemesisEvent]:
+    """The nemesis's events, each with a process of this run to act on (before: kill-server in
+    consensus mode, which has no cloud server, or kill-recorder without a recorder did nothing,
+    and kill-server in predicted mode, whose server is not restarted, failed the run)."""
+    events = parse_nemesis(opts.nemesis, n, T)
+    for e in events:
+        if e.target == SERVER and opts.mode != "broadcast":
+            why = "has no cloud server" if opts.mode == "consensus" else "does not restart its server"
+            raise ConfigError("--nemesis", f"kill-server@{e.step}: expected only in broadcast mode "
+                                           f"({opts.mode} mode {why})")
+        if e.target == RECORDER and not opts.record:
+            raise ConfigError("--nemesis", f"kill-recorder@{e.step}: expected a recorded run, "
+                                           "not one with --no-record")
+    return events
+
+
 def supervise(opts: RunOptions) -> dict:
     """Run the scenario over real processes; return the summary (also written to RUN_DIR)."""
     if opts.mode not in MODES:
@@ -121,6 +141,9 @@ def supervise(opts: RunOptions) -> dict:
     removable = on_loss_policy(opts, structure)
     if opts.record:
         recorder_finish_base_s()  # a bad DEEPTEAMS_RECORDER_FINISH_S: its error before anything starts
+    if opts.foxglove is not None and not opts.record:
+        raise ConfigError("--foxglove", "the live view is served by the recorder: expected a "
+                                        "recorded run, not --no-record")
     if opts.agents_per_process < 1:
         raise ConfigError("--agents-per-process",
                           f"expected an integer >= 1, found {opts.agents_per_process}")
@@ -132,17 +155,28 @@ def supervise(opts: RunOptions) -> dict:
         Keys(run)
     except ProtocolError as exc:
         raise ConfigError("--run", str(exc)) from None
+    topology = None
+    if opts.mode == "consensus":
+        from deepteams.consensus.protocol import build_topology
+
+        if opts.consensus is None:
+            raise ConfigError("--topology", "consensus mode needs a topology and rounds")
+        try:
+            topology = build_topology(opts.consensus, sc.n, sc.x0, seed=sc.seed)
+        except GraphError as exc:  # a parameter missing, or a graph that does not connect the team
+            raise ConfigError("--topology", topology_hint(str(exc))) from None
+    nemesis = Nemesis(_nemesis_of(opts, sc.n, sc.T)) if opts.nemesis else None
     out = Path(opts.out) if opts.out else Path("logs") / run
     run_dir = RunDir(out)
     run_dir.claim()  # this run owns the directory (ConfigError if another live run has it)
     try:
-        return _supervise(opts, sc, structure, removable, run, out, run_dir)
+        return _supervise(opts, sc, structure, removable, run, out, run_dir, topology, nemesis)
     finally:
         run_dir.release()
 
 
 def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, run: str, out: Path,
-               run_dir: RunDir) -> dict:
+               run_dir: RunDir, topology: Topology | None, nemesis: Nemesis | None) -> dict:
     from deepteams.agents.agent import AgentOptions, run_agent
     from deepteams.broker.server import BrokerOptions, serve
     secure = opts.secure or opts.certs is not None
@@ -158,17 +192,6 @@ def _supervise(opts: RunOptions, sc, structure: TeamStructure, removable: bool, 
         certs = None
         connect = endpoint
     certs_s = time.monotonic() - t_certs
-    topology = None
-    if opts.mode == "consensus":
-        from deepteams.consensus.protocol import build_topology
-
-        if opts.consensus is None:
-            raise ConfigError("--topology", "consensus mode needs a topology and rounds")
-        try:
-            topology = build_topology(opts.consensus, sc.n, sc.x0, seed=sc.seed)
-        except GraphError as exc:  # a parameter missing, or a graph that does not connect the team
-            raise ConfigError("--topology", topology_hint(str(exc))) from None
-    nemesis = Nemesis(parse_nemesis(opts.nemesis, sc.n, sc.T)) if opts.nemesis else None
     # Every option checked: only now an earlier run's journals go (a new run in an old --out;
     # a refused command must not take the record of a killed run with it).
     run_dir.clear_state()

@@ -90,13 +90,38 @@ def test_replay_speed_0_is_as_fast_as_possible_as_its_help_says() -> None:
     [*RUN, "--mode", "consensus", "--topology", "ring", "--rounds", "2", "--tol", "1e-3"],  # --tol ignored
     ["solve", "example1", "--out", ""], [*RUN, "--out="], ["plot", "example1", "--out", ""],
     ["plot", "example1", "--out", "fig.xyz"],  # matplotlib's ValueError traceback
+    # A process the option acts on that the run does not have: served nothing, did nothing,
+    # or (predicted mode, whose server is not restarted) failed the run.
+    [*RUN, "--no-record", "--foxglove", "0"], [*RUN, "--no-record", "--nemesis", "kill-recorder@1"],
+    [*RUN, "--mode", "consensus", "--rounds", "2", "--nemesis", "kill-server@1"],
+    [*RUN, "--mode", "predicted", "--nemesis", "kill-server@1"],
+    # Refused before the run claims its --out (it left DIR/state/supervisor.jnl behind)
+    [*RUN, "--mode", "consensus", "--rounds", "2", "--nemesis", "bogus", "--out", "DIR"],
+    [*RUN, "--mode", "consensus", "--rounds", "2", "--topology", "geometric", "--out", "DIR"],
 ])
 def test_what_would_be_ignored_or_written_elsewhere_is_refused(argv, tmp_path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     assert main([a.replace("DIR", str(tmp_path / "c")) for a in argv]) == 2
     err = capsys.readouterr().err
-    assert "expected" in err or "not both" in err, err
+    assert "expected" in err or "not both" in err or "needs --radius" in err, err
     assert "Traceback" not in err and list(tmp_path.iterdir()) == [], (err, list(tmp_path.iterdir()))
+
+
+def test_study_refuses_an_unknown_topology_before_it_runs(tmp_path, capsys) -> None:
+    """It ran the rest of the grid and exited 0 ("2 could not run ... unknown topology")."""
+    with pytest.raises(SystemExit) as exc:
+        main(["study", "example1", "--n", "4", "--steps", "3", "--topologies", "moebius", "ring",
+              "--no-zenoh", "--out", str(tmp_path / "s")])
+    assert exc.value.code == 2
+    assert "argument --topologies: invalid choice: 'moebius'" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+def test_the_cli_knows_every_topology_the_graphs_build() -> None:
+    from deepteams.agents.commands import TOPOLOGY_CHOICES
+    from deepteams.common.model.graphs import TOPOLOGIES
+
+    assert TOPOLOGY_CHOICES == TOPOLOGIES
 
 
 def test_solve_says_where_it_wrote(tmp_path, capsys) -> None:
