@@ -55,6 +55,7 @@ from deepteams.common.wire import (
     Shapes,
     State,
     decode,
+    newer_report,
 )
 
 __all__ = ["ARRAYS", "analyze", "agent_rows", "trajectory_from_log", "scalars", "consistency", "segments"]
@@ -175,6 +176,7 @@ def analyze(path: str | Path) -> dict[str, Any]:
     repeated = 0
     events: list[dict[str, Any]] = []
     reports: dict[int, dict[str, int]] = {}
+    report_ids: dict[int, tuple[int, int]] = {}
     rounds = 0
     traffic: dict[str, dict[str, Any]] = {}
     recorded: dict[str, set[int]] = defaultdict(set)
@@ -219,7 +221,9 @@ def analyze(path: str | Path) -> dict[str, Any]:
                            "sender": m.sender, "stamp_ns": m.stamp_ns})
         elif isinstance(m, Report):
             with contextlib.suppress(ValueError, AttributeError, TypeError):
-                reports[m.sender] = {k: int(v) for k, v in json.loads(m.per_key).items()}
+                per_key = {k: int(v) for k, v in json.loads(m.per_key).items()}
+                if newer_report(m, report_ids):
+                    reports[m.sender] = per_key
         elif isinstance(m, Round):
             rounds += 1
 

@@ -61,6 +61,7 @@ from deepteams.common.wire import (
     State,
     decode,
     message_id,
+    newer_report,
 )
 
 __all__ = ["Recorder", "MIRROR_AGENTS"]
@@ -119,6 +120,7 @@ class Recorder:
         self._fast = state_decoder(self.shapes)  # States on msgspec's path (.fastpath)
         self.channels: dict[str, _Channel] = defaultdict(_Channel)
         self.reports: dict[int, dict[str, int]] = {}
+        self._report_ids: dict[int, tuple[int, int]] = {}  # sender -> its Report's (seq, stamp_ns)
         self.published: dict[str, int] = {}  # key -> messages on it, summed over the Reports
         self._listed: dict[str, int] = defaultdict(int)  # key -> how many Reports count it
         self.senders: set[int] = set()
@@ -531,6 +533,8 @@ class Recorder:
                 raise ValueError("per_key must map keys to message counts")
         except ValueError:
             self.bad_reports += 1
+            return
+        if not newer_report(msg, self._report_ids):
             return
         # The sums over all Reports, kept up to date with this one's counts (a repeated Report
         # replaces its sender's earlier one): O(its keys), not O(all Reports) per Report, which

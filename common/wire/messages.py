@@ -12,7 +12,7 @@ from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
 __all__ = ["VERSION", "MAX_PAYLOAD", "CLOUD", "SUPERVISOR", "Shapes", "Message", "Register", "Params",
-           "State", "Deep", "Control", "Event", "Round", "Report", "Batch", "BatchRegister",
+           "State", "Deep", "Control", "Event", "Round", "Report", "newer_report", "Batch", "BatchRegister",
            "MESSAGE_TYPES"]
 
 VERSION = 2  # 2: one m-row aggregate for every team structure (deepteams.common.structures)
@@ -159,6 +159,18 @@ class Report(Message):
     TAG: ClassVar[int] = 8
     KINDS: ClassVar[dict[str, str]] = {"published": "int", "bytes": "int", "last_seq": "int",
                                        "per_key": "str"}
+
+
+def newer_report(report: Report, latest: dict[int, tuple[int, int]]) -> bool:
+    """Whether ``report`` is its sender's newest so far, by (seq, stamp_ns); if so it becomes
+    ``latest[sender]``. A restarted process numbers on from its journal, so its Report counts
+    what its predecessor published too, with a higher seq: a predecessor's Report that arrives
+    after it (from a journal, at the recording's end) must not replace its counts."""
+    rid = (report.seq, report.stamp_ns)
+    if rid < latest.get(report.sender, rid):
+        return False
+    latest[report.sender] = rid
+    return True
 
 
 @dataclass(frozen=True)

@@ -247,3 +247,29 @@ def test_the_end_of_a_recording_is_not_held_by_a_flood(tmp_path: Path) -> None:
         t.join()
     assert still
     rec.finish()
+
+
+def test_a_killed_agents_report_taken_after_its_restarts_does_not_replace_the_restarts_counts(
+        tmp_path: Path) -> None:
+    """Agent 1 killed right after its Report (seq 1, counting that Report once); its restart
+    numbers on from its journal and reports again (seq 2, both Reports counted). The recorder
+    got the restart's live and its predecessor's from the journal at the end (test_faults'
+    late-recorder run, 1 in about 5 to 25 runs): the last one to arrive was taken as the
+    sender's, so 'published' was one short of 'written' (13506 against 13552 when the restart
+    had rounds to repeat), in the recorder's report and in analyze."""
+    sc = _scenario()
+    _, pairs = simulated_samples(sc, KEYS)
+    j = next(j for j, (key, _) in enumerate(pairs) if key == KEYS.report(1))
+    first = decode(pairs[j][1])
+    counts = json.loads(first.per_key)
+    counts[KEYS.report(1)] = 2
+    restart = Report(1, -1, first.seq + 1, first.stamp_ns + 10**9, per_key=json.dumps(counts))
+    late = pairs[:j] + pairs[j + 1:] + [(KEYS.report(1), encode(restart)), pairs[j]]
+    rep = _record(tmp_path / "r.mcap", sc, _items(late))
+    t = rep["totals"]
+    assert rep["complete"] and t["written"] == len(late) == t["published"], t
+    assert rep["channels"][KEYS.report(1)]["published"] == 2
+    from deepteams.broker.analysis import analyze
+
+    res = analyze(tmp_path / "r.mcap")
+    assert res["messages"] == len(late) == sum(res["published"].values()), res["published"]
