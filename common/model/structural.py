@@ -74,13 +74,14 @@ def soft_term(name: str, gamma: np.ndarray, T: int, G: np.ndarray, h: float, K: 
     f = 2 * kk
     Qf = np.zeros((f * d_x, f * d_x))
     Nf = np.zeros((f * d_x, f * d_u))
-    for j, idx in enumerate(keep):
-        a, b = slice(j * d_x, (j + 1) * d_x), slice((kk + j) * d_x, (kk + j + 1) * d_x)
-        s = sig[idx]
-        Qf[b, b] += weight * h * h * s * s * K.T @ K
-        Qf[a, b] += -weight * h * s * Mx.T @ K
-        Qf[b, a] += -weight * h * s * K.T @ Mx
-        Nf[b, j * d_u:(j + 1) * d_u] += -weight * h * s * K.T @ Mu
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is Term's clear error
+        for j, idx in enumerate(keep):
+            a, b = slice(j * d_x, (j + 1) * d_x), slice((kk + j) * d_x, (kk + j + 1) * d_x)
+            s = sig[idx]
+            Qf[b, b] += weight * h * h * s * s * K.T @ K
+            Qf[a, b] += -weight * h * s * Mx.T @ K
+            Qf[b, a] += -weight * h * s * K.T @ Mx
+            Nf[b, j * d_u:(j + 1) * d_u] += -weight * h * s * K.T @ Mu
     return Term(
         name=name, stages="decisions", joint=joint, Q=weight * Mx.T @ Mx, R=weight * Mu.T @ Mu,
         N=weight * Mx.T @ Mu, F=F, Qf=Qf, Rf=np.zeros((f * d_u, f * d_u)), Nf=Nf, qf=np.zeros((T, f * d_x)),

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from deepteams.common.errors import ConfigError
 from deepteams.common.model.graphs import laplacian
 from deepteams.common.model.noise import team_noise
 from deepteams.common.model.scenario import Scenario
@@ -58,6 +59,15 @@ class Term:
     labels: tuple[str, ...] = ()
     table: str = "features"  # the scenario table it comes from, for error messages
     _cache: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # A gain of 1e300 squared in a soft constraint's weights was inf: solve ended in numpy's
+        # "array must not contain infs or NaNs" traceback, validate said valid.
+        for attr in ("Q", "R", "N", "F", "Qf", "Rf", "Nf", "qf"):
+            if not np.isfinite(getattr(self, attr)).all():
+                where = self.table if self.table == "cost" else f"{self.table}.{self.name}"
+                raise ConfigError(where, f"its cost's {attr} is not finite (a product of its weights, "
+                                         "gains and factors overflows): expected smaller values")
 
     def _joint(self, name: str) -> np.ndarray:
         if not self._cache:

@@ -159,6 +159,8 @@ BAD = {  # what a review found validate called valid, or solve and run answered 
                    "rhc.rounds"),  # passed validate; solve never ended
     "edge-nan": ("cohesive", r"^cohesive = .*$", "cohesive = { graph = [[0, 1, nan]], weight = 2.0 }",
                  "features.cohesive.graph[0]"),
+    "gain-1e300": ("structural", r"^gain = -0.2 .*$", "gain = -1e300",  # numpy's ValueError in solve
+                   "structural.actions"),
 }
 
 
@@ -170,6 +172,7 @@ def test_validate_refuses_what_solve_refuses_and_neither_raises(case: str, tmp_p
     for argv in (["validate", str(f)], ["solve", str(f), "--out", str(tmp_path / "x.npz")]):
         p = run(*argv)
         assert p.returncode == 2 and f"{field}:" in p.stderr and "Traceback" not in p.stderr, (argv, p.stderr)
+        assert "Warning" not in p.stderr, p.stderr
 
 
 def test_a_binary_file_is_not_a_scenario(tmp_path: Path) -> None:
