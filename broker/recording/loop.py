@@ -567,7 +567,9 @@ def _loop(rec: Recorder, inbox: queue.SimpleQueue, stop: threading.Event, signal
         # to UNREPORTED_WAIT_S; a crashed sender never reports, so do not wait for it forever).
         reported = not (rec.senders - set(rec.reports))
         done = rec.complete() and (reported or now - t_stop >= UNREPORTED_WAIT_S)
-        if done and reported and t_done is None:
+        if not (done and reported):
+            t_done = None  # a later Report (a restart's) counts what has not come yet
+        elif t_done is None:
             t_done = now
         if done and now - last_rx >= opts.quiet_s:
             return {"drain": "complete", "drain_s": now - t_stop}

@@ -273,3 +273,54 @@ def test_a_killed_agents_report_taken_after_its_restarts_does_not_replace_the_re
 
     res = analyze(tmp_path / "r.mcap")
     assert res["messages"] == len(late) == sum(res["published"].values()), res["published"]
+
+
+def test_a_recording_that_is_no_longer_complete_is_not_ended_as_complete(tmp_path: Path) -> None:
+    """Draining: every Report in and complete, samples still coming (not quiet), then a restart's
+    Report that counts one more State. The moment "every Report in and complete" was never
+    reset: 2 s after it the loop ended as "complete, not quiet" on a recording that was not,
+    before the State came. Now it ends when the State is in (sent 3 s after the Report)."""
+    sc = _scenario()
+    _, pairs = simulated_samples(sc, KEYS)
+    j = next(j for j, (key, _) in enumerate(pairs) if key == KEYS.report(1))
+    first = decode(pairs[j][1])
+    counts = json.loads(first.per_key)
+    last = next(decode(p) for key, p in reversed(pairs) if key == KEYS.state(1))
+    counts[KEYS.state(1)] += 1
+    counts[KEYS.report(1)] = 2
+    restart = Report(1, -1, first.seq + 1, first.stamp_ns + 10**9, per_key=json.dumps(counts))
+    extra = State(1, last.step, last.seq + 1, last.stamp_ns + 10**9, x=last.x, contrib=last.contrib,
+                  u_prev=last.u_prev)
+    rec = _open(tmp_path / "r.mcap", sc)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    for item in _items(pairs):
+        inbox.put(item)
+    stop, done = threading.Event(), threading.Event()
+    stop.set()  # draining from the start
+    junk = ("sample", 10**18, "deepteams/probe/agent/3/x", b"\xc1", False)
+
+    def feed() -> None:  # samples keep coming (never quiet); the restart's Report, its State later
+        t0 = time.monotonic()
+        sent = 0
+        while not done.is_set() and time.monotonic() - t0 < 30.0:
+            inbox.put(junk)
+            if sent == 0 and time.monotonic() - t0 > 0.5:
+                inbox.put(("sample", time.time_ns(), KEYS.report(1), encode(restart), False))
+                sent = 1
+            elif sent == 1 and time.monotonic() - t0 > 3.5:
+                inbox.put(("sample", time.time_ns(), KEYS.state(1), encode(extra), False))
+                sent = 2
+            time.sleep(0.01)
+
+    t = threading.Thread(target=feed)
+    t.start()
+    try:
+        opts = RecorderOptions(run=KEYS.run, connect=[], out=tmp_path / "r.mcap", quiet_s=5.0,
+                               finish_timeout=20.0)
+        drain = rloop._loop(rec, inbox, stop, {"count": 0}, opts)
+        complete = rec.complete()
+    finally:
+        done.set()
+        t.join()
+    rec.finish()
+    assert drain["drain"] == "complete, not quiet" and complete, (drain, rec.report()["totals"])
