@@ -191,6 +191,11 @@ def _who(sender: int) -> str:
 MAX_AGENTS_UNSCENARIOED = 1 << 20
 """Agents drawn by a recording without a scenario (ids 0.. this - 1): its tables grow with the
 ids seen, and a hostile id must not ask for terabytes."""
+OVERTAKEN_BY = 1
+"""A step's scene is drawn once its States are in, or once a Deep of one of the next this many
+steps came (the server moved on without them: stragglers, a lost State). The server broadcasts
+step k + 1 only after step k: a Deep further ahead overtakes nothing."""
+
 TRAIL_PERIOD_S = 0.5
 """The trails (``/deepteams/trails``) are drawn again at most this often (wall time), and at a
 run's last step: a trail update is hundreds of points per agent trailed, the swarm's cloud one
@@ -457,13 +462,14 @@ class Derived:
         return out
 
     def _due(self, final: bool = False) -> list[tuple[str, dict[str, Any]]]:
-        """The scenes of broadcast steps whose states are all in (or that a later step's
-        broadcast, or the end, overtook), in step order: a step's scene shows that step, even
-        when its Deep message came before some of its states."""
+        """The scenes of broadcast steps whose states are all in (or that the broadcast of the
+        next step, :data:`OVERTAKEN_BY`, or the end overtook), in step order: a step's
+        scene shows that step, even when its Deep message came before some of its states. (Any
+        later step's overtook: one Deep of step T - 1 first drew every scene at its Deep.)"""
         out: list[tuple[str, dict[str, Any]]] = []
         due = self._scenes_due
         for k in sorted(due):
-            if final or self._nx[k] >= self.sc.n or max(due) > k:
+            if final or self._nx[k] >= self.sc.n or any(k < j <= k + OVERTAKEN_BY for j in due):
                 out += self._scene(*due.pop(k))
             else:
                 break

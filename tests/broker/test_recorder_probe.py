@@ -324,3 +324,33 @@ def test_a_recording_that_is_no_longer_complete_is_not_ended_as_complete(tmp_pat
         t.join()
     rec.finish()
     assert drain["drain"] == "complete, not quiet" and complete, (drain, rec.report()["totals"])
+
+
+def test_an_early_deep_of_the_last_step_does_not_make_the_scenes_draw_before_their_states(
+        tmp_path: Path) -> None:
+    """Each step's Deep recorded before its States (two paths through the router). A step's
+    scene waits for its States, or for the next step's Deep (the server has moved on). One
+    Deep of step T - 1 first (anyone's, without access control) overtook every step: each
+    scene was drawn at its Deep, showing the step before's states. Now only step T - 2's."""
+    sc = _scenario(n=4, T=6)
+    _, pairs = simulated_samples(sc, KEYS)
+    deeps = {decode(p).step: (key, p) for key, p in pairs if key == KEYS.deep}
+    early = []
+    for key, p in pairs:  # a step's Deep before its States
+        if key == KEYS.deep:
+            continue
+        if key == KEYS.state(0):
+            early.append(deeps[decode(p).step])
+        early.append((key, p))
+    d = decode(deeps[sc.T - 1][1])
+    rogue = (KEYS.deep, encode(Deep(d.sender, d.step, 10**6, 1, xbar=d.xbar, X=d.X, s=d.s, live=d.live)))
+
+    def clouds(name: str, items: list) -> list[list]:
+        _record(tmp_path / name, sc, _items(items))
+        swarm = read_messages(tmp_path / name, topics=[SWARM_TOPIC])
+        return [cloud_points(m.message)["xyz"].tolist() for m in swarm]
+
+    genuine = clouds("genuine.mcap", early)
+    assert len(genuine) == sc.T
+    rogued = clouds("rogue.mcap", [rogue, *early])
+    assert len(rogued) == sc.T and rogued[:-2] + rogued[-1:] == genuine[:-2] + genuine[-1:]
