@@ -621,6 +621,15 @@ class Broker:
             cached = self._present_index = (self.present, np.asarray(self.present, dtype=int))
         return cached[1]
 
+    def last_state(self, contrib: np.ndarray, st: State) -> None:
+        """A single agent's State of an earlier step, as its contribution while it straggles:
+        c_i x_i' of its state (check_contributions checks only the step's own). A restarted
+        server had zeros for it (the agents repeat their last States to it, which came late or
+        were held, and were dropped unused), and the step's event said its last state was used."""
+        i = st.sender
+        if not self.in_group[i]:
+            contrib[i] = self.loadings[i][:, None] * np.asarray(st.x, dtype=float)[None, :]
+
     def check_contributions(self, k: int, contrib: np.ndarray, have: np.ndarray, phase: int) -> None:
         """Each single agent's contribution of step k is c_i x_i' of its registered loadings and
         its reported state (one product an entry: the same bits on any machine); one that is
@@ -779,10 +788,12 @@ class Broker:
             phase = sc.phase_index(k)  # the scenario's attack phase: the registrations' epoch
             deadline = t_step + (self.opts.step_timeout if k > 0 else self.opts.register_timeout)
             have[:] = False
-            for (j, i), st in list(self.held.items()):
+            for (j, i), st in sorted(self.held.items()):
                 if j == k:
                     contrib[i] = rows(st.contrib, m, d, "contrib")
                     have[i] = True
+                elif j < k:  # in step order: the latest earlier one stands in
+                    self.last_state(contrib, st)
                 if j <= k:
                     del self.held[(j, i)]
             self.take_held(k, have)
@@ -833,6 +844,8 @@ class Broker:
                         self.hold_state(st)
                     else:
                         self.late += 1
+                        if st.step == k - 1 and not have[i]:  # newer than what stands in for it
+                            self.last_state(contrib, st)
             present = list(self.present)
             assert self.params is not None
             if epoch_at(self.phases, k).epoch != self.params.epoch:  # new factors or a loss

@@ -11,7 +11,11 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+
+from deepteams.common.model.scenario import load
+from deepteams.common.simulate import simulate
 
 # Processes of their own (Zenoh routers, floods): not beside the runs of many processes.
 pytestmark = pytest.mark.processes
@@ -152,7 +156,8 @@ from deepteams.common.simulate import simulate
 from deepteams.common.structures import structure_of
 from deepteams.common.wire import Deep, Keys, Register, State, encode
 
-T, K0, PERIOD = 22, 20, 0.5
+T, K0 = 22, 20
+case = json.loads(sys.argv[1])
 sc = load("example1-constrained", overrides={"team.n": 2, "team.T": T})
 st = structure_of(sc)
 ref = simulate(sc)
@@ -161,9 +166,10 @@ out = Path(tempfile.mkdtemp())
 members = [st.member(i) for i in range(sc.n)]
 
 
-def serve(first: int, period: float) -> dict:
-    opts = BrokerOptions(scenario=sc, run="probe", listen=[free_endpoint()], structure=st, step_timeout=2.0,
-                         register_timeout=5.0, period=period, out=out)
+def serve(first: int, period: float, straggler: int | None = None) -> dict:
+    opts = BrokerOptions(scenario=sc, run="probe", listen=[free_endpoint()], structure=st,
+                         step_timeout=case.get("step_timeout", 2.0), register_timeout=5.0, period=period,
+                         out=out)
     with open_session(make_config("router", listen=opts.listen), "probe") as session:
         b = Broker(opts, session)
         sent = []
@@ -173,8 +179,10 @@ def serve(first: int, period: float) -> dict:
             b.inbox.queue.put(("register", keys.register(i), encode(Register(
                 i, first, 1, time.time_ns(), alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r),
                 pid=2 if first >= 0 else 1, epoch=0))))
-        for k in range(max(first, 0), T):
+        for k in range(max(first - 1 if straggler is not None else first, 0), T):
             for i, mb in enumerate(members):
+                if (k == first - 1) != (i == straggler) or (i == straggler and k == first):
+                    continue  # the straggler: its last state repeated, none of step `first`
                 x = ref.x[k, i]
                 u = ref.u[k - 1, i] if k else np.zeros(sc.d_u)
                 b.inbox.queue.put(("state", keys.state(i), encode(State(
@@ -186,22 +194,42 @@ def serve(first: int, period: float) -> dict:
         deeps = [(t - t0, m.step) for t, m in sent if isinstance(m, Deep)]
         for s in b.subs:
             s.undeclare()
-    return {"k0": b.k0, "first_deep_after_s": deeps[0][0], "steps": [k for _, k in deeps]}
+    return {"k0": b.k0, "first_deep_after_s": deeps[0][0], "steps": [k for _, k in deeps],
+            "X": [list(m.X) for _, m in sent if isinstance(m, Deep)]}
 
 
 serve(-1, 0.0)  # the run so far: every step broadcast (journaled)
-print(json.dumps(serve(K0, PERIOD)))  # a restarted server, its agents at step K0
+# a restarted server, its agents at step K0
+print(json.dumps(serve(K0, case.get("period", 0.0), case.get("straggler"))))
 """
+
+
+def _restart(case: dict) -> dict:
+    p = subprocess.run([sys.executable, "-c", RESTART, json.dumps(case)], capture_output=True, text=True,
+                       timeout=180)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def test_a_restarted_server_paces_from_where_it_resumes() -> None:
     """--period P counted from step 0: a server resuming at step 20 first slept 20 P (10 s at
     P = 0.5) before any broadcast, reading nothing meanwhile; it paces from its first step now."""
-    p = subprocess.run([sys.executable, "-c", RESTART], capture_output=True, text=True, timeout=180)
-    assert p.returncode == 0, p.stderr[-3000:]
-    got = json.loads(p.stdout.strip().splitlines()[-1])
+    got = _restart({"period": 0.5})
     assert got["k0"] == 20 and got["steps"] == [20, 21], got
     assert got["first_deep_after_s"] < 5.0, got  # 10 s before; here at once (a tenth of that)
+
+
+def test_a_restarted_servers_straggler_counts_with_its_last_state_not_zeros() -> None:
+    """Agent 1 repeats its last State (step 19) to a server restarted at step 20, then misses
+    step 20: "its last state is used", said the event, and zeros were summed (X[0] 0.0186
+    against 0.0355). Its state of step 19 counts now, as for a straggler of a server that
+    never restarted."""
+    got = _restart({"straggler": 1, "step_timeout": 0.5})
+    assert got["k0"] == 20 and got["steps"] == [20, 21], got
+    alpha = load("example1-constrained", overrides={"team.n": 2}).alpha
+    ref = simulate(load("example1-constrained", overrides={"team.n": 2, "team.T": 22}))
+    want = (alpha[0] * ref.x[20, 0] + alpha[1] * ref.x[19, 1]) / 2
+    np.testing.assert_allclose(got["X"][0], want, rtol=1e-12, atol=0)
 
 
 def test_states_for_steps_past_the_run_are_refused_not_held() -> None:
