@@ -84,7 +84,8 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
     back = {e["agent"] for e in events if e["kind"] == "back"}  # each one's return, beside its 'left'
     assert back == set(ON_B), back
     # Stragglers: B's agents, each for one run of consecutive steps from the cut on (the state
-    # of the step after the cut may still have got through). A's agents are not held up by the
+    # of the step after the cut may still have got through; the step it rejoins in may
+    # straggle too, under load). A's agents are not held up by the
     # router closing B's expired sessions (common/runtime/bus.py, ROUTER_RX_THREADS): at most one
     # step each, within the cut (never seen since the router also replaces an inherited lean
     # runtime); with zenoh's default rx threads, or the agents' lean runtime, they straggled
@@ -113,7 +114,17 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
             assert np.array_equal(z["x"], x_server[:, i]) and np.array_equal(z["u"], u_server[:, i]), i
             unactuated = int((np.abs(z["u"][:-1]).max(axis=1) == 0.0).sum()) - meta["qp_failures"]
             if i in ON_B:
-                assert len(straggled[i]) - 1 <= meta["lagged"] <= len(straggled[i]), (meta, straggled[i])
+                # The states its plant reached without actuation (u = 0 the step before): one
+                # block, its 'lagged'; each of them straggled. Besides them at most two actuated
+                # states came late: the one in flight at the cut (lost with the session, sent
+                # again on the return) and, under load, that of the step it rejoined in (it
+                # acted on the repeated aggregate; its state came after the step timeout).
+                # (Allowing only the first failed 2 full suites: straggled 7, lagged 5.)
+                lag = [int(j) + 1 for j in np.flatnonzero(np.abs(z["u"][:-1]).max(axis=1) == 0.0)]
+                assert lag and lag == list(range(lag[0], lag[-1] + 1)) and len(lag) == meta["lagged"], \
+                    (i, lag, meta)
+                s = straggled[i]
+                assert set(lag) <= set(s) and set(s) - set(lag) <= {lag[0] - 1, lag[-1] + 1}, (i, s, lag)
             assert meta["lagged"] == unactuated, meta
     assert summary["cost"] is not None and summary["states_complete"] is True
 
