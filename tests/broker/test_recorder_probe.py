@@ -354,3 +354,28 @@ def test_an_early_deep_of_the_last_step_does_not_make_the_scenes_draw_before_the
     assert len(genuine) == sc.T
     rogued = clouds("rogue.mcap", [rogue, *early])
     assert len(rogued) == sc.T and rogued[:-2] + rogued[-1:] == genuine[:-2] + genuine[-1:]
+
+
+def test_a_lost_deep_beside_a_straggler_holds_the_scenes_one_step_not_to_the_end() -> None:
+    """Agent 0's State of step 2 and the Deep of step 3 lost (each step's Deep before its
+    States, as above): with only the next step's Deep overtaking a step, step 2 waited for a
+    Deep that never came and every later scene was drawn only at the end (the live view froze).
+    Two later steps' Deeps overtake it too."""
+    from deepteams.broker.recording.channels import Derived
+
+    sc = _scenario(n=4, T=8)
+    _, pairs = simulated_samples(sc, KEYS)
+    msgs = [decode(p) for _, p in pairs]
+    derived = Derived(sc)
+    live = 0
+    for m in sorted((m for m in msgs if isinstance(m, State | Deep)),
+                    key=lambda m: (m.step, isinstance(m, State))):
+        if isinstance(m, State) and not (m.sender == 0 and m.step == 2):
+            made = derived.on_state(m)
+        elif isinstance(m, Deep) and m.step != 3:
+            made = derived.on_deep(m)
+        else:
+            continue
+        live += sum(topic == SWARM_TOPIC for topic, _ in made)
+    assert live == sc.T - 1, live  # every step's but the lost Deep's, as they went
+    assert not [topic for topic, _ in derived.flush(final=True) if topic == SWARM_TOPIC]
