@@ -21,7 +21,6 @@ compares their content).
 
 from __future__ import annotations
 
-import contextlib
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -56,6 +55,7 @@ from deepteams.common.wire import (
     State,
     decode,
     newer_report,
+    report_counts,
 )
 
 __all__ = ["ARRAYS", "analyze", "agent_rows", "trajectory_from_log", "scalars", "consistency", "segments"]
@@ -220,10 +220,12 @@ def analyze(path: str | Path) -> dict[str, Any]:
             events.append({"kind": m.kind, "agent": m.agent, "step": m.step, "text": m.text,
                            "sender": m.sender, "stamp_ns": m.stamp_ns})
         elif isinstance(m, Report):
-            with contextlib.suppress(ValueError, AttributeError, TypeError):
-                per_key = {k: int(v) for k, v in json.loads(m.per_key).items()}
-                if newer_report(m, report_ids):
-                    reports[m.sender] = per_key
+            # Only on its sender's report key (a Report below another key of its own, as the
+            # recorder has it, is not its counts) and well formed, the sender's newest.
+            per_key = report_counts(m)
+            if per_key is not None and key_kind(keys, key) == (Report, m.sender) \
+                    and newer_report(m, report_ids):
+                reports[m.sender] = per_key
         elif isinstance(m, Round):
             rounds += 1
 

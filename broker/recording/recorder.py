@@ -62,6 +62,7 @@ from deepteams.common.wire import (
     decode,
     message_id,
     newer_report,
+    report_counts,
 )
 
 __all__ = ["Recorder", "MIRROR_AGENTS"]
@@ -524,14 +525,8 @@ class Recorder:
             self._log_line(t_ns, t_ns, foxglove.LogLevel.WARNING, "recorder", f"no derived output: {exc}")
 
     def _on_report(self, msg: Report) -> None:
-        try:
-            per_key = json.loads(msg.per_key)
-            if not isinstance(per_key, dict) or not all(
-                isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) and v >= 0
-                for k, v in per_key.items()
-            ):
-                raise ValueError("per_key must map keys to message counts")
-        except ValueError:
+        per_key = report_counts(msg)
+        if per_key is None:
             self.bad_reports += 1
             return
         if not newer_report(msg, self._report_ids):

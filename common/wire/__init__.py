@@ -44,11 +44,12 @@ from deepteams.common.wire.messages import (
     Shapes,
     State,
     newer_report,
+    report_counts,
 )
 
 __all__ = [
     "VERSION", "MAX_PAYLOAD", "CLOUD", "SUPERVISOR", "Shapes", "Message", "Register", "Params",
     "State", "Deep", "Control", "Event", "Round", "Report", "encode", "decode", "Keys",
     "MESSAGE_TYPES", "rows", "encode_round", "decode_round", "message_id", "Batch", "BatchRegister",
-    "packed", "is_stop", "newer_report",
+    "packed", "is_stop", "newer_report", "report_counts",
 ]

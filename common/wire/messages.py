@@ -8,12 +8,13 @@ timestamp in ns. New fields go at the end.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
 __all__ = ["VERSION", "MAX_PAYLOAD", "CLOUD", "SUPERVISOR", "Shapes", "Message", "Register", "Params",
-           "State", "Deep", "Control", "Event", "Round", "Report", "newer_report", "Batch", "BatchRegister",
-           "MESSAGE_TYPES"]
+           "State", "Deep", "Control", "Event", "Round", "Report", "newer_report", "report_counts", "Batch",
+           "BatchRegister", "MESSAGE_TYPES"]
 
 VERSION = 2  # 2: one m-row aggregate for every team structure (deepteams.common.structures)
 MAX_PAYLOAD = 1 << 20  # bytes; the largest legitimate message is a few KiB
@@ -159,6 +160,20 @@ class Report(Message):
     TAG: ClassVar[int] = 8
     KINDS: ClassVar[dict[str, str]] = {"published": "int", "bytes": "int", "last_seq": "int",
                                        "per_key": "str"}
+
+
+def report_counts(report: Report) -> dict[str, int] | None:
+    """A Report's ``per_key`` as key -> messages, or None if it is not a JSON object of
+    non-negative integer counts (the recorder counts it as a bad Report; analyze skips it)."""
+    try:
+        per_key = json.loads(report.per_key)
+    except (ValueError, TypeError):
+        return None
+    if not isinstance(per_key, dict) or not all(
+            isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) and v >= 0
+            for k, v in per_key.items()):
+        return None
+    return per_key
 
 
 def newer_report(report: Report, latest: dict[int, tuple[int, int]]) -> bool:

@@ -90,6 +90,13 @@ def test_a_state_or_report_on_an_unknown_key_does_not_stand_for_another_agent(tm
     assert last == want
     kept = {m.topic for m in read_messages(tmp_path / "forged.mcap")}
     assert {"deepteams/probe/agent/3/x", "raw/deepteams/probe/agent/3/x"} <= kept  # still recorded
+    # analyze too (it took the forged Report for agent 1's, and, ranked by seq, even before it)
+    from deepteams.broker.analysis import analyze
+
+    for order in (samples[:last_deep] + forged[:1] + samples[last_deep:] + forged[1:], forged + samples):
+        _record(tmp_path / "o.mcap", sc, _items(order))
+        assert analyze(tmp_path / "o.mcap")["published"].get(state1) == sc.T
+        (tmp_path / "o.mcap").unlink()
 
 
 def test_another_message_type_on_a_key_is_malformed_not_written_under_its_schema(tmp_path: Path) -> None:
