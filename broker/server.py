@@ -75,6 +75,7 @@ from deepteams.common.wire import (
     Report,
     State,
     decode,
+    newer_report,
     packed,
     rows,
 )
@@ -170,6 +171,7 @@ class Broker:
         self.loadings = np.zeros((opts.scenario.n, self.st.m))  # each single agent's registered c
         self.group_C: dict[int, np.ndarray] = {}  # first agent -> the group's loadings (K, m)
         self.reg_epoch = np.full(opts.scenario.n, -1)  # each agent's registered phase
+        self._report_ids: dict[int, tuple[int, int]] = {}  # sender -> its newest Report's (seq, stamp)
         self.k0 = 0  # the first step of this server (> 0 after a restart)
         self.k = -1  # the step being collected (-1: registration)
         # Permanent losses: the removals decided so far (a restarted server reads them back).
@@ -627,7 +629,9 @@ class Broker:
         server had zeros for it (the agents repeat their last States to it, which came late or
         were held, and were dropped unused), and the step's event said its last state was used."""
         i = st.sender
-        if not self.in_group[i]:
+        # Loadings of the State's own phase only (an attack phase changes c_i: a State of the
+        # step before its boundary keeps the contribution it stood in with).
+        if not self.in_group[i] and self.sc.phase_index(st.step) == self.reg_epoch[i]:
             contrib[i] = self.loadings[i][:, None] * np.asarray(st.x, dtype=float)[None, :]
 
     def check_contributions(self, k: int, contrib: np.ndarray, have: np.ndarray, phase: int) -> None:
@@ -720,8 +724,9 @@ class Broker:
             self.drop(exc)
             return None
         ids = range(i, i + 1) if group is None else range(group[0], group[1] + 1)
-        for j in ids:
-            self.reports.setdefault(j, rep)
+        if newer_report(rep, self._report_ids):  # a restart's Report counts its predecessor's too
+            for j in ids:
+                self.reports[j] = rep
         return ids
 
     def wait_reports(self, timeout: float) -> None:
