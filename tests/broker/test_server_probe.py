@@ -175,19 +175,24 @@ def serve(first: int, period: float, straggler: int | None = None) -> dict:
         sent = []
         put = b.out.put
         b.out.put = lambda key, msg: (sent.append((time.monotonic(), msg)), put(key, msg))[1]
-        for i, mb in enumerate(members):
-            b.inbox.queue.put(("register", keys.register(i), encode(Register(
-                i, first, 1, time.time_ns(), alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r),
-                pid=2 if first >= 0 else 1, epoch=0))))
+        regs = [("register", keys.register(i), encode(Register(
+            i, first, 1, time.time_ns(), alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r),
+            pid=2 if first >= 0 else 1, epoch=0))) for i, mb in enumerate(members)]
+        states = []
         for k in range(max(first - 1 if straggler is not None else first, 0), T):
             for i, mb in enumerate(members):
                 if (k == first - 1) != (i == straggler) or (i == straggler and k == first):
                     continue  # the straggler: its last state repeated, none of step `first`
                 x = ref.x[k, i]
                 u = ref.u[k - 1, i] if k else np.zeros(sc.d_u)
-                b.inbox.queue.put(("state", keys.state(i), encode(State(
+                states.append(("state", keys.state(i), encode(State(
                     i, k, k + 1, time.time_ns(), x=tuple(x.tolist()),
                     contrib=tuple(st.contribution(mb, x).reshape(-1).tolist()), u_prev=tuple(u.tolist())))))
+        # "held": the straggler's repeated State comes before the registrations are all in
+        # (held by register_all), else after them (late in run_steps)
+        early = states[:1] if case.get("held") and straggler is not None else []
+        for item in early + regs + states[len(early):]:
+            b.inbox.queue.put(item)
         b.register_all()
         t0 = time.monotonic()
         b.run_steps()
@@ -219,12 +224,14 @@ def test_a_restarted_server_paces_from_where_it_resumes() -> None:
     assert got["first_deep_after_s"] < 5.0, got  # 10 s before; here at once (a tenth of that)
 
 
-def test_a_restarted_servers_straggler_counts_with_its_last_state_not_zeros() -> None:
+@pytest.mark.parametrize("held", [False, True])
+def test_a_restarted_servers_straggler_counts_with_its_last_state_not_zeros(held: bool) -> None:
     """Agent 1 repeats its last State (step 19) to a server restarted at step 20, then misses
-    step 20: "its last state is used", said the event, and zeros were summed (X[0] 0.0186
-    against 0.0355). Its state of step 19 counts now, as for a straggler of a server that
-    never restarted."""
-    got = _restart({"straggler": 1, "step_timeout": 0.5})
+    step 20: "its last state is used", said the event, and zeros were summed (X[0] 0.673
+    against 1.326), the State dropped unused whether it came before the registrations were all
+    in (held) or after (late). Its state of step 19 counts now, as for a straggler of a server
+    that never restarted."""
+    got = _restart({"straggler": 1, "step_timeout": 0.5, "held": held})
     assert got["k0"] == 20 and got["steps"] == [20, 21], got
     alpha = load("example1-constrained", overrides={"team.n": 2}).alpha
     ref = simulate(load("example1-constrained", overrides={"team.n": 2, "team.T": 22}))
