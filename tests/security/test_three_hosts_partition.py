@@ -120,11 +120,15 @@ def test_a_host_cut_off_longer_than_the_lease_straggles_then_rejoins(tmp_path) -
                 # again on the return) and, under load, that of the step it rejoined in (it
                 # acted on the repeated aggregate; its state came after the step timeout).
                 # (Allowing only the first failed 2 full suites: straggled 7, lagged 5.)
-                lag = [int(j) + 1 for j in np.flatnonzero(np.abs(z["u"][:-1]).max(axis=1) == 0.0)]
-                assert lag and lag == list(range(lag[0], lag[-1] + 1)) and len(lag) == meta["lagged"], \
-                    (i, lag, meta)
+                # (A failed QP also leaves u = 0: then only the counts.)
                 s = straggled[i]
-                assert set(lag) <= set(s) and set(s) - set(lag) <= {lag[0] - 1, lag[-1] + 1}, (i, s, lag)
+                if meta["qp_failures"] == 0:
+                    lag = [int(j) + 1 for j in np.flatnonzero(np.abs(z["u"][:-1]).max(axis=1) == 0.0)]
+                    assert lag and lag == list(range(lag[0], lag[-1] + 1)) and len(lag) == meta["lagged"], \
+                        (i, lag, meta)
+                    assert set(lag) <= set(s) and set(s) - set(lag) <= {lag[0] - 1, lag[-1] + 1}, (i, s, lag)
+                else:
+                    assert len(s) - 2 <= meta["lagged"] <= len(s), (meta, s)
             assert meta["lagged"] == unactuated, meta
     assert summary["cost"] is not None and summary["states_complete"] is True
 
