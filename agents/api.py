@@ -450,12 +450,14 @@ def study(scenario: Scenario | str | os.PathLike[str], *, out: str | os.PathLike
     [('broadcast', 0), ('predicted', 0), ('ring', 1)]
     """
     from deepteams.agents.study import StudyOptions, run_study
+    from deepteams.common.model.graphs import TOPOLOGIES
 
     sc = _scenario(scenario, n, steps)
     folder = Path(out) if out is not None else Path("logs") / time.strftime("study-%Y%m%d-%H%M%S")
     for word, values, allowed in (("weights", weights, ("metropolis", "max-degree", "best-constant",
                                                           "fastest")),
-                                  ("accel", accel, ("none", "chebyshev"))):
+                                  ("accel", accel, ("none", "chebyshev")),
+                                  ("topologies", topologies, TOPOLOGIES)):
         bad = [v for v in values if v not in allowed]
         if bad:
             raise ConfigError(word, f"{bad[0]!r} is not one of {', '.join(allowed)}")

@@ -138,6 +138,14 @@ def test_solve_result_and_its_methods() -> None:
         deepteams.solve("example1", "gradient")
 
 
+def test_study_refuses_an_unknown_topology_before_it_runs(tmp_path: Path) -> None:
+    """As the CLI does: it ran the rest of the grid (the unknown one's rows empty, an error)."""
+    with pytest.raises(ConfigError, match=r"topologies: 'moebius' is not one of complete, ring"):
+        deepteams.study("example1", n=4, steps=3, topologies=("moebius", "ring"), zenoh=False,
+                        out=tmp_path / "s")
+    assert not (tmp_path / "s").exists()
+
+
 @pytest.mark.processes
 def test_study_returns_its_rows_and_writes_study_json(tmp_path: Path) -> None:
     rows = deepteams.study("example1-constrained", n=6, steps=8, topologies=("ring",),
