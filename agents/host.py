@@ -38,7 +38,7 @@ from deepteams.agents.agent import AgentOptions, run_agent
 from deepteams.agents.fault_kinds import Supervised, reap
 from deepteams.agents.faults import Faults
 from deepteams.agents.group import run_group
-from deepteams.agents.processes import Children, agent_pids, fork_child
+from deepteams.agents.processes import Children, agent_pids, fork_child, run_topology
 from deepteams.common.errors import ConfigError
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.rundir import RunDir
@@ -134,9 +134,7 @@ def run_host(o: HostOptions) -> int:
     templates = structure.templates(o.method)  # built once, before the forks
     topology = None
     if o.mode == "consensus":  # the graph every host and the broker build alike, once
-        from deepteams.consensus.protocol import build_topology
-
-        topology = build_topology(o.consensus, o.scenario.n, o.scenario.x0, seed=o.scenario.seed)
+        topology = run_topology(o.consensus, o.scenario)
     run_dir = RunDir(o.out)
     run_dir.claim()
     try:

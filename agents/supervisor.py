@@ -57,13 +57,14 @@ from deepteams.agents.processes import (
     new_run_id,
     recorder_finish_base_s,
     recording_totals,
+    run_topology,
     secure_certs,
     server_hold_s,
     stop_recorder,
     wait_ready,
 )
 from deepteams.agents.summary import hung_faults, summarize
-from deepteams.common.errors import ConfigError, GraphError, ProtocolError
+from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.runtime.files import replace_text
 from deepteams.common.runtime.rundir import RunDir
@@ -100,19 +101,6 @@ def on_loss_policy(opts: RunOptions, structure: TeamStructure) -> bool:
             structure.check_team(0, ())  # says which kinds can
         return False  # the default for a kind that cannot: fail, as --on-loss fail
     return True
-
-
-_TOPOLOGY_FLAGS = {"radius=...": "--radius R", "k=...": "--knn K", "p=...": "--p P",
-                   "edges=...": "--edges FILE"}
-
-
-def topology_hint(message: str) -> str:
-    """A graph's error in the command line's words: "needs radius=...; pass it to build()" ->
-    "needs --radius R"."""
-    for param, flag in _TOPOLOGY_FLAGS.items():
-        if f"needs {param}" in message:
-            return message.split(f"needs {param}")[0] + f"needs {flag}"
-    return message
 
 
 def _nemesis_of(opts: RunOptions, n: int, T: int) -> list[NemesisEvent]:
@@ -157,14 +145,9 @@ def supervise(opts: RunOptions) -> dict:
         raise ConfigError("--run", str(exc)) from None
     topology = None
     if opts.mode == "consensus":
-        from deepteams.consensus.protocol import build_topology
-
         if opts.consensus is None:
             raise ConfigError("--topology", "consensus mode needs a topology and rounds")
-        try:
-            topology = build_topology(opts.consensus, sc.n, sc.x0, seed=sc.seed)
-        except GraphError as exc:  # a parameter missing, or a graph that does not connect the team
-            raise ConfigError("--topology", topology_hint(str(exc))) from None
+        topology = run_topology(opts.consensus, sc)
     nemesis = Nemesis(_nemesis_of(opts, sc.n, sc.T)) if opts.nemesis else None
     out = Path(opts.out) if opts.out else Path("logs") / run
     run_dir = RunDir(out)

@@ -62,7 +62,7 @@ from deepteams.common.security.certs import SERVER
 from deepteams.common.structures import TeamStructure, structure_of
 from deepteams.common.wire import CLOUD, Control, Keys, Report, decode
 from deepteams.consensus.node import RESULT_LIMIT, result_key
-from deepteams.consensus.protocol import ConsensusConfig, Topology, build_topology, fingerprint
+from deepteams.consensus.protocol import ConsensusConfig, Topology, fingerprint
 
 __all__ = ["CollectorOptions", "collect", "collector_config", "check_result", "RETRY_S"]
 
@@ -277,13 +277,13 @@ def _agents(ids: list[int]) -> str:
 
 def collect(o: CollectorOptions) -> int:
     """Be the router of a consensus run across hosts and write its outputs; the exit code."""
-    from deepteams.agents.processes import RunOptions
+    from deepteams.agents.processes import RunOptions, run_topology
     from deepteams.agents.summary import summarize
 
     sc = o.scenario
     st = structure_of(sc)
     st.check_runtime("consensus", o.method)
-    topo = build_topology(o.consensus, sc.n, sc.x0, seed=sc.seed)
+    topo = run_topology(o.consensus, sc)
     conf = collector_config(o, topo)
     tmp = tempfile.TemporaryDirectory(prefix="deepteams-broker-") if o.out is None else None
     out = Path(o.out) if o.out is not None else Path(tmp.name)

@@ -98,6 +98,11 @@ def test_replay_speed_0_is_as_fast_as_possible_as_its_help_says() -> None:
     # Refused before the run claims its --out (it left DIR/state/supervisor.jnl behind)
     [*RUN, "--mode", "consensus", "--rounds", "2", "--nemesis", "bogus", "--out", "DIR"],
     [*RUN, "--mode", "consensus", "--rounds", "2", "--topology", "geometric", "--out", "DIR"],
+    # the graph's own words and exit 1 ("needs radius=...; pass it to build()")
+    ["agent", "example1", "--mode", "consensus", "--topology", "geometric", "--ids", "0-3", "--run", "r",
+     "--connect", "tcp/127.0.0.1:7447", "--rounds", "2", "--out", "DIR"],
+    ["broker", "example1", "--mode", "consensus", "--topology", "geometric", "--run", "r", "--rounds", "2",
+     "--out", "DIR"],
 ])
 def test_what_would_be_ignored_or_written_elsewhere_is_refused(argv, tmp_path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
