@@ -93,19 +93,24 @@ def riccati_cross(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, N:
     L = np.empty((T - 1, d_u, d_x))
     closed = np.empty((T - 1, d_x, d_x))
     P[T - 1] = Q[T - 1]
-    for k in range(T - 2, -1, -1):
-        Pn = P[k + 1]
-        S = R[k] + B.T @ Pn @ B
-        S = 0.5 * (S + S.T)
-        try:
-            cho = scipy.linalg.cho_factor(S)
-        except np.linalg.LinAlgError as exc:
-            raise ConfigError("cost", f"the action weight of step {k + 1} is not positive definite") from exc
-        theta[k] = -scipy.linalg.cho_solve(cho, B.T @ Pn @ A + N[k].T)
-        L[k] = scipy.linalg.cho_solve(cho, B.T)
-        closed[k] = A + B @ theta[k]
-        Pk = Q[k] + A.T @ Pn @ A + (A.T @ Pn @ B + N[k]) @ theta[k]
-        P[k] = 0.5 * (Pk + Pk.T)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow: the ConfigError below
+        for k in range(T - 2, -1, -1):
+            Pn = P[k + 1]
+            S = R[k] + B.T @ Pn @ B
+            S = 0.5 * (S + S.T)
+            if not np.isfinite(S).all():  # cho_factor's "array must not contain infs or NaNs" traceback
+                raise ConfigError("cost", f"the recursion's weights overflow at step {k + 1} (a product "
+                                          "of the weights, gains and factors): expected smaller values")
+            try:
+                cho = scipy.linalg.cho_factor(S)
+            except np.linalg.LinAlgError as exc:
+                raise ConfigError("cost", f"the action weight of step {k + 1} is not positive "
+                                          "definite") from exc
+            theta[k] = -scipy.linalg.cho_solve(cho, B.T @ Pn @ A + N[k].T)
+            L[k] = scipy.linalg.cho_solve(cho, B.T)
+            closed[k] = A + B @ theta[k]
+            Pk = Q[k] + A.T @ Pn @ A + (A.T @ Pn @ B + N[k]) @ theta[k]
+            P[k] = 0.5 * (Pk + Pk.T)
     return Gains(P=P, theta=theta, L=L, closed=closed)
 
 

@@ -175,6 +175,16 @@ def test_validate_refuses_what_solve_refuses_and_neither_raises(case: str, tmp_p
         assert "Warning" not in p.stderr, p.stderr
 
 
+def test_solve_refuses_a_gain_whose_recursion_overflows(tmp_path: Path) -> None:
+    """A structural gain of 1.2e153 keeps the cost's terms finite but overflows the Riccati
+    recursion: numpy's "array must not contain infs or NaNs" traceback, after RuntimeWarnings."""
+    f = tmp_path / "gain.toml"
+    f.write_text(_variant("structural", r"^gain = -0.2 .*$", "gain = -1.2e153"))
+    p = run("solve", str(f), "--out", str(tmp_path / "x.npz"))
+    assert p.returncode == 2 and "cost: the recursion's weights overflow" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr and "Warning" not in p.stderr, p.stderr
+
+
 def test_a_binary_file_is_not_a_scenario(tmp_path: Path) -> None:
     f = tmp_path / "run.mcap"
     f.write_bytes(b"\x89MCAP0\r\n\xff\xfe" * 10)
