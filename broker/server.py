@@ -530,13 +530,15 @@ class Broker:
         self.max_slack = max(self.max_slack, bt.slack)
         return bt
 
-    def take_batch(self, bt: Batch, have: np.ndarray | None = None) -> str:
+    def take_batch(self, bt: Batch, have: np.ndarray | None = None, stand_in: bool = False) -> str:
         """Group bt.sender's batch: "held" while the group's registration of the batch's phase
         has not come (its loadings, to check the partial with, are new then), "dropped" when its
         partial aggregate is not the sum of its rows' contributions under those loadings (a
         wrong one is refused, not summed), else "taken": its rows kept for --out and, with
-        ``have`` (the step being collected), its partial and rows count; "stale" for a repeat
-        of a step before the group's latest loadings (no longer checkable, not used)."""
+        ``have`` (the step being collected), its partial and rows count, or with ``stand_in``
+        (an earlier step's, the group straggling) they stand in for the group's until its batch
+        of the step comes; "stale" for a repeat of a step before the group's latest loadings (no
+        longer checkable, not used)."""
         sc, a = self.sc, bt.sender
         b = a + bt.count - 1
         if self.groups.get(a) != b:  # not (yet) registered as this group: it may register now
@@ -577,9 +579,10 @@ class Broker:
                 if bt.step > 0:
                     self.u[bt.step - 1, a:b + 1][new] = packed(bt.u_prev, K, sc.d_u, "u_prev")[new]
             seen[:] = True
-        if have is not None:
+        if have is not None or stand_in:
             self.partials[a] = P
             self.group_rows[a] = x
+        if have is not None:
             have[a:b + 1] = True
         return "taken"
 
@@ -611,8 +614,12 @@ class Broker:
             del self.held_batches[(j, bt.sender)]
 
     def take_held(self, k: int, have: np.ndarray) -> None:
-        """The held batches of step k that can be taken now (earlier steps': forgotten)."""
-        for (j, a), bt in list(self.held_batches.items()):
+        """The held batches of step k that can be taken now; earlier steps' (a restarted
+        server's, which its groups repeat) stand in for a group that straggles (they were
+        dropped unused: zeros were summed for it), the latest one, in step order."""
+        for (j, a), bt in sorted(self.held_batches.items()):
+            if j < k:
+                self.take_batch(bt, stand_in=True)
             if j < k or (j == k and self.take_batch(bt, have) != "held"):
                 del self.held_batches[(j, a)]
 
@@ -831,8 +838,8 @@ class Broker:
                         continue
                     if bt.step > k or (bt.step == k and self.take_batch(bt, have) == "held"):
                         self.hold_batch(bt)
-                    elif bt.step < k:
-                        self.take_batch(bt)  # its rows, for --out
+                    elif bt.step < k:  # its rows, for --out; the step before's stands in
+                        self.take_batch(bt, stand_in=bt.step == k - 1 and not have[bt.sender])
                         self.late += 1
                     got = int(have.sum())
                 elif tag == "state":

@@ -154,7 +154,7 @@ from deepteams.common.model.scenario import load
 from deepteams.common.runtime.bus import free_endpoint, make_config, open_session
 from deepteams.common.simulate import simulate
 from deepteams.common.structures import structure_of
-from deepteams.common.wire import Deep, Keys, Register, State, encode
+from deepteams.common.wire import Batch, BatchRegister, Deep, Keys, Register, State, encode
 
 T, K0 = 22, 20
 case = json.loads(sys.argv[1])
@@ -179,7 +179,21 @@ def serve(first: int, period: float, straggler: int | None = None) -> dict:
             i, first, 1, time.time_ns(), alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r),
             pid=2 if first >= 0 else 1, epoch=0))) for i, mb in enumerate(members)]
         states = []
-        for k in range(max(first - 1 if straggler is not None else first, 0), T):
+        if case.get("group"):  # agents 0-1 as one batched group; the straggler: the group
+            regs = [("register_group", keys.group_register(0, 1), encode(BatchRegister(
+                0, first, 1, time.time_ns(), count=2, alpha=np.array([mb.alpha for mb in members]),
+                c=np.stack([mb.c for mb in members]), gamma=np.array([mb.gamma for mb in members]),
+                r=np.stack([mb.r for mb in members]), pid=2 if first >= 0 else 1, epoch=0)))]
+            for k in range(max(first - 1 if straggler is not None else first, 0), T):
+                if straggler is not None and k == first:
+                    continue
+                partial = sum(st.contribution(mb, ref.x[k, i]) for i, mb in enumerate(members))
+                u = ref.u[k - 1] if k else np.zeros((2, sc.d_u))
+                states.append(("batch", keys.batch(0, 1), encode(Batch(
+                    0, k, k + 1, time.time_ns(), count=2, x=ref.x[k], u_prev=u,
+                    partial=tuple(np.asarray(partial).reshape(-1).tolist())))))
+        singles = range(max(first - 1 if straggler is not None else first, 0), T)
+        for k in singles if not case.get("group") else ():
             for i, mb in enumerate(members):
                 if (k == first - 1) != (i == straggler) or (i == straggler and k == first):
                     continue  # the straggler: its last state repeated, none of step `first`
@@ -237,6 +251,18 @@ def test_a_restarted_servers_straggler_counts_with_its_last_state_not_zeros(held
     ref = simulate(load("example1-constrained", overrides={"team.n": 2, "team.T": 22}))
     want = (alpha[0] * ref.x[20, 0] + alpha[1] * ref.x[19, 1]) / 2
     np.testing.assert_allclose(got["X"][0], want, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("held", [False, True])
+def test_a_restarted_servers_straggling_group_counts_with_its_last_batch_not_zeros(held: bool) -> None:
+    """The same for a batched group (agents 0-1, one identity) that repeats its batch of step 19
+    and misses step 20: zeros were summed for it (X of step 20 all 0)."""
+    got = _restart({"straggler": 0, "group": True, "step_timeout": 0.5, "held": held})
+    assert got["k0"] == 20 and got["steps"] == [20, 21], got
+    alpha = load("example1-constrained", overrides={"team.n": 2}).alpha
+    ref = simulate(load("example1-constrained", overrides={"team.n": 2, "team.T": 22}))
+    np.testing.assert_allclose(got["X"][0], (alpha[0] * ref.x[19, 0] + alpha[1] * ref.x[19, 1]) / 2,
+                               rtol=1e-12, atol=0)
 
 
 def test_states_for_steps_past_the_run_are_refused_not_held() -> None:
