@@ -17,6 +17,7 @@ from __future__ import annotations
 import datetime as dt
 import ipaddress
 import os
+import shutil
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -113,6 +114,30 @@ def _write(path: Path, data: bytes, mode: int) -> None:
     os.chmod(path, mode)
 
 
+FILE_BYTES = 1024
+"""What one certificate or key file takes on disk at least (PEM about 600-800 bytes; a file
+takes a block of the file system, whichever is larger)."""
+
+
+def _check_room(directory: Path, count: int) -> None:
+    """ConfigError naming --n when ``count`` certificates and keys would need more than half of
+    the free space where ``directory`` is (before: --n 10^8 ran for hours, writing 2 x 10^8
+    files, about 1.3 ms of CPU each)."""
+    probe = directory
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        usage = shutil.disk_usage(probe)
+        block = os.statvfs(probe).f_bsize
+    except OSError:
+        return  # the directory's own check says what is wrong with it
+    need = 2 * count * max(FILE_BYTES, block)
+    if need > usage.free / 2:
+        raise ConfigError("--n", f"{count} certificates, with their keys, would need about "
+                                 f"{need / 2**30:.3g} GiB in {directory}; its file system has "
+                                 f"{usage.free / 2**30:.3g} GiB free (at most half of it is used)")
+
+
 def generate(certs_dir: str | Path, n: int, hosts: Sequence[str] = (), *,
              days: int = DEFAULT_DAYS, groups: Sequence[tuple[int, int]] = ()) -> list[Path]:
     """Write the CA and the certificates of every role; return the paths written.
@@ -125,6 +150,7 @@ def generate(certs_dir: str | Path, n: int, hosts: Sequence[str] = (), *,
         raise ConfigError("--days", f"expected a validity >= 1 day, found {days}")
     sans = _san_entries(hosts)
     directory = Path(certs_dir)
+    _check_room(directory, 3 + n + len(groups))
     names = [CA, *roles(n, groups)]
     targets = [p for r in names for p in (cert_path(directory, r), key_path(directory, r))]
     existing = [p.name for p in targets if p.exists() or p.is_symlink()]

@@ -96,6 +96,7 @@ def test_each_run_has_its_own_ca(certs, tmp_path) -> None:
     (["--n", "2", "--host", "two words"], "--host"),
     (["--n", "2", "--host", "tcp/10.0.0.1:7447"], "--host"),
     (["--n", "2", "--host", ""], "--host"),
+    (["--n", str(10**11)], "--n"),  # the disk it would fill (it ran for days, a file at a time)
 ])
 def test_bad_options_exit_2_naming_the_option(tmp_path, capsys, argv, option) -> None:
     d = tmp_path / "c"
