@@ -11,7 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Gains", "riccati", "corrections", "correction_operator", "stationary"]
+from deepteams.common.errors import ConfigError
+
+__all__ = ["Gains", "riccati", "corrections", "correction_operator", "stationary", "check_finite"]
 
 
 @dataclass(frozen=True)
@@ -24,6 +26,15 @@ class Gains:
     closed: np.ndarray
 
 
+def check_finite(step: int, *arrays: np.ndarray) -> None:
+    """ConfigError of the cost when a recursion's weights or gains at ``step`` overflow (a
+    product of the weights, dynamics and factors too large for float64: numpy's "array must not
+    contain infs or NaNs" traceback, or a cost of nan, before)."""
+    if not all(np.isfinite(a).all() for a in arrays):
+        raise ConfigError("cost", f"the Riccati recursion overflows at step {step + 1} (a product of "
+                                  "the weights, dynamics and factors): expected smaller values")
+
+
 def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, T: int) -> Gains:
     """Backward recursion with P_T = Q_T."""
     d_x, d_u = B.shape
@@ -32,14 +43,16 @@ def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, T: int) 
     L = np.empty((max(T - 1, 0), d_u, d_x))
     closed = np.empty((max(T - 1, 0), d_x, d_x))
     P[T - 1] = Q
-    for k in range(T - 2, -1, -1):
-        Pn = P[k + 1]
-        S = B.T @ Pn @ B + R
-        theta[k] = -np.linalg.solve(S, B.T @ Pn @ A)
-        L[k] = np.linalg.solve(S, B.T)
-        closed[k] = A + B @ theta[k]
-        Pk = Q + A.T @ Pn @ A + A.T @ Pn @ B @ theta[k]
-        P[k] = 0.5 * (Pk + Pk.T)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow: check_finite's error
+        for k in range(T - 2, -1, -1):
+            Pn = P[k + 1]
+            S = B.T @ Pn @ B + R
+            theta[k] = -np.linalg.solve(S, B.T @ Pn @ A)
+            L[k] = np.linalg.solve(S, B.T)
+            closed[k] = A + B @ theta[k]
+            Pk = Q + A.T @ Pn @ A + A.T @ Pn @ B @ theta[k]
+            P[k] = 0.5 * (Pk + Pk.T)
+            check_finite(k, P[k], theta[k], L[k])
     return Gains(P=P, theta=theta, L=L, closed=closed)
 
 

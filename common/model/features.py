@@ -47,7 +47,7 @@ import numpy as np
 import scipy.linalg
 from scipy.sparse.csgraph import connected_components
 
-from deepteams.common.control.riccati import Gains, corrections
+from deepteams.common.control.riccati import Gains, check_finite, corrections
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
 from deepteams.common.model.graphs import laplacian
 from deepteams.common.model.graphs import weighted as graph_adjacency
@@ -98,19 +98,19 @@ def riccati_cross(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, N:
             Pn = P[k + 1]
             S = R[k] + B.T @ Pn @ B
             S = 0.5 * (S + S.T)
-            if not np.isfinite(S).all():  # cho_factor's "array must not contain infs or NaNs" traceback
-                raise ConfigError("cost", f"the recursion's weights overflow at step {k + 1} (a product "
-                                          "of the weights, gains and factors): expected smaller values")
+            rhs = B.T @ Pn @ A + N[k].T
+            check_finite(k, S, rhs)  # before cho_factor/cho_solve: their ValueError traceback
             try:
                 cho = scipy.linalg.cho_factor(S)
             except np.linalg.LinAlgError as exc:
                 raise ConfigError("cost", f"the action weight of step {k + 1} is not positive "
                                           "definite") from exc
-            theta[k] = -scipy.linalg.cho_solve(cho, B.T @ Pn @ A + N[k].T)
+            theta[k] = -scipy.linalg.cho_solve(cho, rhs)
             L[k] = scipy.linalg.cho_solve(cho, B.T)
             closed[k] = A + B @ theta[k]
             Pk = Q[k] + A.T @ Pn @ A + (A.T @ Pn @ B + N[k]) @ theta[k]
             P[k] = 0.5 * (Pk + Pk.T)
+            check_finite(k, P[k], theta[k])
     return Gains(P=P, theta=theta, L=L, closed=closed)
 
 

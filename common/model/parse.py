@@ -68,14 +68,14 @@ def vector(value: Any, field_name: str, size: int, *, allow_inf: bool = False) -
 def symmetric(m: np.ndarray, field_name: str) -> np.ndarray:
     if not np.allclose(m, m.T, atol=1e-12 * max(1.0, float(np.abs(m).max(initial=0.0)))):
         raise ConfigError(field_name, "must be symmetric")
-    return 0.5 * (m + m.T)
+    return 0.5 * m + 0.5 * m.T  # (m + m.T) / 2 overflowed at 1e308
 
 
 def require_psd(m: np.ndarray, field_name: str, *, definite: bool, what: str = "") -> None:
     """Positive definite (``definite``) or semi-definite, to :data:`PSD_TOL` (Assumption 1)."""
     if m.size == 0:
         return
-    lo = float(np.linalg.eigvalsh(0.5 * (m + m.T)).min())
+    lo = float(np.linalg.eigvalsh(0.5 * m + 0.5 * m.T).min())
     tol = PSD_TOL * max(1.0, float(np.abs(m).max()))
     if (definite and lo <= tol) or (not definite and lo < -tol):
         kind = "definite" if definite else "semi-definite"

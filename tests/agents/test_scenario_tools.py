@@ -175,13 +175,20 @@ def test_validate_refuses_what_solve_refuses_and_neither_raises(case: str, tmp_p
         assert "Warning" not in p.stderr, p.stderr
 
 
-def test_solve_refuses_a_gain_whose_recursion_overflows(tmp_path: Path) -> None:
-    """A structural gain of 1.2e153 keeps the cost's terms finite but overflows the Riccati
-    recursion: numpy's "array must not contain infs or NaNs" traceback, after RuntimeWarnings."""
-    f = tmp_path / "gain.toml"
-    f.write_text(_variant("structural", r"^gain = -0.2 .*$", "gain = -1.2e153"))
+@pytest.mark.parametrize(("name", "old", "new"), [
+    ("structural", r"^gain = -0.2 .*$", "gain = -1.2e153"),  # terms finite, the recursion not
+    ("structural", r"^A = .*$", "A = [[1e50, 0.0], [0.0, 1e50]]"),  # cho_solve's traceback
+    ("example1", r"^Q = .*$", "Q = [[1e308, 0.0], [0.0, 1.0]]"),  # cost=nan, exit 0
+])
+def test_solve_refuses_weights_whose_recursion_overflows(name: str, old: str, new: str,
+                                                         tmp_path: Path) -> None:
+    """Weights or dynamics that keep the cost's terms finite but overflow the Riccati recursion:
+    numpy's "array must not contain infs or NaNs" traceback after RuntimeWarnings (the feature
+    models), or a solve that said cost=nan and exited 0 (the base model)."""
+    f = tmp_path / "big.toml"
+    f.write_text(_variant(name, old, new))
     p = run("solve", str(f), "--out", str(tmp_path / "x.npz"))
-    assert p.returncode == 2 and "cost: the recursion's weights overflow" in p.stderr, p.stderr
+    assert p.returncode == 2 and "cost: the Riccati recursion overflows" in p.stderr, p.stderr
     assert "Traceback" not in p.stderr and "Warning" not in p.stderr, p.stderr
 
 
