@@ -521,6 +521,8 @@ class Broker:
             bt = decode(payload, self.shapes, expect=Batch, sender=a)
             if bt.count != K:
                 raise ProtocolError(f"batch: count {bt.count} for the {K} agents {a}-{b}")
+            if bt.step < 0:
+                raise ProtocolError(f"batch of a negative step: step {bt.step}")
             packed(bt.x, K, sc.d_x, "x")
             packed(bt.u_prev, K, sc.d_u, "u_prev")
             rows(bt.partial, self.st.m, sc.d_x, "partial")
@@ -638,7 +640,8 @@ class Broker:
         i = st.sender
         # Loadings of the State's own phase only (an attack phase changes c_i: a State of the
         # step before its boundary keeps the contribution it stood in with).
-        if not self.in_group[i] and self.sc.phase_index(st.step) == self.reg_epoch[i]:
+        if not self.in_group[i] and 0 <= st.step < self.sc.T \
+                and self.sc.phase_index(st.step) == self.reg_epoch[i]:
             contrib[i] = self.loadings[i][:, None] * np.asarray(st.x, dtype=float)[None, :]
 
     def check_contributions(self, k: int, contrib: np.ndarray, have: np.ndarray, phase: int) -> None:
@@ -703,6 +706,8 @@ class Broker:
                 self._senders[key] = i
             # The decoder checks the contribution's m rows of d_x (Shapes.m of this run).
             st = decode(payload, self.shapes, expect=State, sender=i)
+            if st.step < 0:  # a State is of a step 0..T-1 (past T: hold_state says so)
+                raise ProtocolError(f"state of a negative step: step {st.step}")
         except ProtocolError as exc:
             self.drop(exc)
             return None

@@ -48,6 +48,15 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
     put = b.out.put
     b.out.put = lambda key, msg: (sent.append(msg), put(key, msg))[1]
     q = lambda tag, key, payload: b.inbox.queue.put((tag, key, payload))
+
+    def negative(seq):  # agent 3's own key: a State of step -1
+        x = ref.x[0, 3]
+        c = st.contribution(members[3], x).reshape(-1)
+        q("state", keys.state(3), encode(State(3, -1, seq, time.time_ns(), x=tuple(x.tolist()),
+                                               contrib=tuple(c.tolist()), u_prev=(0.0, 0.0))))
+
+    if case.get("negative"):
+        negative(90)  # before the registrations are in: held by register_all
     for i in range(sc.n):
         mb = members[i]
         f = dict(alpha=mb.alpha, c=tuple(mb.c), gamma=mb.gamma, r=tuple(mb.r), pid=1, epoch=0)
@@ -56,6 +65,8 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
             f.update({k: tuple(v) if isinstance(v, list) else v for k, v in case.get("register", {}).items()})
             step = case.get("register_step", -1)
         q("register", keys.register(i), encode(Register(i, step, 1, time.time_ns(), **f)))
+    if case.get("negative"):
+        negative(91)  # after them: late at step 0
     for j in range(case.get("future", 0)):  # agent 3's own key: states for steps past the run
         x = ref.x[0, 3]
         c = st.contribution(members[3], x).reshape(-1)
@@ -263,6 +274,16 @@ def test_a_restarted_servers_straggling_group_counts_with_its_last_batch_not_zer
     ref = simulate(load("example1-constrained", overrides={"team.n": 2, "team.T": 22}))
     np.testing.assert_allclose(got["X"][0], (alpha[0] * ref.x[19, 0] + alpha[1] * ref.x[19, 1]) / 2,
                                rtol=1e-12, atol=0)
+
+
+def test_a_state_of_a_negative_step_is_refused_not_the_servers_end() -> None:
+    """A State of step -1 on an agent's own key, held during registration or late at step 0,
+    reached the straggler's stand-in (8d0753b), whose phase lookup raised ValueError: the
+    server's process ended without its summary. It is refused now (named), the run as genuine."""
+    genuine = _serve({})
+    got = _serve({"negative": True})
+    assert got["status"] == "finished" and got["X"] == genuine["X"], got
+    assert got["drop_reasons"] == {"state of a negative step": 2}, got
 
 
 def test_states_for_steps_past_the_run_are_refused_not_held() -> None:
