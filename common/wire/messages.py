@@ -167,7 +167,7 @@ def report_counts(report: Report) -> dict[str, int] | None:
     non-negative integer counts (the recorder counts it as a bad Report; analyze skips it)."""
     try:
         per_key = json.loads(report.per_key)
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, RecursionError):  # "[" * 10000 fits the wire's strings
         return None
     if not isinstance(per_key, dict) or not all(
             isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) and v >= 0

@@ -386,3 +386,16 @@ def test_a_lost_deep_beside_a_straggler_holds_the_scenes_one_step_not_to_the_end
         live += sum(topic == SWARM_TOPIC for topic, _ in made)
     assert live == sc.T - 1, live  # every step's but the lost Deep's, as they went
     assert not [topic for topic, _ in derived.flush(final=True) if topic == SWARM_TOPIC]
+
+
+def test_a_report_whose_counts_nest_too_deep_is_a_bad_report_not_an_exception(tmp_path: Path) -> None:
+    """per_key = "[" * 10000 (within the wire's string limit) raised RecursionError out of
+    json.loads, through the recorder's on_sample and analyze. A bad Report now, counted."""
+    sc = _scenario()
+    _, pairs = simulated_samples(sc, KEYS)
+    deep = (KEYS.report(2), encode(Report(2, -1, 7, 7, per_key="[" * 10000)))
+    rep = _record(tmp_path / "r.mcap", sc, _items([deep, *pairs]))
+    assert rep["totals"]["bad_reports"] == 1 and rep["complete"], rep["totals"]
+    from deepteams.broker.analysis import analyze
+
+    assert analyze(tmp_path / "r.mcap")["published"][KEYS.state(2)] == sc.T
