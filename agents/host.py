@@ -98,10 +98,9 @@ def consensus_peer(sc: Scenario, i: int, run: str, connect: str, cfg, *, out: Pa
     """Consensus peer i of a run across hosts, a client of the broker's router at ``connect``
     (deepteams.broker.collector): ``(resume=False) -> exit code``, to call after the fork."""
     from deepteams.consensus.node import NodeOptions, run_node
-    from deepteams.consensus.protocol import build_topology
 
     if topology is None:
-        topology = build_topology(cfg, sc.n, sc.x0, seed=sc.seed)
+        topology = run_topology(cfg, sc)
     opts = NodeOptions(scenario=sc, agent=i, run=run, endpoints=[], topology=topology, accel=cfg.accel,
                        method=method, out=out, round_timeout=cfg.round_timeout, templates=templates,
                        structure=structure, certs=certs, router=[connect])

@@ -103,6 +103,8 @@ def test_replay_speed_0_is_as_fast_as_possible_as_its_help_says() -> None:
      "--connect", "tcp/127.0.0.1:7447", "--rounds", "2", "--out", "DIR"],
     ["broker", "example1", "--mode", "consensus", "--topology", "geometric", "--run", "r", "--rounds", "2",
      "--out", "DIR"],
+    ["agent", "example1", "--mode", "consensus", "--topology", "geometric", "--id", "0", "--run", "r",
+     "--connect", "tcp/127.0.0.1:7447", "--rounds", "2", "--out", "DIR"],
 ])
 def test_what_would_be_ignored_or_written_elsewhere_is_refused(argv, tmp_path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
