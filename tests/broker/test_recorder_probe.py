@@ -361,13 +361,20 @@ def test_an_early_deep_of_the_last_step_does_not_make_the_scenes_draw_before_the
     assert len(genuine) == sc.T
     rogued = clouds("rogue.mcap", [rogue, *early])
     assert len(rogued) == sc.T and rogued[:-2] + rogued[-1:] == genuine[:-2] + genuine[-1:]
+    # Two, of steps T - 2 and T - 1: the three steps before them alone (any two later Deeps
+    # overtook a step since d5798ff: every step's scene again)
+    d2 = decode(deeps[sc.T - 2][1])
+    rogue2 = (KEYS.deep, encode(Deep(d2.sender, d2.step, 10**6 + 1, 1, xbar=d2.xbar, X=d2.X, s=d2.s,
+                                     live=d2.live)))
+    rogued = clouds("rogue2.mcap", [rogue, rogue2, *early])[1:]  # the rogue T - 2's, drawn at once
+    assert rogued[:sc.T - 4] == genuine[:sc.T - 4] and rogued[-1] == genuine[-1]
 
 
 def test_a_lost_deep_beside_a_straggler_holds_the_scenes_one_step_not_to_the_end() -> None:
     """Agent 0's State of step 2 and the Deep of step 3 lost (each step's Deep before its
     States, as above): with only the next step's Deep overtaking a step, step 2 waited for a
     Deep that never came and every later scene was drawn only at the end (the live view froze).
-    Two later steps' Deeps overtake it too."""
+    The Deeps of the two steps after the next overtake it too."""
     from deepteams.broker.recording.channels import Derived
 
     sc = _scenario(n=4, T=8)
