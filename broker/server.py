@@ -172,6 +172,7 @@ class Broker:
         self.group_C: dict[int, np.ndarray] = {}  # first agent -> the group's loadings (K, m)
         self.reg_epoch = np.full(opts.scenario.n, -1)  # each agent's registered phase
         self._report_ids: dict[int, tuple[int, int]] = {}  # sender -> its newest Report's (seq, stamp)
+        self.stood_in = np.zeros(opts.scenario.n, dtype=bool)  # a contribution of the agent is known
         self.k0 = 0  # the first step of this server (> 0 after a restart)
         self.k = -1  # the step being collected (-1: registration)
         # Permanent losses: the removals decided so far (a restarted server reads them back).
@@ -643,6 +644,7 @@ class Broker:
         if not self.in_group[i] and 0 <= st.step < self.sc.T \
                 and self.sc.phase_index(st.step) == self.reg_epoch[i]:
             contrib[i] = self.loadings[i][:, None] * np.asarray(st.x, dtype=float)[None, :]
+            self.stood_in[i] = True
 
     def check_contributions(self, k: int, contrib: np.ndarray, have: np.ndarray, phase: int) -> None:
         """Each single agent's contribution of step k is c_i x_i' of its registered loadings and
@@ -878,14 +880,19 @@ class Broker:
                 told: set[int] = set()
                 for i in missing:
                     if not self.in_group[i]:
+                        used = "its last state is used" if self.stood_in[i] else \
+                            "no earlier state of it is known here: it counts as zero"
                         self.event("straggled", i, f"agent {i} did not report step {k} within "
-                                   f"{self.opts.step_timeout:g} s; its last state is used", k)
+                                   f"{self.opts.step_timeout:g} s; {used}", k)
                         continue
                     a = max(g for g in self.groups if g <= i)
                     if a not in told:  # one event per group
                         told.add(a)
+                        used = "their last states are used" if a in self.partials else \
+                            "no earlier states of theirs are known here: they count as zero"
                         self.event("straggled", a, f"agents {a}-{self.groups[a]} did not report step {k} "
-                                   f"within {self.opts.step_timeout:g} s; their last states are used", k)
+                                   f"within {self.opts.step_timeout:g} s; {used}", k)
+            self.stood_in |= have  # a contribution of theirs is in contrib from now on
             if self.opts.period > 0:  # step k0 + j goes out j periods after this server's first
                 due = t_first + (k - self.k0) * self.opts.period
                 while (wait := due - time.monotonic()) > 0:

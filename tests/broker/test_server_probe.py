@@ -74,6 +74,8 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
                                                contrib=tuple(c.tolist()), u_prev=(0.0, 0.0))))
     for k in range(sc.T):
         for i in range(sc.n):
+            if i == 3 and k == case.get("skip_at", -1):
+                continue
             x = ref.x[k, i]
             if i == 3 and k == case.get("huge_at", -1):
                 x = np.full(sc.d_x, case["huge"])
@@ -96,6 +98,7 @@ with open_session(make_config("router", listen=opts.listen), "probe") as session
     out["drop_reasons"] = b.drop_reasons
     out["global_failures"] = b.global_failures if hasattr(b, "global_failures") else None
     out["events"] = [e["kind"] for e in b.events]
+    out["texts"] = [e["text"] for e in b.events]
     out["held"] = len(b.held)
     for s in b.subs:
         s.undeclare()
@@ -274,6 +277,18 @@ def test_a_restarted_servers_straggling_group_counts_with_its_last_batch_not_zer
     ref = simulate(load("example1-constrained", overrides={"team.n": 2, "team.T": 22}))
     np.testing.assert_allclose(got["X"][0], (alpha[0] * ref.x[19, 0] + alpha[1] * ref.x[19, 1]) / 2,
                                rtol=1e-12, atol=0)
+
+
+def test_a_straggler_with_no_state_known_is_said_to_count_as_zero() -> None:
+    """Agent 3 misses step 0 (or a restarted server's first step with nothing of it held): the
+    event said "its last state is used" where none was known and zeros were summed. It says
+    so now; at step 2 its state of step 1 stands in, as said."""
+    for step, said in ((0, "no earlier state of it is known here: it counts as zero"),
+                       (2, "its last state is used")):
+        got = _serve({"skip_at": step})
+        assert got["status"] == "finished", got
+        text = next(t for t in got["texts"] if t.startswith("agent 3 did not report"))
+        assert text.endswith(said) and f"step {step} " in text, text
 
 
 def test_a_state_of_a_negative_step_is_refused_not_the_servers_end() -> None:
