@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deepteams.common.errors import DeepTeamsError
+from deepteams.common.errors import ConfigError, DeepTeamsError
 from deepteams.common.model.graphs import degrees
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.simulate import simulate, simulate_informed
@@ -228,6 +228,23 @@ def _workers(opts: StudyOptions) -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def _check_topologies(opts: StudyOptions) -> None:
+    """ConfigError naming the topologies when one lacks a parameter the study does not give
+    (erdos-renyi without p; edges, which a study has no file for): every row of it failed.
+    A graph that does not connect the team at this n stays a row that could not run."""
+    from deepteams.agents.processes import run_topology
+
+    for topo in dict.fromkeys(opts.topologies):
+        try:
+            run_topology(_config(opts, topo, opts.weights[0], opts.accels[0], 1), opts.scenario)
+        except ConfigError as exc:
+            if topo == "edges":
+                raise ConfigError("topologies", "topology 'edges' needs an edge list, which a study "
+                                                "does not take: expected another topology") from None
+            if "needs" in exc.problem:
+                raise ConfigError("topologies", exc.problem) from None
+
+
 def run_study(opts: StudyOptions) -> list[dict]:
     """The baselines, the in-process grid and the real-process rows; writes study.csv and plots.
 
@@ -236,6 +253,7 @@ def run_study(opts: StudyOptions) -> list[dict]:
     a fair share once the real runs are done. Real runs go one at a time, each a fork of a
     launcher that has loaded ``deepteams run`` once."""
     sc = opts.scenario
+    _check_topologies(opts)
     t_start = time.perf_counter()
     opts.out.mkdir(parents=True, exist_ok=True)
     grid = [(t, w, a, K) for t in opts.topologies for w in opts.weights for a in opts.accels

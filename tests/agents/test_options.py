@@ -124,6 +124,16 @@ def test_study_refuses_an_unknown_topology_before_it_runs(tmp_path, capsys) -> N
     assert not (tmp_path / "s").exists()
 
 
+@pytest.mark.parametrize(("topology", "said"), [("erdos-renyi", "needs --p P"),
+                                               ("edges", "needs an edge list")])
+def test_study_refuses_a_topology_it_cannot_build_before_it_runs(topology, said, tmp_path, capsys) -> None:
+    """Every row of it failed ("needs p=..."), the study exited 0."""
+    assert main(["study", "example1", "--n", "4", "--steps", "3", "--topologies", "ring", topology,
+                 "--no-zenoh", "--out", str(tmp_path / "s")]) == 2
+    assert f"deepteams study: topologies: topology '{topology}' {said}" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
 def test_the_cli_knows_every_topology_the_graphs_build() -> None:
     from deepteams.agents.commands import TOPOLOGY_CHOICES
     from deepteams.common.model.graphs import TOPOLOGIES
