@@ -35,6 +35,18 @@ def check_finite(step: int, *arrays: np.ndarray) -> None:
                                   "the weights, dynamics and factors): expected smaller values")
 
 
+def _check_gains(P: np.ndarray, theta: np.ndarray, L: np.ndarray, B: np.ndarray, R: np.ndarray) -> None:
+    """:func:`check_finite` of a whole recursion at once (vectorized, the step found only on
+    failure: a test per step was a quarter of the recursion's time), its S = B'P B + R too
+    (solve() of an overflowed S gave finite zeros: the gains of u = 0)."""
+    bad = ~(np.isfinite(P).all(axis=(1, 2)))
+    S = B.T @ P[1:] @ B + R
+    bad[:-1] |= ~(np.isfinite(theta).all(axis=(1, 2)) & np.isfinite(L).all(axis=(1, 2))
+                  & np.isfinite(S).all(axis=(1, 2)))
+    if bad.any():
+        check_finite(int(np.flatnonzero(bad)[-1]), P[bad], theta[bad[:-1]], L[bad[:-1]], np.array(np.nan))
+
+
 def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, T: int) -> Gains:
     """Backward recursion with P_T = Q_T."""
     d_x, d_u = B.shape
@@ -52,7 +64,8 @@ def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, T: int) 
             closed[k] = A + B @ theta[k]
             Pk = Q + A.T @ Pn @ A + A.T @ Pn @ B @ theta[k]
             P[k] = 0.5 * (Pk + Pk.T)
-            check_finite(k, P[k], theta[k], L[k])
+        if T:
+            _check_gains(P, theta, L, B, R)
     return Gains(P=P, theta=theta, L=L, closed=closed)
 
 

@@ -179,6 +179,7 @@ def test_validate_refuses_what_solve_refuses_and_neither_raises(case: str, tmp_p
     ("structural", r"^gain = -0.2 .*$", "gain = -1.2e153"),  # terms finite, the recursion not
     ("structural", r"^A = .*$", "A = [[1e50, 0.0], [0.0, 1e50]]"),  # cho_solve's traceback
     ("example1", r"^Q = .*$", "Q = [[1e308, 0.0], [0.0, 1.0]]"),  # cost=nan, exit 0
+    ("example1", r"^B = .*$", "B = [[1e160, 0.0], [0.0, 1e160]]"),  # S = inf: gains 0, exit 0
 ])
 def test_solve_refuses_weights_whose_recursion_overflows(name: str, old: str, new: str,
                                                          tmp_path: Path) -> None:
