@@ -191,13 +191,13 @@ def _who(sender: int) -> str:
 MAX_AGENTS_UNSCENARIOED = 1 << 20
 """Agents drawn by a recording without a scenario (ids 0.. this - 1): its tables grow with the
 ids seen, and a hostile id must not ask for terabytes."""
-OVERTAKEN_BY = 2
+OVERTAKEN_BY, OVERTAKEN_WITHIN = 2, 4
 """A step's scene is drawn once its States are in, or once the next step's Deep came, or the
-Deeps of this many steps after that one (the server moved on without them: stragglers, a lost
-State; one lost Deep holds a scene two steps longer). The server broadcasts step k + 1 only
-after step k: Deeps further ahead, which anyone may put without access control, overtake only
-the steps just before them (any later step's drew every scene at its Deep: one of step T - 1,
-first, drew each with the step before's states)."""
+Deeps of OVERTAKEN_BY of the OVERTAKEN_WITHIN steps after that one (the server moved on without
+them: stragglers, a lost State; lost Deeps hold a scene a few steps, not to the end). The
+server broadcasts step k + 1 only after step k: Deeps further ahead, which anyone may put
+without access control, overtake only the steps just before them (any later step's drew every
+scene at its Deep: one of step T - 1, first, drew each with the step before's states)."""
 
 TRAIL_PERIOD_S = 0.5
 """The trails (``/deepteams/trails``) are drawn again at most this often (wall time), and at a
@@ -237,7 +237,7 @@ class Derived:
         self._solve = np.full(n, np.nan)  # ns
         self._pending: list[State] = []  # States not taken in yet (:meth:`flush`)
         self._scenes_due: dict[int, tuple[Deep, np.ndarray, np.ndarray]] = {}  # step -> its Deep
-        self._deep_seen = np.zeros(sc.T + 3 if sc is not None else 0, dtype=bool)  # steps whose Deep came
+        self._deep_seen = np.zeros(sc.T + 6 if sc is not None else 0, dtype=bool)  # steps whose Deep came
         self._count: dict[int, int] = {}  # step -> States received
         self._n_full = sc.n if sc is not None else 1 << 62  # a step this full: flush
         self.stage = 0  # stages 0..stage-1 have been costed
@@ -468,13 +468,14 @@ class Derived:
 
     def _due(self, final: bool = False) -> list[tuple[str, dict[str, Any]]]:
         """The scenes of broadcast steps whose states are all in (or that the end, or a later
-        step's broadcast overtook: the next step's, or those of the two after it,
+        step's broadcast overtook: the next step's, or two of the four after it,
         :data:`OVERTAKEN_BY`), in step order: a step's scene shows that step, even when its Deep
         message came before some of its states."""
         out: list[tuple[str, dict[str, Any]]] = []
         due, seen = self._scenes_due, self._deep_seen
         for k in sorted(due):
-            if final or self._nx[k] >= self.sc.n or seen[k + 1] or seen[k + 2:k + 2 + OVERTAKEN_BY].all():
+            if final or self._nx[k] >= self.sc.n or seen[k + 1] \
+                    or seen[k + 2:k + 2 + OVERTAKEN_WITHIN].sum() >= OVERTAKEN_BY:
                 out += self._scene(*due.pop(k))
             else:
                 break

@@ -339,7 +339,7 @@ def test_an_early_deep_of_the_last_step_does_not_make_the_scenes_draw_before_the
     scene waits for its States, or for the next step's Deep (the server has moved on). One
     Deep of step T - 1 first (anyone's, without access control) overtook every step: each
     scene was drawn at its Deep, showing the step before's states. Now only step T - 2's."""
-    sc = _scenario(n=4, T=6)
+    sc = _scenario(n=4, T=10)
     _, pairs = simulated_samples(sc, KEYS)
     deeps = {decode(p).step: (key, p) for key, p in pairs if key == KEYS.deep}
     early = []
@@ -361,23 +361,25 @@ def test_an_early_deep_of_the_last_step_does_not_make_the_scenes_draw_before_the
     assert len(genuine) == sc.T
     rogued = clouds("rogue.mcap", [rogue, *early])
     assert len(rogued) == sc.T and rogued[:-2] + rogued[-1:] == genuine[:-2] + genuine[-1:]
-    # Two, of steps T - 2 and T - 1: the three steps before them alone (any two later Deeps
-    # overtook a step since d5798ff: every step's scene again)
+    # Two, of steps T - 2 and T - 1: the five steps before them alone (any two later Deeps
+    # overtook a step in d5798ff: every step's scene again)
     d2 = decode(deeps[sc.T - 2][1])
     rogue2 = (KEYS.deep, encode(Deep(d2.sender, d2.step, 10**6 + 1, 1, xbar=d2.xbar, X=d2.X, s=d2.s,
                                      live=d2.live)))
     rogued = clouds("rogue2.mcap", [rogue, rogue2, *early])[1:]  # the rogue T - 2's, drawn at once
-    assert rogued[:sc.T - 4] == genuine[:sc.T - 4] and rogued[-1] == genuine[-1]
+    assert rogued[:sc.T - 6] == genuine[:sc.T - 6] and rogued[-1] == genuine[-1]
 
 
-def test_a_lost_deep_beside_a_straggler_holds_the_scenes_one_step_not_to_the_end() -> None:
-    """Agent 0's State of step 2 and the Deep of step 3 lost (each step's Deep before its
+@pytest.mark.parametrize("lost", [(3,), (3, 4), (3, 5)])
+def test_lost_deeps_beside_a_straggler_hold_the_scenes_a_few_steps_not_to_the_end(lost) -> None:
+    """Agent 0's State of step 2 and the Deeps of ``lost`` lost (each step's Deep before its
     States, as above): with only the next step's Deep overtaking a step, step 2 waited for a
-    Deep that never came and every later scene was drawn only at the end (the live view froze).
-    The Deeps of the two steps after the next overtake it too."""
+    Deep that never came and every later scene was drawn only at the end (the live view froze);
+    so it did with (3, 4) or (3, 5) lost while the next step's Deep or the two after it had to
+    come. Two of the four after the next overtake it now."""
     from deepteams.broker.recording.channels import Derived
 
-    sc = _scenario(n=4, T=8)
+    sc = _scenario(n=4, T=12)
     _, pairs = simulated_samples(sc, KEYS)
     msgs = [decode(p) for _, p in pairs]
     derived = Derived(sc)
@@ -386,12 +388,12 @@ def test_a_lost_deep_beside_a_straggler_holds_the_scenes_one_step_not_to_the_end
                     key=lambda m: (m.step, isinstance(m, State))):
         if isinstance(m, State) and not (m.sender == 0 and m.step == 2):
             made = derived.on_state(m)
-        elif isinstance(m, Deep) and m.step != 3:
+        elif isinstance(m, Deep) and m.step not in lost:
             made = derived.on_deep(m)
         else:
             continue
         live += sum(topic == SWARM_TOPIC for topic, _ in made)
-    assert live == sc.T - 1, live  # every step's but the lost Deep's, as they went
+    assert live == sc.T - len(lost), live  # every step's but the lost Deeps', as they went
     assert not [topic for topic, _ in derived.flush(final=True) if topic == SWARM_TOPIC]
 
 
