@@ -38,7 +38,8 @@ __all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segme
            "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
            "secure_certs", "local_endpoint", "consensus_endpoints", "ids_of", "first_id", "agent_pids",
            "SERVER_HOLD_S", "server_hold_s", "recorder_finish_s", "recorder_kill_s",
-           "RECORDER_FINISH_ENV", "recorder_finish_base_s", "run_topology"]
+           "RECORDER_FINISH_ENV", "recorder_finish_base_s", "run_topology",
+           "topology_hint"]
 
 MODES = ("broadcast", "consensus", "predicted")
 
@@ -473,7 +474,7 @@ _TOPOLOGY_FLAGS = {"radius=...": "--radius R", "k=...": "--knn K", "p=...": "--p
                    "edges=...": "--edges FILE"}
 
 
-def _topology_hint(message: str) -> str:
+def topology_hint(message: str) -> str:
     """A graph's error in the command line's words: "needs radius=...; pass it to build()" ->
     "needs --radius R"."""
     for param, flag in _TOPOLOGY_FLAGS.items():
@@ -492,4 +493,4 @@ def run_topology(cfg: ConsensusConfig, sc: Scenario) -> Topology:
     try:
         return build_topology(cfg, sc.n, sc.x0, seed=sc.seed)
     except GraphError as exc:
-        raise ConfigError("--topology", _topology_hint(str(exc))) from None
+        raise ConfigError("--topology", topology_hint(str(exc))) from None

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deepteams.common.errors import ConfigError, DeepTeamsError
+from deepteams.common.errors import ConfigError, DeepTeamsError, GraphError
 from deepteams.common.model.graphs import degrees
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.simulate import simulate, simulate_informed
@@ -232,17 +232,19 @@ def _check_topologies(opts: StudyOptions) -> None:
     """ConfigError naming the topologies when one lacks a parameter the study does not give
     (erdos-renyi without p; edges, which a study has no file for): every row of it failed.
     A graph that does not connect the team at this n stays a row that could not run."""
-    from deepteams.agents.processes import run_topology
+    from deepteams.agents.processes import topology_hint
+    from deepteams.common.model import graphs
 
+    sc = opts.scenario
     for topo in dict.fromkeys(opts.topologies):
-        try:
-            run_topology(_config(opts, topo, opts.weights[0], opts.accels[0], 1), opts.scenario)
-        except ConfigError as exc:
-            if topo == "edges":
-                raise ConfigError("topologies", "topology 'edges' needs an edge list, which a study "
-                                                "does not take: expected another topology") from None
-            if "needs" in exc.problem:
-                raise ConfigError("topologies", exc.problem) from None
+        if topo == "edges":
+            raise ConfigError("topologies", "topology 'edges' needs an edge list, which a study "
+                                            "does not take: expected another topology")
+        try:  # the graph alone (about 1 ms), not its weights' spectrum (13 s for a ring of 400)
+            graphs.build(topo, sc.n, sc.x0, radius=opts.radius, k=opts.knn, p=opts.p, seed=sc.seed)
+        except GraphError as exc:
+            if "needs" in str(exc):
+                raise ConfigError("topologies", topology_hint(str(exc))) from None
 
 
 def run_study(opts: StudyOptions) -> list[dict]:

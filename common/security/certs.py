@@ -116,7 +116,9 @@ def _write(path: Path, data: bytes, mode: int) -> None:
 
 FILE_BYTES = 1024
 """What one certificate or key file takes on disk at least (PEM about 600-800 bytes; a file
-takes a block of the file system, whichever is larger)."""
+takes a block of the file system, whichever is larger, counted up to FILE_BLOCK_MAX: network
+file systems report their transfer size, 1 MiB and more, which small files do not take)."""
+FILE_BLOCK_MAX = 16384
 
 
 def _check_room(directory: Path, count: int) -> None:
@@ -128,10 +130,10 @@ def _check_room(directory: Path, count: int) -> None:
         probe = probe.parent
     try:
         usage = shutil.disk_usage(probe)
-        block = os.statvfs(probe).f_bsize
+        block = os.statvfs(probe).f_frsize
     except OSError:
         return  # the directory's own check says what is wrong with it
-    need = 2 * count * max(FILE_BYTES, block)
+    need = 2 * count * min(max(FILE_BYTES, block), FILE_BLOCK_MAX)
     if need > usage.free / 2:
         raise ConfigError("--n", f"{count} certificates, with their keys, would need about "
                                  f"{need / 2**30:.3g} GiB in {directory}; its file system has "
