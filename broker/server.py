@@ -878,12 +878,13 @@ class Broker:
             if missing:
                 self.stragglers += len(missing)
                 told: set[int] = set()
+                waited = self.opts.step_timeout if k > 0 else self.opts.register_timeout  # the deadline's
                 for i in missing:
                     if not self.in_group[i]:
                         used = "its last state is used" if self.stood_in[i] else \
                             "no earlier state of it is known here: it counts as zero"
                         self.event("straggled", i, f"agent {i} did not report step {k} within "
-                                   f"{self.opts.step_timeout:g} s; {used}", k)
+                                   f"{waited:g} s; {used}", k)
                         continue
                     a = max(g for g in self.groups if g <= i)
                     if a not in told:  # one event per group
@@ -891,7 +892,7 @@ class Broker:
                         used = "their last states are used" if a in self.partials else \
                             "no earlier states of theirs are known here: they count as zero"
                         self.event("straggled", a, f"agents {a}-{self.groups[a]} did not report step {k} "
-                                   f"within {self.opts.step_timeout:g} s; {used}", k)
+                                   f"within {waited:g} s; {used}", k)
             self.stood_in |= have  # a contribution of theirs is in contrib from now on
             if self.opts.period > 0:  # step k0 + j goes out j periods after this server's first
                 due = t_first + (k - self.k0) * self.opts.period

@@ -282,9 +282,10 @@ def test_a_restarted_servers_straggling_group_counts_with_its_last_batch_not_zer
 def test_a_straggler_with_no_state_known_is_said_to_count_as_zero() -> None:
     """Agent 3 misses step 0 (or a restarted server's first step with nothing of it held): the
     event said "its last state is used" where none was known and zeros were summed. It says
-    so now; at step 2 its state of step 1 stands in, as said."""
-    for step, said in ((0, "no earlier state of it is known here: it counts as zero"),
-                       (2, "its last state is used")):
+    so now; at step 2 its state of step 1 stands in, as said. (Step 0 waits the registration
+    timeout, 2 s here: the event said the step timeout's 0.5 s.)"""
+    for step, said in ((0, "within 2 s; no earlier state of it is known here: it counts as zero"),
+                       (2, "within 0.5 s; its last state is used")):
         got = _serve({"skip_at": step})
         assert got["status"] == "finished", got
         text = next(t for t in got["texts"] if t.startswith("agent 3 did not report"))
