@@ -222,14 +222,14 @@ def _features(raw: Any, n: int, T: int, d_x: int, d_u: int) -> FeaturesTable:
         if not np.isfinite(s).all():
             raise ConfigError(f"{where}.s", "entries must be finite numbers")
         sets.append(FeatureSet(name=str(item.get("name", f"set{j}")), alpha=alpha,
-                               Qbar=0.5 * (Qbar + Qbar.T), Rbar=0.5 * (Rbar + Rbar.T), s=s))
+                               Qbar=0.5 * Qbar + 0.5 * Qbar.T, Rbar=0.5 * Rbar + 0.5 * Rbar.T, s=s))
     cohesive = None
     if "cohesive" in raw:
         c = check_keys(raw["cohesive"], {"graph", "weight", "W"}, "features.cohesive")
         if "graph" not in c:
             raise ConfigError("features.cohesive.graph", "required: a graph name or an edge list")
         W = matrix(c.get("W", np.eye(d_x)), "features.cohesive.W", (d_x, d_x))
-        W = 0.5 * (W + W.T)
+        W = 0.5 * W + 0.5 * W.T  # as parse.symmetric: no overflow at 1e308
         require_psd(W, "features.cohesive.W", definite=False)
         cohesive = Cohesive(graph=_graph(c["graph"], "features.cohesive.graph", n),
                             weight=number(c.get("weight", 1.0), "features.cohesive.weight", minimum=0.0),

@@ -175,10 +175,10 @@ def cohesive_term(sc: Scenario, adjacency: np.ndarray, weight: float, W: np.ndar
     keep = dominant(lam, k)
     f = keep.size
     t = _zeros_term("cohesive", "all", n, T, d_x, sc.d_u, f)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is Term's clear error
+        Qf = scipy.linalg.block_diag(*[weight * lam[j] * W for j in keep]) if f else t["Qf"]
     t.update(joint=lambda: _joint_zeros(n, T, d_x, sc.d_u, JQ=(weight / n) * np.kron(Lg, W)),
-             F=np.sqrt(n) * V[:, keep],
-             Qf=scipy.linalg.block_diag(*[weight * lam[j] * W for j in keep]) if f else t["Qf"],
-             labels=tuple(f"cohesive:lambda={lam[j]:.4g}" for j in keep))
+             F=np.sqrt(n) * V[:, keep], Qf=Qf, labels=tuple(f"cohesive:lambda={lam[j]:.4g}" for j in keep))
     return Term(**t)
 
 

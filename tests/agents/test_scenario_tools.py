@@ -161,6 +161,9 @@ BAD = {  # what a review found validate called valid, or solve and run answered 
                  "features.cohesive.graph[0]"),
     "gain-1e300": ("structural", r"^gain = -0.2 .*$", "gain = -1e300",  # numpy's ValueError in solve
                    "structural.actions"),
+    "cohesive-W-1e308": ("cohesive", r"^cohesive = .*$",  # overflow warnings before the error
+                         'cohesive = { graph = "ring", weight = 2.0, W = [[1e308, 0.0], [0.0, 1.0]] }',
+                         "features.cohesive"),
 }
 
 
