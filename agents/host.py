@@ -38,7 +38,8 @@ from deepteams.agents.agent import AgentOptions, run_agent
 from deepteams.agents.fault_kinds import Supervised, reap
 from deepteams.agents.faults import Faults
 from deepteams.agents.group import run_group
-from deepteams.agents.processes import Children, agent_pids, fork_child, run_topology
+from deepteams.agents.processes import Children, agent_pids, fork_child
+from deepteams.agents.topology import run_topology
 from deepteams.common.errors import ConfigError
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.rundir import RunDir

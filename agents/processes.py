@@ -21,9 +21,8 @@ from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from deepteams.common.errors import ConfigError, GraphError, RunError
+from deepteams.common.errors import ConfigError, RunError
 from deepteams.common.model.scenario import Scenario
 from deepteams.common.runtime.bus import free_endpoint, free_endpoints
 from deepteams.common.runtime.rundir import RunDir
@@ -31,15 +30,11 @@ from deepteams.common.runtime.views import lost_with_killed, report_of
 from deepteams.common.security import tls_endpoint
 from deepteams.common.wire import message_id
 
-if TYPE_CHECKING:
-    from deepteams.consensus.protocol import ConsensusConfig, Topology
-
 __all__ = ["MODES", "RunOptions", "new_run_id", "fork_child", "Children", "segment_path", "fork_recorder",
            "exited", "recover_segment", "stop_recorder", "recording_totals", "fork_consensus", "wait_ready",
            "secure_certs", "local_endpoint", "consensus_endpoints", "ids_of", "first_id", "agent_pids",
            "SERVER_HOLD_S", "server_hold_s", "recorder_finish_s", "recorder_kill_s",
-           "RECORDER_FINISH_ENV", "recorder_finish_base_s", "run_topology",
-           "topology_hint"]
+           "RECORDER_FINISH_ENV", "recorder_finish_base_s"]
 
 MODES = ("broadcast", "consensus", "predicted")
 
@@ -469,28 +464,3 @@ def agent_pids(children: Children) -> dict[str, int]:
     """Agent id (as a string) -> the pid of the process that runs it."""
     return {str(i): pid for pid, nm in children.pids.items() if nm.startswith("agent") for i in ids_of(nm)}
 
-
-_TOPOLOGY_FLAGS = {"radius=...": "--radius R", "k=...": "--knn K", "p=...": "--p P",
-                   "edges=...": "--edges FILE"}
-
-
-def topology_hint(message: str) -> str:
-    """A graph's error in the command line's words: "needs radius=...; pass it to build()" ->
-    "needs --radius R"."""
-    for param, flag in _TOPOLOGY_FLAGS.items():
-        if f"needs {param}" in message:
-            return message.split(f"needs {param}")[0] + f"needs {flag}"
-    return message
-
-
-def run_topology(cfg: ConsensusConfig, sc: Scenario) -> Topology:
-    """The consensus graph of a run (``run``, ``broker``, ``agent``: every host builds the same)
-    on the scenario's initial positions; ConfigError naming --topology in the command line's
-    words if a parameter is missing or the graph does not connect the team (``broker`` and
-    ``agent`` said "needs radius=...; pass it to build()" and exited 1)."""
-    from deepteams.consensus.protocol import build_topology
-
-    try:
-        return build_topology(cfg, sc.n, sc.x0, seed=sc.seed)
-    except GraphError as exc:
-        raise ConfigError("--topology", topology_hint(str(exc))) from None

@@ -232,7 +232,7 @@ def _check_topologies(opts: StudyOptions) -> None:
     """ConfigError naming the topologies when one lacks a parameter the study does not give
     (erdos-renyi without p; edges, which a study has no file for): every row of it failed.
     A graph that does not connect the team at this n stays a row that could not run."""
-    from deepteams.agents.processes import topology_hint
+    from deepteams.agents.topology import topology_hint
     from deepteams.common.model import graphs
 
     sc = opts.scenario

@@ -57,13 +57,13 @@ from deepteams.agents.processes import (
     new_run_id,
     recorder_finish_base_s,
     recording_totals,
-    run_topology,
     secure_certs,
     server_hold_s,
     stop_recorder,
     wait_ready,
 )
 from deepteams.agents.summary import hung_faults, summarize
+from deepteams.agents.topology import run_topology
 from deepteams.common.errors import ConfigError, ProtocolError
 from deepteams.common.runtime.bus import free_endpoint
 from deepteams.common.runtime.files import replace_text

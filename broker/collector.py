@@ -277,8 +277,9 @@ def _agents(ids: list[int]) -> str:
 
 def collect(o: CollectorOptions) -> int:
     """Be the router of a consensus run across hosts and write its outputs; the exit code."""
-    from deepteams.agents.processes import RunOptions, run_topology
+    from deepteams.agents.processes import RunOptions
     from deepteams.agents.summary import summarize
+    from deepteams.agents.topology import run_topology
 
     sc = o.scenario
     st = structure_of(sc)

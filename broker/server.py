@@ -805,7 +805,8 @@ class Broker:
             self.k = k
             t_step = time.monotonic()
             phase = sc.phase_index(k)  # the scenario's attack phase: the registrations' epoch
-            deadline = t_step + (self.opts.step_timeout if k > 0 else self.opts.register_timeout)
+            waited = self.opts.step_timeout if k > 0 else self.opts.register_timeout
+            deadline = t_step + waited
             have[:] = False
             for (j, i), st in sorted(self.held.items()):
                 if j == k:
@@ -878,7 +879,6 @@ class Broker:
             if missing:
                 self.stragglers += len(missing)
                 told: set[int] = set()
-                waited = self.opts.step_timeout if k > 0 else self.opts.register_timeout  # the deadline's
                 for i in missing:
                     if not self.in_group[i]:
                         used = "its last state is used" if self.stood_in[i] else \

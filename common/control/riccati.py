@@ -13,7 +13,8 @@ import numpy as np
 
 from deepteams.common.errors import ConfigError
 
-__all__ = ["Gains", "riccati", "corrections", "correction_operator", "stationary", "check_finite"]
+__all__ = ["Gains", "riccati", "corrections", "correction_operator", "stationary", "check_finite",
+           "check_gains"]
 
 
 @dataclass(frozen=True)
@@ -35,14 +36,14 @@ def check_finite(step: int, *arrays: np.ndarray) -> None:
                                   "the weights, dynamics and factors): expected smaller values")
 
 
-def _check_gains(P: np.ndarray, theta: np.ndarray, L: np.ndarray, B: np.ndarray, R: np.ndarray) -> None:
+def check_gains(P: np.ndarray, theta: np.ndarray, L: np.ndarray, S: np.ndarray | None = None) -> None:
     """:func:`check_finite` of a whole recursion at once (vectorized, the step found only on
-    failure: a test per step was a quarter of the recursion's time), its S = B'P B + R too
-    (solve() of an overflowed S gave finite zeros: the gains of u = 0)."""
+    failure: a test per step was a quarter of the recursion's time), and of its S_k (T - 1 of
+    them) if given: solve() of an overflowed S gave finite zeros, the gains of u = 0."""
     bad = ~(np.isfinite(P).all(axis=(1, 2)))
-    S = B.T @ P[1:] @ B + R
-    bad[:-1] |= ~(np.isfinite(theta).all(axis=(1, 2)) & np.isfinite(L).all(axis=(1, 2))
-                  & np.isfinite(S).all(axis=(1, 2)))
+    bad[:-1] |= ~(np.isfinite(theta).all(axis=(1, 2)) & np.isfinite(L).all(axis=(1, 2)))
+    if S is not None:
+        bad[:-1] |= ~np.isfinite(S).all(axis=(1, 2))
     if bad.any():
         check_finite(int(np.flatnonzero(bad)[-1]), P[bad], theta[bad[:-1]], L[bad[:-1]], np.array(np.nan))
 
@@ -65,7 +66,7 @@ def riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, T: int) 
             Pk = Q + A.T @ Pn @ A + A.T @ Pn @ B @ theta[k]
             P[k] = 0.5 * (Pk + Pk.T)
         if T:
-            _check_gains(P, theta, L, B, R)
+            check_gains(P, theta, L, B.T @ P[1:] @ B + R)
     return Gains(P=P, theta=theta, L=L, closed=closed)
 
 

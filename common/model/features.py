@@ -47,7 +47,7 @@ import numpy as np
 import scipy.linalg
 from scipy.sparse.csgraph import connected_components
 
-from deepteams.common.control.riccati import Gains, check_finite, corrections
+from deepteams.common.control.riccati import Gains, check_finite, check_gains, corrections
 from deepteams.common.errors import ConfigError, DimensionError, ProtocolError
 from deepteams.common.model.graphs import laplacian
 from deepteams.common.model.graphs import weighted as graph_adjacency
@@ -110,7 +110,7 @@ def riccati_cross(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, N:
             closed[k] = A + B @ theta[k]
             Pk = Q[k] + A.T @ Pn @ A + (A.T @ Pn @ B + N[k]) @ theta[k]
             P[k] = 0.5 * (Pk + Pk.T)
-            check_finite(k, P[k], theta[k])
+        check_gains(P, theta, L)  # S and the right-hand sides were checked above, step by step
     return Gains(P=P, theta=theta, L=L, closed=closed)
 
 
